@@ -1,0 +1,58 @@
+"""The ``rune`` command: one entry point for the user, each verb implemented where its idea lives.
+
+Imports are lazy so that ``rune plan`` or ``rune validate`` need neither Docker nor the network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+
+def _down(args: argparse.Namespace) -> int:
+    from rune_master.cleanup import down
+
+    removed = down(experiment=args.experiment)
+    print(removed.summary())
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from rune_master.definitions.validate import run_validate
+
+    return run_validate(args.files)
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from robot.planner.problem import run_plan_command
+
+    return run_plan_command(args.problem)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rune", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("down", help="remove every container, network and volume the testbed made")
+    p.add_argument("--experiment", help="only this experiment id (default: all of them)")
+    p.set_defaults(func=_down)
+
+    p = sub.add_parser("validate", help="check RUNE definition and scenario files")
+    p.add_argument("files", nargs="+")
+    p.set_defaults(func=_validate)
+
+    p = sub.add_parser("plan", help="solve one planning problem (JSON) and print the result")
+    p.add_argument("problem", help="path to a problem JSON file, or - for standard input")
+    p.set_defaults(func=_plan)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    return func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
