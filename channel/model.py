@@ -1,0 +1,444 @@
+"""The QOMET WLAN ΔQ model, vectorised over every ordered pair of nodes.
+
+One :class:`WlanModel` holds a scenario's radios, its environment and the per-pair ARF rate
+state; each :meth:`WlanModel.step` turns node positions (and velocities, for the OFDM Doppler
+term) into a :class:`PairQuality`: n×n arrays of Pr, SNR, FER, retransmissions, operating rate,
+loss rate, delay, jitter and bandwidth, row = sender, column = receiver. The step is pure apart
+from the rate state it carries over (as QOMET does) and the shadowing drawn from the caller's
+``numpy.random.Generator``; there is no I/O and no Python loop over pairs.
+
+How the pieces map onto ``../shared/QOMET_MODEL.md``:
+
+* §1-2 received power, noise and SNR: one n×n expression; shadowing N(0, σ) per ordered pair.
+* §3 FER at any rate: ``exp(ln c_k + Th_k − SNR − 100)`` through the packet-size rule of the
+  compatibility mode (:class:`channel.radio.Compat`). Thresholds and constants are small tables
+  gathered by integer codes, so a per-pair FER at per-pair rates is a handful of array ops.
+* §5 ARF: F at the current rate for all pairs; F one rate up only for the pairs that may go up;
+  the "step down until F² < 0.5" loop runs over rates, on the (few) pairs that go down.
+* §6 delay/jitter: the per-rate sums D[i] are precomputed (:func:`channel.radio.build_rate_tables`);
+  a step evaluates the two weighted means as polynomials in F.
+* §7 interference, O(n²): per receiver r and per sensitivity threshold θ (few distinct values),
+  the total power of every node below θ (noise) and the count of nodes above θ (concurrent
+  stations); a pair (t, r) then subtracts its own transmitter's term. Each interferer's power is
+  its Pr at r (same shadowing draw) plus the adjacent-channel attenuation A(Δch). The wanted
+  transmitter never interferes with itself (QOMET v2 could count it through its other links).
+
+"Connected" is defined once, in :func:`connected`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from channel.deltaq import DeltaQ
+from channel.radio import (
+    ADAPTERS,
+    ARF_DOWN,
+    ARF_KEEP,
+    ARF_UP,
+    FREQUENCY_A,
+    FREQUENCY_BG,
+    INITIAL_RATE_ITERATIONS,
+    MAX_ERROR_RATE,
+    MAX_RATES,
+    MIN_DISTANCE_M,
+    SPEED_OF_LIGHT,
+    STANDARD_NOISE_DBM,
+    STANDARD_ORDER,
+    SUBCARRIER_SPACING_HZ,
+    Compat,
+    Environment,
+    Profile,
+    Radio,
+    Standard,
+    build_rate_tables,
+    free_space_loss_db,
+)
+
+#: A pair is connected while its loss rate at the lowest rate of its standard stays below this.
+CONNECTED_MAX_LOSS = 0.01
+
+_ADAPTER_NAMES = tuple(sorted(ADAPTERS))
+_DOPPLER_K = 10.0 / (3.0 * math.log(10.0))
+
+
+@dataclass(frozen=True)
+class PairQuality:
+    """ΔQ and the radio quantities behind it for every ordered pair of one step.
+
+    All arrays are n×n, indexed [sender, receiver]; the diagonal and pairs that cannot talk
+    (different band or channel) hold a cut link (loss 1, bandwidth 0, Pr −inf).
+    ``loss_lowest_rate`` is the loss rate the pair would have at its standard's lowest rate:
+    what :func:`connected` looks at.
+    """
+
+    distance: np.ndarray
+    pr: np.ndarray
+    snr: np.ndarray
+    fer: np.ndarray
+    num_retr: np.ndarray
+    op_rate: np.ndarray
+    loss: np.ndarray
+    delay_ms: np.ndarray
+    jitter_ms: np.ndarray
+    bandwidth_bps: np.ndarray
+    loss_lowest_rate: np.ndarray
+    concurrent: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.loss.shape[0])
+
+    def delta_q(self, sender: int, receiver: int) -> DeltaQ:
+        """The ΔQ record of one ordered pair."""
+        return DeltaQ(
+            loss=float(self.loss[sender, receiver]),
+            delay_ms=float(self.delay_ms[sender, receiver]),
+            jitter_ms=float(self.jitter_ms[sender, receiver]),
+            bandwidth_bps=float(self.bandwidth_bps[sender, receiver]),
+        )
+
+    def row(self, sender: int) -> dict[int, DeltaQ]:
+        """ΔQ from ``sender`` to every other node (what one sender's shaper needs)."""
+        return {j: self.delta_q(sender, j) for j in range(self.n) if j != sender}
+
+
+def connected(quality: PairQuality, max_loss: float = CONNECTED_MAX_LOSS) -> np.ndarray:
+    """Boolean n×n matrix: True where the sender reaches the receiver.
+
+    The one definition used by the Map Manager (neighbour detection) and the shaper (cut or
+    shape): the pair's loss rate at the lowest rate of its standard is below ``max_loss``
+    (1 %). Using the lowest rate rather than the current one keeps ARF's one-step hysteresis
+    (a link just before it steps down can lose 30-50 % at the old rate) from making
+    neighbours flicker; the ΔQ applied to a connected pair is still the current-rate one.
+    """
+    return quality.loss_lowest_rate < max_loss
+
+
+def channel_attenuation_db(delta: np.ndarray, ofdm: np.ndarray) -> np.ndarray:
+    """Adjacent-channel attenuation A(Δch) for DSSS or OFDM interferers (QOMET §7)."""
+    d = np.abs(delta).astype(float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dsss = np.select(
+            [d == 0, d <= 4, d <= 8],
+            [0.0, 10 * np.log10((22 - 5 * d) / 22), 10 * np.log10((44 - 5 * d) / 44) - 30],
+            -50.0,
+        )
+        ofdm_att = np.select(
+            [d == 0, d <= 3, d <= 7],
+            [0.0, 10 * np.log10((18 - 5 * d) / 18), 10 * np.log10((40 - 5 * d) / 40) - 28],
+            -40.0,
+        )
+    return np.where(ofdm, ofdm_att, dsss)
+
+
+class WlanModel:
+    """QOMET's WLAN model for a fixed set of nodes, carrying per-pair ARF state between steps."""
+
+    def __init__(
+        self,
+        radios: Sequence[Radio],
+        environment: Environment,
+        packet_size: int = 1024,
+        compat: Compat = Compat.DEFAULT,
+        interference: bool = True,
+        rts_threshold: int = 2347,
+    ) -> None:
+        if len(radios) < 1:
+            raise ValueError("WlanModel needs at least one radio")
+        self.radios = tuple(radios)
+        self.environment = environment
+        self.packet_size = packet_size
+        self.compat = compat
+        self.interference = interference
+        self.tables = build_rate_tables(packet_size, compat, rts_threshold)
+        self.n = len(self.radios)
+        self._build_pairs()
+        self._build_interference()
+        self._rate: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ static pair tables
+    def _build_pairs(self) -> None:
+        n, env = self.n, self.environment
+        std = np.array([STANDARD_ORDER.index(r.standard) for r in self.radios])
+        band_a = std == STANDARD_ORDER.index(Standard.A)
+        chan = np.array([r.channel for r in self.radios])
+        pt = np.array([r.pt_dbm for r in self.radios], dtype=float)
+        gain = np.array([r.antenna_gain_dbi for r in self.radios], dtype=float)
+        adapter = np.array([_ADAPTER_NAMES.index(r.adapter) for r in self.radios])
+        # b and g talk at b rates; a talks only to a; radios on different channels don't talk
+        pair_std = np.where(std[:, None] == std[None, :], std[:, None], 0)
+        valid = (band_a[:, None] == band_a[None, :]) & (chan[:, None] == chan[None, :])
+        np.fill_diagonal(valid, False)
+        fsl = np.where(band_a, free_space_loss_db(FREQUENCY_A), free_space_loss_db(FREQUENCY_BG))
+        base = (pt - fsl + gain)[:, None] + gain[None, :] - env.wall_db
+        side = adapter[:, None] if self.compat.adapter_of_transmitter else adapter[None, :]
+        self._std_node, self._band_a = std, band_a
+        self._chan, self._adapter_node = chan, adapter
+        self._valid = valid.ravel()
+        self._invalid_idx = np.flatnonzero(~self._valid)
+        self._pair_std = pair_std.ravel()
+        self._base_pr = base.ravel()
+        self._adapter_pair = np.broadcast_to(side, (n, n)).ravel()
+        self._internal = np.add.outer(
+            [r.internal_delay_ms for r in self.radios], [r.internal_delay_ms for r in self.radios]
+        ).ravel()
+        self._freq_pair = np.where(band_a[:, None], FREQUENCY_A, FREQUENCY_BG).ravel()
+        self._std_code = self._pair_std * MAX_RATES
+        # thresholds as one flat table: [adapter, standard, rate]
+        th = np.full((len(_ADAPTER_NAMES), len(STANDARD_ORDER), MAX_RATES), np.inf)
+        for a, name in enumerate(_ADAPTER_NAMES):
+            for s, standard in enumerate(STANDARD_ORDER):
+                values = ADAPTERS[name].get(standard)
+                if values is not None:
+                    th[a, s, : len(values)] = np.asarray(values, dtype=np.float32)
+        self._th_flat = th.ravel()
+        self._ad_code = self._adapter_pair * (len(STANDARD_ORDER) * MAX_RATES)
+        self._top = self.tables.top[self._pair_std]
+        self._lowest_th = self._th_flat[self._ad_code + self._std_code]
+        self._is_g = self._pair_std == STANDARD_ORDER.index(Standard.G)
+        self._profile = np.select(
+            [self._pair_std == 0, self._is_g], [int(Profile.B), int(Profile.G)], int(Profile.A)
+        )
+        self._delays = self.tables.delays.reshape(self.tables.transmissions, -1)
+
+    def _build_interference(self) -> None:
+        """Static part of §7: A(Δch) per (interferer, receiver) and the threshold groups."""
+        n = self.n
+        ofdm_source = self._std_node != STANDARD_ORDER.index(Standard.B)
+        att = channel_attenuation_db(self._chan[:, None] - self._chan[None, :], ofdm_source[:, None])
+        same_band = self._band_a[:, None] == self._band_a[None, :]
+        att = np.where(same_band, att, -np.inf)
+        np.fill_diagonal(att, -np.inf)
+        self._att = att
+        self._is_b_node = self._std_node == STANDARD_ORDER.index(Standard.B)
+        thresholds = np.unique(self._lowest_th[self._valid]) if self._valid.any() else np.zeros(1)
+        self._groups = thresholds
+        self._group_pair = np.searchsorted(thresholds, self._lowest_th).clip(0, len(thresholds) - 1)
+        self._rx_index = np.tile(np.arange(n), n)
+        self._tx_index = np.repeat(np.arange(n), n)
+        self._noise_mw = 10.0 ** (self.environment.noise_dbm / 10.0)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def rates(self) -> np.ndarray | None:
+        """Current ARF rate index per pair (n×n) or None before the first step."""
+        return None if self._rate is None else self._rate.reshape(self.n, self.n).copy()
+
+    def reset(self) -> None:
+        """Forget the rate state: the next step starts every pair as a new connection."""
+        self._rate = None
+
+    # ------------------------------------------------------------------ per step
+    def step(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> PairQuality:
+        """ΔQ of every ordered pair at these positions (m, shape (n, 2) or (n, 3)).
+
+        ``velocities`` (m/s, same shape) feed the OFDM Doppler term; ``rng`` draws shadowing
+        and is required when σ > 0. The rates chosen by ARF at this step apply to the next.
+        """
+        pos = self._check_xyz(positions, "positions")
+        distance = self._distance(pos)
+        pr = self._received_power(distance, rng)
+        snr, concurrent, compat_g = self._snr(pr)
+        doppler = self._doppler(pos, velocities, distance, snr)
+        profile = np.where(self._is_g & compat_g, int(Profile.G_COMPAT), self._profile)
+        if self._rate is None:
+            self._rate = self._converge(np.zeros(self.n * self.n, dtype=np.int64), snr, doppler)
+        rate = self._rate
+        fer = self._fer(rate, snr, doppler)
+        self._rate = self._adapt(rate, fer, snr, doppler)
+        return self._quality(distance, pr, snr, fer, rate, profile, concurrent, doppler)
+
+    def _check_xyz(self, array: np.ndarray, name: str) -> np.ndarray:
+        a = np.asarray(array, dtype=float)
+        if a.ndim != 2 or a.shape[0] != self.n or a.shape[1] not in (2, 3):
+            raise ValueError(f"{name} must have shape ({self.n}, 2|3), got {a.shape}")
+        return a
+
+    def _distance(self, pos: np.ndarray) -> np.ndarray:
+        sq = np.zeros((self.n, self.n))
+        for c in range(pos.shape[1]):
+            diff = pos[None, :, c] - pos[:, None, c]
+            sq += diff * diff
+        return np.maximum(np.sqrt(sq), MIN_DISTANCE_M).ravel()
+
+    def _received_power(self, distance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        env = self.environment
+        pr = self._base_pr - (10.0 * env.alpha) * np.log10(distance)
+        if env.sigma_db > 0:
+            if rng is None:
+                raise ValueError("sigma > 0: pass a numpy Generator for the shadowing")
+            pr += env.sigma_db * rng.standard_normal(pr.shape[0])
+        return pr
+
+    def _snr(self, pr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """SNR per pair, concurrent-station count and 'an 11b station is concurrent' flag."""
+        n_pairs = self.n * self.n
+        if not self.interference or self.n < 3:
+            n_eff = max(self.environment.noise_dbm, STANDARD_NOISE_DBM)
+            zeros = np.zeros(n_pairs, dtype=np.int64)
+            return pr - n_eff, zeros, zeros.astype(bool)
+        p_int = pr.reshape(self.n, self.n) + self._att  # [interferer, receiver]
+        p_mw = np.exp(p_int * (math.log(10.0) / 10.0))
+        own = p_int.ravel()
+        own_mw = p_mw.ravel()
+        noise_int = np.empty(n_pairs)
+        concurrent = np.empty(n_pairs, dtype=np.int64)
+        b_concurrent = np.empty(n_pairs, dtype=np.int64)
+        for g, theta in enumerate(self._groups):
+            above = p_int >= theta
+            below_sum = np.where(above, 0.0, p_mw).sum(axis=0)
+            count = above.sum(axis=0)
+            b_count = above[self._is_b_node].sum(axis=0)
+            sel = slice(None) if len(self._groups) == 1 else np.flatnonzero(self._group_pair == g)
+            rx = self._rx_index[sel]
+            own_above = own[sel] >= theta
+            noise_int[sel] = below_sum[rx] - np.where(own_above, 0.0, own_mw[sel])
+            concurrent[sel] = count[rx] - own_above
+            b_concurrent[sel] = b_count[rx] - (own_above & self._is_b_node[self._tx_index[sel]])
+        total = self._noise_mw + np.maximum(noise_int, 0.0)
+        n_eff = np.maximum(10.0 * np.log10(total), STANDARD_NOISE_DBM)
+        return pr - n_eff, concurrent, b_concurrent > 0
+
+    def _doppler(
+        self, pos: np.ndarray, velocities: np.ndarray | None, distance: np.ndarray, snr: np.ndarray
+    ) -> np.ndarray | None:
+        """SNR loss (dB) on OFDM rates from the radial relative speed, or None if not needed."""
+        if velocities is None or not self.tables.ofdm[self._pair_std].any():
+            return None
+        vel = self._check_xyz(velocities, "velocities")
+        radial = np.zeros((self.n, self.n))
+        for c in range(min(pos.shape[1], vel.shape[1])):
+            radial += (pos[None, :, c] - pos[:, None, c]) * (vel[None, :, c] - vel[:, None, c])
+        speed = np.abs(radial.ravel()) / distance
+        x = math.pi * speed * self._freq_pair / SPEED_OF_LIGHT / SUBCARRIER_SPACING_HZ
+        return np.where(snr > 0, _DOPPLER_K * x * x * snr, 0.0)
+
+    def _fer(
+        self,
+        rate: np.ndarray,
+        snr: np.ndarray,
+        doppler: np.ndarray | None,
+        idx: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """FER of the pairs ``idx`` (all when None) at rate indices ``rate`` (same length)."""
+        t = self.tables
+        std_code = self._std_code if idx is None else self._std_code[idx]
+        ad_code = self._ad_code if idx is None else self._ad_code[idx]
+        s = snr if idx is None else snr[idx]
+        code = std_code + rate
+        if doppler is not None:
+            d = doppler if idx is None else doppler[idx]
+            s = s - np.where(t.ofdm.ravel()[code], d, 0.0)
+        exponent = t.log_c.ravel()[code] + self._th_flat[ad_code + code] - s - STANDARD_NOISE_DBM
+        f_ref = np.exp(exponent)
+        m = t.size_factor.ravel()[code]
+        if self.compat is Compat.QOMET_1_3:
+            f = f_ref * m
+        elif self.compat is Compat.QOMET_2_1:
+            f = 1.0 - (1.0 - f_ref) ** m
+        else:
+            f = -np.expm1(m * np.log1p(-np.minimum(f_ref, 1.0)))
+        return np.clip(f, 0.0, MAX_ERROR_RATE)
+
+    def _adapt(
+        self, rate: np.ndarray, fer: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
+    ) -> np.ndarray:
+        """ARF (§5): the rate index every pair uses at the next step."""
+        new = rate.copy()
+        f2 = fer * fer
+        down = np.flatnonzero((f2 > ARF_DOWN) & (rate > 0) & self._valid)
+        up = np.flatnonzero(
+            (f2 <= ARF_DOWN) & ((1.0 - fer) ** 10 > ARF_UP) & (rate < self._top) & self._valid
+        )
+        if up.size:
+            f_next = self._fer(rate[up] + 1, snr, doppler, up)
+            new[up[f_next < ARF_KEEP]] += 1
+        k = rate[down]
+        while down.size:
+            k = k - 1
+            f_low = self._fer(k, snr, doppler, down)
+            done = (f_low * f_low < ARF_DOWN) | (k == 0)
+            new[down[done]] = k[done]
+            down, k = down[~done], k[~done]
+        return new
+
+    def _converge(self, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None) -> np.ndarray:
+        """A new connection starts at the lowest rate and adapts in place until stable."""
+        for _ in range(INITIAL_RATE_ITERATIONS):
+            new = self._adapt(rate, self._fer(rate, snr, doppler), snr, doppler)
+            if np.array_equal(new, rate):
+                break
+            rate = new
+        return rate
+
+    def _quality(
+        self,
+        distance: np.ndarray,
+        pr: np.ndarray,
+        snr: np.ndarray,
+        fer: np.ndarray,
+        rate: np.ndarray,
+        profile: np.ndarray,
+        concurrent: np.ndarray,
+        doppler: np.ndarray | None,
+    ) -> PairQuality:
+        """MAC-level ΔQ (§4, §6) at the current rates, plus the lowest-rate loss."""
+        t = self.tables
+        n_tx = t.transmissions
+        powers = np.empty((n_tx + 1, fer.shape[0]))
+        powers[0] = 1.0
+        for i in range(1, n_tx + 1):
+            np.multiply(powers[i - 1], fer, out=powers[i])
+        delays = self._delays[:, profile * MAX_RATES + rate]
+        k_norm = (1.0 - fer) / (1.0 - powers[n_tx])
+        d_avg = k_norm * np.einsum("ij,ij->j", delays, powers[:n_tx])
+        jit = np.abs(delays - d_avg)
+        jit[0] += t.jitter_extra[profile]
+        j_avg = k_norm * np.einsum("ij,ij->j", jit, powers[:n_tx])
+        r = n_tx - 1
+        weights = np.arange(1, r, dtype=float)
+        num_retr = (1.0 - fer) * (weights @ powers[1:r]) + r * powers[r]
+        scale = np.ones_like(fer)
+        busy = concurrent > 0
+        if busy.any():
+            c = concurrent[busy] + 1.0
+            scale[busy] = np.sqrt(c * np.log2(c))
+        variable_ms = d_avg * scale / 1000.0
+        lowest = self._fer(np.zeros_like(rate), snr, doppler) ** n_tx
+        arrays = {
+            "distance": distance,
+            "pr": pr,
+            "snr": snr,
+            "fer": fer,
+            "num_retr": num_retr,
+            "op_rate": t.rates.ravel()[self._std_code + rate],
+            "loss": powers[n_tx],
+            "delay_ms": self._internal + variable_ms,
+            "jitter_ms": j_avg * scale / 1000.0,
+            "bandwidth_bps": self.packet_size * 8e3 / variable_ms,
+            "loss_lowest_rate": lowest,
+            "concurrent": concurrent,
+        }
+        return self._cut_invalid(arrays)
+
+    def _cut_invalid(self, arrays: dict[str, np.ndarray]) -> PairQuality:
+        cut = {"pr": -np.inf, "snr": -np.inf, "fer": 1.0, "num_retr": 0.0, "op_rate": 0.0,
+               "loss": 1.0, "delay_ms": 0.0, "jitter_ms": 0.0, "bandwidth_bps": 0.0,
+               "loss_lowest_rate": 1.0, "concurrent": 0}
+        idx = self._invalid_idx
+        shaped = {}
+        for name, values in arrays.items():
+            if idx.size and name in cut:
+                values[idx] = cut[name]
+            shaped[name] = values.reshape(self.n, self.n)
+        return PairQuality(**shaped)
