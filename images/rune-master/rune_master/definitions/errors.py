@@ -1,0 +1,50 @@
+"""Problems found in a definition or scenario file, each pinned to a file, line and column.
+
+Every check in :mod:`rune_master.definitions` reports through :class:`Problem`, so the CLI prints
+one line per problem in the compiler's format (``FILE:LINE:COL: message``) that editors and CI
+logs already know how to jump to. A check collects as many problems as it can before raising one
+:class:`DefinitionError` that carries all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class Position:
+    """A place in a text file; ``line`` and ``col`` count from 1."""
+
+    file: str
+    line: int
+    col: int
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.line}:{self.col}"
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One thing wrong with an input file, and where."""
+
+    where: Position
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.where}: {self.message}"
+
+
+class DefinitionError(ValueError):
+    """An input file is invalid; ``problems`` lists every problem found (at least one)."""
+
+    def __init__(self, problems: Iterable[Problem]) -> None:
+        self.problems: tuple[Problem, ...] = tuple(problems)
+        if not self.problems:
+            raise ValueError("DefinitionError needs at least one problem")
+        super().__init__("\n".join(str(p) for p in self.problems))
+
+    @classmethod
+    def at(cls, file: str, line: int, col: int, message: str) -> DefinitionError:
+        """The error for a single problem."""
+        return cls([Problem(Position(file, line, col), message)])

@@ -1,0 +1,88 @@
+"""An experiment: a scenario (what happens) plus a RUNE definition (what runs where), checked
+against each other.
+
+The scenario's robots and the definition's robot spaces are the same things seen from two files,
+so they must agree one to one (a robot's id is its space's name), and there must be exactly one
+Map Manager to emulate their hardware. Every mismatch is reported with the position of the robot
+in the YAML file or of the SPACE in the RUNE file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from rune_master.definitions.definition import ExperimentDefinition, Space
+from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.modules import ModuleRegistry
+from rune_master.definitions.rune import load_definition
+from rune_master.definitions.scenario import load_scenario
+from rune_master.definitions.scenario_model import Robot, Scenario
+
+
+@dataclass(frozen=True)
+class Experiment:
+    scenario: Scenario
+    definition: ExperimentDefinition
+
+    @property
+    def map_manager(self) -> Space:
+        return self.definition.map_managers[0]
+
+    def robot_space(self, robot_id: str) -> Space:
+        return self.definition.space(robot_id)
+
+    def robot(self, space_name: str) -> Robot:
+        return self.scenario.robot(space_name)
+
+
+def load_experiment(
+    scenario_path: str | Path, definition_path: str | Path, registry: ModuleRegistry | None = None
+) -> Experiment:
+    """Load both files and cross-check them; raises DefinitionError listing every problem."""
+    problems: list[Problem] = []
+    scenario = definition = None
+    try:
+        scenario = load_scenario(scenario_path)
+    except DefinitionError as exc:
+        problems += exc.problems
+    try:
+        definition = load_definition(definition_path, registry)
+    except DefinitionError as exc:
+        problems += exc.problems
+    if scenario is None or definition is None:
+        raise DefinitionError(problems)
+    problems = cross_check(scenario, definition)
+    if problems:
+        raise DefinitionError(problems)
+    return Experiment(scenario, definition)
+
+
+def cross_check(scenario: Scenario, definition: ExperimentDefinition) -> list[Problem]:
+    """Robots ↔ robot spaces one to one, and exactly one map manager."""
+    file = definition.file
+    top = Position(file, 1, 1)
+    problems: list[Problem] = []
+    managers = definition.map_managers
+    if not managers:
+        problems.append(Problem(top, "no map manager: expected one SPACE whose module is a map "
+                                     "manager, e.g. SPACE(map_manager, local, map_manager.so.1)"))
+    for extra in managers[1:]:
+        problems.append(Problem(extra.where or top, f"second map manager {extra.name!r} (the "
+                                                    f"first is {managers[0].name!r}); "
+                                                    "an experiment has exactly one"))
+    ids = set(scenario.robot_ids)
+    for robot in scenario.robots:
+        space = definition.space(robot.id) if robot.id in definition else None
+        at = robot.where or Position(scenario.file, 1, 1)
+        if space is None:
+            problems.append(Problem(at, f"robot {robot.id!r} has no SPACE in {file}"))
+        elif space.kind != "robot":
+            problems.append(Problem(space.where or top, f"space {robot.id!r} runs module "
+                                    f"{space.module!r} (a {space.kind}), but {robot.id!r} is a "
+                                    f"robot of {scenario.file}"))
+    for space in definition.robots:
+        if space.name not in ids:
+            problems.append(Problem(space.where or top, f"robot space {space.name!r} is not a "
+                                                        f"robot of {scenario.file}"))
+    return problems

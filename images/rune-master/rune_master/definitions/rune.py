@@ -1,0 +1,221 @@
+"""RUNE definition files: parse, expand the compact forms, resolve modules → ExperimentDefinition.
+
+Parse raw, then resolve (STYLE.md item 2): :mod:`.rune_syntax` checks the shape of the text; this
+module gives the arguments their meaning and checks references:
+
+* ``SPACE(rb[001-100], local, robot.so.1)`` — a *range* ``[lo-hi]`` in a name stands for
+  ``rb001`` … ``rb100`` (zero-padded to the width of ``lo`` when ``lo`` has a leading zero). A host
+  may hold a range of the same length (``172.16.3.[2-101]``): the i-th space gets the i-th host.
+* ``CONDUIT(rb*, map_manager)`` — an endpoint may be a glob pattern (``*``, ``?``, ``[abc]``)
+  over the spaces defined, or a range; the conduit stands for every ordered pair of the two
+  sides, minus pairs from a space to itself. A pattern that matches nothing is an error, and so
+  is a name or range naming a space that no SPACE defines.
+* ``MODULE(my_robot.so.*, robot, my/robot:1.0)`` in a ``BGNMODULELIST`` section adds a module
+  pattern to the registry for this file (see :mod:`.modules`).
+
+Every problem is collected with its file, line and column, then raised in one
+:class:`~rune_master.definitions.errors.DefinitionError`. Sizes are capped (:data:`MAX_SPACES`)
+so that no input, however odd, can make the parser run out of memory.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from fnmatch import fnmatchcase
+from pathlib import Path
+
+from rune_master.definitions.definition import ExperimentDefinition, Space
+from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.modules import ModuleRegistry, UnknownModuleError, default_registry
+from rune_master.definitions.rune_syntax import Arg, RawDefinition, Section, Statement, parse_raw
+
+#: The most spaces one file may define (the thesis ran 111).
+MAX_SPACES = 1024
+
+NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]{0,62}")
+HOST = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,252}")
+_RANGE = re.compile(r"\[(\d+)-(\d+)\]")
+_NAME_RULE = "a letter or '_', then letters, digits, '_', '.' or '-' (at most 63)"
+
+
+def expand_range(text: str) -> list[str]:
+    """``rb[01-03]`` → ``['rb01', 'rb02', 'rb03']``; text without a range → ``[text]``.
+
+    Raises ValueError (the message says what is wrong) for several ranges, a reversed range, or
+    more than :data:`MAX_SPACES` names.
+    """
+    found = list(_RANGE.finditer(text))
+    if not found:
+        return [text]
+    if len(found) > 1:
+        raise ValueError(f"{text!r} has {len(found)} ranges; at most one [lo-hi] is allowed")
+    m = found[0]
+    lo_text, hi_text = m.group(1), m.group(2)
+    lo, hi = int(lo_text), int(hi_text)
+    if hi < lo:
+        raise ValueError(f"range [{lo_text}-{hi_text}] in {text!r} runs backwards")
+    if hi - lo + 1 > MAX_SPACES:
+        raise ValueError(f"range [{lo_text}-{hi_text}] has {hi - lo + 1} names; "
+                         f"at most {MAX_SPACES} spaces are allowed")
+    width = len(lo_text) if lo_text.startswith("0") and len(lo_text) > 1 else 0
+    head, tail = text[: m.start()], text[m.end():]
+    return [f"{head}{n:0{width}d}{tail}" for n in range(lo, hi + 1)]
+
+
+def is_pattern(text: str) -> bool:
+    """True for a glob pattern (``*``, ``?``, or a ``[...]`` that is not a ``[lo-hi]`` range)."""
+    if "*" in text or "?" in text:
+        return True
+    return "[" in text and _RANGE.search(text) is None
+
+
+def parse_definition(
+    text: str, file: str = "<string>", registry: ModuleRegistry | None = None
+) -> ExperimentDefinition:
+    """Parse and resolve a RUNE file's text; raises DefinitionError listing every problem."""
+    return resolve(parse_raw(text, file), registry or default_registry())
+
+
+def load_definition(
+    path: str | Path, registry: ModuleRegistry | None = None
+) -> ExperimentDefinition:
+    """Read and parse a RUNE file; an unreadable file is a DefinitionError too."""
+    file = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DefinitionError.at(file, 1, 1, f"cannot read RUNE file: {exc}") from exc
+    return parse_definition(text, file, registry)
+
+
+def resolve(raw: RawDefinition, registry: ModuleRegistry) -> ExperimentDefinition:
+    """Give a parsed file its meaning: modules, expanded spaces, expanded conduits."""
+    problems: list[Problem] = []
+    registry = registry.copy()
+    if "MODULE" in raw.sections:
+        _register_modules(raw.sections["MODULE"], registry, problems)
+    spaces = _spaces(raw.sections["SPACE"], registry, problems)
+    conduits = _conduits(raw.sections["CONDUIT"], spaces, problems)
+    if problems:
+        raise DefinitionError(problems)
+    return ExperimentDefinition(tuple(spaces.values()), frozenset(conduits), raw.file)
+
+
+def _register_modules(section: Section, registry: ModuleRegistry, problems: list[Problem]) -> None:
+    for st in section.statements:
+        pattern, kind, image = (a.text for a in st.args)
+        try:
+            registry.register(pattern, kind, image)
+        except ValueError as exc:
+            text = str(exc)
+            arg = st.args[1] if "kind" in text else st.args[2] if "image" in text else st.args[0]
+            problems.append(Problem(arg.where, text))
+
+
+def _spaces(
+    section: Section, registry: ModuleRegistry, problems: list[Problem]
+) -> dict[str, Space]:
+    spaces: dict[str, Space] = {}
+    for st in section.statements:
+        for space in _expand_space(st, registry, problems):
+            first = spaces.get(space.name)
+            if first is not None:
+                problems.append(Problem(st.args[0].where, f"duplicate space {space.name!r} "
+                                                          f"(first defined at {first.where})"))
+                continue
+            if len(spaces) == MAX_SPACES:
+                problems.append(Problem(st.where, f"more than {MAX_SPACES} spaces"))
+                return spaces
+            spaces[space.name] = space
+    return spaces
+
+
+def _expand_space(st: Statement, registry: ModuleRegistry, problems: list[Problem]) -> list[Space]:
+    name_arg, host_arg, module_arg = st.args
+    before = len(problems)
+    names = _expanded(name_arg, problems) or []
+    hosts = _expanded(host_arg, problems) or []
+    if len(hosts) > 1 and len(hosts) != len(names):
+        problems.append(Problem(host_arg.where, f"host range gives {len(hosts)} hosts for "
+                                                f"{len(names)} space name(s); they must match"))
+    for name in names[:1]:
+        if not NAME.fullmatch(name):
+            problems.append(
+                Problem(name_arg.where, f"bad space name {name!r}: expected {_NAME_RULE}"))
+    for host in hosts[:1]:
+        if not HOST.fullmatch(host):
+            problems.append(Problem(host_arg.where, f"bad host {host!r}: expected 'local', "
+                                                    "an address or a host name"))
+    try:
+        binding = registry.resolve(module_arg.text)
+    except UnknownModuleError as exc:
+        problems.append(Problem(module_arg.where, str(exc)))
+    if len(problems) > before:
+        return []
+    if len(hosts) == 1:
+        hosts = hosts * len(names)
+    return [Space(n, h, module_arg.text, binding.kind, binding.image, st.args[0].where)
+            for n, h in zip(names, hosts, strict=True)]
+
+
+def _expanded(arg: Arg, problems: list[Problem]) -> list[str] | None:
+    try:
+        return expand_range(arg.text)
+    except ValueError as exc:
+        problems.append(Problem(arg.where, str(exc)))
+        return None
+
+
+def _conduits(
+    section: Section, spaces: dict[str, Space], problems: list[Problem]
+) -> set[tuple[str, str]]:
+    pairs: set[tuple[str, str]] = set()
+    literal: dict[tuple[str, str], Position] = {}
+    for st in section.statements:
+        src, dst = (_select(arg, spaces, problems) for arg in st.args)
+        if src is None or dst is None:
+            continue
+        key = (st.args[0].text, st.args[1].text)
+        if len(src) == len(dst) == 1 and not any(is_pattern(t) for t in key):
+            if key in literal:
+                problems.append(Problem(st.where, f"duplicate conduit ({key[0]}, {key[1]}) "
+                                                  f"(first at {literal[key]})"))
+                continue
+            literal[key] = st.where
+            if src == dst:
+                problems.append(Problem(st.where, f"conduit from {src[0]!r} to itself"))
+                continue
+        new = {(a, b) for a in src for b in dst if a != b}
+        if not new:
+            problems.append(Problem(st.where, "conduit gives no pair of distinct spaces"))
+        pairs |= new
+    return pairs
+
+
+def _select(arg: Arg, spaces: dict[str, Space], problems: list[Problem]) -> list[str] | None:
+    """The space names one CONDUIT endpoint stands for, or None after reporting a problem."""
+    text = arg.text
+    if is_pattern(text):
+        matched = [n for n in spaces if fnmatchcase(n, text)]
+        if not matched:
+            problems.append(Problem(arg.where, f"pattern {text!r} matches no space"))
+            return None
+        return matched
+    names = _expanded(arg, problems)
+    if names is None:
+        return None
+    missing = [n for n in names if n not in spaces]
+    if missing:
+        problems.append(Problem(arg.where, _unknown(missing, text, spaces)))
+        return None
+    return names
+
+
+def _unknown(missing: list[str], text: str, spaces: dict[str, Space]) -> str:
+    if missing[0] != text:
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        return f"unknown space {missing[0]!r}{more} (from range {text!r}); no SPACE defines it"
+    close = difflib.get_close_matches(text, list(spaces), n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return f"unknown space {text!r}: no SPACE defines it{hint}"

@@ -1,0 +1,216 @@
+"""Scenario files: YAML → pydantic raw model → resolved :class:`Scenario`, errors with lines.
+
+Loading goes in three steps (STYLE.md item 2):
+
+1. *compose*: the YAML node tree, which keeps a line and column for every value
+   (:mod:`.yaml_nodes`); YAML syntax errors and duplicate keys are reported here;
+2. *validate*: :class:`~.scenario_schema.ScenarioModel` checks types and ranges; each pydantic
+   error's path (``robots[2].radius``) is mapped back to its node's line;
+3. *resolve*: presets filled in (Table 6.1 plus the radio settings of QOMET_MODEL.md §8),
+   robot defaults applied, random placement expanded from its seed, ids and priorities checked
+   for uniqueness, sources and destinations checked against the fixed obstacles.
+
+The environment presets meet the thesis' connection ranges (Table 6.2), each with its own
+setting: ``indoor`` α 5.6, σ 2.0, Pt 15 dBm, a link lasting while the loss rate at 1 Mb/s is below
+1 % (≈ 18.3 m); ``outdoor`` α 3.32, σ 2.0, Pt 10 dBm, a link lasting until the frame error rate at
+1 Mb/s reaches QOMET's cap (≈ 99.4 m). Any field given next to a preset overrides it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydantic import ValidationError
+
+from rune_master.definitions import yaml_nodes
+from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.placement import PlacementError, place_random
+from rune_master.definitions.scenario_model import (
+    Circle,
+    Environment,
+    Motion,
+    Obstacle,
+    Planner,
+    Radio,
+    Robot,
+    Scenario,
+    Sensors,
+)
+from rune_master.definitions.scenario_schema import (
+    SHAPES,
+    EnvironmentModel,
+    ObstacleModel,
+    ScenarioModel,
+)
+
+#: Environment presets: Table 6.1's α and σ, with the setting that gives Table 6.2's range.
+PRESETS: dict[str, dict[str, Any]] = {
+    "indoor": {"alpha": 5.6, "sigma": 2.0, "pt_dbm": 15.0, "range_rule": "loss_1pct"},
+    "outdoor": {"alpha": 3.32, "sigma": 2.0, "pt_dbm": 10.0, "range_rule": "fer_cap"},
+}
+#: Without a preset: QOMET's own defaults.
+PLAIN = {"sigma": 0.0, "pt_dbm": 20.0, "range_rule": "fer_cap"}
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read, validate and resolve a scenario file; raises DefinitionError listing the problems."""
+    file = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DefinitionError.at(file, 1, 1, f"cannot read scenario file: {exc}") from exc
+    return parse_scenario(text, file)
+
+
+def parse_scenario(text: str, file: str = "<string>") -> Scenario:
+    """Validate and resolve a scenario given as YAML text."""
+    root = yaml_nodes.compose(text, file)
+    if root is None:
+        raise DefinitionError.at(file, 1, 1, "empty scenario file: expected a mapping with "
+                                             "environment and robots")
+    problems = yaml_nodes.duplicate_keys(root, file)
+    data = yaml_nodes.construct(root, file)
+    try:
+        model = ScenarioModel.model_validate(data)
+    except ValidationError as exc:
+        problems.extend(_pydantic_problems(exc, root, file))
+    if problems:
+        raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
+    return _resolve(model, _Locator(root, file), Path(file).parent.name if file[0] != "<" else file)
+
+
+class _Locator:
+    """Turns a path in the scenario (``("robots", 2, "id")``) into a file position."""
+
+    def __init__(self, root: yaml.Node, file: str) -> None:
+        self.root, self.file = root, file
+
+    def at(self, *loc: str | int) -> Position:
+        node, _ = yaml_nodes.locate(self.root, loc, SHAPES)
+        return yaml_nodes.position(self.file, node)
+
+    def problem(self, loc: tuple[str | int, ...], message: str) -> Problem:
+        _, path = yaml_nodes.locate(self.root, loc, SHAPES)
+        return Problem(self.at(*loc), f"{path}: {message}" if path else message)
+
+
+def _pydantic_problems(exc: ValidationError, root: yaml.Node, file: str) -> list[Problem]:
+    where = _Locator(root, file)
+    problems = []
+    for err in exc.errors(include_url=False):
+        message = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            message = "unknown field (misspelt?)"
+        problems.append(where.problem(tuple(err["loc"]), message))
+    return problems
+
+
+def resolve_environment(env: EnvironmentModel) -> Environment:
+    """Fill a preset's values in under the fields the file gives."""
+    base = PRESETS[env.preset] if env.preset else {**PLAIN, "alpha": env.alpha}
+    radio = env.radio
+    pt = radio.pt_dbm if radio.pt_dbm is not None else base["pt_dbm"]
+    return Environment(
+        preset=env.preset,
+        alpha=env.alpha if env.alpha is not None else base["alpha"],
+        sigma=env.sigma if env.sigma is not None else base["sigma"],
+        wall_db=env.wall_db,
+        noise_dbm=env.noise_dbm,
+        range_rule=env.range_rule or base["range_rule"],
+        radio=Radio(pt, radio.antenna_gain_dbi, radio.adapter, radio.standard, radio.channel,
+                    radio.packet_size, radio.internal_delay_ms),
+    )
+
+
+def _obstacle(raw: ObstacleModel, at: Position) -> Obstacle:
+    motion = None
+    if raw.moving is not None:
+        motion = Motion(tuple(raw.moving.waypoints), raw.moving.speed, raw.moving.loop)
+    return Obstacle(raw.id, Circle(raw.radius), raw.position, raw.priority, motion, at)
+
+
+def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenario:
+    defaults = model.robot_defaults
+    robots = tuple(
+        Robot(r.id, r.priority, r.radius or defaults.radius, r.source, r.destination,
+              r.max_velocity or defaults.max_velocity, where.at("robots", i, "id"))
+        for i, r in enumerate(model.robots)
+    )
+    obstacles = tuple(_obstacle(o, where.at("obstacles", i, "id"))
+                      for i, o in enumerate(model.obstacles))
+    if model.random is not None:
+        try:
+            more_robots, more_obstacles = place_random(
+                model.random, np.random.default_rng(model.random.seed),
+                robot_radius=defaults.radius, max_velocity=defaults.max_velocity,
+                fixed_robots=robots, fixed_obstacles=obstacles)
+        except PlacementError as exc:
+            raise DefinitionError([where.problem(("random",), str(exc))]) from exc
+        at = where.at("random")
+        robots += tuple(dataclasses.replace(r, where=at) for r in more_robots)
+        obstacles += tuple(dataclasses.replace(o, where=at) for o in more_obstacles)
+    problems = _cross_check(robots, obstacles, len(model.robots), len(model.obstacles), where)
+    if problems:
+        raise DefinitionError(problems)
+    p = model.planner
+    return Scenario(
+        name=model.name or default_name, environment=resolve_environment(model.environment),
+        robots=robots, obstacles=obstacles,
+        planner=Planner(p.algorithm, p.K, p.d_min, p.D_max, p.l, p.t),
+        sensors=Sensors(model.sensors.visual_range), step_ms=model.step_ms,
+        time_limit_s=model.time_limit_s, mode=model.mode, on_arrival=model.on_arrival,
+        seed=model.seed, description=model.description or "", file=where.file,
+    )
+
+
+def _cross_check(
+    robots: tuple[Robot, ...], obstacles: tuple[Obstacle, ...], n_robots: int, n_obstacles: int,
+    where: _Locator,
+) -> list[Problem]:
+    """Unique ids and priorities; robots start and end clear of obstacles and of each other."""
+
+    def loc(kind: str, i: int, *rest: str) -> tuple[str | int, ...]:
+        fixed = n_robots if kind == "robots" else n_obstacles
+        return (kind, i, *rest) if i < fixed else ("random",)
+
+    problems: list[Problem] = []
+    seen: dict[str, str] = {}
+    for kind, items in (("robots", robots), ("obstacles", obstacles)):
+        for i, item in enumerate(items):
+            if item.id in seen:
+                problems.append(where.problem(loc(kind, i, "id"),
+                                              f"duplicate id {item.id!r} (also a {seen[item.id]})"))
+            seen.setdefault(item.id, kind[:-1])
+    priorities: dict[int, str] = {}
+    for i, rb in enumerate(robots):
+        if rb.priority in priorities:
+            problems.append(where.problem(loc("robots", i, "priority"), f"priority {rb.priority} "
+                                          f"is also {priorities[rb.priority]}'s; priorities "
+                                          "must differ"))
+        priorities.setdefault(rb.priority, rb.id)
+        problems += _clearance(i, rb, robots, obstacles, where, loc)
+    return problems
+
+
+def _clearance(
+    i: int, rb: Robot, robots: tuple[Robot, ...], obstacles: tuple[Obstacle, ...],
+    where: _Locator, loc: Callable[..., tuple[str | int, ...]],
+) -> list[Problem]:
+    problems = []
+    for end in ("source", "destination"):
+        point = getattr(rb, end)
+        for ob in obstacles:
+            if ob.motion is None and math.dist(point, ob.position) < rb.radius + ob.radius:
+                problems.append(where.problem(loc("robots", i, end),
+                                              f"{rb.id}'s {end} overlaps obstacle {ob.id}"))
+    for other in robots[:i]:
+        if math.dist(rb.source, other.source) < rb.radius + other.radius:
+            problems.append(where.problem(loc("robots", i, "source"),
+                                          f"{rb.id} starts overlapping {other.id}"))
+    return problems

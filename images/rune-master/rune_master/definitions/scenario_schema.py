@@ -1,0 +1,201 @@
+"""The scenario file's schema: pydantic v2 models that mirror the YAML one to one.
+
+These models are the *raw* stage (STYLE.md item 2): they check types, ranges and the
+relations inside one section, and fill the defaults the thesis gives (Table 6.3: radius 1.0 m,
+0.5 m/s, visual sensor 10 m, step 250 ms). :mod:`.scenario` resolves them into the frozen domain
+objects the testbed uses (presets filled in, random placement expanded, ids cross-checked).
+
+Field names are the YAML keys, in the thesis' words (``K``, ``d_min``, ``D_max``, ``l``, ``t`` of
+chapter 3; ``alpha``/``sigma`` of Table 6.1). Unknown keys are errors, so a typo never passes
+silently. Obstacles carry a ``shape`` discriminator (default ``circle``); issue 10 adds more
+shapes as further members of :data:`ObstacleModel`. :func:`scenario_json_schema` publishes the
+JSON schema for editors and other tools.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Point = tuple[Finite, Finite]
+Id = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,62}$")]
+
+#: Receiver adapters of QOMET and the 802.11 standards each supports (QOMET_MODEL.md §2).
+ADAPTER_STANDARDS: dict[str, tuple[str, ...]] = {
+    "orinoco": ("b",),
+    "dei80211mr": ("b",),
+    "cisco_340": ("b",),
+    "cisco_abg": ("a", "b", "g"),
+}
+#: Obstacle shapes the schema knows; the first is the default.
+SHAPES: tuple[str, ...] = ("circle",)
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RadioModel(_Section):
+    """WLAN card settings (QOMET's): transmit power, antenna gain, adapter, 802.11 standard."""
+
+    pt_dbm: Finite | None = Field(None, description="transmit power; default: preset's, else 20")
+    antenna_gain_dbi: Finite = Field(0.0, description="antenna gain, at both ends")
+    adapter: Literal["orinoco", "dei80211mr", "cisco_340", "cisco_abg"] = "cisco_abg"
+    standard: Literal["a", "b", "g"] = "b"
+    channel: int = Field(1, ge=1, le=196)
+    packet_size: int = Field(1024, ge=1, le=65507, description="IP packet size in bytes")
+    internal_delay_ms: NonNegative = 0.0
+
+    @model_validator(mode="after")
+    def _adapter_speaks_standard(self) -> RadioModel:
+        standards = ADAPTER_STANDARDS[self.adapter]
+        if self.standard not in standards:
+            raise ValueError(f"adapter {self.adapter} supports 802.11{'/'.join(standards)} only, "
+                             f"not 802.11{self.standard}")
+        if self.standard in "bg" and self.channel > 14:
+            raise ValueError(f"802.11{self.standard} channels are 1-14, not {self.channel}")
+        return self
+
+
+class EnvironmentModel(_Section):
+    """A preset (``indoor``/``outdoor`` of Table 6.1) or an explicit α/σ; fields override it."""
+
+    preset: Literal["indoor", "outdoor"] | None = None
+    alpha: Positive | None = Field(None, description="path-loss exponent α")
+    sigma: NonNegative | None = Field(None, description="shadowing standard deviation σ (dB)")
+    wall_db: NonNegative = Field(0.0, description="wall attenuation W")
+    noise_dbm: Finite = -100.0
+    range_rule: Literal["fer_cap", "loss_1pct"] | None = Field(
+        None, description="when a link counts as gone: FER cap at 1 Mb/s, or loss rate 1 %")
+    radio: RadioModel = RadioModel()
+
+    @model_validator(mode="after")
+    def _preset_or_alpha(self) -> EnvironmentModel:
+        if self.preset is None and self.alpha is None:
+            raise ValueError("give a preset (indoor or outdoor) or alpha (and sigma)")
+        return self
+
+
+class RobotDefaultsModel(_Section):
+    """Values every robot gets unless it says otherwise (Table 6.3)."""
+
+    radius: Positive = 1.0
+    max_velocity: Positive = 0.5
+
+
+class RobotModel(_Section):
+    id: Id
+    priority: int = Field(description="higher plans first; lower ones avoid it")
+    source: Point
+    destination: Point
+    radius: Positive | None = None
+    max_velocity: Positive | None = None
+
+
+class MotionModel(_Section):
+    """A moving obstacle visits ``waypoints`` in order at ``speed``, from its position."""
+
+    waypoints: list[Point] = Field(min_length=1)
+    speed: Positive
+    loop: bool = Field(True, description="after the last waypoint, go back and start again")
+
+
+class CircleObstacleModel(_Section):
+    shape: Literal["circle"] = "circle"
+    id: Id
+    radius: Positive
+    position: Point
+    priority: int | None = Field(None, description="informational: obstacles never give way")
+    moving: MotionModel | None = None
+
+
+def _shape_of(value: Any) -> str:
+    if isinstance(value, dict):
+        return str(value.get("shape", SHAPES[0]))
+    return str(getattr(value, "shape", SHAPES[0]))
+
+
+ObstacleModel = Annotated[
+    Annotated[CircleObstacleModel, Tag("circle")],
+    Discriminator(
+        _shape_of, custom_error_type="shape",
+        custom_error_message=f"unknown obstacle shape; valid shapes: {', '.join(SHAPES)}",
+    ),
+]
+
+
+class RandomModel(_Section):
+    """Random placement in the square [-range/2, range/2]², drawn from ``seed``."""
+
+    robots: int = Field(0, ge=0, le=1024)
+    obstacles: int = Field(0, ge=0, le=4096)
+    range: Positive = Field(description="side of the square field, metres")
+    obstacle_radius: tuple[Positive, Positive] = (1.0, 2.0)
+    seed: int = Field(ge=0)
+    margin: NonNegative = Field(0.5, description="extra clearance beyond touching, metres")
+    min_travel: NonNegative = Field(0.0, description="least source-destination distance")
+    robot_prefix: str = Field("rb", pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,40}$")
+    obstacle_prefix: str = Field("obs", pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,40}$")
+
+    @model_validator(mode="after")
+    def _radius_range(self) -> RandomModel:
+        lo, hi = self.obstacle_radius
+        if lo > hi:
+            raise ValueError(f"obstacle_radius [{lo}, {hi}] runs backwards")
+        return self
+
+
+class PlannerModel(_Section):
+    """Chapter 3's parameters; the thesis gives no values, these defaults are the project's."""
+
+    algorithm: Literal[1, 2] = Field(1, description="1: Connection1 (within l), 2: Connection2")
+    K: int = Field(10, ge=1, le=10000, description="samples per expansion")
+    d_min: NonNegative = 0.5
+    D_max: Positive = 5.0
+    l: Positive = Field(  # noqa: E741 - the thesis' name
+        10.0, description="Connection1 links milestones within l of the goal")
+    t: Positive = Field(0.2, description="planning budget per call, seconds")
+
+    @model_validator(mode="after")
+    def _distances(self) -> PlannerModel:
+        if self.d_min >= self.D_max:
+            raise ValueError(f"d_min ({self.d_min}) must be below D_max ({self.D_max})")
+        return self
+
+
+class SensorsModel(_Section):
+    visual_range: Positive = 10.0
+
+
+class ScenarioModel(_Section):
+    """One scenario file."""
+
+    name: str | None = None
+    description: str | None = None
+    environment: EnvironmentModel
+    robot_defaults: RobotDefaultsModel = RobotDefaultsModel()
+    robots: list[RobotModel] = []
+    obstacles: list[ObstacleModel] = []
+    random: RandomModel | None = None
+    planner: PlannerModel = PlannerModel()
+    sensors: SensorsModel = SensorsModel()
+    step_ms: int = Field(250, ge=1, le=60000)
+    time_limit_s: Positive = 600.0
+    mode: Literal["realtime", "fast"] = "realtime"
+    on_arrival: Literal["leave", "stay"] = "leave"
+    seed: int = Field(0, ge=0, description="root seed of the run (shadowing, planner)")
+
+    @model_validator(mode="after")
+    def _has_robots(self) -> ScenarioModel:
+        if not self.robots and (self.random is None or self.random.robots == 0):
+            raise ValueError("a scenario needs at least one robot (robots or random.robots)")
+        return self
+
+
+def scenario_json_schema() -> dict[str, Any]:
+    """The JSON schema of scenario files."""
+    return ScenarioModel.model_json_schema()
