@@ -1,0 +1,294 @@
+"""rtnetlink for the shaper: sockets bound to a robot's netns, and tc messages packed by hand.
+
+Why by hand: a full reprogram is 11,990 HTB class (and netem) changes. pyroute2's generic
+encoder costs tens of microseconds per message and waits for the reply of each request; here
+a message is one ``struct.pack`` (a few microseconds), all messages for one namespace go to
+the kernel in ONE ``sendmsg`` (rtnetlink processes every message in the buffer), and the
+acks are read back in bulk. The message layouts are those of ``linux/pkt_sched.h``; the unit
+tests decode them with pyroute2's own parser to check them.
+
+Namespaces: a netlink socket stays bound to the netns it was created in. ``netns_socket``
+enters the target netns on the calling thread only (``setns(2)`` is per thread), creates the
+socket, and returns to the thread's original netns before anything else can run on it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import os
+import socket
+import struct
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+CLONE_NEWNET = 0x40000000
+NETLINK_ROUTE = 0
+SOL_NETLINK = 270
+NETLINK_EXT_ACK = 11
+NETLINK_CAP_ACK = 10
+SO_SNDBUFFORCE = 32
+SO_RCVBUFFORCE = 33
+SOCKET_BUFFER = 8 << 20
+
+RTM_NEWQDISC = 36
+RTM_DELQDISC = 37
+RTM_NEWTCLASS = 40
+NLM_F_REQUEST = 0x1
+NLM_F_ACK = 0x4
+NLM_F_EXCL = 0x200
+NLM_F_CREATE = 0x400
+NLMSG_ERROR = 2
+NLMSGERR_ATTR_MSG = 1
+NLM_F_ACK_TLVS = 0x200
+
+TC_H_ROOT = 0xFFFFFFFF
+TCA_KIND = 1
+TCA_OPTIONS = 2
+TCA_HTB_PARMS = 1
+TCA_HTB_INIT = 2
+TCA_HTB_DIRECT_QLEN = 5
+TCA_HTB_RATE64 = 6
+TCA_HTB_CEIL64 = 7
+TCA_NETEM_LATENCY64 = 10
+TCA_NETEM_JITTER64 = 11
+TC_LINKLAYER_ETHERNET = 1
+#: HTB's ``buffer`` is in psched ticks of 64 ns (PSCHED_SHIFT = 6).
+PSCHED_TICK_NS = 64
+U32_MAX = 0xFFFFFFFF
+
+_NLMSGHDR = struct.Struct("=IHHII")
+_TCMSG = struct.Struct("=BxxxiIII")
+_NLA = struct.Struct("=HH")
+_RATESPEC = struct.Struct("=BBHhHI")
+_HTB_GLOB = struct.Struct("=IIIII")
+_NETEM_QOPT = struct.Struct("=IIIIII")
+
+
+class NetlinkError(OSError):
+    """A netlink request the kernel refused; ``what`` names the request."""
+
+    def __init__(self, code: int, what: str, detail: str = "") -> None:
+        text = f"{what}: {os.strerror(code)}" + (f" ({detail})" if detail else "")
+        super().__init__(code, text)
+        self.what = what
+
+
+_libc = ctypes.CDLL(None, use_errno=True)
+
+
+def setns(fd: int, nstype: int = CLONE_NEWNET) -> None:
+    """setns(2) for the calling thread (os.setns arrives only in Python 3.12)."""
+    if _libc.setns(fd, nstype) != 0:
+        code = ctypes.get_errno()
+        raise OSError(code, f"setns: {os.strerror(code)}")
+
+
+def unshare_net() -> None:
+    """unshare(2) a fresh network namespace for the calling thread."""
+    if _libc.unshare(CLONE_NEWNET) != 0:
+        code = ctypes.get_errno()
+        raise OSError(code, f"unshare(CLONE_NEWNET): {os.strerror(code)}")
+
+
+@contextmanager
+def entered_netns(netns_path: str) -> Iterator[None]:
+    """Run the body on this thread inside ``netns_path``; always return to the original."""
+    original = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+    try:
+        target = os.open(netns_path, os.O_RDONLY)
+    except OSError:
+        os.close(original)
+        raise
+    try:
+        setns(target)
+        try:
+            yield
+        finally:
+            setns(original)
+    finally:
+        os.close(target)
+        os.close(original)
+
+
+def nla(kind: int, payload: bytes) -> bytes:
+    """One netlink attribute, padded to 4 bytes."""
+    length = _NLA.size + len(payload)
+    return _NLA.pack(length, kind) + payload + b"\0" * (-length % 4)
+
+
+def tcmsg(msg_type: int, flags: int, ifindex: int, handle: int, parent: int, attrs: bytes) -> bytes:
+    """A tc request without header length/seq filled in (``RtnlSocket`` numbers them)."""
+    body = _TCMSG.pack(0, ifindex, handle, parent, 0) + attrs
+    return _NLMSGHDR.pack(_NLMSGHDR.size + len(body), msg_type, flags, 0, 0) + body
+
+
+def _ratespec(rate_bytes: int) -> bytes:
+    return _RATESPEC.pack(0, TC_LINKLAYER_ETHERNET, 0, 0, 0, min(rate_bytes, U32_MAX))
+
+
+def htb_qdisc_add(ifindex: int, handle: int = 0x10000) -> bytes:
+    """Root HTB qdisc; unclassified packets (ARP) take HTB's direct, unshaped path."""
+    glob = _HTB_GLOB.pack(3, 10, 0, 0, 0)
+    opts = nla(TCA_HTB_INIT, glob) + nla(TCA_HTB_DIRECT_QLEN, struct.pack("=I", 1000))
+    attrs = nla(TCA_KIND, b"htb\0") + nla(TCA_OPTIONS, opts)
+    flags = NLM_F_REQUEST | NLM_F_ACK | NLM_F_CREATE | NLM_F_EXCL
+    return tcmsg(RTM_NEWQDISC, flags, ifindex, handle, TC_H_ROOT, attrs)
+
+
+def htb_class(
+    ifindex: int, classid: int, rate_bps: int, burst_bytes: int, quantum: int, create: bool
+) -> bytes:
+    """Add (``create``) or change one HTB class with rate = ceil = ``rate_bps``."""
+    rate_bytes = rate_bps // 8
+    ticks = burst_bytes * 1_000_000_000 // max(rate_bytes, 1) // PSCHED_TICK_NS
+    parms = _ratespec(rate_bytes) * 2 + struct.pack(
+        "=IIIII", min(ticks, U32_MAX), min(ticks, U32_MAX), quantum, 0, 0
+    )
+    opts = nla(TCA_HTB_PARMS, parms)
+    if rate_bytes >= U32_MAX:
+        rate64 = struct.pack("=Q", rate_bytes)
+        opts += nla(TCA_HTB_RATE64, rate64) + nla(TCA_HTB_CEIL64, rate64)
+    attrs = nla(TCA_KIND, b"htb\0") + nla(TCA_OPTIONS, opts)
+    flags = NLM_F_REQUEST | NLM_F_ACK | (NLM_F_CREATE | NLM_F_EXCL if create else 0)
+    return tcmsg(RTM_NEWTCLASS, flags, ifindex, classid, classid & 0xFFFF0000, attrs)
+
+
+def netem_qdisc(
+    ifindex: int,
+    handle: int,
+    parent: int,
+    *,
+    delay_us: int,
+    jitter_us: int,
+    loss_u32: int,
+    limit: int,
+    create: bool,
+) -> bytes:
+    """Add or change a netem leaf. Its TCA_OPTIONS is a struct followed by attributes."""
+    qopt = _NETEM_QOPT.pack(
+        min(delay_us * 1000 // PSCHED_TICK_NS, U32_MAX),
+        limit,
+        loss_u32,
+        0,
+        0,
+        min(jitter_us * 1000 // PSCHED_TICK_NS, U32_MAX),
+    )
+    extra = nla(TCA_NETEM_LATENCY64, struct.pack("=q", delay_us * 1000)) + nla(
+        TCA_NETEM_JITTER64, struct.pack("=q", jitter_us * 1000)
+    )
+    attrs = nla(TCA_KIND, b"netem\0") + nla(TCA_OPTIONS, qopt + extra)
+    flags = NLM_F_REQUEST | NLM_F_ACK | (NLM_F_CREATE | NLM_F_EXCL if create else 0)
+    return tcmsg(RTM_NEWQDISC, flags, ifindex, handle, parent, attrs)
+
+
+def root_qdisc_delete(ifindex: int) -> bytes:
+    """Delete the root qdisc: its classes, leaves and filters go with it."""
+    return tcmsg(RTM_DELQDISC, NLM_F_REQUEST | NLM_F_ACK, ifindex, 0, TC_H_ROOT, b"")
+
+
+def loss_to_u32(probability: float) -> int:
+    """netem's loss field: probability scaled to 0..2³²−1 (tc's ``loss P%`` means P/100)."""
+    return min(U32_MAX, round(probability * U32_MAX))
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """One message to send and the words to name it by in an error."""
+
+    message: bytes
+    what: str
+
+
+def _ext_ack_text(payload: bytes, offset: int) -> str:
+    while offset + _NLA.size <= len(payload):
+        length, kind = _NLA.unpack_from(payload, offset)
+        if length < _NLA.size:
+            break
+        if kind == NLMSGERR_ATTR_MSG:
+            return payload[offset + 4 : offset + length].rstrip(b"\0").decode(errors="replace")
+        offset += (length + 3) & ~3
+    return ""
+
+
+class RtnlSocket:
+    """A NETLINK_ROUTE socket (in whatever netns it was made in) that sends in batches."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+        self._seq = 0
+
+    @classmethod
+    def open(cls, netns_path: str | None = None) -> RtnlSocket:
+        """Open a socket in ``netns_path`` (None: the caller's own netns)."""
+        if netns_path is None:
+            return cls(_new_socket())
+        with entered_netns(netns_path):
+            return cls(_new_socket())
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
+        """Send every request in one ``sendmsg``, read all acks, raise on the first error.
+
+        Error codes in ``ignore`` count as success (teardown tolerates ENOENT).
+        """
+        if not requests:
+            return
+        first = self._seq + 1
+        chunks = []
+        for n, req in enumerate(requests, start=first):
+            chunks.append(req.message[:8] + struct.pack("=I", n & U32_MAX) + req.message[12:])
+        self._seq += len(requests)
+        self._sock.sendall(b"".join(chunks))
+        self._collect(first, requests, ignore)
+
+    def _collect(self, first: int, requests: Sequence[Request], ignore: frozenset[int]) -> None:
+        pending = len(requests)
+        failure: NetlinkError | None = None
+        while pending:
+            data = self._sock.recv(1 << 20)
+            offset = 0
+            while offset + _NLMSGHDR.size <= len(data):
+                length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+                if length < _NLMSGHDR.size:
+                    raise NetlinkError(errno.EPROTO, "malformed netlink reply")
+                if kind == NLMSG_ERROR and first <= seq < first + len(requests):
+                    pending -= 1
+                    (code,) = struct.unpack_from("=i", data, offset + 16)
+                    if code and failure is None and -code not in ignore:
+                        detail = ""
+                        if flags & NLM_F_ACK_TLVS:
+                            detail = _ext_ack_text(data[offset : offset + length], 36)
+                        failure = NetlinkError(-code, requests[seq - first].what, detail)
+                offset += (length + 3) & ~3
+        if failure is not None:
+            raise failure
+
+
+def _new_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, NETLINK_ROUTE)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_SNDBUFFORCE, SOCKET_BUFFER)
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, SOCKET_BUFFER)
+        sock.setsockopt(SOL_NETLINK, NETLINK_CAP_ACK, 1)
+        sock.setsockopt(SOL_NETLINK, NETLINK_EXT_ACK, 1)
+        sock.bind((0, 0))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def ifindex_in(netns_path: str, ifname: str) -> int:
+    """The interface index of ``ifname`` inside ``netns_path``."""
+    with entered_netns(netns_path):
+        try:
+            return socket.if_nametoindex(ifname)
+        except OSError as err:
+            raise OSError(errno.ENODEV, f"no interface {ifname!r} in {netns_path}") from err

@@ -1,0 +1,223 @@
+"""nfqueue backend: for kernels without sch_netem (this project's own machines).
+
+Same ΔQ semantics per destination as the netem backend, split differently:
+
+* rate: the kernel, an HTB class per peer (exactly as under netem, minus the leaf);
+* delay, jitter, loss, cut: the user-space scheduler (``scheduler.py``), fed by one iptables
+  ``NFQUEUE`` rule per sender that queues what the nft table let through.
+
+So a step's reprogram is mostly an in-memory table update in the scheduler (one unix-socket
+``send`` per changed sender, which never blocks: the socket buffer holds many full
+reprograms); only pairs whose quantised rate changed touch HTB, over netlink.
+``flush()`` waits until the scheduler has applied everything sent so far.
+
+One scheduler process serves every robot; each robot gets a slot (a small integer) and its own
+NFQUEUE, bound inside its netns (queue numbers are per netns, so all use ``QUEUE_NUM``).
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+from channel.shaper import rules
+from channel.shaper.base import (
+    Attachment,
+    KernelShaper,
+    RtnlOpen,
+    Runner,
+    ShaperError,
+    run_in_netns,
+)
+from channel.shaper.netem import rate_request
+from channel.shaper.netlink import RtnlSocket
+from channel.shaper.spec import CUT, QuantisedDeltaQ
+from channel.shaper.wire import CONTROL_BUFFER, encode_update
+
+QUEUE_NUM = 7301
+SO_SNDBUFFORCE = 32
+
+
+def entries(
+    att: Attachment, delta: Mapping[str, QuantisedDeltaQ]
+) -> list[tuple[bytes, int, int, int]]:
+    """Scheduler table rows (ip, loss_ppm, delay_us, jitter_us) for the changed pairs."""
+    return [
+        (att.layout[peer].ip_packed, q.loss_ppm, q.delay_us, q.jitter_us)
+        for peer, q in delta.items()
+    ]
+
+
+class SchedulerClient:
+    """The master's end of the scheduler's control socket; starts the process."""
+
+    def __init__(
+        self, seed: int | None = None, realtime: bool = True, timeout_s: float = 10.0
+    ) -> None:
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            ours.setsockopt(socket.SOL_SOCKET, SO_SNDBUFFORCE, CONTROL_BUFFER)
+        except OSError:
+            ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CONTROL_BUFFER)
+        argv = [
+            sys.executable,
+            "-m",
+            "channel.shaper.scheduler",
+            "--control-fd",
+            str(theirs.fileno()),
+        ]
+        if seed is not None:
+            argv += ["--seed", str(seed)]
+        if realtime:
+            argv.append("--realtime")
+        self.process = subprocess.Popen(argv, pass_fds=(theirs.fileno(),))
+        theirs.close()
+        self._sock = ours
+        self._timeout = timeout_s
+        self._seq = 0
+
+    def _send(self, message: bytes) -> None:
+        try:
+            self._sock.send(message)
+        except OSError as err:
+            raise ShaperError(
+                f"user-space scheduler unreachable (pid {self.process.pid}): {err}"
+            ) from err
+
+    def _reply(self, kind: bytes, timeout_s: float) -> bytes:
+        self._sock.settimeout(timeout_s)
+        try:
+            message = self._sock.recv(1 << 20)
+        except TimeoutError as err:
+            raise ShaperError(f"user-space scheduler did not answer within {timeout_s} s") from err
+        finally:
+            self._sock.settimeout(None)
+        if not message:
+            raise ShaperError(f"user-space scheduler exited (rc {self.process.poll()})")
+        if message[:1] != kind:
+            raise ShaperError(f"user-space scheduler answered {message[:1]!r}, expected {kind!r}")
+        return message[1:]
+
+    def _call(self, op: bytes, slot: int, tail: bytes = b"") -> None:
+        self._send(op + struct.pack("!H", slot) + tail)
+        error = self._reply(op.lower(), self._timeout)[2:].decode()
+        if error:
+            raise ShaperError(f"user-space scheduler, slot {slot}: {error}")
+
+    def attach(self, slot: int, netns: str, queue_num: int) -> None:
+        self._call(b"A", slot, struct.pack("!H", queue_num) + netns.encode())
+
+    def detach(self, slot: int) -> None:
+        self._call(b"D", slot)
+
+    def update(self, slot: int, rows: list[tuple[bytes, int, int, int]]) -> None:
+        self._seq += 1
+        self._send(encode_update(slot, self._seq, rows))
+
+    def fence(self, timeout_s: float) -> None:
+        self._seq += 1
+        self._send(b"S" + struct.pack("!I", self._seq))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            reply = self._reply(b"s", max(0.001, deadline - time.monotonic()))
+            if struct.unpack("!I", reply[:4])[0] == self._seq:
+                return
+
+    def stats(self) -> dict[str, dict[str, float]]:
+        import json
+
+        self._send(b"T")
+        return json.loads(self._reply(b"t", self._timeout))
+
+    def close(self) -> None:
+        self._sock.close()
+        try:
+            self.process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+
+
+class NfqueueShaper(KernelShaper):
+    """HTB for rate, the user-space scheduler on NFQUEUE for delay, jitter and loss."""
+
+    name = "nfqueue"
+
+    def __init__(
+        self,
+        run: Runner = run_in_netns,
+        rtnl_open: RtnlOpen = RtnlSocket.open,
+        scheduler: Callable[[], SchedulerClient] = SchedulerClient,
+        queue_num: int = QUEUE_NUM,
+    ) -> None:
+        super().__init__(run, rtnl_open)
+        self._new_scheduler = scheduler
+        self._scheduler: SchedulerClient | None = None
+        self._queue_num = queue_num
+        self._slots: dict[str, int] = {}
+        self._next_slot = 0
+
+    @property
+    def scheduler(self) -> SchedulerClient:
+        if self._scheduler is None:
+            self._scheduler = self._new_scheduler()
+        return self._scheduler
+
+    def _setup(self, att: Attachment) -> None:
+        slot = self._next_slot
+        self._next_slot += 1
+        self.scheduler.attach(slot, att.netns, self._queue_num)
+        self._slots[att.node_id] = slot
+        att.undo.append(lambda: self._release_slot(att))
+        self.scheduler.update(slot, entries(att, dict.fromkeys(att.layout, CUT)))
+        self._add_queue_rule(att)
+
+    def _add_queue_rule(self, att: Attachment) -> None:
+        had_filter = self._run(att.netns, ["nft", "list", "table", "ip", "filter"], None, False)
+        spec = rules.iptables_queue_rule(att.node_id, att.ifname, self._queue_num)
+        self._run(att.netns, ["iptables", "-w", "-A", "OUTPUT", *spec], None, True)
+        att.undo.append(lambda: self._delete_queue_rule(att, spec, had_filter.returncode == 0))
+
+    def _delete_queue_rule(self, att: Attachment, spec: Sequence[str], had_filter: bool) -> None:
+        self._run(att.netns, ["iptables", "-w", "-D", "OUTPUT", *spec], None, True)
+        if had_filter:
+            return
+        dump = self._run(att.netns, ["iptables-save", "-t", "filter"], None, True).stdout
+        if not any(line.startswith("-A ") for line in dump.splitlines()):
+            # iptables-nft made the table for our rule; leave the netns as we found it
+            self._run(att.netns, ["nft", "delete", "table", "ip", "filter"], None, True)
+
+    def _release_slot(self, att: Attachment) -> None:
+        slot = self._slots.pop(att.node_id, None)
+        if slot is not None and self._scheduler is not None:
+            self._scheduler.detach(slot)
+
+    def _program(self, att: Attachment, delta: Mapping[str, QuantisedDeltaQ]) -> None:
+        self.scheduler.update(self._slots[att.node_id], entries(att, delta))
+        rates = {
+            p: q.rate_bps for p, q in delta.items() if not q.cut and att.htb_rate[p] != q.rate_bps
+        }
+        if rates:
+            self._transact(att, [rate_request(att, p, r) for p, r in rates.items()])
+            att.htb_rate.update(rates)
+
+    def flush(self, timeout_s: float = 1.0) -> None:
+        if self._scheduler is not None:
+            self.scheduler.fence(timeout_s)
+
+    def stats(self, node_id: str) -> dict[str, float]:
+        """The scheduler's counters for one sender (passed, dropped, unknown, max_late_ms)."""
+        slot = self._slots[self._node(node_id).node_id]
+        return self.scheduler.stats().get(str(slot), {})
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            if self._scheduler is not None:
+                self._scheduler.close()
+                self._scheduler = None

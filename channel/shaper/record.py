@@ -1,0 +1,58 @@
+"""A shaper that touches nothing and records what it would apply: for the master's tests.
+
+It runs the same pure path as the real backends (layout, quantisation, diff), so a test of
+the master can check which pairs changed per step without root.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from channel.deltaq import DeltaQ
+from channel.shaper.base import ShaperError, netns_path
+from channel.shaper.spec import CUT, Peer, QuantisedDeltaQ, changed, layout_peers, shaping_spec
+
+
+class RecordingShaper:
+    name = "record"
+
+    def __init__(self) -> None:
+        self.layouts: dict[str, dict[str, Peer]] = {}
+        self.where: dict[str, tuple[str, str]] = {}
+        self.applied: dict[str, dict[str, QuantisedDeltaQ]] = {}
+        self.log: list[tuple[str, dict[str, QuantisedDeltaQ]]] = []
+
+    def attach(self, node_id: str, netns: str | int, ifname: str, peers: Mapping[str, str]) -> None:
+        if node_id in self.layouts:
+            raise ShaperError(f"node {node_id} is already attached")
+        try:
+            self.layouts[node_id] = layout_peers(peers)
+        except ValueError as err:
+            raise ShaperError(f"node {node_id}: {err}") from err
+        self.where[node_id] = (netns_path(netns), ifname)
+        self.applied[node_id] = dict.fromkeys(peers, CUT)
+
+    def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
+        if node_id not in self.layouts:
+            raise ShaperError(f"node {node_id} is not attached")
+        try:
+            delta = changed(self.applied[node_id], shaping_spec(row, self.layouts[node_id]))
+        except (KeyError, ValueError) as err:
+            raise ShaperError(f"node {node_id}: {err}") from err
+        self.applied[node_id].update(delta)
+        if delta:
+            self.log.append((node_id, delta))
+        return len(delta)
+
+    def flush(self, timeout_s: float = 1.0) -> None:
+        pass
+
+    def detach(self, node_id: str) -> None:
+        if self.layouts.pop(node_id, None) is None:
+            raise ShaperError(f"node {node_id} is not attached")
+        self.applied.pop(node_id)
+        self.where.pop(node_id)
+
+    def close(self) -> None:
+        for node_id in list(self.layouts):
+            self.detach(node_id)

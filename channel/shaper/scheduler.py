@@ -1,0 +1,292 @@
+"""User-space packet scheduler for kernels without sch_netem: delay, jitter and loss per pair.
+
+Run as ``python -m channel.shaper.scheduler --control-fd N``; the nfqueue backend starts it.
+
+Why a separate process (not threads in the master): the scheduler runs Python code for every
+packet every robot sends. In the master's process that code would hold the GIL against the
+master's step loop (ΔQ model, barrier); in its own process it runs on the other core, and the
+master's only cost per step is one ``send`` per changed robot on a unix socket whose buffer
+is large enough that it never blocks. If the scheduler dies, the socket breaks and the next
+``apply`` raises; the kernel drops queued traffic (no ``--queue-bypass``), so a broken shaper
+never looks like a perfect network.
+
+One process serves every namespace: for each robot it ``setns()``s into the robot's netns,
+opens an NFQUEUE netlink socket there (the socket stays bound to that netns), and returns.
+All queues, the control socket and a timer heap are multiplexed with ``select`` (microsecond
+timeouts; epoll's are milliseconds).
+
+Per-pair semantics (``DelayLine``): a packet is lost with the pair's loss probability;
+otherwise it is released after ``delay + U(−jitter, +jitter)`` (clipped at 0; netem's default
+jitter distribution), but never before the previous packet of the same pair, so a pair never
+reorders (802.11 delivers in order; netem with jitter would reorder). Cut pairs drop all.
+The rate is not done here: the kernel's HTB class for the pair does it after reinjection.
+
+Control protocol: ``wire.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import heapq
+import json
+import os
+import select
+import socket
+import struct
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from channel.shaper.wire import CONTROL_BUFFER, decode_update
+
+PPM = 1_000_000
+#: Packets a queue may hold in the kernel while the scheduler delays them.
+QUEUE_MAXLEN = 16_384
+#: Bytes of each packet copied to user space: the IPv4 header is all the scheduler reads.
+COPY_RANGE = 20
+
+
+@dataclass(slots=True)
+class PairState:
+    loss_ppm: int
+    delay_s: float
+    jitter_s: float
+    last_release: float = 0.0
+
+
+@dataclass(slots=True)
+class Counters:
+    passed: int = 0
+    dropped: int = 0
+    unknown: int = 0
+    max_late_ms: float = 0.0
+
+
+class DelayLine:
+    """Per-(sender slot, destination) delay/jitter/loss decisions; pure given clock and RNG."""
+
+    def __init__(self, rng: np.random.Generator, batch: int = 4096) -> None:
+        self._rng = rng
+        self._batch = batch
+        self._uniform = rng.random(batch)
+        self._next = 0
+        self.pairs: dict[int, dict[bytes, PairState]] = {}
+        self.counters: dict[int, Counters] = {}
+
+    def _draw(self) -> float:
+        if self._next >= self._batch:
+            self._uniform = self._rng.random(self._batch)
+            self._next = 0
+        value = float(self._uniform[self._next])
+        self._next += 1
+        return value
+
+    def add_slot(self, slot: int) -> None:
+        self.pairs[slot] = {}
+        self.counters[slot] = Counters()
+
+    def remove_slot(self, slot: int) -> None:
+        self.pairs.pop(slot, None)
+        self.counters.pop(slot, None)
+
+    def update(self, slot: int, entries: Iterable[tuple[bytes, int, int, int]]) -> None:
+        """Set (ip, loss_ppm, delay_us, jitter_us) for some pairs of ``slot``; keep FIFO order."""
+        table = self.pairs[slot]
+        for ip, loss_ppm, delay_us, jitter_us in entries:
+            old = table.get(ip)
+            state = PairState(loss_ppm, delay_us / 1e6, jitter_us / 1e6)
+            if old is not None:
+                state.last_release = old.last_release
+            table[ip] = state
+
+    def admit(self, slot: int, dst: bytes, now: float) -> float | None:
+        """Release time of a packet from ``slot`` to ``dst`` arriving at ``now``; None: drop."""
+        counters = self.counters[slot]
+        state = self.pairs[slot].get(dst)
+        if state is None:
+            counters.unknown += 1
+            return None
+        if state.loss_ppm >= PPM or (state.loss_ppm and self._draw() * PPM < state.loss_ppm):
+            counters.dropped += 1
+            return None
+        delay = state.delay_s
+        if state.jitter_s:
+            delay += (2.0 * self._draw() - 1.0) * state.jitter_s
+        release = max(now + max(delay, 0.0), state.last_release)
+        state.last_release = release
+        counters.passed += 1
+        return release
+
+
+@dataclass
+class Held:
+    """Packets waiting for their release time, ordered by (time, arrival)."""
+
+    heap: list[tuple[float, int, int, Any]] = field(default_factory=list)
+    count: int = 0
+
+    def push(self, release: float, slot: int, packet: Any) -> None:
+        self.count += 1
+        heapq.heappush(self.heap, (release, self.count, slot, packet))
+
+    def next_time(self) -> float | None:
+        return self.heap[0][0] if self.heap else None
+
+    def pop_due(self, now: float) -> list[tuple[float, int, Any]]:
+        due = []
+        while self.heap and self.heap[0][0] <= now:
+            release, _, slot, packet = heapq.heappop(self.heap)
+            due.append((release, slot, packet))
+        return due
+
+
+class Scheduler:
+    """The process: control socket, one NFQUEUE per attached netns, the held-packet heap."""
+
+    def __init__(
+        self,
+        control: socket.socket,
+        line: DelayLine,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.control = control
+        self.line = line
+        self.clock = clock
+        self.held = Held()
+        self.queues: dict[int, Any] = {}
+        self.fds: dict[int, int] = {}
+
+    def _bind(self, slot: int, queue_num: int, netns_path: str) -> None:
+        from netfilterqueue import NetfilterQueue
+
+        from channel.shaper.netlink import entered_netns
+
+        if slot in self.queues:
+            raise ValueError(f"slot {slot} already attached")
+        with entered_netns(netns_path):
+            queue = NetfilterQueue()  # its netlink socket is created here, in the robot's netns
+            queue.bind(queue_num, self._callback(slot), max_len=QUEUE_MAXLEN, range=COPY_RANGE)
+        self.line.add_slot(slot)
+        self.queues[slot] = queue
+        self.fds[queue.get_fd()] = slot
+
+    def _callback(self, slot: int) -> Callable[[Any], None]:
+        def on_packet(packet: Any) -> None:
+            now = self.clock()
+            release = self.line.admit(slot, packet.get_payload()[16:20], now)
+            if release is None:
+                packet.drop()
+            elif release <= now:
+                packet.accept()
+            else:
+                self.held.push(release, slot, packet)
+
+        return on_packet
+
+    def _unbind(self, slot: int) -> None:
+        queue = self.queues.pop(slot)
+        self.fds = {fd: s for fd, s in self.fds.items() if s != slot}
+        self.held.heap = [h for h in self.held.heap if h[2] != slot]
+        heapq.heapify(self.held.heap)
+        queue.unbind()
+        self.line.remove_slot(slot)
+
+    def _reply(self, kind: bytes, slot: int, error: str) -> None:
+        self.control.send(kind + struct.pack("!H", slot) + error.encode())
+
+    def handle_control(self, message: bytes) -> bool:
+        """Apply one control message; False when the process should end."""
+        op = message[:1]
+        if not op:
+            return False
+        if op == b"U":
+            slot, _, entries = decode_update(message)
+            if slot in self.line.pairs:
+                self.line.update(slot, entries)
+        elif op == b"A":
+            slot, queue_num = struct.unpack_from("!HH", message, 1)
+            self._guarded(b"a", slot, lambda: self._bind(slot, queue_num, message[5:].decode()))
+        elif op == b"D":
+            (slot,) = struct.unpack_from("!H", message, 1)
+            self._guarded(b"d", slot, lambda: self._unbind(slot))
+        elif op == b"S":
+            self.control.send(b"s" + message[1:5])
+        elif op == b"T":
+            stats = {str(s): asdict(c) for s, c in self.line.counters.items()}
+            self.control.send(b"t" + json.dumps(stats).encode())
+        else:
+            raise ValueError(f"unknown control message {op!r}")
+        return True
+
+    def _guarded(self, kind: bytes, slot: int, action: Callable[[], None]) -> None:
+        try:
+            action()
+        except Exception as err:  # reported to the master, which raises it there
+            self._reply(kind, slot, f"{type(err).__name__}: {err}")
+        else:
+            self._reply(kind, slot, "")
+
+    def release_due(self) -> None:
+        now = self.clock()
+        for release, slot, packet in self.held.pop_due(now):
+            counters = self.line.counters.get(slot)
+            if counters is None:
+                continue
+            counters.max_late_ms = max(counters.max_late_ms, (now - release) * 1e3)
+            packet.accept()
+
+    def run(self) -> None:
+        """Serve until the control socket closes; then unbind every queue."""
+        try:
+            while self._step():
+                pass
+        finally:
+            for slot in list(self.queues):
+                self._unbind(slot)
+
+    def _step(self) -> bool:
+        due = self.held.next_time()
+        timeout = None if due is None else max(0.0, due - self.clock())
+        readable, _, _ = select.select([self.control, *self.fds], [], [], timeout)
+        for fd in readable:
+            if fd is self.control:
+                if not self._drain_control():
+                    return False
+            elif fd in self.fds:
+                self.queues[self.fds[fd]].run(block=False)
+        self.release_due()
+        return True
+
+    def _drain_control(self) -> bool:
+        while True:
+            try:
+                message = self.control.recv(1 << 20, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return True
+            if not self.handle_control(message):
+                return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--control-fd", type=int, required=True)
+    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--realtime", action="store_true", help="SCHED_FIFO priority 10")
+    args = parser.parse_args(argv)
+    control = socket.socket(fileno=args.control_fd)
+    control.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, CONTROL_BUFFER)
+    if args.realtime:
+        # real-time priority helps timing; it is not required
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    Scheduler(control, DelayLine(np.random.default_rng(args.seed))).run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

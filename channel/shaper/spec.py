@@ -1,0 +1,194 @@
+"""ΔQ → shaping spec: the pure half of the shaper (STYLE items 4 and 5).
+
+Nothing here touches the kernel. The backends turn these values into netlink messages, nft
+rulesets and scheduler table entries; unit tests check them here.
+
+Quantisation (what counts as "changed" between two steps, and what is applied):
+
+* delay and jitter: 0.1 ms (stored as integer microseconds, multiples of 100 µs);
+* loss: 0.1 % (stored as integer parts per million, multiples of 1,000 ppm);
+* rate: 1 % steps on a log scale (``round(1.01 ** k)`` bit/s), at least 8 kbit/s;
+* a pair with no link (``DeltaQ.cut``: loss ≥ 1 or bandwidth ≤ 0) is one state, ``CUT``,
+  whatever its other fields say.
+
+A pair is reprogrammed only when its quantised value differs from the one last applied, so
+a robot standing still costs nothing per step. Quantising before diffing (not after) also
+keeps the applied value a pure function of the ΔQ, not of the history of previous steps.
+
+Per-peer layout: the peers of one sender get HTB classes ``1:1 … 1:n`` in attach order;
+under the netem backend, class ``1:m`` has the netem leaf ``(0x1000 + m):``. Classification
+is by skb priority, which an nft map keyed on the destination address sets (a hash lookup per
+packet, not a scan of a list).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from channel.deltaq import DeltaQ
+
+DELAY_QUANTUM_US = 100
+LOSS_QUANTUM_PPM = 1_000
+RATE_STEP = 1.01
+MIN_RATE_BPS = 8_000
+#: Class minor numbers must stay below the netem leaf majors and HTB's 0xffff.
+MAX_PEERS = 0x0FFF
+HTB_MAJOR = 0x1
+NETEM_MAJOR_BASE = 0x1000
+#: Smallest frame the netem queue limit is sized for (bytes): Ethernet + IPv4 + UDP headers.
+MIN_FRAME_BYTES = 64
+#: Packets the netem queue holds beyond rate × delay, for the rate limiter's own backlog.
+NETEM_BACKLOG_PACKETS = 1_000
+PPM = 1_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class QuantisedDeltaQ:
+    """ΔQ of one pair after quantisation; the unit the shaper compares and applies."""
+
+    cut: bool
+    rate_bps: int
+    delay_us: int
+    jitter_us: int
+    loss_ppm: int
+
+    @property
+    def loss_percent(self) -> float:
+        """Loss as netem wants it: percent (probability × 100)."""
+        return 100.0 if self.cut else self.loss_ppm / 10_000
+
+    @property
+    def loss_probability(self) -> float:
+        return 1.0 if self.cut else self.loss_ppm / PPM
+
+
+CUT = QuantisedDeltaQ(cut=True, rate_bps=0, delay_us=0, jitter_us=0, loss_ppm=PPM)
+
+
+def _finite_non_negative(value: float, field: str) -> float:
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"DeltaQ.{field} must be finite and ≥ 0, got {value!r}")
+    return value
+
+
+def quantise_rate(bandwidth_bps: float) -> int:
+    """Round a rate to the nearest 1 % step of the log scale, floored at MIN_RATE_BPS."""
+    rate = max(bandwidth_bps, MIN_RATE_BPS)
+    return max(MIN_RATE_BPS, round(RATE_STEP ** round(math.log(rate, RATE_STEP))))
+
+
+def quantise(dq: DeltaQ) -> QuantisedDeltaQ:
+    """Quantise one ΔQ record (see the module docstring for the steps)."""
+    loss = dq.loss
+    if not math.isfinite(loss) or loss < 0:
+        raise ValueError(f"DeltaQ.loss must be a probability in [0, 1], got {loss!r}")
+    if math.isnan(dq.bandwidth_bps):
+        raise ValueError("DeltaQ.bandwidth_bps must not be NaN")
+    if dq.cut:
+        return CUT
+    delay = _finite_non_negative(dq.delay_ms, "delay_ms")
+    jitter = _finite_non_negative(dq.jitter_ms, "jitter_ms")
+    loss_ppm = round(loss * PPM / LOSS_QUANTUM_PPM) * LOSS_QUANTUM_PPM
+    if loss_ppm >= PPM:
+        return CUT
+    return QuantisedDeltaQ(
+        cut=False,
+        rate_bps=quantise_rate(dq.bandwidth_bps),
+        delay_us=round(delay * 1000 / DELAY_QUANTUM_US) * DELAY_QUANTUM_US,
+        jitter_us=round(jitter * 1000 / DELAY_QUANTUM_US) * DELAY_QUANTUM_US,
+        loss_ppm=loss_ppm,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Peer:
+    """One receiver of a sender: its address and its HTB class minor number."""
+
+    peer_id: str
+    ip: str
+    minor: int
+
+    @property
+    def classid(self) -> int:
+        return (HTB_MAJOR << 16) | self.minor
+
+    @property
+    def netem_handle(self) -> int:
+        return (NETEM_MAJOR_BASE + self.minor) << 16
+
+    @property
+    def ip_packed(self) -> bytes:
+        return ipaddress.IPv4Address(self.ip).packed
+
+
+def layout_peers(peers: Mapping[str, str]) -> dict[str, Peer]:
+    """Give every peer a class minor (1..n, in the mapping's order); check the addresses."""
+    if len(peers) > MAX_PEERS:
+        raise ValueError(f"at most {MAX_PEERS} peers per sender, got {len(peers)}")
+    layout: dict[str, Peer] = {}
+    seen: dict[str, str] = {}
+    for minor, (peer_id, ip) in enumerate(peers.items(), start=1):
+        try:
+            addr = ipaddress.IPv4Address(ip)
+        except ValueError as err:
+            raise ValueError(f"peer {peer_id!r}: not an IPv4 address: {ip!r}") from err
+        if addr.is_multicast or str(addr) == "255.255.255.255":
+            raise ValueError(f"peer {peer_id!r}: {ip} is not a unicast address")
+        if str(addr) in seen:
+            raise ValueError(f"peers {seen[str(addr)]!r} and {peer_id!r} share address {ip}")
+        seen[str(addr)] = peer_id
+        layout[peer_id] = Peer(peer_id=peer_id, ip=str(addr), minor=minor)
+    return layout
+
+
+def shaping_spec(
+    row: Mapping[str, DeltaQ], layout: Mapping[str, Peer]
+) -> dict[str, QuantisedDeltaQ]:
+    """The quantised ΔQ of every peer in ``row``; unknown peers are an error naming them."""
+    unknown = [peer for peer in row if peer not in layout]
+    if unknown:
+        raise KeyError(f"ΔQ row names peers that were not attached: {sorted(unknown)[:5]}")
+    spec: dict[str, QuantisedDeltaQ] = {}
+    for peer, dq in row.items():
+        try:
+            spec[peer] = quantise(dq)
+        except ValueError as err:
+            raise ValueError(f"peer {peer!r}: {err}") from err
+    return spec
+
+
+def changed(
+    applied: Mapping[str, QuantisedDeltaQ], wanted: Mapping[str, QuantisedDeltaQ]
+) -> dict[str, QuantisedDeltaQ]:
+    """The entries of ``wanted`` that differ from what was last applied."""
+    return {peer: q for peer, q in wanted.items() if applied.get(peer) != q}
+
+
+def netem_limit(q: QuantisedDeltaQ) -> int:
+    """netem queue limit (packets) that covers rate × (delay + jitter) of minimum-size frames.
+
+    Under HTB, netem is the class's only queue: it holds the packets waiting out their delay
+    plus the rate limiter's backlog, so the limit is the first term plus NETEM_BACKLOG_PACKETS.
+    """
+    if q.cut:
+        return NETEM_BACKLOG_PACKETS
+    in_flight_bytes = q.rate_bps / 8 * (q.delay_us + q.jitter_us) / 1e6
+    return NETEM_BACKLOG_PACKETS + math.ceil(in_flight_bytes / MIN_FRAME_BYTES)
+
+
+def htb_burst_bytes(rate_bps: int) -> int:
+    """HTB burst as tc computes its default: one timer tick (1 ms) of rate plus an MTU."""
+    return rate_bps // 8 // 1000 + 1600
+
+
+def htb_quantum(rate_bps: int) -> int:
+    """DRR quantum: rate/r2q (r2q = 10) clamped to [MTU, 200000] so HTB never warns."""
+    return max(1514, min(200_000, rate_bps // 8 // 10))
+
+
+def htb_rate_of(q: QuantisedDeltaQ) -> int:
+    """The HTB rate a pair gets: its rate, or the minimum for a cut pair (netem drops all)."""
+    return MIN_RATE_BPS if q.cut else q.rate_bps

@@ -1,0 +1,33 @@
+"""The scheduler's control protocol: shared by the master's client and the scheduler process.
+
+SOCK_SEQPACKET, one message per datagram, big-endian:
+``A slot:u16 queue:u16 path`` → ``a slot:u16 error``; ``U slot:u16 seq:u32 n:u16`` + n ×
+``ip:4s loss_ppm:u32 delay_us:u32 jitter_us:u32``; ``D slot:u16`` → ``d slot:u16 error``;
+``S seq:u32`` → ``s seq:u32`` (a fence: sent after everything before it was applied);
+``T`` → ``t json`` (counters). EOF on the control socket ends the process.
+"""
+
+from __future__ import annotations
+
+import struct
+
+ENTRY = struct.Struct("!4sIII")
+UPDATE_HEAD = struct.Struct("!cHIH")
+CONTROL_BUFFER = 16 << 20
+
+Entry = tuple[bytes, int, int, int]
+
+
+def encode_update(slot: int, seq: int, entries: list[Entry]) -> bytes:
+    """One table update: (ip, loss_ppm, delay_us, jitter_us) for some pairs of one slot."""
+    return UPDATE_HEAD.pack(b"U", slot, seq, len(entries)) + b"".join(
+        ENTRY.pack(*e) for e in entries
+    )
+
+
+def decode_update(message: bytes) -> tuple[int, int, list[Entry]]:
+    _, slot, seq, n = UPDATE_HEAD.unpack_from(message)
+    body = memoryview(message)[UPDATE_HEAD.size :]
+    if len(body) != n * ENTRY.size:
+        raise ValueError(f"update for slot {slot}: {n} entries but {len(body)} bytes")
+    return slot, seq, list(ENTRY.iter_unpack(body))
