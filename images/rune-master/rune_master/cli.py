@@ -30,6 +30,19 @@ def _plan(args: argparse.Namespace) -> int:
     return run_plan_command(args.problem)
 
 
+def _run(args: argparse.Namespace) -> int:
+    from rune_master.definitions.validate import run_validate
+
+    # Until the step engine lands (issues 6 and 9), `rune run` checks the experiment and says so.
+    folder = args.scenario.rstrip("/")
+    status = run_validate([f"{folder}/scenario.yaml", f"{folder}/experiment.rune"])
+    if status == 0:
+        print(f"rune run: {folder} is valid; running experiments is not implemented yet "
+              "(see README, 'What does not work yet')", file=sys.stderr)
+        return 2
+    return status
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rune", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -41,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("validate", help="check RUNE definition and scenario files")
     p.add_argument("files", nargs="+")
     p.set_defaults(func=_validate)
+
+    p = sub.add_parser("run", help="run one scenario folder end to end")
+    p.add_argument("scenario", help="a folder holding scenario.yaml and experiment.rune")
+    p.add_argument("--algorithm", type=int, choices=(1, 2), default=2)
+    p.add_argument("--mode", choices=("realtime", "fast"), default="realtime")
+    p.set_defaults(func=_run)
 
     p = sub.add_parser("plan", help="solve one planning problem (JSON) and print the result")
     p.add_argument("problem", help="path to a problem JSON file, or - for standard input")

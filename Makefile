@@ -1,0 +1,73 @@
+# The user's entry points. Every target does its own set-up: the venv from the pinned
+# constraints, then the images (cached by input hash, so a second run is quick).
+
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+RUNE := $(VENV)/bin/rune
+STAMP := $(VENV)/.installed
+SCEN ?= scenario5
+ALGO ?= 2
+MODE ?= realtime
+PYTEST_ARGS ?=
+
+.PHONY: help venv images test test-unit lint down scenario lock clean \
+        bench-channel bench-shaper bench-planner bench-barrier
+
+help:
+	@echo "make scenario SCEN=scenario5 [ALGO=1|2] [MODE=realtime|fast]  run a thesis scenario"
+	@echo "make test          lint + every test tier (unit, kernel, containers), as CI runs it"
+	@echo "make test-unit     the pure tests only (no Docker, no root)"
+	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
+	@echo "make down          remove every container, network and volume the testbed made"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier  benchmarks"
+	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml requirements/constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -c requirements/constraints.txt -e '.[dev]'
+	touch $@
+
+images: $(STAMP)
+	$(PY) images/build.py
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+test: lint images
+	$(VENV)/bin/pytest $(PYTEST_ARGS)
+
+test-unit: $(STAMP)
+	$(VENV)/bin/pytest tests/unit $(PYTEST_ARGS)
+
+down: $(STAMP)
+	$(RUNE) down
+
+scenario: images
+	$(RUNE) run scenarios/$(SCEN) --algorithm $(ALGO) --mode $(MODE)
+
+bench-channel: $(STAMP)
+	$(PY) tests/bench/bench_channel.py
+
+bench-shaper: images
+	$(PY) tests/bench/bench_shaper.py
+
+bench-planner: $(STAMP)
+	$(PY) tests/bench/bench_planner.py
+
+bench-barrier: images
+	$(PY) tests/bench/bench_barrier.py
+
+# Resolve the dependencies of pyproject.toml afresh and pin them (review the diff, then commit).
+lock:
+	rm -rf .cache/lock-venv && $(PYTHON) -m venv .cache/lock-venv
+	.cache/lock-venv/bin/pip install -q '.[dev]'
+	{ echo "# Exact versions of every Python dependency (runtime and dev), for the host venv and the image wheelhouse."; \
+	  echo "# Regenerate with 'make lock' (resolves pyproject.toml afresh from PyPI)."; \
+	  .cache/lock-venv/bin/pip freeze --exclude rune-testbed | grep -v -i '^cython=='; } > requirements/constraints.txt
+
+clean: down
+	rm -rf .cache/wheelhouse .cache/build $(VENV)

@@ -1,0 +1,287 @@
+"""Build the testbed's three images with no registry and no network inside any container.
+
+Air-gapped testbeds (StarBED's kind) and these machines share two limits: the engine may have no
+image to start from, and a container cannot reach the package index. So every layer is made from
+what the host can fetch, and each is cached under a hash of its inputs:
+
+  rune-base:<key>       Debian bookworm + images/base/packages.txt; from an official Debian image
+                        when the engine has or can pull one, else bootstrapped with debootstrap
+                        (kept as a tarball in .cache/base so a pruned engine re-imports it in
+                        seconds)
+  rune-runtime:<key>    base + the /opt/rune venv holding the pinned third-party wheels, installed
+                        from a wheelhouse the host built (.cache/wheelhouse)
+  rune-app:<key>        runtime + the project's one wheel, the layer the three images share
+  robot, mapmanager, rune-master:<version>
+                        rune-app + the image's entry point (metadata only)
+
+A second run with nothing changed only hashes the sources and asks the engine for three labels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+import tomllib
+from collections.abc import Iterable
+from pathlib import Path
+
+import docker
+import docker.errors
+
+from rune_master.labels import PROJECT
+from rune_master.labels import PROJECT_KEY as PROJECT_LABEL
+
+ROOT = Path(__file__).resolve().parent.parent
+CACHE = ROOT / ".cache"
+INPUTS_LABEL = "rune.inputs"
+IMAGES = {"robot": "images/robot", "mapmanager": "images/mapmanager",
+          "rune-master": "images/rune-master"}
+SOURCE_DIRS = ("channel", "images")
+SUITE = "bookworm"
+MIRROR = os.environ.get("DEBIAN_MIRROR", "http://deb.debian.org/debian")
+OFFICIAL_BASES = ("debian:bookworm-slim", "debian:bookworm")
+
+
+def log(msg: str) -> None:
+    print(f"[images] {msg}", flush=True)
+
+
+def digest(parts: Iterable[bytes]) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(hashlib.sha256(p).digest())
+    return h.hexdigest()[:12]
+
+
+def project_meta() -> dict:
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        return tomllib.load(f)["project"]
+
+
+def source_files() -> list[Path]:
+    files = [ROOT / "pyproject.toml", ROOT / "requirements/constraints.txt"]
+    for d in SOURCE_DIRS:
+        for p in sorted((ROOT / d).rglob("*")):
+            if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc":
+                files.append(p)
+    return files
+
+
+def sources_key() -> str:
+    return digest(str(p.relative_to(ROOT)).encode() + b"\0" + p.read_bytes()
+                  for p in source_files())
+
+
+class Builder:
+    def __init__(self, client: docker.DockerClient, python: str) -> None:
+        self.client = client
+        self.python = python
+        self.version = project_meta()["version"]
+
+    # -- engine helpers -------------------------------------------------------------------
+    def exists(self, ref: str, inputs: str | None = None) -> bool:
+        try:
+            image = self.client.images.get(ref)
+        except docker.errors.ImageNotFound:
+            return False
+        return inputs is None or image.labels.get(INPUTS_LABEL) == inputs
+
+    def labels(self, inputs: str) -> dict[str, str]:
+        return {PROJECT_LABEL: PROJECT, INPUTS_LABEL: inputs, "rune.version": self.version}
+
+    # -- base -----------------------------------------------------------------------------
+    def base(self) -> str:
+        packages = (ROOT / "images/base/packages.txt").read_bytes()
+        key = digest([packages, SUITE.encode()])
+        ref = f"rune-base:{key}"
+        if self.exists(ref):
+            log(f"base {ref}: cached")
+            return ref
+        official = self.official_base()
+        if official:
+            log(f"base {ref}: from {official} (apt-get inside the build)")
+            self.build_context(ROOT / "images/base", ref, key, "Dockerfile.debian",
+                               {"DEBIAN_IMAGE": official})
+        else:
+            self.import_bootstrapped(ref, key)
+        return ref
+
+    def official_base(self) -> str | None:
+        for ref in OFFICIAL_BASES:
+            if self.exists(ref):
+                return ref
+        if os.environ.get("RUNE_TRY_PULL", "1") == "1":
+            for ref in OFFICIAL_BASES[:1]:
+                try:
+                    self.client.images.pull(ref)
+                    return ref
+                except docker.errors.APIError as e:
+                    log(f"no official base ({ref}: {str(e).splitlines()[0][:80]}); bootstrapping")
+        return None
+
+    def import_bootstrapped(self, ref: str, key: str) -> None:
+        tarball = CACHE / "base" / f"rune-base-{key}.tar"
+        if not tarball.exists():
+            self.debootstrap(tarball)
+        log(f"base {ref}: importing {tarball.name}")
+        changes = [f"LABEL {k}={v}" for k, v in self.labels(key).items()]
+        changes += ["ENV LANG=C.UTF-8", "CMD [\"/bin/bash\"]"]
+        cmd = ["docker", "import"]
+        for change in changes:
+            cmd += ["--change", change]
+        cmd += [str(tarball), ref]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+
+    def debootstrap(self, tarball: Path) -> None:
+        if not shutil.which("debootstrap"):
+            sys.exit("images: no base image and no debootstrap; install it (apt-get install "
+                     "debootstrap) or give the engine debian:bookworm-slim")
+        packages = [line.strip() for line in (ROOT / "images/base/packages.txt").read_text()
+                    .splitlines() if line.strip() and not line.startswith("#")]
+        tarball.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=tarball.parent) as tmp:
+            rootfs = Path(tmp) / "rootfs"
+            log(f"base: debootstrap {SUITE} with {len(packages)} packages (about a minute)")
+            t0 = time.monotonic()
+            subprocess.run(["debootstrap", "--variant=minbase", f"--include={','.join(packages)}",
+                            SUITE, str(rootfs), MIRROR], check=True, stdout=subprocess.DEVNULL)
+            for junk in ("var/cache/apt/archives", "var/lib/apt/lists"):
+                for p in (rootfs / junk).glob("*"):
+                    if p.is_file():
+                        p.unlink()
+            partial = tarball.with_suffix(".partial")
+            with tarfile.open(partial, "w") as tar:
+                tar.add(rootfs, arcname=".")
+            partial.rename(tarball)
+            log(f"base: bootstrapped in {time.monotonic() - t0:.0f} s")
+
+    # -- runtime --------------------------------------------------------------------------
+    def wheelhouse(self) -> tuple[Path, str]:
+        constraints = (ROOT / "requirements/constraints.txt").read_bytes()
+        deps = project_meta()["dependencies"]
+        key = digest([constraints, "\n".join(deps).encode()])
+        house = CACHE / "wheelhouse" / f"deps-{key}"
+        if not (house / "requirements.txt").exists():
+            log(f"wheelhouse: building {len(deps)} pinned requirements into {house.name}")
+            tmp = house.with_name(house.name + ".partial")
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            shutil.copy(ROOT / "requirements/constraints.txt", tmp / "constraints.txt")
+            (tmp / "requirements.txt").write_text("-c constraints.txt\n" + "\n".join(deps) + "\n")
+            subprocess.run([self.python, "-m", "pip", "wheel", "-q", "-w", str(tmp),
+                            "-r", str(tmp / "requirements.txt")], check=True)
+            shutil.rmtree(house, ignore_errors=True)
+            tmp.rename(house)
+        return house, key
+
+    def runtime(self, base: str) -> str:
+        house, wheels_key = self.wheelhouse()
+        key = digest([base.encode(), wheels_key.encode()])
+        ref = f"rune-runtime:{key}"
+        if self.exists(ref):
+            log(f"runtime {ref}: cached")
+            return ref
+        log(f"runtime {ref}: installing the wheelhouse into /opt/rune (no network)")
+        script = ("python3 -m venv /opt/rune && /opt/rune/bin/pip install -q --no-index "
+                  "--no-compile --find-links /wheels -r /wheels/requirements.txt")
+        box = self.client.containers.create(
+            base, ["/bin/sh", "-c", script], network_disabled=True,
+            volumes={str(house): {"bind": "/wheels", "mode": "ro"}},
+            labels={PROJECT_LABEL: PROJECT})
+        try:
+            box.start()
+            status = box.wait()["StatusCode"]
+            if status != 0:
+                sys.exit(f"images: runtime install failed:\n{box.logs().decode()[-3000:]}")
+            changes = [f"LABEL {k}={v}" for k, v in self.labels(key).items()]
+            changes += ["ENV PATH=/opt/rune/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin"
+                        ":/sbin:/bin", "ENV PYTHONUNBUFFERED=1", "CMD [\"/bin/bash\"]"]
+            box.commit(repository="rune-runtime", tag=key, changes=changes)
+        finally:
+            box.remove(force=True)
+        return ref
+
+    # -- the three images -----------------------------------------------------------------
+    def project_wheel(self, key: str) -> Path:
+        out = CACHE / "wheelhouse" / f"project-{key}"
+        wheels = list(out.glob("*.whl"))
+        if wheels:
+            return wheels[0]
+        shutil.rmtree(out.parent / "project-build", ignore_errors=True)
+        tmp = out.parent / "project-build"
+        subprocess.run([self.python, "-m", "pip", "wheel", "-q", "--no-deps",
+                        "-w", str(tmp), str(ROOT)], check=True)
+        for old in out.parent.glob("project-*"):
+            if old != tmp:
+                shutil.rmtree(old)
+        tmp.rename(out)
+        return next(out.glob("*.whl"))
+
+    def build_context(self, folder: Path, ref: str, inputs: str, dockerfile: str,
+                      buildargs: dict[str, str], extra: Path | None = None) -> None:
+        with tempfile.TemporaryDirectory(dir=CACHE) as ctx:
+            for p in folder.iterdir():
+                if p.is_file():
+                    shutil.copy(p, ctx)
+            if extra:
+                shutil.copy(extra, ctx)
+            try:
+                self.client.images.build(path=ctx, dockerfile=dockerfile, tag=ref, rm=True,
+                                         forcerm=True, buildargs=buildargs,
+                                         labels=self.labels(inputs), network_mode="none")
+            except docker.errors.BuildError as e:
+                tail = "".join(str(c.get("stream", c.get("error", ""))) for c in e.build_log)
+                sys.exit(f"images: building {ref} failed:\n{tail[-3000:]}")
+
+    def app(self, runtime: str) -> tuple[str, str]:
+        """The shared layer: runtime + project wheel, keyed by the runtime and the sources."""
+        key = digest([runtime.encode(), sources_key().encode()])
+        ref = f"rune-app:{key}"
+        if self.exists(ref):
+            log(f"app {ref}: cached")
+            return ref, key
+        t0 = time.monotonic()
+        self.build_context(ROOT / "images/common", ref, key, "Dockerfile",
+                           {"RUNTIME_IMAGE": runtime}, extra=self.project_wheel(key))
+        log(f"app {ref}: built in {time.monotonic() - t0:.1f} s")
+        return ref, key
+
+    def images(self, runtime: str, only: list[str]) -> None:
+        app, key = self.app(runtime)
+        for name in only:
+            ref = f"{name}:{self.version}"
+            if self.exists(ref, key):
+                log(f"{ref}: up to date")
+                continue
+            self.build_context(ROOT / IMAGES[name], ref, key, "Dockerfile", {"APP_IMAGE": app})
+            self.client.images.get(ref).tag(name, "latest")
+            log(f"{ref}: built")
+        # Superseded builds of ours are dangling now; keep the engine tidy.
+        self.client.images.prune(filters={"dangling": True, "label": f"{PROJECT_LABEL}={PROJECT}"})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help=f"some of {', '.join(IMAGES)} (default: all)")
+    ap.add_argument("--python", default=sys.executable, help="interpreter that builds wheels")
+    args = ap.parse_args(argv)
+    unknown = set(args.names) - set(IMAGES)
+    if unknown:
+        ap.error(f"unknown image(s) {', '.join(sorted(unknown))}; known: {', '.join(IMAGES)}")
+    CACHE.mkdir(exist_ok=True)
+    t0 = time.monotonic()
+    builder = Builder(docker.from_env(timeout=600), args.python)
+    builder.images(builder.runtime(builder.base()), args.names or list(IMAGES))
+    log(f"done in {time.monotonic() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""Two robot containers on the two labelled networks: they reach each other, unprivileged.
+
+This is the envelope every space runs in (rune_master.runtime.space_create_options), checked on a
+real engine: management and experiment networks both carry traffic between spaces, and a robot
+has no privilege, no capability and no Docker socket.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from rune_master.runtime import DockerRuntime, SpaceSpec
+
+pytestmark = pytest.mark.docker
+
+# A UDP echo server: what one space answers on every network it is attached to.
+ECHO_SERVER = """
+import socket
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("0.0.0.0", 9000))
+while True:
+    data, peer = s.recvfrom(2048)
+    s.sendto(b"echo:" + data, peer)
+"""
+
+PROBE = """
+import json, socket, sys
+out = {}
+for ip in sys.argv[1:]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.settimeout(1.0)
+    got = None
+    for _ in range(5):
+        s.sendto(b"hi", (ip, 9000))
+        try:
+            got = s.recv(2048).decode()
+            break
+        except TimeoutError:
+            continue
+    out[ip] = got
+status = open("/proc/self/status").read().splitlines()
+out["caps"] = {l.split(":")[0]: l.split()[1] for l in status if l.startswith("Cap")}
+out["socket"] = __import__("os").path.exists("/var/run/docker.sock")
+print(json.dumps(out))
+"""
+
+
+def _start_pair(runtime: DockerRuntime, exp: str, image: str) -> tuple[str, str, str, str]:
+    mgmt = runtime.create_network(exp, f"rune-{exp}-management", "management")
+    expn = runtime.create_network(exp, f"rune-{exp}-experiment", "experiment")
+    names = []
+    for space in ("rb01", "rb02"):
+        spec = SpaceSpec(experiment=exp, space=space, kind="robot", image=image,
+                         networks=[mgmt, expn], entrypoint=["/opt/rune/bin/python", "-c"],
+                         command=[ECHO_SERVER])
+        names.append(runtime.run_space(spec))
+    return names[0], names[1], mgmt, expn
+
+
+def test_robots_reach_each_other_on_both_networks(docker_client, robot_image, experiment_id):
+    runtime = DockerRuntime(docker_client)
+    a, b, mgmt, expn = _start_pair(runtime, experiment_id, robot_image)
+    for src, dst in ((a, b), (b, a)):
+        ips = runtime.addresses(dst)
+        assert set(ips) == {mgmt, expn}
+        code, out = runtime.exec(src, ["/opt/rune/bin/python", "-c", PROBE,
+                                       ips[mgmt], ips[expn]])
+        assert code == 0, out
+        result = json.loads(out.strip().splitlines()[-1])
+        assert result[ips[mgmt]] == "echo:hi", f"{src} -> {dst} on management"
+        assert result[ips[expn]] == "echo:hi", f"{src} -> {dst} on experiment"
+
+
+def test_robot_container_is_unprivileged(docker_client, robot_image, experiment_id):
+    runtime = DockerRuntime(docker_client)
+    a, _, mgmt, _ = _start_pair(runtime, experiment_id, robot_image)
+    attrs = docker_client.containers.get(a).attrs
+    host = attrs["HostConfig"]
+    assert host["Privileged"] is False
+    assert host["CapDrop"] == ["ALL"] and not host["CapAdd"]
+    assert "no-new-privileges" in host["SecurityOpt"]
+    assert not any("docker.sock" in (m.get("Source") or "") for m in attrs["Mounts"])
+    assert host["NanoCpus"] > 0 and host["Memory"] > 0 and host["PidsLimit"] > 0
+    ips = runtime.addresses(a)
+    code, out = runtime.exec(a, ["/opt/rune/bin/python", "-c", PROBE, ips[mgmt]])
+    result = json.loads(out.strip().splitlines()[-1])
+    assert code == 0
+    assert result["caps"]["CapEff"] == "0000000000000000"
+    assert result["caps"]["CapBnd"] == "0000000000000000"
+    assert result["socket"] is False
+
+
+def test_space_networks_are_labelled_and_internal(docker_client, robot_image, experiment_id):
+    runtime = DockerRuntime(docker_client)
+    _, _, mgmt, expn = _start_pair(runtime, experiment_id, robot_image)
+    for name, role in ((mgmt, "management"), (expn, "experiment")):
+        net = docker_client.networks.get(name)
+        assert net.attrs["Labels"]["rune.experiment"] == experiment_id
+        assert net.attrs["Labels"]["rune.role"] == role
+        assert net.attrs["Internal"] is True
