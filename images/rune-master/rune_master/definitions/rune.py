@@ -152,10 +152,11 @@ def _expand_space(st: Statement, registry: ModuleRegistry, problems: list[Proble
     except UnknownModuleError as exc:
         problems.append(Problem(module_arg.where, str(exc)))
     if len(problems) > before:
-        return []
+        # Still define the names (with no kind), so conduits naming them do not cascade errors.
+        return [Space(n, host_arg.text, module_arg.text, "", "", name_arg.where) for n in names]
     if len(hosts) == 1:
         hosts = hosts * len(names)
-    return [Space(n, h, module_arg.text, binding.kind, binding.image, st.args[0].where)
+    return [Space(n, h, module_arg.text, binding.kind, binding.image, name_arg.where)
             for n, h in zip(names, hosts, strict=True)]
 
 

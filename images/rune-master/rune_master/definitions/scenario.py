@@ -157,7 +157,7 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
         obstacles += tuple(dataclasses.replace(o, where=at) for o in more_obstacles)
     problems = _cross_check(robots, obstacles, len(model.robots), len(model.obstacles), where)
     if problems:
-        raise DefinitionError(problems)
+        raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
     p = model.planner
     return Scenario(
         name=model.name or default_name, environment=resolve_environment(model.environment),

@@ -1,0 +1,100 @@
+"""The scenarios shipped in scenarios/: valid, and as the thesis' Tables 6.3-6.7 give them."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+
+import pytest
+
+from rune_master.definitions import load_experiment, load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+# name → (robots, obstacles, environment preset, range of a random layout or None)
+EXPECTED = {
+    "scenario1": (1, 1, "indoor", None),
+    "scenario2": (2, 0, "indoor", None),
+    "scenario3": (10, 6, "indoor", None),
+    "scenario3-alg2": (10, 6, "indoor", None),
+    "scenario4": (50, 20, "outdoor", 100.0),
+    "scenario4-55": (55, 20, "outdoor", 100.0),
+    "scenario5": (100, 40, "outdoor", 200.0),
+    "scenario5-110": (110, 40, "outdoor", 200.0),
+}
+
+TABLE_6_6 = {  # id: (source, destination)
+    "rb01": ((0, 30), (15, 0)), "rb02": ((15, 30), (0, 15)), "rb03": ((30, 30), (45, 0)),
+    "rb04": ((0, 15), (30, 0)), "rb05": ((15, 15), (0, 30)), "rb06": ((30, 15), (0, 0)),
+    "rb07": ((0, 0), (30, 15)), "rb08": ((15, 0), (30, 15)), "rb09": ((30, 0), (30, 30)),
+    "rb10": ((45, 0), (15, 30)),
+}
+OBSTACLES_6_6 = [(10, 10), (10, 20), (20, 10), (20, 20), (40, 10), (40, 20)]
+
+
+def _experiment(name: str):
+    return load_experiment(SCENARIOS / name / "scenario.yaml", SCENARIOS / name / "experiment.rune")
+
+
+def test_every_scenario_directory_is_listed() -> None:
+    shipped = {p.name for p in SCENARIOS.iterdir() if (p / "scenario.yaml").exists()}
+    assert shipped == set(EXPECTED)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_shipped_scenario_validates_with_the_thesis_counts(name: str) -> None:
+    robots, obstacles, preset, _ = EXPECTED[name]
+    exp = _experiment(name)
+    s, d = exp.scenario, exp.definition
+    assert (len(s.robots), len(s.obstacles), s.environment.preset) == (robots, obstacles, preset)
+    assert len(d.robots) == robots and exp.map_manager.name == "map_manager"
+    assert {sp.name for sp in d.robots} == set(s.robot_ids)
+    for rb in s.robots:  # Table 6.3
+        assert (rb.radius, rb.max_velocity) == (1.0, 0.5)
+        assert d.linked(rb.id, "map_manager")
+    assert (s.sensors.visual_range, s.step_ms, s.on_arrival) == (10.0, 250, "leave")
+    assert len(set(r.priority for r in s.robots)) == robots
+
+
+def test_scenario1_and_2_as_tables_6_4_and_6_5() -> None:
+    s1 = load_scenario(SCENARIOS / "scenario1" / "scenario.yaml")
+    (rb,), (ob,) = s1.robots, s1.obstacles
+    assert (rb.id, rb.priority, rb.source, rb.destination) == ("rb01", 10, (-20, 20), (20, -20))
+    assert (ob.id, ob.priority, ob.radius, ob.position) == ("obs01", 20, 1.0, (0, 0))
+    s2 = load_scenario(SCENARIOS / "scenario2" / "scenario.yaml")
+    a, b = s2.robots
+    assert (a.source, a.destination, b.source, b.destination) == \
+        ((-20, 20), (20, -20), (20, -20), (-20, 20))
+    assert a.priority < b.priority  # section 6.2.1: rb01 has the lower priority
+
+
+@pytest.mark.parametrize("name", ["scenario3", "scenario3-alg2"])
+def test_scenario3_coordinate_by_coordinate(name: str) -> None:
+    s = load_scenario(SCENARIOS / name / "scenario.yaml")
+    assert {r.id: (r.source, r.destination) for r in s.robots} == TABLE_6_6
+    assert [o.position for o in s.obstacles] == OBSTACLES_6_6
+    assert all(o.radius == 1.0 for o in s.obstacles)
+    ranked = sorted(s.robots, key=lambda r: r.priority)
+    assert [r.id for r in ranked] == sorted(TABLE_6_6)  # the higher the id, the higher
+    assert s.planner.algorithm == (2 if name.endswith("alg2") else 1)
+    assert len(_experiment(name).definition.conduits) == 10 * 9 + 2 * 10
+
+
+@pytest.mark.parametrize("name", ["scenario4", "scenario4-55", "scenario5", "scenario5-110"])
+def test_large_scenarios_are_random_but_fixed_and_well_spread(name: str) -> None:
+    _, _, _, side = EXPECTED[name]
+    s = load_scenario(SCENARIOS / name / "scenario.yaml")
+    assert s == load_scenario(SCENARIOS / name / "scenario.yaml")  # same seed, same layout
+    assert all(1.0 <= o.radius <= 2.0 for o in s.obstacles)
+    assert len({o.radius for o in s.obstacles}) > 1
+    half = side / 2
+    for a, b in itertools.combinations(s.robots, 2):
+        assert math.dist(a.source, b.source) >= 2.0
+        assert math.dist(a.destination, b.destination) >= 2.0
+    for rb in s.robots:
+        for p in (rb.source, rb.destination):
+            assert max(abs(p[0]), abs(p[1])) <= half
+            assert all(math.dist(p, o.position) >= 1.0 + o.radius for o in s.obstacles)
+    n = len(s.robots)
+    assert len(_experiment(name).definition.conduits) == n * (n - 1) + 2 * n
