@@ -82,6 +82,7 @@ def netns_path(netns: str | int) -> str:
 
 Runner = Callable[[str, Sequence[str], str | None, bool], subprocess.CompletedProcess[str]]
 RtnlOpen = Callable[[str], RtnlSocket]
+IfIndex = Callable[[str, str], int]
 
 
 def run_in_netns(
@@ -123,9 +124,15 @@ class KernelShaper:
 
     name = "kernel"
 
-    def __init__(self, run: Runner = run_in_netns, rtnl_open: RtnlOpen = RtnlSocket.open) -> None:
+    def __init__(
+        self,
+        run: Runner = run_in_netns,
+        rtnl_open: RtnlOpen = RtnlSocket.open,
+        ifindex: IfIndex = ifindex_in,
+    ) -> None:
         self._run = run
         self._rtnl_open = rtnl_open
+        self._ifindex = ifindex
         self._nodes: dict[str, Attachment] = {}
 
     def attach(self, node_id: str, netns: str | int, ifname: str, peers: Mapping[str, str]) -> None:
@@ -138,7 +145,7 @@ class KernelShaper:
         except (OSError, ValueError) as err:
             raise ShaperError(f"node {node_id}: {err}") from err
         try:
-            ifindex = ifindex_in(path, ifname)
+            ifindex = self._ifindex(path, ifname)
         except OSError as err:
             rtnl.close()
             raise ShaperError(f"node {node_id}: {err}") from err

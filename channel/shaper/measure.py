@@ -161,13 +161,20 @@ def throughput_bps(arrivals: list[tuple[float, int]], start: float, end: float) 
     return total * 8 / (end - start)
 
 
+def _binomial_pmf(n: int, k: int, p: float) -> float:
+    if p <= 0.0 or p >= 1.0:
+        return float(k == round(n * p))
+    log = math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+    return math.exp(log + k * math.log(p) + (n - k) * math.log1p(-p))
+
+
 def binomial_acceptance(n: int, p: float, level: float = 0.99) -> tuple[int, int]:
     """Counts [lo, hi] holding ``level`` of Binomial(n, p): where a correct shaper's losses fall."""
     tail = (1 - level) / 2
     cdf = 0.0
     lo = hi = None
     for k in range(n + 1):
-        cdf += math.comb(n, k) * p**k * (1 - p) ** (n - k)
+        cdf += _binomial_pmf(n, k, p)
         if lo is None and cdf > tail:
             lo = k
         if cdf >= 1 - tail:

@@ -27,6 +27,7 @@ from collections.abc import Callable, Mapping, Sequence
 from channel.shaper import rules
 from channel.shaper.base import (
     Attachment,
+    IfIndex,
     KernelShaper,
     RtnlOpen,
     Runner,
@@ -34,7 +35,7 @@ from channel.shaper.base import (
     run_in_netns,
 )
 from channel.shaper.netem import rate_request
-from channel.shaper.netlink import RtnlSocket
+from channel.shaper.netlink import RtnlSocket, ifindex_in
 from channel.shaper.spec import CUT, QuantisedDeltaQ
 from channel.shaper.wire import CONTROL_BUFFER, encode_update
 
@@ -151,10 +152,11 @@ class NfqueueShaper(KernelShaper):
         self,
         run: Runner = run_in_netns,
         rtnl_open: RtnlOpen = RtnlSocket.open,
+        ifindex: IfIndex = ifindex_in,
         scheduler: Callable[[], SchedulerClient] = SchedulerClient,
         queue_num: int = QUEUE_NUM,
     ) -> None:
-        super().__init__(run, rtnl_open)
+        super().__init__(run, rtnl_open, ifindex)
         self._new_scheduler = scheduler
         self._scheduler: SchedulerClient | None = None
         self._queue_num = queue_num

@@ -1,0 +1,198 @@
+"""Backends with the kernel faked out: what each step sends, and what teardown undoes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Sequence
+
+import pytest
+from pyroute2.netlink.rtnl.tcmsg import tcmsg
+
+from channel.deltaq import NO_LINK, DeltaQ
+from channel.shaper import (
+    BACKENDS,
+    NetemShaper,
+    NfqueueShaper,
+    RecordingShaper,
+    Shaper,
+    ShaperError,
+    choose_backend,
+)
+from channel.shaper.netlink import RTM_DELQDISC, RTM_NEWQDISC, RTM_NEWTCLASS, Request
+
+PEERS = {f"r{i}": f"10.0.0.{i}" for i in range(2, 6)}
+
+
+class FakeRtnl:
+    def __init__(self) -> None:
+        self.batches: list[list[Request]] = []
+        self.closed = False
+
+    def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
+        self.batches.append(list(requests))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class FakeRunner:
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, list[str], str | None]] = []
+
+    def __call__(
+        self, netns: str, argv: Sequence[str], input: str | None, check: bool
+    ) -> subprocess.CompletedProcess[str]:
+        self.calls.append((netns, list(argv), input))
+        return subprocess.CompletedProcess(list(argv), 1 if "list" in argv else 0, "", "")
+
+
+class FakeScheduler:
+    def __init__(self) -> None:
+        self.updates: list[tuple[int, list[tuple[bytes, int, int, int]]]] = []
+        self.slots: set[int] = set()
+        self.fenced = 0
+
+    def attach(self, slot: int, netns: str, queue_num: int) -> None:
+        self.slots.add(slot)
+
+    def detach(self, slot: int) -> None:
+        self.slots.remove(slot)
+
+    def update(self, slot: int, rows: list[tuple[bytes, int, int, int]]) -> None:
+        self.updates.append((slot, rows))
+
+    def fence(self, timeout_s: float) -> None:
+        self.fenced += 1
+
+    def close(self) -> None:
+        pass
+
+
+def dq(delay: float = 10.0, loss: float = 0.0, bw: float = 2e6) -> DeltaQ:
+    return DeltaQ(loss=loss, delay_ms=delay, jitter_ms=0.0, bandwidth_bps=bw)
+
+
+def make(kind: type) -> tuple[Shaper, FakeRtnl, FakeRunner, FakeScheduler]:
+    rtnl, runner, sched = FakeRtnl(), FakeRunner(), FakeScheduler()
+    common = {"run": runner, "rtnl_open": lambda path: rtnl, "ifindex": lambda p, i: 9}
+    if kind is NfqueueShaper:
+        shaper = NfqueueShaper(**common, scheduler=lambda: sched)  # type: ignore[arg-type]
+    else:
+        shaper = kind(**common)
+    shaper.attach("r1", os.getpid(), "eth1", PEERS)
+    return shaper, rtnl, runner, sched
+
+
+def msg_types(batch: list[Request]) -> list[int]:
+    out = []
+    for r in batch:
+        m = tcmsg(r.message)
+        m.decode()
+        out.append(m["header"]["type"])
+    return out
+
+
+def test_netem_attach_builds_cut_pairs_in_the_right_netns() -> None:
+    _, rtnl, runner, _ = make(NetemShaper)
+    assert runner.calls[0][0] == f"/proc/{os.getpid()}/ns/net"
+    assert "@peers" in (runner.calls[0][2] or "")
+    root, classes, leaves = rtnl.batches
+    assert msg_types(root) == [RTM_NEWQDISC]
+    assert msg_types(classes) == [RTM_NEWTCLASS] * 4
+    m = tcmsg(leaves[0].message)
+    m.decode()
+    assert m.get_attr("TCA_OPTIONS")["loss"] == 0xFFFFFFFF  # nothing passes before apply
+
+
+def test_netem_step_sends_only_changed_pairs_in_one_batch() -> None:
+    shaper, rtnl, _, _ = make(NetemShaper)
+    row = {p: dq() for p in PEERS}
+    assert shaper.apply("r1", row) == 4
+    assert len(rtnl.batches[-1]) == 8  # rate + leaf per pair (rates changed from the cut minimum)
+    row["r3"] = dq(delay=30.0)
+    before = len(rtnl.batches)
+    assert shaper.apply("r1", row) == 1
+    assert len(rtnl.batches) == before + 1
+    (leaf,) = rtnl.batches[-1]  # same rate: only the netem leaf changes
+    m = tcmsg(leaf.message)
+    m.decode()
+    assert m.get_attr("TCA_OPTIONS")["delay"] * 64 == 30_000_000
+    assert shaper.apply("r1", row) == 0
+    assert len(rtnl.batches) == before + 1
+
+
+def test_netem_cut_pair_gets_total_loss() -> None:
+    shaper, rtnl, _, _ = make(NetemShaper)
+    shaper.apply("r1", {p: dq() for p in PEERS})
+    shaper.apply("r1", {"r2": NO_LINK})
+    leaves = [r for r in rtnl.batches[-1] if "netem" in r.what]
+    m = tcmsg(leaves[0].message)
+    m.decode()
+    assert m.get_attr("TCA_OPTIONS")["loss"] == 0xFFFFFFFF
+
+
+def test_nfqueue_step_is_a_table_update_unless_the_rate_changes() -> None:
+    shaper, rtnl, runner, sched = make(NfqueueShaper)
+    assert any("NFQUEUE" in call[1] for call in runner.calls)
+    row = {p: dq() for p in PEERS}
+    shaper.apply("r1", row)
+    slot, rows = sched.updates[-1]
+    assert {r[0] for r in rows} == {bytes([10, 0, 0, i]) for i in range(2, 6)}
+    assert all(r[2] == 10_000 for r in rows)
+    netlink_before = len(rtnl.batches)
+    row["r4"] = dq(delay=50.0, loss=0.1)
+    assert shaper.apply("r1", row) == 1
+    assert len(rtnl.batches) == netlink_before  # delay/loss live in user space
+    assert sched.updates[-1] == (slot, [(bytes([10, 0, 0, 4]), 100_000, 50_000, 0)])
+    row["r4"] = dq(delay=50.0, loss=0.1, bw=5e6)
+    shaper.apply("r1", row)
+    assert msg_types(rtnl.batches[-1]) == [RTM_NEWTCLASS]
+    shaper.apply("r1", {"r4": NO_LINK})  # a cut leaves HTB alone
+    assert len(rtnl.batches) == netlink_before + 1
+
+
+def test_teardown_undoes_everything_in_reverse() -> None:
+    shaper, rtnl, runner, sched = make(NfqueueShaper)
+    shaper.close()
+    assert rtnl.closed and not sched.slots
+    msg = tcmsg(rtnl.batches[-1][0].message)
+    msg.decode()
+    assert msg["header"]["type"] == RTM_DELQDISC
+    argvs = [c[1] for c in runner.calls]
+    added = argvs.index(next(a for a in argvs if a[:3] == ["iptables", "-w", "-A"]))
+    removed = argvs.index(next(a for a in argvs if a[:3] == ["iptables", "-w", "-D"]))
+    assert argvs[removed][3:] == argvs[added][3:]
+    # the fake says `ip filter` did not exist before; teardown removes what iptables-nft made
+    assert ["nft", "delete", "table", "ip", "filter"] in argvs[removed:]
+    assert runner.calls[-1][2] == "delete table inet rune_shaper\n"
+
+
+def test_unknown_node_and_double_attach_are_errors() -> None:
+    shaper, _, _, _ = make(NetemShaper)
+    with pytest.raises(ShaperError, match="r9 is not attached"):
+        shaper.apply("r9", {})
+    with pytest.raises(ShaperError, match="already attached"):
+        shaper.attach("r1", 1, "eth1", PEERS)
+    with pytest.raises(ShaperError, match="zz"):
+        shaper.apply("r1", {"zz": dq()})
+
+
+def test_registry_lists_names_and_a_setting_forces_the_backend() -> None:
+    assert {"netem", "nfqueue", "record"} <= set(BACKENDS.names())
+    with pytest.raises(ValueError, match=r"known: .*netem"):
+        BACKENDS.create("netme")
+    assert choose_backend("nfqueue", probe=lambda: "netem") == "nfqueue"
+    assert choose_backend("auto", probe=lambda: "netem") == "netem"
+    with pytest.raises(ValueError, match="netme"):
+        choose_backend("netme", probe=lambda: "netem")
+
+
+def test_recording_shaper_runs_the_same_diff() -> None:
+    shaper = RecordingShaper()
+    shaper.attach("r1", "/run/netns/x", "eth1", PEERS)
+    assert shaper.apply("r1", {p: dq() for p in PEERS}) == 4
+    assert shaper.apply("r1", {"r2": dq(delay=10.04)}) == 0
+    assert shaper.apply("r1", {"r2": dq(delay=11.0)}) == 1
+    assert shaper.log[-1][1]["r2"].delay_us == 11_000
+    assert isinstance(shaper, Shaper)
