@@ -64,6 +64,8 @@ CONNECTED_MAX_LOSS = 0.01
 
 _ADAPTER_NAMES = tuple(sorted(ADAPTERS))
 _DOPPLER_K = 10.0 / (3.0 * math.log(10.0))
+_DOWN_FER = math.sqrt(ARF_DOWN)
+_UP_FER = min(1.0 - ARF_UP ** 0.1, _DOWN_FER)
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,16 @@ def channel_attenuation_db(delta: np.ndarray, ofdm: np.ndarray) -> np.ndarray:
     return np.where(ofdm, ofdm_att, dsss)
 
 
+def _polynomial(coefficients: list, x: np.ndarray) -> np.ndarray:
+    """Σ c_i·x^i by Horner's rule; coefficients low to high, scalars or arrays like x."""
+    acc = x * coefficients[-1]
+    for c in coefficients[-2:0:-1]:
+        acc += c
+        acc *= x
+    acc += coefficients[0]
+    return acc
+
+
 class WlanModel:
     """QOMET's WLAN model for a fixed set of nodes, carrying per-pair ARF state between steps."""
 
@@ -187,7 +199,10 @@ class WlanModel:
         self._internal = np.add.outer(
             [r.internal_delay_ms for r in self.radios], [r.internal_delay_ms for r in self.radios]
         ).ravel()
-        self._freq_pair = np.where(band_a[:, None], FREQUENCY_A, FREQUENCY_BG).ravel()
+        freq = np.where(band_a, FREQUENCY_A, FREQUENCY_BG)
+        # Doppler: x = π·f_D/Δf_sub with f_D = v·f/c, so x = v·(π·f/(c·Δf_sub))
+        per_speed = math.pi * freq / (SPEED_OF_LIGHT * SUBCARRIER_SPACING_HZ)
+        self._doppler_x = np.broadcast_to(per_speed[:, None], (n, n)).ravel()
         self._std_code = self._pair_std * MAX_RATES
         # thresholds as one flat table: [adapter, standard, rate]
         th = np.full((len(_ADAPTER_NAMES), len(STANDARD_ORDER), MAX_RATES), np.inf)
@@ -204,13 +219,34 @@ class WlanModel:
         self._profile = np.select(
             [self._pair_std == 0, self._is_g], [int(Profile.B), int(Profile.G)], int(Profile.A)
         )
-        self._delays = self.tables.delays.reshape(self.tables.transmissions, -1)
+        possible = {int(p) for p in np.unique(self._profile[self._valid])}
+        if self._is_g.any() and (std == STANDARD_ORDER.index(Standard.B)).any():
+            possible.add(int(Profile.G_COMPAT))
+        self._compat_possible = int(Profile.G_COMPAT) in possible
+        b_index = STANDARD_ORDER.index(Standard.B)
+        self._any_ofdm = bool((self._pair_std[self._valid] != b_index).any())
+        self._single_profile = possible.pop() if len(possible) == 1 else None
+        # ln c_k + Th_k + 100 per [adapter, standard, rate]: F_ref = exp(table − SNR)
+        with np.errstate(invalid="ignore"):
+            table = th + self.tables.log_c[None, :, :] - STANDARD_NOISE_DBM
+        self._fer_table = np.where(np.isfinite(table), table, -np.inf).ravel()
+        self._pair_off = self._ad_code + self._std_code  # + rate index → entry of the tables
+        tables_shape = th.shape
+        self._size_table = np.broadcast_to(self.tables.size_factor, tables_shape).ravel()
+        self._ofdm_table = np.broadcast_to(self.tables.ofdm, tables_shape).ravel()
+        used = self.tables.size_factor[np.unique(self._pair_std[self._valid])]
+        used = used[self.tables.rates[np.unique(self._pair_std[self._valid])] > 0]
+        self._uniform_m = float(used[0]) if used.size and np.all(used == used[0]) else None
+        codes = np.arange(len(Profile) * MAX_RATES)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self._capped = self._mac(np.full(codes.shape, MAX_ERROR_RATE), codes)
 
     def _build_interference(self) -> None:
         """Static part of §7: A(Δch) per (interferer, receiver) and the threshold groups."""
         n = self.n
         ofdm_source = self._std_node != STANDARD_ORDER.index(Standard.B)
-        att = channel_attenuation_db(self._chan[:, None] - self._chan[None, :], ofdm_source[:, None])
+        delta = self._chan[:, None] - self._chan[None, :]
+        att = channel_attenuation_db(delta, ofdm_source[:, None])
         same_band = self._band_a[:, None] == self._band_a[None, :]
         att = np.where(same_band, att, -np.inf)
         np.fill_diagonal(att, -np.inf)
@@ -219,9 +255,11 @@ class WlanModel:
         thresholds = np.unique(self._lowest_th[self._valid]) if self._valid.any() else np.zeros(1)
         self._groups = thresholds
         self._group_pair = np.searchsorted(thresholds, self._lowest_th).clip(0, len(thresholds) - 1)
-        self._rx_index = np.tile(np.arange(n), n)
-        self._tx_index = np.repeat(np.arange(n), n)
         self._noise_mw = 10.0 ** (self.environment.noise_dbm / 10.0)
+        c = np.arange(n, dtype=float) + 1.0  # Gupta: delay × sqrt(c·log2 c), c = concurrent + 1
+        self._scale_table = np.sqrt(c * np.log2(c)) if self.interference else None
+        if self._scale_table is not None:
+            self._scale_table[0] = 1.0
 
     # ------------------------------------------------------------------ state
     @property
@@ -266,10 +304,14 @@ class WlanModel:
 
     def _distance(self, pos: np.ndarray) -> np.ndarray:
         sq = np.zeros((self.n, self.n))
+        diff = np.empty((self.n, self.n))
         for c in range(pos.shape[1]):
-            diff = pos[None, :, c] - pos[:, None, c]
-            sq += diff * diff
-        return np.maximum(np.sqrt(sq), MIN_DISTANCE_M).ravel()
+            column = np.ascontiguousarray(pos[:, c])
+            np.subtract.outer(column, column, out=diff)
+            np.multiply(diff, diff, out=diff)
+            sq += diff
+        np.sqrt(sq, out=sq)
+        return np.maximum(sq, MIN_DISTANCE_M, out=sq).ravel()
 
     def _received_power(self, distance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         env = self.environment
@@ -287,40 +329,50 @@ class WlanModel:
             n_eff = max(self.environment.noise_dbm, STANDARD_NOISE_DBM)
             zeros = np.zeros(n_pairs, dtype=np.int64)
             return pr - n_eff, zeros, zeros.astype(bool)
-        p_int = pr.reshape(self.n, self.n) + self._att  # [interferer, receiver]
+        n = self.n
+        p_int = pr.reshape(n, n) + self._att  # [interferer, receiver]
         p_mw = np.exp(p_int * (math.log(10.0) / 10.0))
-        own = p_int.ravel()
-        own_mw = p_mw.ravel()
-        noise_int = np.empty(n_pairs)
-        concurrent = np.empty(n_pairs, dtype=np.int64)
-        b_concurrent = np.empty(n_pairs, dtype=np.int64)
+        noise_int = np.empty((n, n))
+        concurrent = np.empty((n, n), dtype=np.int64)
+        b_concurrent = np.zeros((n, n), dtype=np.int64) if self._compat_possible else None
         for g, theta in enumerate(self._groups):
-            above = p_int >= theta
-            below_sum = np.where(above, 0.0, p_mw).sum(axis=0)
-            count = above.sum(axis=0)
-            b_count = above[self._is_b_node].sum(axis=0)
-            sel = slice(None) if len(self._groups) == 1 else np.flatnonzero(self._group_pair == g)
-            rx = self._rx_index[sel]
-            own_above = own[sel] >= theta
-            noise_int[sel] = below_sum[rx] - np.where(own_above, 0.0, own_mw[sel])
-            concurrent[sel] = count[rx] - own_above
-            b_concurrent[sel] = b_count[rx] - (own_above & self._is_b_node[self._tx_index[sel]])
+            above = p_int >= theta  # counts as a concurrent station, else as noise
+            below_mw = np.where(above, 0.0, p_mw)
+            below_sum = below_mw.sum(axis=0)
+            count = np.count_nonzero(above, axis=0)
+            # pair (t, r): everything at r minus t's own term
+            if len(self._groups) == 1:
+                np.subtract(below_sum, below_mw, out=noise_int)
+                np.subtract(count, above, out=concurrent)
+            else:
+                sel = self._group_pair.reshape(n, n) == g
+                noise_int[sel] = (below_sum[None, :] - below_mw)[sel]
+                concurrent[sel] = (count[None, :] - above)[sel]
+            if b_concurrent is not None:
+                above_b = above & self._is_b_node[:, None]
+                b_g = np.count_nonzero(above_b, axis=0)[None, :] - above_b
+                sel = True if len(self._groups) == 1 else self._group_pair.reshape(n, n) == g
+                b_concurrent = np.where(sel, b_g, b_concurrent)
+        noise_int = noise_int.ravel()
+        concurrent = concurrent.ravel()
+        compat_g = (b_concurrent.ravel() > 0 if b_concurrent is not None
+                    else np.zeros(n * n, dtype=bool))
         total = self._noise_mw + np.maximum(noise_int, 0.0)
         n_eff = np.maximum(10.0 * np.log10(total), STANDARD_NOISE_DBM)
-        return pr - n_eff, concurrent, b_concurrent > 0
+        return pr - n_eff, concurrent, compat_g
 
     def _doppler(
         self, pos: np.ndarray, velocities: np.ndarray | None, distance: np.ndarray, snr: np.ndarray
     ) -> np.ndarray | None:
         """SNR loss (dB) on OFDM rates from the radial relative speed, or None if not needed."""
-        if velocities is None or not self.tables.ofdm[self._pair_std].any():
+        if velocities is None or not self._any_ofdm:
             return None
         vel = self._check_xyz(velocities, "velocities")
         radial = np.zeros((self.n, self.n))
         for c in range(min(pos.shape[1], vel.shape[1])):
             radial += (pos[None, :, c] - pos[:, None, c]) * (vel[None, :, c] - vel[:, None, c])
         speed = np.abs(radial.ravel()) / distance
-        x = math.pi * speed * self._freq_pair / SPEED_OF_LIGHT / SUBCARRIER_SPACING_HZ
+        x = speed * self._doppler_x
         return np.where(snr > 0, _DOPPLER_K * x * x * snr, 0.0)
 
     def _fer(
@@ -331,48 +383,52 @@ class WlanModel:
         idx: np.ndarray | None = None,
     ) -> np.ndarray:
         """FER of the pairs ``idx`` (all when None) at rate indices ``rate`` (same length)."""
-        t = self.tables
-        std_code = self._std_code if idx is None else self._std_code[idx]
-        ad_code = self._ad_code if idx is None else self._ad_code[idx]
+        index = (self._pair_off if idx is None else self._pair_off[idx]) + rate
         s = snr if idx is None else snr[idx]
-        code = std_code + rate
         if doppler is not None:
             d = doppler if idx is None else doppler[idx]
-            s = s - np.where(t.ofdm.ravel()[code], d, 0.0)
-        exponent = t.log_c.ravel()[code] + self._th_flat[ad_code + code] - s - STANDARD_NOISE_DBM
-        f_ref = np.exp(exponent)
-        m = t.size_factor.ravel()[code]
+            s = s - np.where(self._ofdm_table.take(index), d, 0.0)
+        f = self._fer_table.take(index)
+        f -= s
+        np.exp(f, out=f)  # F_ref
+        m = self._uniform_m if self._uniform_m is not None else self._size_table.take(index)
         if self.compat is Compat.QOMET_1_3:
-            f = f_ref * m
+            f *= m
         elif self.compat is Compat.QOMET_2_1:
-            f = 1.0 - (1.0 - f_ref) ** m
+            f = 1.0 - (1.0 - f) ** m
         else:
-            f = -np.expm1(m * np.log1p(-np.minimum(f_ref, 1.0)))
-        return np.clip(f, 0.0, MAX_ERROR_RATE)
+            np.minimum(f, 1.0, out=f)
+            with np.errstate(divide="ignore"):
+                np.log1p(np.negative(f, out=f), out=f)
+            f *= m
+            np.expm1(f, out=f)
+            np.negative(f, out=f)
+        return np.clip(f, 0.0, MAX_ERROR_RATE, out=f)
 
     def _adapt(
         self, rate: np.ndarray, fer: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
     ) -> np.ndarray:
         """ARF (§5): the rate index every pair uses at the next step."""
         new = rate.copy()
-        f2 = fer * fer
-        down = np.flatnonzero((f2 > ARF_DOWN) & (rate > 0) & self._valid)
-        up = np.flatnonzero(
-            (f2 <= ARF_DOWN) & ((1.0 - fer) ** 10 > ARF_UP) & (rate < self._top) & self._valid
-        )
+        # F² > 0.5 ⇔ F > √0.5 and (1 − F)^10 > 0.5 ⇔ F < 1 − 0.5^(1/10): compare F directly
+        # (rates of pairs that cannot talk are never used: their ΔQ is cut)
+        down = np.flatnonzero((fer > _DOWN_FER) & (rate > 0))
+        up = np.flatnonzero((fer < _UP_FER) & (rate < self._top))
         if up.size:
             f_next = self._fer(rate[up] + 1, snr, doppler, up)
             new[up[f_next < ARF_KEEP]] += 1
-        k = rate[down]
-        while down.size:
-            k = k - 1
-            f_low = self._fer(k, snr, doppler, down)
-            done = (f_low * f_low < ARF_DOWN) | (k == 0)
-            new[down[done]] = k[done]
-            down, k = down[~done], k[~done]
+        if down.size:  # step down to the highest lower rate with F² < 0.5, else the lowest
+            ladder = np.arange(MAX_RATES)
+            f_low = self._fer(np.tile(ladder, down.size), snr, doppler, np.repeat(down, MAX_RATES))
+            f_low = f_low.reshape(down.size, MAX_RATES)
+            ok = (f_low * f_low < ARF_DOWN) & (ladder[None, :] < rate[down][:, None])
+            highest = MAX_RATES - 1 - np.argmax(ok[:, ::-1], axis=1)
+            new[down] = np.where(ok.any(axis=1), highest, 0)
         return new
 
-    def _converge(self, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None) -> np.ndarray:
+    def _converge(
+        self, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
+    ) -> np.ndarray:
         """A new connection starts at the lowest rate and adapts in place until stable."""
         for _ in range(INITIAL_RATE_ITERATIONS):
             new = self._adapt(rate, self._fer(rate, snr, doppler), snr, doppler)
@@ -394,42 +450,81 @@ class WlanModel:
     ) -> PairQuality:
         """MAC-level ΔQ (§4, §6) at the current rates, plus the lowest-rate loss."""
         t = self.tables
-        n_tx = t.transmissions
-        powers = np.empty((n_tx + 1, fer.shape[0]))
-        powers[0] = 1.0
-        for i in range(1, n_tx + 1):
-            np.multiply(powers[i - 1], fer, out=powers[i])
-        delays = self._delays[:, profile * MAX_RATES + rate]
-        k_norm = (1.0 - fer) / (1.0 - powers[n_tx])
-        d_avg = k_norm * np.einsum("ij,ij->j", delays, powers[:n_tx])
-        jit = np.abs(delays - d_avg)
-        jit[0] += t.jitter_extra[profile]
-        j_avg = k_norm * np.einsum("ij,ij->j", jit, powers[:n_tx])
-        r = n_tx - 1
-        weights = np.arange(1, r, dtype=float)
-        num_retr = (1.0 - fer) * (weights @ powers[1:r]) + r * powers[r]
-        scale = np.ones_like(fer)
-        busy = concurrent > 0
-        if busy.any():
-            c = concurrent[busy] + 1.0
-            scale[busy] = np.sqrt(c * np.log2(c))
-        variable_ms = d_avg * scale / 1000.0
-        lowest = self._fer(np.zeros_like(rate), snr, doppler) ** n_tx
+        code = profile * MAX_RATES + rate
+        live = np.flatnonzero(fer < MAX_ERROR_RATE)
+        if live.size == fer.shape[0]:
+            num_retr, loss, d_avg, j_avg = self._mac(fer, code)
+        else:  # capped pairs (out of range): their ΔQ only depends on (profile, rate)
+            num_retr, loss, d_avg, j_avg = (table.take(code) for table in self._capped)
+            if live.size:
+                for out, values in zip((num_retr, loss, d_avg, j_avg),
+                                       self._mac(fer[live], code[live]), strict=True):
+                    out[live] = values
+        if self._scale_table is not None and concurrent.any():
+            scale = self._scale_table.take(concurrent) / 1000.0
+            variable_ms, jitter_ms = d_avg * scale, j_avg * scale
+        else:
+            variable_ms, jitter_ms = d_avg / 1000.0, j_avg / 1000.0
+        lowest = loss.copy()
+        above_lowest = np.flatnonzero(rate)
+        if above_lowest.size:
+            zeros = np.zeros(above_lowest.size, dtype=rate.dtype)
+            lowest[above_lowest] = self._fer(zeros, snr, doppler, above_lowest) ** t.transmissions
         arrays = {
             "distance": distance,
             "pr": pr,
             "snr": snr,
             "fer": fer,
             "num_retr": num_retr,
-            "op_rate": t.rates.ravel()[self._std_code + rate],
-            "loss": powers[n_tx],
+            "op_rate": t.rates.ravel().take(self._std_code + rate),
+            "loss": loss,
             "delay_ms": self._internal + variable_ms,
-            "jitter_ms": j_avg * scale / 1000.0,
-            "bandwidth_bps": self.packet_size * 8e3 / variable_ms,
+            "jitter_ms": jitter_ms,
+            "bandwidth_bps": (self.packet_size * 8e3) / variable_ms,
             "loss_lowest_rate": lowest,
             "concurrent": concurrent,
         }
         return self._cut_invalid(arrays)
+
+    def _mac(
+        self, fer: np.ndarray, code: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Retransmissions, loss, mean delay D_avg and jitter J_avg (µs) at FER ``fer``.
+
+        ``code`` = profile·R + rate index. D_i = (i+1)·frame + backoff_i; D_avg and the
+        retransmission count are polynomials in F. D_avg is the F^i-weighted mean of the
+        increasing D_i, so the signed deviations sum to 0 and Σ|D_i − D_avg|F^i =
+        2·Σ_{D_i < D_avg}(D_avg − D_i)F^i: the i = 0 term always, the others only where
+        D_avg > D_1 (high FER), computed on that subset.
+        """
+        t = self.tables
+        n_tx, r = t.transmissions, t.transmissions - 1
+        profile = code // MAX_RATES
+        powers = [np.ones_like(fer), fer]
+        for _ in range(2, n_tx + 1):
+            powers.append(powers[-1] * fer)
+        one_minus = 1.0 - fer
+        k_norm = one_minus / (1.0 - powers[n_tx])
+        frame = t.frame_us.ravel().take(code)
+        single = self._single_profile
+        backoff = (list(t.backoff_us[single]) if single is not None
+                   else [t.backoff_us[:, i].take(profile) for i in range(n_tx)])
+        d_avg = frame * _polynomial(list(range(1, n_tx + 1)), fer)
+        d_avg += _polynomial(backoff, fer)
+        d_avg *= k_norm
+        j_sum = 2.0 * (d_avg - frame - backoff[0])
+        deep = np.flatnonzero(d_avg > 2.0 * frame + backoff[1])
+        if deep.size:
+            d, fr = d_avg[deep], frame[deep]
+            extra_sum = np.zeros(deep.size)
+            for i in range(1, n_tx):
+                b = backoff[i] if np.ndim(backoff[i]) == 0 else backoff[i][deep]
+                extra_sum += np.maximum(d - ((i + 1) * fr + b), 0.0) * powers[i][deep]
+            j_sum[deep] += 2.0 * extra_sum
+        extra = t.jitter_extra[single] if single is not None else t.jitter_extra.take(profile)
+        j_avg = k_norm * (j_sum + extra)
+        num_retr = one_minus * _polynomial(list(range(r)), fer) + r * powers[r]
+        return num_retr, powers[n_tx], d_avg, j_avg
 
     def _cut_invalid(self, arrays: dict[str, np.ndarray]) -> PairQuality:
         cut = {"pr": -np.inf, "snr": -np.inf, "fer": 1.0, "num_retr": 0.0, "op_rate": 0.0,

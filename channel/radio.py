@@ -224,8 +224,9 @@ def frame_exchange_us(profile: Profile, rate: float, packet_size: int, rts: bool
 class RateTables:
     """Per (profile, rate index) constants, padded to the longest ladder (12 rates).
 
-    ``delays[i, p, k]`` is D[i] (µs), the mean time until the (i+1)-th transmission of a packet
-    ends; the FER constants are indexed [standard, k] with Standard order B, G, A.
+    The mean time until the (i+1)-th transmission of a packet ends is
+    ``D[i] = (i + 1)·frame_us[p, k] + backoff_us[p, i]``; the FER constants are indexed
+    [standard, k] with the standards in STANDARD_ORDER (B, G, A).
     """
 
     packet_size: int
@@ -235,8 +236,14 @@ class RateTables:
     log_c: np.ndarray  # (3, R) ln(0.08) DSSS / ln(0.10) OFDM
     ofdm: np.ndarray  # (3, R) bool
     size_factor: np.ndarray  # (3, R) (ps + hdr)/PSDU (exponent or linear factor, per compat)
-    delays: np.ndarray  # (T, 4, R) D[i] per profile and rate
+    frame_us: np.ndarray  # (4, R) one DATA+ACK exchange per profile and rate
+    backoff_us: np.ndarray  # (4, T) Σ_{j≤i} CW[j]·slot/2 per profile
     jitter_extra: np.ndarray  # (4,) ⌊slot·(CW0 + 1)/4⌋ added to J[0]
+
+    def delays(self, profile: int, rate_index: int) -> np.ndarray:
+        """D[0..T-1] (µs) of one profile and rate: QOMET's per-attempt cumulative delays."""
+        i = np.arange(self.transmissions)
+        return (i + 1) * self.frame_us[profile, rate_index] + self.backoff_us[profile]
 
 
 STANDARD_ORDER = (Standard.B, Standard.G, Standard.A)
@@ -261,16 +268,14 @@ def build_rate_tables(packet_size: int, compat: Compat, rts_threshold: int = 234
                 size[s, k] = (packet_size + hdr) // psdu
             else:
                 size[s, k] = (packet_size + hdr) / psdu
-    delays = np.zeros((n_tx, len(Profile), MAX_RATES))
+    frame = np.zeros((len(Profile), MAX_RATES))
+    backoff = np.zeros((len(Profile), n_tx))
     extra = np.zeros(len(Profile))
     for p in Profile:
         mac = p.mac
         extra[p] = (mac.slot * (mac.cw[0] + 1)) // 4
+        backoff[p] = np.cumsum([cw * mac.slot / 2.0 for cw in mac.cw[:n_tx]])
         for k, rate in enumerate(RATES[p.standard]):
-            t = frame_exchange_us(p, rate, packet_size, rts)
-            d = 0.0
-            for i in range(n_tx):
-                d += t + mac.cw[i] * mac.slot / 2.0
-                delays[i, p, k] = d
+            frame[p, k] = frame_exchange_us(p, rate, packet_size, rts)
     top = np.array([len(RATES[s]) - 1 for s in STANDARD_ORDER])
-    return RateTables(packet_size, n_tx, rates, top, log_c, ofdm, size, delays, extra)
+    return RateTables(packet_size, n_tx, rates, top, log_c, ofdm, size, frame, backoff, extra)

@@ -22,7 +22,15 @@ from xml.parsers import expat
 import numpy as np
 
 from channel.model import WlanModel
-from channel.radio import ADAPTERS, DEFAULT_ADAPTER, Compat, Environment, Radio, Standard, check_adapter
+from channel.radio import (
+    ADAPTERS,
+    DEFAULT_ADAPTER,
+    Compat,
+    Environment,
+    Radio,
+    Standard,
+    check_adapter,
+)
 
 AUTO_CONNECT = "auto_connect"
 
@@ -295,7 +303,7 @@ def simulate(scenario: Scenario, compat: Compat = Compat.DEFAULT, interference: 
     pos = np.array([n.position for n in scenario.nodes], dtype=float).reshape(-1, 3)
     ids = [n.id for n in scenario.nodes]
     retr_digits = 2 if compat is Compat.QOMET_1_3 else 4
-    for i in range(int(round(scenario.duration / scenario.step)) + 1):
+    for i in range(round(scenario.duration / scenario.step) + 1):
         t = i * scenario.step
         vel = _velocities(scenario, t)
         results = {key: model.step(pos, vel, rng) for key, model in models.items()}
