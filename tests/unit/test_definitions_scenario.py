@@ -9,6 +9,8 @@ import textwrap
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rune_master.definitions import (
     DefinitionError,
@@ -74,7 +76,7 @@ def test_type_errors_name_the_field_path_and_its_line() -> None:
 def test_missing_unknown_and_cross_field_errors() -> None:
     assert problems_of(MINIMAL.replace("    priority: 1\n", "")) == [
         "s.yaml:4:5: robots[0].priority: Field required"]
-    assert problems_of(MINIMAL + "step: 100\n") == ["s.yaml:8:7: step: unknown field (misspelt?)"]
+    assert problems_of(MINIMAL + "step: 100\n") == ["s.yaml:8:1: step: unknown field (misspelt?)"]
     assert problems_of(MINIMAL.replace("preset: indoor", "preset: underwater"))[0].startswith(
         "s.yaml:2:11: environment.preset: Input should be 'indoor' or 'outdoor'")
     assert problems_of(MINIMAL + "planner: {d_min: 6, D_max: 5}\n") == [
@@ -105,6 +107,7 @@ def test_yaml_syntax_duplicate_keys_and_empty_files() -> None:
         "s.yaml:9:1: duplicate key 'mode' (first at line 8)"]
     assert problems_of("# nothing\n") == [
         "s.yaml:1:1: empty scenario file: expected a mapping with environment and robots"]
+    assert problems_of("[" * 3000) == ["s.yaml:1:1: YAML: nested too deeply"]
     assert problems_of("[1, 2]\n")[0].startswith("s.yaml:1:1: Input should be a valid dictionary")
 
 
@@ -181,3 +184,23 @@ def test_random_robots_join_fixed_ones_after_them() -> None:
     assert [r.priority for r in s.robots] == [1, 2, 3, 4]
     assert [o.id for o in s.obstacles] == ["obs01", "obs02"]
     assert all(math.dist(r.source, (0, 0)) >= 2.5 for r in s.robots[1:])
+
+
+_yaml_pieces = st.sampled_from([
+    "environment:", " preset: indoor", "robots:", "- id: rb01", "  priority: 1", "[", "]", "{",
+    "}", ": ", "\n", "  ", "- ", "source: [0, 0]", "destination: [1, 1]", "random:", "range: 5",
+    "robots: 3", "seed: 0", "obstacles:", "shape: box", "radius: -1", "&a", "*a", "!!str", "'",
+    '"', "#", "mode: fast", "1e400", "null",
+])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.text(max_size=60), st.lists(_yaml_pieces, max_size=30).map("".join)))
+def test_any_text_gives_a_scenario_or_positioned_errors(text: str) -> None:
+    try:
+        scenario = parse_scenario(text, "fuzz.yaml")
+    except DefinitionError as exc:
+        for p in exc.problems:
+            assert p.where.file == "fuzz.yaml" and p.where.line >= 1 and p.where.col >= 1
+    else:
+        assert scenario.robots

@@ -91,13 +91,13 @@ class _Locator:
     def __init__(self, root: yaml.Node, file: str) -> None:
         self.root, self.file = root, file
 
-    def at(self, *loc: str | int) -> Position:
-        node, _ = yaml_nodes.locate(self.root, loc, SHAPES)
+    def at(self, *loc: str | int, key: bool = False) -> Position:
+        node, _ = yaml_nodes.locate(self.root, loc, SHAPES, key=key)
         return yaml_nodes.position(self.file, node)
 
-    def problem(self, loc: tuple[str | int, ...], message: str) -> Problem:
+    def problem(self, loc: tuple[str | int, ...], message: str, *, key: bool = False) -> Problem:
         _, path = yaml_nodes.locate(self.root, loc, SHAPES)
-        return Problem(self.at(*loc), f"{path}: {message}" if path else message)
+        return Problem(self.at(*loc, key=key), f"{path}: {message}" if path else message)
 
 
 def _pydantic_problems(exc: ValidationError, root: yaml.Node, file: str) -> list[Problem]:
@@ -105,9 +105,10 @@ def _pydantic_problems(exc: ValidationError, root: yaml.Node, file: str) -> list
     problems = []
     for err in exc.errors(include_url=False):
         message = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
+        unknown = err["type"] == "extra_forbidden"
+        if unknown:
             message = "unknown field (misspelt?)"
-        problems.append(where.problem(tuple(err["loc"]), message))
+        problems.append(where.problem(tuple(err["loc"]), message, key=unknown))
     return problems
 
 

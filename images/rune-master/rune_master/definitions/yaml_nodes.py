@@ -27,6 +27,8 @@ def compose(text: str, file: str) -> yaml.Node | None:
         raise DefinitionError.at(file, line, col, f"YAML: {exc.problem or exc}") from exc
     except yaml.YAMLError as exc:
         raise DefinitionError.at(file, 1, 1, f"YAML: {exc}") from exc
+    except RecursionError as exc:
+        raise DefinitionError.at(file, 1, 1, "YAML: nested too deeply") from exc
 
 
 def construct(node: yaml.Node, file: str) -> Any:
@@ -38,6 +40,8 @@ def construct(node: yaml.Node, file: str) -> Any:
         mark = exc.problem_mark or node.start_mark
         line, col = mark.line + 1, mark.column + 1
         raise DefinitionError.at(file, line, col, f"YAML: {exc.problem}") from exc
+    except RecursionError as exc:
+        raise DefinitionError.at(file, 1, 1, "YAML: nested too deeply") from exc
     finally:
         loader.dispose()
 
@@ -67,34 +71,36 @@ def duplicate_keys(node: yaml.Node, file: str) -> list[Problem]:
     return problems
 
 
-def _child(node: yaml.Node, step: str | int) -> yaml.Node | None:
+def _child(node: yaml.Node, step: str | int) -> tuple[yaml.Node, yaml.Node] | None:
+    """(key node, value node) of one step; for a sequence index the key is the item itself."""
     if isinstance(node, yaml.MappingNode) and isinstance(step, str):
         for key, value in node.value:
             if isinstance(key, yaml.ScalarNode) and key.value == step:
-                return value
+                return key, value
     if isinstance(node, yaml.SequenceNode) and isinstance(step, int):
-        return node.value[step] if 0 <= step < len(node.value) else None
+        return (node.value[step],) * 2 if 0 <= step < len(node.value) else None
     return None
 
 
 def locate(
-    root: yaml.Node, loc: Sequence[str | int], skip: Iterable[str] = ()
+    root: yaml.Node, loc: Sequence[str | int], skip: Iterable[str] = (), *, key: bool = False
 ) -> tuple[yaml.Node, str]:
     """The deepest node on path ``loc`` and the path as text (``robots[2].radius``).
 
+    With ``key``, the node is the last step's key rather than its value (for an unknown key).
     Steps named in ``skip`` (union tags pydantic inserts) are left out when they are not keys.
     When the path leaves the tree (a missing field), the node is the last one found and the
     rest of the path is still spelled out.
     """
     skipped = set(skip)
     node, found, parts = root, True, []
-    for step in loc:
+    for i, step in enumerate(loc):
         child = _child(node, step) if found else None
         if child is None and step in skipped:
             continue
         if child is None:
             found = False
         else:
-            node = child
+            node = child[0] if key and i == len(loc) - 1 else child[1]
         parts.append(f"[{step}]" if isinstance(step, int) else f".{step}")
     return node, "".join(parts).lstrip(".")
