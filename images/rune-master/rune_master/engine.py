@@ -1,0 +1,139 @@
+"""The step engine: RUNE's lock-step, one experiment at a time.
+
+One step k, in this order (DESIGN.md "Data path of one step"):
+
+1. gather barrier k: every live space has arrived; the Map Manager's report holds the
+   ground-truth positions at t_k (a space that misses the timeout is failed, the run goes on);
+2. ΔQ: the link table runs the QOMET model once for all ordered pairs;
+3. shape: every robot's row goes to the shaper, which touches only the pairs that changed;
+4. wait for the release instant (real time: t0 + k·Δ; fast: now), holding here while paused;
+5. release barrier k with t_k, and the connected pairs for the Map Manager.
+
+The engine knows nothing of HTTP or Docker: the barrier, clock, link table and the shaper's
+``apply`` are handed to it, and what happens is published as plain dict events.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+from channel.deltaq import DeltaQ
+from rune_master.barrier import StepBarrier
+from rune_master.clock import StepClock
+from rune_master.links import LinkTable
+from runespace.protocol import Release, WorldReport
+
+ShaperApply = Callable[[str, Mapping[str, DeltaQ]], int]
+Publish = Callable[[dict], None]
+
+
+@dataclass
+class EngineStatus:
+    step: int = -1
+    emulated_s: float = 0.0
+    overruns: int = 0
+    arrived: list[str] = field(default_factory=list)
+    collisions: int = 0
+    changed_pairs: int = 0
+    finished: str | None = None  # why the run ended, once it has
+
+
+class StepEngine:
+    def __init__(self, *, barrier: StepBarrier, clock: StepClock, links: LinkTable,
+                 shaper_apply: ShaperApply, map_manager: str, robots: Sequence[str],
+                 barrier_timeout_s: float, time_limit_s: float, publish: Publish) -> None:
+        self.barrier = barrier
+        self.clock = clock
+        self.links = links
+        self.shaper_apply = shaper_apply
+        self.map_manager = map_manager
+        self.robots = tuple(robots)
+        self.timeout_s = barrier_timeout_s
+        self.time_limit_s = time_limit_s
+        self.publish = publish
+        self.status = EngineStatus()
+        self._running = asyncio.Event()
+        self._running.set()
+        self._stop: str | None = None
+
+    # -- control ----------------------------------------------------------------------------
+    def pause(self) -> None:
+        self._running.clear()
+        self.clock.pause()
+
+    def resume(self) -> None:
+        self.clock.resume()
+        self._running.set()
+
+    @property
+    def paused(self) -> bool:
+        return not self._running.is_set()
+
+    def request_stop(self, why: str) -> None:
+        self._stop = why
+        self._running.set()
+
+    # -- the loop ---------------------------------------------------------------------------
+    async def run(self) -> str:
+        """Step until every robot arrived, the time limit, a stop request, or a lost world."""
+        k = 0
+        while True:
+            gathered = await self.barrier.gather(k, self.timeout_s)
+            if k == 0:
+                self.clock.start()
+            for space, why in gathered.failed_now.items():
+                self.publish({"event": "space_failed", "space": space, "why": why, "step": k})
+            world = gathered.reports.get(self.map_manager)
+            why = self._finished(k, world)
+            if why:
+                return self._finish(why)
+            changed = await self._shape(world)
+            await self._running.wait()
+            if self._stop:
+                return self._finish(self._stop)
+            overrun = await self.clock.wait_release(k)
+            t = self.clock.emulated(k)
+            special = {self.map_manager: Release(step=k, t=t, step_s=self.clock.step_s,
+                                                 connected=self.links.connected_pairs())}
+            self.barrier.release(k, t, self.clock.step_s, special)
+            self._record(k, t, changed, overrun, world)
+            k += 1
+
+    def _finished(self, k: int, world: WorldReport | None) -> str | None:
+        if self._stop:
+            return self._stop
+        if self.map_manager in self.barrier.failed:
+            return f"the Map Manager failed: {self.barrier.failed[self.map_manager]}"
+        if world is not None and self.robots and set(self.robots) <= set(world.arrived):
+            return "every robot arrived"
+        if self.clock.emulated(k) > self.time_limit_s:
+            return f"time limit of {self.time_limit_s:g} s reached"
+        return None
+
+    async def _shape(self, world: WorldReport | None) -> int:
+        if world is None:
+            return 0
+        self.links.update(world.positions, world.velocities)
+        rows = {r: self.links.row(r) for r in self.robots if r in self.barrier.live}
+        # netlink round trips block: keep them off the loop that serves the barrier
+        return await asyncio.to_thread(lambda: sum(self.shaper_apply(r, row)
+                                                   for r, row in rows.items()))
+
+    def _record(self, k: int, t: float, changed: int, overrun: bool,
+                world: WorldReport | None) -> None:
+        s = self.status
+        s.step, s.emulated_s, s.overruns, s.changed_pairs = k, t, self.clock.overruns, changed
+        if world is not None:
+            s.arrived, s.collisions = list(world.arrived), world.collisions
+        self.publish({"event": "step", "step": k, "t": t, "overrun": overrun,
+                      "changed_pairs": changed, "arrived": len(s.arrived),
+                      "live": len(self.barrier.live), "wall": time.time()})
+
+    def _finish(self, why: str) -> str:
+        self.status.finished = why
+        self.barrier.stop(why)
+        self.publish({"event": "finished", "why": why, "step": self.status.step})
+        return why

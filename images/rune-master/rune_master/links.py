@@ -1,0 +1,90 @@
+"""The links of one experiment: ΔQ of every ordered robot pair, step by step.
+
+It owns the QOMET model instance (with its per-pair rate state), the user's overrides
+(``PUT /links/{src}/{dst}``, until ``DELETE``), and the CONDUIT rule on the experiment network: a
+pair no CONDUIT connects has no link at all, whatever the radio says. What it hands on is, per
+sender, the row of ΔQ the shaper applies, and the connected pairs the Map Manager turns into
+detect/disappear-neighbourhood messages (the one definition: :func:`channel.connected`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from channel import WlanModel, connected
+from channel.deltaq import NO_LINK, DeltaQ
+from channel.model import PairQuality
+from channel.radio import Environment, Radio, Standard
+from rune_master.definitions import Scenario
+
+
+def wlan_model(scenario: Scenario, nodes: Sequence[str]) -> WlanModel:
+    """The scenario's environment and radio, one radio per robot, as a QOMET model."""
+    env = scenario.environment
+    radio = Radio(pt_dbm=env.radio.pt_dbm, antenna_gain_dbi=env.radio.antenna_gain_dbi,
+                  adapter=env.radio.adapter, standard=Standard.parse(env.radio.standard),
+                  channel=env.radio.channel, internal_delay_ms=env.radio.internal_delay_ms)
+    environment = Environment(alpha=env.alpha, sigma_db=env.sigma, wall_db=env.wall_db,
+                              noise_dbm=env.noise_dbm)
+    return WlanModel([radio] * len(nodes), environment, packet_size=env.radio.packet_size)
+
+
+class LinkTable:
+    def __init__(self, model: WlanModel, nodes: Sequence[str],
+                 conduits: Mapping[str, Sequence[str]], rng: np.random.Generator) -> None:
+        self.model = model
+        self.nodes = tuple(nodes)
+        self.index = {name: i for i, name in enumerate(self.nodes)}
+        self.peers = {src: tuple(p for p in conduits.get(src, ()) if p in self.index)
+                      for src in self.nodes}
+        self._conduit = np.zeros((len(self.nodes), len(self.nodes)), dtype=bool)
+        for src, dsts in self.peers.items():
+            self._conduit[self.index[src], [self.index[d] for d in dsts]] = True
+        self.rng = rng
+        self.overrides: dict[tuple[str, str], DeltaQ] = {}
+        self.quality: PairQuality | None = None
+
+    def update(self, positions: Mapping[str, tuple[float, float]],
+               velocities: Mapping[str, tuple[float, float]]) -> None:
+        """Recompute ΔQ of every pair at these ground-truth positions (one model call a step)."""
+        pos = np.array([positions.get(n, (np.nan, np.nan)) for n in self.nodes], dtype=float)
+        # A robot that has left the field (docked) is parked far away: it reaches nobody.
+        pos[np.isnan(pos).any(axis=1)] = 1e9
+        vel = np.array([velocities.get(n, (0.0, 0.0)) for n in self.nodes], dtype=float)
+        self.quality = self.model.step(pos, vel, self.rng)
+
+    def delta_q(self, src: str, dst: str) -> DeltaQ:
+        """The ΔQ the shaper applies from ``src`` to ``dst`` now."""
+        if (src, dst) in self.overrides:
+            return self.overrides[(src, dst)]
+        if dst not in self.peers.get(src, ()) or self.quality is None:
+            return NO_LINK
+        return self.quality.delta_q(self.index[src], self.index[dst])
+
+    def row(self, src: str) -> dict[str, DeltaQ]:
+        """One sender's row, keyed by the peers its CONDUITs allow."""
+        return {dst: self.delta_q(src, dst) for dst in self.peers[src]}
+
+    def connected_pairs(self) -> list[tuple[str, str]]:
+        """Ordered pairs that are connected now (radio, conduit and overrides agree)."""
+        if self.quality is None:
+            return []
+        linked = connected(self.quality) & self._conduit
+        for (src, dst), dq in self.overrides.items():
+            linked[self.index[src], self.index[dst]] = not dq.cut
+        return [(self.nodes[i], self.nodes[j]) for i, j in zip(*np.nonzero(linked), strict=True)]
+
+    def set_override(self, src: str, dst: str, dq: DeltaQ) -> None:
+        self._check(src, dst)
+        self.overrides[(src, dst)] = dq
+
+    def clear_override(self, src: str, dst: str) -> bool:
+        self._check(src, dst)
+        return self.overrides.pop((src, dst), None) is not None
+
+    def _check(self, src: str, dst: str) -> None:
+        for name in (src, dst):
+            if name not in self.index:
+                raise KeyError(f"no robot {name!r} in this experiment")

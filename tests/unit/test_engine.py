@@ -1,0 +1,138 @@
+"""The step engine with its real barrier, clock and link table, and spaces as coroutines.
+
+Spaces here are asyncio tasks speaking the barrier's own API (what the WebSocket endpoint
+forwards); the QOMET model is the real one. Only the shaper is a recorder: what it would do to
+the kernel is tested in the shaper's own tiers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from channel import PRESETS, WlanModel
+from rune_master.barrier import StepBarrier
+from rune_master.clock import FAST, REALTIME, StepClock
+from rune_master.engine import StepEngine
+from rune_master.links import LinkTable
+from runespace.protocol import Release, RobotReport, Stop, WorldReport
+
+ROBOTS = ("rb01", "rb02")
+
+
+def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 0.5):
+    indoor = PRESETS["indoor"]
+    model = WlanModel([indoor.radio] * 2, indoor.environment.__class__(alpha=5.6, sigma_db=0.0),
+                      interference=False)
+    links = LinkTable(model, ROBOTS, {"rb01": ["rb02"], "rb02": ["rb01"]},
+                      np.random.default_rng(1))
+    applied: list[tuple[str, dict]] = []
+    events: list[dict] = []
+    barrier = StepBarrier(["mm", *ROBOTS])
+    engine = StepEngine(barrier=barrier, clock=StepClock(0.25, mode), links=links,
+                        shaper_apply=lambda r, row: applied.append((r, row)) or len(row),
+                        map_manager="mm", robots=ROBOTS, barrier_timeout_s=timeout_s,
+                        time_limit_s=time_limit_s, publish=events.append)
+    return engine, barrier, applied, events
+
+
+async def map_manager(barrier: StepBarrier, seen: list):
+    """Robots start 5 m apart and part at 2 m per step: connected, then out of range."""
+    k = 0
+    while True:
+        x = 5.0 + 2.0 * k
+        world = WorldReport(positions={"rb01": (0.0, 0.0), "rb02": (x, 0.0)})
+        reply = await barrier.arrive("mm", k, world)
+        if isinstance(reply, Stop):
+            return
+        seen.append((k, x, reply))
+        k += 1
+
+
+async def robot(barrier: StepBarrier, name: str, quit_after: int | None = None) -> list:
+    releases = []
+    k = 0
+    while quit_after is None or k < quit_after:
+        reply = await barrier.arrive(name, k, RobotReport(state="moving"))
+        if isinstance(reply, Stop):
+            return releases
+        releases.append(reply)
+        k += 1
+    return releases
+
+
+async def run_all(engine, barrier, quit_after=None):
+    seen: list = []
+    tasks = [map_manager(barrier, seen), robot(barrier, "rb01"),
+             robot(barrier, "rb02", quit_after)]
+    why, *results = await asyncio.gather(engine.run(), *tasks)
+    return why, seen, results
+
+
+def test_steps_release_in_order_with_emulated_time():
+    engine, barrier, _applied, events = make_engine(time_limit_s=2.0)
+    why, _seen, (_, rb01, rb02) = asyncio.run(run_all(engine, barrier))
+    assert "time limit" in why
+    assert [r.step for r in rb01] == list(range(9))  # t_0 … t_8 = 2.0 s
+    assert [r.t for r in rb01] == pytest.approx([0.25 * k for k in range(9)])
+    assert all(isinstance(r, Release) and r.connected is None for r in rb01 + rb02)
+    assert [e["step"] for e in events if e["event"] == "step"] == list(range(9))
+
+
+def test_map_manager_learns_connected_pairs_as_robots_part():
+    engine, barrier, _, _ = make_engine(time_limit_s=3.0)
+    _, seen, _ = asyncio.run(run_all(engine, barrier))
+    range_m = 18.26  # indoor preset, σ = 0 (channel.connection_range)
+    for _, x, release in seen:
+        expect = [("rb01", "rb02"), ("rb02", "rb01")] if x < range_m - 0.5 else []
+        if abs(x - range_m) > 0.5:
+            assert sorted(release.connected) == expect, x
+
+
+def test_shaper_gets_each_robots_row_every_step():
+    engine, barrier, applied, _ = make_engine(time_limit_s=1.0)
+    asyncio.run(run_all(engine, barrier))
+    senders = [r for r, _ in applied]
+    assert senders.count("rb01") == senders.count("rb02") == 5
+    first = dict(applied)["rb01"]
+    assert set(first) == {"rb02"} and first["rb02"].loss < 0.01
+
+
+def test_space_that_stops_arriving_is_failed_and_the_run_goes_on():
+    engine, barrier, _, events = make_engine(time_limit_s=2.0, timeout_s=0.2)
+    why, _, (_, rb01, rb02) = asyncio.run(run_all(engine, barrier, quit_after=3))
+    assert len(rb02) == 3 and len(rb01) == 9
+    failed = [e for e in events if e["event"] == "space_failed"]
+    assert [(e["space"], e["step"]) for e in failed] == [("rb02", 3)]
+    assert "rb02" in barrier.failed and "time limit" in why
+
+
+def test_pause_holds_the_release_and_resume_continues():
+    engine, barrier, _, _events = make_engine(time_limit_s=1.0)
+
+    async def scenario():
+        run = asyncio.gather(run_all(engine, barrier))
+        await asyncio.sleep(0.05)
+        engine.pause()
+        steps_at_pause = engine.status.step
+        await asyncio.sleep(0.2)
+        held = engine.status.step
+        engine.resume()
+        await run
+        return steps_at_pause, held
+
+    at_pause, held = asyncio.run(scenario())
+    assert held <= at_pause + 1  # at most the step already past the gate
+    assert engine.status.step == 4
+
+
+def test_realtime_mode_paces_steps_at_the_step_length():
+    engine, barrier, _, events = make_engine(mode=REALTIME, time_limit_s=1.0)
+    asyncio.run(run_all(engine, barrier))
+    walls = [e["wall"] for e in events if e["event"] == "step"]
+    gaps = np.diff(walls)
+    assert len(walls) == 5
+    assert np.all(gaps > 0.2) and np.all(gaps < 0.35), gaps
+    assert engine.status.overruns == 0
