@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from channel.shaper.netlink import entered_netns
 
 PROBE = struct.Struct("!Id")
+#: SO_TIMESTAMPNS (asm-generic/socket.h); Python 3.11 has no name for it.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 def udp_socket(netns: str, ip: str, port: int, broadcast: bool = False) -> socket.socket:
@@ -131,6 +133,81 @@ def rtt_probe(
     done.set()
     thread.join(timeout=2)
     return RttResult(count, dict(rtt), sent_at)
+
+
+def _checksum(data: bytes) -> int:
+    if len(data) % 2:
+        data += b"\0"
+    total = sum(struct.unpack(f"!{len(data) // 2}H", data))
+    total = (total >> 16) + (total & 0xFFFF)
+    total += total >> 16
+    return ~total & 0xFFFF
+
+
+def icmp_echo(ident: int, seq: int, size: int = 56) -> bytes:
+    body = struct.pack("!HH", ident, seq) + b"\xab" * (size - 4)
+    return struct.pack("!BBH", 8, 0, _checksum(struct.pack("!BBH", 8, 0, 0) + body)) + body
+
+
+def icmp_socket(netns: str) -> socket.socket:
+    """A raw ICMP socket in ``netns`` with kernel receive timestamps (SO_TIMESTAMPNS)."""
+    with entered_netns(netns):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_ICMP)
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    return sock
+
+
+def icmp_rtt_probe(
+    sock: socket.socket,
+    dst: str,
+    count: int,
+    interval_s: float,
+    linger_s: float = 0.5,
+    on_sent: Callable[[int], None] | None = None,
+) -> RttResult:
+    """Ping ``dst`` ``count`` times; the kernel answers (no user-space echo in the path) and
+    stamps arrival (no receiver scheduling delay in the number). Times are CLOCK_REALTIME."""
+    ident = (threading.get_ident() ^ time.monotonic_ns()) & 0xFFFF
+    rtt: dict[int, float] = {}
+    sent_at: dict[int, float] = {}
+    done = threading.Event()
+
+    def receive() -> None:
+        sock.settimeout(0.05)
+        while not done.is_set():
+            try:
+                data, ancillary, _, _ = sock.recvmsg(2048, 64)
+            except TimeoutError:
+                continue
+            header = (data[0] & 0x0F) * 4
+            kind, _, _, rid, seq = struct.unpack_from("!BBHHH", data, header)
+            if kind != 0 or rid != ident or seq not in sent_at:
+                continue
+            stamp = next((d for lvl, t, d in ancillary if t == SO_TIMESTAMPNS), None)
+            arrived = time.time() if stamp is None else _timespec(stamp)
+            rtt[seq] = (arrived - sent_at[seq]) * 1e3
+
+    thread = threading.Thread(target=receive, daemon=True)
+    thread.start()
+    start = time.monotonic()
+    for seq in range(count):
+        pause = start + seq * interval_s - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+        packet = icmp_echo(ident, seq)
+        sent_at[seq] = time.time()
+        sock.sendto(packet, (dst, 0))
+        if on_sent is not None:
+            on_sent(seq)
+    time.sleep(linger_s)
+    done.set()
+    thread.join(timeout=2)
+    return RttResult(count, dict(rtt), sent_at)
+
+
+def _timespec(raw: bytes) -> float:
+    sec, nsec = struct.unpack("=qq", raw[:16])
+    return sec + nsec / 1e9
 
 
 def udp_blast(
