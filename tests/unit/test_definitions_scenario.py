@@ -107,7 +107,7 @@ def test_yaml_syntax_duplicate_keys_and_empty_files() -> None:
         "s.yaml:9:1: duplicate key 'mode' (first at line 8)"]
     assert problems_of("# nothing\n") == [
         "s.yaml:1:1: empty scenario file: expected a mapping with environment and robots"]
-    assert problems_of("[" * 3000) == ["s.yaml:1:1: YAML: nested too deeply"]
+    assert problems_of("[" * 3000) == ["s.yaml:1:65: YAML: nested deeper than 64 levels"]
     assert problems_of("[1, 2]\n")[0].startswith("s.yaml:1:1: Input should be a valid dictionary")
 
 
@@ -117,7 +117,7 @@ def test_resolve_checks_ids_priorities_and_clearance() -> None:
         """), "  ") + "obstacles:\n  - {id: o1, radius: 1, position: [10, 0.5]}\n"
     assert problems_of(text) == [
         "s.yaml:7:18: robots[0].destination: rb01's destination overlaps obstacle o1",
-        "s.yaml:8:10: robots[1].id: duplicate id 'rb01' (also a robot)",
+        "s.yaml:8:10: robots[1].id: duplicate id 'rb01' (already used by robots[0])",
         "s.yaml:8:26: robots[1].priority: priority 1 is also rb01's; priorities must differ",
         "s.yaml:8:37: robots[1].source: rb01 starts overlapping rb01",
     ]
@@ -183,6 +183,8 @@ def test_random_robots_join_fixed_ones_after_them() -> None:
     assert s.robot_ids == ("rb01", "gen01", "gen02", "gen03")
     assert [r.priority for r in s.robots] == [1, 2, 3, 4]
     assert [o.id for o in s.obstacles] == ["obs01", "obs02"]
+    s = parse_scenario(MINIMAL + "random: {robots: 2, range: 60, seed: 7}\n")
+    assert s.robot_ids == ("rb01", "rb02", "rb03")  # numbering skips the listed rb01
     assert all(math.dist(r.source, (0, 0)) >= 2.5 for r in s.robots[1:])
 
 

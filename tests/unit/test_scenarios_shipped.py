@@ -98,3 +98,26 @@ def test_large_scenarios_are_random_but_fixed_and_well_spread(name: str) -> None
             assert all(math.dist(p, o.position) >= 1.0 + o.radius for o in s.obstacles)
     n = len(s.robots)
     assert len(_experiment(name).definition.conduits) == n * (n - 1) + 2 * n
+
+
+def test_shipped_json_schema_is_current() -> None:
+    import json
+
+    from rune_master.definitions import scenario_json_schema
+
+    shipped = json.loads((SCENARIOS / "scenario.schema.json").read_text())
+    assert shipped == scenario_json_schema(), "regenerate scenarios/scenario.schema.json"
+
+
+def test_readme_example_is_a_valid_scenario(tmp_path: Path) -> None:
+    text = (SCENARIOS / "README.md").read_text()
+    example = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    s = load_scenario_text(example)
+    assert len(s.robots) == 102 and len(s.obstacles) == 42
+    assert s.obstacles[1].motion is not None
+
+
+def load_scenario_text(text: str):
+    from rune_master.definitions import parse_scenario
+
+    return parse_scenario(text, "README.md")

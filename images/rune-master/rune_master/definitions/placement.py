@@ -16,8 +16,9 @@ Rules, in drawing order (rejection sampling, batches of candidates per object):
    as in the thesis' own scenario 3.
 
 "Clear" means the discs are at least ``margin`` apart; so two sources are at least two radii plus
-the margin apart. Generated robots are numbered ``rb01`` … (zero-padded to at least two digits)
-and get priority = their number + the highest fixed priority, so a higher id plans first.
+the margin apart. Generated robots are numbered ``rb01`` … (zero-padded to at least two digits,
+skipping ids the file lists) and get priority = their number + the highest fixed priority, so a
+higher id plans first.
 """
 
 from __future__ import annotations
@@ -75,9 +76,17 @@ def _draw(
                          "the range is too crowded (fewer objects, a larger range or margin 0)")
 
 
-def _ids(prefix: str, count: int) -> list[str]:
+def _ids(prefix: str, count: int, taken: set[str]) -> list[str]:
+    """``count`` ids ``prefix01`` … numbered from 1, skipping ids the file already uses."""
     width = max(2, len(str(count)))
-    return [f"{prefix}{i:0{width}d}" for i in range(1, count + 1)]
+    ids: list[str] = []
+    n = 0
+    while len(ids) < count:
+        n += 1
+        candidate = f"{prefix}{n:0{width}d}"
+        if candidate not in taken:
+            ids.append(candidate)
+    return ids
 
 
 def place_random(
@@ -92,15 +101,16 @@ def place_random(
     for rb in fixed_robots:
         sources.add(np.array(rb.source), rb.radius)
         dests.add(np.array(rb.destination), rb.radius)
+    taken = {rb.id for rb in fixed_robots} | {ob.id for ob in fixed_obstacles}
     new_obstacles = []
-    for oid in _ids(spec.obstacle_prefix, spec.obstacles):
+    for oid in _ids(spec.obstacle_prefix, spec.obstacles, taken):
         r = round(float(rng.uniform(*spec.obstacle_radius)), 3)
         xy = _draw(rng, half, r, f"obstacle {oid}", [(obstacles, r), (sources, r), (dests, r)], m)
         obstacles.add(xy, r)
         new_obstacles.append(Obstacle(oid, Circle(r), _point(xy)))
     first = max((rb.priority for rb in fixed_robots), default=0)
     new_robots = []
-    for n, rid in enumerate(_ids(spec.robot_prefix, spec.robots), start=1):
+    for n, rid in enumerate(_ids(spec.robot_prefix, spec.robots, taken), start=1):
         r = robot_radius
         src = _draw(rng, half, r, f"robot {rid} source", [(obstacles, r), (sources, r)], m)
         sources.add(src, r)

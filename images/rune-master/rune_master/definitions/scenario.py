@@ -186,8 +186,9 @@ def _cross_check(
         for i, item in enumerate(items):
             if item.id in seen:
                 problems.append(where.problem(loc(kind, i, "id"),
-                                              f"duplicate id {item.id!r} (also a {seen[item.id]})"))
-            seen.setdefault(item.id, kind[:-1])
+                                              f"duplicate id {item.id!r} (already used by "
+                                              f"{seen[item.id]})"))
+            seen.setdefault(item.id, f"{kind}[{i}]")
     priorities: dict[int, str] = {}
     for i, rb in enumerate(robots):
         if rb.priority in priorities:

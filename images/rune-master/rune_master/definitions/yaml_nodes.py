@@ -16,10 +16,27 @@ import yaml
 
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 
+#: Deepest nesting accepted; PyYAML's composer recurses per level and would overflow the stack.
+MAX_DEPTH = 64
+
+
+def _check_depth(text: str, file: str) -> None:
+    depth = 0
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.CollectionStartEvent):
+            depth += 1
+            if depth > MAX_DEPTH:
+                mark = event.start_mark
+                raise DefinitionError.at(file, mark.line + 1, mark.column + 1,
+                                         f"YAML: nested deeper than {MAX_DEPTH} levels")
+        elif isinstance(event, yaml.CollectionEndEvent):
+            depth -= 1
+
 
 def compose(text: str, file: str) -> yaml.Node | None:
     """The node tree of a one-document YAML text; syntax errors become DefinitionError."""
     try:
+        _check_depth(text, file)
         return yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
@@ -27,8 +44,6 @@ def compose(text: str, file: str) -> yaml.Node | None:
         raise DefinitionError.at(file, line, col, f"YAML: {exc.problem or exc}") from exc
     except yaml.YAMLError as exc:
         raise DefinitionError.at(file, 1, 1, f"YAML: {exc}") from exc
-    except RecursionError as exc:
-        raise DefinitionError.at(file, 1, 1, "YAML: nested too deeply") from exc
 
 
 def construct(node: yaml.Node, file: str) -> Any:
