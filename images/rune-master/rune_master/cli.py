@@ -43,9 +43,25 @@ def _run(args: argparse.Namespace) -> int:
     return status
 
 
+def _serve(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rune_master.server import serve
+
+    serve(args.host, args.port, Path(args.compose_dir))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rune", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="serve the REST control API (localhost, token required)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8470)
+    p.add_argument("--compose-dir", default="compose/generated",
+                   help="where the compose file of each experiment is written")
+    p.set_defaults(func=_serve)
 
     p = sub.add_parser("down", help="remove every container, network and volume the testbed made")
     p.add_argument("--experiment", help="only this experiment id (default: all of them)")

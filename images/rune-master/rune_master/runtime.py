@@ -81,6 +81,7 @@ class Runtime(Protocol):
     """What the testbed asks of a container engine."""
 
     def create_network(self, experiment: str, name: str, role: str) -> str: ...
+    def gateway(self, network: str) -> str: ...
     def run_space(self, spec: SpaceSpec) -> str: ...
     def addresses(self, container: str) -> dict[str, str]: ...
     def pid(self, container: str) -> int: ...
@@ -100,6 +101,11 @@ class DockerRuntime:
             name, driver="bridge", internal=True, check_duplicate=True,
             labels=experiment_labels(experiment, **{ROLE_KEY: role}))
         return str(net.name)
+
+    def gateway(self, network: str) -> str:
+        """The host's address on a network: where the master listens for that network's spaces."""
+        config = self.client.networks.get(network).attrs["IPAM"]["Config"]
+        return str(config[0]["Gateway"])
 
     def run_space(self, spec: SpaceSpec) -> str:
         """Create, connect and start a space's container; returns its name."""

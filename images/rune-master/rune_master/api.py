@@ -1,0 +1,225 @@
+"""The two HTTP faces of the master.
+
+* The **control API** (``control_app``): for the researcher. Bound to 127.0.0.1 by default; every
+  call needs ``Authorization: Bearer <token>`` (``RUNE_TOKEN``, or the token file ``rune serve``
+  writes for the CLI). OpenAPI at ``/docs``.
+* The **space endpoint** (``space_app``): for the spaces only, bound to an experiment's
+  management network; each space presents its own token. It serves a space's configuration and
+  the WebSocket barrier (:mod:`runespace.protocol`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import ValidationError
+
+from rune_master.api_models import (
+    ExperimentCreate,
+    ExperimentCreated,
+    ExperimentStatus,
+    Link,
+    LinkQuality,
+    SpaceStatus,
+)
+from rune_master.definitions import DefinitionError
+from rune_master.run import ExperimentRun, InvalidState
+from rune_master.testbed import Testbed, UnknownExperiment
+from runespace.protocol import Arrive, SpaceConfig
+
+bearer = HTTPBearer(auto_error=False)
+Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+
+
+def _token_checker(token: str) -> Callable:
+    def check(creds: Credentials) -> None:
+        if creds is None or not secrets.compare_digest(creds.credentials, token):
+            raise HTTPException(401, "missing or wrong bearer token",
+                                headers={"WWW-Authenticate": "Bearer"})
+    return check
+
+
+def status_of(run: ExperimentRun) -> ExperimentStatus:
+    s = run.engine.status if run.engine else None
+    spaces = [SpaceStatus(name=sp.name, kind=sp.kind,
+                          state="failed" if sp.name in run.barrier.failed else "live",
+                          why=run.barrier.failed.get(sp.name))
+              for sp in run.experiment.definition.spaces]
+    return ExperimentStatus(
+        id=run.id, state=run.state, why=run.why, step=s.step if s else -1,
+        emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
+        overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
+        robots_arrived=len(s.arrived) if s else 0, spaces=spaces)
+
+
+def control_app(testbed: Testbed, token: str) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        yield
+        await testbed.close()  # a master that exits leaves nothing running
+
+    app = FastAPI(title="rune master", version="0.1.0", lifespan=lifespan,
+                  dependencies=[Depends(_token_checker(token))],
+                  description="Control of RUNE-like experiments: networked robots in containers "
+                              "over an emulated WLAN.")
+
+    @app.exception_handler(UnknownExperiment)
+    async def _unknown(_: Request, e: UnknownExperiment) -> JSONResponse:
+        return JSONResponse({"detail": f"no experiment {e.args[0]!r}"}, 404)
+
+    @app.exception_handler(InvalidState)
+    async def _state(_: Request, e: InvalidState) -> JSONResponse:
+        return JSONResponse({"detail": str(e)}, 409)
+
+    @app.exception_handler(DefinitionError)
+    async def _definition(_: Request, e: DefinitionError) -> JSONResponse:
+        return JSONResponse({"detail": [str(p) for p in e.problems]}, 422)
+
+    @app.post("/v1/experiments", status_code=201, response_model=ExperimentCreated)
+    async def create(body: ExperimentCreate) -> ExperimentCreated:
+        return ExperimentCreated(id=testbed.create(body).id)
+
+    @app.get("/v1/experiments", response_model=list[ExperimentStatus])
+    async def list_all() -> list[ExperimentStatus]:
+        return [status_of(r) for r in testbed.runs.values()]
+
+    @app.get("/v1/experiments/{exp_id}", response_model=ExperimentStatus)
+    async def status(exp_id: str) -> ExperimentStatus:
+        return status_of(testbed.get(exp_id))
+
+    @app.post("/v1/experiments/{exp_id}/start", response_model=ExperimentStatus)
+    async def start(exp_id: str) -> ExperimentStatus:
+        testbed.start(exp_id)
+        return status_of(testbed.get(exp_id))
+
+    @app.post("/v1/experiments/{exp_id}/pause", response_model=ExperimentStatus)
+    async def pause(exp_id: str) -> ExperimentStatus:
+        testbed.get(exp_id).pause()
+        return status_of(testbed.get(exp_id))
+
+    @app.post("/v1/experiments/{exp_id}/resume", response_model=ExperimentStatus)
+    async def resume(exp_id: str) -> ExperimentStatus:
+        testbed.get(exp_id).resume()
+        return status_of(testbed.get(exp_id))
+
+    @app.post("/v1/experiments/{exp_id}/stop", response_model=ExperimentStatus)
+    async def stop(exp_id: str) -> ExperimentStatus:
+        testbed.get(exp_id).stop()
+        return status_of(testbed.get(exp_id))
+
+    @app.delete("/v1/experiments/{exp_id}", status_code=204)
+    async def delete(exp_id: str) -> Response:
+        await testbed.delete(exp_id)
+        return Response(status_code=204)
+
+    _links_routes(app, testbed)
+    _stream_routes(app, testbed)
+    return app
+
+
+def _links_routes(app: FastAPI, testbed: Testbed) -> None:
+    @app.get("/v1/experiments/{exp_id}/links", response_model=list[Link])
+    async def links(exp_id: str) -> list[Link]:
+        table = testbed.get(exp_id).links
+        return [Link(src=s, dst=d, quality=LinkQuality.of(table.delta_q(s, d)),
+                     overridden=(s, d) in table.overrides)
+                for s in table.nodes for d in table.peers[s]]
+
+    @app.put("/v1/experiments/{exp_id}/links/{src}/{dst}", response_model=Link)
+    async def override(exp_id: str, src: str, dst: str, body: LinkQuality) -> Link:
+        table = testbed.get(exp_id).links
+        try:
+            table.set_override(src, dst, body.delta_q())
+        except KeyError as e:
+            raise HTTPException(404, e.args[0]) from None
+        return Link(src=src, dst=dst, quality=body, overridden=True)
+
+    @app.delete("/v1/experiments/{exp_id}/links/{src}/{dst}", status_code=204)
+    async def clear(exp_id: str, src: str, dst: str) -> Response:
+        table = testbed.get(exp_id).links
+        try:
+            if not table.clear_override(src, dst):
+                raise HTTPException(404, f"no override on {src} → {dst}")
+        except KeyError as e:
+            raise HTTPException(404, e.args[0]) from None
+        return Response(status_code=204)
+
+
+def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
+    @app.get("/v1/experiments/{exp_id}/events")
+    async def events(exp_id: str, since: int = 0) -> StreamingResponse:
+        """Server-sent events: everything so far (from ``since``), then live ones."""
+        log = testbed.get(exp_id).log
+        queue: asyncio.Queue = asyncio.Queue()
+        backlog = list(log.events[since:])
+        log.subscribers.add(queue)
+
+        async def stream() -> AsyncIterator[bytes]:
+            try:
+                for event in backlog:
+                    yield f"data: {json.dumps(event)}\n\n".encode()
+                while True:
+                    event = await queue.get()
+                    yield f"data: {json.dumps(event)}\n\n".encode()
+                    if event.get("event") == "finished":
+                        return
+            finally:
+                log.subscribers.discard(queue)
+
+        return StreamingResponse(stream(), media_type="text/event-stream")
+
+    @app.get("/v1/experiments/{exp_id}/logs")
+    async def logs(exp_id: str) -> Response:
+        data = testbed.get(exp_id).events_tarball()
+        return Response(data, media_type="application/gzip",
+                        headers={"Content-Disposition": f'attachment; filename="{exp_id}.tar.gz"'})
+
+
+def space_app(testbed: Testbed) -> FastAPI:
+    app = FastAPI(title="rune master: space endpoint", docs_url=None, redoc_url=None)
+
+    def who(authorization: str | None) -> tuple[ExperimentRun, str]:
+        token = (authorization or "").removeprefix("Bearer ").strip()
+        found = testbed.space_of_token(token) if token else None
+        if found is None:
+            raise HTTPException(401, "unknown space token")
+        return found
+
+    @app.get("/v1/spaces/self", response_model=SpaceConfig)
+    async def config(request: Request) -> SpaceConfig:
+        run, space = who(request.headers.get("authorization"))
+        await run.ready.wait()  # the directory is complete once every space is up
+        return run.config_for(space)
+
+    @app.websocket("/v1/spaces/barrier")
+    async def barrier(ws: WebSocket) -> None:
+        try:
+            run, space = who(ws.headers.get("authorization"))
+        except HTTPException:
+            await ws.close(code=4401)
+            return
+        await ws.accept()
+        try:
+            while True:
+                try:
+                    arrive = Arrive.model_validate_json(await ws.receive_text())
+                except ValidationError as e:
+                    await ws.close(code=4400, reason=str(e)[:120])
+                    run.barrier.disconnect(space, "sent a malformed arrival")
+                    return
+                reply = await run.barrier.arrive(space, arrive.step, arrive.report)
+                await ws.send_text(reply.model_dump_json())
+                if reply.type == "stop":
+                    return
+        except WebSocketDisconnect:
+            run.barrier.disconnect(space)
+
+    return app

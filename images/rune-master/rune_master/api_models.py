@@ -1,0 +1,85 @@
+"""Request and response bodies of the control API; they double as its OpenAPI document."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from channel.deltaq import DeltaQ
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ExperimentCreate(_Body):
+    """A scenario and a RUNE definition, each as a path (on the master's host) or inline text."""
+
+    scenario: str | None = Field(None, description="path to a scenario YAML file")
+    scenario_text: str | None = Field(None, description="the scenario YAML itself")
+    definition: str | None = Field(None, description="path to a RUNE definition file")
+    definition_text: str | None = Field(None, description="the RUNE definition itself")
+    mode: Literal["realtime", "fast"] | None = Field(None, description="overrides the scenario")
+    algorithm: Literal[1, 2] | None = Field(None, description="overrides the planner algorithm")
+    shaper: str = Field("auto", description="shaper backend: auto (probe the kernel) or a name")
+
+    @model_validator(mode="after")
+    def _one_of_each(self) -> ExperimentCreate:
+        for name in ("scenario", "definition"):
+            given = [v for v in (getattr(self, name), getattr(self, f"{name}_text")) if v]
+            if len(given) != 1:
+                raise ValueError(f"give exactly one of {name} and {name}_text")
+        return self
+
+
+class ExperimentCreated(BaseModel):
+    id: str
+
+
+class SpaceStatus(BaseModel):
+    name: str
+    kind: str
+    state: Literal["live", "failed"]
+    why: str | None = None
+
+
+class ExperimentStatus(BaseModel):
+    id: str
+    state: str
+    why: str | None
+    step: int
+    emulated_s: float
+    mode: str
+    overruns: int
+    shaper_backend: str | None
+    robots_arrived: int
+    spaces: list[SpaceStatus]
+
+
+class LinkQuality(_Body):
+    """ΔQ of one ordered pair (loss is a probability, 0..1)."""
+
+    loss: float = Field(ge=0, le=1)
+    delay_ms: float = Field(ge=0, le=60_000)
+    jitter_ms: float = Field(0, ge=0, le=60_000)
+    bandwidth_bps: float = Field(ge=0, le=1e11)
+
+    def delta_q(self) -> DeltaQ:
+        return DeltaQ(self.loss, self.delay_ms, self.jitter_ms, self.bandwidth_bps)
+
+    @classmethod
+    def of(cls, dq: DeltaQ) -> LinkQuality:
+        return cls(loss=dq.loss, delay_ms=dq.delay_ms, jitter_ms=dq.jitter_ms,
+                   bandwidth_bps=dq.bandwidth_bps)
+
+
+class Link(BaseModel):
+    src: str
+    dst: str
+    quality: LinkQuality
+    overridden: bool
+
+
+class Problem(BaseModel):
+    detail: str

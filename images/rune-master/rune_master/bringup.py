@@ -1,0 +1,115 @@
+"""Bring-up of one experiment on the engine: two networks, one container per SPACE.
+
+The plan is computed first, as plain data (:func:`plan_spaces`), then carried out by
+:class:`BringUp`, which records every resource it makes so that a failure half-way removes
+exactly those (and the labels catch anything a crash leaves). It also writes the compose file
+that describes the same containers, so a user can read and reuse what was started.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from rune_master.definitions import Experiment
+from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels
+from rune_master.runtime import Limits, Runtime, SpaceSpec, space_create_options
+from runespace.protocol import SpaceAddress
+
+Progress = Callable[[str, int, int], None]  # (what, done, total)
+
+
+@dataclass(frozen=True)
+class Networks:
+    management: str
+    experiment: str
+
+
+def network_names(experiment_id: str) -> Networks:
+    return Networks(f"rune-{experiment_id}-management", f"rune-{experiment_id}-experiment")
+
+
+def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
+                master_url: str, tokens: Mapping[str, str],
+                limits: Mapping[str, Limits] | None = None) -> list[SpaceSpec]:
+    """One container spec per SPACE: robots join both networks, others management only."""
+    specs = []
+    for space in exp.definition.spaces:
+        networks = [nets.management]
+        if space.kind == "robot":
+            networks.append(nets.experiment)
+        image = space.image if ":" in space.image else f"{space.image}:{tag}"
+        env = {"RUNE_MASTER_URL": master_url, "RUNE_SPACE": space.name,
+               "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
+        specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
+                               image=image, networks=networks, environment=env,
+                               limits=(limits or {}).get(space.kind, Limits())))
+    return specs
+
+
+def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str) -> dict:
+    """The compose-file equivalent of the containers (tokens left out: they are per run)."""
+    services = {}
+    for spec in specs:
+        opts = space_create_options(spec)
+        env = {k: v for k, v in spec.environment.items() if k != "RUNE_SPACE_TOKEN"}
+        services[spec.space] = {
+            "image": spec.image, "container_name": spec.container_name,
+            "hostname": spec.space, "environment": env, "labels": opts["labels"],
+            "networks": list(spec.networks), "privileged": False, "cap_drop": ["ALL"],
+            "security_opt": ["no-new-privileges"], "init": True,
+            "cpus": spec.limits.cpus, "mem_limit": f"{spec.limits.memory_mb}m",
+            "pids_limit": spec.limits.pids,
+        }
+    networks = {name: {"name": name, "internal": True,
+                       "labels": experiment_labels(experiment_id, **{ROLE_KEY: role})}
+                for name, role in ((nets.management, "management"),
+                                   (nets.experiment, "experiment"))}
+    return {"version": "2.4", "services": services, "networks": networks}
+
+
+def write_compose(doc: dict, folder: Path, experiment_id: str) -> Path:
+    path = folder / experiment_id / "docker-compose.yml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = ("# Written by the rune master for experiment " + experiment_id + ".\n"
+              "# The same containers it started; tokens are per run and not written here.\n")
+    path.write_text(header + yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+@dataclass
+class BringUp:
+    """Carry out a plan on a runtime; ``undo()`` removes what was made, in reverse order."""
+
+    runtime: Runtime
+    experiment_id: str
+    made: list[str] = field(default_factory=list)
+
+    def networks(self, nets: Networks) -> None:
+        for name, role in ((nets.management, "management"), (nets.experiment, "experiment")):
+            self.runtime.create_network(self.experiment_id, name, role)
+            self.made.append(f"network {name}")
+
+    def spaces(self, specs: list[SpaceSpec], progress: Progress) -> dict[str, SpaceAddress]:
+        """Start every space; returns where each can be reached."""
+        directory = {}
+        for i, spec in enumerate(specs):
+            self.runtime.run_space(spec)
+            self.made.append(f"container {spec.container_name}")
+            ips = self.runtime.addresses(spec.container_name)
+            directory[spec.space] = SpaceAddress(
+                name=spec.space, kind=spec.kind, management_ip=ips[spec.networks[0]],
+                experiment_ip=ips.get(spec.networks[1]) if len(spec.networks) > 1 else None)
+            progress("containers", i + 1, len(specs))
+        return directory
+
+    def undo(self) -> None:
+        self.runtime.remove(self.experiment_id)
+        self.made.clear()
+
+
+__all__ = ["SPACE_KEY", "BringUp", "Networks", "compose_document", "network_names",
+           "plan_spaces", "write_compose"]

@@ -1,0 +1,114 @@
+"""End to end over real HTTP with real containers: the researcher's control of an experiment.
+
+A master (control API on 127.0.0.1, space endpoint on the experiment's management network)
+runs scenario 2's two robots and Map Manager in real containers, stepped through the WebSocket
+barrier, shaped by the kernel's backend. The test drives it as a user would, over REST.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import httpx
+import pytest
+import uvicorn
+
+from rune_master.api import control_app, space_app
+from rune_master.labels import selector
+from rune_master.runtime import DockerRuntime
+from rune_master.testbed import Testbed
+
+pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
+TOKEN = "test-token-123"
+
+
+@pytest.fixture()
+def master(docker_client, robot_image, image_tag, tmp_path, root_user):
+    testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "compose", space_app)
+    config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
+                            log_level="warning", ws="websockets")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}",
+                          headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
+    yield client, testbed, tmp_path
+    server.should_exit = True
+    thread.join(60)
+    DockerRuntime(docker_client).remove()
+
+
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_create_start_pause_resume_stop_logs_delete(master, repo_root, docker_client):
+    client, _, tmp_path = master
+    body = {"scenario": str(repo_root / "scenarios/scenario2/scenario.yaml"),
+            "definition": str(repo_root / "scenarios/scenario2/experiment.rune"),
+            "mode": "realtime"}
+    created = client.post("/v1/experiments", json=body)
+    assert created.status_code == 201, created.text
+    exp = created.json()["id"]
+    assert client.post(f"/v1/experiments/{exp}/start").status_code == 200
+
+    def status():
+        return client.get(f"/v1/experiments/{exp}").json()
+
+    running = wait_for(lambda: status()["step"] >= 4 and status(), 120, "steps to advance")
+    assert running["state"] == "running" and running["shaper_backend"] in ("netem", "nfqueue")
+    assert {s["name"]: s["state"] for s in running["spaces"]} == {
+        "map_manager": "live", "rb01": "live", "rb02": "live"}
+    assert (tmp_path / "compose" / exp / "docker-compose.yml").exists()
+
+    links = client.get(f"/v1/experiments/{exp}/links").json()
+    assert {(ln["src"], ln["dst"]) for ln in links} == {("rb01", "rb02"), ("rb02", "rb01")}
+
+    assert client.post(f"/v1/experiments/{exp}/pause").json()["state"] == "paused"
+    time.sleep(0.5)
+    held = status()["step"]
+    time.sleep(1.0)
+    assert status()["step"] == held, "steps advanced while paused"
+    assert client.post(f"/v1/experiments/{exp}/resume").json()["state"] == "running"
+    wait_for(lambda: status()["step"] >= held + 3, 30, "steps after resume")
+
+    assert client.post(f"/v1/experiments/{exp}/stop").status_code == 200
+    final = wait_for(lambda: status()["state"] == "stopped" and status(), 30, "stop")
+    assert "user" in final["why"]
+
+    logs = client.get(f"/v1/experiments/{exp}/logs")
+    assert logs.status_code == 200 and logs.headers["content-type"] == "application/gzip"
+
+    events = client.get(f"/v1/experiments/{exp}/events")
+    lines = [json.loads(x[6:]) for x in events.text.splitlines() if x.startswith("data: ")]
+    assert any(e["event"] == "step" for e in lines)
+    assert lines[-1]["event"] == "finished"
+
+    assert client.delete(f"/v1/experiments/{exp}").status_code == 204
+    assert client.get(f"/v1/experiments/{exp}").status_code == 404
+    assert docker_client.containers.list(all=True, filters=selector(exp)) == []
+    assert docker_client.networks.list(filters=selector(exp)) == []
+
+
+def test_control_api_needs_the_token_and_names_bad_fields(master):
+    client, _, _ = master
+    anonymous = httpx.Client(base_url=client.base_url)
+    assert anonymous.get("/v1/experiments").status_code == 401
+    assert client.get("/v1/experiments/nope").status_code == 404
+    bad = client.post("/v1/experiments", json={"scenario": "x.yaml"})
+    assert bad.status_code == 422 and "definition" in bad.text
+    missing = client.post("/v1/experiments", json={"scenario": "/nonexistent.yaml",
+                                                   "definition_text": "BGNSPACELIST"})
+    assert missing.status_code == 422 and "/nonexistent.yaml" in missing.text
+
