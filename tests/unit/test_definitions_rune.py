@@ -288,11 +288,40 @@ _pieces = st.sampled_from([
     "ENDMODULELIST", "SPACE(", "CONDUIT(", "MODULE(", "rb[01-10]", "rb*", "local", "robot.so.1",
     "map_manager.so.1", "map_manager", ", ", ")", "\n", "# c\n", "[0-99999999999]", "robot",
 ])
+_VALID = APPENDIX_C.replace("robot2, 172.16.3.3", "rb[1-3], 10.0.0.[1-3]") + \
+    "BGNMODULELIST\nMODULE(x.so.*, space, x)\nENDMODULELIST\n"
+
+
+@st.composite
+def _mutants(draw: st.DrawFn) -> str:
+    """A valid file cut short, or with a few characters deleted, replaced or inserted."""
+    text = _VALID.replace("CONDUIT(robot2, robot1)", "CONDUIT(rb*, robot1)")
+    if draw(st.booleans()):
+        return text[: draw(st.integers(0, len(text)))]
+    for _ in range(draw(st.integers(1, 4))):
+        i = draw(st.integers(0, len(text)))
+        cut = draw(st.integers(0, 3))
+        text = text[:i] + draw(st.sampled_from(["", "(", ")", ",", " ", "\n", "x", "*", "#"])) + \
+            text[i + cut:]
+    return text
+
+
 _texts = st.one_of(
     st.text(),
     st.text(alphabet=_alphabet),
     st.lists(st.one_of(_pieces, st.text(max_size=3)), max_size=40).map("".join),
+    _mutants(),
 )
+
+
+def test_truncated_statements_are_positioned_errors() -> None:
+    assert problems_of("BGNSPACELIST SPACE(a") == [
+        "exp.rune:1:21: expected ',' or ')', found end of file",
+        "exp.rune:1:21: expected ENDSPACELIST before end of file (BGNSPACELIST at exp.rune:1:1)",
+        "exp.rune:1:21: missing BGNCONDUITLIST … ENDCONDUITLIST section",
+    ]
+    assert problems_of("BGNSPACELIST\nSPACE")[0] == \
+        "exp.rune:2:6: expected '(' after SPACE, found end of file"
 
 
 @settings(max_examples=400, deadline=None)

@@ -116,7 +116,8 @@ class _Parser:
 
     @property
     def tok(self) -> Token:
-        return self.tokens[self.i]
+        """The current token; past the end it stays the final ``eof``."""
+        return self.tokens[min(self.i, len(self.tokens) - 1)]
 
     def pos(self, token: Token) -> Position:
         return Position(self.file, token.line, token.col)
@@ -126,7 +127,8 @@ class _Parser:
 
     def skip_line(self) -> None:
         """Recover from an error: drop tokens up to the first one of a later line."""
-        self.i += 1
+        if self.tok.kind != "eof":
+            self.i += 1
         while self.tok.kind != "eof" and not self.tok.bol:
             self.i += 1
 
