@@ -123,6 +123,16 @@ def test_resolve_checks_ids_priorities_and_clearance() -> None:
     ]
 
 
+def test_name_defaults_to_the_directory_or_file(tmp_path) -> None:
+    (tmp_path / "exp7").mkdir()
+    (tmp_path / "exp7" / "scenario.yaml").write_text(MINIMAL)
+    (tmp_path / "other.yaml").write_text(MINIMAL + "name: given\n")
+    (tmp_path / "third.yaml").write_text(MINIMAL)
+    assert load_scenario(tmp_path / "exp7" / "scenario.yaml").name == "exp7"
+    assert load_scenario(tmp_path / "other.yaml").name == "given"
+    assert load_scenario(tmp_path / "third.yaml").name == "third"
+
+
 def test_unreadable_file_is_a_positioned_error(tmp_path) -> None:
     with pytest.raises(DefinitionError, match=r"nope\.yaml:1:1: cannot read scenario file"):
         load_scenario(tmp_path / "nope.yaml")
@@ -196,8 +206,27 @@ _yaml_pieces = st.sampled_from([
 ])
 
 
+_VALID = MINIMAL + """obstacles:
+  - {id: o1, radius: 1, position: [5, 5], moving: {waypoints: [[1, 1]], speed: 1}}
+random: {robots: 2, obstacles: 1, range: 40, seed: 3}
+planner: {algorithm: 2, K: 5}
+"""
+
+
+@st.composite
+def _mutants(draw: st.DrawFn) -> str:
+    """A valid scenario with a few characters deleted, replaced or inserted."""
+    text = _VALID
+    for _ in range(draw(st.integers(1, 4))):
+        i = draw(st.integers(0, len(text)))
+        new = draw(st.sampled_from(["", "-", ":", " ", "\n", "[", "]", "{", "x", "0", "-1"]))
+        text = text[:i] + new + text[i + draw(st.integers(0, 3)):]
+    return text
+
+
 @settings(max_examples=300, deadline=None)
-@given(st.one_of(st.text(max_size=60), st.lists(_yaml_pieces, max_size=30).map("".join)))
+@given(st.one_of(st.text(max_size=60), st.lists(_yaml_pieces, max_size=30).map("".join),
+                 _mutants()))
 def test_any_text_gives_a_scenario_or_positioned_errors(text: str) -> None:
     try:
         scenario = parse_scenario(text, "fuzz.yaml")

@@ -82,7 +82,15 @@ def parse_scenario(text: str, file: str = "<string>") -> Scenario:
         problems.extend(_pydantic_problems(exc, root, file))
     if problems:
         raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
-    return _resolve(model, _Locator(root, file), Path(file).parent.name if file[0] != "<" else file)
+    return _resolve(model, _Locator(root, file), _default_name(file))
+
+
+def _default_name(file: str) -> str:
+    """A scenario without ``name`` is called after its directory (``scenarios/scenario3``)."""
+    if file.startswith("<"):
+        return file
+    path = Path(file).resolve()
+    return path.parent.name if path.stem == "scenario" else path.stem
 
 
 class _Locator:
