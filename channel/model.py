@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from channel.deltaq import DeltaQ
+from channel.deltaq import NO_LINK, DeltaQ
 from channel.radio import (
     ADAPTERS,
     ARF_DOWN,
@@ -96,7 +96,9 @@ class PairQuality:
         return int(self.loss.shape[0])
 
     def delta_q(self, sender: int, receiver: int) -> DeltaQ:
-        """The ΔQ record of one ordered pair."""
+        """The ΔQ record of one ordered pair; :data:`NO_LINK` when it is not :func:`connected`."""
+        if not self.loss_lowest_rate[sender, receiver] < CONNECTED_MAX_LOSS:
+            return NO_LINK
         return DeltaQ(
             loss=float(self.loss[sender, receiver]),
             delay_ms=float(self.delay_ms[sender, receiver]),
@@ -105,7 +107,11 @@ class PairQuality:
         )
 
     def row(self, sender: int) -> dict[int, DeltaQ]:
-        """ΔQ from ``sender`` to every other node (what one sender's shaper needs)."""
+        """ΔQ from ``sender`` to every other node (what one sender's shaper needs).
+
+        Pairs that are not :func:`connected` come back as :data:`NO_LINK` (``cut`` is True),
+        so the shaper's "block or shape" decision is the model's own definition.
+        """
         return {j: self.delta_q(sender, j) for j in range(self.n) if j != sender}
 
 
@@ -266,6 +272,20 @@ class WlanModel:
     def rates(self) -> np.ndarray | None:
         """Current ARF rate index per pair (n×n) or None before the first step."""
         return None if self._rate is None else self._rate.reshape(self.n, self.n).copy()
+
+    @rates.setter
+    def rates(self, value: np.ndarray | None) -> None:
+        """Set the ARF state (n×n rate indices into each pair's ladder), e.g. to restore it."""
+        if value is None:
+            self._rate = None
+            return
+        rate = np.asarray(value)
+        if rate.shape != (self.n, self.n) or not np.issubdtype(rate.dtype, np.integer):
+            raise ValueError(f"rates must be an integer array of shape ({self.n}, {self.n})")
+        flat = rate.astype(np.int64).ravel()
+        if (flat < 0).any() or (flat > self._top).any():
+            raise ValueError("a rate index is outside its pair's rate ladder")
+        self._rate = flat.copy()
 
     def reset(self) -> None:
         """Forget the rate state: the next step starts every pair as a new connection."""
