@@ -24,23 +24,25 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import numpy as np
+
 from channel.deltaq import DeltaQ
 from channel.shaper import rules
+from channel.shaper.batch import CUT_ROW, as_row, from_row, quantise_arrays
 from channel.shaper.netlink import (
     NetlinkError,
     Request,
     RtnlSocket,
+    What,
     htb_class,
     htb_qdisc_add,
     ifindex_in,
     root_qdisc_delete,
 )
 from channel.shaper.spec import (
-    CUT,
     MIN_RATE_BPS,
     Peer,
     QuantisedDeltaQ,
-    changed,
     htb_burst_bytes,
     htb_quantum,
     layout_peers,
@@ -83,6 +85,7 @@ def netns_path(netns: str | int) -> str:
 Runner = Callable[[str, Sequence[str], str | None, bool], subprocess.CompletedProcess[str]]
 RtnlOpen = Callable[[str], RtnlSocket]
 IfIndex = Callable[[str, str], int]
+Describe = Callable[[int], What]
 
 
 def run_in_netns(
@@ -103,7 +106,12 @@ def run_in_netns(
 
 @dataclass
 class Attachment:
-    """One sender: where it lives, its peers, and the ΔQ last applied to each."""
+    """One sender: where it lives, its peers, and the ΔQ last applied to each.
+
+    Per-peer state is kept in arrays in layout order (peer ``i`` has class minor ``i + 1``):
+    ``applied`` holds quantised rows (``batch.FIELDS``), ``htb_rate`` the rate its HTB class
+    has now.
+    """
 
     node_id: str
     netns: str
@@ -111,12 +119,32 @@ class Attachment:
     ifindex: int
     layout: dict[str, Peer]
     rtnl: RtnlSocket
-    applied: dict[str, QuantisedDeltaQ] = field(default_factory=dict)
-    htb_rate: dict[str, int] = field(default_factory=dict)
     undo: list[Callable[[], None]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        peers = list(self.layout.values())
+        self.peer_ids = [p.peer_id for p in peers]
+        self.index = {p: i for i, p in enumerate(self.peer_ids)}
+        self.minors = np.array([p.minor for p in peers], dtype=np.int64)
+        self.classids = np.array([p.classid for p in peers], dtype=np.int64)
+        self.ips = np.array([p.ip_packed for p in peers], dtype="S4")
+        self.applied = np.tile(CUT_ROW, (len(peers), 1))
+        self.htb_rate = np.full(len(peers), MIN_RATE_BPS, dtype=np.int64)
+        self._columns: tuple[tuple[str, ...], np.ndarray] | None = None
 
     def where(self) -> str:
         return f"node {self.node_id} ({self.ifname} in {self.netns})"
+
+    def columns(self, nodes: tuple[str, ...]) -> np.ndarray:
+        """Column of each peer (layout order) in a matrix whose nodes are ``nodes``."""
+        if self._columns is None or self._columns[0] != nodes:
+            position = {n: j for j, n in enumerate(nodes)}
+            missing = [p for p in self.peer_ids if p not in position]
+            if missing:
+                raise ShaperError(f"{self.where()}: peers missing from the matrix: {missing[:5]}")
+            cols = np.array([position[p] for p in self.peer_ids], dtype=np.int64)
+            self._columns = (nodes, cols)
+        return self._columns[1]
 
 
 class KernelShaper:
@@ -177,29 +205,73 @@ class KernelShaper:
             for p in att.layout.values()
         ]  # fmt: skip
         self._transact(att, classes)
-        att.htb_rate = dict.fromkeys(att.layout, MIN_RATE_BPS)
         self._setup(att)
-        att.applied = dict.fromkeys(att.layout, CUT)
 
     def _setup(self, att: Attachment) -> None:
         """Backend part of attach: make every pair CUT (override)."""
         raise NotImplementedError
 
-    def _program(self, att: Attachment, delta: Mapping[str, QuantisedDeltaQ]) -> None:
-        """Backend part of apply: put ``delta`` (only changed pairs) into effect (override)."""
+    def _program(self, att: Attachment, idx: np.ndarray, q: np.ndarray) -> None:
+        """Backend part of apply: put rows ``q`` into effect for peers ``idx`` (override)."""
         raise NotImplementedError
 
     def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
+        """Apply one sender's row (peers not named keep their ΔQ); returns pairs changed."""
         att = self._node(node_id)
         try:
             wanted = shaping_spec(row, att.layout)
         except (KeyError, ValueError) as err:
             raise ShaperError(f"{att.where()}: {err}") from err
-        delta = changed(att.applied, wanted)
-        if delta:
-            self._program(att, delta)
-            att.applied.update(delta)
-        return len(delta)
+        idx = np.fromiter((att.index[p] for p in wanted), dtype=np.int64, count=len(wanted))
+        q = np.array([as_row(v) for v in wanted.values()], dtype=np.int64).reshape(-1, 5)
+        return self._commit(att, idx, q)
+
+    def apply_matrix(
+        self,
+        nodes: Sequence[str],
+        loss: np.ndarray,
+        delay_ms: np.ndarray,
+        jitter_ms: np.ndarray,
+        bandwidth_bps: np.ndarray,
+        linked: np.ndarray | None = None,
+    ) -> int:
+        """Apply a whole step: n×n arrays indexed [sender, receiver] in the order of ``nodes``.
+
+        The fast path for the master (the ΔQ model's own arrays, no DeltaQ objects): one
+        vectorised quantisation, then per sender one comparison and one batch of only the
+        changed pairs. ``linked`` False marks pairs with no link. Rows of nodes that are not
+        attached are ignored; an attached sender's peer missing from ``nodes`` is an error.
+        """
+        key = tuple(nodes)
+        try:
+            q_all = quantise_arrays(loss, delay_ms, jitter_ms, bandwidth_bps, linked)
+        except ValueError as err:
+            raise ShaperError(f"ΔQ matrix over {len(key)} nodes: {err}") from err
+        if q_all.shape[:2] != (len(key), len(key)):
+            raise ShaperError(f"ΔQ matrix is {q_all.shape[:2]}, nodes are {len(key)}")
+        total = 0
+        for i, node in enumerate(key):
+            att = self._nodes.get(node)
+            if att is not None:
+                total += self._commit(att, None, q_all[i, att.columns(key)])
+        return total
+
+    def _commit(self, att: Attachment, idx: np.ndarray | None, q: np.ndarray) -> int:
+        """Program the rows of ``q`` that differ from what is applied (idx None: all peers)."""
+        old = att.applied if idx is None else att.applied[idx]
+        mask = (q != old).any(axis=1)
+        if not mask.any():
+            return 0
+        changed_idx = np.flatnonzero(mask) if idx is None else idx[mask]
+        rows = q[mask]
+        self._program(att, changed_idx, rows)
+        att.applied[changed_idx] = rows
+        return len(changed_idx)
+
+    def applied(self, node_id: str) -> dict[str, QuantisedDeltaQ]:
+        """The quantised ΔQ in effect for every peer of one sender."""
+        att = self._node(node_id)
+        return {p: from_row(att.applied[i]) for i, p in enumerate(att.peer_ids)}
 
     def flush(self, timeout_s: float = 1.0) -> None:
         """Every ``apply`` so far is in effect when this returns (kernel backends: already)."""
@@ -232,6 +304,15 @@ class KernelShaper:
     def _transact(self, att: Attachment, requests: Sequence[Request]) -> None:
         try:
             att.rtnl.transact(requests)
+        except OSError as err:
+            raise ShaperError(f"{att.where()}: {err}") from err
+
+    def _send_batch(
+        self, att: Attachment, payload: bytes, first: int, count: int, describe: Describe
+    ) -> None:
+        """The per-step path: a prebuilt batch without ACKs, one sendmsg, errors still raised."""
+        try:
+            att.rtnl.send_batch(payload, first, count, describe)
         except OSError as err:
             raise ShaperError(f"{att.where()}: {err}") from err
 

@@ -7,21 +7,22 @@ the probability itself, never a percent, so the classic 100× bug cannot happen)
 keeps its class at the minimum rate and gets netem loss 100 %. The netem queue limit covers
 rate × (delay + jitter) of minimum-size frames plus a backlog (``spec.netem_limit``).
 
-A step's changes for one sender go to the kernel as one netlink batch (``netlink.py``).
+A step's changes for one sender go to the kernel as one netlink batch, packed by numpy
+(``batch.py``) and sent without asking for ACKs (errors still come back and raise).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import numpy as np
 
 from channel.shaper.base import Attachment, KernelShaper
+from channel.shaper.batch import htb_class_batch, htb_rates, netem_batch
 from channel.shaper.netlink import Request, htb_class, loss_to_u32, netem_qdisc
 from channel.shaper.spec import (
     CUT,
     QuantisedDeltaQ,
     htb_burst_bytes,
     htb_quantum,
-    htb_rate_of,
     netem_limit,
 )
 
@@ -37,9 +38,9 @@ def netem_request(att: Attachment, peer_id: str, q: QuantisedDeltaQ, create: boo
         loss_u32=loss_to_u32(q.loss_probability),
         limit=netem_limit(q),
         create=create,
+        ack=create,
     )
-    verb = "add" if create else "change"
-    return Request(message, f"{verb} netem on 1:{peer.minor:x} (peer {peer_id})")
+    return Request(message, ("add" if create else "change", "netem leaf of peer", peer_id))
 
 
 def rate_request(att: Attachment, peer_id: str, rate_bps: int) -> Request:
@@ -51,19 +52,9 @@ def rate_request(att: Attachment, peer_id: str, rate_bps: int) -> Request:
         htb_burst_bytes(rate_bps),
         htb_quantum(rate_bps),
         create=False,
+        ack=False,
     )
-    return Request(message, f"change htb class 1:{peer.minor:x} (peer {peer_id})")
-
-
-def program_requests(att: Attachment, delta: Mapping[str, QuantisedDeltaQ]) -> list[Request]:
-    """The netlink requests that put ``delta`` into effect (rate first, then the leaf)."""
-    requests = []
-    for peer_id, q in delta.items():
-        rate = htb_rate_of(q)
-        if att.htb_rate.get(peer_id) != rate:
-            requests.append(rate_request(att, peer_id, rate))
-        requests.append(netem_request(att, peer_id, q, create=False))
-    return requests
+    return Request(message, ("change htb class of peer", peer_id))
 
 
 class NetemShaper(KernelShaper):
@@ -74,7 +65,19 @@ class NetemShaper(KernelShaper):
     def _setup(self, att: Attachment) -> None:
         self._transact(att, [netem_request(att, p, CUT, create=True) for p in att.layout])
 
-    def _program(self, att: Attachment, delta: Mapping[str, QuantisedDeltaQ]) -> None:
-        self._transact(att, program_requests(att, delta))
-        for peer_id, q in delta.items():
-            att.htb_rate[peer_id] = htb_rate_of(q)
+    def _program(self, att: Attachment, idx: np.ndarray, q: np.ndarray) -> None:
+        """One batch per step: changed HTB rates first, then every changed netem leaf."""
+        rates = htb_rates(q)
+        moved = rates != att.htb_rate[idx]
+        rate_idx = idx[moved]
+        first = att.rtnl.reserve(len(rate_idx) + len(idx))
+        payload = htb_class_batch(att.ifindex, att.classids[rate_idx], rates[moved], first)
+        payload += netem_batch(att.ifindex, att.minors[idx], q, first + len(rate_idx))
+
+        def describe(i: int) -> tuple[str, ...]:
+            if i < len(rate_idx):
+                return ("change htb class of peer", att.peer_ids[rate_idx[i]])
+            return ("change netem leaf of peer", att.peer_ids[idx[i - len(rate_idx)]])
+
+        self._send_batch(att, payload, first, len(rate_idx) + len(idx), describe)
+        att.htb_rate[rate_idx] = rates[moved]

@@ -19,7 +19,7 @@ import errno
 import os
 import socket
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -64,12 +64,19 @@ _NLA = struct.Struct("=HH")
 _RATESPEC = struct.Struct("=BBHhHI")
 _HTB_GLOB = struct.Struct("=IIIII")
 _NETEM_QOPT = struct.Struct("=IIIIII")
+#: A whole HTB class message with 32-bit rates, packed in one call (the per-step hot path):
+#: nlmsghdr, tcmsg, TCA_KIND "htb", TCA_OPTIONS { TCA_HTB_PARMS tc_htb_opt }.
+_HTB_CLASS_MSG = struct.Struct("=IHHII BxxxiIII HH4s HH HH BBHhHI BBHhHI IIIII")
+
+
+What = str | tuple[str, ...]
 
 
 class NetlinkError(OSError):
     """A netlink request the kernel refused; ``what`` names the request."""
 
-    def __init__(self, code: int, what: str, detail: str = "") -> None:
+    def __init__(self, code: int, what: What, detail: str = "") -> None:
+        what = what if isinstance(what, str) else " ".join(what)
         text = f"{what}: {os.strerror(code)}" + (f" ({detail})" if detail else "")
         super().__init__(code, text)
         self.what = what
@@ -138,11 +145,29 @@ def htb_qdisc_add(ifindex: int, handle: int = 0x10000) -> bytes:
 
 
 def htb_class(
-    ifindex: int, classid: int, rate_bps: int, burst_bytes: int, quantum: int, create: bool
+    ifindex: int,
+    classid: int,
+    rate_bps: int,
+    burst_bytes: int,
+    quantum: int,
+    create: bool,
+    ack: bool = True,
 ) -> bytes:
     """Add (``create``) or change one HTB class with rate = ceil = ``rate_bps``."""
     rate_bytes = rate_bps // 8
     ticks = burst_bytes * 1_000_000_000 // max(rate_bytes, 1) // PSCHED_TICK_NS
+    flags = NLM_F_REQUEST | (NLM_F_ACK if ack else 0) | (NLM_F_CREATE | NLM_F_EXCL if create else 0)
+    if rate_bytes < U32_MAX and ticks <= U32_MAX:
+        return _HTB_CLASS_MSG.pack(
+            _HTB_CLASS_MSG.size, RTM_NEWTCLASS, flags, 0, 0,
+            0, ifindex, classid, classid & 0xFFFF0000, 0,
+            8, TCA_KIND, b"htb\0",
+            52, TCA_OPTIONS,
+            48, TCA_HTB_PARMS,
+            0, TC_LINKLAYER_ETHERNET, 0, 0, 0, rate_bytes,
+            0, TC_LINKLAYER_ETHERNET, 0, 0, 0, rate_bytes,
+            ticks, ticks, quantum, 0, 0,
+        )  # fmt: skip
     parms = _ratespec(rate_bytes) * 2 + struct.pack(
         "=IIIII", min(ticks, U32_MAX), min(ticks, U32_MAX), quantum, 0, 0
     )
@@ -151,7 +176,6 @@ def htb_class(
         rate64 = struct.pack("=Q", rate_bytes)
         opts += nla(TCA_HTB_RATE64, rate64) + nla(TCA_HTB_CEIL64, rate64)
     attrs = nla(TCA_KIND, b"htb\0") + nla(TCA_OPTIONS, opts)
-    flags = NLM_F_REQUEST | NLM_F_ACK | (NLM_F_CREATE | NLM_F_EXCL if create else 0)
     return tcmsg(RTM_NEWTCLASS, flags, ifindex, classid, classid & 0xFFFF0000, attrs)
 
 
@@ -165,6 +189,7 @@ def netem_qdisc(
     loss_u32: int,
     limit: int,
     create: bool,
+    ack: bool = True,
 ) -> bytes:
     """Add or change a netem leaf. Its TCA_OPTIONS is a struct followed by attributes."""
     qopt = _NETEM_QOPT.pack(
@@ -179,7 +204,7 @@ def netem_qdisc(
         TCA_NETEM_JITTER64, struct.pack("=q", jitter_us * 1000)
     )
     attrs = nla(TCA_KIND, b"netem\0") + nla(TCA_OPTIONS, qopt + extra)
-    flags = NLM_F_REQUEST | NLM_F_ACK | (NLM_F_CREATE | NLM_F_EXCL if create else 0)
+    flags = NLM_F_REQUEST | (NLM_F_ACK if ack else 0) | (NLM_F_CREATE | NLM_F_EXCL if create else 0)
     return tcmsg(RTM_NEWQDISC, flags, ifindex, handle, parent, attrs)
 
 
@@ -195,10 +220,10 @@ def loss_to_u32(probability: float) -> int:
 
 @dataclass(frozen=True, slots=True)
 class Request:
-    """One message to send and the words to name it by in an error."""
+    """One message to send and the words to name it by in an error (joined only then)."""
 
     message: bytes
-    what: str
+    what: What
 
 
 def _ext_ack_text(payload: bytes, offset: int) -> str:
@@ -241,32 +266,111 @@ class RtnlSocket:
         if not requests:
             return
         first = self._seq + 1
-        chunks = []
-        for n, req in enumerate(requests, start=first):
-            chunks.append(req.message[:8] + struct.pack("=I", n & U32_MAX) + req.message[12:])
         self._seq += len(requests)
-        self._sock.sendall(b"".join(chunks))
+        self._sock.sendall(self._numbered(requests, first))
         self._collect(first, requests, ignore)
+
+    def reserve(self, count: int) -> int:
+        """Reserve ``count`` sequence numbers for a prebuilt batch; returns the first."""
+        first = self._seq + 1
+        self._seq += count
+        return first
+
+    def send_batch(
+        self, payload: bytes, first: int, count: int, describe: Callable[[int], What]
+    ) -> None:
+        """Send a prebuilt, numbered batch (no ACKs asked) in one ``sendmsg``; raise on error.
+
+        ``describe(i)`` names the i-th message of the batch if the kernel refuses it.
+        """
+        if not count:
+            return
+        self._sock.sendall(payload)
+        failure = None
+        while True:
+            try:
+                data = self._sock.recv(1 << 16, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                break
+            failure = failure or self._batch_error(data, first, count, describe)
+        if failure is not None:
+            raise failure
+
+    @staticmethod
+    def _batch_error(
+        data: bytes, first: int, count: int, describe: Callable[[int], What]
+    ) -> NetlinkError | None:
+        offset = 0
+        while offset + _NLMSGHDR.size <= len(data):
+            length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+            if length < _NLMSGHDR.size:
+                raise NetlinkError(errno.EPROTO, "malformed netlink reply")
+            (code,) = struct.unpack_from("=i", data, offset + 16) if kind == NLMSG_ERROR else (0,)
+            if code and first <= seq < first + count:
+                detail = ""
+                if flags & NLM_F_ACK_TLVS:
+                    detail = _ext_ack_text(data[offset : offset + length], 36)
+                return NetlinkError(-code, describe(seq - first), detail)
+            offset += (length + 3) & ~3
+        return None
+
+    def send_unacked(self, requests: Sequence[Request]) -> None:
+        """Send requests built without NLM_F_ACK in one ``sendmsg``; raise on any error.
+
+        rtnetlink handles a request synchronously inside ``sendmsg``, so when it returns every
+        error (the kernel reports failures even unasked) is already queued: a non-blocking
+        drain finds them, and success costs no read at all.
+        """
+        if not requests:
+            return
+        first = self._seq + 1
+        self._seq += len(requests)
+        self._sock.sendall(self._numbered(requests, first))
+        failure = None
+        while True:
+            try:
+                data = self._sock.recv(1 << 16, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                break
+            failure = failure or self._first_error(data, first, requests, frozenset())[1]
+        if failure is not None:
+            raise failure
+
+    @staticmethod
+    def _numbered(requests: Sequence[Request], first: int) -> bytes:
+        return b"".join(
+            r.message[:8] + struct.pack("=I", n & U32_MAX) + r.message[12:]
+            for n, r in enumerate(requests, start=first)
+        )
+
+    @staticmethod
+    def _first_error(
+        data: bytes, first: int, requests: Sequence[Request], ignore: frozenset[int]
+    ) -> tuple[int, NetlinkError | None]:
+        """(acks seen, first error) in one buffer of replies."""
+        acks, failure, offset = 0, None, 0
+        while offset + _NLMSGHDR.size <= len(data):
+            length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+            if length < _NLMSGHDR.size:
+                raise NetlinkError(errno.EPROTO, "malformed netlink reply")
+            if kind == NLMSG_ERROR and first <= seq < first + len(requests):
+                acks += 1
+                (code,) = struct.unpack_from("=i", data, offset + 16)
+                if code and failure is None and -code not in ignore:
+                    detail = ""
+                    if flags & NLM_F_ACK_TLVS:
+                        detail = _ext_ack_text(data[offset : offset + length], 36)
+                    failure = NetlinkError(-code, requests[seq - first].what, detail)
+            offset += (length + 3) & ~3
+        return acks, failure
 
     def _collect(self, first: int, requests: Sequence[Request], ignore: frozenset[int]) -> None:
         pending = len(requests)
         failure: NetlinkError | None = None
-        while pending:
-            data = self._sock.recv(1 << 20)
-            offset = 0
-            while offset + _NLMSGHDR.size <= len(data):
-                length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
-                if length < _NLMSGHDR.size:
-                    raise NetlinkError(errno.EPROTO, "malformed netlink reply")
-                if kind == NLMSG_ERROR and first <= seq < first + len(requests):
-                    pending -= 1
-                    (code,) = struct.unpack_from("=i", data, offset + 16)
-                    if code and failure is None and -code not in ignore:
-                        detail = ""
-                        if flags & NLM_F_ACK_TLVS:
-                            detail = _ext_ack_text(data[offset : offset + length], 36)
-                        failure = NetlinkError(-code, requests[seq - first].what, detail)
-                offset += (length + 3) & ~3
+        while pending > 0:
+            acks, error = self._first_error(self._sock.recv(1 << 20), first, requests, ignore)
+            pending -= acks
+            failure = failure or error
         if failure is not None:
             raise failure
 

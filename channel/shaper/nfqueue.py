@@ -22,7 +22,9 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
+
+import numpy as np
 
 from channel.shaper import rules
 from channel.shaper.base import (
@@ -34,23 +36,12 @@ from channel.shaper.base import (
     ShaperError,
     run_in_netns,
 )
-from channel.shaper.netem import rate_request
+from channel.shaper.batch import CUT_ROW, htb_class_batch, update_entries
 from channel.shaper.netlink import RtnlSocket, ifindex_in
-from channel.shaper.spec import CUT, QuantisedDeltaQ
-from channel.shaper.wire import CONTROL_BUFFER, encode_update
+from channel.shaper.wire import CONTROL_BUFFER, UPDATE_HEAD
 
 QUEUE_NUM = 7301
 SO_SNDBUFFORCE = 32
-
-
-def entries(
-    att: Attachment, delta: Mapping[str, QuantisedDeltaQ]
-) -> list[tuple[bytes, int, int, int]]:
-    """Scheduler table rows (ip, loss_ppm, delay_us, jitter_us) for the changed pairs."""
-    return [
-        (att.layout[peer].ip_packed, q.loss_ppm, q.delay_us, q.jitter_us)
-        for peer, q in delta.items()
-    ]
 
 
 class SchedulerClient:
@@ -115,9 +106,10 @@ class SchedulerClient:
     def detach(self, slot: int) -> None:
         self._call(b"D", slot)
 
-    def update(self, slot: int, rows: list[tuple[bytes, int, int, int]]) -> None:
+    def update(self, slot: int, entries: bytes, count: int) -> None:
+        """Hand the scheduler ``count`` packed table rows (``wire.ENTRY``); never waits."""
         self._seq += 1
-        self._send(encode_update(slot, self._seq, rows))
+        self._send(UPDATE_HEAD.pack(b"U", slot, self._seq, count) + entries)
 
     def fence(self, timeout_s: float) -> None:
         self._seq += 1
@@ -175,7 +167,8 @@ class NfqueueShaper(KernelShaper):
         self.scheduler.attach(slot, att.netns, self._queue_num)
         self._slots[att.node_id] = slot
         att.undo.append(lambda: self._release_slot(att))
-        self.scheduler.update(slot, entries(att, dict.fromkeys(att.layout, CUT)))
+        cut = np.tile(CUT_ROW, (len(att.peer_ids), 1))
+        self.scheduler.update(slot, update_entries(att.ips, cut), len(cut))
         self._add_queue_rule(att)
 
     def _add_queue_rule(self, att: Attachment) -> None:
@@ -198,14 +191,20 @@ class NfqueueShaper(KernelShaper):
         if slot is not None and self._scheduler is not None:
             self._scheduler.detach(slot)
 
-    def _program(self, att: Attachment, delta: Mapping[str, QuantisedDeltaQ]) -> None:
-        self.scheduler.update(self._slots[att.node_id], entries(att, delta))
-        rates = {
-            p: q.rate_bps for p, q in delta.items() if not q.cut and att.htb_rate[p] != q.rate_bps
-        }
-        if rates:
-            self._transact(att, [rate_request(att, p, r) for p, r in rates.items()])
-            att.htb_rate.update(rates)
+    def _program(self, att: Attachment, idx: np.ndarray, q: np.ndarray) -> None:
+        """Delay/jitter/loss to the scheduler; only live pairs whose rate moved touch HTB."""
+        self.scheduler.update(self._slots[att.node_id], update_entries(att.ips[idx], q), len(idx))
+        moved = (q[:, 0] == 0) & (q[:, 1] != att.htb_rate[idx])
+        if moved.any():
+            rate_idx, rates = idx[moved], q[moved, 1]
+            first = att.rtnl.reserve(len(rate_idx))
+            payload = htb_class_batch(att.ifindex, att.classids[rate_idx], rates, first)
+
+            def describe(i: int) -> tuple[str, ...]:
+                return ("change htb class of peer", att.peer_ids[rate_idx[i]])
+
+            self._send_batch(att, payload, first, len(rate_idx), describe)
+            att.htb_rate[rate_idx] = rates
 
     def flush(self, timeout_s: float = 1.0) -> None:
         if self._scheduler is not None:

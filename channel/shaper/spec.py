@@ -7,7 +7,7 @@ Quantisation (what counts as "changed" between two steps, and what is applied):
 
 * delay and jitter: 0.1 ms (stored as integer microseconds, multiples of 100 µs);
 * loss: 0.1 % (stored as integer parts per million, multiples of 1,000 ppm);
-* rate: 1 % steps on a log scale (``round(1.01 ** k)`` bit/s), at least 8 kbit/s;
+* rate: 1 % steps on a log scale (``round(1.01 ** k)`` bit/s), from 8 kbit/s to 10 Gbit/s;
 * a pair with no link (``DeltaQ.cut``: loss ≥ 1 or bandwidth ≤ 0) is one state, ``CUT``,
   whatever its other fields say.
 
@@ -34,6 +34,8 @@ DELAY_QUANTUM_US = 100
 LOSS_QUANTUM_PPM = 1_000
 RATE_STEP = 1.01
 MIN_RATE_BPS = 8_000
+#: Rates are capped here (10 Gbit/s; far above any WLAN) so HTB's 32-bit byte rate always fits.
+MAX_RATE_BPS = 10_000_000_000
 #: Class minor numbers must stay below the netem leaf majors and HTB's 0xffff.
 MAX_PEERS = 0x0FFF
 HTB_MAJOR = 0x1
@@ -43,6 +45,8 @@ MIN_FRAME_BYTES = 64
 #: Packets the netem queue holds beyond rate × delay, for the rate limiter's own backlog.
 NETEM_BACKLOG_PACKETS = 1_000
 PPM = 1_000_000
+_LOSS_STEPS = PPM // LOSS_QUANTUM_PPM
+_DELAY_STEPS_PER_MS = 1000 // DELAY_QUANTUM_US
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,38 +72,51 @@ class QuantisedDeltaQ:
 CUT = QuantisedDeltaQ(cut=True, rate_bps=0, delay_us=0, jitter_us=0, loss_ppm=PPM)
 
 
-def _finite_non_negative(value: float, field: str) -> float:
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"DeltaQ.{field} must be finite and ≥ 0, got {value!r}")
-    return value
+_LOG_STEP = math.log(RATE_STEP)
+_RATE_OF_STEP: dict[int, int] = {}
 
 
 def quantise_rate(bandwidth_bps: float) -> int:
     """Round a rate to the nearest 1 % step of the log scale, floored at MIN_RATE_BPS."""
-    rate = max(bandwidth_bps, MIN_RATE_BPS)
-    return max(MIN_RATE_BPS, round(RATE_STEP ** round(math.log(rate, RATE_STEP))))
+    k = round(math.log(min(max(bandwidth_bps, MIN_RATE_BPS), MAX_RATE_BPS)) / _LOG_STEP)
+    rate = _RATE_OF_STEP.get(k)
+    if rate is None:
+        rate = _RATE_OF_STEP[k] = max(MIN_RATE_BPS, round(RATE_STEP**k))
+    return rate
+
+
+def _reject(dq: DeltaQ) -> ValueError:
+    for field in ("loss", "delay_ms", "jitter_ms", "bandwidth_bps"):
+        value = getattr(dq, field)
+        if not math.isfinite(value) and not (field == "bandwidth_bps" and value == math.inf):
+            return ValueError(f"DeltaQ.{field} must be finite, got {value!r}")
+        if value < 0 and field != "bandwidth_bps":
+            return ValueError(f"DeltaQ.{field} must be ≥ 0, got {value!r}")
+    return ValueError(f"invalid {dq!r}")
 
 
 def quantise(dq: DeltaQ) -> QuantisedDeltaQ:
-    """Quantise one ΔQ record (see the module docstring for the steps)."""
-    loss = dq.loss
-    if not math.isfinite(loss) or loss < 0:
-        raise ValueError(f"DeltaQ.loss must be a probability in [0, 1], got {loss!r}")
-    if math.isnan(dq.bandwidth_bps):
-        raise ValueError("DeltaQ.bandwidth_bps must not be NaN")
-    if dq.cut:
+    """Quantise one ΔQ record (see the module docstring for the steps).
+
+    This runs for every pair every step (11,990 pairs at 110 robots), so the common case is
+    one combined range check and four roundings; the slow path only explains a bad value.
+    """
+    loss, delay, jitter, bandwidth = dq.loss, dq.delay_ms, dq.jitter_ms, dq.bandwidth_bps
+    if not (0.0 <= loss < math.inf and 0.0 <= delay < math.inf and 0.0 <= jitter < math.inf):
+        raise _reject(dq)
+    if bandwidth != bandwidth:  # NaN
+        raise _reject(dq)
+    if loss >= 1.0 or bandwidth <= 0.0:
         return CUT
-    delay = _finite_non_negative(dq.delay_ms, "delay_ms")
-    jitter = _finite_non_negative(dq.jitter_ms, "jitter_ms")
-    loss_ppm = round(loss * PPM / LOSS_QUANTUM_PPM) * LOSS_QUANTUM_PPM
+    loss_ppm = round(loss * _LOSS_STEPS) * LOSS_QUANTUM_PPM
     if loss_ppm >= PPM:
         return CUT
     return QuantisedDeltaQ(
-        cut=False,
-        rate_bps=quantise_rate(dq.bandwidth_bps),
-        delay_us=round(delay * 1000 / DELAY_QUANTUM_US) * DELAY_QUANTUM_US,
-        jitter_us=round(jitter * 1000 / DELAY_QUANTUM_US) * DELAY_QUANTUM_US,
-        loss_ppm=loss_ppm,
+        False,
+        quantise_rate(bandwidth),
+        round(delay * _DELAY_STEPS_PER_MS) * DELAY_QUANTUM_US,
+        round(jitter * _DELAY_STEPS_PER_MS) * DELAY_QUANTUM_US,
+        loss_ppm,
     )
 
 
@@ -110,18 +127,14 @@ class Peer:
     peer_id: str
     ip: str
     minor: int
+    classid: int = 0
+    netem_handle: int = 0
+    ip_packed: bytes = b""
 
-    @property
-    def classid(self) -> int:
-        return (HTB_MAJOR << 16) | self.minor
-
-    @property
-    def netem_handle(self) -> int:
-        return (NETEM_MAJOR_BASE + self.minor) << 16
-
-    @property
-    def ip_packed(self) -> bytes:
-        return ipaddress.IPv4Address(self.ip).packed
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "classid", (HTB_MAJOR << 16) | self.minor)
+        object.__setattr__(self, "netem_handle", (NETEM_MAJOR_BASE + self.minor) << 16)
+        object.__setattr__(self, "ip_packed", ipaddress.IPv4Address(self.ip).packed)
 
 
 def layout_peers(peers: Mapping[str, str]) -> dict[str, Peer]:
@@ -152,11 +165,12 @@ def shaping_spec(
     if unknown:
         raise KeyError(f"ΔQ row names peers that were not attached: {sorted(unknown)[:5]}")
     spec: dict[str, QuantisedDeltaQ] = {}
-    for peer, dq in row.items():
-        try:
+    peer = ""
+    try:
+        for peer, dq in row.items():
             spec[peer] = quantise(dq)
-        except ValueError as err:
-            raise ValueError(f"peer {peer!r}: {err}") from err
+    except ValueError as err:
+        raise ValueError(f"peer {peer!r}: {err}") from err
     return spec
 
 

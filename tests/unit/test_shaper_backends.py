@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 from collections.abc import Sequence
 
+import numpy as np
 import pytest
 from pyroute2.netlink.rtnl.tcmsg import tcmsg
 
@@ -19,7 +21,8 @@ from channel.shaper import (
     ShaperError,
     choose_backend,
 )
-from channel.shaper.netlink import RTM_DELQDISC, RTM_NEWQDISC, RTM_NEWTCLASS, Request
+from channel.shaper.netlink import NLM_F_ACK, RTM_DELQDISC, RTM_NEWQDISC, RTM_NEWTCLASS, Request
+from channel.shaper.wire import ENTRY
 
 PEERS = {f"r{i}": f"10.0.0.{i}" for i in range(2, 6)}
 
@@ -32,8 +35,32 @@ class FakeRtnl:
     def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
         self.batches.append(list(requests))
 
+    def reserve(self, count: int) -> int:
+        return 1
+
+    def send_batch(self, payload: bytes, first: int, count: int, describe: object) -> None:
+        requests = split(payload)
+        assert len(requests) == count
+        assert not any(flags_of(r) & NLM_F_ACK for r in requests), "step path waits for no ACK"
+        self.batches.append(requests)
+
     def close(self) -> None:
         self.closed = True
+
+
+def split(payload: bytes) -> list[Request]:
+    out, offset = [], 0
+    while offset < len(payload):
+        (length,) = struct.unpack_from("=I", payload, offset)
+        out.append(Request(payload[offset : offset + length], "batched"))
+        offset += length
+    return out
+
+
+def flags_of(request: Request) -> int:
+    msg = tcmsg(request.message)
+    msg.decode()
+    return msg["header"]["flags"]
 
 
 class FakeRunner:
@@ -59,7 +86,9 @@ class FakeScheduler:
     def detach(self, slot: int) -> None:
         self.slots.remove(slot)
 
-    def update(self, slot: int, rows: list[tuple[bytes, int, int, int]]) -> None:
+    def update(self, slot: int, entries: bytes, count: int) -> None:
+        rows = list(ENTRY.iter_unpack(entries))
+        assert len(rows) == count
         self.updates.append((slot, rows))
 
     def fence(self, timeout_s: float) -> None:
@@ -126,7 +155,7 @@ def test_netem_cut_pair_gets_total_loss() -> None:
     shaper, rtnl, _, _ = make(NetemShaper)
     shaper.apply("r1", {p: dq() for p in PEERS})
     shaper.apply("r1", {"r2": NO_LINK})
-    leaves = [r for r in rtnl.batches[-1] if "netem" in r.what]
+    leaves = [r for r in rtnl.batches[-1] if msg_types([r]) == [RTM_NEWQDISC]]
     m = tcmsg(leaves[0].message)
     m.decode()
     assert m.get_attr("TCA_OPTIONS")["loss"] == 0xFFFFFFFF
@@ -196,3 +225,49 @@ def test_recording_shaper_runs_the_same_diff() -> None:
     assert shaper.apply("r1", {"r2": dq(delay=11.0)}) == 1
     assert shaper.log[-1][1]["r2"].delay_us == 11_000
     assert isinstance(shaper, Shaper)
+
+
+def test_apply_matrix_programs_only_changed_pairs_of_attached_senders() -> None:
+    shaper, _, _, sched = make(NfqueueShaper)
+    nodes = ["r1", "r2", "r3", "r4", "r5", "mapmanager"]
+    n = len(nodes)
+    loss = np.zeros((n, n))
+    delay = np.full((n, n), 10.0)
+    jitter = np.zeros((n, n))
+    bw = np.full((n, n), 2e6)
+    assert shaper.apply_matrix(nodes, loss, delay, jitter, bw) == 4  # only r1 is attached
+    assert shaper.apply_matrix(nodes, loss, delay + 0.01, jitter, bw) == 0  # below a quantum
+    delay[0, 2] = 30.0  # r1 → r3
+    delay[1, 0] = 99.0  # r2 → r1: r2 is not attached here
+    assert shaper.apply_matrix(nodes, loss, delay, jitter, bw) == 1
+    assert sched.updates[-1][1] == [(bytes([10, 0, 0, 3]), 0, 30_000, 0)]
+    linked = np.ones((n, n), dtype=bool)
+    linked[0, 3] = False
+    assert shaper.apply_matrix(nodes, loss, delay, jitter, bw, linked) == 1
+    assert shaper.applied("r1")["r4"].cut
+    with pytest.raises(ShaperError, match="missing"):
+        shaper.apply_matrix(["r1", "r2"], loss[:2, :2], delay[:2, :2], jitter[:2, :2], bw[:2, :2])
+
+
+def test_matrix_and_mapping_paths_agree() -> None:
+    a, _, _, _ = make(NetemShaper)
+    b, _, _, _ = make(NetemShaper)
+    rng = np.random.default_rng(3)
+    nodes = ["r1", *PEERS]
+    n = len(nodes)
+    loss, delay, jitter, bw = (
+        rng.random((n, n)) * 0.2,
+        rng.random((n, n)) * 50,
+        rng.random((n, n)),
+        rng.random((n, n)) * 5e7,
+    )
+    a.apply_matrix(nodes, loss, delay, jitter, bw)
+    b.apply(
+        "r1",
+        {
+            p: DeltaQ(loss[0, j], delay[0, j], jitter[0, j], bw[0, j])
+            for j, p in enumerate(nodes)
+            if j
+        },
+    )
+    assert a.applied("r1") == b.applied("r1")

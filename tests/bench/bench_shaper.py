@@ -1,0 +1,195 @@
+"""Benchmark: reprogramming 110 senders × 109 peers, against forking ``tc -batch`` per netns.
+
+    sudo .venv/bin/python tests/bench/bench_shaper.py [--nodes 110] [--backend auto] [--reps 5]
+
+Targets stand in for robot containers: 110 network namespaces on one bridge (``NetnsLab``),
+each attached with its 109 peers. The cost of shaping is the same as in a container's netns
+(the master enters ``/proc/<pid>/ns/net`` exactly like ``/run/netns/<name>``).
+
+Measured, each the median of ``--reps`` rounds:
+* full: every one of the 11,990 pairs changes (delay, jitter, loss and rate);
+* step: a random 10 % of pairs change (all four fields);
+* baseline: ``nsenter --net=<ns> tc -batch FILE`` forked once per namespace for the full
+  reprogram's kernel changes (the HTB classes; with the netem backend also the netem leaves).
+  Under the nfqueue backend the delay/jitter/loss part has no tc equivalent, so the baseline
+  covers less work than the shaper does.
+"full" and "step" include ``flush()``: the time until every change is in effect.
+
+The run is bounded (``--budget-s``, SIGALRM) and removes every namespace it made, also on
+failure or Ctrl-C. Last line:
+``shaper: backend=<name> full_ms=<x> step_ms=<y> baseline_full_ms=<z> speedup=<z/x>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Mapping
+
+import numpy as np
+
+from channel.deltaq import DeltaQ
+from channel.shaper import BACKENDS, choose_backend
+from channel.shaper.base import KernelShaper
+from channel.shaper.lab import NetnsLab
+from channel.shaper.rules import tc_htb_batch, tc_netem_batch
+from channel.shaper.spec import shaping_spec
+
+Rows = dict[str, dict[str, DeltaQ]]
+
+
+def random_rows(names: list[str], rng: np.random.Generator) -> Rows:
+    rows: Rows = {}
+    for me in names:
+        peers = [p for p in names if p != me]
+        n = len(peers)
+        delay = rng.uniform(1, 50, n)
+        jitter = rng.uniform(0, 5, n)
+        loss = rng.uniform(0, 0.3, n)
+        rate = rng.uniform(1e6, 54e6, n)
+        rows[me] = {
+            p: DeltaQ(float(loss[i]), float(delay[i]), float(jitter[i]), float(rate[i]))
+            for i, p in enumerate(peers)
+        }
+    return rows
+
+
+def perturbed(rows: Rows, fraction: float, rng: np.random.Generator, salt: int) -> Rows:
+    """A copy in which ``fraction`` of the pairs change every field by more than a quantum."""
+    out: Rows = {}
+    bump = 1.0 + 0.05 * (1 + salt % 3)
+    for me, row in rows.items():
+        new = dict(row)
+        for peer, dq in row.items():
+            if fraction >= 1.0 or rng.random() < fraction:
+                new[peer] = DeltaQ(
+                    min(0.9, dq.loss + 0.01 * (1 + salt % 2)),
+                    dq.delay_ms + 0.5 + salt % 5,
+                    dq.jitter_ms + 0.3,
+                    dq.bandwidth_bps * bump,
+                )
+        out[me] = new
+    return out
+
+
+def timed_apply(shaper: KernelShaper, rows: Rows) -> tuple[float, int]:
+    start = time.perf_counter()
+    pairs = sum(shaper.apply(me, row) for me, row in rows.items())
+    shaper.flush(timeout_s=30)
+    return (time.perf_counter() - start) * 1e3, pairs
+
+
+def baseline_ms(shaper: KernelShaper, lab: NetnsLab, rows: Rows) -> float:
+    """Fork ``nsenter --net=… tc -batch FILE`` once per namespace for the same changes."""
+    files = {}
+    tmp = tempfile.mkdtemp(prefix="bench-shaper-")
+    for node in lab.nodes:
+        att = shaper._node(node.name)
+        spec = shaping_spec(rows[node.name], att.layout)
+        text = tc_htb_batch(node.ifname, att.layout, spec, "change")
+        if shaper.name == "netem":
+            text += tc_netem_batch(node.ifname, att.layout, spec, "change")
+        path = os.path.join(tmp, f"{node.name}.tc")
+        with open(path, "w") as f:
+            f.write(text)
+        files[node.netns_path] = path
+    start = time.perf_counter()
+    for netns, path in files.items():
+        subprocess.run(["nsenter", f"--net={netns}", "tc", "-batch", path], check=True)
+    elapsed = (time.perf_counter() - start) * 1e3
+    for path in files.values():
+        os.unlink(path)
+    os.rmdir(tmp)
+    return elapsed
+
+
+def attach_all(shaper: KernelShaper, lab: NetnsLab) -> float:
+    start = time.perf_counter()
+    for me in lab.nodes:
+        peers: Mapping[str, str] = {o.name: o.ip for o in lab.nodes if o is not me}
+        shaper.attach(me.name, me.netns_path, me.ifname, peers)
+    return (time.perf_counter() - start) * 1e3
+
+
+def run(args: argparse.Namespace) -> str:
+    rng = np.random.default_rng(args.seed)
+    backend = choose_backend(args.backend)
+    with NetnsLab(f"bs{uuid.uuid4().hex[:4]}", args.nodes) as lab:
+        shaper = BACKENDS.create(backend)
+        assert isinstance(shaper, KernelShaper)
+        try:
+            return measure(shaper, lab, rng, args)
+        finally:
+            start = time.perf_counter()
+            shaper.close()
+            print(f"teardown of {args.nodes} senders: {(time.perf_counter() - start):.1f} s")
+
+
+def measure(
+    shaper: KernelShaper, lab: NetnsLab, rng: np.random.Generator, args: argparse.Namespace
+) -> str:
+    names = [n.name for n in lab.nodes]
+    pairs = len(names) * (len(names) - 1)
+    print(f"targets: {len(names)} network namespaces on a bridge (not containers), {pairs} pairs")
+    print(
+        f"attach (nft table, HTB root, {len(names) - 1} classes each): {attach_all(shaper, lab) / 1e3:.1f} s"
+    )
+    rows = random_rows(names, rng)
+    first_ms, changed = timed_apply(shaper, rows)
+    print(f"first apply (all pairs from CUT): {first_ms:.1f} ms, {changed} pairs")
+    full, step = [], []
+    for rep in range(args.reps):
+        rows = perturbed(rows, 1.0, rng, rep)
+        ms, changed = timed_apply(shaper, rows)
+        assert changed == pairs, f"full reprogram changed {changed} of {pairs} pairs"
+        full.append(ms)
+        rows = perturbed(rows, 0.10, rng, rep + 7)
+        ms, changed = timed_apply(shaper, rows)
+        step.append(ms)
+        print(
+            f"round {rep}: full {full[-1]:.1f} ms ({pairs} pairs), step {ms:.1f} ms ({changed} pairs)"
+        )
+    base = [baseline_ms(shaper, lab, rows) for _ in range(max(1, args.reps // 2))]
+    full_ms, step_ms, base_ms = (statistics.median(v) for v in (full, step, base))
+    print(f"baseline rounds (ms): {', '.join(f'{b:.0f}' for b in base)}")
+    return (
+        f"shaper: backend={shaper.name} full_ms={full_ms:.1f} step_ms={step_ms:.1f} "
+        f"baseline_full_ms={base_ms:.1f} speedup={base_ms / full_ms:.1f}"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--nodes", type=int, default=110)
+    parser.add_argument("--backend", default="auto")
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--budget-s", type=int, default=600)
+    args = parser.parse_args()
+    if os.geteuid() != 0:
+        print("bench_shaper needs root (network namespaces)", file=sys.stderr)
+        return 2
+
+    def out_of_time(signum: int, frame: object) -> None:
+        raise TimeoutError(f"benchmark exceeded its budget of {args.budget_s} s")
+
+    signal.signal(signal.SIGALRM, out_of_time)
+    signal.signal(signal.SIGTERM, out_of_time)
+    signal.alarm(args.budget_s)
+    try:
+        line = run(args)
+    finally:
+        signal.alarm(0)
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
