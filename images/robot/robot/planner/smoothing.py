@@ -1,0 +1,134 @@
+"""Optional post-steps that shorten a found path without giving up its guarantees.
+
+The planner's raw paths wander through random milestones. Two greedy steps make them direct:
+
+* ``shortcut`` re-times the path with top-speed edges to the farthest waypoint it can see
+  (the thesis' Algorithm 2 idea — go straight when the way is clear — applied along the path);
+* ``tighten`` pulls each interior waypoint toward the chord of its neighbours, keeping every
+  segment's slack (the time it spends beyond top speed, e.g. waiting) so waits stay where they
+  were needed.
+
+Both accept a change only when *every* edge of the new path (and the stay at the destination) is
+collision free and the arrival is not later, so they never return an unsafe or slower path.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot.planner.collision import CollisionWorld
+
+Array = NDArray[np.float64]
+
+#: Fractions of the way toward the chord that ``tighten`` tries, largest first.
+_PULLS = (1.0, 0.5, 0.25, 0.1)
+
+
+def path_free(path: Array, world: CollisionWorld, hold_after_arrival: float | None) -> bool:
+    """True if every edge of ``path`` and the stay at its end are collision free."""
+    if len(path) > 1:
+        p, t = path[:, 1:], path[:, 0]
+        if not world.edges_free(p[:-1], t[:-1], p[1:], t[1:]).all():
+            return False
+    until = None if hold_after_arrival is None else path[-1, 0] + hold_after_arrival
+    return world.hold_free(path[-1, 1:], float(path[-1, 0]), until)
+
+
+def tighten(
+    path: Array,
+    world: CollisionWorld,
+    vmax: float,
+    hold_after_arrival: float | None,
+    rounds: int = 3,
+) -> Array:
+    """Move interior waypoints toward the straight line while the path stays free and faster."""
+    for _ in range(rounds):
+        improved = False
+        for k in range(1, len(path) - 1):
+            candidate = _pulled(path, k, vmax, world, hold_after_arrival)
+            if candidate is not None:
+                path, improved = candidate, True
+        if not improved:
+            break
+    return path
+
+
+def _pulled(
+    path: Array, k: int, vmax: float, world: CollisionWorld, hold: float | None
+) -> Array | None:
+    a, p, b = path[k - 1, 1:], path[k, 1:], path[k + 1, 1:]
+    chord = b - a
+    cc = float(chord @ chord)
+    s = 0.0 if cc == 0 else float(np.clip((p - a) @ chord / cc, 0.0, 1.0))
+    target = a + s * chord
+    if np.hypot(*(target - p)) < 1e-6:
+        return None
+    for frac in _PULLS:
+        candidate = path.copy()
+        candidate[k, 1:] = p + frac * (target - p)
+        candidate = _retimed(candidate, path, vmax)
+        if candidate[-1, 0] < path[-1, 0] - 1e-9 and path_free(candidate, world, hold):
+            return candidate
+    return None
+
+
+def _retimed(candidate: Array, original: Array, vmax: float) -> Array:
+    """New segment durations = length / vmax + the original segment's slack."""
+    old_len = np.linalg.norm(np.diff(original[:, 1:], axis=0), axis=1)
+    slack = np.maximum(np.diff(original[:, 0]) - old_len / vmax, 0.0)
+    new_len = np.linalg.norm(np.diff(candidate[:, 1:], axis=0), axis=1)
+    out = candidate.copy()
+    out[1:, 0] = original[0, 0] + np.cumsum(new_len / vmax + slack)
+    return out
+
+
+def shortcut(
+    path: Array, world: CollisionWorld, vmax: float, hold_after_arrival: float | None
+) -> Array:
+    """Greedy re-timing of a valid path with direct top-speed edges; never returns a worse one.
+
+    From the current point, jump to the farthest later waypoint that a collision-free top-speed
+    edge reaches (the destination also needs a safe stay). If none can, wait at the current
+    waypoint until the original path's time there and follow the original edge, which is known
+    to be safe from that time on. If even that wait collides, the original path is returned.
+    """
+    last = len(path) - 1
+    out = [path[0]]
+    i, tc = 0, float(path[0, 0])
+    while i < last:
+        j = _farthest_reachable(path, i, tc, world, vmax, hold_after_arrival)
+        if j is not None:
+            tc += float(np.hypot(*(path[j, 1:] - path[i, 1:]))) / vmax
+            out.append(np.array([tc, *path[j, 1:]]))
+            i = j
+            continue
+        if tc < path[i, 0]:
+            if not world.edge_free(path[i, 1:], tc, path[i, 1:], float(path[i, 0])):
+                return path
+            out.append(path[i].copy())
+        out.append(path[i + 1].copy())
+        i, tc = i + 1, float(path[i + 1, 0])
+    result = np.array(out)
+    return result if result[-1, 0] <= path[-1, 0] else path
+
+
+def _farthest_reachable(
+    path: Array, i: int, tc: float, world: CollisionWorld, vmax: float, hold: float | None
+) -> int | None:
+    js = np.arange(i + 1, len(path))
+    targets = path[js, 1:]
+    here = path[i, 1:]
+    gap = np.linalg.norm(targets - here, axis=1)
+    t_arr = tc + gap / vmax
+    # Re-timing never makes a waypoint later; a jump that reaches it no sooner gains nothing
+    # unless it skips waypoints.
+    useful = (t_arr < path[js, 0] - 1e-12) | (js > i + 1)
+    ok = useful & world.edges_free(
+        np.repeat(here[None], len(js), 0), np.full(len(js), tc), targets, t_arr
+    )
+    if ok[-1]:
+        until = None if hold is None else t_arr[-1] + hold
+        ok[-1] = world.hold_free(targets[-1], float(t_arr[-1]), until)
+    hits = np.flatnonzero(ok)
+    return int(js[hits[-1]]) if len(hits) else None
