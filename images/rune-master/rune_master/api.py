@@ -166,6 +166,8 @@ def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
             try:
                 for event in backlog:
                     yield f"data: {json.dumps(event)}\n\n".encode()
+                    if event.get("event") == "finished":
+                        return
                 while True:
                     event = await queue.get()
                     yield f"data: {json.dumps(event)}\n\n".encode()

@@ -61,6 +61,8 @@ def read_experiment(body: ExperimentCreate) -> Experiment:
 
 
 class Testbed:
+    __test__ = False  # not a pytest class, despite the name
+
     def __init__(self, runtime: Runtime, image_tag: str, compose_dir: Path,
                  space_app_factory: Callable[[Testbed], FastAPI],
                  shaper_factory: Callable[[str], Shaper] = BACKENDS.create) -> None:
