@@ -244,6 +244,7 @@ class WlanModel:
         used = used[self.tables.rates[np.unique(self._pair_std[self._valid])] > 0]
         self._uniform_m = float(used[0]) if used.size and np.all(used == used[0]) else None
         codes = np.arange(len(Profile) * MAX_RATES)
+        self._capped: tuple[np.ndarray, ...] | None = None
         with np.errstate(divide="ignore", invalid="ignore"):
             self._capped = self._mac(np.full(codes.shape, MAX_ERROR_RATE), codes)
 
@@ -414,8 +415,8 @@ class WlanModel:
         m = self._uniform_m if self._uniform_m is not None else self._size_table.take(index)
         if self.compat is Compat.QOMET_1_3:
             f *= m
-        elif self.compat is Compat.QOMET_2_1:
-            f = 1.0 - (1.0 - f) ** m
+        elif self.compat is Compat.QOMET_2_1:  # integer exponent; F_ref ≤ 1 keeps the base ≥ 0
+            f = 1.0 - (1.0 - np.minimum(f, 1.0)) ** m
         else:
             np.minimum(f, 1.0, out=f)
             with np.errstate(divide="ignore"):
@@ -472,13 +473,13 @@ class WlanModel:
         t = self.tables
         code = profile * MAX_RATES + rate
         live = np.flatnonzero(fer < MAX_ERROR_RATE)
-        if live.size == fer.shape[0]:
-            num_retr, loss, d_avg, j_avg = self._mac(fer, code)
-        else:  # capped pairs (out of range): their ΔQ only depends on (profile, rate)
-            num_retr, loss, d_avg, j_avg = (table.take(code) for table in self._capped)
+        if 2 * live.size >= fer.shape[0]:  # mostly in range: compute every pair
+            num_retr, loss, d_avg, j_avg, _ = self._mac(fer, code)
+        else:  # mostly capped (out of range): their ΔQ only depends on (profile, rate)
+            num_retr, loss, d_avg, j_avg = (table.take(code) for table in self._capped[:4])
             if live.size:
                 for out, values in zip((num_retr, loss, d_avg, j_avg),
-                                       self._mac(fer[live], code[live]), strict=True):
+                                       self._mac(fer[live], code[live])[:4], strict=True):
                     out[live] = values
         if self._scale_table is not None and concurrent.any():
             scale = self._scale_table.take(concurrent) / 1000.0
@@ -506,45 +507,66 @@ class WlanModel:
         }
         return self._cut_invalid(arrays)
 
-    def _mac(
-        self, fer: np.ndarray, code: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Retransmissions, loss, mean delay D_avg and jitter J_avg (µs) at FER ``fer``.
+    def _mac(self, fer: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Retransmissions, loss, D_avg and J_avg (µs), and Σ|D_i − D_avg|F^i, at FER ``fer``.
 
-        ``code`` = profile·R + rate index. D_i = (i+1)·frame + backoff_i; D_avg and the
-        retransmission count are polynomials in F. D_avg is the F^i-weighted mean of the
-        increasing D_i, so the signed deviations sum to 0 and Σ|D_i − D_avg|F^i =
-        2·Σ_{D_i < D_avg}(D_avg − D_i)F^i: the i = 0 term always, the others only where
-        D_avg > D_1 (high FER), computed on that subset.
+        ``code`` = profile·R + rate index. D_i = (i+1)·frame + backoff_i, so D_avg and the
+        retransmission count are polynomials in F sharing Q = Σ_{i=0}^{r−2} (i+1)F^i.
         """
         t = self.tables
         n_tx, r = t.transmissions, t.transmissions - 1
-        profile = code // MAX_RATES
-        powers = [np.ones_like(fer), fer]
-        for _ in range(2, n_tx + 1):
-            powers.append(powers[-1] * fer)
-        one_minus = 1.0 - fer
-        k_norm = one_minus / (1.0 - powers[n_tx])
-        frame = t.frame_us.ravel().take(code)
         single = self._single_profile
-        backoff = (list(t.backoff_us[single]) if single is not None
-                   else [t.backoff_us[:, i].take(profile) for i in range(n_tx)])
-        d_avg = frame * _polynomial(list(range(1, n_tx + 1)), fer)
+        if single is None:
+            profile = code // MAX_RATES
+            backoff = [t.backoff_us[:, i].take(profile) for i in range(n_tx)]
+            extra = t.jitter_extra.take(profile)
+        else:
+            backoff, extra = list(t.backoff_us[single]), t.jitter_extra[single]
+        frame = t.frame_us.ravel().take(code)
+        powers = {1: fer}
+        for i in range(2, n_tx + 1):
+            powers[i] = powers[i - 1] * fer
+        q = _polynomial(list(range(1, r)), fer)
+        one_minus = 1.0 - fer
+        num_retr = one_minus * (fer * q)  # (1 − F)·Σ_{i=1}^{r−1} i·F^i + r·F^r
+        num_retr += r * powers[r]
+        q += r * powers[r - 1]
+        q += (r + 1) * powers[r]  # now Σ_{i=0}^{r} (i+1)·F^i
+        k_norm = one_minus / (1.0 - powers[n_tx])
+        d_avg = frame * q
         d_avg += _polynomial(backoff, fer)
         d_avg *= k_norm
-        j_sum = 2.0 * (d_avg - frame - backoff[0])
+        j_sum = self._jitter_sum(d_avg, frame, backoff, powers, code)
+        j_avg = k_norm * (j_sum + extra)
+        return num_retr, powers[n_tx], d_avg, j_avg, j_sum
+
+    def _jitter_sum(
+        self, d_avg: np.ndarray, frame: np.ndarray, backoff: list, powers: dict, code: np.ndarray
+    ) -> np.ndarray:
+        """Σ_i |D_i − D_avg|·F^i without a loop over i for most pairs.
+
+        D_avg is the F^i-weighted mean of the increasing D_i, so the signed deviations sum to 0
+        and the sum is 2·Σ_{D_i < D_avg}(D_avg − D_i)F^i: the i = 0 term always, the others only
+        where D_avg > D_1 (high FER; pairs at the FER cap take a precomputed value).
+        """
+        j_sum = d_avg - frame
+        j_sum -= backoff[0]
+        j_sum *= 2.0
         deep = np.flatnonzero(d_avg > 2.0 * frame + backoff[1])
+        if deep.size and self._capped is not None:
+            at_cap = powers[1][deep] >= MAX_ERROR_RATE
+            capped = deep[at_cap]
+            j_sum[capped] = self._capped[4].take(code[capped])
+            deep = deep[~at_cap]
         if deep.size:
             d, fr = d_avg[deep], frame[deep]
             extra_sum = np.zeros(deep.size)
-            for i in range(1, n_tx):
+            for i in range(1, len(backoff)):
                 b = backoff[i] if np.ndim(backoff[i]) == 0 else backoff[i][deep]
-                extra_sum += np.maximum(d - ((i + 1) * fr + b), 0.0) * powers[i][deep]
+                power = powers[i][deep] if i > 1 else powers[1][deep]
+                extra_sum += np.maximum(d - ((i + 1) * fr + b), 0.0) * power
             j_sum[deep] += 2.0 * extra_sum
-        extra = t.jitter_extra[single] if single is not None else t.jitter_extra.take(profile)
-        j_avg = k_norm * (j_sum + extra)
-        num_retr = one_minus * _polynomial(list(range(r)), fer) + r * powers[r]
-        return num_retr, powers[n_tx], d_avg, j_avg
+        return j_sum
 
     def _cut_invalid(self, arrays: dict[str, np.ndarray]) -> PairQuality:
         cut = {"pr": -np.inf, "snr": -np.inf, "fer": 1.0, "num_retr": 0.0, "op_rate": 0.0,

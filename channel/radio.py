@@ -13,6 +13,12 @@ Compatibility modes reproduce the behaviour of a given QOMET release, quirks inc
   (which overshoots 1 for large F_ref and is only capped afterwards).
 * ``qomet-2.1`` — transmitter's adapter, and the exponent is an integer division
   ``⌊(ps + hdr)/PSDU⌋``: any packet under 996 B (DSSS) / 969 B (OFDM) gets F = 0 at every distance.
+  (As coded, v2.1 also raises ``1 − F_ref`` to that power when F_ref > 1, so an even exponent —
+  packets of 2020 B and more — turns F back to 0 far away; that artefact is not reproduced:
+  F_ref is capped at 1 first.)
+
+All modes keep QOMET's C ``float`` rounding of the FER constants (0.08, 0.10) and thresholds,
+without which bandwidths differ from QOMET's in the 8th digit.
 """
 
 from __future__ import annotations
