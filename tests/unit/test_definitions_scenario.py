@@ -49,10 +49,9 @@ def test_defaults_are_the_thesis_robot_parameters() -> None:
 
 def test_presets_fill_table_6_1_and_fields_override_them() -> None:
     indoor = parse_scenario(MINIMAL).environment
-    assert (indoor.alpha, indoor.sigma, indoor.radio.pt_dbm, indoor.range_rule) == \
-        (5.6, 2.0, 15.0, "loss_1pct")
+    assert (indoor.alpha, indoor.sigma, indoor.radio.pt_dbm) == (5.6, 2.0, 15.0)
     outdoor = parse_scenario(MINIMAL.replace("indoor", "outdoor")).environment
-    assert (outdoor.alpha, outdoor.sigma, outdoor.radio.pt_dbm) == (3.32, 2.0, 10.0)
+    assert (outdoor.alpha, outdoor.sigma, outdoor.radio.pt_dbm) == (3.32, 2.0, 10.8)
     custom = parse_scenario(MINIMAL.replace("preset: indoor", textwrap.dedent("""\
         preset: outdoor
           sigma: 0.0

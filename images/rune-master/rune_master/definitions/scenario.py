@@ -28,6 +28,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
+from channel.presets import PRESETS as CHANNEL_PRESETS
 from rune_master.definitions import yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.placement import PlacementError, place_random
@@ -49,13 +50,15 @@ from rune_master.definitions.scenario_schema import (
     ScenarioModel,
 )
 
-#: Environment presets: Table 6.1's α and σ, with the setting that gives Table 6.2's range.
+#: Environment presets: Table 6.1's α and σ, with the transmit power that gives Table 6.2's
+#: range. The values are channel's (:mod:`channel.presets`), the one place they are defined.
 PRESETS: dict[str, dict[str, Any]] = {
-    "indoor": {"alpha": 5.6, "sigma": 2.0, "pt_dbm": 15.0, "range_rule": "loss_1pct"},
-    "outdoor": {"alpha": 3.32, "sigma": 2.0, "pt_dbm": 10.0, "range_rule": "fer_cap"},
+    name: {"alpha": p.environment.alpha, "sigma": p.environment.sigma_db,
+           "pt_dbm": p.radio.pt_dbm}
+    for name, p in CHANNEL_PRESETS.items()
 }
 #: Without a preset: QOMET's own defaults.
-PLAIN = {"sigma": 0.0, "pt_dbm": 20.0, "range_rule": "fer_cap"}
+PLAIN = {"sigma": 0.0, "pt_dbm": 20.0}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -131,7 +134,6 @@ def resolve_environment(env: EnvironmentModel) -> Environment:
         sigma=env.sigma if env.sigma is not None else base["sigma"],
         wall_db=env.wall_db,
         noise_dbm=env.noise_dbm,
-        range_rule=env.range_rule or base["range_rule"],
         radio=Radio(pt, radio.antenna_gain_dbi, radio.adapter, radio.standard, radio.channel,
                     radio.packet_size, radio.internal_delay_ms),
     )

@@ -32,10 +32,9 @@ class Radio:
 
 @dataclass(frozen=True, slots=True)
 class Environment:
-    """WLAN conditions: QOMET's α, σ (dB), wall loss and noise, the link-range rule, the radio.
+    """WLAN conditions: QOMET's α, σ (dB), wall loss and noise, and the radio.
 
-    ``range_rule`` says when a link counts as gone: ``fer_cap`` when the frame error rate at the
-    lowest rate reaches QOMET's cap, ``loss_1pct`` when the loss rate there reaches 1 %.
+    When a link counts as gone is not a setting: :func:`channel.connected` is the one definition.
     """
 
     preset: str | None
@@ -43,7 +42,6 @@ class Environment:
     sigma: float
     wall_db: float
     noise_dbm: float
-    range_rule: str
     radio: Radio
 
 

@@ -69,8 +69,6 @@ class EnvironmentModel(_Section):
     sigma: NonNegative | None = Field(None, description="shadowing standard deviation σ (dB)")
     wall_db: NonNegative = Field(0.0, description="wall attenuation W")
     noise_dbm: Finite = -100.0
-    range_rule: Literal["fer_cap", "loss_1pct"] | None = Field(
-        None, description="when a link counts as gone: FER cap at 1 Mb/s, or loss rate 1 %")
     radio: RadioModel = RadioModel()
 
     @model_validator(mode="after")
