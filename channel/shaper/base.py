@@ -48,6 +48,7 @@ from channel.shaper.spec import (
     layout_peers,
     shaping_spec,
 )
+from channel.shaper.step import Changes, MatrixPlan, plan_matrix
 
 
 class ShaperError(RuntimeError):
@@ -130,21 +131,9 @@ class Attachment:
         self.ips = np.array([p.ip_packed for p in peers], dtype="S4")
         self.applied = np.tile(CUT_ROW, (len(peers), 1))
         self.htb_rate = np.full(len(peers), MIN_RATE_BPS, dtype=np.int64)
-        self._columns: tuple[tuple[str, ...], np.ndarray] | None = None
 
     def where(self) -> str:
         return f"node {self.node_id} ({self.ifname} in {self.netns})"
-
-    def columns(self, nodes: tuple[str, ...]) -> np.ndarray:
-        """Column of each peer (layout order) in a matrix whose nodes are ``nodes``."""
-        if self._columns is None or self._columns[0] != nodes:
-            position = {n: j for j, n in enumerate(nodes)}
-            missing = [p for p in self.peer_ids if p not in position]
-            if missing:
-                raise ShaperError(f"{self.where()}: peers missing from the matrix: {missing[:5]}")
-            cols = np.array([position[p] for p in self.peer_ids], dtype=np.int64)
-            self._columns = (nodes, cols)
-        return self._columns[1]
 
 
 class KernelShaper:
@@ -162,6 +151,8 @@ class KernelShaper:
         self._rtnl_open = rtnl_open
         self._ifindex = ifindex
         self._nodes: dict[str, Attachment] = {}
+        self._generation = 0
+        self._plan: MatrixPlan | None = None
 
     def attach(self, node_id: str, netns: str | int, ifname: str, peers: Mapping[str, str]) -> None:
         if node_id in self._nodes:
@@ -184,6 +175,7 @@ class KernelShaper:
             self._teardown(att)
             raise
         self._nodes[node_id] = att
+        self._generation += 1
 
     def _build(self, att: Attachment) -> None:
         att.undo.append(lambda: self._close_socket(att))
@@ -211,8 +203,8 @@ class KernelShaper:
         """Backend part of attach: make every pair CUT (override)."""
         raise NotImplementedError
 
-    def _program(self, att: Attachment, idx: np.ndarray, q: np.ndarray) -> None:
-        """Backend part of apply: put rows ``q`` into effect for peers ``idx`` (override)."""
+    def _program(self, changes: Changes) -> None:
+        """Backend part of apply: put the changed rows into effect (override)."""
         raise NotImplementedError
 
     def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
@@ -224,7 +216,9 @@ class KernelShaper:
             raise ShaperError(f"{att.where()}: {err}") from err
         idx = np.fromiter((att.index[p] for p in wanted), dtype=np.int64, count=len(wanted))
         q = np.array([as_row(v) for v in wanted.values()], dtype=np.int64).reshape(-1, 5)
-        return self._commit(att, idx, q)
+        mask = (q != att.applied[idx]).any(axis=1)
+        changes = Changes([att], np.zeros(int(mask.sum()), dtype=np.int64), idx[mask], q[mask])
+        return self._put(changes)
 
     def apply_matrix(
         self,
@@ -237,10 +231,10 @@ class KernelShaper:
     ) -> int:
         """Apply a whole step: n×n arrays indexed [sender, receiver] in the order of ``nodes``.
 
-        The fast path for the master (the ΔQ model's own arrays, no DeltaQ objects): one
-        vectorised quantisation, then per sender one comparison and one batch of only the
-        changed pairs. ``linked`` False marks pairs with no link. Rows of nodes that are not
-        attached are ignored; an attached sender's peer missing from ``nodes`` is an error.
+        The master's fast path (the ΔQ model's own arrays, no DeltaQ objects): one vectorised
+        quantisation and comparison for all pairs, then one batch per sender with changes.
+        ``linked`` False marks pairs with no link. Rows of nodes that are not attached are
+        ignored; an attached sender's peer missing from ``nodes`` is an error.
         """
         key = tuple(nodes)
         try:
@@ -249,24 +243,22 @@ class KernelShaper:
             raise ShaperError(f"ΔQ matrix over {len(key)} nodes: {err}") from err
         if q_all.shape[:2] != (len(key), len(key)):
             raise ShaperError(f"ΔQ matrix is {q_all.shape[:2]}, nodes are {len(key)}")
-        total = 0
-        for i, node in enumerate(key):
-            att = self._nodes.get(node)
-            if att is not None:
-                total += self._commit(att, None, q_all[i, att.columns(key)])
-        return total
+        plan = self._plan
+        if plan is None or plan.nodes != key or plan.generation != self._generation:
+            try:
+                plan = self._plan = plan_matrix(key, self._nodes, self._generation)
+            except KeyError as err:
+                raise ShaperError(str(err.args[0])) from err
+        new = q_all[plan.rows, plan.cols]
+        old = np.concatenate([a.applied for a in plan.atts]) if plan.atts else new
+        changed = np.flatnonzero((new != old).any(axis=1))
+        return self._put(Changes(plan.atts, plan.owner[changed], plan.peer[changed], new[changed]))
 
-    def _commit(self, att: Attachment, idx: np.ndarray | None, q: np.ndarray) -> int:
-        """Program the rows of ``q`` that differ from what is applied (idx None: all peers)."""
-        old = att.applied if idx is None else att.applied[idx]
-        mask = (q != old).any(axis=1)
-        if not mask.any():
-            return 0
-        changed_idx = np.flatnonzero(mask) if idx is None else idx[mask]
-        rows = q[mask]
-        self._program(att, changed_idx, rows)
-        att.applied[changed_idx] = rows
-        return len(changed_idx)
+    def _put(self, changes: Changes) -> int:
+        if len(changes):
+            self._program(changes)
+            changes.commit()
+        return len(changes)
 
     def applied(self, node_id: str) -> dict[str, QuantisedDeltaQ]:
         """The quantised ΔQ in effect for every peer of one sender."""
@@ -280,6 +272,7 @@ class KernelShaper:
         att = self._nodes.pop(node_id, None)
         if att is None:
             raise ShaperError(f"node {node_id} is not attached")
+        self._generation += 1
         self._teardown(att)
 
     def close(self) -> None:
@@ -307,12 +300,10 @@ class KernelShaper:
         except OSError as err:
             raise ShaperError(f"{att.where()}: {err}") from err
 
-    def _send_batch(
-        self, att: Attachment, payload: bytes, first: int, count: int, describe: Describe
-    ) -> None:
+    def _send_batch(self, att: Attachment, payload: bytes, describe: Describe) -> None:
         """The per-step path: a prebuilt batch without ACKs, one sendmsg, errors still raised."""
         try:
-            att.rtnl.send_batch(payload, first, count, describe)
+            att.rtnl.send_batch(payload, describe)
         except OSError as err:
             raise ShaperError(f"{att.where()}: {err}") from err
 

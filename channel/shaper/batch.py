@@ -124,6 +124,9 @@ NETEM = np.dtype(
      ("jit64_len", "<u2"), ("jit64_type", "<u2"), ("jit64", "<i8")]
 )  # fmt: skip
 UPDATE_ENTRY = np.dtype([("ip", "S4"), ("loss", ">u4"), ("delay", ">u4"), ("jitter", ">u4")])
+MANY_ENTRY = np.dtype(
+    [("slot", ">u2"), ("ip", "S4"), ("loss", ">u4"), ("delay", ">u4"), ("jitter", ">u4")]
+)
 
 
 def _header(arr: np.ndarray, msg_type: int, flags: int, ifindex: int, first_seq: int) -> None:
@@ -183,6 +186,17 @@ def netem_batch(ifindex: int, minors: np.ndarray, q: np.ndarray, first_seq: int)
 def update_entries(ips: np.ndarray, q: np.ndarray) -> bytes:
     """Scheduler table rows (``wire.ENTRY`` layout) for quantised rows ``q``."""
     arr = np.empty(len(q), dtype=UPDATE_ENTRY)
+    arr["ip"] = ips
+    arr["loss"] = q[:, 4]
+    arr["delay"] = q[:, 2]
+    arr["jitter"] = q[:, 3]
+    return arr.tobytes()
+
+
+def many_entries(slots: np.ndarray, ips: np.ndarray, q: np.ndarray) -> bytes:
+    """Scheduler rows for several senders (``wire.MANY_ENTRY`` layout)."""
+    arr = np.empty(len(q), dtype=MANY_ENTRY)
+    arr["slot"] = slots
     arr["ip"] = ips
     arr["loss"] = q[:, 4]
     arr["delay"] = q[:, 2]

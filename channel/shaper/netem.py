@@ -16,15 +16,17 @@ from __future__ import annotations
 import numpy as np
 
 from channel.shaper.base import Attachment, KernelShaper
-from channel.shaper.batch import htb_class_batch, htb_rates, netem_batch
-from channel.shaper.netlink import Request, htb_class, loss_to_u32, netem_qdisc
+from channel.shaper.batch import HTB_CLASS, NETEM, htb_class_batch, htb_rates, netem_batch
+from channel.shaper.netlink import BATCH_SEQ_BASE, Request, loss_to_u32, netem_qdisc
 from channel.shaper.spec import (
     CUT,
     QuantisedDeltaQ,
-    htb_burst_bytes,
-    htb_quantum,
     netem_limit,
 )
+from channel.shaper.step import Changes
+
+#: HTB class id of peer index i is CLASS_BASE + i + 1 (class 1:(i+1), see spec.layout_peers).
+CLASS_BASE = 0x10000
 
 
 def netem_request(att: Attachment, peer_id: str, q: QuantisedDeltaQ, create: bool) -> Request:
@@ -43,20 +45,6 @@ def netem_request(att: Attachment, peer_id: str, q: QuantisedDeltaQ, create: boo
     return Request(message, ("add" if create else "change", "netem leaf of peer", peer_id))
 
 
-def rate_request(att: Attachment, peer_id: str, rate_bps: int) -> Request:
-    peer = att.layout[peer_id]
-    message = htb_class(
-        att.ifindex,
-        peer.classid,
-        rate_bps,
-        htb_burst_bytes(rate_bps),
-        htb_quantum(rate_bps),
-        create=False,
-        ack=False,
-    )
-    return Request(message, ("change htb class of peer", peer_id))
-
-
 class NetemShaper(KernelShaper):
     """HTB + netem leaves, programmed over netlink sockets kept open per namespace."""
 
@@ -65,19 +53,30 @@ class NetemShaper(KernelShaper):
     def _setup(self, att: Attachment) -> None:
         self._transact(att, [netem_request(att, p, CUT, create=True) for p in att.layout])
 
-    def _program(self, att: Attachment, idx: np.ndarray, q: np.ndarray) -> None:
-        """One batch per step: changed HTB rates first, then every changed netem leaf."""
-        rates = htb_rates(q)
-        moved = rates != att.htb_rate[idx]
-        rate_idx = idx[moved]
-        first = att.rtnl.reserve(len(rate_idx) + len(idx))
-        payload = htb_class_batch(att.ifindex, att.classids[rate_idx], rates[moved], first)
-        payload += netem_batch(att.ifindex, att.minors[idx], q, first + len(rate_idx))
+    def _program(self, changes: Changes) -> None:
+        """One batch per changed sender: its moved HTB rates, then its changed netem leaves."""
+        rates = htb_rates(changes.rows)
+        moved = rates != changes.gather([a.htb_rate for a in changes.atts])
+        ifindex = np.array([a.ifindex for a in changes.atts], dtype=np.int64)
+        m_owner, m_peer, m_rates = changes.owner[moved], changes.peer[moved], rates[moved]
+        n_moved = len(m_owner)
+        htb = htb_class_batch(ifindex[m_owner], CLASS_BASE + m_peer + 1, m_rates, BATCH_SEQ_BASE)
+        leaves = netem_batch(
+            ifindex[changes.owner], changes.peer + 1, changes.rows, BATCH_SEQ_BASE + n_moved
+        )
+        h_edges, n_edges = changes.bounds(m_owner), changes.bounds()
+        h_size, n_size = HTB_CLASS.itemsize, NETEM.itemsize
+        for k, _ in changes.groups():
+            att = changes.atts[k]
+            h0, h1 = int(h_edges[k]), int(h_edges[k + 1])
+            payload = htb[h0 * h_size : h1 * h_size]
+            payload += leaves[int(n_edges[k]) * n_size : int(n_edges[k + 1]) * n_size]
 
-        def describe(i: int) -> tuple[str, ...]:
-            if i < len(rate_idx):
-                return ("change htb class of peer", att.peer_ids[rate_idx[i]])
-            return ("change netem leaf of peer", att.peer_ids[idx[i - len(rate_idx)]])
+            def describe(seq: int, att: Attachment = att) -> tuple[str, ...]:
+                j = seq - BATCH_SEQ_BASE
+                if 0 <= j < n_moved:
+                    return ("change htb class of peer", att.peer_ids[m_peer[j]])
+                return ("change netem leaf of peer", att.peer_ids[changes.peer[j - n_moved]])
 
-        self._send_batch(att, payload, first, len(rate_idx) + len(idx), describe)
-        att.htb_rate[rate_idx] = rates[moved]
+            self._send_batch(att, payload, describe)
+            att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]

@@ -57,6 +57,8 @@ TC_LINKLAYER_ETHERNET = 1
 #: HTB's ``buffer`` is in psched ticks of 64 ns (PSCHED_SHIFT = 6).
 PSCHED_TICK_NS = 64
 U32_MAX = 0xFFFFFFFF
+#: Prebuilt step batches number their messages from here (acked requests count up from 1).
+BATCH_SEQ_BASE = 0x80000000
 
 _NLMSGHDR = struct.Struct("=IHHII")
 _TCMSG = struct.Struct("=BxxxiIII")
@@ -270,20 +272,14 @@ class RtnlSocket:
         self._sock.sendall(self._numbered(requests, first))
         self._collect(first, requests, ignore)
 
-    def reserve(self, count: int) -> int:
-        """Reserve ``count`` sequence numbers for a prebuilt batch; returns the first."""
-        first = self._seq + 1
-        self._seq += count
-        return first
+    def send_batch(self, payload: bytes, describe: Callable[[int], What]) -> None:
+        """Send a prebuilt batch (numbered by the caller, no ACKs asked) in one ``sendmsg``.
 
-    def send_batch(
-        self, payload: bytes, first: int, count: int, describe: Callable[[int], What]
-    ) -> None:
-        """Send a prebuilt, numbered batch (no ACKs asked) in one ``sendmsg``; raise on error.
-
-        ``describe(i)`` names the i-th message of the batch if the kernel refuses it.
+        rtnetlink handles every message synchronously inside ``sendmsg``; the kernel reports
+        failures even unasked, so a non-blocking drain afterwards finds them all and success
+        costs no read. ``describe(seq)`` names a refused message.
         """
-        if not count:
+        if not payload:
             return
         self._sock.sendall(payload)
         failure = None
@@ -292,49 +288,25 @@ class RtnlSocket:
                 data = self._sock.recv(1 << 16, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 break
-            failure = failure or self._batch_error(data, first, count, describe)
+            failure = failure or self._batch_error(data, describe)
         if failure is not None:
             raise failure
 
     @staticmethod
-    def _batch_error(
-        data: bytes, first: int, count: int, describe: Callable[[int], What]
-    ) -> NetlinkError | None:
+    def _batch_error(data: bytes, describe: Callable[[int], What]) -> NetlinkError | None:
         offset = 0
         while offset + _NLMSGHDR.size <= len(data):
             length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
             if length < _NLMSGHDR.size:
                 raise NetlinkError(errno.EPROTO, "malformed netlink reply")
             (code,) = struct.unpack_from("=i", data, offset + 16) if kind == NLMSG_ERROR else (0,)
-            if code and first <= seq < first + count:
+            if code:
                 detail = ""
                 if flags & NLM_F_ACK_TLVS:
                     detail = _ext_ack_text(data[offset : offset + length], 36)
-                return NetlinkError(-code, describe(seq - first), detail)
+                return NetlinkError(-code, describe(seq), detail)
             offset += (length + 3) & ~3
         return None
-
-    def send_unacked(self, requests: Sequence[Request]) -> None:
-        """Send requests built without NLM_F_ACK in one ``sendmsg``; raise on any error.
-
-        rtnetlink handles a request synchronously inside ``sendmsg``, so when it returns every
-        error (the kernel reports failures even unasked) is already queued: a non-blocking
-        drain finds them, and success costs no read at all.
-        """
-        if not requests:
-            return
-        first = self._seq + 1
-        self._seq += len(requests)
-        self._sock.sendall(self._numbered(requests, first))
-        failure = None
-        while True:
-            try:
-                data = self._sock.recv(1 << 16, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                break
-            failure = failure or self._first_error(data, first, requests, frozenset())[1]
-        if failure is not None:
-            raise failure
 
     @staticmethod
     def _numbered(requests: Sequence[Request], first: int) -> bytes:

@@ -36,11 +36,15 @@ from channel.shaper.base import (
     ShaperError,
     run_in_netns,
 )
-from channel.shaper.batch import CUT_ROW, htb_class_batch, update_entries
-from channel.shaper.netlink import RtnlSocket, ifindex_in
-from channel.shaper.wire import CONTROL_BUFFER, UPDATE_HEAD
+from channel.shaper.batch import CUT_ROW, HTB_CLASS, htb_class_batch, many_entries, update_entries
+from channel.shaper.netem import CLASS_BASE
+from channel.shaper.netlink import BATCH_SEQ_BASE, RtnlSocket, ifindex_in
+from channel.shaper.step import Changes
+from channel.shaper.wire import CONTROL_BUFFER, MANY_HEAD, UPDATE_HEAD
 
 QUEUE_NUM = 7301
+#: Scheduler rows per control message (18 bytes each: well inside its 1 MiB receive buffer).
+MANY_PER_MESSAGE = 32_768
 SO_SNDBUFFORCE = 32
 
 
@@ -110,6 +114,13 @@ class SchedulerClient:
         """Hand the scheduler ``count`` packed table rows (``wire.ENTRY``); never waits."""
         self._seq += 1
         self._send(UPDATE_HEAD.pack(b"U", slot, self._seq, count) + entries)
+
+    def update_many(self, slots: np.ndarray, ips: np.ndarray, rows: np.ndarray) -> None:
+        """One step's rows for many senders, in as few messages as fit; never waits."""
+        for start in range(0, len(rows), MANY_PER_MESSAGE):
+            part = slice(start, start + MANY_PER_MESSAGE)
+            entries = many_entries(slots[part], ips[part], rows[part])
+            self._send(MANY_HEAD.pack(b"M", len(rows[part])) + entries)
 
     def fence(self, timeout_s: float) -> None:
         self._seq += 1
@@ -191,20 +202,28 @@ class NfqueueShaper(KernelShaper):
         if slot is not None and self._scheduler is not None:
             self._scheduler.detach(slot)
 
-    def _program(self, att: Attachment, idx: np.ndarray, q: np.ndarray) -> None:
-        """Delay/jitter/loss to the scheduler; only live pairs whose rate moved touch HTB."""
-        self.scheduler.update(self._slots[att.node_id], update_entries(att.ips[idx], q), len(idx))
-        moved = (q[:, 0] == 0) & (q[:, 1] != att.htb_rate[idx])
-        if moved.any():
-            rate_idx, rates = idx[moved], q[moved, 1]
-            first = att.rtnl.reserve(len(rate_idx))
-            payload = htb_class_batch(att.ifindex, att.classids[rate_idx], rates, first)
+    def _program(self, changes: Changes) -> None:
+        """Delay/jitter/loss: one scheduler message for the step; moved live rates: HTB."""
+        slots = np.array([self._slots[a.node_id] for a in changes.atts], dtype=np.int64)
+        ips = changes.gather([a.ips for a in changes.atts])
+        self.scheduler.update_many(slots[changes.owner], ips, changes.rows)
+        old = changes.gather([a.htb_rate for a in changes.atts])
+        moved = (changes.rows[:, 0] == 0) & (changes.rows[:, 1] != old)
+        if not moved.any():
+            return
+        ifindex = np.array([a.ifindex for a in changes.atts], dtype=np.int64)
+        m_owner, m_peer = changes.owner[moved], changes.peer[moved]
+        m_rates = changes.rows[moved, 1]
+        htb = htb_class_batch(ifindex[m_owner], CLASS_BASE + m_peer + 1, m_rates, BATCH_SEQ_BASE)
+        edges, size = changes.bounds(m_owner), HTB_CLASS.itemsize
+        for k in np.flatnonzero(np.diff(edges)):
+            att, h0, h1 = changes.atts[k], int(edges[k]), int(edges[k + 1])
 
-            def describe(i: int) -> tuple[str, ...]:
-                return ("change htb class of peer", att.peer_ids[rate_idx[i]])
+            def describe(seq: int, att: Attachment = att) -> tuple[str, ...]:
+                return ("change htb class of peer", att.peer_ids[m_peer[seq - BATCH_SEQ_BASE]])
 
-            self._send_batch(att, payload, first, len(rate_idx), describe)
-            att.htb_rate[rate_idx] = rates
+            self._send_batch(att, htb[h0 * size : h1 * size], describe)
+            att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]
 
     def flush(self, timeout_s: float = 1.0) -> None:
         if self._scheduler is not None:

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from channel.shaper.wire import CONTROL_BUFFER, decode_update
+from channel.shaper.wire import CONTROL_BUFFER, decode_many, decode_update
 
 PPM = 1_000_000
 #: Packets a queue may hold in the kernel while the scheduler delays them.
@@ -103,6 +103,19 @@ class DelayLine:
             if old is not None:
                 state.last_release = old.last_release
             table[ip] = state
+
+    def update_many(self, entries: Iterable[tuple[int, bytes, int, int, int]]) -> None:
+        """``update`` for entries of several slots (slot, ip, loss_ppm, delay_us, jitter_us)."""
+        pairs = self.pairs
+        for slot, ip, loss_ppm, delay_us, jitter_us in entries:
+            table = pairs.get(slot)
+            if table is None:
+                continue
+            old = table.get(ip)
+            if old is None:
+                table[ip] = PairState(loss_ppm, delay_us / 1e6, jitter_us / 1e6)
+            else:
+                old.loss_ppm, old.delay_s, old.jitter_s = loss_ppm, delay_us / 1e6, jitter_us / 1e6
 
     def admit(self, slot: int, dst: bytes, now: float) -> float | None:
         """Release time of a packet from ``slot`` to ``dst`` arriving at ``now``; None: drop."""
@@ -204,7 +217,9 @@ class Scheduler:
         op = message[:1]
         if not op:
             return False
-        if op == b"U":
+        if op == b"M":
+            self.line.update_many(decode_many(message))
+        elif op == b"U":
             slot, _, entries = decode_update(message)
             if slot in self.line.pairs:
                 self.line.update(slot, entries)

@@ -3,7 +3,9 @@
 SOCK_SEQPACKET, one message per datagram, big-endian:
 ``A slot:u16 queue:u16 path`` → ``a slot:u16 error``; ``U slot:u16 seq:u32 n:u16`` + n ×
 ``ip:4s loss_ppm:u32 delay_us:u32 jitter_us:u32``; ``D slot:u16`` → ``d slot:u16 error``;
-``S seq:u32`` → ``s seq:u32`` (a fence: sent after everything before it was applied);
+``M count:u32`` + count × ``slot:u16 ip:4s loss_ppm:u32 delay_us:u32 jitter_us:u32`` (a
+whole step, every sender); ``S seq:u32`` → ``s seq:u32`` (a fence: sent after everything
+before it was applied);
 ``T`` → ``t json`` (counters). EOF on the control socket ends the process.
 """
 
@@ -16,6 +18,10 @@ UPDATE_HEAD = struct.Struct("!cHIH")
 CONTROL_BUFFER = 16 << 20
 
 Entry = tuple[bytes, int, int, int]
+#: ``M count:u32`` + count × ``slot:u16 ip:4s loss_ppm:u32 delay_us:u32 jitter_us:u32``: one
+#: step's changes for every sender in one message.
+MANY_HEAD = struct.Struct("!cI")
+MANY_ENTRY = struct.Struct("!H4sIII")
 
 
 def encode_update(slot: int, seq: int, entries: list[Entry]) -> bytes:
@@ -31,3 +37,11 @@ def decode_update(message: bytes) -> tuple[int, int, list[Entry]]:
     if len(body) != n * ENTRY.size:
         raise ValueError(f"update for slot {slot}: {n} entries but {len(body)} bytes")
     return slot, seq, list(ENTRY.iter_unpack(body))
+
+
+def decode_many(message: bytes) -> list[tuple[int, bytes, int, int, int]]:
+    _, n = MANY_HEAD.unpack_from(message)
+    body = memoryview(message)[MANY_HEAD.size :]
+    if len(body) != n * MANY_ENTRY.size:
+        raise ValueError(f"step update: {n} entries but {len(body)} bytes")
+    return list(MANY_ENTRY.iter_unpack(body))

@@ -35,12 +35,8 @@ class FakeRtnl:
     def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
         self.batches.append(list(requests))
 
-    def reserve(self, count: int) -> int:
-        return 1
-
-    def send_batch(self, payload: bytes, first: int, count: int, describe: object) -> None:
+    def send_batch(self, payload: bytes, describe: object) -> None:
         requests = split(payload)
-        assert len(requests) == count
         assert not any(flags_of(r) & NLM_F_ACK for r in requests), "step path waits for no ACK"
         self.batches.append(requests)
 
@@ -90,6 +86,14 @@ class FakeScheduler:
         rows = list(ENTRY.iter_unpack(entries))
         assert len(rows) == count
         self.updates.append((slot, rows))
+
+    def update_many(self, slots: np.ndarray, ips: np.ndarray, rows: np.ndarray) -> None:
+        (slot,) = set(slots.tolist())  # these tests attach one sender
+        entries = [
+            (bytes(ip).ljust(4, b"\0"), int(r[4]), int(r[2]), int(r[3]))
+            for ip, r in zip(ips, rows, strict=True)
+        ]
+        self.updates.append((slot, entries))
 
     def fence(self, timeout_s: float) -> None:
         self.fenced += 1

@@ -88,3 +88,24 @@ def test_update_entries_use_the_wire_layout() -> None:
     assert batch.update_entries(ips, rows) == ENTRY.pack(
         bytes([10, 0, 0, 2]), 100_000, 20_000, 0
     ) + ENTRY.pack(bytes([10, 0, 0, 3]), 1_000_000, 0, 0)
+
+
+def test_step_message_reaches_each_senders_table() -> None:
+    from channel.shaper.scheduler import DelayLine
+    from channel.shaper.wire import MANY_HEAD, decode_many
+
+    rows = batch.quantise_arrays(
+        np.array([0.1, 0.0, 1.0]), np.array([20.0, 5.0, 0.0]), np.zeros(3), np.full(3, 1e6)
+    )
+    ips = np.array([bytes([10, 0, 0, 2]), bytes([10, 0, 0, 3]), bytes([10, 0, 0, 2])], dtype="S4")
+    slots = np.array([0, 0, 1])
+    message = MANY_HEAD.pack(b"M", 3) + batch.many_entries(slots, ips, rows)
+    line = DelayLine(np.random.default_rng(0))
+    line.add_slot(0)
+    line.add_slot(1)
+    line.update_many(decode_many(message))
+    assert line.pairs[0][bytes([10, 0, 0, 3])].delay_s == pytest.approx(0.005)
+    assert line.pairs[0][bytes([10, 0, 0, 2])].loss_ppm == 100_000
+    assert line.pairs[1][bytes([10, 0, 0, 2])].loss_ppm == 1_000_000  # same ip, other sender
+    with pytest.raises(ValueError, match="3 entries"):
+        decode_many(message[:-2])
