@@ -23,7 +23,9 @@ How the pieces map onto ``../shared/QOMET_MODEL.md``:
   its Pr at r (same shadowing draw) plus the adjacent-channel attenuation A(Δch). The wanted
   transmitter never interferes with itself (QOMET v2 could count it through its other links).
 
-"Connected" is defined once, in :func:`connected`.
+Static per-pair arrays (who can talk, the position-free part of Pr, table offsets, the
+interference attenuation) are built once by :mod:`channel.pairs`. "Connected" is defined once,
+in :func:`connected`.
 """
 
 from __future__ import annotations
@@ -35,34 +37,26 @@ from dataclasses import dataclass
 import numpy as np
 
 from channel.deltaq import NO_LINK, DeltaQ
+from channel.pairs import build_pair_tables
 from channel.radio import (
-    ADAPTERS,
     ARF_DOWN,
     ARF_KEEP,
     ARF_UP,
-    FREQUENCY_A,
-    FREQUENCY_BG,
     INITIAL_RATE_ITERATIONS,
     MAX_ERROR_RATE,
     MAX_RATES,
     MIN_DISTANCE_M,
-    SPEED_OF_LIGHT,
     STANDARD_NOISE_DBM,
-    STANDARD_ORDER,
-    SUBCARRIER_SPACING_HZ,
     Compat,
     Environment,
     Profile,
     Radio,
-    Standard,
     build_rate_tables,
-    free_space_loss_db,
 )
 
 #: A pair is connected while its loss rate at the lowest rate of its standard stays below this.
 CONNECTED_MAX_LOSS = 0.01
 
-_ADAPTER_NAMES = tuple(sorted(ADAPTERS))
 _DOPPLER_K = 10.0 / (3.0 * math.log(10.0))
 _DOWN_FER = math.sqrt(ARF_DOWN)
 _UP_FER = min(1.0 - ARF_UP ** 0.1, _DOWN_FER)
@@ -127,23 +121,6 @@ def connected(quality: PairQuality, max_loss: float = CONNECTED_MAX_LOSS) -> np.
     return quality.loss_lowest_rate < max_loss
 
 
-def channel_attenuation_db(delta: np.ndarray, ofdm: np.ndarray) -> np.ndarray:
-    """Adjacent-channel attenuation A(Δch) for DSSS or OFDM interferers (QOMET §7)."""
-    d = np.abs(delta).astype(float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dsss = np.select(
-            [d == 0, d <= 4, d <= 8],
-            [0.0, 10 * np.log10((22 - 5 * d) / 22), 10 * np.log10((44 - 5 * d) / 44) - 30],
-            -50.0,
-        )
-        ofdm_att = np.select(
-            [d == 0, d <= 3, d <= 7],
-            [0.0, 10 * np.log10((18 - 5 * d) / 18), 10 * np.log10((40 - 5 * d) / 40) - 28],
-            -40.0,
-        )
-    return np.where(ofdm, ofdm_att, dsss)
-
-
 def _polynomial(coefficients: list, x: np.ndarray) -> np.ndarray:
     """Σ c_i·x^i by Horner's rule; coefficients low to high, scalars or arrays like x."""
     acc = x * coefficients[-1]
@@ -175,98 +152,12 @@ class WlanModel:
         self.interference = interference
         self.tables = build_rate_tables(packet_size, compat, rts_threshold)
         self.n = len(self.radios)
-        self._build_pairs()
-        self._build_interference()
-        self._rate: np.ndarray | None = None
-
-    # ------------------------------------------------------------------ static pair tables
-    def _build_pairs(self) -> None:
-        n, env = self.n, self.environment
-        std = np.array([STANDARD_ORDER.index(r.standard) for r in self.radios])
-        band_a = std == STANDARD_ORDER.index(Standard.A)
-        chan = np.array([r.channel for r in self.radios])
-        pt = np.array([r.pt_dbm for r in self.radios], dtype=float)
-        gain = np.array([r.antenna_gain_dbi for r in self.radios], dtype=float)
-        adapter = np.array([_ADAPTER_NAMES.index(r.adapter) for r in self.radios])
-        # b and g talk at b rates; a talks only to a; radios on different channels don't talk
-        pair_std = np.where(std[:, None] == std[None, :], std[:, None], 0)
-        valid = (band_a[:, None] == band_a[None, :]) & (chan[:, None] == chan[None, :])
-        np.fill_diagonal(valid, False)
-        fsl = np.where(band_a, free_space_loss_db(FREQUENCY_A), free_space_loss_db(FREQUENCY_BG))
-        base = (pt - fsl + gain)[:, None] + gain[None, :] - env.wall_db
-        side = adapter[:, None] if self.compat.adapter_of_transmitter else adapter[None, :]
-        self._std_node, self._band_a = std, band_a
-        self._chan, self._adapter_node = chan, adapter
-        self._valid = valid.ravel()
-        self._invalid_idx = np.flatnonzero(~self._valid)
-        self._pair_std = pair_std.ravel()
-        self._base_pr = base.ravel()
-        self._adapter_pair = np.broadcast_to(side, (n, n)).ravel()
-        self._internal = np.add.outer(
-            [r.internal_delay_ms for r in self.radios], [r.internal_delay_ms for r in self.radios]
-        ).ravel()
-        freq = np.where(band_a, FREQUENCY_A, FREQUENCY_BG)
-        # Doppler: x = π·f_D/Δf_sub with f_D = v·f/c, so x = v·(π·f/(c·Δf_sub))
-        per_speed = math.pi * freq / (SPEED_OF_LIGHT * SUBCARRIER_SPACING_HZ)
-        self._doppler_x = np.broadcast_to(per_speed[:, None], (n, n)).ravel()
-        self._std_code = self._pair_std * MAX_RATES
-        # thresholds as one flat table: [adapter, standard, rate]
-        th = np.full((len(_ADAPTER_NAMES), len(STANDARD_ORDER), MAX_RATES), np.inf)
-        for a, name in enumerate(_ADAPTER_NAMES):
-            for s, standard in enumerate(STANDARD_ORDER):
-                values = ADAPTERS[name].get(standard)
-                if values is not None:
-                    th[a, s, : len(values)] = np.asarray(values, dtype=np.float32)
-        self._th_flat = th.ravel()
-        self._ad_code = self._adapter_pair * (len(STANDARD_ORDER) * MAX_RATES)
-        self._top = self.tables.top[self._pair_std]
-        self._lowest_th = self._th_flat[self._ad_code + self._std_code]
-        self._is_g = self._pair_std == STANDARD_ORDER.index(Standard.G)
-        self._profile = np.select(
-            [self._pair_std == 0, self._is_g], [int(Profile.B), int(Profile.G)], int(Profile.A)
-        )
-        possible = {int(p) for p in np.unique(self._profile[self._valid])}
-        if self._is_g.any() and (std == STANDARD_ORDER.index(Standard.B)).any():
-            possible.add(int(Profile.G_COMPAT))
-        self._compat_possible = int(Profile.G_COMPAT) in possible
-        b_index = STANDARD_ORDER.index(Standard.B)
-        self._any_ofdm = bool((self._pair_std[self._valid] != b_index).any())
-        self._single_profile = possible.pop() if len(possible) == 1 else None
-        # ln c_k + Th_k + 100 per [adapter, standard, rate]: F_ref = exp(table − SNR)
-        with np.errstate(invalid="ignore"):
-            table = th + self.tables.log_c[None, :, :] - STANDARD_NOISE_DBM
-        self._fer_table = np.where(np.isfinite(table), table, -np.inf).ravel()
-        self._pair_off = self._ad_code + self._std_code  # + rate index → entry of the tables
-        tables_shape = th.shape
-        self._size_table = np.broadcast_to(self.tables.size_factor, tables_shape).ravel()
-        self._ofdm_table = np.broadcast_to(self.tables.ofdm, tables_shape).ravel()
-        used = self.tables.size_factor[np.unique(self._pair_std[self._valid])]
-        used = used[self.tables.rates[np.unique(self._pair_std[self._valid])] > 0]
-        self._uniform_m = float(used[0]) if used.size and np.all(used == used[0]) else None
+        self._p = build_pair_tables(self.radios, environment, compat, self.tables, interference)
         codes = np.arange(len(Profile) * MAX_RATES)
         self._capped: tuple[np.ndarray, ...] | None = None
         with np.errstate(divide="ignore", invalid="ignore"):
             self._capped = self._mac(np.full(codes.shape, MAX_ERROR_RATE), codes)
-
-    def _build_interference(self) -> None:
-        """Static part of §7: A(Δch) per (interferer, receiver) and the threshold groups."""
-        n = self.n
-        ofdm_source = self._std_node != STANDARD_ORDER.index(Standard.B)
-        delta = self._chan[:, None] - self._chan[None, :]
-        att = channel_attenuation_db(delta, ofdm_source[:, None])
-        same_band = self._band_a[:, None] == self._band_a[None, :]
-        att = np.where(same_band, att, -np.inf)
-        np.fill_diagonal(att, -np.inf)
-        self._att = att
-        self._is_b_node = self._std_node == STANDARD_ORDER.index(Standard.B)
-        thresholds = np.unique(self._lowest_th[self._valid]) if self._valid.any() else np.zeros(1)
-        self._groups = thresholds
-        self._group_pair = np.searchsorted(thresholds, self._lowest_th).clip(0, len(thresholds) - 1)
-        self._noise_mw = 10.0 ** (self.environment.noise_dbm / 10.0)
-        c = np.arange(n, dtype=float) + 1.0  # Gupta: delay × sqrt(c·log2 c), c = concurrent + 1
-        self._scale_table = np.sqrt(c * np.log2(c)) if self.interference else None
-        if self._scale_table is not None:
-            self._scale_table[0] = 1.0
+        self._rate: np.ndarray | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -284,7 +175,7 @@ class WlanModel:
         if rate.shape != (self.n, self.n) or not np.issubdtype(rate.dtype, np.integer):
             raise ValueError(f"rates must be an integer array of shape ({self.n}, {self.n})")
         flat = rate.astype(np.int64).ravel()
-        if (flat < 0).any() or (flat > self._top).any():
+        if (flat < 0).any() or (flat > self._p.top).any():
             raise ValueError("a rate index is outside its pair's rate ladder")
         self._rate = flat.copy()
 
@@ -309,7 +200,10 @@ class WlanModel:
         pr = self._received_power(distance, rng)
         snr, concurrent, compat_g = self._snr(pr)
         doppler = self._doppler(pos, velocities, distance, snr)
-        profile = np.where(self._is_g & compat_g, int(Profile.G_COMPAT), self._profile)
+        if self._p.compat_possible:
+            profile = np.where(self._p.is_g & compat_g, int(Profile.G_COMPAT), self._p.profile)
+        else:
+            profile = self._p.profile
         if self._rate is None:
             self._rate = self._converge(np.zeros(self.n * self.n, dtype=np.int64), snr, doppler)
         rate = self._rate
@@ -336,7 +230,7 @@ class WlanModel:
 
     def _received_power(self, distance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         env = self.environment
-        pr = self._base_pr - (10.0 * env.alpha) * np.log10(distance)
+        pr = self._p.base_pr - (10.0 * env.alpha) * np.log10(distance)
         if env.sigma_db > 0:
             if rng is None:
                 raise ValueError("sigma > 0: pass a numpy Generator for the shadowing")
@@ -351,34 +245,34 @@ class WlanModel:
             zeros = np.zeros(n_pairs, dtype=np.int64)
             return pr - n_eff, zeros, zeros.astype(bool)
         n = self.n
-        p_int = pr.reshape(n, n) + self._att  # [interferer, receiver]
+        p_int = pr.reshape(n, n) + self._p.att  # [interferer, receiver]
         p_mw = np.exp(p_int * (math.log(10.0) / 10.0))
         noise_int = np.empty((n, n))
         concurrent = np.empty((n, n), dtype=np.int64)
-        b_concurrent = np.zeros((n, n), dtype=np.int64) if self._compat_possible else None
-        for g, theta in enumerate(self._groups):
+        b_concurrent = np.zeros((n, n), dtype=np.int64) if self._p.compat_possible else None
+        for g, theta in enumerate(self._p.groups):
             above = p_int >= theta  # counts as a concurrent station, else as noise
             below_mw = np.where(above, 0.0, p_mw)
             below_sum = below_mw.sum(axis=0)
             count = np.count_nonzero(above, axis=0)
             # pair (t, r): everything at r minus t's own term
-            if len(self._groups) == 1:
+            if len(self._p.groups) == 1:
                 np.subtract(below_sum, below_mw, out=noise_int)
                 np.subtract(count, above, out=concurrent)
             else:
-                sel = self._group_pair.reshape(n, n) == g
+                sel = self._p.group_pair.reshape(n, n) == g
                 noise_int[sel] = (below_sum[None, :] - below_mw)[sel]
                 concurrent[sel] = (count[None, :] - above)[sel]
             if b_concurrent is not None:
-                above_b = above & self._is_b_node[:, None]
+                above_b = above & self._p.is_b_node[:, None]
                 b_g = np.count_nonzero(above_b, axis=0)[None, :] - above_b
-                sel = True if len(self._groups) == 1 else self._group_pair.reshape(n, n) == g
+                sel = True if len(self._p.groups) == 1 else self._p.group_pair.reshape(n, n) == g
                 b_concurrent = np.where(sel, b_g, b_concurrent)
         noise_int = noise_int.ravel()
         concurrent = concurrent.ravel()
         compat_g = (b_concurrent.ravel() > 0 if b_concurrent is not None
                     else np.zeros(n * n, dtype=bool))
-        total = self._noise_mw + np.maximum(noise_int, 0.0)
+        total = self._p.noise_mw + np.maximum(noise_int, 0.0)
         n_eff = np.maximum(10.0 * np.log10(total), STANDARD_NOISE_DBM)
         return pr - n_eff, concurrent, compat_g
 
@@ -386,14 +280,14 @@ class WlanModel:
         self, pos: np.ndarray, velocities: np.ndarray | None, distance: np.ndarray, snr: np.ndarray
     ) -> np.ndarray | None:
         """SNR loss (dB) on OFDM rates from the radial relative speed, or None if not needed."""
-        if velocities is None or not self._any_ofdm:
+        if velocities is None or not self._p.any_ofdm:
             return None
         vel = self._check_xyz(velocities, "velocities")
         radial = np.zeros((self.n, self.n))
         for c in range(min(pos.shape[1], vel.shape[1])):
             radial += (pos[None, :, c] - pos[:, None, c]) * (vel[None, :, c] - vel[:, None, c])
         speed = np.abs(radial.ravel()) / distance
-        x = speed * self._doppler_x
+        x = speed * self._p.doppler_x
         return np.where(snr > 0, _DOPPLER_K * x * x * snr, 0.0)
 
     def _fer(
@@ -404,15 +298,15 @@ class WlanModel:
         idx: np.ndarray | None = None,
     ) -> np.ndarray:
         """FER of the pairs ``idx`` (all when None) at rate indices ``rate`` (same length)."""
-        index = (self._pair_off if idx is None else self._pair_off[idx]) + rate
+        index = (self._p.pair_off if idx is None else self._p.pair_off[idx]) + rate
         s = snr if idx is None else snr[idx]
         if doppler is not None:
             d = doppler if idx is None else doppler[idx]
-            s = s - np.where(self._ofdm_table.take(index), d, 0.0)
-        f = self._fer_table.take(index)
+            s = s - np.where(self._p.ofdm_table.take(index), d, 0.0)
+        f = self._p.fer_table.take(index)
         f -= s
         np.exp(f, out=f)  # F_ref
-        m = self._uniform_m if self._uniform_m is not None else self._size_table.take(index)
+        m = self._p.uniform_m if self._p.uniform_m is not None else self._p.size_table.take(index)
         if self.compat is Compat.QOMET_1_3:
             f *= m
         elif self.compat is Compat.QOMET_2_1:  # integer exponent; F_ref ≤ 1 keeps the base ≥ 0
@@ -424,7 +318,9 @@ class WlanModel:
             f *= m
             np.expm1(f, out=f)
             np.negative(f, out=f)
-        return np.clip(f, 0.0, MAX_ERROR_RATE, out=f)
+        if self.compat is Compat.QOMET_2_1:
+            np.maximum(f, 0.0, out=f)
+        return np.minimum(f, MAX_ERROR_RATE, out=f)
 
     def _adapt(
         self, rate: np.ndarray, fer: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
@@ -434,16 +330,17 @@ class WlanModel:
         # F² > 0.5 ⇔ F > √0.5 and (1 − F)^10 > 0.5 ⇔ F < 1 − 0.5^(1/10): compare F directly
         # (rates of pairs that cannot talk are never used: their ΔQ is cut)
         down = np.flatnonzero((fer > _DOWN_FER) & (rate > 0))
-        up = np.flatnonzero((fer < _UP_FER) & (rate < self._top))
+        up = np.flatnonzero((fer < _UP_FER) & (rate < self._p.top))
         if up.size:
             f_next = self._fer(rate[up] + 1, snr, doppler, up)
             new[up[f_next < ARF_KEEP]] += 1
         if down.size:  # step down to the highest lower rate with F² < 0.5, else the lowest
-            ladder = np.arange(MAX_RATES)
-            f_low = self._fer(np.tile(ladder, down.size), snr, doppler, np.repeat(down, MAX_RATES))
-            f_low = f_low.reshape(down.size, MAX_RATES)
+            width = self._p.ladder
+            ladder = np.arange(width)
+            f_low = self._fer(np.tile(ladder, down.size), snr, doppler, np.repeat(down, width))
+            f_low = f_low.reshape(down.size, width)
             ok = (f_low * f_low < ARF_DOWN) & (ladder[None, :] < rate[down][:, None])
-            highest = MAX_RATES - 1 - np.argmax(ok[:, ::-1], axis=1)
+            highest = width - 1 - np.argmax(ok[:, ::-1], axis=1)
             new[down] = np.where(ok.any(axis=1), highest, 0)
         return new
 
@@ -471,41 +368,50 @@ class WlanModel:
     ) -> PairQuality:
         """MAC-level ΔQ (§4, §6) at the current rates, plus the lowest-rate loss."""
         t = self.tables
-        code = profile * MAX_RATES + rate
-        live = np.flatnonzero(fer < MAX_ERROR_RATE)
-        if 2 * live.size >= fer.shape[0]:  # mostly in range: compute every pair
-            num_retr, loss, d_avg, j_avg, _ = self._mac(fer, code)
-        else:  # mostly capped (out of range): their ΔQ only depends on (profile, rate)
-            num_retr, loss, d_avg, j_avg = (table.take(code) for table in self._capped[:4])
-            if live.size:
-                for out, values in zip((num_retr, loss, d_avg, j_avg),
-                                       self._mac(fer[live], code[live])[:4], strict=True):
-                    out[live] = values
-        if self._scale_table is not None and concurrent.any():
-            scale = self._scale_table.take(concurrent) / 1000.0
+        num_retr, loss, d_avg, j_avg = self._mac_all(fer, profile * MAX_RATES + rate)
+        if self._p.scale_table is not None and concurrent.any():
+            scale = self._p.scale_table.take(concurrent) / 1000.0
             variable_ms, jitter_ms = d_avg * scale, j_avg * scale
         else:
             variable_ms, jitter_ms = d_avg / 1000.0, j_avg / 1000.0
-        lowest = loss.copy()
-        above_lowest = np.flatnonzero(rate)
-        if above_lowest.size:
-            zeros = np.zeros(above_lowest.size, dtype=rate.dtype)
-            lowest[above_lowest] = self._fer(zeros, snr, doppler, above_lowest) ** t.transmissions
         arrays = {
             "distance": distance,
             "pr": pr,
             "snr": snr,
             "fer": fer,
             "num_retr": num_retr,
-            "op_rate": t.rates.ravel().take(self._std_code + rate),
+            "op_rate": t.rates.ravel().take(self._p.std_code + rate),
             "loss": loss,
-            "delay_ms": self._internal + variable_ms,
+            "delay_ms": self._p.internal_ms + variable_ms,
             "jitter_ms": jitter_ms,
             "bandwidth_bps": (self.packet_size * 8e3) / variable_ms,
-            "loss_lowest_rate": lowest,
+            "loss_lowest_rate": self._lowest_rate_loss(loss, rate, snr, doppler),
             "concurrent": concurrent,
         }
         return self._cut_invalid(arrays)
+
+    def _mac_all(self, fer: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:
+        """:meth:`_mac` for every pair, from tables for pairs at the FER cap when most are."""
+        live = np.flatnonzero(fer < MAX_ERROR_RATE)
+        if 2 * live.size >= fer.shape[0]:  # mostly in range: compute every pair
+            return self._mac(fer, code)[:4]
+        # mostly out of range: a capped pair's ΔQ only depends on (profile, rate)
+        outputs = tuple(table.take(code) for table in self._capped[:4])
+        if live.size:
+            for out, values in zip(outputs, self._mac(fer[live], code[live])[:4], strict=True):
+                out[live] = values
+        return outputs
+
+    def _lowest_rate_loss(
+        self, loss: np.ndarray, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
+    ) -> np.ndarray:
+        """Loss rate every pair would have at its lowest rate (what :func:`connected` tests)."""
+        lowest = loss.copy()
+        above = np.flatnonzero(rate)
+        if above.size:
+            zeros = np.zeros(above.size, dtype=rate.dtype)
+            lowest[above] = self._fer(zeros, snr, doppler, above) ** self.tables.transmissions
+        return lowest
 
     def _mac(self, fer: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:
         """Retransmissions, loss, D_avg and J_avg (µs), and Σ|D_i − D_avg|F^i, at FER ``fer``.
@@ -515,7 +421,7 @@ class WlanModel:
         """
         t = self.tables
         n_tx, r = t.transmissions, t.transmissions - 1
-        single = self._single_profile
+        single = self._p.single_profile
         if single is None:
             profile = code // MAX_RATES
             backoff = [t.backoff_us[:, i].take(profile) for i in range(n_tx)]
@@ -572,7 +478,7 @@ class WlanModel:
         cut = {"pr": -np.inf, "snr": -np.inf, "fer": 1.0, "num_retr": 0.0, "op_rate": 0.0,
                "loss": 1.0, "delay_ms": 0.0, "jitter_ms": 0.0, "bandwidth_bps": 0.0,
                "loss_lowest_rate": 1.0, "concurrent": 0}
-        idx = self._invalid_idx
+        idx = self._p.invalid_idx
         shaped = {}
         for name, values in arrays.items():
             if idx.size and name in cut:

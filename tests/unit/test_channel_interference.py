@@ -8,7 +8,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from channel.model import WlanModel, channel_attenuation_db
+from channel.model import WlanModel
+from channel.pairs import channel_attenuation_db
 from channel.radio import (
     ADAPTERS,
     FREQUENCY_A,
