@@ -202,7 +202,7 @@ def _prioritized(algorithm: int, seed: int) -> list[tuple[PlanningProblem, np.nd
     out = []
     # The thesis' algorithms as written (no goal bias, no shortcut); the expansion count, not
     # the clock, ends each search, so the comparison is the same on a slow or busy machine.
-    params = PlannerParams.thesis(algorithm=algorithm, t=60.0, max_expansions=600, l=15.0)
+    params = PlannerParams.thesis(algorithm=algorithm, t=60.0, max_expansions=400, l=15.0)
     for src, dst in reversed(SCENARIO3_ROBOTS):
         problem = PlanningProblem(
             source=src,

@@ -30,6 +30,8 @@ from robot.planner.trajectory import Trajectory
 
 Array = NDArray[np.float64]
 
+#: Pieces of a moving obstacle shorter than this (seconds) are jumps, not motion.
+_JUMP_S = 1e-9
 #: Batches up to this many edges use obstacle columns tiled once, up front.
 _TILED = 64
 
@@ -84,7 +86,7 @@ def _pieces(moving: Sequence[MovingDisc], reach_extra: float) -> _Pieces:
         t_first, x_first, y_first = w[0]
         rows.append((-np.inf, t_first, t_first, x_first, y_first, 0.0, 0.0, r))
         for (ta, xa, ya), (tb, xb, yb) in itertools.pairwise(w):
-            if tb > ta:
+            if tb - ta > _JUMP_S:  # a shorter piece is a jump: its ends are covered anyway
                 rows.append((ta, tb, ta, xa, ya, (xb - xa) / (tb - ta), (yb - ya) / (tb - ta), r))
         if not obstacle.leaves_on_arrival:
             t_last, x_last, y_last = w[-1]
@@ -223,7 +225,7 @@ class CollisionWorld:
         uu = np.maximum(ux * ux + uy * uy, 1e-300)  # a zero-length edge gives s = 0 below
         s = np.minimum(np.maximum((rx * ux + ry * uy) / uu, 0.0), 1.0)
         dx, dy = rx - s * ux, ry - s * uy
-        hit = dx * dx + dy * dy < reach2
+        hit = ~(dx * dx + dy * dy >= reach2)  # NaN (from absurd inputs) counts as a hit
         return ~hit.reshape(len(p0), n_obs).any(axis=1)
 
     def _moving_free(self, p0: Array, ta: Array, p1: Array, tb: Array) -> NDArray[np.bool_]:
@@ -254,7 +256,7 @@ class CollisionWorld:
         t_star = np.divide(-(dx * dvx + dy * dvy), a, out=np.zeros_like(a), where=a > 0)
         t_star = np.minimum(np.maximum(t_star, 0.0), length)
         cx, cy = dx + dvx * t_star, dy + dvy * t_star
-        hit = cx * cx + cy * cy < c.reach2[m]
+        hit = ~(cx * cx + cy * cy >= c.reach2[m])  # NaN counts as a hit
         free = np.ones(len(p0), dtype=bool)
         free[e[hit]] = False
         return free
