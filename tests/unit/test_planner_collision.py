@@ -132,27 +132,36 @@ def test_a_batch_gives_the_same_answers_as_single_edges() -> None:
 # ------------------------------------------------------------------------------ FCL shapes
 
 
+def _point_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    u = b - a
+    uu = float(u @ u)
+    s = 0.0 if uu < 1e-18 else float(np.clip((p - a) @ u / uu, 0, 1))
+    return float(np.hypot(*(a + s * u - p)))
+
+
+def _segments_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool:
+    def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> float:
+        return float((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
+
+    return orient(a, b, c) * orient(a, b, d) < 0 and orient(c, d, a) * orient(c, d, b) < 0
+
+
 def _segment_polygon_gap(a: np.ndarray, b: np.ndarray, poly: np.ndarray) -> float:
-    """Independent distance from segment ab to a convex polygon (0 when they intersect)."""
-
-    def inside(p: np.ndarray) -> bool:
-        e = np.roll(poly, -1, axis=0) - poly
-        cross = e[:, 0] * (p[1] - poly[:, 1]) - e[:, 1] * (p[0] - poly[:, 0])
-        return bool(np.all(cross >= 0) or np.all(cross <= 0))
-
-    if inside(a) or inside(b):
-        return 0.0
-    ts = np.linspace(0, 1, 2001)[:, None]
-    seg = a + ts * (b - a)
+    """Independent exact distance from segment ab to a convex polygon (0 when they meet)."""
+    e = np.roll(poly, -1, axis=0) - poly
+    cross = e[:, 0] * (a[1] - poly[:, 1]) - e[:, 1] * (a[0] - poly[:, 0])
+    if np.all(cross >= 0) or np.all(cross <= 0):
+        return 0.0  # a is inside
     best = np.inf
     for p, q in zip(poly, np.roll(poly, -1, axis=0), strict=True):
-        edge = p + ts * (q - p)
-        d = np.hypot(*(seg[:, None, :] - edge[None, ::20, :]).transpose(2, 0, 1))
-        best = min(best, float(d.min()))
+        if _segments_cross(a, b, p, q):
+            return 0.0
+        d = min(_point_segment(a, p, q), _point_segment(b, p, q))
+        best = min(best, d, _point_segment(p, a, b), _point_segment(q, a, b))
     return best
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     a=point,
     b=point,
@@ -169,7 +178,7 @@ def test_box_check_agrees_with_geometry(
     world = CollisionWorld(radius=r, shapes=[shape], margin=0.0)
     gap = _segment_polygon_gap(np.array(a), np.array(b), shape.corners())
     free = world.edge_free(np.array(a), 0.0, np.array(b), 1.0)
-    slack = 0.02 + np.hypot(*np.subtract(b, a)) / 2000
+    slack = 1e-6  # both sides are exact
     if gap < r - slack:
         assert not free
     if gap > r + slack:
