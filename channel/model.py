@@ -121,6 +121,18 @@ def connected(quality: PairQuality, max_loss: float = CONNECTED_MAX_LOSS) -> np.
     return quality.loss_lowest_rate < max_loss
 
 
+def _power(x: np.ndarray, exponent: int) -> np.ndarray:
+    """x**exponent by repeated squaring (much cheaper than numpy's generic pow)."""
+    result, base = None, x
+    while exponent:
+        if exponent & 1:
+            result = base.copy() if result is None else result * base
+        exponent >>= 1
+        if exponent:
+            base = base * base
+    return np.ones_like(x) if result is None else result
+
+
 def _polynomial(coefficients: list, x: np.ndarray) -> np.ndarray:
     """Σ c_i·x^i by Horner's rule; coefficients low to high, scalars or arrays like x."""
     acc = x * coefficients[-1]
@@ -410,7 +422,7 @@ class WlanModel:
         above = np.flatnonzero(rate)
         if above.size:
             zeros = np.zeros(above.size, dtype=rate.dtype)
-            lowest[above] = self._fer(zeros, snr, doppler, above) ** self.tables.transmissions
+            lowest[above] = _power(self._fer(zeros, snr, doppler, above), self.tables.transmissions)
         return lowest
 
     def _mac(self, fer: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:
