@@ -228,3 +228,30 @@ def test_bad_inputs_are_rejected() -> None:
         model.step(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="ladder"):
         model.rates = np.full((3, 3), 4)
+
+
+def test_an_11b_station_puts_11g_pairs_in_compatibility_mode() -> None:
+    g = Radio(standard=Standard.G)
+    pos = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+    pure = WlanModel([g, g, g], Environment(alpha=3.0)).step(pos)
+    mixed = WlanModel([g, g, Radio(standard=Standard.B)], Environment(alpha=3.0)).step(pos)
+    assert pure.concurrent[0, 1] == mixed.concurrent[0, 1] == 1
+    assert pure.op_rate[0, 1] == mixed.op_rate[0, 1] == 54e6
+    # long slot, 11b windows and CTS-to-self: the same rate costs more time
+    assert mixed.delay_ms[0, 1] > pure.delay_ms[0, 1] * 1.2
+    assert mixed.op_rate[0, 2] == 11e6  # a g–b pair runs at b rates
+
+
+def test_rts_cts_above_threshold_limits_transmissions_to_four() -> None:
+    far = _line([14.0])
+    small = WlanModel([Radio()] * 2, Environment(alpha=5.6), 2000, interference=False)
+    large = WlanModel([Radio()] * 2, Environment(alpha=5.6), 2400, interference=False)
+    for m in (small, large):
+        m.rates = np.full((2, 2), 3)
+    q_small, q_large = small.step(far), large.step(far)
+    assert q_small.loss[0, 1] == pytest.approx(q_small.fer[0, 1] ** 7)
+    assert q_large.loss[0, 1] == pytest.approx(q_large.fer[0, 1] ** 4)
+    assert large.tables.transmissions == 4
+    rts_time = (160 + 96) + (112 + 96) + 2 * 10
+    assert large.tables.frame_us[0, 3] == frame_exchange_us(Profile.B, 11e6, 2400, rts=False) \
+        + rts_time
