@@ -19,7 +19,6 @@ Reproduce the numbers: ``.venv/bin/pytest -s -m root tests/integration/test_shap
 from __future__ import annotations
 
 import contextlib
-import os
 import socket
 import subprocess
 import threading
@@ -35,10 +34,7 @@ from channel.shaper import measure as m
 from channel.shaper.base import KernelShaper
 from channel.shaper.lab import NetnsLab
 
-pytestmark = [
-    pytest.mark.root,
-    pytest.mark.skipif(os.geteuid() != 0, reason="needs root for network namespaces"),
-]
+pytestmark = [pytest.mark.root, pytest.mark.usefixtures("root_user")]
 
 PORT = 9000
 
@@ -294,3 +290,20 @@ def test_broadcast_multicast_and_non_peers_are_dropped(lab: NetnsLab) -> None:
     assert shaped == 0
     assert sink.packets - unshaped == 20  # unicast to the peer still flows (ARP works)
     assert other.packets == 0  # unicast to a non-peer does not
+
+
+def test_a_refused_step_change_raises_and_names_the_peer(lab: NetnsLab) -> None:
+    node = lab.nodes[0]
+    shaper = BACKENDS.create(probe_backend())
+    try:
+        shaper.attach(node.name, node.netns_path, node.ifname, {"n1": lab.nodes[1].ip})
+        shaper.apply(node.name, {"n1": dq(5.0, bw=2e6)})
+        # someone removes the shaper's qdisc behind its back: the next change must fail loudly
+        subprocess.run(
+            ["ip", "netns", "exec", node.netns, "tc", "qdisc", "del", "dev", "exp0", "root"],
+            check=True,
+        )
+        with pytest.raises(ShaperError, match="peer n1"):
+            shaper.apply(node.name, {"n1": dq(5.0, bw=4e6)})
+    finally:
+        shaper.close()
