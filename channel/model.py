@@ -109,7 +109,15 @@ class PairQuality:
         Pairs that are not :func:`connected` come back as :data:`NO_LINK` (``cut`` is True),
         so the shaper's "block or shape" decision is the model's own definition.
         """
-        return {j: self.delta_q(sender, j) for j in range(self.n) if j != sender}
+        linked = (self.loss_lowest_rate[sender] < CONNECTED_MAX_LOSS).tolist()
+        columns = zip(linked, self.loss[sender].tolist(), self.delay_ms[sender].tolist(),
+                      self.jitter_ms[sender].tolist(), self.bandwidth_bps[sender].tolist(),
+                      strict=True)
+        return {
+            j: DeltaQ(loss, delay, jitter, bandwidth) if ok else NO_LINK
+            for j, (ok, loss, delay, jitter, bandwidth) in enumerate(columns)
+            if j != sender
+        }
 
 
 def connected(quality: PairQuality, max_loss: float = CONNECTED_MAX_LOSS) -> np.ndarray:
