@@ -13,11 +13,12 @@ How the pieces map onto ``../shared/QOMET_MODEL.md``:
 * §3 FER at any rate: ``exp(ln c_k + Th_k − SNR − 100)`` through the packet-size rule of the
   compatibility mode (:class:`channel.radio.Compat`). Thresholds and constants are small tables
   gathered by integer codes, so a per-pair FER at per-pair rates is a handful of array ops.
-* §5 ARF: F at the current rate for all pairs; F one rate up only for the pairs that may go up;
-  the "step down until F² < 0.5" loop runs over rates, on the (few) pairs that go down.
 * §3 Doppler (OFDM rates only): from the radial relative speed of the pair (the rate at which
   their distance changes), which is what shifts the carrier; motion across the line of sight
   does not.
+* §5 ARF: F at the current rate for all pairs; F one rate up only for the pairs that may go up;
+  "step down until F² < 0.5" evaluates every lower rate at once, only for the (few) pairs
+  that go down.
 * §6 delay/jitter: the per-rate sums D[i] are precomputed (:func:`channel.radio.build_rate_tables`);
   a step evaluates the two weighted means as polynomials in F.
 * §7 interference, O(n²): per receiver r and per sensitivity threshold θ (few distinct values),
