@@ -243,7 +243,11 @@ def run_est_restarted(problem: PlanningProblem, seed: int, size: float) -> Outco
 
 
 def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome:
-    """ORCA (RVO2) steering the robot; the obstacles are agents that follow their own paths."""
+    """ORCA (RVO2) steering the robot step by step; obstacles are agents that follow their paths.
+
+    ORCA is reactive, so its "planning time" is the compute time of one 0.25 s step. It assumes
+    the others share the avoidance, which moving obstacles that follow fixed paths do not do.
+    """
     import pyrvo
 
     sim = pyrvo.RVOSimulator()
@@ -254,38 +258,38 @@ def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome
         k = sim.add_agent((d.x, d.y))
         sim.set_agent_radius(k, d.radius)
         sim.set_agent_max_speed(k, 0.0)
-    others = []
+    limit = 3.0 * problem.ideal_arrival
+    times = np.arange(0.0, limit + 2 * step, step)
+    tracks = []
     for m in problem.moving:
         k = sim.add_agent(tuple(m.trajectory.points[0]))
         sim.set_agent_radius(k, m.radius)
-        others.append((k, m))
+        pos = m.trajectory.positions_at(times)
+        tracks.append((k, pos, np.diff(pos, axis=0) / step))
     goal = np.asarray(problem.destination)
-    limit = 3.0 * problem.ideal_arrival
-    t, w = 0.0, [[0.0, *problem.source]]
-    t0 = time.perf_counter()
-    while t < limit:
-        here = np.array([sim.get_agent_position(me).x, sim.get_agent_position(me).y])
+    w = [[0.0, *problem.source]]
+    spent = 0.0
+    for i, t in enumerate(times[:-1]):
+        here = np.array(sim.get_agent_position(me).to_tuple())
         gap = goal - here
         dist = float(np.hypot(*gap))
-        if dist < 1e-3:
+        if dist < 1e-3 or t >= limit:
             break
+        t0 = time.perf_counter()
         v = gap / dist * min(problem.vmax, dist / step)
         sim.set_agent_pref_velocity(me, tuple(v))
-        for k, m in others:  # the obstacles do not react: they are told where to be
-            nxt = m.trajectory.position_at(t + step) - m.trajectory.position_at(t)
-            sim.set_agent_pref_velocity(k, tuple(nxt / step))
-            sim.set_agent_velocity(k, tuple(nxt / step))
-            sim.set_agent_max_speed(k, float(np.hypot(*nxt)) / step + 1e-9)
+        for k, pos, vel in tracks:  # the obstacles do not react: they are told where to be
+            sim.set_agent_position(k, tuple(pos[i]))
+            sim.set_agent_velocity(k, tuple(vel[i]))
+            sim.set_agent_pref_velocity(k, tuple(vel[i]))
+            sim.set_agent_max_speed(k, float(np.hypot(*vel[i])) + 1e-9)
         sim.do_step()
-        t += step
-        for k, m in others:
-            sim.set_agent_position(k, tuple(m.trajectory.position_at(t)))
-        p = sim.get_agent_position(me)
-        w.append([t, p.x, p.y])
-    ms = (time.perf_counter() - t0) * 1000
+        spent += time.perf_counter() - t0
+        w.append([t + step, *sim.get_agent_position(me).to_tuple()])
     arr = np.array(w)
     ok = valid(problem, arr, tol_m=0.05)
-    return Outcome(ok, float(arr[-1, 0]) if ok else None, ms)
+    per_step_ms = spent * 1000 / max(len(w) - 1, 1)
+    return Outcome(ok, float(arr[-1, 0]) if ok else None, per_step_ms)
 
 
 # --------------------------------------------------------------------------------- report
@@ -323,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=float, default=0.25, help="seconds per query (every method)")
     ap.add_argument("--static", type=int, default=40)
     ap.add_argument("--moving", type=int, default=30)
-    ap.add_argument("--size", type=float, default=60.0, help="side of the square field (m)")
+    ap.add_argument("--size", type=float, default=100.0, help="side of the square field (m)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
@@ -340,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             (lambda p, s: run_est_restarted(p, s, args.size)) if have_ompl else None,
         ),
         (Tally("OMPL ST-RRT*"), (lambda p, s: run_ststar(p, s, args.size)) if have_ompl else None),
-        (Tally("ORCA (pyrvo)"), run_orca if have_rvo else None),
+        (Tally("ORCA (per 0.25 s step)"), run_orca if have_rvo else None),
     ]
     for i, problem in enumerate(problems):
         for tally, fn in methods:

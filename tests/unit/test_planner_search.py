@@ -72,7 +72,7 @@ def test_infeasible_starts_and_ends_are_reported_without_searching() -> None:
     parked = MovingDisc(1.0, Trajectory([[0, 30, 30], [10, 9, 9]]))
     blocked_end = PlanningProblem(source=(0, 0), destination=(9, 9), moving=(parked,))
     r = plan(_with(blocked_end, max_expansions=40), np.random.default_rng(0))
-    assert not r.found  # the other robot parks on the destination for ever
+    assert not r.found and "for ever" in r.reason and r.expansions == 0  # it parks there
     gone = MovingDisc(1.0, parked.trajectory, leaves_on_arrival=True)
     r = plan(
         _with(replace(blocked_end, moving=(gone,)), max_expansions=40), np.random.default_rng(0)

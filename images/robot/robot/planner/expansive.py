@@ -14,11 +14,18 @@ trajectories of higher-priority robots and any other moving thing the robot know
 (prioritized planning, 3.2.4). A connection reaches the destination at top speed and must also
 leave the robot safe standing there for ``hold_after_arrival`` seconds (None: for ever).
 
-Deviations, all optional: a greedy shortcut post-step re-times a found path with direct edges
-(every new edge is collision-checked, so the guarantees hold; it helps arrival time a lot), and
-the search may stop before the budget once a path is within ``target_ratio`` of the straight-line
-ideal or no better path was found for ``patience`` expansions. With ``max_expansions`` set and a
-generous ``t`` the result depends only on the seed, not on how fast the machine is.
+Additions of this project (``PlannerParams.thesis()`` switches them all off):
+
+* goal-directed expansion — ``greedy`` of the expansions start from a frontier milestone
+  (one of the best by ``t + 2·dist/vmax``) instead of one drawn by 1/w(x), and ``goal_bias`` of
+  the samples head for the destination, or past the static obstacle blocking the way to it.
+  Pure 1/w(x) expansion spreads evenly over configuration-time space and, measured on 100 m
+  fields, reached the destination within 0.25 s in about two thirds of the problems only;
+* a shortcut post-step re-times every better path with direct top-speed edges, and the winner
+  is tightened toward straight lines (every new edge is checked, so the guarantees hold);
+* early stops: a path within ``target_ratio`` of the straight-line ideal, or ``patience``
+  expansions without a 1 % improvement; ``max_expansions`` bounds the work, and with a generous
+  ``t`` the result then depends only on the seed, not on how fast or busy the machine is.
 """
 
 from __future__ import annotations
@@ -166,7 +173,7 @@ def plan(
     )
     search = _Search(problem, world, roadmap, rng, goal, started=started, clock=clock)
     if not reason:
-        _run(search, np.array([0]), started, clock)
+        _run(search, np.array([0]))
         if search.best is not None and problem.params.shortcut:  # once, on the winner
             search.best = tighten(search.best, world, problem.vmax, problem.hold_after_arrival)
         reason = "" if search.best is not None else "no path found within the budget"
@@ -193,20 +200,25 @@ def _infeasible(problem: PlanningProblem, world: CollisionWorld, src: Array, dst
         return "the source is in collision at t0"
     if not world.static_edges_free(dst[None], dst[None])[0]:
         return "the destination is blocked by a static obstacle"
+    if problem.hold_after_arrival is None and problem.moving:
+        # After every last waypoint only the obstacles that stay are left, and they stand still.
+        settled = max(m.trajectory.end_time for m in problem.moving) + 1.0
+        if not world.hold_free(dst, max(settled, problem.t0), None):
+            return "a moving obstacle stays on the destination for ever"
     return ""
 
 
-def _run(search: _Search, new: NDArray[np.int64], started: float, clock: Clock) -> None:
+def _run(search: _Search, new: NDArray[np.int64]) -> None:
     while True:
         _connect(search, new)
-        if _done(search, started, clock):
+        if _done(search):
             return
         new = _expand(search)
         search.expansions += search.problem.params.batch
         search.since_improvement += search.problem.params.batch
 
 
-def _done(search: _Search, started: float, clock: Clock) -> bool:
+def _done(search: _Search) -> bool:
     p = search.problem
     params = p.params
     if search.best is not None:
@@ -217,7 +229,7 @@ def _done(search: _Search, started: float, clock: Clock) -> bool:
             return True
     if params.max_expansions is not None and search.expansions >= params.max_expansions:
         return True
-    return clock() - started >= params.t
+    return search.clock() - search.started >= params.t
 
 
 def _expand(search: _Search) -> NDArray[np.int64]:

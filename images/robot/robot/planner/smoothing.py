@@ -25,14 +25,18 @@ Array = NDArray[np.float64]
 _PULLS = (1.0, 0.5, 0.25, 0.1)
 
 
+def _edges_and_stay(path: Array, first: int, hold: float | None) -> tuple[Array, ...]:
+    """Edges ``first..end`` of ``path`` plus the stay at its end, as edges_free arguments."""
+    p, t = path[first:, 1:], path[first:, 0]
+    stay_until = np.inf if hold is None else t[-1] + hold
+    p0 = np.vstack([p[:-1], p[-1:]])
+    p1 = np.vstack([p[1:], p[-1:]])
+    return p0, np.append(t[:-1], t[-1]), p1, np.append(t[1:], stay_until)
+
+
 def path_free(path: Array, world: CollisionWorld, hold_after_arrival: float | None) -> bool:
     """True if every edge of ``path`` and the stay at its end are collision free."""
-    if len(path) > 1:
-        p, t = path[:, 1:], path[:, 0]
-        if not world.edges_free(p[:-1], t[:-1], p[1:], t[1:]).all():
-            return False
-    until = None if hold_after_arrival is None else path[-1, 0] + hold_after_arrival
-    return world.hold_free(path[-1, 1:], float(path[-1, 0]), until)
+    return bool(world.edges_free(*_edges_and_stay(path, 0, hold_after_arrival)).all())
 
 
 def tighten(
@@ -64,22 +68,36 @@ def _pulled(
     target = a + s * chord
     if np.hypot(*(target - p)) < 1e-6:
         return None
+    candidates = []
     for frac in _PULLS:
-        candidate = path.copy()
-        candidate[k, 1:] = p + frac * (target - p)
-        candidate = _retimed(candidate, path, vmax)
-        if candidate[-1, 0] < path[-1, 0] - 1e-9 and path_free(candidate, world, hold):
+        moved = path.copy()
+        moved[k, 1:] = p + frac * (target - p)
+        moved = _retimed(moved, path, vmax, k)
+        if moved[-1, 0] < path[-1, 0] - 1e-9:
+            candidates.append(moved)
+    if not candidates:
+        return None
+    # Edges before k - 1 keep their timing; check the rest of every candidate in one batch.
+    parts = [_edges_and_stay(c, k - 1, hold) for c in candidates]
+    free = world.edges_free(*(np.concatenate(col) for col in zip(*parts, strict=True)))
+    size = len(parts[0][1])
+    for i, candidate in enumerate(candidates):
+        if free[i * size : (i + 1) * size].all():
             return candidate
     return None
 
 
-def _retimed(candidate: Array, original: Array, vmax: float) -> Array:
-    """New segment durations = length / vmax + the original segment's slack."""
-    old_len = np.linalg.norm(np.diff(original[:, 1:], axis=0), axis=1)
-    slack = np.maximum(np.diff(original[:, 0]) - old_len / vmax, 0.0)
-    new_len = np.linalg.norm(np.diff(candidate[:, 1:], axis=0), axis=1)
+def _retimed(candidate: Array, original: Array, vmax: float, moved: int) -> Array:
+    """Times from waypoint ``moved`` on: length / vmax + the original segment's slack.
+
+    Earlier waypoints keep their original times exactly (their edges are not re-checked).
+    """
+    old_len = np.linalg.norm(np.diff(original[moved - 1 :, 1:], axis=0), axis=1)
+    slack = np.maximum(np.diff(original[moved - 1 :, 0]) - old_len / vmax, 0.0)
+    new_len = np.linalg.norm(np.diff(candidate[moved - 1 :, 1:], axis=0), axis=1)
     out = candidate.copy()
-    out[1:, 0] = original[0, 0] + np.cumsum(new_len / vmax + slack)
+    out[:moved, 0] = original[:moved, 0]
+    out[moved:, 0] = original[moved - 1, 0] + np.cumsum(new_len / vmax + slack)
     return out
 
 
