@@ -7,50 +7,18 @@ barrier, shaped by the kernel's backend. The test drives it as a user would, ove
 
 from __future__ import annotations
 
+import io
 import json
-import threading
+import tarfile
 import time
 
 import httpx
 import pytest
-import uvicorn
+from waiting import wait_for
 
-from rune_master.api import control_app, space_app
 from rune_master.labels import selector
-from rune_master.runtime import DockerRuntime
-from rune_master.testbed import Testbed
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
-TOKEN = "test-token-123"
-
-
-@pytest.fixture()
-def master(docker_client, robot_image, image_tag, tmp_path, root_user):
-    testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "compose", space_app)
-    config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
-                            log_level="warning", ws="websockets")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.05)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    client = httpx.Client(base_url=f"http://127.0.0.1:{port}",
-                          headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
-    yield client, testbed, tmp_path
-    server.should_exit = True
-    thread.join(60)
-    DockerRuntime(docker_client).remove()
-
-
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_create_start_pause_resume_stop_logs_delete(master, repo_root, docker_client):
@@ -89,6 +57,9 @@ def test_create_start_pause_resume_stop_logs_delete(master, repo_root, docker_cl
 
     logs = client.get(f"/v1/experiments/{exp}/logs")
     assert logs.status_code == 200 and logs.headers["content-type"] == "application/gzip"
+    with tarfile.open(fileobj=io.BytesIO(logs.content)) as tar:
+        master_log = tar.extractfile(f"{exp}/master.jsonl").read().decode().splitlines()
+    assert any(json.loads(line)["event"] == "finished" for line in master_log)
 
     events = client.get(f"/v1/experiments/{exp}/events")
     lines = [json.loads(x[6:]) for x in events.text.splitlines() if x.startswith("data: ")]

@@ -180,7 +180,7 @@ def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
 
     @app.get("/v1/experiments/{exp_id}/logs")
     async def logs(exp_id: str) -> Response:
-        data = testbed.get(exp_id).events_tarball()
+        data = await asyncio.to_thread(testbed.get(exp_id).logs_tarball)
         return Response(data, media_type="application/gzip",
                         headers={"Content-Disposition": f'attachment; filename="{exp_id}.tar.gz"'})
 

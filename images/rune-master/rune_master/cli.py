@@ -48,7 +48,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from rune_master.server import serve
 
-    serve(args.host, args.port, Path(args.compose_dir))
+    serve(args.host, args.port, Path(args.compose_dir), Path(args.logs_dir))
     return 0
 
 
@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8470)
     p.add_argument("--compose-dir", default="compose/generated",
                    help="where the compose file of each experiment is written")
+    p.add_argument("--logs-dir", default="results/runs",
+                   help="where each experiment's logs are collected")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("down", help="remove every container, network and volume the testbed made")

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from channel.shaper import Shaper
+from rune_master import conduits
 from rune_master.barrier import StepBarrier
 from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
 from rune_master.clock import StepClock
@@ -32,6 +33,7 @@ from rune_master.links import LinkTable, wlan_model
 from rune_master.runtime import Runtime
 from runespace.protocol import SpaceAddress, SpaceConfig
 
+SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
 STATES = ("created", "starting", "running", "paused", "stopping", "stopped", "failed")
 
 
@@ -43,6 +45,7 @@ class RunSettings:
     barrier_timeout_s: float = 10.0
     shaper_backend: str = "auto"
     compose_dir: Path = Path("compose/generated")
+    logs_dir: Path = Path("results/runs")  # <logs_dir>/<experiment id>/<space>/…
 
 
 @dataclass
@@ -115,6 +118,7 @@ class ExperimentRun:
             self.compose_file = await asyncio.to_thread(
                 self._write_compose, compose_document(specs, nets, self.id))
             self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress)
+            await asyncio.to_thread(self._enforce_conduits, gateway)
             await asyncio.to_thread(self._attach_shaper, nets)
         except Exception as e:
             self.log.publish({"event": "bringup_failed", "why": str(e)})
@@ -131,6 +135,7 @@ class ExperimentRun:
         self._set("running")
         try:
             why = await self.engine.run()
+            await asyncio.to_thread(self.collect_logs)
             self._set("stopped", why)
         finally:
             server.cancel()
@@ -161,6 +166,14 @@ class ExperimentRun:
         await asyncio.to_thread(self._bringup.undo)
 
     # -- helpers ----------------------------------------------------------------------------
+    def _enforce_conduits(self, master_ip: str) -> None:
+        for space, address in self.directory.items():
+            pid = self.runtime.pid(f"rune-{self.id}-{space}")
+            ifname = interface_with_address(pid, address.management_ip)
+            allowed = [self.directory[p].management_ip
+                       for p in self.experiment.definition.peers(space)]
+            conduits.enforce(pid, conduits.management_ruleset(space, ifname, master_ip, allowed))
+
     def _attach_shaper(self, nets) -> None:
         from channel.shaper import choose_backend
 
@@ -190,14 +203,35 @@ class ExperimentRun:
         if self.state != state:
             raise InvalidState(f"experiment {self.id} is {self.state}, not {state}")
 
-    def events_tarball(self) -> bytes:
-        """The master's own log of this run, as a member of the logs tarball."""
+    @property
+    def logs_path(self) -> Path:
+        return self.settings.logs_dir / self.id
+
+    def collect_logs(self) -> Path:
+        """Copy every space's /var/log/rune out of its container, and write the master's log."""
+        folder = self.logs_path
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, space in enumerate(self.experiment.definition.names):
+            data = self.runtime.archive(f"rune-{self.id}-{space}", SPACE_LOG_DIR)
+            if data:
+                with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+                    tar.extractall(folder / space, filter="data")
+            self._progress("logs", i + 1, len(self.experiment.definition.names))
+        self.write_master_log()
+        return folder
+
+    def write_master_log(self) -> Path:
+        path = self.logs_path / "master.jsonl"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(json.dumps(e) + "\n" for e in self.log.events))
+        return path
+
+    def logs_tarball(self) -> bytes:
+        """Every space's logs and the master's, as one tar.gz (``GET …/logs``)."""
+        self.write_master_log()
         buf = io.BytesIO()
-        data = "\n".join(json.dumps(e) for e in self.log.events).encode() + b"\n"
         with tarfile.open(fileobj=buf, mode="w:gz") as tar:
-            info = tarfile.TarInfo(f"{self.id}/master.jsonl")
-            info.size, info.mtime = len(data), int(time.time())
-            tar.addfile(info, io.BytesIO(data))
+            tar.add(self.logs_path, arcname=self.id)
         return buf.getvalue()
 
 

@@ -86,6 +86,7 @@ class Runtime(Protocol):
     def addresses(self, container: str) -> dict[str, str]: ...
     def pid(self, container: str) -> int: ...
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]: ...
+    def archive(self, container: str, path: str) -> bytes | None: ...
     def remove(self, experiment: str | None = None) -> dict[str, list[str]]: ...
 
 
@@ -132,6 +133,14 @@ class DockerRuntime:
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
         result = self.client.containers.get(container).exec_run(list(cmd))
         return int(result.exit_code), result.output.decode(errors="replace")
+
+    def archive(self, container: str, path: str) -> bytes | None:
+        """A tar of ``path`` in the container (running or exited); None if it has none."""
+        try:
+            stream, _ = self.client.containers.get(container).get_archive(path)
+        except docker.errors.NotFound:
+            return None
+        return b"".join(stream)
 
     def remove(self, experiment: str | None = None) -> dict[str, list[str]]:
         """Remove containers, then networks, then volumes carrying our labels."""

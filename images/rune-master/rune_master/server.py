@@ -48,15 +48,16 @@ def image_tag() -> str:
     return version("rune-testbed")
 
 
-def make_testbed(compose_dir: Path) -> Testbed:
-    return Testbed(DockerRuntime(docker.from_env()), image_tag(), compose_dir, space_app)
+def make_testbed(compose_dir: Path, logs_dir: Path) -> Testbed:
+    return Testbed(DockerRuntime(docker.from_env()), image_tag(), compose_dir, logs_dir,
+                   space_app)
 
 
-def serve(host: str, port: int, compose_dir: Path) -> None:
+def serve(host: str, port: int, compose_dir: Path, logs_dir: Path) -> None:
     token = control_token()
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"rune serve: the control API listens on {host}, beyond this host; "
               "anyone with the token controls the testbed")
-    app = control_app(make_testbed(compose_dir), token)
+    app = control_app(make_testbed(compose_dir, logs_dir), token)
     print(f"rune serve: http://{host}:{port}/docs (token in {token_file()} or RUNE_TOKEN)")
     uvicorn.run(app, host=host, port=port, log_level="info", ws="websockets")

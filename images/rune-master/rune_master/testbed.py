@@ -63,12 +63,13 @@ def read_experiment(body: ExperimentCreate) -> Experiment:
 class Testbed:
     __test__ = False  # not a pytest class, despite the name
 
-    def __init__(self, runtime: Runtime, image_tag: str, compose_dir: Path,
+    def __init__(self, runtime: Runtime, image_tag: str, compose_dir: Path, logs_dir: Path,
                  space_app_factory: Callable[[Testbed], FastAPI],
                  shaper_factory: Callable[[str], Shaper] = BACKENDS.create) -> None:
         self.runtime = runtime
         self.image_tag = image_tag
         self.compose_dir = compose_dir
+        self.logs_dir = logs_dir
         self.shaper_factory = shaper_factory
         self.space_app = space_app_factory(self)
         self.runs: dict[str, ExperimentRun] = {}
@@ -78,7 +79,8 @@ class Testbed:
         experiment = read_experiment(body)
         exp_id = "e" + secrets.token_hex(4)
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
-                               shaper_backend=body.shaper, compose_dir=self.compose_dir)
+                               shaper_backend=body.shaper, compose_dir=self.compose_dir,
+                               logs_dir=self.logs_dir)
         run = ExperimentRun(exp_id, experiment, self.runtime, self.shaper_factory, settings)
         self.runs[exp_id] = run
         return run

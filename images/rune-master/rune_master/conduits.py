@@ -1,0 +1,51 @@
+"""CONDUITs on the management network: a space may send only where a conduit lets it.
+
+On the experiment network the shaper already passes nothing to a non-peer (its peers are the
+conduit's). The management network is unshaped, so each space's netns gets one nft table that,
+on the management interface's egress, accepts: the master (barrier, config), replies of
+connections the other side opened, and the spaces a CONDUIT(this, other) names; and drops the
+rest. The master writes it from outside the netns at bring-up (the space holds no capability);
+it goes when the container goes.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Iterable
+
+NFT_TABLE = "rune_conduits"
+
+
+def management_ruleset(space: str, ifname: str, master_ip: str,
+                       allowed: Iterable[str]) -> str:
+    """``nft -f -`` input: egress on ``ifname`` only to the master and the conduit peers."""
+    ips = sorted(set(allowed))
+    tag = json.dumps(f"rune-conduits space={space}")
+    elements = [f"    elements = {{ {', '.join(ips)} }}"] if ips else []
+    return "\n".join([
+        f"table inet {NFT_TABLE} {{",
+        f"  comment {tag}",
+        "  set conduit_peers {",
+        "    type ipv4_addr",
+        *elements,
+        "  }",
+        "  chain egress {",
+        "    type filter hook output priority 0; policy accept;",
+        f'    oifname != "{ifname}" accept',
+        f"    ip daddr {master_ip} accept",
+        "    ct state established,related accept",
+        "    ip daddr @conduit_peers accept",
+        f"    drop comment {tag}",
+        "  }",
+        "}",
+        "",
+    ])
+
+
+def enforce(pid: int, ruleset: str) -> None:
+    """Load the ruleset in the netns of ``pid`` (bring-up only, never per step)."""
+    done = subprocess.run(["nsenter", f"--net=/proc/{pid}/ns/net", "nft", "-f", "-"],
+                          input=ruleset, capture_output=True, text=True, timeout=30)
+    if done.returncode != 0:
+        raise RuntimeError(f"conduit rules for pid {pid} refused: {done.stderr.strip()}")

@@ -1,0 +1,39 @@
+"""Fixtures of the integration tier: a real master serving real HTTP on localhost."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import httpx
+import pytest
+import uvicorn
+
+from rune_master.api import control_app, space_app
+from rune_master.runtime import DockerRuntime
+from rune_master.testbed import Testbed
+
+TOKEN = "test-token-123"
+
+
+@pytest.fixture()
+def master(docker_client, robot_image, image_tag, tmp_path, root_user
+           ) -> Iterator[tuple[httpx.Client, Testbed, object]]:
+    """(client with the token, the testbed, tmp_path); every labelled resource goes after."""
+    testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "compose",
+                      tmp_path / "logs", space_app)
+    config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
+                            log_level="warning", ws="websockets")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}",
+                          headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
+    yield client, testbed, tmp_path
+    server.should_exit = True
+    thread.join(60)
+    DockerRuntime(docker_client).remove()
