@@ -1,32 +1,45 @@
-"""Run the Map Manager space: report ground truth at every barrier."""
+"""Run the Map Manager space: initialise the robots, then one Map Manager step per barrier.
+
+Initialize (section 5.2): listen on the management network, wait for every robot to connect and
+send it its settings (Table 5.4), then arrive at barrier 0 with the robots at their sources.
+"""
 
 from __future__ import annotations
 
 import sys
 
-from mapmanager.world import World
+from mapmanager.management import ManagementServer
+from mapmanager.space import MapManagerSpace, robot_settings
 from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
-from runespace.protocol import WorldReport
+from runespace.logs import JsonlLog
+from runespace.messages import MANAGEMENT_PORT
+
+CONNECT_TIMEOUT_S = 120.0
 
 
 def main() -> int:
     me = SpaceIdentity.from_env()
     config = fetch_config(me, timeout_s=300)
-    world = World.from_scenario(config.scenario)
+    log = JsonlLog.for_space(me.space)
+    own = next(a for a in config.directory if a.name == config.space)
+    server = ManagementServer(own.management_ip, MANAGEMENT_PORT,
+                              robot_settings(config.scenario), log.write)
+    missing = server.accept_all(CONNECT_TIMEOUT_S)
+    log.write("initialised", robots=sorted(server.robots), missing=missing)
+    space = MapManagerSpace(config, server, log)
     with BarrierClient(me) as barrier:
-        k = 0
+        k, report = 0, space.report()
         try:
             while True:
-                velocities = {i: (float(v[0]), float(v[1]))
-                              for i, v in zip(world.ids, world.velocity, strict=True)}
-                report = WorldReport(positions=world.present(), velocities=velocities,
-                                     arrived=[i for i, a in zip(world.ids, world.arrived,
-                                                                strict=True) if a])
                 release = barrier.arrive(k, report)
-                world.advance(release.step_s)
+                report = space.step(release)
                 k += 1
         except ExperimentStopped as stop:
+            log.write("stopped", step=k, why=str(stop), collisions=space.world.collisions)
             print(f"map manager: stopped at barrier {k}: {stop}", file=sys.stderr)
+        finally:
+            server.close()
+            log.close()
     return 0
 
 

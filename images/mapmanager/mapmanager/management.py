@@ -1,0 +1,174 @@
+"""The Map Manager's end of the management network: one TCP connection per robot.
+
+Why TCP, one connection per robot: hardware messages must not be lost or reordered (the
+management network is unshaped Ethernet in the thesis, section 4.3), and the per-step handshake
+needs order — the frame of step k reaches a robot before anything of step k+1, and a robot's
+report of step k tells the Map Manager that the robot is done with it. Lines of JSON frame the
+stream, so one corrupted line is logged and dropped and the next line is read as usual. A
+single-threaded selector serves every connection; a hundred small frames per step cost well
+under a millisecond to write.
+"""
+
+from __future__ import annotations
+
+import selectors
+import socket
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from runespace.messages import (
+    MAX_MESSAGE_BYTES,
+    Hello,
+    RobotManagementMessage,
+    Settings,
+    decode,
+    encode,
+    to_map_manager,
+)
+
+Log = Callable[..., None]  # JsonlLog.write
+
+
+@dataclass
+class _Peer:
+    sock: socket.socket
+    robot: str | None = None
+    buffer: bytearray = field(default_factory=bytearray)
+
+
+class ManagementServer:
+    """Accept the robots, send their settings and frames, collect their per-step reports."""
+
+    def __init__(self, host: str, port: int, settings: dict[str, Settings], log: Log,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.settings = settings
+        self.log = log
+        self.clock = clock
+        self.listener = socket.create_server((host, port), reuse_port=False, backlog=256)
+        self.listener.setblocking(False)
+        self.selector = selectors.DefaultSelector()
+        self.selector.register(self.listener, selectors.EVENT_READ, None)
+        self.robots: dict[str, _Peer] = {}  # by robot id, once it said hello
+        self._pending: list[RobotManagementMessage] = []
+
+    # -- connections ------------------------------------------------------------------------
+    def accept_all(self, timeout_s: float) -> list[str]:
+        """Wait until every robot of the scenario said hello (or the timeout); the missing."""
+        deadline = self.clock() + timeout_s
+        while len(self.robots) < len(self.settings) and self.clock() < deadline:
+            self._poll(min(0.5, max(0.0, deadline - self.clock())))
+        return sorted(set(self.settings) - set(self.robots))
+
+    def _accept(self) -> None:
+        try:
+            sock, _ = self.listener.accept()
+        except BlockingIOError:
+            return
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(5.0)  # sends only; reads happen when the selector says so
+        self.selector.register(sock, selectors.EVENT_READ, _Peer(sock))
+
+    def _hello(self, peer: _Peer, hello: Hello) -> None:
+        if hello.id not in self.settings or hello.id in self.robots:
+            self.log("dropped", source="management", reason=f"unexpected hello from {hello.id!r}")
+            self._close(peer)
+            return
+        peer.robot = hello.id
+        self.robots[hello.id] = peer
+        self.send(hello.id, encode(self.settings[hello.id]))
+        self.log("robot_connected", robot=hello.id)
+
+    def _close(self, peer: _Peer) -> None:
+        self.selector.unregister(peer.sock)
+        peer.sock.close()
+        if peer.robot and self.robots.get(peer.robot) is peer:
+            del self.robots[peer.robot]
+            self.log("robot_disconnected", robot=peer.robot)
+
+    # -- per step ---------------------------------------------------------------------------
+    def send(self, robot: str, line: bytes) -> bool:
+        peer = self.robots.get(robot)
+        if peer is None:
+            return False
+        try:
+            peer.sock.sendall(line + b"\n")
+            return True
+        except OSError as e:
+            self.log("send_failed", robot=robot, why=str(e))
+            self._close(peer)
+            return False
+
+    def collect(self, step: int, timeout_s: float
+                ) -> tuple[list[RobotManagementMessage], list[str]]:
+        """Reports until every connected robot closed ``step``; (reports, robots that did not)."""
+        done: set[str] = set()
+        deadline = self.clock() + timeout_s
+        reports: list[RobotManagementMessage] = []
+        while True:
+            for report in self._pending:
+                reports.append(report)
+                if report.step >= step:
+                    done.add(report.id)
+            self._pending.clear()
+            waiting = set(self.robots) - done
+            if not waiting or self.clock() >= deadline:
+                return reports, sorted(waiting)
+            self._poll(max(0.0, deadline - self.clock()))
+
+    def _poll(self, timeout_s: float) -> None:
+        for key, _ in self.selector.select(timeout_s):
+            if key.data is None:
+                self._accept()
+            else:
+                self._read(key.data)
+
+    def _read(self, peer: _Peer) -> None:
+        try:
+            chunk = peer.sock.recv(1 << 16)
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self._close(peer)
+            return
+        peer.buffer += chunk
+        for line in _lines(peer):
+            self._handle(peer, line)
+
+    def _handle(self, peer: _Peer, line: bytes) -> None:
+        message, why = decode(to_map_manager, line)
+        if message is None:
+            self.log("dropped", source="management", robot=peer.robot, reason=why,
+                     bytes=len(line))
+        elif isinstance(message, Hello):
+            if peer.robot is None:
+                self._hello(peer, message)
+            else:
+                self.log("dropped", source="management", robot=peer.robot,
+                         reason="second hello")
+        elif message.id != peer.robot:
+            self.log("dropped", source="management", robot=peer.robot,
+                     reason=f"report for {message.id!r} on {peer.robot!r}'s connection")
+        else:
+            self._pending.append(message)
+
+    def close(self) -> None:
+        for peer in list(self.robots.values()):
+            self._close(peer)
+        self.selector.close()
+        self.listener.close()
+
+
+def _lines(peer: _Peer) -> Iterable[bytes]:
+    """Complete lines out of the buffer; an over-long partial line is discarded."""
+    while True:
+        end = peer.buffer.find(b"\n")
+        if end < 0:
+            if len(peer.buffer) > MAX_MESSAGE_BYTES:
+                yield bytes(peer.buffer[:256])  # logged as too large / malformed
+                peer.buffer.clear()
+            return
+        line = bytes(peer.buffer[:end])
+        del peer.buffer[: end + 1]
+        if line.strip():
+            yield line

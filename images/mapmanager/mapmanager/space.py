@@ -1,0 +1,142 @@
+"""One step of the Map Manager (Figure 5.2): sense, send hardware messages, get messages, move.
+
+After release k (the world at t_k, and the master's connected pairs at t_k):
+
+1. *check updates of environment*: first sightings of obstacles within the visual range,
+   neighbours that appeared or disappeared, plus the arrivals and collisions of the last step;
+2. *send H/W messages*: one frame per robot over its management connection (an empty one too:
+   it tells the robot that sensing for step k is over);
+3. *get messages*: wait until every connected robot has reported step k (its trajectory when it
+   changed), so the world moves along the plans made at t_k;
+4. move every robot to t_{k+1} (capped at its max velocity), detect collisions on the way, and
+   hand the positions to the master at barrier k+1.
+
+Events go to the space's JSON-lines log with the robot's position and the distance involved; one
+``step`` line per step holds the step's cost in milliseconds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable
+
+import numpy as np
+
+from mapmanager.management import ManagementServer
+from mapmanager.world import Collision, Sighting, World
+from runespace.logs import JsonlLog
+from runespace.messages import HardwareFrame, MapManagerMessage, Settings, encode
+from runespace.protocol import Release, SpaceConfig, WorldReport
+
+REPORT_TIMEOUT_S = 5.0
+
+
+def robot_settings(scenario: dict) -> dict[str, Settings]:
+    """Table 5.4 for every robot of the scenario."""
+    return {r["id"]: Settings(id=r["id"], radius=r["radius"], priority=r["priority"],
+                              source=tuple(r["source"]), destination=tuple(r["destination"]),
+                              max_velocity=r["max_velocity"])
+            for r in scenario["robots"]}
+
+
+class MapManagerSpace:
+    def __init__(self, config: SpaceConfig, server: ManagementServer, log: JsonlLog,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.world = World.from_scenario(config.scenario)
+        self.server = server
+        self.log = log
+        self.clock = clock
+        self.ips = {a.name: a.experiment_ip for a in config.directory if a.experiment_ip}
+        self.horizon_s = float(config.scenario.get("time_limit_s", 600.0))
+        self.news: dict[int, list[MapManagerMessage]] = defaultdict(list)  # for the next frame
+
+    def report(self) -> WorldReport:
+        w = self.world
+        return WorldReport(positions=w.present_positions(), velocities=w.present_velocities(),
+                           arrived=w.arrived_ids(), collisions=w.collisions)
+
+    def step(self, release: Release) -> WorldReport:
+        k, t = release.step, release.t
+        c0 = self.clock()
+        messages = self._sense(k, t, release.connected)
+        c1 = self.clock()
+        for i, rid in enumerate(self.world.ids):
+            gps = (float(self.world.position[i, 0]), float(self.world.position[i, 1]))
+            self.server.send(rid, encode(HardwareFrame(step=k, t=t, gps=gps,
+                                                       messages=messages.get(i, []))))
+        c2 = self.clock()
+        reports, late = self.server.collect(k, REPORT_TIMEOUT_S)
+        c3 = self.clock()
+        for r in reports:
+            if r.trajectory is not None:
+                self.world.set_trajectory(self.world.index[r.id], np.array(r.trajectory))
+        collisions, arrivals = self.world.advance(t, t + release.step_s)
+        self._news(k, t + release.step_s, collisions, arrivals)
+        report = self.report()
+        c4 = self.clock()
+        self.log.write("step", step=k, t=t, present=int(self.world.present.sum()),
+                       reports=len(reports), late=late,
+                       ms={"sense": _ms(c1 - c0), "send": _ms(c2 - c1), "wait": _ms(c3 - c2),
+                           "advance": _ms(c4 - c3), "own": _ms(c4 - c3 + c2 - c0)})
+        self.log.flush()
+        return report
+
+    def _sense(self, k: int, t: float, connected: list[tuple[str, str]] | None
+               ) -> dict[int, list[MapManagerMessage]]:
+        w = self.world
+        out: dict[int, list[MapManagerMessage]] = self.news
+        self.news = defaultdict(list)
+        for s in w.sense_obstacles(t):
+            out[s.robot].append(self._obstacle_message(s, t))
+            self._log_sighting(k, t, s)
+        appeared, gone = w.neighbourhood(connected)
+        for a, b in appeared:
+            out[a].append(MapManagerMessage(type="detect_neighbourhood", node="robot",
+                                            id=w.ids[b], ip=self.ips.get(w.ids[b]),
+                                            trajectory=w.trajectory(b)))
+            self._log_pair("detect_neighbourhood", k, t, a, b)
+        for a, b in gone:
+            out[a].append(MapManagerMessage(type="disappear_neighbourhood", node="robot",
+                                            id=w.ids[b]))
+            self._log_pair("disappear_neighbourhood", k, t, a, b)
+        return out
+
+    def _obstacle_message(self, s: Sighting, t: float) -> MapManagerMessage:
+        obs = self.world.obstacles
+        return MapManagerMessage(type="detect_obstacle", node="obstacle", id=obs.ids[s.obstacle],
+                                 radius=float(obs.radius[s.obstacle]),
+                                 trajectory=obs.trajectory(s.obstacle, t, self.horizon_s))
+
+    def _news(self, k: int, t: float, collisions: list[Collision], arrivals: list[int]) -> None:
+        w = self.world
+        for i in arrivals:
+            self.news[i].append(MapManagerMessage(type="management", node="robot", id=w.ids[i],
+                                                  event="arrived"))
+            self.log.write("arrival", step=k, t=t, robot=w.ids[i],
+                           position=w.position[i].tolist())
+        for c in collisions:
+            for me, other in ((c.a, c.b), (c.b, c.a)):
+                if me in w.index:
+                    node = "robot" if other in w.index else "obstacle"
+                    self.news[w.index[me]].append(MapManagerMessage(
+                        type="management", node=node, id=other, event="collision"))
+            self.log.write("collision", step=k, t=t, a=c.a, b=c.b, distance=round(c.distance, 4),
+                           reach=c.reach, total=w.collisions)
+
+    def _log_sighting(self, k: int, t: float, s: Sighting) -> None:
+        w = self.world
+        self.log.write("detect_obstacle", step=k, t=t, robot=w.ids[s.robot],
+                       obstacle=w.obstacles.ids[s.obstacle],
+                       position=w.position[s.robot].tolist(), distance=round(s.distance, 4),
+                       gap=round(s.gap, 4))
+
+    def _log_pair(self, event: str, k: int, t: float, a: int, b: int) -> None:
+        w = self.world
+        d = float(np.linalg.norm(w.position[a] - w.position[b]))
+        self.log.write(event, step=k, t=t, robot=w.ids[a], neighbour=w.ids[b],
+                       position=w.position[a].tolist(), distance=round(d, 4))
+
+
+def _ms(seconds: float) -> float:
+    return round(seconds * 1000.0, 3)

@@ -1,0 +1,184 @@
+"""A robot's mind, without sockets: what it knows, and when it plans again (Figure 5.3).
+
+Each step the robot (1) takes in the Map Manager's hardware messages and its neighbours'
+application messages ("check updates of environment"), (2) plans again if its trajectory now
+collides with a known obstacle or with the trajectory of a higher-priority neighbour, or if it
+has none yet ("planning", section 3.2.4's prioritized planning: lower priority gives way), and
+(3) keeps the result ("update myself"). When the planner finds no path, the robot stands where
+it is and tries again after ``retry_steps`` steps, as the thesis' robots "wait constant time and
+keep on re-planning".
+
+What a robot knows of another robot lives only while that robot is its neighbour: on
+disappear-neighbourhood the robot forgets it (it no longer hears it, so the knowledge is stale).
+Obstacles, once seen, are remembered. The network side (:mod:`robot.network`) and the loop
+(:mod:`robot.__main__`) are kept out, so this is tested as a pure object.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robot.planner import (
+    Disc,
+    MovingDisc,
+    PlannerParams,
+    PlanningProblem,
+    PlanResult,
+    Trajectory,
+    plan,
+    trajectory_collides,
+)
+from runespace.messages import HardwareFrame, RobotApplicationMessage, Settings
+
+Planner = Callable[[PlanningProblem, np.random.Generator], PlanResult]
+
+
+@dataclass(frozen=True)
+class Known:
+    """Another body as the robot knows it: size, plan, and (robots) priority."""
+
+    radius: float
+    trajectory: Trajectory
+    priority: int | None = None
+    seq: int = -1
+
+
+@dataclass
+class Outcome:
+    """What one step's update did."""
+
+    changed: bool = False
+    planned: bool = False
+    plan_ms: float | None = None
+    found: bool | None = None
+    reason: str = ""
+
+
+@dataclass
+class Agent:
+    settings: Settings
+    params: PlannerParams
+    rng: np.random.Generator
+    leave_on_arrival: bool = True
+    retry_steps: int = 4
+    planner: Planner = plan
+    clock: Callable[[], float] = time.perf_counter
+    trajectory: Trajectory | None = None
+    state: str = "idle"
+    arrived: bool = False
+    neighbours: dict[str, str] = field(default_factory=dict)  # id → experiment ip
+    obstacles: dict[str, Known] = field(default_factory=dict)
+    robots: dict[str, Known] = field(default_factory=dict)
+    retry_at: int | None = None
+
+    # -- check updates of environment ------------------------------------------------------
+    def hardware(self, frame: HardwareFrame) -> list[str]:
+        """Take in one step's hardware messages; returns the neighbours that appeared."""
+        appeared = []
+        for m in frame.messages:
+            if m.type == "detect_neighbourhood" and m.id != self.settings.id:
+                if m.id not in self.neighbours:
+                    appeared.append(m.id)
+                self.neighbours[m.id] = str(m.ip)
+            elif m.type == "disappear_neighbourhood":
+                self.neighbours.pop(m.id, None)
+                self.robots.pop(m.id, None)
+            elif m.type == "detect_obstacle" and m.trajectory and m.radius:
+                self.obstacles[m.id] = Known(m.radius, Trajectory(m.trajectory))
+            elif m.type == "management" and m.event == "arrived" and m.id == self.settings.id:
+                self.arrived = True
+        return appeared
+
+    def application(self, msg: RobotApplicationMessage) -> bool:
+        """A neighbour's trajectory; False (ignored) for our own or an older one."""
+        if msg.id == self.settings.id:
+            return False
+        old = self.robots.get(msg.id)
+        if old is not None and msg.seq <= old.seq:
+            return False
+        self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq)
+        return True
+
+    # -- planning ---------------------------------------------------------------------------
+    def higher_priority(self) -> list[Known]:
+        return [k for rid, k in self.robots.items() if rid in self.neighbours
+                and k.priority is not None and k.priority > self.settings.priority]
+
+    def _avoid(self) -> tuple[list[Disc], list[MovingDisc]]:
+        static, moving = [], []
+        for o in self.obstacles.values():
+            if len(o.trajectory) == 1:
+                x, y = o.trajectory.points[0]
+                static.append(Disc(float(x), float(y), o.radius))
+            else:
+                moving.append(MovingDisc(o.radius, o.trajectory))
+        moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=self.leave_on_arrival)
+                   for k in self.higher_priority()]
+        return static, moving
+
+    @property
+    def _hold(self) -> float | None:
+        return 0.0 if self.leave_on_arrival else None
+
+    def collides(self, t: float) -> bool:
+        if self.trajectory is None:
+            return False
+        static, moving = self._avoid()
+        if not static and not moving:
+            return False
+        return trajectory_collides(self.trajectory, static, moving, self.settings.radius,
+                                   since=t, hold_after_arrival=self._hold)
+
+    def update(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
+        """Plan if needed; the robot's state for this step is in ``self.state``."""
+        if self.arrived:
+            self.state = "arrived"
+            return Outcome()
+        waiting_over = self.retry_at is not None and step >= self.retry_at
+        if self.trajectory is None or waiting_over or self.collides(t):
+            return self._plan(step, t, position)
+        self.state = "waiting" if self.retry_at is not None else (
+            "moving" if self._moves_after(t) else "idle")
+        return Outcome()
+
+    def _plan(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
+        static, moving = self._avoid()
+        s = self.settings
+        problem = PlanningProblem(source=position, destination=s.destination, radius=s.radius,
+                                  vmax=s.max_velocity, t0=t, static=static, moving=moving,
+                                  hold_after_arrival=self._hold, params=self.params)
+        started = self.clock()
+        result = self.planner(problem, self.rng)
+        plan_ms = (self.clock() - started) * 1000.0
+        if result.found and result.trajectory is not None:
+            self.trajectory, self.retry_at, self.state = result.trajectory, None, "planning"
+            return Outcome(True, True, plan_ms, True)
+        before = self.trajectory
+        self.trajectory = Trajectory.stationary(t, *position)
+        self.retry_at, self.state = step + self.retry_steps, "waiting"
+        still = (before is not None and len(before) == 1
+                 and np.allclose(before.points[0], position))
+        return Outcome(not still, True, plan_ms, False, result.reason)
+
+    def _moves_after(self, t: float) -> bool:
+        assert self.trajectory is not None
+        return self.trajectory.end_time > t and len(self.trajectory) > 1
+
+    def velocity(self, t: float, dt: float) -> tuple[float, float]:
+        """Mean velocity over [t, t + dt] along the current trajectory (m/s)."""
+        if self.trajectory is None or self.arrived or dt <= 0:
+            return (0.0, 0.0)
+        p = self.trajectory.positions_at([t, t + dt])
+        v = (p[1] - p[0]) / dt
+        return (float(v[0]), float(v[1]))
+
+
+def planner_params(scenario_planner: dict) -> PlannerParams:
+    """The scenario's chapter-3 parameters (YAML ``K``/``D_max`` are ``k``/``d_max`` in JSON)."""
+    p = scenario_planner
+    return PlannerParams(K=int(p["k"]), d_min=float(p["d_min"]), D_max=float(p["d_max"]),
+                         l=float(p["l"]), t=float(p["t"]), algorithm=int(p["algorithm"]))

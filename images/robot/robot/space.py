@@ -1,0 +1,103 @@
+"""The robot's flow (Figure 5.3), one barrier step at a time.
+
+Initialize: connect to the Map Manager over the management network and receive the settings
+(Table 5.4), bind the application socket on the experiment network. Update, per step k: read the
+Map Manager's hardware frame of step k, drain the neighbours' application messages, plan again if
+needed (:class:`robot.agent.Agent`), send the trajectory to the neighbours — when it changed, to a
+neighbour that just appeared, and to every neighbour every ``REFRESH_STEPS`` steps (so that a lost
+datagram is repaired within a second of emulated time without a message per neighbour per
+step) — report to the Map Manager, and log the step.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+
+from robot.agent import Agent, Outcome, planner_params
+from robot.network import ApplicationSocket, ManagementLink
+from runespace.logs import JsonlLog
+from runespace.messages import APPLICATION_PORT, MANAGEMENT_PORT, RobotApplicationMessage
+from runespace.protocol import Release, RobotReport, SpaceConfig
+
+REFRESH_STEPS = 4
+FRAME_TIMEOUT_S = 10.0
+
+
+class RobotSpace:
+    def __init__(self, config: SpaceConfig, log: JsonlLog, management_port: int = MANAGEMENT_PORT,
+                 application_port: int = APPLICATION_PORT) -> None:
+        self.config = config
+        self.log = log
+        me = next(a for a in config.directory if a.name == config.space)
+        mm = next(a for a in config.directory if a.kind == "map_manager")
+        self.link = ManagementLink.connect(mm.management_ip, management_port, config.space,
+                                           log.write)
+        settings = self.link.settings(timeout_s=120.0)
+        log.write("settings", **settings.model_dump())
+        self.app = ApplicationSocket(me.experiment_ip or me.management_ip, application_port,
+                                     log.write)
+        scenario = config.scenario
+        seed = [int(scenario.get("seed", 0)), zlib.crc32(config.space.encode())]
+        self.agent = Agent(settings, planner_params(scenario["planner"]),
+                           np.random.default_rng(seed),
+                           leave_on_arrival=scenario.get("on_arrival", "leave") == "leave")
+        self.position = settings.source
+
+    def step(self, release: Release) -> RobotReport:
+        k, t = release.step, release.t
+        frame = self.link.frame(k, FRAME_TIMEOUT_S)
+        appeared: list[str] = []
+        if frame is None:
+            self.log.write("frame_missing", step=k)
+        else:
+            self.position = frame.gps
+            appeared = self.agent.hardware(frame)
+            for m in frame.messages:
+                fields = m.model_dump(exclude_none=True, exclude={"trajectory"})
+                if "event" in fields:
+                    fields["what"] = fields.pop("event")
+                self.log.write("hardware", step=k, t=t, **fields)
+        for message in self.app.drain():
+            self.agent.application(message)
+        was_arrived = self.agent.arrived
+        outcome = self.agent.update(k, t, self.position)
+        self._send(k, outcome, appeared, was_arrived)
+        trajectory = self.agent.trajectory
+        self.link.report(k, trajectory.to_list() if outcome.changed and trajectory else None)
+        self._log_step(k, t, release.step_s, outcome)
+        return RobotReport(state=self.agent.state, arrived=self.agent.arrived)
+
+    def _send(self, k: int, outcome: Outcome, appeared: list[str], was_arrived: bool) -> None:
+        trajectory = self.agent.trajectory
+        if trajectory is None or was_arrived:
+            return
+        everyone = outcome.changed or k % REFRESH_STEPS == 0
+        to = self.agent.neighbours if everyone else {
+            p: self.agent.neighbours[p] for p in appeared if p in self.agent.neighbours}
+        if not to:
+            return
+        s = self.agent.settings
+        message = RobotApplicationMessage(id=s.id, priority=s.priority, radius=s.radius,
+                                          trajectory=trajectory.to_list(), seq=0, step=k)
+        for peer, ip in to.items():
+            self.app.send(peer, ip, message)
+
+    def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome) -> None:
+        traffic = self.app.take_traffic()
+        fields = {"step": k, "t": t, "position": list(self.position),
+                  "velocity": list(self.agent.velocity(t, step_s)), "state": self.agent.state,
+                  "neighbours": len(self.agent.neighbours)}
+        if outcome.planned:
+            fields.update(plan_ms=round(outcome.plan_ms or 0.0, 3), found=outcome.found)
+            if outcome.reason:
+                fields["reason"] = outcome.reason
+        for name in ("sent", "received", "lost"):
+            counts = {p: n for p, n in getattr(traffic, name).items() if n}
+            if counts:
+                fields[name] = counts
+        if traffic.dropped:
+            fields["dropped"] = traffic.dropped
+        self.log.write("step", **fields)
+        self.log.flush()
