@@ -67,6 +67,16 @@ class Shaper(Protocol):
 
     def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int: ...
 
+    def apply_matrix(
+        self,
+        nodes: Sequence[str],
+        loss: np.ndarray,
+        delay_ms: np.ndarray,
+        jitter_ms: np.ndarray,
+        bandwidth_bps: np.ndarray,
+        linked: np.ndarray | None = None,
+    ) -> int: ...
+
     def flush(self, timeout_s: float = 1.0) -> None: ...
 
     def detach(self, node_id: str) -> None: ...

@@ -6,10 +6,13 @@ the master can check which pairs changed per step without root.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+
+import numpy as np
 
 from channel.deltaq import DeltaQ
 from channel.shaper.base import ShaperError, netns_path
+from channel.shaper.batch import from_row, quantise_arrays
 from channel.shaper.spec import CUT, Peer, QuantisedDeltaQ, changed, layout_peers, shaping_spec
 
 
@@ -43,6 +46,36 @@ class RecordingShaper:
         if delta:
             self.log.append((node_id, delta))
         return len(delta)
+
+    def apply_matrix(
+        self,
+        nodes: Sequence[str],
+        loss: np.ndarray,
+        delay_ms: np.ndarray,
+        jitter_ms: np.ndarray,
+        bandwidth_bps: np.ndarray,
+        linked: np.ndarray | None = None,
+    ) -> int:
+        """Same contract as ``KernelShaper.apply_matrix`` (same quantisation, same diff)."""
+        try:
+            q_all = quantise_arrays(loss, delay_ms, jitter_ms, bandwidth_bps, linked)
+        except ValueError as err:
+            raise ShaperError(f"ΔQ matrix over {len(nodes)} nodes: {err}") from err
+        position = {n: j for j, n in enumerate(nodes)}
+        total = 0
+        for i, node in enumerate(nodes):
+            if node not in self.layouts:
+                continue
+            missing = [p for p in self.layouts[node] if p not in position]
+            if missing:
+                raise ShaperError(f"node {node}: peers missing from the matrix: {missing[:5]}")
+            wanted = {p: from_row(q_all[i, position[p]]) for p in self.layouts[node]}
+            delta = changed(self.applied[node], wanted)
+            self.applied[node].update(delta)
+            if delta:
+                self.log.append((node, delta))
+            total += len(delta)
+        return total
 
     def flush(self, timeout_s: float = 1.0) -> None:
         pass

@@ -275,3 +275,14 @@ def test_matrix_and_mapping_paths_agree() -> None:
         },
     )
     assert a.applied("r1") == b.applied("r1")
+
+
+def test_recording_shaper_matrix_path_matches_the_kernel_backends() -> None:
+    rec = RecordingShaper()
+    rec.attach("r1", "/run/netns/x", "eth1", PEERS)
+    kernel, _, _, _ = make(NetemShaper)
+    nodes = ["r1", *PEERS]
+    rng = np.random.default_rng(5)
+    arrays = [rng.random((5, 5)) * s for s in (0.3, 40.0, 3.0, 5e7)]
+    assert rec.apply_matrix(nodes, *arrays) == kernel.apply_matrix(nodes, *arrays) == 4
+    assert rec.applied["r1"] == kernel.applied("r1")
