@@ -8,10 +8,13 @@ straight lines at up to 0.5 m/s and then standing at their destinations (higher-
 trajectories, i.e. moving obstacles). Every returned path is re-checked by the exact checker;
 a path that collides counts as a failure.
 
-Measured per method: planning time (median, p95), success (over the problems any method solved,
-checked with a long reference run of our planner), and arrival time ÷ straight-line ideal.
+Two families of problems: ``field`` (40 static discs, 30 moving robots, 100 m field: the
+target case) and ``small`` (scenario-3-like: 6 discs, 9 moving robots, 45 m). Measured per
+method: planning time (median, p95; for ORCA the time of one 0.25 s step), success (over the
+problems some method solved, or a 2 s run of our planner solves), and arrival ÷ straight-line
+ideal (median over the successes). The last line reports the ``field`` family.
 
-Run: ``.cache/bench-venv/bin/python tests/bench/bench_planner.py [--problems N] [--budget S]``
+Run: ``.cache/bench-venv/bin/python tests/bench/bench_planner.py [--family F] [--problems N]``
 (the bench venv has ompl==1.7.0 and pyrvo; without them those rows say "n/a"). OMPL's
 interpreter crashes at exit unless the script ends with ``os._exit(0)``, which it does.
 Last line: ``planner: problems=<n> success=<f> plan_p95_ms=<x> arrival_over_ideal_median=<y>
@@ -21,6 +24,7 @@ ststar_median=<z>``.
 from __future__ import annotations
 
 import argparse
+import bisect
 import math
 import os
 import random
@@ -43,6 +47,12 @@ from robot.planner import (
 )
 
 ROBOT_RADIUS, VMAX = 1.0, 0.5
+ORCA_INFLATE_M = 0.5
+#: Problem families: (name, static discs, moving robots, field side in m, problems).
+FAMILIES = {
+    "field": (40, 30, 100.0, 30),  # the target case: 40 static obstacles, 30 moving robots
+    "small": (6, 9, 45.0, 20),  # scenario-3-like (thesis Table 6.6): 10 robots, 6 obstacles
+}
 
 
 @dataclass
@@ -124,6 +134,39 @@ def run_ours(problem: PlanningProblem, seed: int) -> Outcome:
     return Outcome(ok, result.arrival_time if ok else None, result.plan_ms)
 
 
+def _scalar_point_check(problem: PlanningProblem) -> Callable[[float, float, float], bool]:
+    """A pure-Python point-in-time check: numpy's call overhead dwarfs one point's work."""
+    static = [(d.x, d.y, (d.radius + problem.radius) ** 2) for d in problem.static]
+    moving = [
+        (
+            m.trajectory.times.tolist(),
+            m.trajectory.points.tolist(),
+            (m.radius + problem.radius) ** 2,
+        )
+        for m in problem.moving
+    ]
+
+    def free(x: float, y: float, t: float) -> bool:
+        for cx, cy, r2 in static:
+            if (x - cx) ** 2 + (y - cy) ** 2 < r2:
+                return False
+        for ts, pts, r2 in moving:
+            i = bisect.bisect_right(ts, t) - 1
+            if i < 0:
+                ox, oy = pts[0]
+            elif i >= len(ts) - 1:
+                ox, oy = pts[-1]
+            else:
+                f = (t - ts[i]) / (ts[i + 1] - ts[i])
+                ox = pts[i][0] + f * (pts[i + 1][0] - pts[i][0])
+                oy = pts[i][1] + f * (pts[i + 1][1] - pts[i][1])
+            if (x - ox) ** 2 + (y - oy) ** 2 < r2:
+                return False
+        return True
+
+    return free
+
+
 def _ompl_setup(problem: PlanningProblem, size: float):
     from ompl import base as ob
     from ompl import util as ou
@@ -141,9 +184,11 @@ def _ompl_setup(problem: PlanningProblem, size: float):
     def xyt(s) -> tuple[float, float, float]:
         return s[0][0], s[0][1], space.getStateTime(s)
 
+    point_free = _scalar_point_check(problem)
+
     def state_ok(s) -> bool:
         x, y, t = xyt(s)
-        return t >= 0 and bool(world.points_free(np.array([[x, y]]), np.array([t]))[0])
+        return t >= 0 and point_free(x, y, t)
 
     class Motion(ob.MotionValidator):
         """Time must grow, speed ≤ vmax, and the edge is checked exactly (closed form)."""
@@ -246,7 +291,8 @@ def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome
     """ORCA (RVO2) steering the robot step by step; obstacles are agents that follow their paths.
 
     ORCA is reactive, so its "planning time" is the compute time of one 0.25 s step. It assumes
-    the others share the avoidance, which moving obstacles that follow fixed paths do not do.
+    the others share the avoidance, which moving obstacles that follow fixed paths do not do;
+    their radius is inflated by ``ORCA_INFLATE_M`` to make up for part of that.
     """
     import pyrvo
 
@@ -254,16 +300,17 @@ def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome
     sim.set_time_step(step)
     sim.set_agent_defaults(15.0, 10, 5.0, 5.0, problem.radius, problem.vmax, (0.0, 0.0))
     me = sim.add_agent(tuple(problem.source))
-    for d in problem.static:
-        k = sim.add_agent((d.x, d.y))
-        sim.set_agent_radius(k, d.radius)
-        sim.set_agent_max_speed(k, 0.0)
+    for d in problem.static:  # static discs as polygons: RVO2 treats those as non-reciprocal
+        corner = d.radius / math.cos(math.pi / 8) + 0.01
+        angles = np.arange(8) * math.pi / 4
+        sim.add_obstacle([(d.x + corner * math.cos(a), d.y + corner * math.sin(a)) for a in angles])
+    sim.process_obstacles()
     limit = 3.0 * problem.ideal_arrival
     times = np.arange(0.0, limit + 2 * step, step)
     tracks = []
     for m in problem.moving:
         k = sim.add_agent(tuple(m.trajectory.points[0]))
-        sim.set_agent_radius(k, m.radius)
+        sim.set_agent_radius(k, m.radius + ORCA_INFLATE_M)
         pos = m.trajectory.positions_at(times)
         tracks.append((k, pos, np.diff(pos, axis=0) / step))
     goal = np.asarray(problem.destination)
@@ -321,53 +368,60 @@ def _fmt(v: float | str, spec: str) -> str:
     return v if isinstance(v, str) else format(v, spec)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--problems", type=int, default=30)
-    ap.add_argument("--budget", type=float, default=0.25, help="seconds per query (every method)")
-    ap.add_argument("--static", type=int, default=40)
-    ap.add_argument("--moving", type=int, default=30)
-    ap.add_argument("--size", type=float, default=100.0, help="side of the square field (m)")
-    ap.add_argument("--seed", type=int, default=1)
-    args = ap.parse_args(argv)
-    rng = np.random.default_rng(args.seed)
-    problems = [
-        make_problem(rng, args.static, args.moving, args.size, args.budget)
-        for _ in range(args.problems)
-    ]
+def _methods(size: float) -> list[tuple[Tally, Callable[[PlanningProblem, int], Outcome] | None]]:
     have_ompl, have_rvo = _available("ompl"), _available("pyrvo")
-    methods: list[tuple[Tally, Callable[[PlanningProblem, int], Outcome] | None]] = [
+    return [
         (Tally("ours (Algorithm 2)"), run_ours),
         (Tally("ours (Algorithm 1)"), lambda p, s: run_ours(_alg1(p), s)),
         (
             Tally("OMPL EST restarted"),
-            (lambda p, s: run_est_restarted(p, s, args.size)) if have_ompl else None,
+            (lambda p, s: run_est_restarted(p, s, size)) if have_ompl else None,
         ),
-        (Tally("OMPL ST-RRT*"), (lambda p, s: run_ststar(p, s, args.size)) if have_ompl else None),
+        (Tally("OMPL ST-RRT*"), (lambda p, s: run_ststar(p, s, size)) if have_ompl else None),
         (Tally("ORCA (per 0.25 s step)"), run_orca if have_rvo else None),
     ]
+
+
+def run_family(name: str, n: int | None, budget: float, seed: int) -> dict[str, dict]:
+    """Every method on the same problems of one family; prints and returns the table."""
+    n_static, n_moving, size, default_n = FAMILIES[name]
+    rng = np.random.default_rng(seed)
+    count = default_n if n is None else n
+    problems = [make_problem(rng, n_static, n_moving, size, budget) for _ in range(count)]
+    methods = _methods(size)
     for i, problem in enumerate(problems):
         for tally, fn in methods:
-            tally.outcomes.append(None if fn is None else fn(problem, args.seed * 1000 + i))
-    solvable = _solvable(problems, [t for t, _ in methods], args.seed)
+            tally.outcomes.append(None if fn is None else fn(problem, seed * 1000 + i))
+    solvable = _solvable(problems, [t for t, _ in methods], seed)
     ideals = [p.ideal_arrival for p in problems]
     print(
-        f"{len(problems)} problems: {args.static} static discs, {args.moving} moving robots, "
-        f"{args.size:g} m field, budget {args.budget:g} s; {len(solvable)} solvable"
+        f"\n[{name}] {count} problems: {n_static} static discs, {n_moving} moving robots, "
+        f"{size:g} m field, budget {budget:g} s; {len(solvable)} solvable; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
-    print(
-        f"{'method':24} {'success':>8} {'plan p50 ms':>12} {'plan p95 ms':>12}"
-        f" {'arrival/ideal':>14}"
-    )
+    print(f"{'method':24} {'success':>8} {'p50 ms':>8} {'p95 ms':>8} {'arrival/ideal':>14}")
     rows = {t.name: _row(t, solvable, ideals) for t, _ in methods}
-    for name, r in rows.items():
+    for label, r in rows.items():
         print(
-            f"{name:24} {_fmt(r['success'], '8.3f'):>8} {_fmt(r['p50'], '12.1f'):>12} "
-            f"{_fmt(r['p95'], '12.1f'):>12} {_fmt(r['ratio'], '14.3f'):>14}"
+            f"{label:24} {_fmt(r['success'], '8.3f'):>8} {_fmt(r['p50'], '8.1f'):>8} "
+            f"{_fmt(r['p95'], '8.1f'):>8} {_fmt(r['ratio'], '14.3f'):>14}"
         )
-    ours, ststar = rows["ours (Algorithm 2)"], rows["OMPL ST-RRT*"]
+    return {"rows": rows, "problems": count}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problems", type=int, default=None, help="per family (default: 30 / 20)")
+    ap.add_argument("--budget", type=float, default=0.25, help="seconds per query (every method)")
+    ap.add_argument("--family", choices=[*FAMILIES, "all"], default="all")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    names = list(FAMILIES) if args.family == "all" else [args.family]
+    results = {name: run_family(name, args.problems, args.budget, args.seed) for name in names}
+    main_family = results.get("field") or results[names[0]]
+    ours, ststar = main_family["rows"]["ours (Algorithm 2)"], main_family["rows"]["OMPL ST-RRT*"]
     print(
-        f"planner: problems={len(problems)} success={_fmt(ours['success'], '.3f')} "
+        f"planner: problems={main_family['problems']} success={_fmt(ours['success'], '.3f')} "
         f"plan_p95_ms={_fmt(ours['p95'], '.1f')} "
         f"arrival_over_ideal_median={_fmt(ours['ratio'], '.3f')} "
         f"ststar_median={_fmt(ststar['ratio'], '.3f')}",
