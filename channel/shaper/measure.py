@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 
 from channel.shaper.netlink import entered_netns
 
-PROBE = struct.Struct("!Id")
 #: SO_TIMESTAMPNS (asm-generic/socket.h); Python 3.11 has no name for it.
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
@@ -92,49 +91,6 @@ class RttResult:
         return values[len(values) // 2] if values else math.nan
 
 
-def rtt_probe(
-    sock: socket.socket,
-    dst: tuple[str, int],
-    count: int,
-    interval_s: float,
-    linger_s: float = 0.5,
-    on_sent: Callable[[int], None] | None = None,
-) -> RttResult:
-    """Send ``count`` numbered probes to an echoing sink; collect RTTs of those that return."""
-    rtt: dict[int, float] = {}
-    sent_at: dict[int, float] = {}
-    done = threading.Event()
-
-    def receive() -> None:
-        sock.settimeout(0.05)
-        while not done.is_set():
-            try:
-                data = sock.recv(2048)
-            except TimeoutError:
-                continue
-            now = time.monotonic()
-            seq, stamp = PROBE.unpack_from(data)
-            rtt[seq] = (now - stamp) * 1e3
-
-    thread = threading.Thread(target=receive, daemon=True)
-    thread.start()
-    start = time.monotonic()
-    for seq in range(count):
-        target = start + seq * interval_s
-        pause = target - time.monotonic()
-        if pause > 0:
-            time.sleep(pause)
-        now = time.monotonic()
-        sent_at[seq] = now
-        sock.sendto(PROBE.pack(seq, now) + b"\0" * 52, dst)
-        if on_sent is not None:
-            on_sent(seq)
-    time.sleep(linger_s)
-    done.set()
-    thread.join(timeout=2)
-    return RttResult(count, dict(rtt), sent_at)
-
-
 def _checksum(data: bytes) -> int:
     if len(data) % 2:
         data += b"\0"
@@ -157,6 +113,26 @@ def icmp_socket(netns: str) -> socket.socket:
     return sock
 
 
+def _collect_replies(
+    sock: socket.socket, ident: int, sent_at: dict[int, float], rtt: dict[int, float],
+    done: threading.Event,
+) -> None:  # fmt: skip
+    """Receiver thread: echo replies for ``ident`` → RTT from the kernel's arrival stamp."""
+    sock.settimeout(0.05)
+    while not done.is_set():
+        try:
+            data, ancillary, _, _ = sock.recvmsg(2048, 64)
+        except TimeoutError:
+            continue
+        header = (data[0] & 0x0F) * 4
+        kind, _, _, rid, seq = struct.unpack_from("!BBHHH", data, header)
+        if kind != 0 or rid != ident or seq not in sent_at:
+            continue
+        stamp = next((d for _, t, d in ancillary if t == SO_TIMESTAMPNS), None)
+        arrived = time.time() if stamp is None else _timespec(stamp)
+        rtt[seq] = (arrived - sent_at[seq]) * 1e3
+
+
 def icmp_rtt_probe(
     sock: socket.socket,
     dst: str,
@@ -171,23 +147,9 @@ def icmp_rtt_probe(
     rtt: dict[int, float] = {}
     sent_at: dict[int, float] = {}
     done = threading.Event()
-
-    def receive() -> None:
-        sock.settimeout(0.05)
-        while not done.is_set():
-            try:
-                data, ancillary, _, _ = sock.recvmsg(2048, 64)
-            except TimeoutError:
-                continue
-            header = (data[0] & 0x0F) * 4
-            kind, _, _, rid, seq = struct.unpack_from("!BBHHH", data, header)
-            if kind != 0 or rid != ident or seq not in sent_at:
-                continue
-            stamp = next((d for lvl, t, d in ancillary if t == SO_TIMESTAMPNS), None)
-            arrived = time.time() if stamp is None else _timespec(stamp)
-            rtt[seq] = (arrived - sent_at[seq]) * 1e3
-
-    thread = threading.Thread(target=receive, daemon=True)
+    thread = threading.Thread(
+        target=_collect_replies, args=(sock, ident, sent_at, rtt, done), daemon=True
+    )
     thread.start()
     start = time.monotonic()
     for seq in range(count):

@@ -29,7 +29,7 @@ from collections.abc import Iterator
 import pytest
 
 from channel.deltaq import NO_LINK, DeltaQ
-from channel.shaper import BACKENDS, NetemShaper, ShaperError, probe_backend
+from channel.shaper import BACKENDS, NetemShaper, NfqueueShaper, ShaperError, probe_backend
 from channel.shaper import measure as m
 from channel.shaper.base import KernelShaper
 from channel.shaper.lab import NetnsLab
@@ -78,11 +78,6 @@ def snapshot(netns: str) -> dict[str, str]:
         )
         out[key] = proc.stdout
     return out
-
-
-def echo_sink(lab: NetnsLab, index: int, ip: str | None = None) -> m.Sink:
-    node = lab.nodes[index]
-    return m.Sink(m.udp_socket(node.netns_path, ip or node.ip, PORT), echo=True).start()
 
 
 def client(lab: NetnsLab, index: int, port: int = PORT + 1) -> socket.socket:
@@ -307,3 +302,34 @@ def test_a_refused_step_change_raises_and_names_the_peer(lab: NetnsLab) -> None:
             shaper.apply(node.name, {"n1": dq(5.0, bw=4e6)})
     finally:
         shaper.close()
+
+
+def test_a_dead_scheduler_fails_loudly_and_closed(lab: NetnsLab) -> None:
+    if probe_backend() != "nfqueue":
+        pytest.skip("the user-space scheduler is the nfqueue backend's")
+    n0, n1 = lab.nodes[0], lab.nodes[1]
+    shaper = BACKENDS.create("nfqueue")
+    assert isinstance(shaper, NfqueueShaper)
+    before = snapshot(n0.netns)
+    live = m.Sink(m.udp_socket(n1.netns_path, n1.ip, PORT)).start()
+    sock = client(lab, 0)
+    try:
+        shaper.attach(n0.name, n0.netns_path, n0.ifname, {"n1": n1.ip})
+        shaper.apply(n0.name, {"n1": dq(1.0)})
+        shaper.flush()
+        shaper.scheduler.process.kill()  # the process this shaper started, by its handle
+        shaper.scheduler.process.wait(timeout=5)
+        for _ in range(20):
+            with contextlib.suppress(OSError):
+                sock.sendto(b"x", (n1.ip, PORT))
+        time.sleep(0.2)
+        with pytest.raises(ShaperError, match="scheduler"):
+            shaper.apply(n0.name, {"n1": dq(2.0)})
+            shaper.flush()
+    finally:
+        with contextlib.suppress(ShaperError):
+            shaper.close()
+        live.stop()
+        sock.close()
+    assert live.packets == 0  # no --queue-bypass: nothing leaks through unshaped
+    assert snapshot(n0.netns) == before  # teardown still removes everything else
