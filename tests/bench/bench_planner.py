@@ -59,7 +59,8 @@ FAMILIES = {
 class Outcome:
     found: bool
     arrival: float | None
-    plan_ms: float
+    plan_ms: float  # wall clock, as every method's budget is
+    cpu_ms: float | None = None  # this process's CPU time (ours only): shows the machine's load
 
 
 @dataclass
@@ -129,9 +130,11 @@ def valid(problem: PlanningProblem, w: np.ndarray, tol_m: float = 0.5) -> bool:
 
 
 def run_ours(problem: PlanningProblem, seed: int) -> Outcome:
+    cpu = time.process_time()
     result = plan(problem, np.random.default_rng(seed))
+    cpu_ms = (time.process_time() - cpu) * 1000
     ok = result.found and valid(problem, result.trajectory.waypoints, tol_m=1e-9)
-    return Outcome(ok, result.arrival_time if ok else None, result.plan_ms)
+    return Outcome(ok, result.arrival_time if ok else None, result.plan_ms, cpu_ms)
 
 
 def _scalar_point_check(problem: PlanningProblem) -> Callable[[float, float, float], bool]:
@@ -406,6 +409,11 @@ def run_family(name: str, n: int | None, budget: float, seed: int) -> dict[str, 
             f"{label:24} {_fmt(r['success'], '8.3f'):>8} {_fmt(r['p50'], '8.1f'):>8} "
             f"{_fmt(r['p95'], '8.1f'):>8} {_fmt(r['ratio'], '14.3f'):>14}"
         )
+    cpu = [o.cpu_ms for o in methods[0][0].outcomes if o is not None and o.cpu_ms is not None]
+    print(
+        f"ours (Algorithm 2) CPU time per query: p50 {np.median(cpu):.1f} ms, "
+        f"p95 {np.percentile(cpu, 95):.1f} ms (wall-clock figures include waiting for a CPU)"
+    )
     return {"rows": rows, "problems": count}
 
 

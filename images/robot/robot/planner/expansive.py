@@ -259,6 +259,8 @@ def _expand(search: _Search) -> NDArray[np.int64]:
     # The duration is at least dist / vmax, so no edge is faster than the robot can go.
     ty = tx + np.where(wait, dist / p.vmax, dist / speed)
     keep = rng.random(n) < 1.0 / (rm.neighbours(y, ty) + 1)
+    # Branch and bound: a milestone that cannot beat the best arrival found is not worth a check.
+    keep &= ty + np.hypot(*(search.goal - y).T) / p.vmax < search.best_raw
     if not keep.any():
         return np.empty(0, dtype=np.int64)
     link = search.world.edges_free(px[keep], tx[keep], y[keep], ty[keep])
@@ -303,6 +305,10 @@ def _connect(search: _Search, new: NDArray[np.int64]) -> None:
         if len(new) == 0:
             return
     arrival = t + gap / p.vmax
+    better = arrival < search.best_raw  # only a path that beats the best one can matter
+    new, pos, t, arrival = new[better], pos[better], t[better], arrival[better]
+    if len(new) == 0:
+        return
     goal = np.repeat(search.goal[None], len(new), 0)
     ok = search.world.edges_free(pos, t, goal, arrival)
     if ok.any():

@@ -22,7 +22,7 @@ from robot.planner.collision import CollisionWorld
 Array = NDArray[np.float64]
 
 #: Fractions of the way toward the chord that ``tighten`` tries, largest first.
-_PULLS = (1.0, 0.5, 0.25, 0.1)
+_PULLS = (1.0, 0.5, 0.2)
 
 
 def _edges_and_stay(path: Array, first: int, hold: float | None) -> tuple[Array, ...]:
@@ -44,7 +44,7 @@ def tighten(
     world: CollisionWorld,
     vmax: float,
     hold_after_arrival: float | None,
-    rounds: int = 3,
+    rounds: int = 2,
 ) -> Array:
     """Move interior waypoints toward the straight line while the path stays free and faster."""
     for _ in range(rounds):
