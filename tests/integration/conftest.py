@@ -36,4 +36,5 @@ def master(docker_client, robot_image, image_tag, tmp_path, root_user
     yield client, testbed, tmp_path
     server.should_exit = True
     thread.join(60)
-    DockerRuntime(docker_client).remove()
+    for exp in list(testbed.runs):  # only this test's experiments: others may be running
+        DockerRuntime(docker_client).remove(exp)

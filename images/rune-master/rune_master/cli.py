@@ -31,16 +31,51 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rune_master.definitions.validate import run_validate
+    import asyncio
+    from pathlib import Path
 
-    # Until the step engine lands (issues 6 and 9), `rune run` checks the experiment and says so.
-    folder = args.scenario.rstrip("/")
-    status = run_validate([f"{folder}/scenario.yaml", f"{folder}/experiment.rune"])
-    if status == 0:
-        print(f"rune run: {folder} is valid; running experiments is not implemented yet "
-              "(see README, 'What does not work yet')", file=sys.stderr)
-        return 2
-    return status
+    from rune_master.definitions.validate import run_validate
+    from rune_master.runner import run_scenario
+
+    folder = Path(args.scenario.rstrip("/"))
+    status = run_validate([str(folder)])
+    if status != 0:
+        return status
+    return asyncio.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
+                                    args.port))
+
+
+def _api(args: argparse.Namespace, method: str, path: str):
+    import httpx
+
+    from rune_master.server import control_token
+
+    url = f"http://127.0.0.1:{args.port}{path}"
+    headers = {"Authorization": f"Bearer {control_token(create=False)}"}
+    try:
+        response = httpx.request(method, url, headers=headers, timeout=30)
+    except httpx.HTTPError as e:
+        raise SystemExit(f"rune: no master at {url} ({e}); start one with `rune serve`") from None
+    if response.status_code >= 400:
+        raise SystemExit(f"rune: {method} {path}: {response.status_code} {response.text}")
+    return response
+
+
+def _status(args: argparse.Namespace) -> int:
+    import json
+
+    path = f"/v1/experiments/{args.id}" if args.id else "/v1/experiments"
+    print(json.dumps(_api(args, "GET", path).json(), indent=2))
+    return 0
+
+
+def _logs(args: argparse.Namespace) -> int:
+    data = _api(args, "GET", f"/v1/experiments/{args.id}/logs").content
+    out = args.output or f"{args.id}-logs.tar.gz"
+    with open(out, "wb") as f:
+        f.write(data)
+    print(f"wrote {out} ({len(data)} bytes)")
+    return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -70,14 +105,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_down)
 
     p = sub.add_parser("validate", help="check RUNE definition and scenario files")
-    p.add_argument("files", nargs="+")
+    p.add_argument("files", nargs="+",
+                   help="RUNE files (.rune), scenario files (.yaml) or scenario directories")
     p.set_defaults(func=_validate)
 
     p = sub.add_parser("run", help="run one scenario folder end to end")
     p.add_argument("scenario", help="a folder holding scenario.yaml and experiment.rune")
-    p.add_argument("--algorithm", type=int, choices=(1, 2), default=2)
-    p.add_argument("--mode", choices=("realtime", "fast"), default="realtime")
+    p.add_argument("--algorithm", type=int, choices=(1, 2), help="default: the scenario's")
+    p.add_argument("--mode", choices=("realtime", "fast"), help="default: the scenario's")
+    p.add_argument("--results", default="results", help="results go to RESULTS/<scenario>-<t>/")
+    p.add_argument("--port", type=int, default=8470, help="control API port while it runs")
     p.set_defaults(func=_run)
+
+    p = sub.add_parser("status", help="state of the experiments of a running master")
+    p.add_argument("id", nargs="?", help="one experiment (default: all)")
+    p.add_argument("--port", type=int, default=8470)
+    p.set_defaults(func=_status)
+
+    p = sub.add_parser("logs", help="fetch an experiment's logs as a tar.gz")
+    p.add_argument("id")
+    p.add_argument("-o", "--output", help="file to write (default: ID-logs.tar.gz)")
+    p.add_argument("--port", type=int, default=8470)
+    p.set_defaults(func=_logs)
 
     p = sub.add_parser("plan", help="solve one planning problem (JSON) and print the result")
     p.add_argument("problem", help="path to a problem JSON file, or - for standard input")

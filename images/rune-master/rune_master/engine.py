@@ -44,7 +44,8 @@ class EngineStatus:
 class StepEngine:
     def __init__(self, *, barrier: StepBarrier, clock: StepClock, links: LinkTable,
                  shaper_apply: ShaperApply, map_manager: str, robots: Sequence[str],
-                 barrier_timeout_s: float, time_limit_s: float, publish: Publish) -> None:
+                 barrier_timeout_s: float, time_limit_s: float, publish: Publish,
+                 first_barrier_timeout_s: float = 60.0) -> None:
         self.barrier = barrier
         self.clock = clock
         self.links = links
@@ -52,6 +53,8 @@ class StepEngine:
         self.map_manager = map_manager
         self.robots = tuple(robots)
         self.timeout_s = barrier_timeout_s
+        # barrier 0 waits for every space to initialise (config, sockets): give it longer
+        self.first_timeout_s = max(first_barrier_timeout_s, barrier_timeout_s)
         self.time_limit_s = time_limit_s
         self.publish = publish
         self.status = EngineStatus()
@@ -81,7 +84,7 @@ class StepEngine:
         """Step until every robot arrived, the time limit, a stop request, or a lost world."""
         k = 0
         while True:
-            gathered = await self.barrier.gather(k, self.timeout_s)
+            gathered = await self.barrier.gather(k, self.timeout_s if k else self.first_timeout_s)
             if k == 0:
                 self.clock.start()
             for space, why in gathered.failed_now.items():

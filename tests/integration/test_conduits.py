@@ -1,0 +1,91 @@
+"""CONDUITs are enforced with real packets: no conduit, no traffic, on both networks.
+
+rb01 and rb02 each have conduits to and from the Map Manager but none to each other. From
+inside rb01 (an unprivileged container), UDP datagrams go to rb02 on the management and on the
+experiment network, and to the Map Manager on the management network; only the last may arrive.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+from waiting import wait_for
+
+pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
+
+SCENARIO = """
+name: conduits
+environment: {preset: indoor}
+mode: realtime
+time_limit_s: 120
+robots:
+  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [30.0, 0.0]}
+  - {id: rb02, priority: 2, source: [0.0, 5.0], destination: [30.0, 5.0]}
+"""
+
+DEFINITION = """
+BGNSPACELIST
+SPACE(map_manager, local, map_manager.so.1)
+SPACE(rb01, local, robot.so.1)
+SPACE(rb02, local, robot.so.1)
+ENDSPACELIST
+BGNCONDUITLIST
+CONDUIT(rb*, map_manager)
+CONDUIT(map_manager, rb*)
+ENDCONDUITLIST
+"""
+
+LISTEN = """
+import socket
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("0.0.0.0", 9100))
+with open("/tmp/received", "a") as out:
+    while True:
+        data, peer = s.recvfrom(2048)
+        out.write(data.decode() + "\\n")
+        out.flush()
+"""
+
+SEND = """
+import socket, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+for _ in range(20):
+    for label, ip in zip(sys.argv[1::2], sys.argv[2::2]):
+        try:
+            s.sendto(label.encode(), (ip, 9100))
+        except OSError as e:  # an nft drop on egress shows as EPERM here
+            print(label, e)
+    time.sleep(0.01)
+"""
+
+
+def test_traffic_without_a_conduit_is_dropped_on_both_networks(master, docker_client):
+    client, testbed, _ = master
+    exp = client.post("/v1/experiments", json={"scenario_text": SCENARIO,
+                                                "definition_text": DEFINITION}).json()["id"]
+    client.post(f"/v1/experiments/{exp}/start")
+    wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 1, 120,
+             lambda: client.get(f"/v1/experiments/{exp}").text)
+    directory = testbed.get(exp).directory
+    name = {s: f"rune-{exp}-{s}" for s in directory}
+    for space in ("rb02", "map_manager"):
+        docker_client.containers.get(name[space]).exec_run(
+            ["/opt/rune/bin/python", "-c", LISTEN], detach=True)
+    time.sleep(1.0)
+    targets = ["rb02-management", directory["rb02"].management_ip,
+               "rb02-experiment", directory["rb02"].experiment_ip,
+               "mm-management", directory["map_manager"].management_ip]
+    sent = docker_client.containers.get(name["rb01"]).exec_run(
+        ["/opt/rune/bin/python", "-c", SEND, *targets])
+    assert sent.exit_code == 0, sent.output
+    time.sleep(1.0)
+
+    def received(space: str) -> list[str]:
+        out = docker_client.containers.get(name[space]).exec_run(["cat", "/tmp/received"])
+        return out.output.decode().split() if out.exit_code == 0 else []
+
+    assert received("map_manager").count("mm-management") >= 15, "the conduit must carry it"
+    assert received("rb02") == [], json.dumps(received("rb02"))
+    assert client.get(f"/v1/experiments/{exp}").json()["state"] == "running"
