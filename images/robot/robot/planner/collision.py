@@ -33,7 +33,7 @@ Array = NDArray[np.float64]
 #: Pieces of a moving obstacle shorter than this (seconds) are jumps, not motion.
 _JUMP_S = 1e-9
 #: Batches up to this many edges use obstacle columns tiled once, up front.
-_TILED = 64
+_TILED = 160
 
 
 @dataclass(frozen=True, slots=True)

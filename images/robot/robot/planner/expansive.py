@@ -123,6 +123,12 @@ class PlanningProblem:
 
 @dataclass(frozen=True)
 class PlanResult:
+    """What ``plan`` returns; ``reason`` says why nothing was found.
+
+    ``paths_found`` counts the successful connections (only those that could still beat the
+    best arrival are tried), ``first_found_ms`` when the first path was found.
+    """
+
     found: bool
     trajectory: Trajectory | None
     arrival_time: float | None
@@ -169,11 +175,11 @@ def plan(
     goal = np.asarray(problem.destination, dtype=float)
     reason = _infeasible(problem, world, source, goal)
     roadmap = Roadmap(
-        source, problem.t0, problem.vmax, problem.params.D_max, problem.params.time_weight
+        source, problem.t0, problem.vmax, problem.params.D_max, goal, problem.params.time_weight
     )
     search = _Search(problem, world, roadmap, rng, goal, started=started, clock=clock)
     if not reason:
-        _run(search, np.array([0]))
+        _run(search)
         if search.best is not None and problem.params.shortcut:  # once, on the winner
             search.best = tighten(search.best, world, problem.vmax, problem.hold_after_arrival)
         reason = "" if search.best is not None else "no path found within the budget"
@@ -208,12 +214,10 @@ def _infeasible(problem: PlanningProblem, world: CollisionWorld, src: Array, dst
     return ""
 
 
-def _run(search: _Search, new: NDArray[np.int64]) -> None:
-    while True:
-        _connect(search, new)
-        if _done(search):
-            return
-        new = _expand(search)
+def _run(search: _Search) -> None:
+    _connect(search, np.array([0]))  # the source is the first newly added milestone
+    while not _done(search):
+        _step(search)
         search.expansions += search.problem.params.batch
         search.since_improvement += search.problem.params.batch
 
@@ -232,16 +236,46 @@ def _done(search: _Search) -> bool:
     return search.clock() - search.started >= params.t
 
 
-def _expand(search: _Search) -> NDArray[np.int64]:
-    """``batch`` *Expansion* steps at once; returns the indices of the milestones registered.
+def _step(search: _Search) -> None:
+    """``batch`` *Expansion* steps, then *Connection* of what they registered.
 
-    Batching only amortises numpy's per-call cost: each step still picks its own x by 1/w(x)
-    (weights as they were at the start of the batch) and samples its own K points around it.
+    Both go to the collision checker as one batch — the expansion edges x → y, the connection
+    edges y → destination and the stays there — because numpy's per-call cost dominates at
+    these sizes. A connection only counts if its milestone's own edge was free.
+    """
+    p, rm = search.problem, search.roadmap
+    px, tx, y, ty, parent = _samples(search)
+    n = len(ty)
+    if n == 0:
+        return
+    ci, arrival = _connection_candidates(search, y, ty)
+    m = len(ci)
+    goal = np.repeat(search.goal[None], m, 0)
+    stay = np.full(m, np.inf) if p.hold_after_arrival is None else arrival + p.hold_after_arrival
+    free = search.world.edges_free(
+        np.vstack([px, y[ci], goal]),
+        np.concatenate([tx, ty[ci], arrival]),
+        np.vstack([y, goal, goal]),
+        np.concatenate([ty, arrival, stay]),
+    )
+    link = free[:n]
+    milestone = np.full(n, -1)
+    milestone[link] = rm.add(y[link], ty[link], parent[link])
+    reaches = link[ci] & free[n : n + m] & free[n + m :]
+    for j, t_arrive in zip(ci[reaches], arrival[reaches], strict=True):
+        _register(search, int(milestone[j]), float(t_arrive))
+
+
+def _samples(search: _Search) -> tuple[Array, Array, Array, Array, NDArray[np.int64]]:
+    """``batch`` × K candidate edges x → y that passed the 1/w(y) draw (not yet checked).
+
+    Each step picks its own x (by 1/w(x), or from the frontier) and samples its own K points;
+    batching only amortises numpy's per-call cost.
     """
     p, rm, rng = search.problem, search.roadmap, search.rng
     params = p.params
     greedy = rng.random(params.batch) < params.greedy
-    xs = np.array([rm.pick_promising(rng, search.goal) if g else rm.pick(rng) for g in greedy])
+    xs = np.array([rm.pick_promising(rng) if g else rm.pick(rng) for g in greedy])
     n = len(xs) * params.K
     parent = np.repeat(xs, params.K)
     px, tx = rm.positions[parent], rm.times[parent]
@@ -250,7 +284,10 @@ def _expand(search: _Search) -> NDArray[np.int64]:
     # Goal bias: some samples head for the destination (±15°), or past the static obstacle
     # that blocks the straight line to it, instead of taking a random heading.
     aim = np.repeat(_aim(search, rm.positions[xs]), params.K) + rng.uniform(-0.26, 0.26, n)
-    heading = np.where(rng.random(n) < params.goal_bias, aim, heading)
+    aimed = rng.random(n) < params.goal_bias
+    heading = np.where(aimed, aim, heading)
+    # Aimed samples go to the far half of the annulus: progress, not density, is their point.
+    dist = np.where(aimed, np.maximum(dist, rng.uniform(0.5, 1.0, n) * params.D_max), dist)
     wait = rng.random(n) < params.wait_probability
     slow = rng.random(n) < params.slow_probability
     speed = np.where(slow, p.vmax * rng.uniform(0.2, 1.0, n), p.vmax)
@@ -261,11 +298,25 @@ def _expand(search: _Search) -> NDArray[np.int64]:
     keep = rng.random(n) < 1.0 / (rm.neighbours(y, ty) + 1)
     # Branch and bound: a milestone that cannot beat the best arrival found is not worth a check.
     keep &= ty + np.hypot(*(search.goal - y).T) / p.vmax < search.best_raw
-    if not keep.any():
-        return np.empty(0, dtype=np.int64)
-    link = search.world.edges_free(px[keep], tx[keep], y[keep], ty[keep])
-    keep[keep] = link
-    return rm.add(y[keep], ty[keep], parent[keep])
+    return px[keep], tx[keep], y[keep], ty[keep], parent[keep]
+
+
+def _connection_candidates(
+    search: _Search, pos: Array, t: Array
+) -> tuple[NDArray[np.int64], Array]:
+    """Which new milestones try link(x, destination), and when each would arrive.
+
+    Connection1 (Algorithm 1): those within ``l`` of the destination; Connection2: all. Either
+    way only a connection that could beat the best arrival so far is worth checking.
+    """
+    p = search.problem
+    gap = np.hypot(*(search.goal - pos).T)
+    arrival = t + gap / p.vmax
+    tries = arrival < search.best_raw
+    if p.params.algorithm == 1:
+        tries &= gap < p.params.l
+    idx = np.flatnonzero(tries)
+    return idx, arrival[idx]
 
 
 def _aim(search: _Search, px: Array) -> Array:
@@ -293,32 +344,25 @@ def _aim(search: _Search, px: Array) -> Array:
 
 
 def _connect(search: _Search, new: NDArray[np.int64]) -> None:
-    """*Connection1* or *Connection2* on the newly added milestones; registers found paths."""
+    """*Connection1* or *Connection2* for milestones already registered (the source)."""
     p, rm = search.problem, search.roadmap
-    if len(new) == 0:
+    ci, arrival = _connection_candidates(search, rm.positions[new], rm.times[new])
+    if len(ci) == 0:
         return
-    pos, t = rm.positions[new], rm.times[new]
-    gap = np.linalg.norm(search.goal - pos, axis=1)
-    if p.params.algorithm == 1:
-        near = gap < p.params.l
-        new, pos, t, gap = new[near], pos[near], t[near], gap[near]
-        if len(new) == 0:
-            return
-    arrival = t + gap / p.vmax
-    better = arrival < search.best_raw  # only a path that beats the best one can matter
-    new, pos, t, arrival = new[better], pos[better], t[better], arrival[better]
-    if len(new) == 0:
-        return
-    goal = np.repeat(search.goal[None], len(new), 0)
-    ok = search.world.edges_free(pos, t, goal, arrival)
-    if ok.any():
-        # The robot then stands at the destination: that must be safe too.
-        a = arrival[ok]
-        hold = p.hold_after_arrival
-        stay = np.full(len(a), np.inf) if hold is None else a + hold
-        ok[ok] = search.world.edges_free(goal[ok], a, goal[ok], stay)
+    pos, t = rm.positions[new[ci]], rm.times[new[ci]]
+    goal = np.repeat(search.goal[None], len(ci), 0)
+    stay = (
+        np.full(len(ci), np.inf) if p.hold_after_arrival is None else arrival + p.hold_after_arrival
+    )
+    ok = search.world.edges_free(
+        np.vstack([pos, goal]),
+        np.concatenate([t, arrival]),
+        np.vstack([goal, goal]),
+        np.concatenate([arrival, stay]),
+    )
+    ok = ok[: len(ci)] & ok[len(ci) :]
     for i in np.flatnonzero(ok):
-        _register(search, int(new[i]), float(arrival[i]))
+        _register(search, int(new[ci[i]]), float(arrival[i]))
 
 
 def _register(search: _Search, milestone: int, arrival: float) -> None:

@@ -13,10 +13,15 @@ Problem::
                           {"type": "polygon", "points": [[0, 0], [2, 0], [1, 2]]}],
      "moving_obstacles": [{"radius": 1.0, "trajectory": [[t, x, y], ...],
                            "leaves_on_arrival": false}],
-     "algorithm": 2, "params": {"K": 8, "d_min": 0.5, "D_max": 5, "l": 10, "t": 0.25}, "seed": 1}
+     "algorithm": 2, "params": {"K": 8, "d_min": 0.5, "D_max": 8, "l": 10, "t": 0.25}, "seed": 1}
+
+Every field of ``params`` is optional and named as in ``PlannerParams`` (also ``batch``,
+``goal_bias``, ``greedy``, ``time_weight``, ``wait_probability``, ``slow_probability``,
+``shortcut``, ``target_ratio``, ``patience``, ``max_expansions``, ``margin``).
 
 Result: ``{"found", "trajectory", "arrival_time", "plan_ms"}`` (plus ``paths_found``,
-``milestones``, ``expansions`` and, when nothing was found, ``reason``).
+``milestones``, ``expansions`` and, when nothing was found, ``reason``). Exit status 0 when a
+result is printed (found or not), 1 for a problem that cannot be read or is invalid.
 """
 
 from __future__ import annotations

@@ -24,15 +24,23 @@ class Roadmap:
     """Growable arrays of milestones (position, arrival time, parent) and their grid cells."""
 
     def __init__(
-        self, root: Array, t0: float, vmax: float, cell: float, time_weight: float = 1.0
+        self,
+        root: Array,
+        t0: float,
+        vmax: float,
+        cell: float,
+        goal: Array,
+        time_weight: float = 1.0,
     ) -> None:
         self._vmax = vmax
+        self._goal = np.asarray(goal, dtype=float)
         self._time_scale = vmax * time_weight
         self._cell = cell
         self._n = 0
         self._xy = np.empty((256, 2))
         self._t = np.empty(256)
         self._parent = np.empty(256, dtype=np.int64)
+        self._estimate = np.empty(256)  # t + 2·(straight-line time to the goal)
         self._members: dict[Cell, list[int]] = {}
         self._cells: list[Cell] = []
         self.add(np.asarray(root, dtype=float).reshape(1, 2), np.array([t0]), np.array([-1]))
@@ -64,6 +72,7 @@ class Roadmap:
         self._xy[idx] = pos
         self._t[idx] = t
         self._parent[idx] = parent
+        self._estimate[idx] = t + 2.0 * np.hypot(*(pos - self._goal).T) / self._vmax
         for i, key in zip(idx.tolist(), self._keys(pos, t), strict=True):
             members = self._members.get(key)
             if members is None:
@@ -78,18 +87,18 @@ class Roadmap:
         members = self._members[self._cells[int(rng.integers(len(self._cells)))]]
         return members[int(rng.integers(len(members)))]
 
-    def pick_promising(self, rng: np.random.Generator, goal: Array, top: int = 8) -> int:
+    def pick_promising(self, rng: np.random.Generator, top: int = 8) -> int:
         """One of the ``top`` milestones with the best weighted arrival estimate, uniformly.
 
-        The estimate is the milestone's time plus twice the straight-line time to ``goal``
+        The estimate is the milestone's time plus twice the straight-line time to the goal
         (weighted A*: with weight 1 every milestone on the straight line at top speed ties with
         the source, and the frontier would not advance). Choosing among several keeps a stuck
         milestone from being picked for ever.
         """
-        gap = np.hypot(*(self._xy[: self._n] - goal).T)
-        est = self._t[: self._n] + 2.0 * gap / self._vmax
-        best = np.argpartition(est, top)[:top] if self._n > top else np.arange(self._n)
-        return int(best[rng.integers(len(best))])
+        if self._n <= top:
+            return int(rng.integers(self._n))
+        best = np.argpartition(self._estimate[: self._n], top)[:top]
+        return int(best[rng.integers(top)])
 
     def path_to(self, i: int) -> Array:
         """Waypoints ``[t, x, y]`` from the root to milestone ``i``."""
@@ -108,3 +117,4 @@ class Roadmap:
         self._xy = np.resize(self._xy, (new, 2))
         self._t = np.resize(self._t, new)
         self._parent = np.resize(self._parent, new)
+        self._estimate = np.resize(self._estimate, new)
