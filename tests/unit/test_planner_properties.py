@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from robot.planner import (
+    BoxObstacle,
     Disc,
     MovingDisc,
     PlannerParams,
@@ -65,6 +66,10 @@ def violations(
         gap = np.hypot(*(robot - [d.x, d.y]).T) - (d.radius + problem.radius)
         if np.min(gap) < -1e-9:
             out.append(f"hits static disc {d} by {-np.min(gap):.4f} m")
+    for shape in problem.shapes:
+        gap = _polygon_gap(robot, _box_corners(shape)) - problem.radius
+        if np.min(gap) < -1e-9:
+            out.append(f"hits {shape} by {-np.min(gap):.4f} m")
     for i, m in enumerate(problem.moving):
         mw = np.asarray(m.trajectory.waypoints)
         pos = _interp(mw, ts)
@@ -74,6 +79,25 @@ def violations(
         if len(gap) and np.min(gap) < -1e-9:
             out.append(f"hits moving obstacle {i} by {-np.min(gap):.4f} m")
     return out
+
+
+def _box_corners(box: BoxObstacle) -> np.ndarray:
+    a = np.radians(box.angle_deg)
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * [box.width / 2, box.height / 2]
+    rot = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    return local @ rot + [box.x, box.y]
+
+
+def _polygon_gap(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance of every point to a convex polygon (0 inside)."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    ap = points[:, None, :] - a[None, :, :]
+    s = np.clip(np.sum(ap * ab, axis=2) / np.sum(ab * ab, axis=1), 0, 1)
+    d = np.hypot(*(ap - s[:, :, None] * ab).transpose(2, 0, 1)).min(axis=1)
+    cross = ab[None, :, 0] * ap[:, :, 1] - ab[None, :, 1] * ap[:, :, 0]
+    inside = np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+    return np.where(inside, 0.0, d)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -100,6 +124,15 @@ def problems(draw: st.DrawFn) -> PlanningProblem:
         Disc(*draw(_point()), draw(st.floats(0.3, 2.5))) for _ in range(draw(st.integers(0, 6)))
     ]
     moving = draw(st.lists(moving_discs(), max_size=4))
+    boxes = [
+        BoxObstacle(
+            *draw(_point()),
+            draw(st.floats(0.5, 5)),
+            draw(st.floats(0.5, 5)),
+            draw(st.floats(0, 90)),
+        )
+        for _ in range(draw(st.integers(0, 2)))
+    ]
     hold = draw(st.sampled_from([None, 0.0, 5.0]))
     params = PlannerParams(
         algorithm=draw(st.sampled_from([1, 2])),
@@ -117,6 +150,7 @@ def problems(draw: st.DrawFn) -> PlanningProblem:
         t0=draw(st.floats(0.0, 20.0)),
         static=tuple(static),
         moving=tuple(moving),
+        shapes=tuple(boxes),
         hold_after_arrival=hold,
         params=params,
     )
@@ -154,6 +188,15 @@ def test_the_checker_catches_a_collision_the_planner_would_avoid() -> None:
     assert any("static" in v for v in violations(straight, problem))
     too_fast = np.array([[0.0, 0.0, 0.0], [1.0, 10.0, 0.0]])
     assert any("vmax" in v for v in violations(too_fast, problem))
+    # A box rotated by 45° reaches 1.41 m from its centre along the axes: 1.2 m + radius 1 hits.
+    boxed = PlanningProblem(
+        source=(0, 0), destination=(10, 0), shapes=(BoxObstacle(5, 2.2, 2, 2, 45),)
+    )
+    assert any("Box" in v for v in violations(straight, boxed))
+    clear = PlanningProblem(
+        source=(0, 0), destination=(10, 0), shapes=(BoxObstacle(5, 2.5, 2, 2, 0),)
+    )
+    assert violations(straight, clear) == []
 
 
 def test_waiting_in_place_is_used_when_the_only_way_out_is_blocked_for_a_while() -> None:
