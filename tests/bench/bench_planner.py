@@ -244,16 +244,10 @@ def run_ststar(problem: PlanningProblem, seed: int, size: float) -> Outcome:
     return Outcome(ok, float(w[-1, 0]) if ok else None, ms)
 
 
-def run_est_restarted(problem: PlanningProblem, seed: int, size: float) -> Outcome:
-    """OMPL's EST has no time objective: restart it until the budget is spent, keep the best."""
-    from ompl import geometric as og
-    from ompl import util as ou
-
-    ou.RNG.setSeed(seed + 1)
-    ob, space, si, xyt, _ = _ompl_setup(problem, size)
+def _est_goal(ob, si, problem: PlanningProblem, rnd: random.Random) -> type:
+    """EST needs a sampleable goal: the destination at a time between 1 and 2 × the ideal."""
     gx, gy = problem.destination
     ideal = problem.ideal_arrival
-    rnd = random.Random(seed)
 
     class Goal(ob.GoalSampleableRegion):
         def __init__(self) -> None:
@@ -270,6 +264,18 @@ def run_est_restarted(problem: PlanningProblem, seed: int, size: float) -> Outco
         def maxSampleCount(self) -> int:
             return 1 << 30
 
+    return Goal
+
+
+def run_est_restarted(problem: PlanningProblem, seed: int, size: float) -> Outcome:
+    """OMPL's EST has no time objective: restart it until the budget is spent, keep the best."""
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    ou.RNG.setSeed(seed + 1)
+    ob, space, si, xyt, _ = _ompl_setup(problem, size)
+    goal_type = _est_goal(ob, si, problem, random.Random(seed))
+
     best: np.ndarray | None = None
     t0 = time.perf_counter()
     while (left := problem.params.t - (time.perf_counter() - t0)) > 0.005:
@@ -277,7 +283,7 @@ def run_est_restarted(problem: PlanningProblem, seed: int, size: float) -> Outco
         start = ob.State(space)
         start()[0][0], start()[0][1] = problem.source
         pdef.addStartState(start)
-        pdef.setGoal(Goal())
+        pdef.setGoal(goal_type())
         planner = og.EST(si)
         planner.setRange(5.0)
         planner.setProblemDefinition(pdef)
@@ -290,13 +296,7 @@ def run_est_restarted(problem: PlanningProblem, seed: int, size: float) -> Outco
     return Outcome(best is not None, None if best is None else float(best[-1, 0]), ms)
 
 
-def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome:
-    """ORCA (RVO2) steering the robot step by step; obstacles are agents that follow their paths.
-
-    ORCA is reactive, so its "planning time" is the compute time of one 0.25 s step. It assumes
-    the others share the avoidance, which moving obstacles that follow fixed paths do not do;
-    their radius is inflated by ``ORCA_INFLATE_M`` to make up for part of that.
-    """
+def _orca_world(problem: PlanningProblem, step: float, times: np.ndarray):
     import pyrvo
 
     sim = pyrvo.RVOSimulator()
@@ -308,14 +308,25 @@ def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome
         angles = np.arange(8) * math.pi / 4
         sim.add_obstacle([(d.x + corner * math.cos(a), d.y + corner * math.sin(a)) for a in angles])
     sim.process_obstacles()
-    limit = 3.0 * problem.ideal_arrival
-    times = np.arange(0.0, limit + 2 * step, step)
     tracks = []
     for m in problem.moving:
         k = sim.add_agent(tuple(m.trajectory.points[0]))
         sim.set_agent_radius(k, m.radius + ORCA_INFLATE_M)
         pos = m.trajectory.positions_at(times)
         tracks.append((k, pos, np.diff(pos, axis=0) / step))
+    return sim, me, tracks
+
+
+def run_orca(problem: PlanningProblem, seed: int, step: float = 0.25) -> Outcome:
+    """ORCA (RVO2) steering the robot step by step; obstacles are agents that follow their paths.
+
+    ORCA is reactive, so its "planning time" is the compute time of one 0.25 s step. It assumes
+    the others share the avoidance, which moving obstacles that follow fixed paths do not do;
+    their radius is inflated by ``ORCA_INFLATE_M`` to make up for part of that.
+    """
+    limit = 3.0 * problem.ideal_arrival
+    times = np.arange(0.0, limit + 2 * step, step)
+    sim, me, tracks = _orca_world(problem, step, times)
     goal = np.asarray(problem.destination)
     w = [[0.0, *problem.source]]
     spent = 0.0
