@@ -213,9 +213,12 @@ class ExperimentRun:
         folder.mkdir(parents=True, exist_ok=True)
         for i, space in enumerate(self.experiment.definition.names):
             data = self.runtime.archive(f"rune-{self.id}-{space}", SPACE_LOG_DIR)
-            if data:
+            if data:  # the archive holds "rune/…": keep what is inside it
                 with tarfile.open(fileobj=io.BytesIO(data)) as tar:
-                    tar.extractall(folder / space, filter="data")
+                    members = [m for m in tar.getmembers() if "/" in m.name]
+                    for m in members:
+                        m.name = m.name.split("/", 1)[1]
+                    tar.extractall(folder / space, members=members, filter="data")
             self._progress("logs", i + 1, len(self.experiment.definition.names))
         self.write_master_log()
         return folder

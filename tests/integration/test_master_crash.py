@@ -1,0 +1,88 @@
+"""Failure paths with real processes: a space killed mid-run, a master killed with SIGKILL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+from waiting import wait_for
+
+from rune_master.labels import selector
+
+pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
+
+
+def scenario_body(repo_root, name: str = "scenario2") -> dict:
+    return {"scenario": str(repo_root / f"scenarios/{name}/scenario.yaml"),
+            "definition": str(repo_root / f"scenarios/{name}/experiment.rune"),
+            "mode": "realtime"}
+
+
+def test_a_killed_space_is_failed_within_the_timeout_and_the_others_go_on(
+        master, repo_root, docker_client):
+    client, testbed, _ = master
+    exp = client.post("/v1/experiments", json=scenario_body(repo_root)).json()["id"]
+    client.post(f"/v1/experiments/{exp}/start")
+    wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 2, 120, "steps")
+    killed_at = time.monotonic()
+    docker_client.containers.get(f"rune-{exp}-rb02").kill()
+    timeout_s = testbed.get(exp).settings.barrier_timeout_s
+
+    def rb02_failed():
+        spaces = client.get(f"/v1/experiments/{exp}").json()["spaces"]
+        return next(s for s in spaces if s["name"] == "rb02")["state"] == "failed"
+
+    wait_for(rb02_failed, timeout_s + 5, "rb02 to be declared failed")
+    assert time.monotonic() - killed_at <= timeout_s + 2
+    step = client.get(f"/v1/experiments/{exp}").json()["step"]
+    wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 4, 30,
+             "steps to go on without rb02")
+    status = client.get(f"/v1/experiments/{exp}").json()
+    assert status["state"] == "running"
+    assert {s["name"] for s in status["spaces"] if s["state"] == "live"} == {"map_manager",
+                                                                             "rb01"}
+
+
+def test_rune_down_cleans_up_after_a_master_killed_with_sigkill(repo_root, docker_client,
+                                                                robot_image, root_user,
+                                                                tmp_path):
+    port = 18470
+    env = {**os.environ, "RUNE_TOKEN": "crash-test-token"}
+    rune = [sys.executable, "-m", "rune_master.cli"]
+    master = subprocess.Popen([*rune, "serve", "--port", str(port), "--compose-dir",
+                               str(tmp_path / "compose"), "--logs-dir", str(tmp_path / "logs")],
+                              env=env, cwd=repo_root, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30,
+                              headers={"Authorization": "Bearer crash-test-token"})
+        wait_for(lambda: _up(client), 60, "rune serve to listen")
+        exp = client.post("/v1/experiments", json=scenario_body(repo_root)).json()["id"]
+        client.post(f"/v1/experiments/{exp}/start")
+        wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 2, 120,
+                 "steps")
+        assert docker_client.containers.list(all=True, filters=selector(exp))
+    finally:
+        master.send_signal(signal.SIGKILL)
+        master.wait(30)
+    down = subprocess.run([*rune, "down"], env=env, cwd=repo_root, capture_output=True,
+                          text=True, timeout=300)
+    assert down.returncode == 0, down.stderr
+    assert docker_client.containers.list(all=True, filters=selector()) == []
+    assert docker_client.networks.list(filters=selector()) == []
+    leftover = subprocess.run(["pgrep", "-f", "channel.shaper.scheduler"], capture_output=True,
+                              text=True).stdout.split()
+    wait_for(lambda: not [p for p in leftover if os.path.exists(f"/proc/{p}")], 10,
+             "the shaper's scheduler to exit with its master")
+
+
+def _up(client: httpx.Client) -> bool:
+    try:
+        return client.get("/v1/experiments").status_code == 200
+    except httpx.HTTPError:
+        return False
