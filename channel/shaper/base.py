@@ -19,6 +19,7 @@ input, check)`` for the few commands run at attach/detach (nft, iptables).
 from __future__ import annotations
 
 import os
+import select
 import subprocess
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -310,12 +311,22 @@ class KernelShaper:
         except OSError as err:
             raise ShaperError(f"{att.where()}: {err}") from err
 
-    def _send_batch(self, att: Attachment, payload: bytes, describe: Describe) -> None:
-        """The per-step path: a prebuilt batch without ACKs, one sendmsg, errors still raised."""
-        try:
-            att.rtnl.send_batch(payload, describe)
-        except OSError as err:
-            raise ShaperError(f"{att.where()}: {err}") from err
+    def _send_batches(self, batches: Sequence[tuple[Attachment, bytes, Describe]]) -> None:
+        """The per-step path: one sendmsg per sender, then ONE select over all their sockets
+        to find any refusal (success costs no read); errors name the sender and the peer."""
+        for att, payload, _ in batches:
+            try:
+                att.rtnl.send_batch(payload)
+            except OSError as err:
+                raise ShaperError(f"{att.where()}: {err}") from err
+        by_fd = {att.rtnl.fileno(): (att, describe) for att, _, describe in batches}
+        readable, _, _ = select.select(list(by_fd), [], [], 0)
+        for fd in readable:
+            att, describe = by_fd[fd]
+            try:
+                att.rtnl.drain_errors(describe)
+            except OSError as err:
+                raise ShaperError(f"{att.where()}: {err}") from err
 
     def _teardown(self, att: Attachment) -> None:
         """Undo what attach made, newest first; report every failure, not only the first."""

@@ -66,6 +66,7 @@ class NetemShaper(KernelShaper):
         )
         h_edges, n_edges = changes.bounds(m_owner), changes.bounds()
         h_size, n_size = HTB_CLASS.itemsize, NETEM.itemsize
+        batches = []
         for k, _ in changes.groups():
             att = changes.atts[k]
             h0, h1 = int(h_edges[k]), int(h_edges[k + 1])
@@ -78,5 +79,6 @@ class NetemShaper(KernelShaper):
                     return ("change htb class of peer", att.peer_ids[m_peer[j]])
                 return ("change netem leaf of peer", att.peer_ids[changes.peer[j - n_moved]])
 
-            self._send_batch(att, payload, describe)
+            batches.append((att, payload, describe))
             att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]
+        self._send_batches(batches)

@@ -272,16 +272,18 @@ class RtnlSocket:
         self._sock.sendall(self._numbered(requests, first))
         self._collect(first, requests, ignore)
 
-    def send_batch(self, payload: bytes, describe: Callable[[int], What]) -> None:
+    def send_batch(self, payload: bytes) -> None:
         """Send a prebuilt batch (numbered by the caller, no ACKs asked) in one ``sendmsg``.
 
         rtnetlink handles every message synchronously inside ``sendmsg``; the kernel reports
-        failures even unasked, so a non-blocking drain afterwards finds them all and success
-        costs no read. ``describe(seq)`` names a refused message.
+        failures even unasked, so when it returns every error is already queued on the socket
+        (``drain_errors`` finds them; the shaper checks all its sockets with one ``select``).
         """
-        if not payload:
-            return
-        self._sock.sendall(payload)
+        if payload:
+            self._sock.sendall(payload)
+
+    def drain_errors(self, describe: Callable[[int], What]) -> None:
+        """Read whatever the kernel queued on this socket; raise the first error in it."""
         failure = None
         while True:
             try:

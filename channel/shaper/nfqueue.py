@@ -216,14 +216,16 @@ class NfqueueShaper(KernelShaper):
         m_rates = changes.rows[moved, 1]
         htb = htb_class_batch(ifindex[m_owner], CLASS_BASE + m_peer + 1, m_rates, BATCH_SEQ_BASE)
         edges, size = changes.bounds(m_owner), HTB_CLASS.itemsize
+        batches = []
         for k in np.flatnonzero(np.diff(edges)):
             att, h0, h1 = changes.atts[k], int(edges[k]), int(edges[k + 1])
 
             def describe(seq: int, att: Attachment = att) -> tuple[str, ...]:
                 return ("change htb class of peer", att.peer_ids[m_peer[seq - BATCH_SEQ_BASE]])
 
-            self._send_batch(att, htb[h0 * size : h1 * size], describe)
+            batches.append((att, htb[h0 * size : h1 * size], describe))
             att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]
+        self._send_batches(batches)
 
     def flush(self, timeout_s: float = 1.0) -> None:
         if self._scheduler is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import struct
 import subprocess
 from collections.abc import Sequence
@@ -31,17 +32,26 @@ class FakeRtnl:
     def __init__(self) -> None:
         self.batches: list[list[Request]] = []
         self.closed = False
+        self._wakeup, self._other = socket.socketpair()
 
     def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
         self.batches.append(list(requests))
 
-    def send_batch(self, payload: bytes, describe: object) -> None:
+    def fileno(self) -> int:
+        return self._wakeup.fileno()  # a real fd that select() finds idle: no errors queued
+
+    def drain_errors(self, describe: object) -> None:
+        raise AssertionError("select said nothing was queued")
+
+    def send_batch(self, payload: bytes) -> None:
         requests = split(payload)
         assert not any(flags_of(r) & NLM_F_ACK for r in requests), "step path waits for no ACK"
         self.batches.append(requests)
 
     def close(self) -> None:
         self.closed = True
+        self._wakeup.close()
+        self._other.close()
 
 
 def split(payload: bytes) -> list[Request]:
