@@ -36,12 +36,12 @@ def _interp(w: np.ndarray, ts: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(ts, t, w[:, 1]), np.interp(ts, t, w[:, 2])])
 
 
-def violations(
-    w: np.ndarray,
-    problem: PlanningProblem,
-    dt: float = 0.02,
-) -> list[str]:
+def violations(w: np.ndarray, problem: PlanningProblem, dt: float = 0.02) -> list[str]:
     """Every broken promise of a returned trajectory ``w`` (empty list when it is valid)."""
+    return _motion_violations(w, problem) + _contact_violations(w, problem, dt)
+
+
+def _motion_violations(w: np.ndarray, problem: PlanningProblem) -> list[str]:
     out = []
     src, dst = np.asarray(problem.source), np.asarray(problem.destination)
     if abs(w[0, 0] - problem.t0) > 1e-9 or np.hypot(*(w[0, 1:] - src)) > 1e-9:
@@ -54,8 +54,13 @@ def violations(
         out.append("time goes backwards")
     if np.any(step_d > problem.vmax * step_t * (1 + 1e-9) + 1e-9):
         out.append(f"faster than vmax: {np.max(step_d / np.maximum(step_t, 1e-12))}")
-    ends = [w[-1, 0]] + [m.trajectory.waypoints[-1, 0] for m in problem.moving]
-    horizon = max(ends) + 1.0
+    return out
+
+
+def _contact_violations(w: np.ndarray, problem: PlanningProblem, dt: float) -> list[str]:
+    """Centre distances at dense instants (and every waypoint time), until all is still."""
+    out = []
+    horizon = max([w[-1, 0]] + [m.trajectory.waypoints[-1, 0] for m in problem.moving]) + 1.0
     if problem.hold_after_arrival is not None:
         horizon = w[-1, 0] + problem.hold_after_arrival
     key_times = [w[:, 0]] + [m.trajectory.waypoints[:, 0] for m in problem.moving]
@@ -72,8 +77,7 @@ def violations(
             out.append(f"hits {shape} by {-np.min(gap):.4f} m")
     for i, m in enumerate(problem.moving):
         mw = np.asarray(m.trajectory.waypoints)
-        pos = _interp(mw, ts)
-        gap = np.hypot(*(robot - pos).T) - (m.radius + problem.radius)
+        gap = np.hypot(*(robot - _interp(mw, ts)).T) - (m.radius + problem.radius)
         if m.leaves_on_arrival:
             gap = gap[ts <= mw[-1, 0]]
         if len(gap) and np.min(gap) < -1e-9:
