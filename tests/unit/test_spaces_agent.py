@@ -1,0 +1,182 @@
+"""A robot's decisions (replan on collision with what it knows; wait and retry when no path) and
+its loss accounting over a real loopback UDP socket."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from robot.agent import Agent, planner_params
+from robot.network import ApplicationSocket
+from robot.planner import PlannerParams, PlanResult
+from runespace.messages import (
+    HardwareFrame,
+    MapManagerMessage,
+    RobotApplicationMessage,
+    Settings,
+    encode,
+)
+
+SETTINGS = Settings(id="rb01", radius=1.0, priority=5, source=(0, 0), destination=(20, 0),
+                    max_velocity=0.5)
+PARAMS = PlannerParams(t=0.2)
+
+
+def agent(**kw) -> Agent:
+    return Agent(SETTINGS, PARAMS, np.random.default_rng(0), **kw)
+
+
+def frame(step, *messages) -> HardwareFrame:
+    return HardwareFrame(step=step, t=step * 0.25, gps=(0, 0), messages=list(messages))
+
+
+def neighbour(rid="rb02", ip="10.1.0.3") -> MapManagerMessage:
+    return MapManagerMessage(type="detect_neighbourhood", node="robot", id=rid, ip=ip)
+
+
+def app(rid, priority, traj, seq=0) -> RobotApplicationMessage:
+    return RobotApplicationMessage(id=rid, priority=priority, radius=1.0, trajectory=traj,
+                                   seq=seq, step=0)
+
+
+HEAD_ON = [[0.0, 20.0, 0.0], [40.0, 0.0, 0.0]]  # rb02 drives down our line toward us
+
+
+def test_first_step_plans_then_moves_without_replanning():
+    a = agent()
+    first = a.update(0, 0.0, (0, 0))
+    assert first.planned and first.changed and a.state == "planning"
+    assert a.trajectory.points[-1].tolist() == [20.0, 0.0]
+    again = a.update(1, 0.25, tuple(a.trajectory.position_at(0.25)))
+    assert not again.planned and not again.changed and a.state == "moving"
+
+
+def test_a_higher_priority_neighbour_on_our_path_makes_us_replan_around_it():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    assert a.hardware(frame(1, neighbour())) == ["rb02"]
+    assert a.application(app("rb02", 9, HEAD_ON))
+    out = a.update(1, 0.25, tuple(a.trajectory.position_at(0.25)))
+    assert out.planned and out.found and out.changed
+    assert not a.collides(0.25)
+
+
+def test_a_lower_priority_robot_on_our_path_is_not_our_problem():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    a.hardware(frame(1, neighbour()))
+    a.application(app("rb02", 1, HEAD_ON))
+    assert not a.update(1, 0.25, tuple(a.trajectory.position_at(0.25))).planned
+
+
+def test_what_a_gone_neighbour_said_is_forgotten_and_old_news_is_ignored():
+    a = agent()
+    a.hardware(frame(1, neighbour()))
+    assert a.application(app("rb02", 9, HEAD_ON, seq=3))
+    assert not a.application(app("rb02", 9, [[0.0, 5.0, 5.0]], seq=2))
+    assert a.robots["rb02"].trajectory.points[0].tolist() == [20.0, 0.0]
+    a.hardware(frame(2, MapManagerMessage(type="disappear_neighbourhood", node="robot",
+                                          id="rb02")))
+    assert a.neighbours == {} and a.robots == {}
+
+
+def test_a_detected_obstacle_on_the_path_triggers_a_replan():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    a.hardware(frame(1, MapManagerMessage(type="detect_obstacle", node="obstacle", id="o",
+                                          radius=1.0, trajectory=[[0.25, 10.0, 0.0]])))
+    out = a.update(1, 0.25, tuple(a.trajectory.position_at(0.25)))
+    assert out.planned and out.found and not a.collides(0.25)
+
+
+def test_no_path_means_wait_in_place_and_retry_after_the_wait():
+    calls = []
+
+    def hopeless(problem, rng):
+        calls.append(problem.t0)
+        return PlanResult(found=False, trajectory=None, arrival_time=None, plan_ms=1.0,
+                          reason="no path found within the budget")
+
+    a = agent(planner=hopeless, retry_steps=4)
+    out = a.update(0, 0.0, (0, 0))
+    assert out.planned and not out.found and out.changed and a.state == "waiting"
+    assert len(a.trajectory) == 1 and a.trajectory.points[0].tolist() == [0.0, 0.0]
+    for k in (1, 2, 3):
+        assert not a.update(k, k * 0.25, (0, 0)).planned and a.state == "waiting"
+    again = a.update(4, 1.0, (0, 0))
+    assert again.planned and not again.changed, "still standing at the same place"
+    assert calls == [0.0, 1.0]
+
+
+def test_arrival_ends_planning():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    a.hardware(frame(160, MapManagerMessage(type="management", node="robot", id="rb01",
+                                            event="arrived")))
+    assert not a.update(160, 40.0, (20, 0)).planned and a.state == "arrived"
+    assert a.velocity(40.0, 0.25) == (0.0, 0.0)
+
+
+def test_planner_params_come_from_the_scenario_json():
+    p = planner_params({"algorithm": 1, "k": 12, "d_min": 0.4, "d_max": 6.0, "l": 9.0,
+                        "t": 0.1})
+    assert (p.K, p.d_min, p.D_max, p.l, p.t, p.algorithm) == (12, 0.4, 6.0, 9.0, 0.1, 1)
+
+
+@pytest.fixture()
+def sockets():
+    logs: list[tuple] = []
+    rx = ApplicationSocket("127.0.0.1", 0, lambda *a, **k: logs.append((a, k)))
+    tx = ApplicationSocket("127.0.0.1", 0, lambda *a, **k: logs.append((a, k)))
+    tx.port = rx.sock.getsockname()[1]
+    yield tx, rx, logs
+    tx.close()
+    rx.close()
+
+
+def _wait_drain(rx: ApplicationSocket, want: int) -> list:
+    got = []
+    for _ in range(200):
+        got += rx.drain()
+        if len(got) >= want:
+            break
+        time.sleep(0.005)
+    return got
+
+
+def test_sequence_gaps_count_as_lost_and_late_ones_are_forgiven(sockets):
+    tx, rx, _ = sockets
+    msg = app("rb01", 5, [[0.0, 0.0, 0.0]])
+    for seq in (0, 1, 4, 2, 5):  # 3 never comes; 2 comes late
+        tx.sock.sendto(encode(msg.model_copy(update={"seq": seq})), ("127.0.0.1", tx.port))
+    got = _wait_drain(rx, 5)
+    assert [m.seq for m in got] == [0, 1, 4, 2, 5]
+    c = rx.peers["rb01"]
+    assert (c.received, c.lost, c.reordered, c.highest) == (5, 1, 1, 5)
+    traffic = rx.take_traffic()
+    assert traffic.received["rb01"] == 5 and traffic.lost["rb01"] == 1
+    assert rx.take_traffic().received == {}
+
+
+def test_sending_numbers_each_receiver_separately(sockets):
+    tx, rx, _ = sockets
+    msg = app("rb01", 5, [[0.0, 0.0, 0.0]])
+    for _ in range(3):
+        tx.send("rb02", "127.0.0.1", msg)
+    tx.send("rb03", "127.0.0.1", msg)
+    got = _wait_drain(rx, 4)
+    assert sorted(m.seq for m in got) == [0, 0, 1, 2]
+    assert tx.take_traffic().sent == {"rb02": 3, "rb03": 1}
+
+
+def test_garbage_datagrams_are_logged_and_dropped(sockets):
+    tx, rx, logs = sockets
+    good = encode(app("rb01", 5, [[0.0, 0.0, 0.0]]))
+    for data in (b"\x00garbage", b'{"kind":"application"}', good):
+        tx.sock.sendto(data, ("127.0.0.1", tx.port))
+    got = _wait_drain(rx, 1)
+    assert len(got) == 1 and rx.traffic.dropped == 2
+    assert [a[0] for a, _ in logs] == ["dropped", "dropped"]
+    assert all("reason" in k and "source" in k for _, k in logs)
