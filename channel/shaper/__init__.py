@@ -2,16 +2,23 @@
 
 Start at ``base.py`` (the interface and the kernel plumbing), then ``spec.py`` (the pure ΔQ →
 spec step and its quantisation), ``rules.py`` (nft/iptables text, broadcast policy),
-``netem.py`` and ``nfqueue.py`` (the two kernel backends) and ``scheduler.py`` (the
-user-space delay line for kernels without sch_netem).
+``netem.py`` and ``nfqueue.py`` (the two kernel backends), ``scheduler.py`` (the user-space
+delay line for kernels without sch_netem), ``batch.py``/``step.py`` (the vectorised per-step
+path) and ``netlink.py`` (sockets per netns, messages packed by hand). ``lab.py`` and
+``measure.py`` serve the kernel-tier tests and the benchmark.
 
 Typical use by the master::
 
     name = choose_backend(settings.shaper)         # "auto" probes the kernel
     shaper = BACKENDS.create(name)
     shaper.attach("robot3", pid, "eth1", {"robot4": "10.1.0.5", ...})
-    shaper.apply("robot3", row)                     # every step; returns pairs changed
+    shaper.apply_matrix(names, q.loss, q.delay_ms, q.jitter_ms, q.bandwidth_bps,
+                        linked)                     # every step, all senders at once
+    shaper.apply("robot3", row)                     # or one sender from DeltaQ records
     shaper.close()                                  # removes everything it made
+
+``shaper.name`` is the backend's name for run metadata and status. Both apply calls return
+the number of pairs whose quantised ΔQ changed (only those are reprogrammed).
 """
 
 from __future__ import annotations

@@ -109,7 +109,7 @@ def run_in_netns(
         input=input,
         capture_output=True,
         text=True,
-        timeout=30,
+        timeout=120,
     )
     if check and proc.returncode != 0:
         raise ShaperError(f"{' '.join(argv)} in {netns} failed: {proc.stderr.strip()}")

@@ -7,8 +7,8 @@ Same ΔQ semantics per destination as the netem backend, split differently:
   ``NFQUEUE`` rule per sender that queues what the nft table let through.
 
 So a step's reprogram is mostly an in-memory table update in the scheduler (one unix-socket
-``send`` per changed sender, which never blocks: the socket buffer holds many full
-reprograms); only pairs whose quantised rate changed touch HTB, over netlink.
+``send`` for the whole step, which never blocks: the socket buffer holds many full
+reprograms); only live pairs whose quantised rate changed touch HTB, over netlink.
 ``flush()`` waits until the scheduler has applied everything sent so far.
 
 One scheduler process serves every robot; each robot gets a slot (a small integer) and its own

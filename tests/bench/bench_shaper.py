@@ -13,7 +13,9 @@ Measured, each the median of ``--reps`` rounds:
   reprogram's kernel changes (the HTB classes; with the netem backend also the netem leaves).
   Under the nfqueue backend the delay/jitter/loss part has no tc equivalent, so the baseline
   covers less work than the shaper does.
-"full" and "step" include ``flush()``: the time until every change is in effect.
+"full" and "step" use ``apply_matrix`` (the master's path: the ΔQ model's n×n arrays) and
+include ``flush()``, the time until every change is in effect; the mapping API (``apply`` with
+DeltaQ rows) is timed once for comparison.
 
 The run is bounded (``--budget-s``, SIGALRM) and removes every namespace it made, also on
 failure or Ctrl-C. Last line:
@@ -42,54 +44,65 @@ from channel.shaper.lab import NetnsLab
 from channel.shaper.rules import tc_htb_batch, tc_netem_batch
 from channel.shaper.spec import shaping_spec
 
-Rows = dict[str, dict[str, DeltaQ]]
+Quality = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # loss, delay, jitter, rate
 
 
-def random_rows(names: list[str], rng: np.random.Generator) -> Rows:
-    rows: Rows = {}
-    for me in names:
-        peers = [p for p in names if p != me]
-        n = len(peers)
-        delay = rng.uniform(1, 50, n)
-        jitter = rng.uniform(0, 5, n)
-        loss = rng.uniform(0, 0.3, n)
-        rate = rng.uniform(1e6, 54e6, n)
-        rows[me] = {
-            p: DeltaQ(float(loss[i]), float(delay[i]), float(jitter[i]), float(rate[i]))
-            for i, p in enumerate(peers)
-        }
-    return rows
+def random_quality(n: int, rng: np.random.Generator) -> Quality:
+    """n×n ΔQ arrays [sender, receiver] like the ΔQ model's (the diagonal is never read)."""
+    return (
+        rng.uniform(0, 0.3, (n, n)),
+        rng.uniform(1, 50, (n, n)),
+        rng.uniform(0, 5, (n, n)),
+        rng.uniform(1e6, 54e6, (n, n)),
+    )
 
 
-def perturbed(rows: Rows, fraction: float, rng: np.random.Generator, salt: int) -> Rows:
+def perturbed(quality: Quality, fraction: float, rng: np.random.Generator, salt: int) -> Quality:
     """A copy in which ``fraction`` of the pairs change every field by more than a quantum."""
-    out: Rows = {}
-    bump = 1.0 + 0.05 * (1 + salt % 3)
-    for me, row in rows.items():
-        new = dict(row)
-        for peer, dq in row.items():
-            if fraction >= 1.0 or rng.random() < fraction:
-                new[peer] = DeltaQ(
-                    min(0.9, dq.loss + 0.01 * (1 + salt % 2)),
-                    dq.delay_ms + 0.5 + salt % 5,
-                    dq.jitter_ms + 0.3,
-                    dq.bandwidth_bps * bump,
-                )
-        out[me] = new
-    return out
+    loss, delay, jitter, rate = quality
+    mask = np.ones(loss.shape, dtype=bool) if fraction >= 1 else rng.random(loss.shape) < fraction
+    return (
+        np.where(mask, np.minimum(0.9, loss + 0.01 * (1 + salt % 2)), loss),
+        np.where(mask, delay + 0.5 + salt % 5, delay),
+        np.where(mask, jitter + 0.3, jitter),
+        np.where(mask, rate * (1.0 + 0.05 * (1 + salt % 3)), rate),
+    )
 
 
-def timed_apply(shaper: KernelShaper, rows: Rows) -> tuple[float, int]:
+def rows_of(names: list[str], quality: Quality) -> dict[str, dict[str, DeltaQ]]:
+    """The same step as DeltaQ rows (the mapping API)."""
+    loss, delay, jitter, rate = (a.tolist() for a in quality)
+    return {
+        me: {
+            p: DeltaQ(loss[i][j], delay[i][j], jitter[i][j], rate[i][j])
+            for j, p in enumerate(names)
+            if j != i
+        }
+        for i, me in enumerate(names)
+    }
+
+
+def timed_apply(shaper: KernelShaper, names: list[str], quality: Quality) -> tuple[float, int]:
+    """The master's fast path: one apply_matrix per step, then flush (all in effect)."""
+    start = time.perf_counter()
+    pairs = shaper.apply_matrix(names, *quality)
+    shaper.flush(timeout_s=30)
+    return (time.perf_counter() - start) * 1e3, pairs
+
+
+def timed_rows(shaper: KernelShaper, rows: dict[str, dict[str, DeltaQ]]) -> tuple[float, int]:
+    """The mapping path: apply(node, row) per sender, then flush."""
     start = time.perf_counter()
     pairs = sum(shaper.apply(me, row) for me, row in rows.items())
     shaper.flush(timeout_s=30)
     return (time.perf_counter() - start) * 1e3, pairs
 
 
-def baseline_ms(shaper: KernelShaper, lab: NetnsLab, rows: Rows) -> float:
+def baseline_ms(shaper: KernelShaper, lab: NetnsLab, quality: Quality) -> float:
     """Fork ``nsenter --net=… tc -batch FILE`` once per namespace for the same changes."""
     files = {}
     tmp = tempfile.mkdtemp(prefix="bench-shaper-")
+    rows = rows_of([n.name for n in lab.nodes], quality)
     for node in lab.nodes:
         att = shaper._node(node.name)
         spec = shaping_spec(rows[node.name], att.layout)
@@ -138,26 +151,27 @@ def measure(
     names = [n.name for n in lab.nodes]
     pairs = len(names) * (len(names) - 1)
     print(f"targets: {len(names)} network namespaces on a bridge (not containers), {pairs} pairs")
-    print(
-        f"attach (nft table, HTB root, {len(names) - 1} classes each): {attach_all(shaper, lab) / 1e3:.1f} s"
-    )
-    rows = random_rows(names, rng)
-    first_ms, changed = timed_apply(shaper, rows)
+    attach_s = attach_all(shaper, lab) / 1e3
+    print(f"attach (nft table, HTB root, {len(names) - 1} classes each): {attach_s:.1f} s")
+    quality = random_quality(len(names), rng)
+    first_ms, changed = timed_apply(shaper, names, quality)
     print(f"first apply (all pairs from CUT): {first_ms:.1f} ms, {changed} pairs")
     full, step = [], []
     for rep in range(args.reps):
-        rows = perturbed(rows, 1.0, rng, rep)
-        ms, changed = timed_apply(shaper, rows)
+        quality = perturbed(quality, 1.0, rng, rep)
+        ms, changed = timed_apply(shaper, names, quality)
         assert changed == pairs, f"full reprogram changed {changed} of {pairs} pairs"
         full.append(ms)
-        rows = perturbed(rows, 0.10, rng, rep + 7)
-        ms, changed = timed_apply(shaper, rows)
+        quality = perturbed(quality, 0.10, rng, rep + 7)
+        ms, changed = timed_apply(shaper, names, quality)
         step.append(ms)
-        print(
-            f"round {rep}: full {full[-1]:.1f} ms ({pairs} pairs), step {ms:.1f} ms ({changed} pairs)"
-        )
-    base = [baseline_ms(shaper, lab, rows) for _ in range(max(1, args.reps // 2))]
-    full_ms, step_ms, base_ms = (statistics.median(v) for v in (full, step, base))
+        print(f"round {rep}: full {full[-1]:.1f} ms ({pairs} pairs), step {ms:.1f} ms ({changed})")
+    quality = perturbed(quality, 1.0, rng, 11)
+    rows_ms, changed = timed_rows(shaper, rows_of(names, quality))
+    print(f"mapping API (apply per sender, DeltaQ rows), full: {rows_ms:.1f} ms ({changed} pairs)")
+    base = [baseline_ms(shaper, lab, quality) for _ in range(args.baseline_reps)]
+    full_ms, step_ms = statistics.median(full), statistics.median(step)
+    base_ms = statistics.median(base) if base else float("nan")
     print(f"baseline rounds (ms): {', '.join(f'{b:.0f}' for b in base)}")
     return (
         f"shaper: backend={shaper.name} full_ms={full_ms:.1f} step_ms={step_ms:.1f} "
@@ -171,6 +185,7 @@ def main() -> int:
     parser.add_argument("--backend", default="auto")
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--baseline-reps", type=int, default=3, help="0: skip the baseline")
     parser.add_argument("--budget-s", type=int, default=600)
     args = parser.parse_args()
     if os.geteuid() != 0:
