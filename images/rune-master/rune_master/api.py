@@ -28,6 +28,7 @@ from rune_master.api_models import (
     ExperimentStatus,
     Link,
     LinkQuality,
+    Problem,
     SpaceStatus,
 )
 from rune_master.definitions import DefinitionError
@@ -68,6 +69,11 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
 
     app = FastAPI(title="rune master", version="0.1.0", lifespan=lifespan,
                   dependencies=[Depends(_token_checker(token))],
+                  responses={400: {"description": "the body is not JSON at all"},
+                             401: {"model": Problem, "description": "no or wrong token"},
+                             404: {"model": Problem, "description": "no such experiment"},
+                             409: {"model": Problem, "description": "not in this state"},
+                             422: {"description": "invalid input; names the field"}},
                   description="Control of RUNE-like experiments: networked robots in containers "
                               "over an emulated WLAN.")
 
