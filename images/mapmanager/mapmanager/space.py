@@ -63,8 +63,9 @@ class MapManagerSpace:
         c1 = self.clock()
         for i, rid in enumerate(self.world.ids):
             gps = (float(self.world.position[i, 0]), float(self.world.position[i, 1]))
-            self.server.send(rid, encode(HardwareFrame(step=k, t=t, gps=gps,
-                                                       messages=messages.get(i, []))))
+            frame = HardwareFrame.model_construct(step=k, t=t, gps=gps,
+                                                  messages=messages.get(i, []))
+            self.server.send(rid, encode(frame))
         c2 = self.clock()
         reports, late = self.server.collect(k, REPORT_TIMEOUT_S)
         c3 = self.clock()
@@ -92,26 +93,26 @@ class MapManagerSpace:
             self._log_sighting(k, t, s)
         appeared, gone = w.neighbourhood(connected)
         for a, b in appeared:
-            out[a].append(MapManagerMessage(type="detect_neighbourhood", node="robot",
+            out[a].append(_message(type="detect_neighbourhood", node="robot",
                                             id=w.ids[b], ip=self.ips.get(w.ids[b]),
                                             trajectory=w.trajectory(b)))
             self._log_pair("detect_neighbourhood", k, t, a, b)
         for a, b in gone:
-            out[a].append(MapManagerMessage(type="disappear_neighbourhood", node="robot",
+            out[a].append(_message(type="disappear_neighbourhood", node="robot",
                                             id=w.ids[b]))
             self._log_pair("disappear_neighbourhood", k, t, a, b)
         return out
 
     def _obstacle_message(self, s: Sighting, t: float) -> MapManagerMessage:
         obs = self.world.obstacles
-        return MapManagerMessage(type="detect_obstacle", node="obstacle", id=obs.ids[s.obstacle],
+        return _message(type="detect_obstacle", node="obstacle", id=obs.ids[s.obstacle],
                                  radius=float(obs.radius[s.obstacle]),
                                  trajectory=obs.trajectory(s.obstacle, t, self.horizon_s))
 
     def _news(self, k: int, t: float, collisions: list[Collision], arrivals: list[int]) -> None:
         w = self.world
         for i in arrivals:
-            self.news[i].append(MapManagerMessage(type="management", node="robot", id=w.ids[i],
+            self.news[i].append(_message(type="management", node="robot", id=w.ids[i],
                                                   event="arrived"))
             self.log.write("arrival", step=k, t=t, robot=w.ids[i],
                            position=w.position[i].tolist())
@@ -136,6 +137,14 @@ class MapManagerSpace:
         d = float(np.linalg.norm(w.position[a] - w.position[b]))
         self.log.write(event, step=k, t=t, robot=w.ids[a], neighbour=w.ids[b],
                        position=w.position[a].tolist(), distance=round(d, 4))
+
+
+def _message(**fields) -> MapManagerMessage:
+    """A hardware message the Map Manager builds itself: trusted, so not validated again
+    (a hundred robots' frames a step; every field comes from the validated world)."""
+    if fields.get("trajectory") is not None:
+        fields["trajectory"] = [tuple(w) for w in fields["trajectory"]]
+    return MapManagerMessage.model_construct(**fields)
 
 
 def _ms(seconds: float) -> float:

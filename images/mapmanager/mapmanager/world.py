@@ -237,10 +237,8 @@ class World:
                       ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
         """(appeared, disappeared) ordered pairs (robot, neighbour) from the connected pairs."""
         now = np.zeros_like(self.neighbours)
-        pairs = [(self.index[a], self.index[b]) for a, b in connected or ()
-                 if a in self.index and b in self.index]
-        if pairs:
-            ij = np.array(pairs)
+        ij = self._pair_indices(connected or [])
+        if len(ij):
             now[ij[:, 0], ij[:, 1]] = True
         present = self.present
         now &= present[:, None] & present[None, :]
@@ -249,6 +247,17 @@ class World:
         gone = list(zip(*np.nonzero(self.neighbours & ~now), strict=True))
         self.neighbours = now
         return ([(int(a), int(b)) for a, b in appeared], [(int(a), int(b)) for a, b in gone])
+
+    def _pair_indices(self, pairs: list[tuple[str, str]]) -> NDArray[np.int64]:
+        """(k, 2) robot indices of named pairs; the map runs in C (thousands of pairs a step)."""
+        try:
+            flat = np.fromiter(map(self.index.__getitem__, itertools.chain.from_iterable(pairs)),
+                               dtype=np.int64, count=2 * len(pairs))
+            return flat.reshape(-1, 2)
+        except (KeyError, ValueError):  # a name that is not a robot (or a malformed pair)
+            known = [(self.index[a], self.index[b]) for a, b in pairs
+                     if a in self.index and b in self.index]
+            return np.array(known, dtype=np.int64).reshape(-1, 2)
 
     def present_positions(self) -> dict[str, tuple[float, float]]:
         return {i: (float(p[0]), float(p[1])) for i, p, here in
