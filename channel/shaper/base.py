@@ -104,13 +104,16 @@ def run_in_netns(
     netns: str, argv: Sequence[str], input: str | None = None, check: bool = True
 ) -> subprocess.CompletedProcess[str]:
     """Run a command inside a netns (attach/detach only; never in the per-step path)."""
-    proc = subprocess.run(
-        ["nsenter", f"--net={netns}", *argv],
-        input=input,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    try:
+        proc = subprocess.run(
+            ["nsenter", f"--net={netns}", *argv],
+            input=input,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    except (OSError, subprocess.TimeoutExpired) as err:
+        raise ShaperError(f"{' '.join(argv)} in {netns}: {err}") from err
     if check and proc.returncode != 0:
         raise ShaperError(f"{' '.join(argv)} in {netns} failed: {proc.stderr.strip()}")
     return proc
