@@ -12,7 +12,10 @@ After release k (the world at t_k, and the master's connected pairs at t_k):
    hand the positions to the master at barrier k+1.
 
 Events go to the space's JSON-lines log with the robot's position and the distance involved; one
-``step`` line per step holds the step's cost in milliseconds.
+``step`` line per step holds the step's cost in milliseconds: wall time of each part (``wait`` is
+the robots' planning, not the Map Manager's work; ``own`` is everything else) and ``cpu``, the
+Map Manager's CPU time in the whole step (on a loaded machine wall time also counts the time the
+woken robots hold the cores).
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ class MapManagerSpace:
 
     def step(self, release: Release) -> WorldReport:
         k, t = release.step, release.t
-        c0 = self.clock()
+        cpu0, c0 = time.thread_time(), self.clock()
         messages = self._sense(k, t, release.connected)
         c1 = self.clock()
         for i, rid in enumerate(self.world.ids):
@@ -79,7 +82,8 @@ class MapManagerSpace:
         self.log.write("step", step=k, t=t, present=int(self.world.present.sum()),
                        reports=len(reports), late=late,
                        ms={"sense": _ms(c1 - c0), "send": _ms(c2 - c1), "wait": _ms(c3 - c2),
-                           "advance": _ms(c4 - c3), "own": _ms(c4 - c3 + c2 - c0)})
+                           "advance": _ms(c4 - c3), "own": _ms(c4 - c3 + c2 - c0),
+                           "cpu": _ms(time.thread_time() - cpu0)})
         self.log.flush()
         return report
 
