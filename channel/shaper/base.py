@@ -101,7 +101,11 @@ Describe = Callable[[int], What]
 
 
 def run_in_netns(
-    netns: str, argv: Sequence[str], input: str | None = None, check: bool = True
+    netns: str,
+    argv: Sequence[str],
+    input: str | None = None,
+    check: bool = True,
+    timeout_s: float | None = 120.0,
 ) -> subprocess.CompletedProcess[str]:
     """Run a command inside a netns (attach/detach only; never in the per-step path)."""
     try:
@@ -110,7 +114,7 @@ def run_in_netns(
             input=input,
             capture_output=True,
             text=True,
-            timeout=120,
+            timeout=timeout_s,
         )
     except (OSError, subprocess.TimeoutExpired) as err:
         raise ShaperError(f"{' '.join(argv)} in {netns}: {err}") from err

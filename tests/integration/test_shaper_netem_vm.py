@@ -27,6 +27,7 @@ SCRIPT = r"""
 import json, socket, subprocess, time
 from channel.deltaq import NO_LINK, DeltaQ
 from channel.shaper import NetemShaper, probe_backend
+from channel.shaper.base import run_in_netns
 from channel.shaper import measure as m
 from channel.shaper.lab import NetnsLab
 
@@ -45,7 +46,9 @@ out = {"probe": probe_backend()}
 with NetnsLab("vmt", 4) as lab:
     n0, n1, n2, n3 = lab.nodes
     before = snapshot(n0.netns)
-    shaper = NetemShaper()
+    # no command timeout: under the icount clock an idle guest (waiting on 9p) skips ahead
+    # to the next timer, so a timeout would fire however quickly nft really finishes
+    shaper = NetemShaper(run=lambda ns, argv, inp, check: run_in_netns(ns, argv, inp, check, None))
     try:
         for me in (n0, n1, n2):
             peers = {o.name: o.ip for o in (n0, n1, n2) if o is not me}
