@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -123,6 +124,28 @@ def baseline_ms(shaper: KernelShaper, lab: NetnsLab, quality: Quality) -> float:
     return elapsed
 
 
+_RATE = re.compile(r"class htb 1:([0-9a-f]+) .*? rate (\d+(?:\.\d+)?)(bit|Kbit|Mbit|Gbit)")
+_UNIT = {"bit": 1, "Kbit": 1e3, "Mbit": 1e6, "Gbit": 1e9}
+
+
+def verify_sample(shaper: KernelShaper, lab: NetnsLab, rng: np.random.Generator) -> int:
+    """Read a few senders' HTB classes back with ``tc`` (untimed): the kernel really changed."""
+    checked = 0
+    for node in rng.choice(lab.nodes, size=min(3, len(lab.nodes)), replace=False):
+        att = shaper._node(node.name)
+        text = subprocess.run(
+            ["ip", "netns", "exec", node.netns, "tc", "class", "show", "dev", node.ifname],
+            capture_output=True, text=True, check=True,
+        ).stdout  # fmt: skip
+        for minor, value, unit in _RATE.findall(text):
+            want = att.htb_rate[int(minor, 16) - 1]
+            got = float(value) * _UNIT[unit]
+            if abs(got - want) > 0.01 * want:
+                raise AssertionError(f"{node.name} class 1:{minor}: kernel {got}, shaper {want}")
+            checked += 1
+    return checked
+
+
 def attach_all(shaper: KernelShaper, lab: NetnsLab) -> float:
     start = time.perf_counter()
     for me in lab.nodes:
@@ -166,6 +189,7 @@ def measure(
         ms, changed = timed_apply(shaper, names, quality)
         step.append(ms)
         print(f"round {rep}: full {full[-1]:.1f} ms ({pairs} pairs), step {ms:.1f} ms ({changed})")
+    print(f"read back {verify_sample(shaper, lab, rng)} HTB classes with tc: all match")
     quality = perturbed(quality, 1.0, rng, 11)
     rows_ms, changed = timed_rows(shaper, rows_of(names, quality))
     print(f"mapping API (apply per sender, DeltaQ rows), full: {rows_ms:.1f} ms ({changed} pairs)")
