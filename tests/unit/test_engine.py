@@ -29,10 +29,16 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
     links = LinkTable(model, ROBOTS, {"rb01": ["rb02"], "rb02": ["rb01"]},
                       np.random.default_rng(1))
     applied: list[tuple[str, dict]] = []
+
+    def shape(table: LinkTable) -> int:  # what the shaper would be handed, per robot
+        rows = {r: table.row(r) for r in table.nodes}
+        applied.extend(rows.items())
+        return sum(len(row) for row in rows.values())
+
     events: list[dict] = []
     barrier = StepBarrier(["mm", *ROBOTS])
     engine = StepEngine(barrier=barrier, clock=StepClock(0.25, mode), links=links,
-                        shaper_apply=lambda r, row: applied.append((r, row)) or len(row),
+                        shape=shape,
                         map_manager="mm", robots=ROBOTS, barrier_timeout_s=timeout_s,
                         time_limit_s=time_limit_s, publish=events.append)
     return engine, barrier, applied, events
@@ -136,3 +142,26 @@ def test_realtime_mode_paces_steps_at_the_step_length():
     assert len(walls) == 5
     assert np.all(gaps > 0.2) and np.all(gaps < 0.35), gaps
     assert engine.status.overruns == 0
+
+
+def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
+    indoor = PRESETS["indoor"]
+    model = WlanModel([indoor.radio] * 3, indoor.environment.__class__(alpha=5.6, sigma_db=0.0),
+                      interference=False)
+    nodes = ("a", "b", "c")
+    links = LinkTable(model, nodes, {"a": ["b", "c"], "b": ["a"], "c": ["a"]},
+                      np.random.default_rng(0))
+    links.update({"a": (0, 0), "b": (3, 0), "c": (0, 4)}, {})
+    loss, delay, _, bandwidth, linked = links.matrices()
+    assert linked[0, 1] and linked[0, 2] and linked[1, 0]
+    assert not linked[1, 2] and not linked[2, 1]  # no conduit between b and c
+    assert links.delta_q("b", "c").cut
+    from channel.deltaq import DeltaQ
+
+    links.set_override("a", "b", DeltaQ(loss=0.3, delay_ms=20.0, jitter_ms=0.0,
+                                        bandwidth_bps=2e6))
+    loss, delay, _, bandwidth, linked = links.matrices()
+    assert (loss[0, 1], delay[0, 1], bandwidth[0, 1]) == (0.3, 20.0, 2e6) and linked[0, 1]
+    links.set_override("a", "c", DeltaQ(1.0, 0.0, 0.0, 0.0))
+    assert not links.linked()[0, 2] and ("a", "c") not in links.connected_pairs()
+    assert links.clear_override("a", "c") and links.linked()[0, 2]

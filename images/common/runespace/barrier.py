@@ -54,6 +54,7 @@ class BarrierClient:
         ws_url = "ws" + me.master_url.removeprefix("http") + "/v1/spaces/barrier"
         self._ws: ClientConnection = connect(ws_url, additional_headers=me.headers,
                                              open_timeout=open_timeout_s, compression=None,
+                                             ping_interval=None,
                                              max_size=2**24)
 
     def arrive(self, step: int, report: Report | None = None) -> Release:

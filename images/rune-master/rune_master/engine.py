@@ -17,16 +17,15 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from channel.deltaq import DeltaQ
 from rune_master.barrier import StepBarrier
 from rune_master.clock import StepClock
 from rune_master.links import LinkTable
 from runespace.protocol import Release, WorldReport
 
-ShaperApply = Callable[[str, Mapping[str, DeltaQ]], int]
+ShapeStep = Callable[[LinkTable], int]  # apply this step's ΔQ; returns pairs changed
 Publish = Callable[[dict], None]
 
 
@@ -43,13 +42,13 @@ class EngineStatus:
 
 class StepEngine:
     def __init__(self, *, barrier: StepBarrier, clock: StepClock, links: LinkTable,
-                 shaper_apply: ShaperApply, map_manager: str, robots: Sequence[str],
+                 shape: ShapeStep, map_manager: str, robots: Sequence[str],
                  barrier_timeout_s: float, time_limit_s: float, publish: Publish,
                  first_barrier_timeout_s: float = 60.0) -> None:
         self.barrier = barrier
         self.clock = clock
         self.links = links
-        self.shaper_apply = shaper_apply
+        self.shape = shape
         self.map_manager = map_manager
         self.robots = tuple(robots)
         self.timeout_s = barrier_timeout_s
@@ -120,10 +119,8 @@ class StepEngine:
         if world is None:
             return 0
         self.links.update(world.positions, world.velocities)
-        rows = {r: self.links.row(r) for r in self.robots if r in self.barrier.live}
-        # netlink round trips block: keep them off the loop that serves the barrier
-        return await asyncio.to_thread(lambda: sum(self.shaper_apply(r, row)
-                                                   for r, row in rows.items()))
+        # netlink sends block: keep them off the loop that serves the barrier
+        return await asyncio.to_thread(self.shape, self.links)
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,
                 world: WorldReport | None) -> None:

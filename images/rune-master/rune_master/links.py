@@ -67,14 +67,33 @@ class LinkTable:
         """One sender's row, keyed by the peers its CONDUITs allow."""
         return {dst: self.delta_q(src, dst) for dst in self.peers[src]}
 
-    def connected_pairs(self) -> list[tuple[str, str]]:
-        """Ordered pairs that are connected now (radio, conduit and overrides agree)."""
+    def linked(self) -> np.ndarray:
+        """n×n: True where a pair has a link now (radio, conduit and overrides agree)."""
         if self.quality is None:
-            return []
+            return np.zeros_like(self._conduit)
         linked = connected(self.quality) & self._conduit
         for (src, dst), dq in self.overrides.items():
             linked[self.index[src], self.index[dst]] = not dq.cut
+        return linked
+
+    def connected_pairs(self) -> list[tuple[str, str]]:
+        """Ordered pairs that are connected now, by name (for the Map Manager)."""
+        linked = self.linked()
         return [(self.nodes[i], self.nodes[j]) for i, j in zip(*np.nonzero(linked), strict=True)]
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The step's ΔQ as n×n arrays (loss, delay, jitter, bandwidth, linked), overrides in:
+        the shaper's fast path, with no per-pair Python objects."""
+        if self.quality is None:
+            raise RuntimeError("no ΔQ yet: update() first")
+        q = self.quality
+        loss, delay = q.loss.copy(), q.delay_ms.copy()
+        jitter, bandwidth = q.jitter_ms.copy(), q.bandwidth_bps.copy()
+        for (src, dst), dq in self.overrides.items():
+            i, j = self.index[src], self.index[dst]
+            loss[i, j], delay[i, j], jitter[i, j] = dq.loss, dq.delay_ms, dq.jitter_ms
+            bandwidth[i, j] = dq.bandwidth_bps
+        return loss, delay, jitter, bandwidth, self.linked()
 
     def set_override(self, src: str, dst: str, dq: DeltaQ) -> None:
         self._check(src, dst)

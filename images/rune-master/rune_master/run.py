@@ -88,6 +88,7 @@ class ExperimentRun:
         self.engine: StepEngine | None = None
         self._bringup = BringUp(runtime, experiment_id)
         self._task: asyncio.Task | None = None
+        self._attached: set[str] = set()
         self.compose_file: Path | None = None
 
     # -- what a space asks ------------------------------------------------------------------
@@ -128,7 +129,7 @@ class ExperimentRun:
         self.ready.set()
         self.engine = StepEngine(
             barrier=self.barrier, clock=self.clock, links=self.links,
-            shaper_apply=self.shaper.apply if self.shaper else (lambda r, row: 0),
+            shape=self._shape_step,
             map_manager=self.experiment.map_manager.name, robots=self.robots,
             barrier_timeout_s=self.settings.barrier_timeout_s,
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish)
@@ -166,6 +167,18 @@ class ExperimentRun:
         await asyncio.to_thread(self._bringup.undo)
 
     # -- helpers ----------------------------------------------------------------------------
+    def _shape_step(self, links: LinkTable) -> int:
+        """One step's ΔQ into the shaper; robots that failed are detached first."""
+        if self.shaper is None:
+            return 0
+        for robot in self._attached - self.barrier.live:
+            with contextlib.suppress(Exception):  # its netns may be gone with its container
+                self.shaper.detach(robot)
+            self._attached.discard(robot)
+        loss, delay, jitter, bandwidth, linked = links.matrices()
+        return self.shaper.apply_matrix(links.nodes, loss, delay, jitter, bandwidth,
+                                        linked=linked)
+
     def _enforce_conduits(self, master_ip: str) -> None:
         for space, address in self.directory.items():
             pid = self.runtime.pid(f"rune-{self.id}-{space}")
@@ -185,6 +198,7 @@ class ExperimentRun:
             pid = self.runtime.pid(f"rune-{self.id}-{robot}")
             ifname = interface_with_address(pid, self.directory[robot].experiment_ip)
             self.shaper.attach(robot, pid, ifname, peers)
+            self._attached.add(robot)
             self._progress("shaper", i + 1, len(self.robots))
 
     def _write_compose(self, doc: dict) -> Path:
