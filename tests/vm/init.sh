@@ -13,6 +13,7 @@
 #   netemvm.moddir=PATH       host path of .../lib/modules (holding <uname -r>/ and modules.dep)
 #   netemvm.modules=a,b,c     modules to load before the job runs
 #   netemvm.cache=MODE        9p cache mode for the read-only host root (loose, mmap, none)
+#   netemvm.keep=p,q          host paths under /tmp, /run or /var/tmp to keep visible (read-only)
 # The job share must hold run.sh; its exit status is written to the share's "rc" file.
 
 /bin/busybox mkdir -p /proc /sys /dev /sbin /usr/bin /usr/sbin /hostroot /lib/modules
@@ -28,12 +29,14 @@ die() { say "FATAL: $*"; sync; poweroff -f; sleep 5; exit 1; }
 
 MODDIR=""
 MODULES=""
+KEEP=""
 CACHE=loose
 for arg in $(cat /proc/cmdline); do
     case "$arg" in
         netemvm.moddir=*) MODDIR="${arg#netemvm.moddir=}" ;;
         netemvm.modules=*) MODULES="$(echo "${arg#netemvm.modules=}" | tr ',' ' ')" ;;
         netemvm.cache=*) CACHE="${arg#netemvm.cache=}" ;;
+        netemvm.keep=*) KEEP="$(echo "${arg#netemvm.keep=}" | tr ',' ' ')" ;;
     esac
 done
 
@@ -45,6 +48,21 @@ say "boot modules loaded"
 R=/hostroot
 NINEP=trans=virtio,version=9p2000.L,msize=512000
 mount -t 9p -o "$NINEP,ro,cache=$CACHE" hostroot "$R" || die "cannot mount host root over 9p"
+say "host root mounted"
+
+# Host paths under the VM-private places below (a checkout in /tmp, say) are kept visible:
+# held aside now, moved back on top of the tmpfs afterwards.
+mkdir -p /keep
+i=0
+for p in $KEEP; do
+    mkdir -p "/keep/$i"
+    mount --bind "$R$p" "/keep/$i" || die "cannot keep $p"
+    i=$((i + 1))
+done
+if [ -n "$MODDIR" ]; then
+    mount --bind "$R$MODDIR" /lib/modules || die "cannot bind $MODDIR"
+    echo /sbin/modprobe > /proc/sys/kernel/modprobe
+fi
 
 # Writable, VM-private places on top of the read-only host root.
 mount -t proc proc "$R/proc"
@@ -58,11 +76,14 @@ mount -t tmpfs -o mode=755 tmpfs "$R/run"
 mount -t tmpfs -o mode=1777 tmpfs "$R/var/tmp"
 mkdir -p "$R/run/netns" "$R/tmp/netemvm-job"
 mount -t 9p -o "$NINEP,rw,cache=none" job "$R/tmp/netemvm-job" || die "cannot mount job share"
+i=0
+for p in $KEEP; do
+    mkdir -p "$R$p"
+    mount --move "/keep/$i" "$R$p" || die "cannot put $p back"
+    i=$((i + 1))
+done
 
-if [ -n "$MODDIR" ]; then
-    mount --bind "$R$MODDIR" /lib/modules || die "cannot bind $MODDIR"
-    echo /sbin/modprobe > /proc/sys/kernel/modprobe
-    say "host root mounted"
+if [ -n "$MODULES" ]; then
     modprobe -a $MODULES || die "modprobe -a $MODULES failed"
     say "modules loaded"
 fi

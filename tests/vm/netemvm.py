@@ -53,8 +53,8 @@ DEFAULT_MODULES: tuple[str, ...] = (
     "sch_netem", "sch_htb", "sch_tbf", "sch_ingress", "cls_u32", "cls_matchall",
     "act_mirred", "veth", "ifb",
 )
-#: Places that are VM-private in the guest: a host file under them is invisible there.
-VM_PRIVATE_DIRS: tuple[str, ...] = ("/tmp", "/run", "/var/tmp", "/dev", "/proc", "/sys")
+#: Places with a fresh tmpfs in the guest; host paths under them are hidden unless kept.
+VM_PRIVATE_DIRS: tuple[str, ...] = ("/tmp", "/run", "/var/tmp")
 JOB_DIR_IN_VM = "/tmp/netemvm-job"
 
 Clock = Literal["realtime", "icount"]
@@ -136,14 +136,16 @@ def run_in_vm(
     memory_mb: int = 1024,
     python: str = sys.executable,
     cwd: Path = REPO_ROOT,
+    share: Sequence[Path] = (),
     cache_dir: Path = DEFAULT_CACHE,
 ) -> VmResult:
     """Boot the netem VM, run ``script`` with ``python`` as root in ``cwd``, power off.
 
-    ``script`` naming an existing ``.py`` file is run as that file (in place when the guest can
-    see it, else a copy); any other string is Python source. Raises VmError when the VM fails
-    or ``timeout_s`` (wall clock, boot included) passes; the script's own failure is a
-    non-zero ``returncode`` with its ``stderr``.
+    ``script`` naming an existing ``.py`` file is run in place; any other string is Python
+    source. The guest sees the host's files read-only at their own paths; ``cwd``, the script,
+    the interpreter and ``share`` stay visible even under /tmp, /run or /var/tmp (VM-private
+    tmpfs otherwise). Raises VmError when the VM fails or ``timeout_s`` (wall clock, boot
+    included) passes; the script's own failure is a non-zero ``returncode``.
     """
     if clock not in ("realtime", "icount"):
         raise ValueError(f"clock must be 'realtime' or 'icount', got {clock!r}")
@@ -151,9 +153,10 @@ def run_in_vm(
     job = Path(tempfile.mkdtemp(prefix="netemvm-"))
     try:
         argv0 = _stage_script(script, job)
+        keep = kept_paths([cwd, Path(argv0), *_interpreter_paths(python), *share])
         _write_runner(job, [python, argv0, *args], env or {}, cwd)
         command = qemu_command(assets, job, clock=clock, modules=modules, smp=smp,
-                               memory_mb=memory_mb)
+                               memory_mb=memory_mb, keep=keep)
         started = time.monotonic()
         _run_qemu(command, job, timeout_s)
         return _collect(job, time.monotonic() - started)
@@ -169,22 +172,29 @@ def qemu_command(
     modules: Sequence[str],
     smp: int,
     memory_mb: int,
+    keep: Sequence[str] = (),
 ) -> list[str]:
     """The QEMU command line for one run (pure: builds the list, starts nothing)."""
-    cmdline = " ".join([
+    cmdline = [
         "console=ttyS0", "panic=-1", "quiet", "mitigations=off", "cryptomgr.notests",
-        "tsc=reliable",
-        "netemvm.cache=loose", f"netemvm.moddir={assets.moddir}",
+        "tsc=reliable", "netemvm.cache=loose", f"netemvm.moddir={assets.moddir}",
         f"netemvm.modules={','.join(modules)}",
-    ])
-    accel = ["-accel", "tcg", "-icount", "shift=0,sleep=off"] if clock == "icount" else [
-        "-accel", "tcg,thread=multi"]
+    ]
+    if keep:
+        cmdline.append(f"netemvm.keep={','.join(keep)}")
+    if clock == "icount":
+        # Busy-wait calibrations cost real seconds when every instruction is 1 virtual ns:
+        # the TSC runs at exactly 1 GHz here, and HPET stands in for the local APIC timer.
+        cmdline += ["noapictimer", "tsc_early_khz=1000000"]
+        accel = ["-accel", "tcg", "-icount", "shift=0,sleep=off"]
+    else:
+        accel = ["-accel", "tcg,thread=multi"]
     vcpus = 1 if clock == "icount" else smp
     return [
         QEMU, *accel, "-M", "pc", "-cpu", "max,la57=off", "-smp", str(vcpus),
         "-m", str(memory_mb), "-display", "none", "-monitor", "none", "-nic", "none",
         "-no-reboot", "-serial", f"file:{job / 'console.log'}",
-        "-kernel", str(assets.kernel), "-initrd", str(assets.initrd), "-append", cmdline,
+        "-kernel", str(assets.kernel), "-initrd", str(assets.initrd), "-append", " ".join(cmdline),
         "-fsdev", "local,id=hostroot,path=/,security_model=none,readonly=on,multidevs=remap",
         "-device", "virtio-9p-pci,fsdev=hostroot,mount_tag=hostroot",
         "-fsdev", f"local,id=job,path={job},security_model=none",
@@ -192,16 +202,35 @@ def qemu_command(
     ]
 
 
+def kept_paths(paths: Sequence[Path]) -> list[str]:
+    """Outermost directories among ``paths`` that lie under a VM-private dir (pure)."""
+    dirs: set[Path] = set()
+    for path in paths:
+        if str(path).startswith(JOB_DIR_IN_VM):
+            continue
+        resolved = Path(os.path.abspath(path))
+        directory = resolved.parent if resolved.is_file() else resolved
+        for private in VM_PRIVATE_DIRS:
+            if directory.is_relative_to(private) and directory != Path(private):
+                dirs.add(directory)
+    for text in map(str, dirs):
+        if " " in text or "," in text:
+            raise ValueError(f"cannot share {text!r} with the VM: no spaces or commas in paths")
+    outermost = [d for d in dirs if not any(d != o and d.is_relative_to(o) for o in dirs)]
+    return sorted(map(str, outermost))
+
+
+def _interpreter_paths(python: str) -> list[Path]:
+    """The virtualenv or prefix of ``python`` and of the interpreter it links to."""
+    exe = Path(python)
+    return [exe.parent.parent, Path(os.path.realpath(exe)).parent.parent]
+
+
 def _stage_script(script: str, job: Path) -> str:
-    """Path, as the guest sees it, of the file to run; copies it into the job if needed."""
+    """Path, as the guest sees it, of the file to run (source is written into the job)."""
     candidate = Path(script)
-    is_file = script.endswith(".py") and "\n" not in script and candidate.is_file()
-    if is_file:
-        resolved = candidate.resolve()
-        if not any(resolved.is_relative_to(d) for d in VM_PRIVATE_DIRS):
-            return str(resolved)
-        shutil.copyfile(resolved, job / resolved.name)
-        return f"{JOB_DIR_IN_VM}/{resolved.name}"
+    if script.endswith(".py") and "\n" not in script and candidate.is_file():
+        return str(candidate.resolve())
     (job / "script.py").write_text(script)
     return f"{JOB_DIR_IN_VM}/script.py"
 
