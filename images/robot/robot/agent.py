@@ -37,6 +37,17 @@ from runespace.messages import HardwareFrame, RobotApplicationMessage, Settings
 Planner = Callable[[PlanningProblem, np.random.Generator], PlanResult]
 
 
+def plan_on_own_cpu(problem: PlanningProblem, rng: np.random.Generator) -> PlanResult:
+    """The planner with its budget ``t`` counted in this robot's CPU time, not wall time.
+
+    The thesis ran one robot per PC; here a hundred robots share two cores, and a wall-clock
+    budget would shrink with the load (at scenario 5's first step every robot plans at once and
+    a 0.2 s wall budget buys a few milliseconds of CPU: no path). CPU time gives each robot the
+    computer the thesis gave it; the step then takes longer, which the master counts.
+    """
+    return plan(problem, rng, clock=time.thread_time)
+
+
 @dataclass(frozen=True)
 class Known:
     """Another body as the robot knows it: size, plan, and (robots) priority."""
@@ -65,7 +76,7 @@ class Agent:
     rng: np.random.Generator
     leave_on_arrival: bool = True
     retry_steps: int = 4
-    planner: Planner = plan
+    planner: Planner = plan_on_own_cpu
     clock: Callable[[], float] = time.perf_counter
     trajectory: Trajectory | None = None
     state: str = "idle"
@@ -153,7 +164,7 @@ class Agent:
                                   hold_after_arrival=self._hold, params=self.params)
         started = self.clock()
         result = self.planner(problem, self.rng)
-        plan_ms = (self.clock() - started) * 1000.0
+        plan_ms = (self.clock() - started) * 1000.0  # wall time; the budget is CPU time
         if result.found and result.trajectory is not None:
             self.trajectory, self.retry_at, self.state = result.trajectory, None, "planning"
             return Outcome(True, True, plan_ms, True)
