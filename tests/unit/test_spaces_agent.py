@@ -180,3 +180,19 @@ def test_garbage_datagrams_are_logged_and_dropped(sockets):
     assert len(got) == 1 and rx.traffic.dropped == 2
     assert [a[0] for a, _ in logs] == ["dropped", "dropped"]
     assert all("reason" in k and "source" in k for _, k in logs)
+
+
+def test_the_trajectory_is_checked_again_only_when_knowledge_changed():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    assert not a.stale
+    a.hardware(frame(1, neighbour("rb02"), neighbour("rb03", "10.1.0.4")))
+    assert a.stale
+    a.update(1, 0.25, tuple(a.trajectory.position_at(0.25)))
+    assert not a.stale
+    a.application(app("rb02", 1, HEAD_ON))  # lower priority: not our problem
+    assert not a.stale
+    a.application(app("rb03", 9, [[0.0, 50.0, 50.0]]))  # higher priority: check again
+    assert a.stale
+    a.update(2, 0.5, tuple(a.trajectory.position_at(0.5)))
+    assert not a.stale and a.state == "moving"

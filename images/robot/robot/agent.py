@@ -85,6 +85,7 @@ class Agent:
     obstacles: dict[str, Known] = field(default_factory=dict)
     robots: dict[str, Known] = field(default_factory=dict)
     retry_at: int | None = None
+    stale: bool = True  # knowledge changed since the trajectory was last checked
 
     # -- check updates of environment ------------------------------------------------------
     def hardware(self, frame: HardwareFrame) -> list[str]:
@@ -94,12 +95,14 @@ class Agent:
             if m.type == "detect_neighbourhood" and m.id != self.settings.id:
                 if m.id not in self.neighbours:
                     appeared.append(m.id)
+                    self.stale = True
                 self.neighbours[m.id] = str(m.ip)
             elif m.type == "disappear_neighbourhood":
                 self.neighbours.pop(m.id, None)
                 self.robots.pop(m.id, None)
             elif m.type == "detect_obstacle" and m.trajectory and m.radius:
                 self.obstacles[m.id] = Known(m.radius, Trajectory(m.trajectory))
+                self.stale = True
             elif m.type == "management" and m.event == "arrived" and m.id == self.settings.id:
                 self.arrived = True
         return appeared
@@ -112,6 +115,7 @@ class Agent:
         if old is not None and msg.seq <= old.seq:
             return False
         self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq)
+        self.stale |= msg.priority > self.settings.priority
         return True
 
     # -- planning ---------------------------------------------------------------------------
@@ -136,6 +140,9 @@ class Agent:
         return 0.0 if self.leave_on_arrival else None
 
     def collides(self, t: float) -> bool:
+        """Does the trajectory from ``t`` on hit what the robot knows? Only asked when the
+        knowledge changed: a trajectory free from t_k on is free from t_{k+1} on, too."""
+        self.stale = False
         if self.trajectory is None:
             return False
         static, moving = self._avoid()
@@ -150,7 +157,7 @@ class Agent:
             self.state = "arrived"
             return Outcome()
         waiting_over = self.retry_at is not None and step >= self.retry_at
-        if self.trajectory is None or waiting_over or self.collides(t):
+        if self.trajectory is None or waiting_over or (self.stale and self.collides(t)):
             return self._plan(step, t, position)
         self.state = "waiting" if self.retry_at is not None else (
             "moving" if self._moves_after(t) else "idle")
@@ -163,6 +170,7 @@ class Agent:
                                   vmax=s.max_velocity, t0=t, static=static, moving=moving,
                                   hold_after_arrival=self._hold, params=self.params)
         started = self.clock()
+        self.stale = False  # a found path avoids all that is known now; a wait is retried
         result = self.planner(problem, self.rng)
         plan_ms = (self.clock() - started) * 1000.0  # wall time; the budget is CPU time
         if result.found and result.trajectory is not None:
