@@ -12,7 +12,7 @@ ALGO ?= 2
 MODE ?= realtime
 PYTEST_ARGS ?=
 
-.PHONY: help venv images test test-unit lint down scenario lock clean \
+.PHONY: help venv images test test-unit lint down scenario lock clean qomet-check \
         bench-channel bench-shaper bench-planner bench-barrier
 
 help:
@@ -22,6 +22,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier  benchmarks"
+	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
 
 venv: $(STAMP)
@@ -55,8 +56,26 @@ bench-channel: $(STAMP)
 bench-shaper: images
 	$(PY) tests/bench/bench_shaper.py
 
-bench-planner: $(STAMP)
-	$(PY) tests/bench/bench_planner.py
+# OMPL and pyrvo are for comparison only: they live in a venv of their own, never in the images.
+BENCH_VENV := .cache/bench-venv
+$(BENCH_VENV)/.installed: pyproject.toml requirements/constraints.txt
+	$(PYTHON) -m venv $(BENCH_VENV)
+	$(BENCH_VENV)/bin/pip install -q -c requirements/constraints.txt -e .
+	$(BENCH_VENV)/bin/pip install -q ompl==1.7.0
+	$(BENCH_VENV)/bin/pip install -q --no-deps pyrvo
+	touch $@
+
+bench-planner: $(BENCH_VENV)/.installed
+	$(BENCH_VENV)/bin/python tests/bench/bench_planner.py
+
+# Both QOMET reference outputs, reproduced byte for byte (needs ../shared/vectors/qomet).
+QOMET_VECTORS ?= ../shared/vectors/qomet
+qomet-check: $(STAMP)
+	$(PY) -m channel qomet $(QOMET_VECTORS)/qomet-1.3.1_scenario.xml --compat qomet-1.3 \
+	  | diff -q - $(QOMET_VECTORS)/qomet-1.3.1_scenario.xml.out
+	$(PY) -m channel qomet $(QOMET_VECTORS)/qomet-2.1.0_scenario.xml --compat qomet-2.1 \
+	  | diff -q - $(QOMET_VECTORS)/qomet-2.1.0_scenario.xml.out
+	@echo "qomet-check: both reference outputs reproduced"
 
 bench-barrier: images
 	$(PY) tests/bench/bench_barrier.py
