@@ -10,7 +10,7 @@ import pytest
 
 from robot.agent import Agent, planner_params
 from robot.network import ApplicationSocket
-from robot.planner import PlannerParams, PlanResult
+from robot.planner import PlannerParams, PlanResult, Trajectory
 from runespace.messages import (
     HardwareFrame,
     MapManagerMessage,
@@ -196,3 +196,29 @@ def test_the_trajectory_is_checked_again_only_when_knowledge_changed():
     assert a.stale
     a.update(2, 0.5, tuple(a.trajectory.position_at(0.5)))
     assert not a.stale and a.state == "moving"
+
+
+def test_a_waiting_higher_priority_robot_is_an_obstacle_for_as_long_as_it_stands():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    a.hardware(frame(1, neighbour()))
+    standing = RobotApplicationMessage(id="rb02", priority=9, radius=1.0, seq=0, step=0,
+                                       trajectory=[[0.0, 10.0, 0.5]], leaves=False)
+    assert a.application(standing)
+    out = a.update(1, 0.25, tuple(a.trajectory.position_at(0.25)))
+    assert out.planned and out.found and not a.collides(0.25)
+    gone = standing.model_copy(update={"seq": 1, "leaves": True})  # it arrived there and left
+    b = agent()
+    b.update(0, 0.0, (0, 0))
+    b.hardware(frame(1, neighbour()))
+    b.application(gone)
+    assert not b.update(1, 0.25, tuple(b.trajectory.position_at(0.25))).planned
+
+
+def test_only_a_trajectory_ending_at_the_destination_leaves():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    assert a.leaves_at_end
+    assert not agent(leave_on_arrival=False).leaves_at_end
+    a.trajectory = Trajectory.stationary(1.0, 3.0, 0.0)
+    assert not a.leaves_at_end

@@ -25,7 +25,9 @@ robots see.
 
 Extensions to the tables, kept small: an object's ``radius`` travels with its trajectory (a
 robot cannot avoid a disc it does not know the size of); ``event`` names what a *management*
-message reports (``arrived``, ``collision``).
+message reports (``arrived``, ``collision``); an application message says whether its sender
+``leaves`` at the end of its trajectory (it arrives and docks) or stays there (a robot waiting
+for a path stands at its one waypoint for as long as it waits).
 
 Every decoder returns ``(message, None)`` or ``(None, reason)``: a malformed or unexpected
 message is the caller's to log and drop, never an exception that could stop a space.
@@ -153,6 +155,8 @@ class RobotApplicationMessage(_Message):
     trajectory: Waypoints
     seq: int = Field(ge=0)
     step: int = Field(ge=0)
+    leaves: bool = Field(False, description="the trajectory ends at the sender's destination, "
+                         "where it leaves the field; otherwise it stays at its last waypoint")
 
 
 ToRobot = Annotated[Settings | HardwareFrame, Field(discriminator="kind")]

@@ -56,6 +56,7 @@ class Known:
     trajectory: Trajectory
     priority: int | None = None
     seq: int = -1
+    leaves: bool = False  # gone after the last waypoint (arrived and left the field)
 
 
 @dataclass
@@ -114,7 +115,8 @@ class Agent:
         old = self.robots.get(msg.id)
         if old is not None and msg.seq <= old.seq:
             return False
-        self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq)
+        self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq,
+                                    msg.leaves)
         self.stale |= msg.priority > self.settings.priority
         return True
 
@@ -131,7 +133,7 @@ class Agent:
                 static.append(Disc(float(x), float(y), o.radius))
             else:
                 moving.append(MovingDisc(o.radius, o.trajectory))
-        moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=self.leave_on_arrival)
+        moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=k.leaves)
                    for k in self.higher_priority()]
         return static, moving
 
@@ -182,6 +184,13 @@ class Agent:
         still = (before is not None and len(before) == 1
                  and np.allclose(before.points[0], position))
         return Outcome(not still, True, plan_ms, False, result.reason)
+
+    @property
+    def leaves_at_end(self) -> bool:
+        """The trajectory ends at the destination and the robot then leaves the field."""
+        if not self.leave_on_arrival or self.trajectory is None:
+            return False
+        return bool(np.allclose(self.trajectory.points[-1], self.settings.destination))
 
     def _moves_after(self, t: float) -> bool:
         assert self.trajectory is not None

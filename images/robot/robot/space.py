@@ -80,7 +80,8 @@ class RobotSpace:
             return
         s = self.agent.settings
         message = RobotApplicationMessage(id=s.id, priority=s.priority, radius=s.radius,
-                                          trajectory=trajectory.to_list(), seq=0, step=k)
+                                          trajectory=trajectory.to_list(), seq=0, step=k,
+                                          leaves=self.agent.leaves_at_end)
         for peer, ip in to.items():
             self.app.send(peer, ip, message)
 
