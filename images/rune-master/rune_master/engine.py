@@ -10,7 +10,9 @@ One step k, in this order (DESIGN.md "Data path of one step"):
 5. release barrier k with t_k, and the connected pairs for the Map Manager.
 
 The engine knows nothing of HTTP or Docker: the barrier, clock, link table and the shaper's
-``apply`` are handed to it, and what happens is published as plain dict events.
+``apply`` are handed to it, and what happens is published as plain dict events. Each step
+event also carries the ΔQ of one watched pair (by default the first two robots), so the results
+can draw a link's quality over emulated time without logging n² numbers a step.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ class StepEngine:
     def __init__(self, *, barrier: StepBarrier, clock: StepClock, links: LinkTable,
                  shape: ShapeStep, map_manager: str, robots: Sequence[str],
                  barrier_timeout_s: float, time_limit_s: float, publish: Publish,
-                 first_barrier_timeout_s: float = 60.0) -> None:
+                 first_barrier_timeout_s: float = 60.0,
+                 watch: tuple[str, str] | None = None) -> None:
         self.barrier = barrier
         self.clock = clock
         self.links = links
@@ -56,6 +59,8 @@ class StepEngine:
         self.first_timeout_s = max(first_barrier_timeout_s, barrier_timeout_s)
         self.time_limit_s = time_limit_s
         self.publish = publish
+        self.watch = watch if watch is not None else (
+            (self.robots[0], self.robots[1]) if len(self.robots) > 1 else None)
         self.status = EngineStatus()
         self._running = asyncio.Event()
         self._running.set()
@@ -86,6 +91,9 @@ class StepEngine:
             gathered = await self.barrier.gather(k, self.timeout_s if k else self.first_timeout_s)
             if k == 0:
                 self.clock.start()
+                if self.watch:
+                    self.publish({"event": "link_watch", "src": self.watch[0],
+                                  "dst": self.watch[1]})
             for space, why in gathered.failed_now.items():
                 self.publish({"event": "space_failed", "space": space, "why": why, "step": k})
             world = gathered.reports.get(self.map_manager)
@@ -128,9 +136,19 @@ class StepEngine:
         s.step, s.emulated_s, s.overruns, s.changed_pairs = k, t, self.clock.overruns, changed
         if world is not None:
             s.arrived, s.collisions = list(world.arrived), world.collisions
-        self.publish({"event": "step", "step": k, "t": t, "overrun": overrun,
-                      "changed_pairs": changed, "arrived": len(s.arrived),
-                      "live": len(self.barrier.live), "wall": time.time()})
+        event = {"event": "step", "step": k, "t": t, "overrun": overrun,
+                 "changed_pairs": changed, "arrived": len(s.arrived),
+                 "live": len(self.barrier.live), "wall": time.time()}
+        if self.watch:
+            event["link"] = self._watched()
+        self.publish(event)
+
+    def _watched(self) -> dict:
+        """The watched pair's ΔQ as applied this step (overrides and CONDUITs included)."""
+        dq = self.links.delta_q(*self.watch)
+        return {"loss": round(dq.loss, 6), "delay_ms": round(dq.delay_ms, 4),
+                "jitter_ms": round(dq.jitter_ms, 4), "bandwidth_bps": round(dq.bandwidth_bps),
+                "linked": not dq.cut}
 
     def _finish(self, why: str) -> str:
         self.status.finished = why

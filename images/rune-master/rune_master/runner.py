@@ -3,7 +3,8 @@
 It runs the master in this process (the same :class:`Testbed` the REST API drives, and the
 control API on localhost too, so ``rune status`` works from another terminal), shows progress
 while containers come up and while steps run, collects every space's logs into
-``results/<scenario>-<timestamp>/``, tears everything down, and says where the results are.
+``results/<scenario>-<timestamp>/``, tears everything down, writes ``summary.json`` and the
+plots (:mod:`rune_master.results`, from the folder's files alone), and says where they are.
 Ctrl-C stops the run cleanly: logs are kept and teardown still happens.
 """
 
@@ -25,7 +26,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from rune_master.api import control_app, space_app
 from rune_master.api_models import ExperimentCreate
-from rune_master.run import ExperimentRun
+from rune_master.results import write_results
+from rune_master.run import ExperimentRun, scenario_json
 from rune_master.runtime import DockerRuntime
 from rune_master.server import DEFAULT_PORT, control_token, image_tag
 from rune_master.testbed import Testbed
@@ -53,6 +55,7 @@ def run_metadata(run: ExperimentRun, body: ExperimentCreate, started: float,
         "started": datetime.fromtimestamp(started, UTC).isoformat(),
         "ended": datetime.fromtimestamp(ended, UTC).isoformat(),
         "robots": len(run.robots), "spaces": len(run.experiment.definition.spaces),
+        "map_manager": run.experiment.map_manager.name,
     }
 
 
@@ -107,16 +110,32 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
         await testbed.tasks[run.id]
     await asyncio.wait_for(watcher, 10) if not watcher.done() else None
     ended = time.time()
-    (out / "run.json").write_text(json.dumps(run_metadata(run, body, started, ended), indent=2))
+    meta = run_metadata(run, body, started, ended)
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+    (out / "scenario.json").write_text(json.dumps(scenario_json(run.experiment), indent=2))
     run.write_master_log()
     console.print("tearing down …")
     t0 = time.monotonic()
     await testbed.delete(run.id)
-    console.print(f"teardown took {time.monotonic() - t0:.1f} s")
+    meta["teardown_s"] = round(time.monotonic() - t0, 3)
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+    console.print(f"teardown took {meta['teardown_s']:.1f} s")
     if server is not None:
         server.should_exit = True
+    _results(out)
     console.print(f"[bold]{run.state}[/]: {run.why}\nresults in {out}")
     return 0 if run.state == "stopped" else 1
+
+
+def _results(out: Path) -> None:
+    """summary.json and the plots; a failure here is reported, the run's outcome stands."""
+    try:
+        s = write_results(out)
+    except Exception as e:  # the logs are safe on disk: `python -m rune_master.results` redoes it
+        console.print(f"[yellow]results not written: {e}")
+        return
+    console.print(f"{s['arrived']}/{s['robot_count']} robots arrived, {s['collisions']} "
+                  f"collisions, {s['steps']} steps, realtime factor {s['realtime_factor']}")
 
 
 def _control_server(testbed: Testbed, port: int) -> uvicorn.Server | None:

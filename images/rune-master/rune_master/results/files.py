@@ -1,0 +1,84 @@
+"""What one results folder holds, read back into plain data.
+
+``rune run`` leaves ``results/<scenario>-<timestamp>/`` with ``run.json`` (the run's metadata),
+``scenario.json`` (the resolved scenario: random placements made concrete) and
+``logs/<experiment id>/`` — the master's ``master.jsonl`` and every space's own JSON-lines log
+under ``<space>/`` (the archive copied out of the container; older runs kept a ``rune/`` level,
+so a space's log is looked for anywhere below its folder). Everything the summary and the plots
+show is computed from these files, so a folder can be summarised again long after the run.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from runespace.logs import read_jsonl
+
+
+class ResultsError(ValueError):
+    """A results folder that lacks what the summary needs (names the file)."""
+
+
+@dataclass
+class RunFiles:
+    folder: Path
+    run: dict
+    scenario: dict
+    master: list[dict]
+    map_manager: list[dict]
+    robots: dict[str, list[dict]] = field(default_factory=dict)  # robot id → its log
+
+    def master_events(self, kind: str) -> list[dict]:
+        return [e for e in self.master if e.get("event") == kind]
+
+    def map_manager_events(self, kind: str) -> list[dict]:
+        return [e for e in self.map_manager if e.get("event") == kind]
+
+
+def _json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ResultsError(f"{path}: missing") from None
+    except json.JSONDecodeError as e:
+        raise ResultsError(f"{path}:{e.lineno}: not JSON: {e.msg}") from None
+
+
+def _space_log(logs: Path, space: str) -> list[dict]:
+    found = sorted((logs / space).rglob(f"{space}.jsonl")) if (logs / space).is_dir() else []
+    return read_jsonl(found[0]) if found else []
+
+
+def _scenario(folder: Path, run: dict) -> dict:
+    """The resolved scenario of the run; runs from before scenario.json re-resolve the file."""
+    path = folder / "scenario.json"
+    if path.exists():
+        return _json(path)
+    from rune_master.definitions import load_experiment
+    from rune_master.run import scenario_json
+
+    try:
+        return scenario_json(load_experiment(run["scenario_file"], run["definition_file"]))
+    except (KeyError, OSError) as e:
+        raise ResultsError(f"{path}: missing, and run.json names no readable scenario ({e})"
+                           ) from None
+
+
+def load_run(folder: Path) -> RunFiles:
+    """Read a results folder; the experiment's logs are ``logs/<run.json's experiment>/``."""
+    folder = Path(folder)
+    run = _json(folder / "run.json")
+    logs = folder / "logs" / str(run.get("experiment", ""))
+    master = logs / "master.jsonl"
+    if not master.exists():
+        raise ResultsError(f"{master}: missing (run.json names experiment "
+                           f"{run.get('experiment')!r})")
+    scenario = _scenario(folder, run)
+    ids = [r["id"] for r in scenario.get("robots", [])]
+    robots = {rid: _space_log(logs, rid) for rid in ids}
+    others = sorted(p.name for p in logs.iterdir() if p.is_dir() and p.name not in ids)
+    mm = run.get("map_manager") or (others[0] if others else "map_manager")
+    return RunFiles(folder=folder, run=run, scenario=scenario, master=read_jsonl(master),
+                    map_manager=_space_log(logs, mm), robots=robots)

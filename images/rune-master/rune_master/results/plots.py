@@ -1,0 +1,193 @@
+"""The run's figures as PNG, drawn like the thesis' chapters 6 and 7.
+
+* ``trajectories.png`` — every robot's path with obstacles to scale (Figures 6.2–6.7): equal
+  aspect, sources ``o``, destinations ``*``, first obstacle sightings ``^``, robot ids at their
+  sources (up to :data:`LABEL_MAX` robots), moving obstacles' routes dashed;
+* ``time_to_goal.png`` — time from source to destination against the ideal straight line at
+  top speed, per robot (Figure 7.1; with several runs, one bar group per run and the ideal);
+* ``waiting_turns.png`` — waiting time and number of turns per robot (Figures 7.2 and 7.3);
+* ``link_<src>_<dst>.png`` — the watched pair's ΔQ against emulated time: loss, delay and
+  jitter, bandwidth; spans without a link are shaded.
+
+Everything is drawn from the summary and the results folder's files, with the Agg backend (no
+display is needed, in CI or in a container).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle
+
+from rune_master.results.files import RunFiles
+
+LABEL_MAX = 20  # more robots than this: ids are not written on the map
+DPI = 110
+
+
+def _colours(n: int) -> list:
+    cmap = plt.get_cmap("tab10" if n <= 10 else "tab20" if n <= 20 else "turbo")
+    return [cmap(i if n <= 20 else i / max(n - 1, 1)) for i in range(n)]
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _draw_obstacles(ax, obstacles: list[dict]) -> None:
+    for o in obstacles:
+        x, y = o["position"]
+        ax.add_patch(Circle((x, y), o["shape"]["radius"], facecolor="0.6", edgecolor="0.2",
+                            lw=0.8, zorder=2))
+        motion = o.get("motion")
+        if motion:
+            route = np.array([o["position"], *motion["waypoints"]]
+                             + ([o["position"]] if motion.get("loop") else []))
+            ax.plot(route[:, 0], route[:, 1], ls="--", color="0.4", lw=0.8, zorder=1)
+        if len(obstacles) <= LABEL_MAX:
+            ax.annotate(o["id"], (x, y), fontsize=7, ha="center", va="center", zorder=3)
+
+
+def trajectories(files: RunFiles, summary: dict, path: Path) -> Path:
+    robots = files.scenario.get("robots", [])
+    size = 7.0 if len(robots) <= 20 else 9.0
+    fig, ax = plt.subplots(figsize=(size, size))
+    _draw_obstacles(ax, files.scenario.get("obstacles", []))
+    sightings = {d["robot"]: d for d in summary.get("detections", [])}
+    for r, colour in zip(robots, _colours(len(robots)), strict=True):
+        pts = np.array([e["position"] for e in files.robots.get(r["id"], [])
+                        if e.get("event") == "step"] or [r["source"]], dtype=float)
+        lw = 1.4 if len(robots) <= 20 else 0.8
+        ax.plot(pts[:, 0], pts[:, 1], color=colour, lw=lw, zorder=4)
+        ax.plot(*r["source"], "o", color=colour, ms=5, zorder=5)
+        ax.plot(*r["destination"], "*", color=colour, ms=9, mec="k", mew=0.4, zorder=5)
+        if r["id"] in sightings:
+            ax.plot(*sightings[r["id"]]["position"], "^", color=colour, mec="k", mew=0.5,
+                    ms=7, zorder=6)
+        if len(robots) <= LABEL_MAX:
+            ax.annotate(r["id"], r["source"], textcoords="offset points", xytext=(4, 4),
+                        fontsize=8, color=colour, zorder=6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, lw=0.3)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{summary['scenario']}: robot trajectories (algorithm {summary['algorithm']}, "
+                 f"{summary['arrived']}/{summary['robot_count']} arrived, "
+                 f"{summary['collisions']} collisions)", fontsize=10)
+    ax.plot([], [], "o", color="0.3", label="source")
+    ax.plot([], [], "*", color="0.3", label="destination")
+    if sightings:
+        ax.plot([], [], "^", color="0.3", label="first obstacle sighting")
+    ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _bar_figure(n: int, rows: int = 1):
+    width = min(max(6.0, 0.35 * n + 2.0), 24.0)
+    return plt.subplots(rows, 1, figsize=(width, 3.2 * rows + 0.6), squeeze=False)
+
+
+def _ticks(ax, ids: list[str]) -> None:
+    ax.set_xticks(np.arange(len(ids)))
+    ax.set_xticklabels(ids, rotation=90 if len(ids) > 12 else 0, fontsize=7 if len(ids) > 30 else 8)
+    ax.set_xlim(-0.6, len(ids) - 0.4)
+    ax.grid(True, axis="y", lw=0.3)
+
+
+def time_to_goal(summaries: Sequence[dict], labels: Sequence[str], path: Path) -> Path:
+    """Figure 7.1: one bar per run and one for the ideal, per robot (no bar: not arrived)."""
+    ids = [r["id"] for r in summaries[0]["robots"]]
+    fig, axes = _bar_figure(len(ids))
+    ax = axes[0, 0]
+    groups = len(summaries) + 1
+    w = 0.8 / groups
+    x = np.arange(len(ids))
+    for g, (s, label) in enumerate(zip(summaries, labels, strict=True)):
+        by_id = {r["id"]: r for r in s["robots"]}
+        v = [by_id.get(i, {}).get("time_to_goal_s") for i in ids]
+        ax.bar(x + (g - (groups - 1) / 2) * w, [np.nan if t is None else t for t in v], w,
+               label=label)
+    ideal = [r["ideal_s"] for r in summaries[0]["robots"]]
+    ax.bar(x + (groups - 1) / 2 * w, ideal, w, label="ideal (straight, top speed)", color="0.7")
+    _ticks(ax, ids)
+    ax.set_ylabel("time from source to destination (s)")
+    ax.set_title(f"{summaries[0]['scenario']}: time to goal per robot", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def waiting_turns(summary: dict, path: Path) -> Path:
+    """Figures 7.2/7.3: waiting time (top) and number of turns (bottom) per robot."""
+    ids = [r["id"] for r in summary["robots"]]
+    fig, axes = _bar_figure(len(ids), rows=2)
+    x = np.arange(len(ids))
+    axes[0, 0].bar(x, [r["waiting_s"] for r in summary["robots"]], 0.6, color="tab:orange")
+    axes[0, 0].set_ylabel("waiting time (s)")
+    axes[1, 0].bar(x, [r["turns"] for r in summary["robots"]], 0.6, color="tab:blue")
+    axes[1, 0].set_ylabel("turns")
+    axes[1, 0].yaxis.get_major_locator().set_params(integer=True)
+    for ax in axes[:, 0]:
+        _ticks(ax, ids)
+        ax.set_ylim(bottom=0, top=max(ax.get_ylim()[1], 1.0))
+    axes[0, 0].set_title(f"{summary['scenario']}: waiting time and turns per robot "
+                         f"(algorithm {summary['algorithm']})", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def link_series(master: list[dict]) -> tuple[tuple[str, str] | None, dict[str, np.ndarray]]:
+    """The watched pair and its ΔQ per step (t, loss, delay_ms, jitter_ms, bandwidth, linked)."""
+    watch = next((e for e in master if e.get("event") == "link_watch"), None)
+    steps = [e for e in master if e.get("event") == "step" and "link" in e]
+    keys = ("loss", "delay_ms", "jitter_ms", "bandwidth_bps", "linked")
+    series = {"t": np.array([e["t"] for e in steps], dtype=float)}
+    series.update({k: np.array([e["link"][k] for e in steps], dtype=float) for k in keys})
+    return ((watch["src"], watch["dst"]) if watch else None), series
+
+
+def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path]) -> Path | None:
+    """Loss, delay/jitter and bandwidth of the watched pair (None if the run watched none)."""
+    pair, s = link_series(master)
+    if pair is None or len(s["t"]) == 0:
+        return None
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+    t, down = s["t"], s["linked"] < 0.5
+    axes[0].plot(t, 100 * s["loss"], color="tab:red", lw=1)
+    axes[0].set_ylabel("loss (%)")
+    axes[1].plot(t, s["delay_ms"], color="tab:blue", lw=1, label="delay")
+    axes[1].plot(t, s["jitter_ms"], color="tab:cyan", lw=1, label="jitter")
+    axes[1].set_ylabel("ms")
+    axes[1].legend(fontsize=8)
+    axes[2].plot(t, s["bandwidth_bps"] / 1e6, color="tab:green", lw=1)
+    axes[2].set_ylabel("bandwidth (Mbit/s)")
+    axes[2].set_xlabel("emulated time (s)")
+    for ax in axes:
+        ax.grid(True, lw=0.3)
+        if down.any():
+            ax.fill_between(t, 0, 1, where=down, transform=ax.get_xaxis_transform(),
+                            color="0.85", step="mid", label="no link" if ax is axes[0] else None)
+    if down.any():
+        axes[0].legend(fontsize=8)
+    axes[0].set_title(f"ΔQ from {pair[0]} to {pair[1]} over emulated time", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path_for(pair))
+
+
+def draw_all(files: RunFiles, summary: dict) -> list[Path]:
+    out = files.folder
+    paths = [trajectories(files, summary, out / "trajectories.png"),
+             time_to_goal([summary], [f"algorithm {summary['algorithm']}"],
+                          out / "time_to_goal.png"),
+             waiting_turns(summary, out / "waiting_turns.png")]
+    link = link_quality(files.master, lambda p: out / f"link_{p[0]}_{p[1]}.png")
+    return paths + ([link] if link else [])

@@ -1,0 +1,186 @@
+"""``summary.json``: one run in numbers, computed from its results folder only.
+
+Per robot it gives what the thesis' chapter 7 compares — time from source to destination
+against the ideal straight line at top speed (Figure 7.1), waiting time and turns (Figures
+7.2/7.3) — plus the planner's effort (re-plans and planning time), and for the run the step
+engine's health (steps, emulated against wall time, overruns), collisions, and the sightings
+the scenario checks rely on (where each robot first saw an obstacle or a neighbour).
+
+A robot's path is what the Map Manager moved it along: its GPS position at every step
+(``[t, x, y]``, the robot's own step log) up to its arrival. Waiting and turns are the planner's
+own measures (:mod:`robot.planner.metrics`) applied to that path. One care is needed for turns:
+a corner of the planned path that falls between two samples is cut by one chord, so the heading
+changes twice (two halves of the turn, each of which may or may not pass the threshold). Such a
+chord — two consecutive bends turning the same way, with straight motion on both sides — is
+put back to its corner (the intersection of the straight parts) before counting; a corner that
+falls on a sample, a re-plan (which starts from a sample) and stops need no repair.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from robot.planner.metrics import STATIONARY_EPS_M, path_length, turn_count, waiting_time
+from robot.planner.trajectory import Trajectory
+from rune_master.results.files import RunFiles
+
+#: A heading change below this (radians) is straight motion (float noise of the interpolation).
+BEND_EPS_RAD = 1e-4
+
+
+# -- a robot's path -------------------------------------------------------------------------
+def executed_path(log: list[dict], arrival_t: float | None,
+                  arrival_xy: tuple[float, float] | None) -> Trajectory | None:
+    """``[t, x, y]`` of every step the robot knew its position, up to its arrival."""
+    missing = {e["step"] for e in log if e.get("event") == "frame_missing"}
+    rows = [[e["t"], *e["position"]] for e in log
+            if e.get("event") == "step" and e["step"] not in missing
+            and (arrival_t is None or e["t"] <= arrival_t)]
+    if arrival_t is not None and arrival_xy is not None and (not rows or rows[-1][0] < arrival_t):
+        rows.append([arrival_t, *arrival_xy])
+    if not rows:
+        return None
+    rows.sort(key=lambda r: r[0])
+    return Trajectory(rows)
+
+
+def _heading_changes(points: np.ndarray) -> np.ndarray:
+    d = np.diff(points, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.angle(np.exp(1j * np.diff(h)))  # at the interior vertices 1 … n-2
+
+
+def _intersection(a0, a1, b0, b1) -> np.ndarray | None:
+    """Where the line a0→a1 meets the line b0→b1 (None when parallel)."""
+    da, db = a1 - a0, b1 - b0
+    det = da[0] * (-db[1]) - da[1] * (-db[0])
+    if abs(det) < 1e-12:
+        return None
+    s = ((b0[0] - a0[0]) * (-db[1]) - (b0[1] - a0[1]) * (-db[0])) / det
+    return a0 + s * da
+
+
+def restore_corners(path: Trajectory, eps_m: float = STATIONARY_EPS_M) -> Trajectory:
+    """The sampled path with every corner-cutting chord put back to its corner (see above)."""
+    w = path.waypoints
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(w[:, 1:], axis=0), axis=1) >= eps_m])
+    w = w[keep]  # stops skipped: turns are counted between moving segments only
+    if len(w) < 4:
+        return Trajectory(w)
+    change = _heading_changes(w[:, 1:])
+    bent = np.concatenate([[False], np.abs(change) > BEND_EPS_RAD, [False]])  # per vertex
+    out, j = [w[0]], 1
+    while j < len(w) - 1:
+        chord = (bent[j] and bent[j + 1] and j + 2 < len(w) and not bent[j - 1]
+                 and not bent[j + 2] and np.sign(change[j - 1]) == np.sign(change[j]))
+        corner = _intersection(w[j - 1, 1:], w[j, 1:], w[j + 1, 1:], w[j + 2, 1:]) \
+            if chord else None
+        if corner is not None:
+            out.append(np.array([(w[j, 0] + w[j + 1, 0]) / 2, *corner]))
+            j += 2
+        else:
+            out.append(w[j])
+            j += 1
+    out.extend(w[j:])
+    return Trajectory(np.array(out))
+
+
+# -- per robot --------------------------------------------------------------------------------
+def _percentile(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 3) if values else None
+
+
+def _traffic(log: list[dict], name: str) -> int:
+    return sum(sum(e.get(name, {}).values()) for e in log if e.get("event") == "step")
+
+
+def robot_summary(robot: dict, log: list[dict], arrival: dict | None) -> dict:
+    """One robot's row: ``robot`` is its scenario entry (source, destination, max velocity)."""
+    settings = next((e for e in log if e.get("event") == "settings"), robot)
+    src, dst = settings["source"], settings["destination"]
+    vmax = float(settings["max_velocity"])
+    steps = [e for e in log if e.get("event") == "step"]
+    start_t = steps[0]["t"] if steps else 0.0
+    arrival_t = arrival["t"] if arrival else None
+    path = executed_path(log, arrival_t, tuple(arrival["position"]) if arrival else None)
+    plans = [e for e in steps if "plan_ms" in e]
+    plan_ms = [float(e["plan_ms"]) for e in plans]
+    return {
+        "id": robot["id"], "priority": settings.get("priority"),
+        "arrived": arrival is not None,
+        "time_to_goal_s": round(arrival_t - start_t, 3) if arrival_t is not None else None,
+        "ideal_s": round(math.dist(src, dst) / vmax, 3),
+        "waiting_s": round(waiting_time(path), 3) if path else 0.0,
+        "turns": turn_count(restore_corners(path)) if path else 0,
+        "path_m": round(path_length(path), 3) if path else 0.0,
+        "straight_m": round(math.dist(src, dst), 3),
+        "replans": max(len(plans) - 1, 0),
+        "plan_failures": sum(1 for e in plans if e.get("found") is False),
+        "plan_ms_p50": _percentile(plan_ms, 50), "plan_ms_p95": _percentile(plan_ms, 95),
+        "sent": _traffic(log, "sent"), "received": _traffic(log, "received"),
+        "lost": _traffic(log, "lost"),
+    }
+
+
+# -- the run ----------------------------------------------------------------------------------
+def first_sightings(mm: list[dict], kind: str, other: str) -> list[dict]:
+    """The first ``kind`` event of every robot: when, where it was and how far the other was."""
+    seen: dict[str, dict] = {}
+    for e in mm:
+        if e.get("event") == kind and e["robot"] not in seen:
+            seen[e["robot"]] = {"robot": e["robot"], other: e[other], "step": e["step"],
+                                "t": e["t"], "position": e["position"],
+                                "distance": e["distance"],
+                                **({"gap": e["gap"]} if "gap" in e else {})}
+    return sorted(seen.values(), key=lambda d: (d["t"], d["robot"]))
+
+
+def stepping(master: list[dict]) -> dict:
+    """The step phase: step count, emulated and wall span, their ratio, overruns."""
+    steps = [e for e in master if e.get("event") == "step"]
+    if not steps:
+        return {"steps": 0, "emulated_s": 0.0, "wall_s": 0.0, "realtime_factor": None,
+                "overrun_steps": 0}
+    emulated = steps[-1]["t"] - steps[0]["t"]
+    wall = steps[-1]["wall"] - steps[0]["wall"]
+    return {"steps": len(steps), "emulated_s": round(emulated, 3), "wall_s": round(wall, 3),
+            "realtime_factor": round(emulated / wall, 3) if wall > 0 else None,
+            "overrun_steps": sum(1 for e in steps if e.get("overrun"))}
+
+
+def phases(master: list[dict], run: dict) -> dict:
+    """Bring-up (starting → running), the spaces' initialisation (running → step 0), teardown."""
+    def at(pred) -> float | None:
+        return next((e["time"] for e in master if pred(e)), None)
+
+    starting = at(lambda e: e.get("event") == "state" and e.get("state") == "starting")
+    running = at(lambda e: e.get("event") == "state" and e.get("state") == "running")
+    first = at(lambda e: e.get("event") == "step")
+    return {"bringup_s": round(running - starting, 3) if starting and running else None,
+            "init_s": round(first - running, 3) if running and first else None,
+            "teardown_s": run.get("teardown_s")}
+
+
+def summarize(files: RunFiles) -> dict:
+    run, scenario, mm = files.run, files.scenario, files.map_manager
+    arrivals = {}
+    for e in mm:
+        if e.get("event") == "arrival":
+            arrivals.setdefault(e["robot"], e)
+    collisions = [e for e in mm if e.get("event") == "collision"]
+    robots = [robot_summary(r, files.robots.get(r["id"], []), arrivals.get(r["id"]))
+              for r in scenario.get("robots", [])]
+    return {
+        "scenario": run.get("scenario", scenario.get("name")), "experiment": run.get("experiment"),
+        "algorithm": run.get("algorithm", scenario.get("planner", {}).get("algorithm")),
+        "mode": run.get("mode", scenario.get("mode")), "state": run.get("state"),
+        "why": run.get("why"), "step_s": scenario.get("step_ms", 250) / 1000.0,
+        **stepping(files.master), **phases(files.master, run),
+        "collisions": len(collisions),
+        "arrived": sum(r["arrived"] for r in robots), "robot_count": len(robots),
+        "robots": robots,
+        "detections": first_sightings(mm, "detect_obstacle", "obstacle"),
+        "neighbour_detections": first_sightings(mm, "detect_neighbourhood", "neighbour"),
+    }
