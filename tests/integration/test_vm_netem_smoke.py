@@ -3,7 +3,8 @@
 Why: the machines' own kernel has no sch_netem, so the netem shaper's fidelity tests run in the
 QEMU VM of ``tests/vm``. This test proves that harness: inside the VM two network namespaces
 are joined by a veth, HTB + u32 send one destination through a netem leaf (delay 20 ms, loss
-10 %), and ICMP pings measure what crossed (``tests/vm/guest_netem_probe.py``).
+10 %) and another through a rate-limited default class; ICMP pings and a UDP stream measure
+what crossed (``tests/vm/guest_netem_probe.py``).
 
 Tolerances, from measurements on this project's 2-core machines (see tests/vm/README.md):
 
@@ -14,6 +15,9 @@ Tolerances, from measurements on this project's 2-core machines (see tests/vm/RE
 * ``realtime`` clock (the host's): the emulator's scheduling adds delay, never removes it, and
   grows with the host's load (median 22 ms on a quiet host, 30 ms at load 5, p95 up to 300 ms).
   Only the lower bound is strict; the upper bound just shows the delay is netem's.
+* Rate: HTB class of 8 Mbit/s on the default class, UDP offered at twice that. icount gave
+  7.68 Mbit/s of payload, exactly 8 Mbit/s · 1000/1042 (HTB counts Ethernet frames), so ±3 %;
+  realtime gave 6.4 (the emulated sender falls short), so there only "never above the rate".
 * Loss is netem's independent per-packet drop, so the count of lost probes is binomial(n, p);
   it must fall inside the central interval of probability 1 − 1e-4.
 """
@@ -34,6 +38,9 @@ import netemvm
 
 PROBE = Path(__file__).resolve().parents[1] / "vm" / "guest_netem_probe.py"
 DELAY_MS, LOSS = 20.0, 0.10
+RATE_KBIT = 8000.0
+#: HTB counts whole Ethernet frames: 14 (Ethernet) + 20 (IPv4) + 8 (UDP) bytes per datagram.
+EXPECTED_GOODPUT_BPS = RATE_KBIT * 1000 * 1000 / (1000 + 42)
 ALPHA = 1e-4
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]
@@ -73,7 +80,8 @@ def require_vm() -> None:
 
 def run_probe(clock: netemvm.Clock, count: int) -> dict:
     result = netemvm.run_in_vm(str(PROBE), timeout_s=300,
-                               args=[str(DELAY_MS), str(LOSS * 100), str(count), "10"],
+                               args=[str(DELAY_MS), str(LOSS * 100), str(count), "10",
+                                     str(RATE_KBIT)],
                                clock=clock)
     assert result.returncode == 0, f"probe failed:\n{result.stderr}\n{result.console[-2000:]}"
     report = json.loads(result.stdout)
@@ -99,6 +107,7 @@ def test_netem_delay_and_loss_exact_on_virtual_clock() -> None:
     assert p95 <= DELAY_MS * 1.05 + 1.0
     assert statistics.median(report["unshaped_rtt_ms"]) < 1.0
     check_loss(report)
+    assert report["udp_goodput_bps"] == pytest.approx(EXPECTED_GOODPUT_BPS, rel=0.03)
 
 
 def test_netem_delay_holds_on_host_clock() -> None:
@@ -109,3 +118,5 @@ def test_netem_delay_holds_on_host_clock() -> None:
     assert statistics.median(rtt) < DELAY_MS + 50.0
     assert statistics.median(report["unshaped_rtt_ms"]) < statistics.median(rtt) - DELAY_MS / 2
     check_loss(report)
+    # A slow, loaded emulator may not even offer the rate; HTB must still never exceed it.
+    assert 0 < report["udp_goodput_bps"] <= EXPECTED_GOODPUT_BPS * 1.03

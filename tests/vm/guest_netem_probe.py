@@ -7,15 +7,20 @@ packets rather than reading the configuration back. The far side's replies come 
 (ICMP echo), so no user-space echo server adds its own scheduling delay. Standard library only,
 so the interpreter starts fast in the emulator.
 
-Usage: python guest_netem_probe.py DELAY_MS LOSS_PCT COUNT INTERVAL_MS
+Usage: python guest_netem_probe.py DELAY_MS LOSS_PCT COUNT INTERVAL_MS [RATE_KBIT]
 Prints one JSON object: {"rtt_ms": [...], "sent": N, "lost": N, "unshaped_rtt_ms": [...],
 "unshaped_sent": N, "qdisc": "...", "kernel": "...", "clocksource": "..."}. ``rtt_ms`` holds one
 value per answered probe to the shaped address, in send order; ``unshaped_rtt_ms`` the same for
-a second address of b that the u32 filter leaves in HTB's default class (no netem).
+a second address of b that the u32 filter leaves in HTB's default class (no netem). With
+RATE_KBIT, that default class is limited to it and UDP datagrams of UDP_PAYLOAD bytes are
+offered at twice the rate for RATE_S seconds: "udp_goodput_bps" is the payload rate received
+after the first RATE_WARMUP_S (HTB's initial burst); HTB counts Ethernet frames, so the
+expected value is rate · UDP_PAYLOAD / (UDP_PAYLOAD + 42).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import json
 import os
@@ -31,6 +36,8 @@ CLONE_NEWNET = 0x40000000
 ADDR_A, ADDR_B, ADDR_B_UNSHAPED = "10.99.0.1", "10.99.0.2", "10.99.0.3"
 ICMP_ECHO_REQUEST, ICMP_ECHO_REPLY = 8, 0
 DRAIN_S = 1.0
+UDP_PAYLOAD, UDP_PORT = 1000, 9000
+RATE_S, RATE_WARMUP_S = 3.0, 0.5
 CLOCKSOURCE = "/sys/devices/system/clocksource/clocksource0/current_clocksource"
 
 
@@ -55,7 +62,7 @@ def batch(tool: str, lines: list[str]) -> str:
     return proc.stdout
 
 
-def build_pair(delay_ms: float, loss_pct: float) -> str:
+def build_pair(delay_ms: float, loss_pct: float, rate_kbit: float) -> str:
     """Namespaces a and b joined by veth va–vb; netem on a's egress towards b. Returns tc -s."""
     batch("ip", ["netns add a", "netns add b",
                  "link add va netns a type veth peer name vb netns b"])
@@ -67,7 +74,7 @@ def build_pair(delay_ms: float, loss_pct: float) -> str:
     batch("tc", [
         "qdisc add dev va root handle 1: htb default 99",
         "class add dev va parent 1: classid 1:10 htb rate 1gbit",
-        "class add dev va parent 1: classid 1:99 htb rate 1gbit",
+        f"class add dev va parent 1: classid 1:99 htb rate {rate_kbit}kbit ceil {rate_kbit}kbit",
         f"qdisc add dev va parent 1:10 handle 10: netem delay {delay_ms}ms loss {loss_pct}%",
         f"filter add dev va parent 1: protocol ip prio 1 u32 match ip dst {ADDR_B}/32 "
         "flowid 1:10",
@@ -131,16 +138,51 @@ def ping(dest: str, count: int, interval_s: float) -> dict[int, float]:
                 rtt_ms[rseq] = (got - sent_at[rseq]) / 1e6
 
 
+def udp_goodput(rate_kbit: float) -> float:
+    """Offer UDP at twice ``rate_kbit`` from a to b's unshaped address; received payload bit/s.
+
+    The receiving socket is made in b, the sending one in a (this thread is in a afterwards);
+    one loop paces the sender and drains the receiver, so no second thread competes for the
+    GIL.
+    """
+    enter_netns("b")
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    rx.bind((ADDR_B_UNSHAPED, UDP_PORT))
+    rx.setblocking(False)
+    enter_netns("a")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setblocking(False)  # a blocking send would wait for HTB and starve the receiver
+    payload, offered_pps = b"u" * UDP_PAYLOAD, 2 * rate_kbit * 1000 / (8 * UDP_PAYLOAD)
+    start, sent, in_window = time.monotonic(), 0, 0
+    while (now := time.monotonic() - start) < RATE_S:
+        if sent < now * offered_pps:
+            with contextlib.suppress(OSError):  # full socket buffer or qdisc: dropped
+                tx.sendto(payload, (ADDR_B_UNSHAPED, UDP_PORT))
+            sent += 1
+            continue
+        select.select([rx], [], [], 0.0005)
+        while True:
+            try:
+                rx.recv(2048)
+            except BlockingIOError:
+                break
+            in_window += time.monotonic() - start >= RATE_WARMUP_S
+    return in_window * UDP_PAYLOAD * 8 / (RATE_S - RATE_WARMUP_S)
+
+
 def main(argv: list[str]) -> None:
     delay_ms, loss_pct = float(argv[0]), float(argv[1])
     count, interval_ms = int(argv[2]), float(argv[3])
-    qdisc = build_pair(delay_ms, loss_pct)
+    rate_kbit = float(argv[4]) if len(argv) > 4 else None
+    qdisc = build_pair(delay_ms, loss_pct, rate_kbit or 1e6)
     rtt = ping(ADDR_B, count, interval_ms / 1000.0)
     unshaped = ping(ADDR_B_UNSHAPED, max(1, count // 4), interval_ms / 1000.0)
     print(json.dumps({
         "rtt_ms": [rtt[s] for s in sorted(rtt)], "sent": count, "lost": count - len(rtt),
         "unshaped_rtt_ms": [unshaped[s] for s in sorted(unshaped)],
         "unshaped_sent": max(1, count // 4),
+        "udp_goodput_bps": None if rate_kbit is None else udp_goodput(rate_kbit),
         "qdisc": qdisc, "kernel": os.uname().release,
         "clocksource": Path(CLOCKSOURCE).read_text().strip(),
     }))
