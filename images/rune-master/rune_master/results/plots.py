@@ -75,6 +75,7 @@ def trajectories(files: RunFiles, summary: dict, path: Path) -> Path:
         if len(robots) <= LABEL_MAX:
             ax.annotate(r["id"], r["source"], textcoords="offset points", xytext=(4, 4),
                         fontsize=8, color=colour, zorder=6)
+    ax.margins(0.06)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, lw=0.3)
     ax.set_xlabel("x (m)")
@@ -162,13 +163,17 @@ def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path]
         return None
     fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
     t, down = s["t"], s["linked"] < 0.5
+
+    def up(values: np.ndarray) -> np.ndarray:  # a cut pair has no delay or bandwidth to draw
+        return np.where(down, np.nan, values)
+
     axes[0].plot(t, 100 * s["loss"], color="tab:red", lw=1)
     axes[0].set_ylabel("loss (%)")
-    axes[1].plot(t, s["delay_ms"], color="tab:blue", lw=1, label="delay")
-    axes[1].plot(t, s["jitter_ms"], color="tab:cyan", lw=1, label="jitter")
+    axes[1].plot(t, up(s["delay_ms"]), color="tab:blue", lw=1, label="delay")
+    axes[1].plot(t, up(s["jitter_ms"]), color="tab:cyan", lw=1, label="jitter")
     axes[1].set_ylabel("ms")
     axes[1].legend(fontsize=8)
-    axes[2].plot(t, s["bandwidth_bps"] / 1e6, color="tab:green", lw=1)
+    axes[2].plot(t, up(s["bandwidth_bps"]) / 1e6, color="tab:green", lw=1)
     axes[2].set_ylabel("bandwidth (Mbit/s)")
     axes[2].set_xlabel("emulated time (s)")
     for ax in axes:

@@ -1,0 +1,71 @@
+"""The thesis' scenarios 1 and 2 end to end, as ``rune run`` runs them, checked on summary.json.
+
+Real containers, the real master, shaper and spaces, in fast mode (the step clock does not wait
+for wall time, so a 115 s crossing takes seconds). What the thesis reports for these two runs
+(section 6.2.1) is what is asserted: scenario 1's robot sees the obstacle with its 10 m visual
+sensor near (−8, 8) and goes round it; scenario 2's robots sense each other and the lower
+priority rb01 re-plans; every robot arrives and nothing collides.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from rune_master.runner import run_scenario
+
+pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
+
+VISUAL_RANGE_M = 10.0  # Table 6.3; the scenarios' sensors.visual_range
+THESIS_SIGHTING = (-8.0, 8.0)  # section 6.2.1: "after detecting it about the coordinate (-8, 8)"
+NEAR_M = 1.5
+
+
+def _run(repo_root: Path, tmp_path: Path, monkeypatch, scenario: str) -> dict:
+    monkeypatch.chdir(repo_root)  # compose/generated and the scenario paths are repo-relative
+    code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, tmp_path,
+                                    port=0))
+    (folder,) = tmp_path.glob(f"{scenario}-*")
+    summary = json.loads((folder / "summary.json").read_text())
+    assert code == 0, summary.get("why")
+    assert {"trajectories.png", "time_to_goal.png", "waiting_turns.png"} <= {
+        p.name for p in folder.glob("*.png")}
+    return summary
+
+
+def _every_robot_arrived_unharmed(summary: dict) -> None:
+    assert summary["mode"] == "fast" and summary["steps"] > 0
+    assert summary["collisions"] == 0
+    for r in summary["robots"]:
+        assert r["arrived"], f"{r['id']} did not arrive"
+        assert r["time_to_goal_s"] >= r["ideal_s"] - summary["step_s"]
+
+
+def test_scenario1_sees_the_obstacle_where_the_thesis_did(repo_root, tmp_path, monkeypatch,
+                                                          docker_client, robot_image,
+                                                          root_user) -> None:
+    s = _run(repo_root, tmp_path, monkeypatch, "scenario1")
+    _every_robot_arrived_unharmed(s)
+    (seen,) = s["detections"]
+    assert (seen["robot"], seen["obstacle"]) == ("rb01", "obs01")
+    assert seen["gap"] <= VISUAL_RANGE_M
+    assert math.dist(seen["position"], THESIS_SIGHTING) <= NEAR_M
+    (rb01,) = s["robots"]
+    assert rb01["replans"] >= 1 and rb01["path_m"] > rb01["straight_m"]
+
+
+def test_scenario2_lower_priority_robot_gives_way(repo_root, tmp_path, monkeypatch,
+                                                  docker_client, robot_image,
+                                                  root_user) -> None:
+    s = _run(repo_root, tmp_path, monkeypatch, "scenario2")
+    _every_robot_arrived_unharmed(s)
+    robots = {r["id"]: r for r in s["robots"]}
+    assert robots["rb01"]["priority"] < robots["rb02"]["priority"]
+    assert robots["rb01"]["replans"] >= 1
+    assert {d["robot"] for d in s["neighbour_detections"]} == {"rb01", "rb02"}
+    assert (Path(tmp_path) / next(p.name for p in tmp_path.glob("scenario2-*"))
+            / "link_rb01_rb02.png").exists()
