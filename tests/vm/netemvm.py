@@ -19,13 +19,21 @@ Two clocks (``clock=``):
   then those of a fast, unloaded machine whatever the host's load: the right clock for checking
   that configured qdiscs produce the configured ΔQ. It runs one vCPU.
 
-Typical use in a test::
+``icount`` is the default: on these shared 2-core machines realtime RTTs for a 20 ms netem
+delay ranged from 21 to 370 ms with the host's load, and an emulated UDP sender reached only
+1.5–6.4 of an 8 Mbit/s HTB rate; icount gave 20.05 ms and 7.677 Mbit/s (of 7.678 expected) in
+every run. Its catch: during file I/O the guest's clock races ahead (``import numpy`` reads
+as ~68 s on it), so time only sections without file I/O and put no guest-side timeouts
+around imports or ``subprocess``.
 
-    from tests.vm.netemvm import run_in_vm, vm_available
-    reason = vm_available()
+Typical use in a test (``tests/`` is not a package, so put this directory on ``sys.path``)::
+
+    sys.path.insert(0, str(REPO / "tests" / "vm"))
+    import netemvm
+    reason = netemvm.vm_available()
     if reason:
-        pytest.fail(reason)  # in CI; locally pytest.skip(reason)
-    result = run_in_vm("import os; print(os.uname().release)", timeout_s=120)
+        pytest.fail(reason)  # in CI; elsewhere pytest.skip(reason)
+    result = netemvm.run_in_vm("import os; print(os.uname().release)", timeout_s=180)
     assert result.returncode == 0, result.stderr
 """
 
@@ -130,7 +138,7 @@ def run_in_vm(
     *,
     args: Sequence[str] = (),
     env: Mapping[str, str] | None = None,
-    clock: Clock = "realtime",
+    clock: Clock = "icount",
     modules: Sequence[str] = DEFAULT_MODULES,
     smp: int = 1,
     memory_mb: int = 1024,
@@ -284,10 +292,10 @@ def _tail(path: Path, lines: int = 40) -> str:
     return "\n".join(_read(path).splitlines()[-lines:])
 
 
-if __name__ == "__main__":  # python tests/vm/netemvm.py [-c CODE | FILE.py] [--icount]
+if __name__ == "__main__":  # python tests/vm/netemvm.py [-c CODE | FILE.py] [--realtime]
     _argv = sys.argv[1:]
-    _clock: Clock = "icount" if "--icount" in _argv else "realtime"
-    _argv = [a for a in _argv if a != "--icount"]
+    _clock: Clock = "realtime" if "--realtime" in _argv else "icount"
+    _argv = [a for a in _argv if a != "--realtime"]
     _code = _argv[1] if _argv[:1] == ["-c"] else (_argv[0] if _argv else "print('hello')")
     _res = run_in_vm(_code, clock=_clock)
     sys.stdout.write(_res.stdout)
