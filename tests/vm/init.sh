@@ -14,7 +14,8 @@
 #   netemvm.modules=a,b,c     modules to load before the job runs
 #   netemvm.cache=MODE        9p cache mode for the read-only host root (loose, mmap, none)
 #   netemvm.keep=p,q          host paths under /tmp, /run or /var/tmp to keep visible (read-only)
-# The job share must hold run.sh; its exit status is written to the share's "rc" file.
+# The job share must hold run.sh, which leaves the script's stdout, stderr and exit status ("rc")
+# in the share.
 
 /bin/busybox mkdir -p /proc /sys /dev /sbin /usr/bin /usr/sbin /hostroot /lib/modules
 /bin/busybox --install -s
