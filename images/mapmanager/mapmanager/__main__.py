@@ -10,36 +10,42 @@ import sys
 
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
-from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
+from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity
 from runespace.logs import JsonlLog
 from runespace.messages import MANAGEMENT_PORT
+from runespace.startup import config_with_retries, log_crash
 
 CONNECT_TIMEOUT_S = 120.0
 
 
 def main() -> int:
     me = SpaceIdentity.from_env()
-    config = fetch_config(me, timeout_s=300)
+    config = config_with_retries(me)
     log = JsonlLog.for_space(me.space)
     own = next(a for a in config.directory if a.name == config.space)
     server = ManagementServer(own.management_ip, MANAGEMENT_PORT,
                               robot_settings(config.scenario), log.write)
-    missing = server.accept_all(CONNECT_TIMEOUT_S)
-    log.write("initialised", robots=sorted(server.robots), missing=missing)
-    space = MapManagerSpace(config, server, log)
-    with BarrierClient(me) as barrier:
-        k, report = 0, space.report()
-        try:
+    k = 0
+    try:
+        missing = server.accept_all(CONNECT_TIMEOUT_S)
+        log.write("initialised", robots=sorted(server.robots), missing=missing)
+        log.flush()
+        space = MapManagerSpace(config, server, log)
+        with BarrierClient(me) as barrier:
+            report = space.report()
             while True:
                 release = barrier.arrive(k, report)
                 report = space.step(release)
                 k += 1
-        except ExperimentStopped as stop:
-            log.write("stopped", step=k, why=str(stop), collisions=space.world.collisions)
-            print(f"map manager: stopped at barrier {k}: {stop}", file=sys.stderr)
-        finally:
-            server.close()
-            log.close()
+    except ExperimentStopped as stop:
+        log.write("stopped", step=k, why=str(stop), collisions=space.world.collisions)
+        print(f"map manager: stopped at barrier {k}: {stop}", file=sys.stderr)
+    except Exception:
+        log_crash(log, f"step {k}")
+        raise
+    finally:
+        server.close()
+        log.close()
     return 0
 
 
