@@ -4,9 +4,10 @@ Initialize: connect to the Map Manager over the management network and receive t
 (Table 5.4), bind the application socket on the experiment network. Update, per step k: read the
 Map Manager's hardware frame of step k, drain the neighbours' application messages, plan again if
 needed (:class:`robot.agent.Agent`), send the trajectory to the neighbours — when it changed, to a
-neighbour that just appeared, and to every neighbour every ``REFRESH_STEPS`` steps (so that a lost
-datagram is repaired within a second of emulated time without a message per neighbour per
-step) — report to the Map Manager, and log the step.
+neighbour that just appeared, and to every neighbour every ``REFRESH_STEPS`` steps, each pair at
+its own phase (so that a lost datagram is repaired within a second of emulated time, without a
+message per neighbour per step and without every robot refreshing in the same step) — report to
+the Map Manager, and log the step.
 """
 
 from __future__ import annotations
@@ -73,9 +74,9 @@ class RobotSpace:
         trajectory = self.agent.trajectory
         if trajectory is None or was_arrived:
             return
-        everyone = outcome.changed or k % REFRESH_STEPS == 0
-        to = self.agent.neighbours if everyone else {
-            p: self.agent.neighbours[p] for p in appeared if p in self.agent.neighbours}
+        new = set(appeared)
+        to = {p: ip for p, ip in self.agent.neighbours.items()
+              if outcome.changed or p in new or self._refresh_due(k, p)}
         if not to:
             return
         s = self.agent.settings
@@ -84,6 +85,12 @@ class RobotSpace:
                                           leaves=self.agent.leaves_at_end)
         for peer, ip in to.items():
             self.app.send(peer, ip, message)
+
+    def _refresh_due(self, k: int, peer: str) -> bool:
+        """Every REFRESH_STEPS steps per pair, at a phase of its own: refreshes of all robots
+        to all neighbours in one step would be one burst of n² datagrams through the shaper."""
+        phase = zlib.crc32(f"{self.config.space}>{peer}".encode()) % REFRESH_STEPS
+        return k % REFRESH_STEPS == phase
 
     def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome) -> None:
         traffic = self.app.take_traffic()
