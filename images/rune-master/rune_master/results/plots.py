@@ -156,8 +156,10 @@ def link_series(master: list[dict]) -> tuple[tuple[str, str] | None, dict[str, n
     return ((watch["src"], watch["dst"]) if watch else None), series
 
 
-def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path]) -> Path | None:
-    """Loss, delay/jitter and bandwidth of the watched pair (None if the run watched none)."""
+def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path],
+                 arrivals: dict[str, float] | None = None) -> Path | None:
+    """Loss, delay/jitter and bandwidth of the watched pair (None if the run watched none);
+    the pair's arrivals are marked (an arrived robot that leaves the field has no link)."""
     pair, s = link_series(master)
     if pair is None or len(s["t"]) == 0:
         return None
@@ -181,6 +183,12 @@ def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path]
         if down.any():
             ax.fill_between(t, 0, 1, where=down, transform=ax.get_xaxis_transform(),
                             color="0.85", step="mid", label="no link" if ax is axes[0] else None)
+    for robot in pair:
+        if (arrivals or {}).get(robot) is not None:
+            for ax in axes:
+                ax.axvline(arrivals[robot], color="0.3", ls=":", lw=1)
+            axes[0].annotate(f"{robot} arrived", (arrivals[robot], 50), rotation=90,
+                             fontsize=7, ha="right", va="center")
     if down.any():
         axes[0].legend(fontsize=8)
     axes[0].set_title(f"ΔQ from {pair[0]} to {pair[1]} over emulated time", fontsize=10)
@@ -194,5 +202,6 @@ def draw_all(files: RunFiles, summary: dict) -> list[Path]:
              time_to_goal([summary], [f"algorithm {summary['algorithm']}"],
                           out / "time_to_goal.png"),
              waiting_turns(summary, out / "waiting_turns.png")]
-    link = link_quality(files.master, lambda p: out / f"link_{p[0]}_{p[1]}.png")
+    arrivals = {r["id"]: r["time_to_goal_s"] for r in summary["robots"]}
+    link = link_quality(files.master, lambda p: out / f"link_{p[0]}_{p[1]}.png", arrivals)
     return paths + ([link] if link else [])
