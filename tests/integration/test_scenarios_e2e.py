@@ -26,14 +26,22 @@ NEAR_M = 1.5
 
 
 def _run(repo_root: Path, tmp_path: Path, monkeypatch, scenario: str) -> dict:
+    """One fast run; retried once if the spaces did not even reach barrier 0 in time (on a
+    loaded shared machine their start-up alone has been measured near the 60 s allowed)."""
     monkeypatch.chdir(repo_root)  # compose/generated and the scenario paths are repo-relative
-    code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, tmp_path,
-                                    port=0))
-    (folder,) = tmp_path.glob(f"{scenario}-*")
-    summary = json.loads((folder / "summary.json").read_text())
-    assert code == 0, summary.get("why")
+    for attempt in range(2):
+        out = tmp_path / f"attempt{attempt}"
+        code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, out,
+                                        port=0))
+        (folder,) = out.glob(f"{scenario}-*")
+        summary = json.loads((folder / "summary.json").read_text())
+        if summary["steps"] > 0 or "barrier 0" not in (summary["why"] or ""):
+            break
+        print(f"{scenario}: {summary['why']} (init took over a minute), running it again")
+    assert code == 0, summary["why"]
     assert {"trajectories.png", "time_to_goal.png", "waiting_turns.png"} <= {
         p.name for p in folder.glob("*.png")}
+    summary["folder"] = str(folder)
     return summary
 
 
@@ -67,5 +75,4 @@ def test_scenario2_lower_priority_robot_gives_way(repo_root, tmp_path, monkeypat
     assert robots["rb01"]["priority"] < robots["rb02"]["priority"]
     assert robots["rb01"]["replans"] >= 1
     assert {d["robot"] for d in s["neighbour_detections"]} == {"rb01", "rb02"}
-    assert (Path(tmp_path) / next(p.name for p in tmp_path.glob("scenario2-*"))
-            / "link_rb01_rb02.png").exists()
+    assert (Path(s["folder"]) / "link_rb01_rb02.png").exists()
