@@ -37,7 +37,7 @@ def _colours(n: int) -> list:
 
 
 def _save(fig, path: Path) -> Path:
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")  # legends below an axis stay in
     plt.close(fig)
     return path
 
@@ -122,7 +122,8 @@ def time_to_goal(summaries: Sequence[dict], labels: Sequence[str], path: Path) -
     _ticks(ax, ids)
     ax.set_ylabel("time from source to destination (s)")
     ax.set_title(f"{summaries[0]['scenario']}: time to goal per robot", fontsize=10)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12 if len(ids) <= 12
+                                                               else -0.22), ncol=groups)
     fig.tight_layout()
     return _save(fig, path)
 
