@@ -52,7 +52,7 @@ class _Testbed:
 def space_process(url: str, name: str, start: mp.Barrier) -> None:
     me = SpaceIdentity(url, name, f"token-{name}")
     with BarrierClient(me) as client:
-        start.wait()
+        start.wait(timeout=300)
         k = 0
         try:
             while True:
@@ -101,7 +101,7 @@ async def bench(spaces: int, steps: int) -> list[float]:
     for p in procs:
         p.start()
     everyone_connected = asyncio.Event()
-    await asyncio.to_thread(start.wait)
+    await asyncio.to_thread(start.wait, 300)
     everyone_connected.set()
     rounds = await master(run, steps, port, everyone_connected)
     for p in procs:
