@@ -150,12 +150,30 @@ class DockerRuntime:
             _ignore_gone(lambda c=c: c.remove(force=True, v=True))
             removed["containers"].append(c.name)
         for n in self.client.networks.list(filters=filters):
-            _ignore_gone(n.remove)
+            self._remove_network(n)
             removed["networks"].append(str(n.name))
         for v in self.client.volumes.list(filters=filters):
             _ignore_gone(lambda v=v: v.remove(force=True))
             removed["volumes"].append(str(v.name))
         return removed
+
+
+    def _remove_network(self, net: Network) -> None:
+        """Remove a network even if something still hangs on it (a container made by a run that
+        was dying while we listed, or one not of ours that a user attached)."""
+        for _ in range(3):
+            try:
+                _ignore_gone(net.remove)
+                return
+            except docker.errors.APIError as e:
+                if e.status_code != 403:  # 403: the network still has active endpoints
+                    raise
+                with contextlib.suppress(docker.errors.NotFound):
+                    net.reload()
+                    for container_id in list(net.attrs.get("Containers") or {}):
+                        with contextlib.suppress(docker.errors.APIError):
+                            net.disconnect(container_id, force=True)
+        _ignore_gone(net.remove)
 
 
 def _ignore_gone(action: Any) -> None:
