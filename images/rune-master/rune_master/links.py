@@ -28,7 +28,8 @@ def wlan_model(scenario: Scenario, nodes: Sequence[str]) -> WlanModel:
                   channel=env.radio.channel, internal_delay_ms=env.radio.internal_delay_ms)
     environment = Environment(alpha=env.alpha, sigma_db=env.sigma, wall_db=env.wall_db,
                               noise_dbm=env.noise_dbm)
-    return WlanModel([radio] * len(nodes), environment, packet_size=env.radio.packet_size)
+    return WlanModel([radio] * len(nodes), environment, packet_size=env.radio.packet_size,
+                     interference=env.interference)
 
 
 class LinkTable:

@@ -134,6 +134,7 @@ def resolve_environment(env: EnvironmentModel) -> Environment:
         sigma=env.sigma if env.sigma is not None else base["sigma"],
         wall_db=env.wall_db,
         noise_dbm=env.noise_dbm,
+        interference=env.interference,
         radio=Radio(pt, radio.antenna_gain_dbi, radio.adapter, radio.standard, radio.channel,
                     radio.packet_size, radio.internal_delay_ms),
     )

@@ -43,6 +43,7 @@ class Environment:
     wall_db: float
     noise_dbm: float
     radio: Radio
+    interference: bool = True
 
 
 @dataclass(frozen=True, slots=True)

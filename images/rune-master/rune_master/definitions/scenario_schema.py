@@ -69,6 +69,8 @@ class EnvironmentModel(_Section):
     sigma: NonNegative | None = Field(None, description="shadowing standard deviation σ (dB)")
     wall_db: NonNegative = Field(0.0, description="wall attenuation W")
     noise_dbm: Finite = -100.0
+    interference: bool = Field(True, description="QOMET's interference from every other "
+                               "station (on, as in QOMET); off for large dense fleets")
     radio: RadioModel = RadioModel()
 
     @model_validator(mode="after")
