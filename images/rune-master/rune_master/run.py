@@ -43,6 +43,10 @@ class RunSettings:
     mode: str
     space_port: int = 8471
     barrier_timeout_s: float = 10.0
+    # barrier 0 waits for every space to start (imports, config, sockets): on a loaded 2-core
+    # host 100 Python processes take minutes, so it grows with the number of spaces
+    first_barrier_timeout_s: float = 120.0
+    first_barrier_per_space_s: float = 1.0
     shaper_backend: str = "auto"
     compose_dir: Path = Path("compose/generated")
     logs_dir: Path = Path("results/runs")  # <logs_dir>/<experiment id>/<space>/…
@@ -132,6 +136,8 @@ class ExperimentRun:
             shape=self._shape_step,
             map_manager=self.experiment.map_manager.name, robots=self.robots,
             barrier_timeout_s=self.settings.barrier_timeout_s,
+            first_barrier_timeout_s=self.settings.first_barrier_timeout_s
+            + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish)
         self._set("running")
         try:
