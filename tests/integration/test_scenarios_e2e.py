@@ -26,18 +26,12 @@ NEAR_M = 1.5
 
 
 def _run(repo_root: Path, tmp_path: Path, monkeypatch, scenario: str) -> dict:
-    """One fast run; retried once if the spaces did not even reach barrier 0 in time (on a
-    loaded shared machine their start-up alone has been measured near the 60 s allowed)."""
+    """One fast run of a shipped scenario, as `rune run` does it."""
     monkeypatch.chdir(repo_root)  # compose/generated and the scenario paths are repo-relative
-    for attempt in range(2):
-        out = tmp_path / f"attempt{attempt}"
-        code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, out,
-                                        port=0))
-        (folder,) = out.glob(f"{scenario}-*")
-        summary = json.loads((folder / "summary.json").read_text())
-        if summary["steps"] > 0 or "barrier 0" not in (summary["why"] or ""):
-            break
-        print(f"{scenario}: {summary['why']} (init took over a minute), running it again")
+    code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, tmp_path,
+                                    port=0))
+    (folder,) = tmp_path.glob(f"{scenario}-*")
+    summary = json.loads((folder / "summary.json").read_text())
     assert code == 0, summary["why"]
     assert {"trajectories.png", "time_to_goal.png", "waiting_turns.png"} <= {
         p.name for p in folder.glob("*.png")}
