@@ -18,14 +18,13 @@ from fastapi import FastAPI
 from channel.shaper import BACKENDS, Shaper
 from rune_master.api_models import ExperimentCreate
 from rune_master.definitions import (
-    DefinitionError,
     Experiment,
-    cross_check,
     load_definition,
     load_scenario,
     parse_definition,
     parse_scenario,
 )
+from rune_master.definitions.experiment import combine
 from rune_master.run import ExperimentRun, RunSettings
 from rune_master.runtime import Runtime
 
@@ -36,28 +35,17 @@ class UnknownExperiment(KeyError):
 
 def read_experiment(body: ExperimentCreate) -> Experiment:
     """Both files of an experiment, from paths or inline text; DefinitionError on any problem."""
-    problems = []
-    scenario = definition = None
-    try:
-        scenario = (load_scenario(body.scenario) if body.scenario
-                    else parse_scenario(body.scenario_text or "", "<scenario_text>"))
-    except DefinitionError as e:
-        problems += e.problems
-    try:
-        definition = (load_definition(body.definition) if body.definition
-                      else parse_definition(body.definition_text or "", "<definition_text>"))
-    except DefinitionError as e:
-        problems += e.problems
-    if scenario is None or definition is None:
-        raise DefinitionError(problems)
-    problems = cross_check(scenario, definition)
-    if problems:
-        raise DefinitionError(problems)
+    experiment = combine(
+        lambda: (load_scenario(body.scenario) if body.scenario
+                 else parse_scenario(body.scenario_text or "", "<scenario_text>")),
+        lambda: (load_definition(body.definition) if body.definition
+                 else parse_definition(body.definition_text or "", "<definition_text>")))
+    scenario = experiment.scenario
     if body.mode or body.algorithm:
         planner = dataclasses.replace(scenario.planner,
                                       algorithm=body.algorithm or scenario.planner.algorithm)
         scenario = dataclasses.replace(scenario, mode=body.mode or scenario.mode, planner=planner)
-    return Experiment(scenario, definition)
+    return Experiment(scenario, experiment.definition)
 
 
 class Testbed:

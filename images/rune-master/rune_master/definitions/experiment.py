@@ -9,6 +9,7 @@ in the YAML file or of the SPACE in the RUNE file.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,14 +41,21 @@ def load_experiment(
     scenario_path: str | Path, definition_path: str | Path, registry: ModuleRegistry | None = None
 ) -> Experiment:
     """Load both files and cross-check them; raises DefinitionError listing every problem."""
+    return combine(lambda: load_scenario(scenario_path),
+                   lambda: load_definition(definition_path, registry))
+
+
+def combine(read_scenario: Callable[[], Scenario],
+            read_definition: Callable[[], ExperimentDefinition]) -> Experiment:
+    """Read both halves (from files or text), then cross-check; every problem of both at once."""
     problems: list[Problem] = []
     scenario = definition = None
     try:
-        scenario = load_scenario(scenario_path)
+        scenario = read_scenario()
     except DefinitionError as exc:
         problems += exc.problems
     try:
-        definition = load_definition(definition_path, registry)
+        definition = read_definition()
     except DefinitionError as exc:
         problems += exc.problems
     if scenario is None or definition is None:
