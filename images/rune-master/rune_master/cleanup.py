@@ -18,10 +18,15 @@ class Removed:
     containers: list[str]
     networks: list[str]
     volumes: list[str]
+    failed: list[str]
 
     def summary(self) -> str:
-        return (f"removed {len(self.containers)} containers, {len(self.networks)} networks, "
+        text = (f"removed {len(self.containers)} containers, {len(self.networks)} networks, "
                 f"{len(self.volumes)} volumes")
+        for why in self.failed:
+            text += (f"\ncould not remove {why}\n  (an endpoint the Docker daemon lost track of;"
+                     " restarting the daemon clears it)")
+        return text
 
 
 def down(experiment: str | None = None, client: docker.DockerClient | None = None) -> Removed:

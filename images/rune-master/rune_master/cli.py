@@ -15,7 +15,7 @@ def _down(args: argparse.Namespace) -> int:
 
     removed = down(experiment=args.experiment)
     print(removed.summary())
-    return 0
+    return 1 if removed.failed else 0
 
 
 def _validate(args: argparse.Namespace) -> int:

@@ -145,12 +145,17 @@ class DockerRuntime:
     def remove(self, experiment: str | None = None) -> dict[str, list[str]]:
         """Remove containers, then networks, then volumes carrying our labels."""
         filters = selector(experiment)
-        removed: dict[str, list[str]] = {"containers": [], "networks": [], "volumes": []}
+        removed: dict[str, list[str]] = {"containers": [], "networks": [], "volumes": [],
+                                         "failed": []}
         for c in self.client.containers.list(all=True, filters=filters):
             _ignore_gone(lambda c=c: c.remove(force=True, v=True))
             removed["containers"].append(c.name)
         for n in self.client.networks.list(filters=filters):
-            self._remove_network(n)
+            try:
+                self._remove_network(n)
+            except docker.errors.APIError as e:
+                removed["failed"].append(f"network {n.name}: {e.explanation or e}")
+                continue
             removed["networks"].append(str(n.name))
         for v in self.client.volumes.list(filters=filters):
             _ignore_gone(lambda v=v: v.remove(force=True))
