@@ -30,6 +30,7 @@ import numpy as np
 from channel.deltaq import DeltaQ
 from channel.shaper import rules
 from channel.shaper.batch import CUT_ROW, as_row, from_row, quantise_arrays
+from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.netlink import (
     NetlinkError,
     Request,
@@ -164,10 +165,12 @@ class KernelShaper:
         run: Runner = run_in_netns,
         rtnl_open: RtnlOpen = RtnlSocket.open,
         ifindex: IfIndex = ifindex_in,
+        neighbours: NeighbourTable | None = None,
     ) -> None:
         self._run = run
         self._rtnl_open = rtnl_open
         self._ifindex = ifindex
+        self._neighbours = NeighbourTable() if neighbours is None else neighbours
         self._nodes: dict[str, Attachment] = {}
         self._generation = 0
         self._plan: MatrixPlan | None = None
@@ -178,6 +181,8 @@ class KernelShaper:
         path = netns_path(netns)
         try:
             layout = layout_peers(peers)
+            # one ARP entry per pair, in a table all namespaces share (neighbours.py)
+            self._neighbours.ensure(len(layout) + sum(len(a.layout) for a in self._nodes.values()))
             rtnl = self._rtnl_open(path)
         except (OSError, ValueError) as err:
             raise ShaperError(f"node {node_id}: {err}") from err

@@ -38,6 +38,7 @@ from channel.shaper.base import (
 )
 from channel.shaper.batch import CUT_ROW, HTB_CLASS, htb_class_batch, many_entries, update_entries
 from channel.shaper.netem import CLASS_BASE
+from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.netlink import BATCH_SEQ_BASE, RtnlSocket, ifindex_in
 from channel.shaper.step import Changes
 from channel.shaper.wire import CONTROL_BUFFER, MANY_HEAD, UPDATE_HEAD
@@ -158,8 +159,9 @@ class NfqueueShaper(KernelShaper):
         ifindex: IfIndex = ifindex_in,
         scheduler: Callable[[], SchedulerClient] = SchedulerClient,
         queue_num: int = QUEUE_NUM,
+        neighbours: NeighbourTable | None = None,
     ) -> None:
-        super().__init__(run, rtnl_open, ifindex)
+        super().__init__(run, rtnl_open, ifindex, neighbours)
         self._new_scheduler = scheduler
         self._scheduler: SchedulerClient | None = None
         self._queue_num = queue_num
