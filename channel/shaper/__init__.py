@@ -4,7 +4,8 @@ Start at ``base.py`` (the interface and the kernel plumbing), then ``spec.py`` (
 spec step and its quantisation), ``rules.py`` (nft/iptables text, broadcast policy),
 ``netem.py`` and ``nfqueue.py`` (the two kernel backends), ``scheduler.py`` (the user-space
 delay line for kernels without sch_netem), ``batch.py``/``step.py`` (the vectorised per-step
-path) and ``netlink.py`` (sockets per netns, messages packed by hand). ``lab.py`` and
+path), ``netlink.py`` (sockets per netns, messages packed by hand) and ``neighbours.py``
+(room in the host-wide ARP table for n·(n−1) pairs). ``lab.py`` and
 ``measure.py`` serve the kernel-tier tests and the benchmark.
 
 Typical use by the master::

@@ -9,7 +9,8 @@ Per sender the kernel side is: an nft table (``rules.py``: drops broadcast/multi
 and non-peers, sets skb priority = the peer's HTB class), a root HTB qdisc on the interface
 and one HTB class per peer (rate = ceil = bandwidth). Backends add what the pair's delay,
 jitter and loss need (a netem leaf, or the user-space scheduler). Attach leaves every pair
-CUT until the first ``apply``: a pair nobody has computed ΔQ for passes nothing.
+CUT until the first ``apply``: a pair nobody has computed ΔQ for passes nothing. Attach also
+makes room for every pair in the host's ARP table, which all namespaces share (``neighbours.py``).
 
 Side effects go through two injected choke points (STYLE item 6): ``rtnl_open(netns_path)``
 for netlink sockets (kept open per namespace; nothing forks per step) and ``run(netns, argv,

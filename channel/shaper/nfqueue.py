@@ -37,8 +37,8 @@ from channel.shaper.base import (
     run_in_netns,
 )
 from channel.shaper.batch import CUT_ROW, HTB_CLASS, htb_class_batch, many_entries, update_entries
-from channel.shaper.netem import CLASS_BASE
 from channel.shaper.neighbours import NeighbourTable
+from channel.shaper.netem import CLASS_BASE
 from channel.shaper.netlink import BATCH_SEQ_BASE, RtnlSocket, ifindex_in
 from channel.shaper.step import Changes
 from channel.shaper.wire import CONTROL_BUFFER, MANY_HEAD, UPDATE_HEAD

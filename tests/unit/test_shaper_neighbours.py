@@ -1,0 +1,112 @@
+"""Room in the host's ARP table: the thresholds attach raises, with the sysctl faked out."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Sequence
+
+import pytest
+
+from channel.shaper import NetemShaper, ShaperError
+from channel.shaper.neighbours import (
+    HEADROOM,
+    KERNEL_DEFAULTS,
+    SYSCTL,
+    NeighbourTable,
+    thresholds_needed,
+)
+
+
+class FakeSysctl:
+    def __init__(self, values: dict[int, int] | None, writable: bool = True) -> None:
+        self.values = None if values is None else {SYSCTL.format(k): v for k, v in values.items()}
+        self.writable = writable
+        self.writes: list[tuple[str, int]] = []
+
+    def read(self, path: str) -> int:
+        if self.values is None:
+            raise FileNotFoundError(path)
+        return self.values[path]
+
+    def write(self, path: str, value: int) -> None:
+        if not self.writable:
+            raise PermissionError(13, "Permission denied", path)
+        self.writes.append((path, value))
+        if self.values is not None:
+            self.values[path] = value
+
+    def table(self) -> NeighbourTable:
+        return NeighbourTable(read=self.read, write=self.write)
+
+
+def test_small_runs_fit_the_kernel_defaults() -> None:
+    assert thresholds_needed(90, KERNEL_DEFAULTS) == {}  # 10 robots
+
+
+def test_fifty_robots_need_more_than_the_default_hard_limit() -> None:
+    pairs = 50 * 49
+    assert thresholds_needed(pairs, KERNEL_DEFAULTS) == {
+        2: pairs + HEADROOM,
+        3: 2 * (pairs + HEADROOM),
+    }
+
+
+def test_thresholds_are_never_lowered() -> None:
+    assert thresholds_needed(2450, {2: 100_000, 3: 4000}) == {3: 2 * (2450 + HEADROOM)}
+
+
+def test_ensure_writes_only_what_is_too_small_hard_limit_first() -> None:
+    sysctl = FakeSysctl({2: 512, 3: 1024})
+    raised = sysctl.table().ensure(2450)
+    assert raised == {2: 2706, 3: 5412}
+    assert sysctl.writes == [(SYSCTL.format(3), 5412), (SYSCTL.format(2), 2706)]
+    assert sysctl.table().ensure(2450) == {}  # already enough: no second write
+
+
+def test_unreadable_sysctl_assumes_the_defaults() -> None:
+    sysctl = FakeSysctl(None, writable=False)
+    assert sysctl.table().ensure(12) == {}  # nothing to raise: no write, no error
+    with pytest.raises(OSError, match="gc_thresh3 ≥ 5412"):
+        sysctl.table().ensure(2450)
+
+
+class NoRtnl:
+    def transact(self, requests: Sequence[object], ignore: frozenset[int] = frozenset()) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def ok(netns: str, argv: Sequence[str], input: str | None, check: bool):
+    return subprocess.CompletedProcess(list(argv), 0, "", "")
+
+
+def shaper_with(table: NeighbourTable) -> NetemShaper:
+    return NetemShaper(
+        run=ok, rtnl_open=lambda path: NoRtnl(), ifindex=lambda p, i: 3, neighbours=table
+    )  # type: ignore[arg-type]
+
+
+def peers_of(me: int, n: int) -> dict[str, str]:
+    return {f"r{j}": f"10.0.{j // 250}.{j % 250 + 1}" for j in range(n) if j != me}
+
+
+def test_attach_makes_room_for_every_pair_attached_so_far() -> None:
+    sysctl = FakeSysctl({2: 512, 3: 1024})
+    shaper = shaper_with(sysctl.table())
+    n = 30
+    for i in range(n):
+        shaper.attach(f"r{i}", os.getpid(), "eth1", peers_of(i, n))
+    soft = sysctl.values[SYSCTL.format(2)]  # type: ignore[index]
+    assert soft >= n * (n - 1) + HEADROOM
+    assert sysctl.values[SYSCTL.format(3)] >= 2 * soft  # type: ignore[index]
+
+
+def test_attach_fails_loudly_when_the_table_cannot_grow() -> None:
+    shaper = shaper_with(FakeSysctl({2: 512, 3: 1024}, writable=False).table())
+    shaper.attach("r0", os.getpid(), "eth1", peers_of(0, 200))
+    with pytest.raises(ShaperError, match="node r1: the host's ARP table must hold 398"):
+        shaper.attach("r1", os.getpid(), "eth1", peers_of(1, 200))
+    assert shaper.attached() == ["r0"]
