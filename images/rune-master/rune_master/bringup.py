@@ -15,7 +15,7 @@ from pathlib import Path
 import yaml
 
 from rune_master.definitions import Experiment
-from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels
+from rune_master.labels import ROLE_KEY, experiment_labels
 from rune_master.runtime import Limits, Runtime, SpaceSpec, space_create_options
 from runespace.protocol import SpaceAddress
 
@@ -110,6 +110,3 @@ class BringUp:
         self.runtime.remove(self.experiment_id)
         self.made.clear()
 
-
-__all__ = ["SPACE_KEY", "BringUp", "Networks", "compose_document", "network_names",
-           "plan_spaces", "write_compose"]
