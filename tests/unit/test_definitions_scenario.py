@@ -94,8 +94,8 @@ def test_obstacle_shape_discriminator_defaults_to_circle() -> None:
     o1, o2 = ok.obstacles
     assert (o1.shape.kind, o1.radius, o1.motion) == ("circle", 2.0, None)
     assert o2.motion is not None and o2.motion.waypoints == ((0, -5),) and o2.motion.loop
-    assert problems_of(MINIMAL + "obstacles:\n  - {id: o1, shape: box, position: [5, 5]}\n") == [
-        "s.yaml:9:5: obstacles[0]: unknown obstacle shape; valid shapes: circle"]
+    assert problems_of(MINIMAL + "obstacles:\n  - {id: o1, shape: oval, position: [5, 5]}\n") == [
+        "s.yaml:9:5: obstacles[0]: unknown obstacle shape; valid shapes: circle, box, polygon"]
     assert problems_of(MINIMAL + "obstacles:\n  - {id: o1, position: [5, 5]}\n") == [
         "s.yaml:9:5: obstacles[0].radius: Field required"]
 

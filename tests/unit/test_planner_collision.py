@@ -192,7 +192,7 @@ def test_polygon_and_waiting_next_to_it() -> None:
     assert not world.hold_free(np.array([2.0, -0.9]), 0.0, 5.0)  # 0.9 m below an edge
     assert world.hold_free(np.array([2.0, -1.1]), 0.0, None)
     assert not world.edge_free(np.array([-5.0, 1.0]), 0.0, np.array([9.0, 1.0]), 30.0)
-    with pytest.raises(ValueError, match="convex"):
+    with pytest.raises(ValueError, match="self-intersecting"):
         PolygonObstacle(((0, 0), (2, 2), (2, 0), (0, 2)))
 
 

@@ -24,10 +24,11 @@ line is dropped without losing the stream. Application traffic is one UDP datagr
 robots see.
 
 Extensions to the tables, kept small: an object's ``radius`` travels with its trajectory (a
-robot cannot avoid a disc it does not know the size of); ``event`` names what a *management*
-message reports (``arrived``, ``collision``); an application message says whether its sender
-``leaves`` at the end of its trajectory (it arrives and docks) or stays there (a robot waiting
-for a path stands at its one waypoint for as long as it waits).
+robot cannot avoid a disc it does not know the size of), and an obstacle that is not a disc
+(a wall, a desk) also carries its ``shape`` (:class:`ShapeMessage`); ``event`` names what a
+*management* message reports (``arrived``, ``collision``); an application message says whether
+its sender ``leaves`` at the end of its trajectory (it arrives and docks) or stays there (a robot
+waiting for a path stands at its one waypoint for as long as it waits).
 
 Every decoder returns ``(message, None)`` or ``(None, reason)``: a malformed or unexpected
 message is the caller's to log and drop, never an exception that could stop a space.
@@ -49,6 +50,8 @@ from pydantic import (
     ValidationError,
     model_validator,
 )
+
+from runespace.shapes import polygon_problem
 
 MANAGEMENT_PORT = 7100  # TCP, Map Manager listens on its management address
 APPLICATION_PORT = 7200  # UDP, every robot listens on its experiment address
@@ -95,6 +98,29 @@ class Settings(_Message):
     max_velocity: float = Field(gt=0)
 
 
+class ShapeMessage(_Message):
+    """A static obstacle that is not a disc: a box centred on the obstacle's trajectory point
+    (``width`` × ``height`` turned ``angle_deg`` counter-clockwise) or a polygon by its absolute
+    vertices. ``radius`` next to it is then the radius of a circle around it."""
+
+    kind: Literal["box", "polygon"]
+    width: float | None = Field(None, gt=0)
+    height: float | None = Field(None, gt=0)
+    angle_deg: float = 0.0
+    points: list[Point] | None = Field(None, min_length=3, max_length=256)
+
+    @model_validator(mode="after")
+    def _complete(self) -> ShapeMessage:
+        if self.kind == "box" and (self.width is None or self.height is None):
+            raise ValueError("a box needs its width and height")
+        if self.kind == "polygon":
+            problem = "a polygon needs its points" if self.points is None else \
+                polygon_problem(self.points)
+            if problem:
+                raise ValueError(problem)
+        return self
+
+
 HardwareType = Literal["detect_neighbourhood", "disappear_neighbourhood", "detect_obstacle",
                        "management"]
 
@@ -108,6 +134,7 @@ class MapManagerMessage(_Message):
     ip: IPAddress | None = Field(None, description="the neighbour's experiment address")
     trajectory: Waypoints | None = None
     radius: float | None = Field(None, gt=0)
+    shape: ShapeMessage | None = Field(None, description="detect_obstacle: a non-disc's shape")
     event: str | None = Field(None, max_length=64, description="management: what happened")
 
     @model_validator(mode="after")

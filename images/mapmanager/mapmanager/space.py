@@ -29,7 +29,7 @@ import numpy as np
 from mapmanager.management import ManagementServer
 from mapmanager.world import Collision, Sighting, World
 from runespace.logs import JsonlLog
-from runespace.messages import HardwareFrame, MapManagerMessage, Settings, encode
+from runespace.messages import HardwareFrame, MapManagerMessage, Settings, ShapeMessage, encode
 from runespace.protocol import Release, SpaceConfig, WorldReport
 
 REPORT_TIMEOUT_S = 5.0
@@ -109,9 +109,11 @@ class MapManagerSpace:
 
     def _obstacle_message(self, s: Sighting, t: float) -> MapManagerMessage:
         obs = self.world.obstacles
+        shape = obs.shape_json(s.obstacle)
         return _message(type="detect_obstacle", node="obstacle", id=obs.ids[s.obstacle],
-                                 radius=float(obs.radius[s.obstacle]),
-                                 trajectory=obs.trajectory(s.obstacle, t, self.horizon_s))
+                        radius=float(obs.radius[s.obstacle]),
+                        trajectory=obs.trajectory(s.obstacle, t, self.horizon_s),
+                        shape=None if shape is None else ShapeMessage.model_construct(**shape))
 
     def _news(self, k: int, t: float, collisions: list[Collision], arrivals: list[int]) -> None:
         w = self.world

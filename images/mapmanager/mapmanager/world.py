@@ -2,38 +2,57 @@
 
 The Map Manager is the only place that knows where things really are (thesis section 4.2). Every
 robot reports a timed trajectory ``[[t, x, y], ...]`` (:mod:`runespace.messages`); the world moves
-each robot along its latest trajectory but never faster than the robot's maximum velocity, so a
-robot cannot cheat by reporting an impossible plan. A robot without a trajectory stands still.
+each robot along its latest trajectory — through its waypoints, not cutting corners between step
+instants — but never faster than the robot's maximum velocity (a trajectory that asks for more is
+followed on the straight line to its point at the step's end, capped), so a robot cannot cheat by
+reporting an impossible plan. A robot without a trajectory stands still.
 
-Per step it answers three questions, vectorised over all robots at once (scenario 5 has 100
-robots and 40 obstacles every 250 ms on two cores):
+Bodies have shapes (:mod:`runespace.shapes`): robots are discs; obstacles are discs (which may
+move) or static boxes and polygons (walls, desks, pillars). python-fcl does the geometry where
+shapes meet. Per step the world answers three questions for all robots at once (scenario 5 has
+100 robots and 40 obstacles every 250 ms on two cores):
 
 * *visual sensor* (Table 6.3): which obstacles a robot sees for the first time, i.e. the gap
-  from its centre to the obstacle's boundary is at most the visual range (10 m). A robot is told
-  about an obstacle once, as in section 6.1.2 ("at first time they are close enough").
+  from its centre to the *nearest point* of the obstacle is at most the visual range (10 m) —
+  for a wall, its nearest point, not its centre. A robot is told about an obstacle once, as in
+  section 6.1.2 ("at first time they are close enough"). Shapes go through FCL's broad phase
+  (a sphere of the visual range around each robot against the shapes' tree); discs may keep
+  the closed form (``exact_circles``), which is tested to agree with FCL.
 * *WLAN card*: which neighbours appear or disappear, from the master's ``connected`` pairs. The
   world runs no channel model of its own: "connected" has one definition
   (:func:`channel.connected`), evaluated by the master from the ΔQ the shaper applies. Robot a's
   neighbours are the robots its radio reaches: b with (a, b) connected.
-* *collisions*: any robot and any other body (robot or obstacle) closer than the sum of their
-  radii at any instant of the step; within a step every body moves linearly, so the closest
-  approach is exact, not sampled. A collision is counted once when it begins. Obstacles touching
-  each other are scenery, not collisions.
+* *collisions*: any robot and any other body (robot or obstacle) closer than touching at any
+  instant of the step. Broad phase: every body's swept volume over the step (a capsule per
+  linear piece of its motion; a static shape's prisms) in FCL's ``DynamicAABBTreeCollisionManager``,
+  so only pairs whose volumes touch are looked at, never all pairs. Narrow phase: a robot and a
+  static shape touch when FCL says the robot's swept disc meets the shape (exact: the shape does
+  not move); two discs touch when their closest approach, over the common time of their linear
+  pieces, is below the sum of radii — in closed form (``exact_circles``), or through FCL on the
+  relative motion. A collision is counted once when it begins. Obstacles touching each other are
+  scenery, not collisions.
 
-On arrival a robot leaves the field (``on_arrival: leave``, as if docked) or stays put (``stay``).
+``fcl_queries`` holds the FCL calls of the last collision check and sensing (broad-phase queries
+and narrow-phase calls). On arrival a robot leaves the field (``on_arrival: leave``, as if docked)
+or stays put (``stay``).
 """
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from runespace import shapes
+from runespace.shapes import FclPart, Scene
+
 Array = NDArray[np.float64]
 ARRIVE_EPS_M = 1e-3  # a robot this close to its destination has arrived
 _SPEED_SLACK = 1e-9  # relative: a trajectory exactly at vmax is not clipped by rounding
+_LENGTH_SLACK_M = 1e-9  # absolute, for the same reason
 MAX_OBSTACLE_WAYPOINTS = 200
 
 
@@ -56,6 +75,23 @@ class ObstacleMotion:
         return np.array([np.interp(tau, self.times, self.points[:, 0]),
                          np.interp(tau, self.times, self.points[:, 1])])
 
+    def turns_between(self, t_from: float, t_to: float) -> list[float]:
+        """Times strictly between ``t_from`` and ``t_to`` at which the obstacle turns."""
+        if self.period <= 0:
+            return []
+        if not self.loop:
+            return [float(tv) for tv in self.times[1:-1] if t_from < tv < t_to]
+        out = []
+        first = np.floor(t_from / self.period) * self.period
+        for c in itertools.count():
+            for tv in self.times[:-1]:
+                at = float(first + c * self.period + tv)
+                if at >= t_to:
+                    return out
+                if at > t_from:
+                    out.append(at)
+        return out  # pragma: no cover - the loop returns
+
     def trajectory_from(self, t: float, horizon_s: float) -> list[list[float]]:
         """Timed waypoints from ``t`` on, for ``horizon_s`` seconds (looping unrolled)."""
         out = [[t, *self.position_at(t).tolist()]]
@@ -74,10 +110,18 @@ class ObstacleMotion:
 
 @dataclass
 class Obstacles:
+    """The obstacles: discs (``radius``, which may move) and static shapes (``bodies``).
+
+    ``radius`` is a disc's radius, or the radius of a circle around a shape (its position is the
+    shape's centre); ``bodies`` holds the :mod:`runespace.shapes` geometry of every obstacle that
+    is not a disc.
+    """
+
     ids: list[str]
     radius: Array  # (m,)
     start: Array  # (m, 2)
     motions: dict[int, ObstacleMotion] = field(default_factory=dict)
+    bodies: dict[int, shapes.Shape] = field(default_factory=dict)
 
     def positions_at(self, t: float) -> Array:
         pos = self.start.copy()
@@ -90,35 +134,91 @@ class Obstacles:
             return self.motions[j].trajectory_from(t, horizon_s)
         return [[t, float(self.start[j, 0]), float(self.start[j, 1])]]
 
+    def shape_json(self, j: int) -> dict[str, Any] | None:
+        """The shape of a non-disc obstacle, as messages carry it (None for a disc)."""
+        body = self.bodies.get(j)
+        return None if body is None else shapes.shape_to_json(body)
+
+    @property
+    def discs(self) -> NDArray[np.int64]:
+        return np.array([j for j in range(len(self.ids)) if j not in self.bodies], dtype=np.int64)
+
     @classmethod
     def from_scenario(cls, obstacles: list[dict]) -> Obstacles:
-        motions = {}
+        motions, bodies = {}, {}
+        radius = []
         for j, o in enumerate(obstacles):
+            shape = o["shape"]
+            if shape.get("kind", "circle") == "circle":
+                radius.append(float(shape["radius"]))
+            else:
+                body = shapes.shape_from_json(o["position"], shape)
+                bodies[j] = body
+                radius.append(shapes.bounding_circle(body)[1])
             m = o.get("motion")
             if m:
+                if j in bodies:
+                    raise ValueError(f"obstacle {o['id']}: only circles can move")
                 motions[j] = ObstacleMotion(np.asarray(o["position"], float),
                                             np.asarray(m["waypoints"], float).reshape(-1, 2),
                                             float(m["speed"]), bool(m["loop"]))
-        return cls(ids=[o["id"] for o in obstacles],
-                   radius=np.array([o["shape"]["radius"] for o in obstacles], dtype=float),
+        return cls(ids=[o["id"] for o in obstacles], radius=np.array(radius, dtype=float),
                    start=np.array([o["position"] for o in obstacles], dtype=float).reshape(-1, 2),
-                   motions=motions)
+                   motions=motions, bodies=bodies)
 
 
 @dataclass(frozen=True)
 class Sighting:
     robot: int
     obstacle: int
-    distance: float  # centre to centre, m
-    gap: float  # robot centre to obstacle boundary, m
+    distance: float  # robot centre to obstacle centre, m
+    gap: float  # robot centre to the obstacle's nearest point, m
 
 
 @dataclass(frozen=True)
 class Collision:
     a: str
     b: str
-    distance: float  # closest approach of the centres in the step, m
-    reach: float  # sum of radii, m
+    distance: float  # closest approach in the step: centre to centre, or centre to shape, m
+    reach: float  # sum of radii (a disc), or the robot's radius (a shape), m
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """A body's linear motion from ``p0`` at ``t0`` to ``p1`` at ``t1`` within the step."""
+
+    t0: float
+    t1: float
+    p0: Array
+    p1: Array
+
+
+def _polyline(t_from: float, t_to: float, start: Array, times: list[float],
+              at: Any, end: Array) -> list[_Piece]:
+    points = [start, *(at(t) for t in times), end]
+    ts = [t_from, *times, t_to]
+    return [_Piece(ta, tb, pa, pb) for ta, tb, pa, pb in
+            zip(ts[:-1], ts[1:], points[:-1], points[1:], strict=True)]
+
+
+def _approach(a: list[_Piece], b: list[_Piece]) -> float:
+    """Least centre distance of two bodies moving along linear pieces (common times only)."""
+    best = np.inf
+    for pa, pb in itertools.product(a, b):
+        lo, hi = max(pa.t0, pb.t0), min(pa.t1, pb.t1)
+        if hi < lo:
+            continue
+        rel0 = _at(pa, lo) - _at(pb, lo)
+        rel1 = _at(pa, hi) - _at(pb, hi)
+        best = min(best, float(closest_approach(rel0[None], rel1[None], np.zeros((1, 2)),
+                                                np.zeros((1, 2)))[0, 0]))
+    return best
+
+
+def _at(piece: _Piece, t: float) -> Array:
+    span = piece.t1 - piece.t0
+    f = 0.0 if span <= 0 else (t - piece.t0) / span
+    return piece.p0 + (piece.p1 - piece.p0) * f
 
 
 @dataclass
@@ -131,11 +231,13 @@ class World:
     obstacles: Obstacles
     visual_range: float = 10.0
     leave_on_arrival: bool = True
+    exact_circles: bool = True  # discs by closed form (else through FCL as well)
     arrived: NDArray[np.bool_] = field(init=False)
     velocity: Array = field(init=False)
     seen: NDArray[np.bool_] = field(init=False)  # (n, m): robot was told of obstacle
     neighbours: NDArray[np.bool_] = field(init=False)  # (n, n): b is a's neighbour
     collisions: int = field(init=False, default=0)
+    fcl_queries: dict[str, int] = field(init=False, default_factory=dict)
     _touching: set[tuple[str, str]] = field(init=False, default_factory=set)
     _traj: Array = field(init=False)  # (n, W, 3) padded with t = +inf
     _count: NDArray[np.int64] = field(init=False)  # waypoints per robot (0: none)
@@ -149,9 +251,19 @@ class World:
         self.neighbours = np.zeros((n, n), dtype=bool)
         self._traj = np.full((n, 4, 3), np.inf)
         self._count = np.zeros(n, dtype=np.int64)
+        self.fcl_queries = {"collide": 0, "sense": 0}
+        obs = self.obstacles
+        # The static bodies' FCL objects, built once; owners are n + obstacle index.
+        self._parts: dict[int, list[FclPart]] = {j: shapes.fcl_parts(b)
+                                                 for j, b in obs.bodies.items()}
+        static_discs = [j for j in obs.discs.tolist() if j not in obs.motions]
+        self._static = Scene(
+            [(n + j, p) for j, parts in self._parts.items() for p in parts]
+            + [(n + j, shapes.disc(*obs.start[j], obs.radius[j])) for j in static_discs])
+        self._shape_scene = Scene([(n + j, p) for j, parts in self._parts.items() for p in parts])
 
     @classmethod
-    def from_scenario(cls, scenario: dict) -> World:
+    def from_scenario(cls, scenario: dict, *, exact_circles: bool = True) -> World:
         robots = scenario["robots"]
         return cls(ids=[r["id"] for r in robots],
                    position=np.array([r["source"] for r in robots], dtype=float),
@@ -160,7 +272,8 @@ class World:
                    radius=np.array([r["radius"] for r in robots], dtype=float),
                    obstacles=Obstacles.from_scenario(scenario.get("obstacles", [])),
                    visual_range=float(scenario.get("sensors", {}).get("visual_range", 10.0)),
-                   leave_on_arrival=scenario.get("on_arrival", "leave") == "leave")
+                   leave_on_arrival=scenario.get("on_arrival", "leave") == "leave",
+                   exact_circles=exact_circles)
 
     # -- trajectories -----------------------------------------------------------------------
     def set_trajectory(self, robot: int, waypoints: Array) -> None:
@@ -197,6 +310,10 @@ class World:
         out[has] = p
         return out
 
+    def _target_of(self, robot: int, t: float) -> Array:
+        w = self._traj[robot, : self._count[robot]]
+        return np.array([np.interp(t, w[:, 0], w[:, 1]), np.interp(t, w[:, 0], w[:, 2])])
+
     # -- the step ---------------------------------------------------------------------------
     @property
     def present(self) -> NDArray[np.bool_]:
@@ -209,26 +326,71 @@ class World:
         old = self.position
         in_field = self.present
         moving = in_field & ~self.arrived
-        step = self.targets(t_to) - old
+        target = self.targets(t_to)
+        step = target - old
         dist = np.linalg.norm(step, axis=1)
         cap = self.vmax * dt * (1.0 + _SPEED_SLACK)
         scale = np.divide(cap, dist, out=np.ones_like(dist), where=dist > cap)
         new = np.where(moving[:, None], old + step * scale[:, None], old)
         self.velocity = (new - old) / dt if dt > 0 else np.zeros_like(old)
-        collisions = self._collisions(old, new, in_field, t_from, t_to)
+        pieces = self._robot_pieces(old, new, moving, cap, t_from, t_to)
+        collisions = self._collisions(pieces, in_field, t_from, t_to)
         self.position = new
         now = moving & (np.linalg.norm(new - self.destination, axis=1) < ARRIVE_EPS_M)
         self.arrived |= now
         return collisions, np.flatnonzero(now).tolist()
 
+    def _robot_pieces(self, old: Array, new: Array, moving: NDArray[np.bool_], cap: Array,
+                      t_from: float, t_to: float) -> dict[int, list[_Piece]]:
+        """Each robot's motion in the step: through its trajectory's waypoints when that path
+        is within its speed, else the (capped) straight line."""
+        pieces = {i: [_Piece(t_from, t_to, old[i], new[i])] for i in range(len(self.ids))}
+        times = self._traj[:, :, 0]
+        inner = moving & ((times > t_from) & (times < t_to)).any(axis=1)
+        for i in np.flatnonzero(inner).tolist():
+            turns = [float(t) for t in times[i, : self._count[i]] if t_from < t < t_to]
+            path = _polyline(t_from, t_to, old[i], turns, lambda t, i=i: self._target_of(i, t),
+                             new[i])
+            length = sum(float(np.linalg.norm(p.p1 - p.p0)) for p in path)
+            on_plan = np.allclose(new[i], self._target_of(i, t_to), atol=1e-12)
+            if length <= cap[i] + _LENGTH_SLACK_M and on_plan:
+                pieces[i] = path
+        return pieces
+
+    def _obstacle_pieces(self, t_from: float, t_to: float) -> dict[int, list[_Piece]]:
+        obs = self.obstacles
+        return {j: _polyline(t_from, t_to, m.position_at(t_from), m.turns_between(t_from, t_to),
+                             m.position_at, m.position_at(t_to))
+                for j, m in obs.motions.items()}
+
     def sense_obstacles(self, t: float) -> list[Sighting]:
         """Obstacles that come into a robot's visual range for the first time at ``t``."""
-        if len(self.obstacles.ids) == 0:
+        self.fcl_queries["sense"] = 0
+        n, obs = len(self.ids), self.obstacles
+        if len(obs.ids) == 0:
             return []
-        centres = self.obstacles.positions_at(t)
+        centres = obs.positions_at(t)
         d = np.linalg.norm(self.position[:, None, :] - centres[None, :, :], axis=2)
-        gap = d - self.obstacles.radius[None, :]
-        new = (gap <= self.visual_range) & ~self.seen & self.present[:, None]
+        gap = np.full_like(d, np.inf)
+        looking = self.present & ~self.seen.all(axis=1)
+        discs = obs.discs
+        if len(discs) and self.exact_circles:
+            gap[:, discs] = d[:, discs] - obs.radius[None, discs]
+        probes = Scene([(int(i), shapes.disc(*self.position[i], self.visual_range))
+                        for i in np.flatnonzero(looking)])
+        if len(discs) and not self.exact_circles:
+            circles = Scene([(n + int(j), shapes.disc(*centres[j], obs.radius[j])) for j in discs])
+            for i, o in probes.touching(circles):
+                gap[i, o - n] = d[i, o - n] - obs.radius[o - n]
+            self.fcl_queries["sense"] += circles.queries
+        if obs.bodies:
+            for i, o in probes.touching(self._shape_scene):
+                j = o - n
+                if not self.seen[i, j]:
+                    gap[i, j] = shapes.point_gap(obs.bodies[j], self.position[i], self._parts[j])
+                    self.fcl_queries["sense"] += len(self._parts[j])
+        self.fcl_queries["sense"] += probes.queries
+        new = (gap <= self.visual_range) & ~self.seen & looking[:, None]
         self.seen |= new
         return [Sighting(int(r), int(o), float(d[r, o]), float(gap[r, o]))
                 for r, o in zip(*np.nonzero(new), strict=True)]
@@ -271,27 +433,59 @@ class World:
         return [i for i, a in zip(self.ids, self.arrived, strict=True) if a]
 
     # -- collisions -------------------------------------------------------------------------
-    def _collisions(self, old: Array, new: Array, in_field: NDArray[np.bool_], t_from: float,
-                    t_to: float) -> list[Collision]:
-        obs = self.obstacles
+    def _collisions(self, robot_pieces: dict[int, list[_Piece]], in_field: NDArray[np.bool_],
+                    t_from: float, t_to: float) -> list[Collision]:
+        n, obs = len(self.ids), self.obstacles
+        pieces: dict[int, list[_Piece]] = {i: robot_pieces[i] for i in np.flatnonzero(in_field)}
+        pieces.update({n + j: p for j, p in self._obstacle_pieces(t_from, t_to).items()})
+        reach = np.concatenate([self.radius, obs.radius])
+        # Broad phase: everything that moves (one capsule per linear piece) against itself and
+        # against the static bodies' tree.
+        movers = Scene([(b, shapes.swept_disc(p.p0, p.p1, reach[b]))
+                        for b, ps in pieces.items() for p in ps])
+        candidates = sorted(movers.touching() | movers.touching(self._static))
+        queries = movers.queries
         touching: dict[tuple[str, str], Collision] = {}
-        d_rr = closest_approach(old, new, old, new)
-        reach_rr = self.radius[:, None] + self.radius[None, :]
-        hit = (d_rr < reach_rr) & np.triu(np.ones_like(d_rr, dtype=bool), 1)
-        hit &= in_field[:, None] & in_field[None, :]
-        for a, b in zip(*np.nonzero(hit), strict=True):
-            touching[(self.ids[a], self.ids[b])] = Collision(
-                self.ids[a], self.ids[b], float(d_rr[a, b]), float(reach_rr[a, b]))
-        if len(obs.ids):
-            d_ro = closest_approach(old, new, obs.positions_at(t_from), obs.positions_at(t_to))
-            reach_ro = self.radius[:, None] + obs.radius[None, :]
-            for a, o in zip(*np.nonzero((d_ro < reach_ro) & in_field[:, None]), strict=True):
-                touching[(self.ids[a], obs.ids[o])] = Collision(
-                    self.ids[a], obs.ids[o], float(d_ro[a, o]), float(reach_ro[a, o]))
+        for a, b in candidates:
+            if a >= n:
+                continue  # obstacles touching each other are scenery
+            if b >= n and (b - n) in obs.bodies:  # FCL has decided: the shape stands still
+                j = b - n
+                centre = min(shapes.distance(shapes.swept_disc(p.p0, p.p1, 0.0), part)
+                             for p in pieces[a] for part in self._parts[j])
+                queries += len(pieces[a]) * len(self._parts[j])
+                touching[(self.ids[a], obs.ids[j])] = Collision(
+                    self.ids[a], obs.ids[j], centre, float(self.radius[a]))
+                continue
+            other = pieces.get(b) or [_Piece(t_from, t_to, obs.start[b - n], obs.start[b - n])]
+            closest = _approach(pieces[a], other)
+            if self.exact_circles:
+                hit = closest < reach[a] + reach[b]
+            else:
+                hit = self._fcl_discs_touch(pieces[a], other, reach[a], reach[b])
+                queries += len(pieces[a]) * len(other)
+            if hit:
+                name = self.ids[b] if b < n else obs.ids[b - n]
+                touching[(self.ids[a], name)] = Collision(self.ids[a], name, closest,
+                                                          float(reach[a] + reach[b]))
+        self.fcl_queries["collide"] = queries
         begun = [c for pair, c in touching.items() if pair not in self._touching]
         self._touching = set(touching)
         self.collisions += len(begun)
         return begun
+
+    @staticmethod
+    def _fcl_discs_touch(a: list[_Piece], b: list[_Piece], ra: float, rb: float) -> bool:
+        """FCL on the relative motion: b's path as seen from a is linear per common interval, so
+        a capsule of b's radius along it against a's disc at the origin is exact."""
+        for pa, pb in itertools.product(a, b):
+            lo, hi = max(pa.t0, pb.t0), min(pa.t1, pb.t1)
+            if hi < lo:
+                continue
+            rel0, rel1 = _at(pb, lo) - _at(pa, lo), _at(pb, hi) - _at(pa, hi)
+            if shapes.touches(shapes.swept_disc(rel0, rel1, rb), shapes.disc(0.0, 0.0, ra)):
+                return True
+        return False
 
 
 def closest_approach(a0: Array, a1: Array, b0: Array, b1: Array) -> Array:

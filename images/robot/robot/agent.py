@@ -32,6 +32,7 @@ from robot.planner import (
     plan,
     trajectory_collides,
 )
+from runespace import shapes
 from runespace.messages import HardwareFrame, RobotApplicationMessage, Settings
 
 Planner = Callable[[PlanningProblem, np.random.Generator], PlanResult]
@@ -50,13 +51,15 @@ def plan_on_own_cpu(problem: PlanningProblem, rng: np.random.Generator) -> PlanR
 
 @dataclass(frozen=True)
 class Known:
-    """Another body as the robot knows it: size, plan, and (robots) priority."""
+    """Another body as the robot knows it: size, plan, (robots) priority, and (an obstacle that
+    is not a disc) its shape."""
 
     radius: float
     trajectory: Trajectory
     priority: int | None = None
     seq: int = -1
     leaves: bool = False  # gone after the last waypoint (arrived and left the field)
+    shape: shapes.Box | shapes.Polygon | None = None
 
 
 @dataclass
@@ -102,7 +105,11 @@ class Agent:
                 self.neighbours.pop(m.id, None)
                 self.robots.pop(m.id, None)
             elif m.type == "detect_obstacle" and m.trajectory and m.radius:
-                self.obstacles[m.id] = Known(m.radius, Trajectory(m.trajectory))
+                body = None
+                if m.shape is not None:
+                    position = m.trajectory[0][1:]
+                    body = shapes.shape_from_json(position, m.shape.model_dump())
+                self.obstacles[m.id] = Known(m.radius, Trajectory(m.trajectory), shape=body)
                 self.stale = True
             elif m.type == "management" and m.event == "arrived" and m.id == self.settings.id:
                 self.arrived = True
@@ -125,17 +132,19 @@ class Agent:
         return [k for rid, k in self.robots.items() if rid in self.neighbours
                 and k.priority is not None and k.priority > self.settings.priority]
 
-    def _avoid(self) -> tuple[list[Disc], list[MovingDisc]]:
-        static, moving = [], []
+    def _avoid(self) -> tuple[list[Disc], list[MovingDisc], list[shapes.Box | shapes.Polygon]]:
+        static, moving, bodies = [], [], []
         for o in self.obstacles.values():
-            if len(o.trajectory) == 1:
+            if o.shape is not None:
+                bodies.append(o.shape)
+            elif len(o.trajectory) == 1:
                 x, y = o.trajectory.points[0]
                 static.append(Disc(float(x), float(y), o.radius))
             else:
                 moving.append(MovingDisc(o.radius, o.trajectory))
         moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=k.leaves)
                    for k in self.higher_priority()]
-        return static, moving
+        return static, moving, bodies
 
     @property
     def _hold(self) -> float | None:
@@ -147,11 +156,11 @@ class Agent:
         self.stale = False
         if self.trajectory is None:
             return False
-        static, moving = self._avoid()
-        if not static and not moving:
+        static, moving, bodies = self._avoid()
+        if not static and not moving and not bodies:
             return False
         return trajectory_collides(self.trajectory, static, moving, self.settings.radius,
-                                   since=t, hold_after_arrival=self._hold)
+                                   shapes=bodies, since=t, hold_after_arrival=self._hold)
 
     def update(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
         """Plan if needed; the robot's state for this step is in ``self.state``."""
@@ -166,11 +175,12 @@ class Agent:
         return Outcome()
 
     def _plan(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
-        static, moving = self._avoid()
+        static, moving, bodies = self._avoid()
         s = self.settings
         problem = PlanningProblem(source=position, destination=s.destination, radius=s.radius,
                                   vmax=s.max_velocity, t0=t, static=static, moving=moving,
-                                  hold_after_arrival=self._hold, params=self.params)
+                                  shapes=bodies, hold_after_arrival=self._hold,
+                                  params=self.params)
         started = self.clock()
         self.stale = False  # a found path avoids all that is known now; a wait is retried
         result = self.planner(problem, self.rng)

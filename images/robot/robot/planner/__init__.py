@@ -6,7 +6,7 @@ trajectories of higher-priority robots as moving obstacles. Modules:
 
 * ``trajectory`` — timed waypoints ``[t, x, y]`` (the common currency of robots and results);
 * ``collision`` — exact closed-form checks for discs, ``trajectory_collides`` for replanning;
-* ``shapes`` — boxes and convex polygons through python-fcl;
+* ``shapes`` — boxes and polygons (convex or concave) through python-fcl;
 * ``roadmap`` / ``expansive`` — the milestones and the planner itself (``plan``);
 * ``metrics`` — the one definition of waiting time and turns;
 * ``problem`` — the JSON problem schema and ``rune plan``.

@@ -13,7 +13,8 @@ waypoint before it and at its last waypoint after it, unless it ``leaves_on_arri
 "in collision" when its centre comes closer than the sum of the radii (plus ``margin``) to an
 obstacle's centre; touching exactly at the sum of radii is allowed only with ``margin = 0``.
 
-Other static shapes (boxes, convex polygons) are delegated to python-fcl (``robot.planner.shapes``).
+Other static shapes (boxes, convex or concave polygons) are delegated to python-fcl
+(``robot.planner.shapes``).
 """
 
 from __future__ import annotations

@@ -19,6 +19,8 @@ Additions of this project (``PlannerParams.thesis()`` switches them all off):
 * goal-directed expansion — ``greedy`` of the expansions start from a frontier milestone
   (one of the best by ``t + 2·dist/vmax``) instead of one drawn by 1/w(x), and ``goal_bias`` of
   the samples head for the destination, or past the static obstacle blocking the way to it.
+  Among walls (any static shape) "dist" and "past" follow a guide, the shortest way round the
+  static obstacles on a grid (``robot.planner.guide``): rooms are left through their doorways.
   Pure 1/w(x) expansion spreads evenly over configuration-time space and, measured on 100 m
   fields, reached the destination within 0.25 s in about two thirds of the problems only;
 * a shortcut post-step re-times every better path with direct top-speed edges, and the winner
@@ -38,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot.planner.collision import CollisionWorld, Disc, MovingDisc
+from robot.planner.guide import Guide, guide_for
 from robot.planner.roadmap import Roadmap
 from robot.planner.shapes import StaticShape
 from robot.planner.smoothing import shortcut, tighten
@@ -149,6 +152,7 @@ class _Search:
     roadmap: Roadmap
     rng: np.random.Generator
     goal: Array
+    guide: Guide | None = None
     best: Array | None = None
     best_raw: float = np.inf
     paths_found: int = 0
@@ -174,10 +178,15 @@ def plan(
     source = np.asarray(problem.source, dtype=float)
     goal = np.asarray(problem.destination, dtype=float)
     reason = _infeasible(problem, world, source, goal)
+    guide = None
+    if not reason and problem.params.goal_bias + problem.params.greedy > 0:
+        guide = guide_for(problem.radius, problem.static, problem.shapes, source, goal)
     roadmap = Roadmap(
-        source, problem.t0, problem.vmax, problem.params.D_max, goal, problem.params.time_weight
+        source, problem.t0, problem.vmax, problem.params.D_max, goal, problem.params.time_weight,
+        to_goal=None if guide is None else guide.distance,
     )
-    search = _Search(problem, world, roadmap, rng, goal, started=started, clock=clock)
+    search = _Search(problem, world, roadmap, rng, goal, guide=guide, started=started,
+                     clock=clock)
     if not reason:
         _run(search)
         if search.best is not None and problem.params.shortcut:  # once, on the winner
@@ -282,12 +291,17 @@ def _samples(search: _Search) -> tuple[Array, Array, Array, Array, NDArray[np.in
     dist = rng.uniform(params.d_min, params.D_max, n)
     heading = rng.uniform(0.0, 2 * np.pi, n)
     # Goal bias: some samples head for the destination (±15°), or past the static obstacle
-    # that blocks the straight line to it, instead of taking a random heading.
-    aim = np.repeat(_aim(search, rm.positions[xs]), params.K) + rng.uniform(-0.26, 0.26, n)
+    # that blocks the straight line to it (along the guide, among walls), instead of taking a
+    # random heading.
+    aim, reach_aim = _aim(search, rm.positions[xs])
+    aim = np.repeat(aim, params.K) + rng.uniform(-0.26, 0.26, n)
     aimed = rng.random(n) < params.goal_bias
     heading = np.where(aimed, aim, heading)
-    # Aimed samples go to the far half of the annulus: progress, not density, is their point.
-    dist = np.where(aimed, np.maximum(dist, rng.uniform(0.5, 1.0, n) * params.D_max), dist)
+    # Aimed samples go to the far half of the annulus: progress, not density, is their point;
+    # along a guide, not past its aim point (the way may turn there, at a doorway).
+    far = np.maximum(dist, rng.uniform(0.5, 1.0, n) * params.D_max)
+    far = np.minimum(far, np.maximum(np.repeat(reach_aim, params.K), params.d_min))
+    dist = np.where(aimed, far, dist)
     wait = rng.random(n) < params.wait_probability
     slow = rng.random(n) < params.slow_probability
     speed = np.where(slow, p.vmax * rng.uniform(0.2, 1.0, n), p.vmax)
@@ -319,17 +333,23 @@ def _connection_candidates(
     return idx, arrival[idx]
 
 
-def _aim(search: _Search, px: Array) -> Array:
-    """Heading from each ``px`` toward the goal, or past the first static obstacle in the way.
+def _aim(search: _Search, px: Array) -> tuple[Array, Array]:
+    """Heading from each ``px`` toward the goal, or past the first static obstacle in the way,
+    and how far the aim point is (inf: the goal itself).
 
-    The detour point lies beside the blocking circle, on the side of the line away from its
-    centre (flipped at random a third of the time, so both ways round get explored).
+    Among discs the detour point lies beside the blocking circle, on the side of the line away
+    from its centre (flipped at random a third of the time, so both ways round get explored).
+    Among shapes (walls, doorways) it is the guide's point a few metres along its way.
     """
     goal = np.repeat(search.goal[None], len(px), 0)
     centre, reach = search.world.first_static_blockers(px, goal)
     target = goal.copy()
+    far = np.full(len(px), np.inf)
     blocked = np.isfinite(reach)
-    if blocked.any():
+    if blocked.any() and search.guide is not None:
+        target[blocked] = search.guide.aim(px[blocked])
+        far[blocked] = np.hypot(*(target[blocked] - px[blocked]).T)
+    elif blocked.any():
         u = goal[blocked] - px[blocked]
         normal = (
             np.column_stack([-u[:, 1], u[:, 0]])
@@ -340,7 +360,7 @@ def _aim(search: _Search, px: Array) -> Array:
         side = np.where(search.rng.random(len(side)) < 1 / 3, -side, side)
         target[blocked] = centre[blocked] + (side * (reach[blocked] + 0.5))[:, None] * normal
     d = target - px
-    return np.arctan2(d[:, 1], d[:, 0])
+    return np.arctan2(d[:, 1], d[:, 0]), far
 
 
 def _connect(search: _Search, new: NDArray[np.int64]) -> None:

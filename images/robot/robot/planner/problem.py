@@ -47,8 +47,9 @@ from pydantic import (
 
 from robot.planner.collision import Disc, MovingDisc
 from robot.planner.expansive import PlannerParams, PlanningProblem, PlanResult, plan
-from robot.planner.shapes import BoxObstacle, PolygonObstacle, StaticShape, is_convex
+from robot.planner.shapes import BoxObstacle, PolygonObstacle, StaticShape
 from robot.planner.trajectory import Trajectory
+from runespace.shapes import polygon_problem
 
 Point = tuple[float, float]
 
@@ -83,14 +84,17 @@ class BoxSpec(_Strict):
 
 
 class PolygonSpec(_Strict):
+    """A simple polygon, convex or concave, by its corners in order."""
+
     type: Literal["polygon"]
     points: list[Point] = Field(min_length=3)
 
     @field_validator("points")
     @classmethod
-    def _convex(cls, pts: list[Point]) -> list[Point]:
-        if not is_convex(np.asarray(pts, dtype=float)):
-            raise ValueError("polygon must be convex with its corners in order")
+    def _simple(cls, pts: list[Point]) -> list[Point]:
+        problem = polygon_problem(pts)
+        if problem:
+            raise ValueError(f"polygon: {problem}")
         return pts
 
 

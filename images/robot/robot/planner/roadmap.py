@@ -13,6 +13,8 @@ are expanded first, which is what makes the planner "expansive".
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -31,16 +33,18 @@ class Roadmap:
         cell: float,
         goal: Array,
         time_weight: float = 1.0,
+        to_goal: Callable[[Array], Array] | None = None,
     ) -> None:
         self._vmax = vmax
         self._goal = np.asarray(goal, dtype=float)
+        self._to_goal = to_goal or (lambda pos: np.hypot(*(pos - self._goal).T))
         self._time_scale = vmax * time_weight
         self._cell = cell
         self._n = 0
         self._xy = np.empty((256, 2))
         self._t = np.empty(256)
         self._parent = np.empty(256, dtype=np.int64)
-        self._estimate = np.empty(256)  # t + 2·(straight-line time to the goal)
+        self._estimate = np.empty(256)  # t + 2·(time to the goal: straight, or the guide's)
         self._members: dict[Cell, list[int]] = {}
         self._cells: list[Cell] = []
         self.add(np.asarray(root, dtype=float).reshape(1, 2), np.array([t0]), np.array([-1]))
@@ -72,7 +76,7 @@ class Roadmap:
         self._xy[idx] = pos
         self._t[idx] = t
         self._parent[idx] = parent
-        self._estimate[idx] = t + 2.0 * np.hypot(*(pos - self._goal).T) / self._vmax
+        self._estimate[idx] = t + 2.0 * self._to_goal(pos) / self._vmax
         for i, key in zip(idx.tolist(), self._keys(pos, t), strict=True):
             members = self._members.get(key)
             if members is None:
@@ -90,10 +94,11 @@ class Roadmap:
     def pick_promising(self, rng: np.random.Generator, top: int = 8) -> int:
         """One of the ``top`` milestones with the best weighted arrival estimate, uniformly.
 
-        The estimate is the milestone's time plus twice the straight-line time to the goal
-        (weighted A*: with weight 1 every milestone on the straight line at top speed ties with
-        the source, and the frontier would not advance). Choosing among several keeps a stuck
-        milestone from being picked for ever.
+        The estimate is the milestone's time plus twice the time to the goal along the straight
+        line, or along the guide's way round walls when there is one (weighted A*: with weight 1
+        every milestone on the straight line at top speed ties with the source, and the frontier
+        would not advance). Choosing among several keeps a stuck milestone from being picked for
+        ever.
         """
         if self._n <= top:
             return int(rng.integers(self._n))

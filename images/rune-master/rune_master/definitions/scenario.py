@@ -33,11 +33,13 @@ from rune_master.definitions import yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.placement import PlacementError, place_random
 from rune_master.definitions.scenario_model import (
+    Box,
     Circle,
     Environment,
     Motion,
     Obstacle,
     Planner,
+    Polygon,
     Radio,
     Robot,
     Scenario,
@@ -45,10 +47,13 @@ from rune_master.definitions.scenario_model import (
 )
 from rune_master.definitions.scenario_schema import (
     SHAPES,
+    BoxObstacleModel,
     EnvironmentModel,
     ObstacleModel,
+    PolygonObstacleModel,
     ScenarioModel,
 )
+from runespace import shapes
 
 #: Environment presets: Table 6.1's α and σ, with the transmit power that gives Table 6.2's
 #: range. The values are channel's (:mod:`channel.presets`), the one place they are defined.
@@ -119,6 +124,11 @@ def _pydantic_problems(exc: ValidationError, root: yaml.Node, file: str) -> list
         unknown = err["type"] == "extra_forbidden"
         if unknown:
             message = "unknown field (misspelt?)"
+        loc = err["loc"]
+        if err["type"] == "greater_than" and len(loc) >= 2 and loc[-2] == "box":
+            message = f"degenerate box: {loc[-1]} must be greater than 0, not {err['input']}"
+        if err["type"] == "too_short" and loc[-2:] == ("polygon", "points"):
+            message = f"a polygon needs at least 3 vertices, got {len(err['input'])}"
         problems.append(where.problem(tuple(err["loc"]), message, key=unknown))
     return problems
 
@@ -141,6 +151,12 @@ def resolve_environment(env: EnvironmentModel) -> Environment:
 
 
 def _obstacle(raw: ObstacleModel, at: Position) -> Obstacle:
+    if isinstance(raw, BoxObstacleModel):
+        return Obstacle(raw.id, Box(raw.width, raw.height, raw.angle_deg), raw.position,
+                        raw.priority, None, at)
+    if isinstance(raw, PolygonObstacleModel):
+        polygon = Polygon(tuple(raw.points))
+        return Obstacle(raw.id, polygon, polygon.centroid, raw.priority, None, at)
     motion = None
     if raw.moving is not None:
         motion = Motion(tuple(raw.moving.waypoints), raw.moving.speed, raw.moving.loop)
@@ -216,10 +232,15 @@ def _clearance(
     where: _Locator, loc: Callable[..., tuple[str | int, ...]],
 ) -> list[Problem]:
     problems = []
+    fixed = [(ob, ob.geometry()) for ob in obstacles if ob.motion is None]
     for end in ("source", "destination"):
         point = getattr(rb, end)
-        for ob in obstacles:
-            if ob.motion is None and math.dist(point, ob.position) < rb.radius + ob.radius:
+        for ob, body in fixed:
+            if isinstance(body, shapes.Circle):
+                overlaps = math.dist(point, ob.position) < rb.radius + ob.radius
+            else:  # the nearest point of the shape, not its centre
+                overlaps = shapes.point_gap(body, point) < rb.radius
+            if overlaps:
                 problems.append(where.problem(loc("robots", i, end),
                                               f"{rb.id}'s {end} overlaps obstacle {ob.id}"))
     for other in robots[:i]:

@@ -6,15 +6,21 @@ random placement has become concrete robots and obstacles, and every robot has i
 speed and priority. Coordinates are metres in the field's frame; times are seconds unless a name
 says ``_ms``.
 
-Obstacle shapes are a union (:data:`Shape`); only :class:`Circle` exists so far, and code that
-needs a size uses ``bounding_radius`` so that later shapes slot in.
+Obstacle shapes are a union (:data:`Shape`): :class:`Circle`, :class:`Box` (centred on the
+obstacle's position, rotated) and :class:`Polygon` (absolute vertices, convex or concave; the
+obstacle's position is its centroid). Code that needs a size uses ``bounding_radius``; geometry
+(distances, collisions, FCL) is :mod:`runespace.shapes`'s, the one place every space shares.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from rune_master.definitions.errors import Position
+from runespace import shapes
 
 Point = tuple[float, float]
 
@@ -67,8 +73,39 @@ class Circle:
         return self.radius
 
 
-#: Every obstacle shape (issue 10 adds boxes and polygons here).
-Shape = Circle
+@dataclass(frozen=True, slots=True)
+class Box:
+    """A ``width`` × ``height`` rectangle centred on the obstacle, turned ``angle_deg`` CCW."""
+
+    width: float
+    height: float
+    angle_deg: float = 0.0
+    kind: str = field(default="box", init=False)
+
+    @property
+    def bounding_radius(self) -> float:
+        return math.hypot(self.width, self.height) / 2
+
+
+@dataclass(frozen=True, slots=True)
+class Polygon:
+    """A simple polygon by its vertices in the field's frame (not relative to the position)."""
+
+    points: tuple[Point, ...]
+    kind: str = field(default="polygon", init=False)
+
+    @property
+    def centroid(self) -> Point:
+        return shapes.centroid(np.asarray(self.points, dtype=float))
+
+    @property
+    def bounding_radius(self) -> float:
+        c = np.asarray(self.centroid)
+        return float(np.max(np.linalg.norm(np.asarray(self.points, dtype=float) - c, axis=1)))
+
+
+#: Every obstacle shape.
+Shape = Circle | Box | Polygon
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,8 +128,18 @@ class Obstacle:
 
     @property
     def radius(self) -> float:
-        """Radius of the smallest circle around the obstacle (the thesis' size measure)."""
+        """Radius of a circle around the obstacle, centred on its position (for a circle, the
+        thesis' size measure; for other shapes only a bound)."""
         return self.shape.bounding_radius
+
+    def geometry(self) -> shapes.Shape:
+        """The obstacle where it starts, as :mod:`runespace.shapes` geometry."""
+        x, y = self.position
+        if isinstance(self.shape, Circle):
+            return shapes.Circle(x, y, self.shape.radius)
+        if isinstance(self.shape, Box):
+            return shapes.Box(x, y, self.shape.width, self.shape.height, self.shape.angle_deg)
+        return shapes.Polygon(self.shape.points)
 
 
 @dataclass(frozen=True, slots=True)

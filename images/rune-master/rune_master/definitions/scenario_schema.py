@@ -7,16 +7,27 @@ objects the testbed uses (presets filled in, random placement expanded, ids cros
 
 Field names are the YAML keys, in the thesis' words (``K``, ``d_min``, ``D_max``, ``l``, ``t`` of
 chapter 3; ``alpha``/``sigma`` of Table 6.1). Unknown keys are errors, so a typo never passes
-silently. Obstacles carry a ``shape`` discriminator (default ``circle``); issue 10 adds more
-shapes as further members of :data:`ObstacleModel`. :func:`scenario_json_schema` publishes the
-JSON schema for editors and other tools.
+silently. Obstacles carry a ``shape`` discriminator (default ``circle``): ``circle``, ``box``
+(centre, width, height, rotation) or ``polygon`` (vertices, convex or concave; checked by
+:func:`runespace.shapes.polygon_problem`). Boxes and polygons are static: only circles move.
+:func:`scenario_json_schema` publishes the JSON schema for editors and other tools.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    field_validator,
+    model_validator,
+)
+
+from runespace.shapes import polygon_problem
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -32,7 +43,9 @@ ADAPTER_STANDARDS: dict[str, tuple[str, ...]] = {
     "cisco_abg": ("a", "b", "g"),
 }
 #: Obstacle shapes the schema knows; the first is the default.
-SHAPES: tuple[str, ...] = ("circle",)
+SHAPES: tuple[str, ...] = ("circle", "box", "polygon")
+#: Most vertices a polygon may have (a floor plan's pillar or desk has a handful).
+MAX_VERTICES = 256
 
 
 class _Section(BaseModel):
@@ -113,6 +126,48 @@ class CircleObstacleModel(_Section):
     moving: MotionModel | None = None
 
 
+class _StaticObstacle(_Section):
+    priority: int | None = Field(None, description="informational: obstacles never give way")
+    moving: None = Field(None, description="not allowed: boxes and polygons are static")
+
+    @field_validator("moving", mode="before")
+    @classmethod
+    def _static(cls, moving: Any) -> None:
+        if moving is not None:
+            raise ValueError("boxes and polygons are static: only circle obstacles can move")
+        return None
+
+
+class BoxObstacleModel(_StaticObstacle):
+    """A rectangle centred at ``position``, ``width`` along x and ``height`` along y before it
+    is turned ``angle_deg`` counter-clockwise (a wall, a desk)."""
+
+    shape: Literal["box"]
+    id: Id
+    position: Point = Field(description="centre of the box")
+    width: Positive
+    height: Positive
+    angle_deg: Finite = Field(0.0, description="rotation, counter-clockwise, degrees")
+
+
+class PolygonObstacleModel(_StaticObstacle):
+    """A simple polygon, convex or concave, by its vertices in order (either orientation), in
+    the field's frame; its position is its centroid."""
+
+    shape: Literal["polygon"]
+    id: Id
+    points: list[Point] = Field(min_length=3, max_length=MAX_VERTICES,
+                                description="vertices in order, absolute coordinates")
+
+    @field_validator("points")
+    @classmethod
+    def _simple(cls, points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        problem = polygon_problem(points)
+        if problem:
+            raise ValueError(problem)
+        return points
+
+
 def _shape_of(value: Any) -> str:
     if isinstance(value, dict):
         return str(value.get("shape", SHAPES[0]))
@@ -120,7 +175,9 @@ def _shape_of(value: Any) -> str:
 
 
 ObstacleModel = Annotated[
-    Annotated[CircleObstacleModel, Tag("circle")],
+    Annotated[CircleObstacleModel, Tag("circle")]
+    | Annotated[BoxObstacleModel, Tag("box")]
+    | Annotated[PolygonObstacleModel, Tag("polygon")],
     Discriminator(
         _shape_of, custom_error_type="shape",
         custom_error_message=f"unknown obstacle shape; valid shapes: {', '.join(SHAPES)}",

@@ -1,7 +1,7 @@
 """The run's figures as PNG, drawn like the thesis' chapters 6 and 7.
 
-* ``trajectories.png`` — every robot's path with obstacles to scale (Figures 6.2–6.7): equal
-  aspect, sources ``o``, destinations ``*``, first obstacle sightings ``^``, robot ids at their
+* ``trajectories.png`` — every robot's path with obstacles to scale (Figures 6.2–6.7; discs,
+  rotated boxes and polygons as they are): equal aspect, sources ``o``, destinations ``*``, first obstacle sightings ``^``, robot ids at their
   sources (up to :data:`LABEL_MAX` robots), moving obstacles' routes dashed;
 * ``time_to_goal.png`` — time from source to destination against the ideal straight line at
   top speed, per robot (Figure 7.1; with several runs, one bar group per run and the ideal);
@@ -23,9 +23,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, Patch
+from matplotlib.patches import Polygon as MplPolygon
 
 from rune_master.results.files import RunFiles
+from runespace import shapes
+from runespace.shapes import shape_from_json
 
 LABEL_MAX = 20  # more robots than this: ids are not written on the map
 DPI = 110
@@ -42,11 +45,19 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _obstacle_patch(o: dict) -> Patch:
+    """The obstacle to scale: a disc, a rotated box or a polygon (convex or concave)."""
+    style = {"facecolor": "0.6", "edgecolor": "0.2", "lw": 0.8, "zorder": 2}
+    body = shape_from_json(o["position"], o["shape"])
+    if isinstance(body, shapes.Circle):
+        return Circle(body.centre, body.radius, **style)
+    return MplPolygon(body.corners(), closed=True, **style)
+
+
 def _draw_obstacles(ax, obstacles: list[dict]) -> None:
     for o in obstacles:
         x, y = o["position"]
-        ax.add_patch(Circle((x, y), o["shape"]["radius"], facecolor="0.6", edgecolor="0.2",
-                            lw=0.8, zorder=2))
+        ax.add_patch(_obstacle_patch(o))
         motion = o.get("motion")
         if motion:
             route = np.array([o["position"], *motion["waypoints"]]
