@@ -22,6 +22,7 @@ EXPECTED = {
     "scenario4-55": (55, 20, "outdoor", 100.0),
     "scenario5": (100, 40, "outdoor", 200.0),
     "scenario5-110": (110, 40, "outdoor", 200.0),
+    "office": (10, 29, "indoor", None),
 }
 
 TABLE_6_6 = {  # id: (source, destination)
@@ -121,3 +122,31 @@ def load_scenario_text(text: str):
     from rune_master.definitions import parse_scenario
 
     return parse_scenario(text, "README.md")
+
+
+def test_office_has_walls_desks_a_concave_counter_a_pillar_and_one_narrow_doorway() -> None:
+    from runespace import shapes
+
+    s = load_scenario(SCENARIOS / "office" / "scenario.yaml")
+    kinds = {o.id: o.shape.kind for o in s.obstacles}
+    assert sum(k == "box" for k in kinds.values()) == 27
+    assert (kinds["pillar"], kinds["counter_n1"]) == ("polygon", "polygon")
+    assert not shapes.Polygon(s.obstacles[-2].shape.points).convex  # the L-shaped counter
+    assert shapes.Polygon(s.obstacles[-1].shape.points).convex  # the octagonal pillar
+    # N2's doorway: the gap between the two corridor-wall boxes either side of x = 15 is wider
+    # than one robot and narrower than two.
+    by_id = {o.id: o for o in s.obstacles}
+    left, right = by_id["wall_cn2"], by_id["wall_cn3"]
+    gap = (right.position[0] - right.shape.width / 2) - (left.position[0] + left.shape.width / 2)
+    assert 2 * 1.0 < gap < 4 * 1.0
+    rooms = {(r.source[1] > 13, r.destination[1] > 13) for r in s.robots}
+    assert rooms == {(True, False), (False, True)}  # every robot crosses the corridor
+
+
+def test_rune_plan_finds_every_office_robot_a_way_offline(capsys) -> None:
+    from rune_master.cli import main
+
+    assert main(["plan", str(SCENARIOS / "office")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 11 and out[-1].startswith("plan: scenario=office robots=10 found=10 ")
+    assert all("arrives at" in line for line in out[:-1])

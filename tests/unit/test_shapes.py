@@ -300,3 +300,28 @@ def test_a_robot_plans_through_a_narrow_doorway_it_barely_fits() -> None:
                               params=PlannerParams(t=0.25, max_expansions=4000))
     found = sum(plan(problem, np.random.default_rng(seed)).found for seed in range(5))
     assert found == 5
+
+
+# -- plots ------------------------------------------------------------------------------------
+
+
+def test_the_trajectory_plot_draws_every_shape_to_scale() -> None:
+    import matplotlib.pyplot as plt
+
+    from rune_master.results.plots import _draw_obstacles
+
+    obstacles = [
+        {"id": "pillar", "shape": {"kind": "circle", "radius": 0.5}, "position": [1, 2]},
+        {"id": "desk", "shape": {"kind": "box", "width": 2.0, "height": 1.0, "angle_deg": 30.0},
+         "position": [5, 5]},
+        {"id": "ell", "shape": {"kind": "polygon", "points": [[0, 3], [4, 3], [4, 4], [1, 4],
+                                                             [1, 6], [0, 6]]},
+         "position": [1.5, 4.0]},
+    ]
+    fig, ax = plt.subplots()
+    _draw_obstacles(ax, obstacles)
+    circle, desk, ell = ax.patches
+    assert circle.radius == 0.5 and tuple(circle.center) == (1, 2)
+    assert np.allclose(desk.get_xy()[:4], Box(5, 5, 2, 1, 30).corners())
+    assert np.allclose(ell.get_xy()[:6], obstacles[2]["shape"]["points"])
+    plt.close(fig)

@@ -19,9 +19,10 @@ between the disc (or stadium) and the shape. FCL's primitives are convex, so a c
 is split into convex parts (:func:`convex_parts`: ear clipping, then Hertel–Mehlhorn merging of
 the triangles), each its own ``fcl.Convex`` prism; a box is an ``fcl.Box``.
 
-Every query gets fresh ``CollisionRequest``/``CollisionResult`` objects: FCL accumulates into a
-reused result. :class:`Scene` wraps FCL's broad phase (``DynamicAABBTreeCollisionManager``) and
-reports which owners' objects touch, counting the FCL queries it makes.
+Every query gets a fresh ``CollisionResult`` (FCL accumulates into a reused one; a request is
+only read, so it may be shared). :class:`Scene` wraps FCL's broad phase
+(``DynamicAABBTreeCollisionManager``) and reports which owners' objects touch, counting the FCL
+queries it makes.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ Point = tuple[float, float]
 HALF_HEIGHT = 1000.0
 #: Relative tolerance of the polygon checks (a fraction of the polygon's size).
 _REL_EPS = 1e-9
-_Y_TO_X = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # capsule z axis → x
+_SQRT_HALF = math.sqrt(0.5)
 
 
 # -- shapes ---------------------------------------------------------------------------------
@@ -386,13 +387,17 @@ def disc(x: float, y: float, radius: float) -> FclPart:
 
 def swept_disc(a: Sequence[float], b: Sequence[float], radius: float) -> FclPart:
     """The stadium a disc of ``radius`` sweeps from ``a`` to ``b`` (a disc if they coincide)."""
-    dx, dy = float(b[0]) - float(a[0]), float(b[1]) - float(a[1])
+    ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+    dx, dy = bx - ax, by - ay
     length = math.hypot(dx, dy)
     if length < 1e-12:
-        return disc(float(a[0]), float(a[1]), radius)
+        return disc(ax, ay, radius)
     geometry = fcl.Capsule(radius, length)
-    tf = fcl.Transform(_rotation_z(math.atan2(dy, dx)) @ _Y_TO_X,
-                       [(float(a[0]) + float(b[0])) / 2, (float(a[1]) + float(b[1])) / 2, 0.0])
+    # The capsule's axis is z: turn it onto x (a quarter turn about y), then to the heading
+    # (about z); as a quaternion (w, x, y, z), qz(heading)·qy(90°), cheaper than matrices.
+    half = math.atan2(dy, dx) / 2
+    c, s = math.cos(half) * _SQRT_HALF, math.sin(half) * _SQRT_HALF
+    tf = fcl.Transform(np.array([c, -s, c, s]), np.array([(ax + bx) / 2, (ay + by) / 2, 0.0]))
     return FclPart(geometry, fcl.CollisionObject(geometry, tf))
 
 
@@ -453,10 +458,11 @@ class Scene:
         owners = self.owner if other is None else {**other.owner, **self.owner}
         mine = self.owner
 
+        request = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+
         def narrow(o1: Any, o2: Any, _data: Any) -> bool:
             self.queries += 1
             result = fcl.CollisionResult()
-            request = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
             if fcl.collide(o1, o2, request, result) and result.contacts:
                 c = result.contacts[0]
                 a, b = owners[id(c.o1)], owners[id(c.o2)]

@@ -25,6 +25,12 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _plan(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if Path(args.problem).is_dir() or args.problem.endswith((".yaml", ".yml")):
+        from rune_master.plan_scenario import run_plan_scenario
+
+        return run_plan_scenario(args.problem)
     from robot.planner.problem import run_plan_command
 
     return run_plan_command(args.problem)
@@ -128,8 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8470)
     p.set_defaults(func=_logs)
 
-    p = sub.add_parser("plan", help="solve one planning problem (JSON) and print the result")
-    p.add_argument("problem", help="path to a problem JSON file, or - for standard input")
+    p = sub.add_parser("plan", help="solve one planning problem (JSON), or plan every robot of "
+                                    "a scenario offline (FOLDER or .yaml), and print the result")
+    p.add_argument("problem", help="a problem JSON file, - for standard input, or a scenario "
+                                   "folder or file")
     p.set_defaults(func=_plan)
     return parser
 

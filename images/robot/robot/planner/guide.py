@@ -62,27 +62,20 @@ class Guide:
             jump = self._next.ravel()[jump]
         self._ahead = jump
         self._centres = centres
+        self._known, self._known_d = _nearest_known(self.distance_field, self.res)
         self.goal = np.asarray(goal, dtype=float)
 
 
     def _cell(self, pos: Array) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         q = np.rint((np.atleast_2d(pos) - self.origin) / self.res).astype(np.int64)
-        return (np.clip(q[:, 0], 0, self.shape[0] - 1), np.clip(q[:, 1], 0, self.shape[1] - 1))
+        return (np.minimum(np.maximum(q[:, 0], 0), self.shape[0] - 1),
+                np.minimum(np.maximum(q[:, 1], 0), self.shape[1] - 1))
 
     def _known_cells(self, pos: Array) -> tuple[NDArray[np.int64], Array]:
         """Flat index of each position's cell, or of its nearest neighbour with a distance, and
         that distance (inf: the guide knows no way from there)."""
-        i, j = self._cell(pos)
-        best_d = self.distance_field[i, j].copy()
-        best = np.ravel_multi_index((i, j), self.shape)
-        for di, dj in _STEPS:
-            ii = np.clip(i + di, 0, self.shape[0] - 1)
-            jj = np.clip(j + dj, 0, self.shape[1] - 1)
-            d = self.distance_field[ii, jj] + self.res * math.hypot(di, dj)
-            better = d < best_d
-            best_d = np.where(better, d, best_d)
-            best = np.where(better, np.ravel_multi_index((ii, jj), self.shape), best)
-        return best, best_d
+        flat = np.ravel_multi_index(self._cell(pos), self.shape)
+        return self._known.ravel()[flat], self._known_d.ravel()[flat]
 
     def distance(self, pos: Array) -> Array:
         """Length of the guide's way to the goal from each position (straight line where the
@@ -166,6 +159,22 @@ def _wavefront(free: NDArray[np.bool_], goal: tuple, res: float) -> Array:
             break
         d = new
     return d
+
+
+def _nearest_known(d: Array, res: float) -> tuple[NDArray[np.int64], Array]:
+    """For every cell: itself if the guide knows a way from it, else its neighbour that does
+    with the least distance (a free position can round to a blocked cell), and the distance."""
+    nx, ny = d.shape
+    gi, gj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    best = np.ravel_multi_index((gi, gj), d.shape)
+    best_d = d.copy()
+    for di, dj in _STEPS:
+        ii, jj = np.clip(gi + di, 0, nx - 1), np.clip(gj + dj, 0, ny - 1)
+        cand = d[ii, jj] + res * math.hypot(di, dj)
+        better = cand < best_d
+        best_d = np.where(better, cand, best_d)
+        best = np.where(better, np.ravel_multi_index((ii, jj), d.shape), best)
+    return best, best_d
 
 
 def _descent(d: Array, res: float) -> NDArray[np.int64]:

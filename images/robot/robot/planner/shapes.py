@@ -8,9 +8,11 @@ against the shape's prisms (one per convex part). Continuous collision is not us
 contacts with some shapes on these machines).
 
 Broad phase, in numpy over a batch of edges at once: an edge is only handed to FCL for the parts
-whose axis-aligned box *and* bounding circle its swept disc reaches (a long wall's bounding
-circle alone would send every edge nearby to FCL). A :class:`~runespace.shapes.Circle` is
-accepted too, so the closed form and FCL can be tested against each other.
+whose axis-aligned box *and* bounding circle its swept disc reaches, and that no edge normal of
+the part separates from it (the separating-axis test on the part's own axes; conservative, so
+it only ever spares FCL a pair that cannot touch: a robot driving along a wall is not sent to
+FCL at every step). A :class:`~runespace.shapes.Circle` is accepted too, so the closed form and
+FCL can be tested against each other.
 """
 
 from __future__ import annotations
@@ -49,11 +51,13 @@ class StaticShapeSet:
     def __init__(self, shapes: Sequence[StaticShape]) -> None:
         self._parts: list[FclPart] = []
         centres, bounds, lo, hi = [], [], [], []
+        part_corners: list[Array | None] = []
         for shape in shapes:
             parts = fcl_parts(shape)
             corners = _corner_sets(shape, len(parts))
             for part, pts in zip(parts, corners, strict=True):
                 self._parts.append(part)
+                part_corners.append(pts)
                 c = pts.mean(axis=0) if pts is not None else np.array(shape.centre)
                 r = (float(np.max(np.linalg.norm(pts - c, axis=1))) if pts is not None
                      else bounding_circle(shape)[1])
@@ -65,6 +69,17 @@ class StaticShapeSet:
         self._bound = np.array(bounds, dtype=float)
         self._lo = np.array(lo, dtype=float).reshape(-1, 2)
         self._hi = np.array(hi, dtype=float).reshape(-1, 2)
+        # Separating axes: every part's edge normals, padded with zero normals (which never
+        # separate: 0 lies in every span), and the part's extent along each.
+        axes = [np.zeros((0, 2)) if pts is None else _edge_normals(pts) for pts in part_corners]
+        width = max((len(a) for a in axes), default=0)
+        self._normals = np.zeros((len(axes), width, 2))
+        self._span = np.zeros((len(axes), width, 2))
+        for k, (a, pts) in enumerate(zip(axes, part_corners, strict=True)):
+            if pts is not None and len(a):
+                proj = pts @ a.T  # (vertices, axes)
+                self._normals[k, : len(a)] = a
+                self._span[k, : len(a)] = np.column_stack([proj.min(axis=0), proj.max(axis=0)])
 
     @property
     def bounding_circles(self) -> tuple[Array, Array]:
@@ -97,14 +112,28 @@ class StaticShapeSet:
             s = np.where(uu[:, None] > 0, np.einsum("esk,ek->es", rel, u) / uu[:, None], 0.0)
         closest = rel - np.clip(s, 0.0, 1.0)[:, :, None] * u[:, None, :]
         near &= np.linalg.norm(closest, axis=2) <= self._bound[None, :] + radius
+        if self._normals.shape[1] and near.any():
+            s0 = np.einsum("ej,paj->epa", p0, self._normals)
+            s1 = np.einsum("ej,paj->epa", p1, self._normals)
+            apart = ((np.maximum(s0, s1) + radius < self._span[None, :, :, 0])
+                     | (np.minimum(s0, s1) - radius > self._span[None, :, :, 1]))
+            near &= ~apart.any(axis=2)
+        request = fcl.CollisionRequest()  # read only; a result accumulates, so it is fresh
         for e in np.flatnonzero(near.any(axis=1)):
             swept = swept_disc(p0[e], p1[e], radius)
             for k in np.flatnonzero(near[e]):
-                request, result = fcl.CollisionRequest(), fcl.CollisionResult()
-                if fcl.collide(swept.obj, self._parts[k].obj, request, result):
+                if fcl.collide(swept.obj, self._parts[k].obj, request, fcl.CollisionResult()):
                     hit[e] = True
                     break
         return hit
+
+
+def _edge_normals(pts: Array) -> Array:
+    """Unit normals of a convex polygon's edges."""
+    d = np.roll(pts, -1, axis=0) - pts
+    n = np.column_stack([d[:, 1], -d[:, 0]])
+    length = np.linalg.norm(n, axis=1)
+    return n[length > 1e-12] / length[length > 1e-12, None]
 
 
 def _corner_sets(shape: StaticShape, n_parts: int) -> list[Array | None]:

@@ -1,0 +1,124 @@
+"""``rune plan FOLDER``: plan every robot of a scenario offline (no Docker), to check feasibility.
+
+Prioritized planning as the robots do it (section 3.2.4), but with full knowledge: robots plan
+in order of priority, highest first, each knowing every obstacle of the scenario (discs, boxes,
+polygons; moving ones by their routes) and the trajectories of all higher-priority robots. It
+answers "can every robot reach its goal, and how soon?" before a run; a real run knows less (the
+visual sensor and the radio reveal the world step by step), so it can only take longer.
+
+Each robot's budget is the scenario's planner ``t`` in CPU time, as the robots count it. A robot
+that finds no path does what the robots do: it waits where it is for ``retry_steps`` steps and
+plans again from there (the higher-priority robots have moved on meanwhile), up to ``attempts``
+times in all. Prints one line per robot and a last, machine-readable line::
+
+    plan: scenario=<name> robots=<n> found=<k> arrival_over_ideal_max=<x> plan_ms_max=<y>
+
+Exit status 0 when every robot found a path, 1 otherwise (or when the scenario is invalid).
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mapmanager.world import ObstacleMotion
+from robot.planner import Disc, MovingDisc, PlannerParams, PlanningProblem, Trajectory, plan
+from rune_master.definitions import DefinitionError, load_scenario
+from rune_master.definitions.scenario_model import Circle, Scenario
+from runespace import shapes
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    id: str
+    priority: int
+    found: bool
+    arrival_s: float | None
+    ideal_s: float
+    plan_ms: float
+    attempts: int = 1
+    reason: str = ""
+
+
+def _obstacles(scenario: Scenario) -> tuple[list[Disc], list[MovingDisc], list[shapes.Shape]]:
+    discs, moving, bodies = [], [], []
+    for ob in scenario.obstacles:
+        if not isinstance(ob.shape, Circle):
+            bodies.append(ob.geometry())
+        elif ob.motion is None:
+            discs.append(Disc(ob.position[0], ob.position[1], ob.shape.radius))
+        else:
+            m = ob.motion
+            motion = ObstacleMotion(np.asarray(ob.position, float),
+                                    np.asarray(m.waypoints, float).reshape(-1, 2), m.speed,
+                                    m.loop)
+            route = motion.trajectory_from(0.0, scenario.time_limit_s)
+            moving.append(MovingDisc(ob.shape.radius, Trajectory(route)))
+    return discs, moving, bodies
+
+
+def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
+                  ) -> list[RobotPlan]:
+    """Every robot's plan, highest priority first (see the module's docstring)."""
+    p = scenario.planner
+    params = PlannerParams(K=p.k, d_min=p.d_min, D_max=p.d_max, l=p.l, t=p.t,
+                           algorithm=p.algorithm)
+    discs, moving, bodies = _obstacles(scenario)
+    leaves = scenario.on_arrival == "leave"
+    hold = 0.0 if leaves else None
+    out = []
+    for rb in sorted(scenario.robots, key=lambda r: -r.priority):
+        rng = np.random.default_rng([scenario.seed, zlib.crc32(rb.id.encode())])
+        spent = 0.0
+        for attempt in range(1, attempts + 1):
+            t0 = (attempt - 1) * retry_steps * scenario.step_s
+            problem = PlanningProblem(source=rb.source, destination=rb.destination,
+                                      radius=rb.radius, vmax=rb.max_velocity, t0=t0,
+                                      static=tuple(discs), moving=tuple(moving),
+                                      shapes=tuple(bodies), hold_after_arrival=hold,
+                                      params=params)
+            result = plan(problem, rng, clock=time.thread_time)
+            spent += result.plan_ms
+            if result.found:
+                break
+        ideal = float(np.hypot(*np.subtract(rb.destination, rb.source))) / rb.max_velocity
+        out.append(RobotPlan(rb.id, rb.priority, result.found, result.arrival_time, ideal,
+                             spent, attempt, result.reason))
+        if result.trajectory is not None:  # standing at the source until it found its way
+            waited = np.vstack([[0.0, *rb.source], result.trajectory.waypoints])
+            trajectory = Trajectory(waited if t0 > 0 else result.trajectory.waypoints)
+            moving.append(MovingDisc(rb.radius, trajectory, leaves_on_arrival=leaves))
+        else:  # it waits where it is
+            moving.append(MovingDisc(rb.radius, Trajectory.stationary(0.0, *rb.source)))
+    return out
+
+
+def run_plan_scenario(path: str) -> int:
+    """The ``rune plan FOLDER|scenario.yaml`` command."""
+    target = Path(path)
+    file = target / "scenario.yaml" if target.is_dir() else target
+    try:
+        scenario = load_scenario(file)
+    except DefinitionError as e:
+        print(e)
+        return 1
+    plans = plan_scenario(scenario)
+    for r in plans:
+        if r.found and r.arrival_s is not None:
+            tries = f" ({r.attempts} attempts)" if r.attempts > 1 else ""
+            print(f"{r.id} (priority {r.priority}): arrives at {r.arrival_s:.1f} s, ideal "
+                  f"{r.ideal_s:.1f} s (x{r.arrival_s / r.ideal_s:.2f}), planned in "
+                  f"{r.plan_ms:.0f} ms{tries}")
+        else:
+            print(f"{r.id} (priority {r.priority}): no path in {r.attempts} attempts "
+                  f"({r.reason}), {r.plan_ms:.0f} ms")
+    found = [r for r in plans if r.found and r.arrival_s is not None]
+    ratio = max((r.arrival_s / r.ideal_s for r in found if r.arrival_s), default=float("nan"))
+    print(f"plan: scenario={scenario.name} robots={len(plans)} found={len(found)} "
+          f"arrival_over_ideal_max={ratio:.3f} "
+          f"plan_ms_max={max((r.plan_ms for r in plans), default=0.0):.1f}")
+    return 0 if len(found) == len(plans) else 1
