@@ -80,6 +80,11 @@ qomet-check: $(STAMP)
 bench-barrier: images
 	$(PY) tests/bench/bench_barrier.py
 
+# The Map Manager's collision check and visual sensor per step (scenario 5 and the office).
+.PHONY: bench-world
+bench-world: $(STAMP)
+	$(PY) tests/bench/bench_world.py
+
 # Resolve the dependencies of pyproject.toml afresh and pin them (review the diff, then commit).
 lock:
 	rm -rf .cache/lock-venv && $(PYTHON) -m venv .cache/lock-venv

@@ -376,9 +376,12 @@ class World:
         discs = obs.discs
         if len(discs) and self.exact_circles:
             gap[:, discs] = d[:, discs] - obs.radius[None, discs]
+        fcl_discs = len(discs) > 0 and not self.exact_circles
+        if not (fcl_discs or obs.bodies) or not looking.any():
+            return self._sighted(gap, d, looking)
         probes = Scene([(int(i), shapes.disc(*self.position[i], self.visual_range))
                         for i in np.flatnonzero(looking)])
-        if len(discs) and not self.exact_circles:
+        if fcl_discs:
             circles = Scene([(n + int(j), shapes.disc(*centres[j], obs.radius[j])) for j in discs])
             for i, o in probes.touching(circles):
                 gap[i, o - n] = d[i, o - n] - obs.radius[o - n]
@@ -390,6 +393,9 @@ class World:
                     gap[i, j] = shapes.point_gap(obs.bodies[j], self.position[i], self._parts[j])
                     self.fcl_queries["sense"] += len(self._parts[j])
         self.fcl_queries["sense"] += probes.queries
+        return self._sighted(gap, d, looking)
+
+    def _sighted(self, gap: Array, d: Array, looking: NDArray[np.bool_]) -> list[Sighting]:
         new = (gap <= self.visual_range) & ~self.seen & looking[:, None]
         self.seen |= new
         return [Sighting(int(r), int(o), float(d[r, o]), float(gap[r, o]))

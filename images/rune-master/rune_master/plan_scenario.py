@@ -42,6 +42,7 @@ class RobotPlan:
     plan_ms: float
     attempts: int = 1
     reason: str = ""
+    trajectory: Trajectory | None = None  # from t = 0, waiting at the source included
 
 
 def _obstacles(scenario: Scenario) -> tuple[list[Disc], list[MovingDisc], list[shapes.Shape]]:
@@ -86,14 +87,15 @@ def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
             if result.found:
                 break
         ideal = float(np.hypot(*np.subtract(rb.destination, rb.source))) / rb.max_velocity
-        out.append(RobotPlan(rb.id, rb.priority, result.found, result.arrival_time, ideal,
-                             spent, attempt, result.reason))
         if result.trajectory is not None:  # standing at the source until it found its way
             waited = np.vstack([[0.0, *rb.source], result.trajectory.waypoints])
             trajectory = Trajectory(waited if t0 > 0 else result.trajectory.waypoints)
             moving.append(MovingDisc(rb.radius, trajectory, leaves_on_arrival=leaves))
         else:  # it waits where it is
+            trajectory = None
             moving.append(MovingDisc(rb.radius, Trajectory.stationary(0.0, *rb.source)))
+        out.append(RobotPlan(rb.id, rb.priority, result.found, result.arrival_time, ideal,
+                             spent, attempt, result.reason, trajectory))
     return out
 
 
