@@ -1,15 +1,19 @@
-"""The thesis' scenarios 1 and 2 end to end, as ``rune run`` runs them, checked on summary.json.
+"""The thesis' scenarios 1 and 2, and the office, end to end as ``rune run`` runs them, checked
+on summary.json.
 
 Real containers, the real master, shaper and spaces, in fast mode (the step clock does not wait
 for wall time, so a 115 s crossing takes seconds). What the thesis reports for these two runs
 (section 6.2.1) is what is asserted: scenario 1's robot sees the obstacle with its 10 m visual
 sensor near (−8, 8) and goes round it; scenario 2's robots sense each other and the lower
-priority rb01 re-plans; every robot arrives and nothing collides.
+priority rb01 re-plans; every robot arrives and nothing collides. The office (walls, desks, a
+concave counter and a pillar as boxes and polygons) is crossed by ten robots through its
+doorways, two of them through the narrow one in opposite directions, without touching a wall.
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 from pathlib import Path
@@ -70,3 +74,33 @@ def test_scenario2_lower_priority_robot_gives_way(repo_root, tmp_path, monkeypat
     assert robots["rb01"]["replans"] >= 1
     assert {d["robot"] for d in s["neighbour_detections"]} == {"rb01", "rb02"}
     assert (Path(s["folder"]) / "link_rb01_rb02.png").exists()
+
+
+def _crossings(steps: list[dict], y: float) -> list[tuple[float, float]]:
+    """(x where it crossed, +1 northward / -1 southward) for each time a path crosses y."""
+    pts = [e["position"] for e in steps]
+    out = []
+    for (x0, y0), (x1, y1) in itertools.pairwise(pts):
+        if (y0 - y) * (y1 - y) < 0:
+            f = (y - y0) / (y1 - y0)
+            out.append((x0 + f * (x1 - x0), 1.0 if y1 > y0 else -1.0))
+    return out
+
+
+def test_office_every_robot_crosses_through_the_doorways_without_touching_a_wall(
+        repo_root, tmp_path, monkeypatch, docker_client, robot_image, root_user) -> None:
+    from rune_master.results.files import load_run
+
+    s = _run(repo_root, tmp_path, monkeypatch, "office")
+    _every_robot_arrived_unharmed(s)
+    assert (Path(s["folder"]) / "summary.json").exists()
+    assert (Path(s["folder"]) / "trajectories.png").stat().st_size > 10_000
+    walls = {d["obstacle"] for d in s["detections"] if d["obstacle"].startswith("wall")}
+    assert walls and all(d["gap"] <= VISUAL_RANGE_M for d in s["detections"])
+    files = load_run(Path(s["folder"]))
+    steps = {rid: [e for e in log if e.get("event") == "step"] for rid, log in files.robots.items()}
+    # rb02 leaves N2 and rb03 enters it through the narrow doorway (x 13.8-16.2 at y = 16).
+    out = [c for c in _crossings(steps["rb02"], 16.0) if c[1] < 0]
+    into = [c for c in _crossings(steps["rb03"], 16.0) if c[1] > 0]
+    assert out and into
+    assert all(13.8 + 1.0 - 0.05 <= x <= 16.2 - 1.0 + 0.05 for x, _ in out + into)  # 0.2 m slack
