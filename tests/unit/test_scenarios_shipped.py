@@ -114,8 +114,9 @@ def test_readme_example_is_a_valid_scenario(tmp_path: Path) -> None:
     text = (SCENARIOS / "README.md").read_text()
     example = text.split("```yaml\n", 1)[1].split("```", 1)[0]
     s = load_scenario_text(example)
-    assert len(s.robots) == 102 and len(s.obstacles) == 42
+    assert len(s.robots) == 102 and len(s.obstacles) == 44
     assert s.obstacles[1].motion is not None
+    assert [o.shape.kind for o in s.obstacles[2:4]] == ["box", "polygon"]
 
 
 def load_scenario_text(text: str):
