@@ -1,8 +1,9 @@
 """The run's figures as PNG, drawn like the thesis' chapters 6 and 7.
 
 * ``trajectories.png`` — every robot's path with obstacles to scale (Figures 6.2–6.7; discs,
-  rotated boxes and polygons as they are): equal aspect, sources ``o``, destinations ``*``, first obstacle sightings ``^``, robot ids at their
-  sources (up to :data:`LABEL_MAX` robots), moving obstacles' routes dashed;
+  rotated boxes and polygons as they are): equal aspect, sources ``o``, destinations ``*``,
+  first obstacle sightings ``^``, robot ids at their sources (up to :data:`LABEL_MAX` robots),
+  moving obstacles' routes dashed;
 * ``time_to_goal.png`` — time from source to destination against the ideal straight line at
   top speed, per robot (Figure 7.1; with several runs, one bar group per run and the ideal);
 * ``waiting_turns.png`` — waiting time and number of turns per robot (Figures 7.2 and 7.3);
