@@ -1,7 +1,7 @@
 """Barrier round trip with 111 spaces as real processes: ``make bench-barrier``.
 
-The master side is the project's own: :class:`StepBarrier` behind the space endpoint's WebSocket
-route (``rune_master.api.space_app``), served by uvicorn on 127.0.0.1. Each space is a separate
+The master side is the project's own: :class:`StepBarrier` behind the space endpoint
+(:mod:`rune_master.space_endpoint`) on 127.0.0.1. Each space is a separate
 process running :class:`runespace.barrier.BarrierClient`, arriving at every barrier with no work
 in between (as fast as possible mode). One round is the time from the release of barrier k to
 the moment every space has arrived at barrier k+1: what the barrier itself costs per step.
@@ -20,10 +20,10 @@ import sys
 import time
 
 import numpy as np
-import uvicorn
+import uvloop
 
-from rune_master.api import space_app
 from rune_master.barrier import StepBarrier
+from rune_master.space_endpoint import SpaceEndpoint
 from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity
 
 
@@ -40,26 +40,20 @@ class _Run:
         return next((n for n, t in self.tokens.items() if t == token), None)
 
 
-class _Testbed:
-    def __init__(self, run: _Run) -> None:
-        self.run = run
-
-    def space_of_token(self, token: str):
-        space = self.run.space_of_token(token)
-        return (self.run, space) if space else None
-
-
-def space_process(url: str, name: str, start: mp.Barrier) -> None:
+def space_process(url: str, name: str, start: mp.Barrier, cpu_us: mp.Value) -> None:
     me = SpaceIdentity(url, name, f"token-{name}")
     with BarrierClient(me) as client:
         start.wait(timeout=300)
         k = 0
+        cpu0 = time.process_time()
         try:
             while True:
                 client.arrive(k)
                 k += 1
         except ExperimentStopped:
             pass
+        with cpu_us.get_lock():
+            cpu_us.value += (time.process_time() - cpu0) / max(1, k) * 1e6
 
 
 async def master(run: _Run, steps: int, port: int, ready: asyncio.Event) -> list[float]:
@@ -88,26 +82,39 @@ async def bench(spaces: int, steps: int) -> list[float]:
     names = [f"s{i:03d}" for i in range(spaces)]
     run = _Run(names)
     port = free_port()
-    config = uvicorn.Config(space_app(_Testbed(run)), host="127.0.0.1", port=port,
-                            log_level="warning", lifespan="off", ws_ping_interval=None)
-    server = uvicorn.Server(config)
-    serving = asyncio.create_task(server.serve())
-    while not server.started:
-        await asyncio.sleep(0.01)
-    ctx = mp.get_context("fork")  # the children share the parent's imports: quick to start
+
+    def lookup(token: str) -> tuple[_Run, str] | None:
+        space = run.space_of_token(token)
+        return (run, space) if space else None
+
+    server = await SpaceEndpoint(lookup).serve("127.0.0.1", port)
+    # Not fork: a child forked here inherits the server's sockets (so a closed connection never
+    # ends) and its event loop. The fork server starts clean and forks the spaces from there.
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["runespace.barrier"])
     start = ctx.Barrier(spaces + 1)
-    procs = [ctx.Process(target=space_process, args=(f"http://127.0.0.1:{port}", n, start),
-                         daemon=True) for n in names]
+    cpu_us = ctx.Value("d", 0.0)
+    procs = [ctx.Process(target=space_process,
+                         args=(f"http://127.0.0.1:{port}", n, start, cpu_us), daemon=True)
+             for n in names]
     for p in procs:
         p.start()
     everyone_connected = asyncio.Event()
     await asyncio.to_thread(start.wait, 300)
     everyone_connected.set()
+    cpu0 = time.process_time()
     rounds = await master(run, steps, port, everyone_connected)
-    for p in procs:
-        p.join(10)
-    server.should_exit = True
-    await serving
+    cpu_ms = (time.process_time() - cpu0) / max(1, len(rounds)) * 1e3
+    print(f"# the master's CPU per round: {cpu_ms:.2f} ms")
+
+    def join_all() -> None:  # off the loop: the spaces' Stop messages are sent from it
+        for p in procs:
+            p.join(10)
+
+    await asyncio.to_thread(join_all)
+    print(f"# the spaces' CPU per round, all together: {cpu_us.value / 1e3:.2f} ms")
+    server.close()
+    await server.wait_closed()
     return rounds
 
 
@@ -116,7 +123,8 @@ def main() -> int:
     ap.add_argument("--spaces", type=int, default=111)
     ap.add_argument("--steps", type=int, default=400)
     args = ap.parse_args()
-    rounds = np.array(asyncio.run(bench(args.spaces, args.steps))) * 1e3
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:  # as the master runs
+        rounds = np.array(runner.run(bench(args.spaces, args.steps))) * 1e3
     print(f"# {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; rounds after the first:"
           f" mean {rounds.mean():.2f} ms, max {rounds.max():.2f} ms")
     print(f"barrier: spaces={args.spaces} steps={len(rounds)} "

@@ -10,7 +10,7 @@ import httpx
 import pytest
 import uvicorn
 
-from rune_master.api import control_app, space_app
+from rune_master.api import control_app
 from rune_master.runtime import DockerRuntime
 from rune_master.testbed import Testbed
 
@@ -22,7 +22,7 @@ def master(docker_client, robot_image, image_tag, tmp_path, root_user
            ) -> Iterator[tuple[httpx.Client, Testbed, object]]:
     """(client with the token, the testbed, tmp_path); every labelled resource goes after."""
     testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "compose",
-                      tmp_path / "logs", space_app)
+                      tmp_path / "logs")
     config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
                             log_level="warning", ws="websockets")
     server = uvicorn.Server(config)

@@ -16,7 +16,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from rune_master.api import control_app, space_app
+from rune_master.api import control_app
 from rune_master.runtime import DockerRuntime
 from rune_master.testbed import Testbed
 
@@ -29,7 +29,7 @@ def _app():
     import docker
 
     testbed = Testbed(DockerRuntime(docker.from_env()), "0.1.0", "/tmp/rune-fuzz/compose",
-                      "/tmp/rune-fuzz/logs", space_app)
+                      "/tmp/rune-fuzz/logs")
     return control_app(testbed, TOKEN)
 
 

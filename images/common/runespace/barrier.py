@@ -7,11 +7,18 @@ name) and ``RUNE_SPACE_TOKEN`` (its own token; the master refuses a space withou
 
 from __future__ import annotations
 
+import contextlib
 import os
+import socket
+from collections import deque
 from dataclasses import dataclass
 
 import httpx
-from websockets.sync.client import ClientConnection, connect
+from websockets.client import ClientProtocol
+from websockets.frames import DATA_OPCODES, Frame
+from websockets.http11 import Response
+from websockets.protocol import State
+from websockets.uri import parse_uri
 
 from runespace.protocol import Arrive, Release, Report, SpaceConfig, Stop, to_space
 
@@ -48,19 +55,38 @@ def fetch_config(me: SpaceIdentity, timeout_s: float = 10.0) -> SpaceConfig:
 
 
 class BarrierClient:
-    """Arrive at barrier k and wait for its release, over one persistent connection."""
+    """Arrive at barrier k and wait for its release, over one persistent WebSocket.
+
+    The socket is driven from the calling thread through the ``websockets`` library's Sans-I/O
+    protocol: one ``send`` and one blocking ``recv`` per step. (Its threaded sync client wakes a
+    reader thread and then the caller for every message; with 100+ spaces on two cores those
+    wake-ups were most of a barrier round.)
+    """
 
     def __init__(self, me: SpaceIdentity, open_timeout_s: float = 30.0) -> None:
         ws_url = "ws" + me.master_url.removeprefix("http") + "/v1/spaces/barrier"
-        self._ws: ClientConnection = connect(ws_url, additional_headers=me.headers,
-                                             open_timeout=open_timeout_s, compression=None,
-                                             ping_interval=None,
-                                             max_size=2**24)
+        uri = parse_uri(ws_url)
+        self._protocol = ClientProtocol(uri, max_size=2**24)
+        self._events: deque[Response | Frame] = deque()
+        self._sock = socket.create_connection((uri.host, uri.port), timeout=open_timeout_s)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        request = self._protocol.connect()
+        request.headers.update(me.headers)
+        self._protocol.send_request(request)
+        self._flush()
+        while not isinstance(self._next_event(), Response):
+            pass
+        if self._protocol.handshake_exc is not None:
+            self._sock.close()
+            raise ConnectionError(f"the master refused the barrier channel of {me.space}: "
+                                  f"{self._protocol.handshake_exc}")
+        self._sock.settimeout(None)  # a step may take as long as the master needs
 
     def arrive(self, step: int, report: Report | None = None) -> Release:
         """Block until the master releases barrier ``step``; raise when it stops us instead."""
-        self._ws.send(Arrive(step=step, report=report).model_dump_json())
-        reply = to_space.validate_json(self._ws.recv())
+        self._protocol.send_text(Arrive(step=step, report=report).model_dump_json().encode())
+        self._flush()
+        reply = to_space.validate_json(self._next_message())
         if isinstance(reply, Stop):
             raise ExperimentStopped(reply.reason)
         if reply.step != step:
@@ -68,10 +94,46 @@ class BarrierClient:
         return reply
 
     def close(self) -> None:
-        self._ws.close()
+        if self._protocol.state is State.OPEN:
+            self._protocol.send_close()
+            self._flush()
+        self._sock.close()
 
     def __enter__(self) -> BarrierClient:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    # -- the socket under the protocol ------------------------------------------------------
+    def _flush(self) -> None:
+        for data in self._protocol.data_to_send():
+            if data:
+                self._sock.sendall(data)
+            else:  # the protocol asks for the TCP connection to be half-closed
+                with contextlib.suppress(OSError):  # the master may have closed it already
+                    self._sock.shutdown(socket.SHUT_WR)
+
+    def _next_event(self) -> Response | Frame:
+        while not self._events:
+            data = self._sock.recv(1 << 16)
+            if data:
+                self._protocol.receive_data(data)
+            else:
+                self._protocol.receive_eof()
+            self._flush()  # a close frame or a pong the protocol answers by itself
+            self._events.extend(self._protocol.events_received())
+            if not self._events and (not data or self._protocol.state is State.CLOSED):
+                raise ConnectionError("the master closed the barrier channel: "
+                                      f"{self._protocol.close_exc}")
+        return self._events.popleft()
+
+    def _next_message(self) -> bytes:
+        parts: list[bytes] = []
+        while True:
+            frame = self._next_event()
+            if not isinstance(frame, Frame) or frame.opcode not in DATA_OPCODES:
+                continue  # pings and the like; the protocol answered them
+            parts.append(frame.data)
+            if frame.fin:
+                return b"".join(parts)

@@ -1,4 +1,4 @@
-"""Start-up and last words of a space process, the same for the Map Manager and the robots.
+"""Start-up, step loop and last words of a space process, the same for every kind of space.
 
 A space starts as soon as its container does, often before the master's space endpoint answers
 on a hundred-container bring-up; so fetching the configuration is retried on connection errors
@@ -15,9 +15,9 @@ from collections.abc import Callable
 
 import httpx
 
-from runespace.barrier import SpaceIdentity, fetch_config
+from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
 from runespace.logs import JsonlLog
-from runespace.protocol import SpaceConfig
+from runespace.protocol import Release, Report, SpaceConfig
 
 
 def config_with_retries(me: SpaceIdentity, deadline_s: float = 600.0,
@@ -43,3 +43,28 @@ def log_crash(log: JsonlLog, where: str) -> None:
     log.write("crashed", where=where, error=f"{kind.__name__ if kind else '?'}: {value}",
               traceback=traceback.format_exc(limit=8))
     log.flush()
+
+
+def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
+              step: Callable[[Release], Report | None],
+              last_words: Callable[[], dict] = dict) -> int:
+    """Take part in every step until the master stops the run; returns the last barrier.
+
+    Arrive at barrier 0 with ``first``, then at barrier k+1 with what ``step`` made of the
+    release of k. The Stop is logged with ``last_words()``; a crash is logged with its
+    traceback and raised.
+    """
+    k = 0
+    try:
+        with BarrierClient(me) as barrier:
+            report = first
+            while True:
+                report = step(barrier.arrive(k, report))
+                k += 1
+    except ExperimentStopped as stop:
+        log.write("stopped", step=k, why=str(stop), **last_words())
+        print(f"{me.space}: stopped at barrier {k}: {stop}", file=sys.stderr)
+    except Exception:
+        log_crash(log, f"step {k}")
+        raise
+    return k

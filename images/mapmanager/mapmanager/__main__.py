@@ -10,10 +10,10 @@ import sys
 
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
-from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity
+from runespace.barrier import SpaceIdentity
 from runespace.logs import JsonlLog
 from runespace.messages import MANAGEMENT_PORT
-from runespace.startup import config_with_retries, log_crash
+from runespace.startup import config_with_retries, log_crash, run_steps
 
 CONNECT_TIMEOUT_S = 120.0
 
@@ -25,24 +25,17 @@ def main() -> int:
     own = next(a for a in config.directory if a.name == config.space)
     server = ManagementServer(own.management_ip, MANAGEMENT_PORT,
                               robot_settings(config.scenario), log.write)
-    k = 0
     try:
-        missing = server.accept_all(CONNECT_TIMEOUT_S)
-        log.write("initialised", robots=sorted(server.robots), missing=missing)
-        log.flush()
-        space = MapManagerSpace(config, server, log)
-        with BarrierClient(me) as barrier:
-            report = space.report()
-            while True:
-                release = barrier.arrive(k, report)
-                report = space.step(release)
-                k += 1
-    except ExperimentStopped as stop:
-        log.write("stopped", step=k, why=str(stop), collisions=space.world.collisions)
-        print(f"map manager: stopped at barrier {k}: {stop}", file=sys.stderr)
-    except Exception:
-        log_crash(log, f"step {k}")
-        raise
+        try:
+            missing = server.accept_all(CONNECT_TIMEOUT_S)
+            log.write("initialised", robots=sorted(server.robots), missing=missing)
+            log.flush()
+            space = MapManagerSpace(config, server, log)
+        except Exception:
+            log_crash(log, "initialise")
+            raise
+        run_steps(me, log, space.report(), space.step,
+                  last_words=lambda: {"collisions": space.world.collisions})
     finally:
         server.close()
         log.close()

@@ -3,9 +3,8 @@
 * The **control API** (``control_app``): for the researcher. Bound to 127.0.0.1 by default; every
   call needs ``Authorization: Bearer <token>`` (``RUNE_TOKEN``, or the token file ``rune serve``
   writes for the CLI). OpenAPI at ``/docs``.
-* The **space endpoint** (``space_app``): for the spaces only, bound to an experiment's
-  management network; each space presents its own token. It serves a space's configuration and
-  the WebSocket barrier (:mod:`runespace.protocol`).
+* The **space endpoint** (:mod:`rune_master.space_endpoint`): for the spaces only, bound to an
+  experiment's management network; each space presents its own token.
 """
 
 from __future__ import annotations
@@ -17,10 +16,9 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import ValidationError
 
 from rune_master.api_models import (
     ExperimentCreate,
@@ -34,7 +32,6 @@ from rune_master.api_models import (
 from rune_master.definitions import DefinitionError
 from rune_master.run import ExperimentRun, InvalidState
 from rune_master.testbed import Testbed, UnknownExperiment
-from runespace.protocol import Arrive, SpaceConfig
 
 bearer = HTTPBearer(auto_error=False)
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
@@ -189,45 +186,3 @@ def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
         data = await asyncio.to_thread(testbed.get(exp_id).logs_tarball)
         return Response(data, media_type="application/gzip",
                         headers={"Content-Disposition": f'attachment; filename="{exp_id}.tar.gz"'})
-
-
-def space_app(testbed: Testbed) -> FastAPI:
-    app = FastAPI(title="rune master: space endpoint", docs_url=None, redoc_url=None)
-
-    def who(authorization: str | None) -> tuple[ExperimentRun, str]:
-        token = (authorization or "").removeprefix("Bearer ").strip()
-        found = testbed.space_of_token(token) if token else None
-        if found is None:
-            raise HTTPException(401, "unknown space token")
-        return found
-
-    @app.get("/v1/spaces/self", response_model=SpaceConfig)
-    async def config(request: Request) -> SpaceConfig:
-        run, space = who(request.headers.get("authorization"))
-        await run.ready.wait()  # the directory is complete once every space is up
-        return run.config_for(space)
-
-    @app.websocket("/v1/spaces/barrier")
-    async def barrier(ws: WebSocket) -> None:
-        try:
-            run, space = who(ws.headers.get("authorization"))
-        except HTTPException:
-            await ws.close(code=4401)
-            return
-        await ws.accept()
-        try:
-            while True:
-                try:
-                    arrive = Arrive.model_validate_json(await ws.receive_text())
-                except ValidationError as e:
-                    await ws.close(code=4400, reason=str(e)[:120])
-                    run.barrier.disconnect(space, "sent a malformed arrival")
-                    return
-                reply = await run.barrier.arrive(space, arrive.step, arrive.report)
-                await ws.send_text(reply.model_dump_json())
-                if reply.type == "stop":
-                    return
-        except WebSocketDisconnect:
-            run.barrier.disconnect(space)
-
-    return app

@@ -1,33 +1,47 @@
 """The step barrier, master side: barrier k is passed when every live space has arrived.
 
-RUNE's time synchronisation, in one asyncio object with no I/O of its own (the WebSocket
-endpoint feeds it, the step engine drives it):
+RUNE's time synchronisation, in one object with no I/O of its own (the space endpoint feeds it,
+the step engine drives it):
 
-* a space calls :meth:`StepBarrier.arrive` with step k and its report, and waits for the
-  release of k (or a Stop);
+* a space arrives at step k with its report (:meth:`StepBarrier.arrive_nowait`, given a callback
+  for the reply, or :meth:`StepBarrier.arrive`, which awaits it);
 * the engine calls :meth:`gather` for k: it returns the reports once every live space arrived,
   or at the timeout, when each missing space is declared failed and the run goes on without it;
-* the engine calls :meth:`release` for k with the emulated time t_k.
+* the engine calls :meth:`release` for k with the emulated time t_k: every waiting space gets
+  its reply at once, encoded once for all of them.
 
 A space that disconnects is failed at once; one that arrives after being failed is told to stop.
+Replies are callbacks rather than a future per space because a round with 100+ spaces must cost
+the master well under a millisecond of bookkeeping (``make bench-barrier``).
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
 from runespace.protocol import Release, Report, Stop
 
 
-@dataclass(frozen=True)
-class Released:
-    everyone: Release | Stop
-    special: dict[str, Release]
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """A message to a space with its wire text, encoded once however many spaces get it."""
 
-    def of(self, space: str) -> Release | Stop:
-        return self.special.get(space, self.everyone)
+    message: Release | Stop
+    data: bytes  # the message's JSON, UTF-8
+
+    @classmethod
+    def of(cls, message: Release | Stop) -> Frame:
+        return cls(message, message.model_dump_json().encode())
+
+    @property
+    def stop(self) -> bool:
+        return isinstance(self.message, Stop)
+
+
+#: How a waiting space is answered; called once, from the event loop.
+Reply = Callable[[Frame], None]
 
 
 @dataclass(frozen=True)
@@ -42,21 +56,34 @@ class StepBarrier:
         self.live: set[str] = set(spaces)
         self.failed: dict[str, str] = {}
         self._arrivals: dict[int, dict[str, Report | None]] = {}
-        self._releases: dict[int, asyncio.Future[Released]] = {}
+        self._waiting: dict[int, dict[str, Reply]] = {}
         self._changed = asyncio.Event()
-        self._stopped: Stop | None = None
+        self._gathering: int | None = None  # the step gather() waits for
+        self._stopped: Frame | None = None
 
     # -- the spaces' side -------------------------------------------------------------------
-    async def arrive(self, space: str, step: int, report: Report | None) -> Release | Stop:
+    def arrive_nowait(self, space: str, step: int, report: Report | None, reply: Reply) -> None:
+        """Record ``space`` at barrier ``step``; ``reply`` gets the release (or a Stop)."""
         if self._stopped is not None:
-            return self._stopped
+            reply(self._stopped)
+            return
         if space not in self.live:
             why = self.failed.get(space, "not a space of this experiment")
-            return Stop(reason=f"space {space} is out of the run: {why}")
-        self._arrivals.setdefault(step, {})[space] = report
-        self._changed.set()
-        released = await asyncio.shield(self._release_future(step))
-        return released.of(space)
+            reply(Frame.of(Stop(reason=f"space {space} is out of the run: {why}")))
+            return
+        arrived = self._arrivals.setdefault(step, {})
+        arrived[space] = report
+        self._waiting.setdefault(step, {})[space] = reply
+        if self._gathering == step and len(arrived) >= len(self.live) \
+                and self.live <= arrived.keys():
+            self._changed.set()  # wake the engine once, when the last one is in
+
+    async def arrive(self, space: str, step: int, report: Report | None) -> Release | Stop:
+        """:meth:`arrive_nowait` for a space that lives in the master's own event loop."""
+        replied: asyncio.Future[Frame] = asyncio.get_running_loop().create_future()
+        self.arrive_nowait(space, step, report,
+                           lambda frame: replied.done() or replied.set_result(frame))
+        return (await replied).message
 
     def disconnect(self, space: str, why: str = "connection closed") -> None:
         if space in self.live:
@@ -68,6 +95,7 @@ class StepBarrier:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         failed_before = set(self.failed)
+        self._gathering = step
         while not self.live <= self._arrivals.get(step, {}).keys():
             remaining = deadline - loop.time()
             if remaining <= 0:
@@ -79,6 +107,7 @@ class StepBarrier:
                 await asyncio.wait_for(self._changed.wait(), remaining)
             except TimeoutError:
                 continue
+        self._gathering = None
         arrived = self._arrivals.pop(step, {})
         reports = {s: r for s, r in arrived.items() if s in self.live}
         failed_now = {s: w for s, w in self.failed.items() if s not in failed_before}
@@ -87,9 +116,10 @@ class StepBarrier:
     def release(self, step: int, t: float, step_s: float,
                 special: Mapping[str, Release] | None = None) -> None:
         """Release barrier ``step``; ``special`` gives some spaces a message of their own."""
-        everyone = Release(step=step, t=t, step_s=step_s)
-        self._release_future(step).set_result(Released(everyone, dict(special or {})))
-        self._releases.pop(step, None)
+        everyone = Frame.of(Release(step=step, t=t, step_s=step_s))
+        special = special or {}
+        for space, reply in self._waiting.pop(step, {}).items():
+            reply(Frame.of(special[space]) if space in special else everyone)
 
     def fail(self, space: str, why: str) -> None:
         self.live.discard(space)
@@ -98,15 +128,8 @@ class StepBarrier:
 
     def stop(self, reason: str) -> None:
         """End the run: every waiting and every future arrival gets a Stop."""
-        self._stopped = Stop(reason=reason)
-        for future in self._releases.values():
-            if not future.done():
-                future.set_result(Released(self._stopped, {}))
-        self._releases.clear()
-
-    def _release_future(self, step: int) -> asyncio.Future[Released]:
-        future = self._releases.get(step)
-        if future is None:
-            future = asyncio.get_running_loop().create_future()
-            self._releases[step] = future
-        return future
+        self._stopped = Frame.of(Stop(reason=reason))
+        waiting, self._waiting = self._waiting, {}
+        for replies in waiting.values():
+            for reply in replies.values():
+                reply(self._stopped)

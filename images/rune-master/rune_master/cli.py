@@ -47,8 +47,13 @@ def _run(args: argparse.Namespace) -> int:
     status = run_validate([str(folder)])
     if status != 0:
         return status
-    return asyncio.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
-                                    args.port))
+    import uvloop
+
+    # uvloop: the master's barrier and endpoint cost about a quarter less per step than on asyncio's
+    # own loop (make bench-barrier).
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        return runner.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
+                                       args.port))
 
 
 def _api(args: argparse.Namespace, method: str, path: str):

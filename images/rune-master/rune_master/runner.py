@@ -24,7 +24,7 @@ import uvicorn
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from rune_master.api import control_app, space_app
+from rune_master.api import control_app
 from rune_master.api_models import ExperimentCreate
 from rune_master.results import write_results
 from rune_master.run import ExperimentRun, scenario_json
@@ -94,7 +94,7 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
                             algorithm=algorithm)
     out = results_folder(results, folder.name)
     testbed = Testbed(DockerRuntime(docker.from_env()), image_tag(), Path("compose/generated"),
-                      out / "logs", space_app)
+                      out / "logs")
     run = testbed.create(body)
     server = _control_server(testbed, port)
     loop = asyncio.get_running_loop()

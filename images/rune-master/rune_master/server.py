@@ -13,7 +13,7 @@ from pathlib import Path
 import docker
 import uvicorn
 
-from rune_master.api import control_app, space_app
+from rune_master.api import control_app
 from rune_master.runtime import DockerRuntime
 from rune_master.testbed import Testbed
 
@@ -49,8 +49,7 @@ def image_tag() -> str:
 
 
 def make_testbed(compose_dir: Path, logs_dir: Path) -> Testbed:
-    return Testbed(DockerRuntime(docker.from_env()), image_tag(), compose_dir, logs_dir,
-                   space_app)
+    return Testbed(DockerRuntime(docker.from_env()), image_tag(), compose_dir, logs_dir)
 
 
 def serve(host: str, port: int, compose_dir: Path, logs_dir: Path) -> None:

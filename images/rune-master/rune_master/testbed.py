@@ -12,9 +12,6 @@ import secrets
 from collections.abc import Callable
 from pathlib import Path
 
-import uvicorn
-from fastapi import FastAPI
-
 from channel.shaper import BACKENDS, Shaper
 from rune_master.api_models import ExperimentCreate
 from rune_master.definitions import (
@@ -27,6 +24,7 @@ from rune_master.definitions import (
 from rune_master.definitions.experiment import combine
 from rune_master.run import ExperimentRun, RunSettings
 from rune_master.runtime import Runtime
+from rune_master.space_endpoint import serve_spaces_task
 
 
 class UnknownExperiment(KeyError):
@@ -52,14 +50,12 @@ class Testbed:
     __test__ = False  # not a pytest class, despite the name
 
     def __init__(self, runtime: Runtime, image_tag: str, compose_dir: Path, logs_dir: Path,
-                 space_app_factory: Callable[[Testbed], FastAPI],
                  shaper_factory: Callable[[str], Shaper] = BACKENDS.create) -> None:
         self.runtime = runtime
         self.image_tag = image_tag
         self.compose_dir = compose_dir
         self.logs_dir = logs_dir
         self.shaper_factory = shaper_factory
-        self.space_app = space_app_factory(self)
         self.runs: dict[str, ExperimentRun] = {}
         self.tasks: dict[str, asyncio.Task] = {}
 
@@ -89,9 +85,7 @@ class Testbed:
 
     def _serve_spaces(self, host: str, port: int) -> asyncio.Task:
         """The space endpoint, bound to one management network's gateway address only."""
-        config = uvicorn.Config(self.space_app, host=host, port=port, log_level="warning",
-                                ws_ping_interval=None, lifespan="off")
-        return asyncio.create_task(uvicorn.Server(config).serve())
+        return serve_spaces_task(self.space_of_token, host, port)
 
     def space_of_token(self, token: str) -> tuple[ExperimentRun, str] | None:
         for run in self.runs.values():

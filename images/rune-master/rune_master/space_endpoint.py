@@ -1,0 +1,183 @@
+"""The space endpoint: what the spaces (and only they) reach on an experiment's management network.
+
+* ``GET /v1/spaces/self`` → the space's :class:`~runespace.protocol.SpaceConfig` (once, at start);
+* ``/v1/spaces/barrier``  → one WebSocket per space for the whole run (:mod:`runespace.protocol`).
+
+Both need the space's own token (``Authorization: Bearer``).
+
+Why not the control API's FastAPI/uvicorn stack: a barrier round is one small message each way
+for every space, and with 100+ spaces on two cores the per-message cost of the ASGI layers (and
+of a task per connection) was most of the round (``make bench-barrier``: p99 37 ms with uvicorn,
+28 ms with the ``websockets`` asyncio server). Here each connection is an :class:`asyncio.Protocol`
+driving the ``websockets`` library's Sans-I/O :class:`~websockets.server.ServerProtocol`: an
+arrival is handled inside ``data_received`` with no task, and a release writes the same
+pre-encoded frame to every space (server frames are unmasked, so one encoding fits all).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http
+import logging
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from pydantic import ValidationError
+from websockets.frames import Frame as WsFrame
+from websockets.frames import Opcode
+from websockets.http11 import Request
+from websockets.protocol import State
+from websockets.server import ServerProtocol
+
+from rune_master.barrier import Frame
+from runespace.protocol import Arrive
+
+if TYPE_CHECKING:
+    from rune_master.run import ExperimentRun
+
+log = logging.getLogger(__name__)
+
+#: Find the run and the space a token belongs to (``Testbed.space_of_token``).
+TokenLookup = Callable[[str], "tuple[ExperimentRun, str] | None"]
+
+CONFIG_PATH = "/v1/spaces/self"
+BARRIER_PATH = "/v1/spaces/barrier"
+#: Close codes a space sees (4000 + the HTTP status they stand for).
+CLOSE_MALFORMED = 4400
+MAX_MESSAGE = 2**24  # a Map Manager's report at 100+ robots is tens of kB
+
+
+class _Wire:
+    """The WebSocket bytes of the last frame sent: a release goes to every space, encoded once."""
+
+    def __init__(self) -> None:
+        self._frame: Frame | None = None
+        self._bytes = b""
+
+    def of(self, frame: Frame) -> bytes:
+        if frame is not self._frame:
+            self._frame = frame
+            self._bytes = WsFrame(Opcode.TEXT, frame.data).serialize(mask=False)
+        return self._bytes
+
+
+class _SpaceConnection(asyncio.Protocol):
+    """One space's TCP connection: an HTTP request, then (for the barrier) WebSocket messages."""
+
+    def __init__(self, lookup: TokenLookup, wire: _Wire) -> None:
+        self.lookup = lookup
+        self.wire = wire
+        self.ws = ServerProtocol(max_size=MAX_MESSAGE)
+        self.transport: asyncio.Transport | None = None
+        self.run: ExperimentRun | None = None
+        self.space: str | None = None
+        self.stopped = False  # the space was sent a Stop: its going away is no failure
+        self.config_task: asyncio.Future[None] | None = None
+
+    # -- asyncio.Protocol -------------------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]  # (uvloop's is no subclass)
+
+    def data_received(self, data: bytes) -> None:
+        self.ws.receive_data(data)
+        self._handle_events()
+
+    def eof_received(self) -> bool:
+        self.ws.receive_eof()
+        self._handle_events()
+        return False  # close our side too
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self.config_task is not None:
+            self.config_task.cancel()
+        if self.run is not None and self.space is not None and not self.stopped:
+            self.run.barrier.disconnect(self.space)
+
+    # -- HTTP and WebSocket -----------------------------------------------------------------
+    def _handle_events(self) -> None:
+        for event in self.ws.events_received():
+            if isinstance(event, Request):
+                self._on_request(event)
+            elif event.opcode is Opcode.TEXT or event.opcode is Opcode.BINARY:
+                self._on_arrival(event.data)
+        self._flush()
+
+    def _on_request(self, request: Request) -> None:
+        path = request.path.split("?", 1)[0]
+        token = request.headers.get("Authorization", "").removeprefix("Bearer ").strip()
+        found = self.lookup(token) if token else None
+        if path not in (CONFIG_PATH, BARRIER_PATH):
+            self._respond(http.HTTPStatus.NOT_FOUND, f"no such path {path}")
+        elif found is None:
+            self._respond(http.HTTPStatus.UNAUTHORIZED, "unknown space token")
+        elif path == CONFIG_PATH:
+            self.config_task = asyncio.ensure_future(self._send_config(*found))
+        else:
+            response = self.ws.accept(request)
+            self.ws.send_response(response)
+            if response.status_code == 101:
+                self.run, self.space = found
+
+    async def _send_config(self, run: ExperimentRun, space: str) -> None:
+        await run.ready.wait()  # the directory is complete once every space is up
+        self._respond(http.HTTPStatus.OK, run.config_for(space).model_dump_json(),
+                      "application/json")
+        self._flush()
+
+    def _respond(self, status: http.HTTPStatus, body: str,
+                 content_type: str = "text/plain; charset=utf-8") -> None:
+        response = self.ws.reject(status, body)
+        response.headers["Content-Type"] = content_type
+        self.ws.send_response(response)
+
+    def _on_arrival(self, data: bytes) -> None:
+        if self.run is None or self.space is None or self.stopped:
+            return
+        try:
+            arrive = Arrive.model_validate_json(data)
+        except ValidationError as e:
+            self.run.barrier.disconnect(self.space, "sent a malformed arrival")
+            self.stopped = True
+            self.ws.send_close(CLOSE_MALFORMED, str(e)[:120])
+            return
+        self.run.barrier.arrive_nowait(self.space, arrive.step, arrive.report, self._reply)
+
+    def _reply(self, frame: Frame) -> None:
+        if self.transport is None or self.transport.is_closing() or self.ws.state is not State.OPEN:
+            return
+        self.transport.write(self.wire.of(frame))
+        if frame.stop:
+            self.stopped = True
+
+    def _flush(self) -> None:
+        assert self.transport is not None
+        for data in self.ws.data_to_send():
+            if data:
+                self.transport.write(data)
+            else:  # the protocol is done with this connection (after a response or a close)
+                self.transport.close()
+                return
+
+
+class SpaceEndpoint:
+    """The space endpoint of one master, bound to a token lookup."""
+
+    def __init__(self, lookup: TokenLookup) -> None:
+        self.lookup = lookup
+        self._wire = _Wire()
+
+    async def serve(self, host: str, port: int) -> asyncio.Server:
+        loop = asyncio.get_running_loop()
+        return await loop.create_server(lambda: _SpaceConnection(self.lookup, self._wire),
+                                        host, port, reuse_address=True)
+
+
+def serve_spaces_task(lookup: TokenLookup, host: str, port: int) -> asyncio.Task:
+    """Serve the endpoint until the task is cancelled (the run's lifetime)."""
+
+    async def serve() -> None:
+        server = await SpaceEndpoint(lookup).serve(host, port)
+        async with server:
+            await server.serve_forever()
+
+    return asyncio.create_task(serve(), name=f"space endpoint {host}:{port}")

@@ -1,0 +1,214 @@
+"""The space endpoint and the spaces' barrier client, over real sockets on 127.0.0.1.
+
+The master side runs in a thread of its own (its event loop, the real :class:`StepBarrier` and
+:class:`SpaceEndpoint`); each space is a real :class:`BarrierClient` in a thread, as it would be in
+a container. Only the experiment is a small stand-in: a token table, a ready flag and a config.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import pytest
+from websockets.client import ClientProtocol
+from websockets.frames import Frame, Opcode
+from websockets.uri import parse_uri
+
+from rune_master.barrier import StepBarrier
+from rune_master.space_endpoint import CLOSE_MALFORMED, SpaceEndpoint
+from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
+from runespace.protocol import RobotReport, SpaceConfig
+
+SPACES = ("mm", "rb01", "rb02")
+
+
+class _Run:
+    def __init__(self) -> None:
+        self.barrier = StepBarrier(SPACES)
+        self.ready = asyncio.Event()
+        self.tokens = {s: f"tok-{s}" for s in SPACES}
+
+    def config_for(self, space: str) -> SpaceConfig:
+        return SpaceConfig(experiment="e1", space=space, kind="robot", step_s=0.25,
+                           directory=[], scenario={"name": "t"})
+
+
+class Master:
+    """An event loop in a thread serving the endpoint; call into it with :meth:`call`."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        self.run = self.call(self._make_run)
+        lookup = {t: (self.run, s) for s, t in self.run.tokens.items()}.get
+        self.server = self.call(lambda: SpaceEndpoint(lookup).serve("127.0.0.1", 0))
+        self.port = self.server.sockets[0].getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    @staticmethod
+    async def _make_run() -> _Run:
+        return _Run()
+
+    def call(self, make_coro, timeout: float = 10.0):
+        return asyncio.run_coroutine_threadsafe(make_coro(), self.loop).result(timeout)
+
+    def me(self, space: str) -> SpaceIdentity:
+        return SpaceIdentity(self.url, space, f"tok-{space}")
+
+    def close(self) -> None:
+        async def close_server() -> None:
+            self.server.close()
+            await self.server.wait_closed()
+
+        self.call(close_server)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+
+
+@pytest.fixture()
+def master() -> Iterator[Master]:
+    m = Master()
+    yield m
+    m.close()
+
+
+async def _step(run: _Run, k: int, t: float):
+    gathered = await run.barrier.gather(k, 5.0)
+    run.barrier.release(k, t, 0.25)
+    return gathered
+
+
+def test_config_needs_a_space_token_and_waits_for_ready(master: Master) -> None:
+    assert httpx.get(f"{master.url}/v1/spaces/self").status_code == 401
+    bad = httpx.get(f"{master.url}/v1/spaces/self", headers={"Authorization": "Bearer nope"})
+    assert bad.status_code == 401 and "unknown space token" in bad.text
+    assert httpx.get(f"{master.url}/v1/nowhere", headers=master.me("mm").headers
+                     ).status_code == 404
+    with ThreadPoolExecutor(1) as pool:
+        pending = pool.submit(fetch_config, master.me("rb01"))
+        with pytest.raises(TimeoutError):
+            pending.result(0.3)  # not before every space is up
+        master.loop.call_soon_threadsafe(master.run.ready.set)
+        config = pending.result(5)
+    assert config.space == "rb01" and config.step_s == 0.25
+
+
+def test_a_round_releases_every_space_with_t_k(master: Master) -> None:
+    steps = 5
+
+    def space(name: str) -> list[float]:
+        seen = []
+        with BarrierClient(master.me(name)) as client:
+            for k in range(steps):
+                seen.append(client.arrive(k, RobotReport(state=f"at {k}")).t)
+            with pytest.raises(ExperimentStopped):
+                client.arrive(steps)
+        return seen
+
+    with ThreadPoolExecutor(len(SPACES)) as pool:
+        spaces = [pool.submit(space, s) for s in SPACES]
+        for k in range(steps):
+            gathered = master.call(lambda k=k: _step(master.run, k, k * 0.25))
+            assert set(gathered.reports) == set(SPACES)
+            assert gathered.reports["rb02"] == RobotReport(state=f"at {k}")
+            assert not master.run.barrier.failed
+
+        async def stop_after_all_arrived() -> None:
+            await master.run.barrier.gather(steps, 5.0)
+            master.run.barrier.stop("over")
+
+        master.call(stop_after_all_arrived)
+        for done in spaces:
+            assert done.result(10) == [k * 0.25 for k in range(steps)]
+
+
+def test_stop_ends_every_space_and_is_no_failure(master: Master) -> None:
+    def space(name: str) -> str:
+        with BarrierClient(master.me(name)) as client:
+            client.arrive(0)
+            with pytest.raises(ExperimentStopped) as stopped:
+                client.arrive(1)
+            return str(stopped.value)
+
+    with ThreadPoolExecutor(len(SPACES)) as pool:
+        spaces = [pool.submit(space, s) for s in SPACES]
+        master.call(lambda: _step(master.run, 0, 0.0))
+
+        async def stop_after_all_arrived() -> None:
+            await master.run.barrier.gather(1, 5.0)
+            master.run.barrier.stop("time limit reached")
+
+        master.call(stop_after_all_arrived)
+        assert [s.result(10) for s in spaces] == ["time limit reached"] * len(SPACES)
+    assert not master.run.barrier.failed
+
+
+def test_a_wrong_token_cannot_open_the_barrier(master: Master) -> None:
+    with pytest.raises(ConnectionError, match=r"refused.*401"):
+        BarrierClient(SpaceIdentity(master.url, "rb01", "stolen"))
+
+
+def test_a_space_that_disconnects_is_failed_and_the_rest_go_on(master: Master) -> None:
+    with BarrierClient(master.me("mm")) as mm, BarrierClient(master.me("rb01")) as rb01:
+        BarrierClient(master.me("rb02")).close()
+        with ThreadPoolExecutor(2) as pool:
+            arrivals = [pool.submit(c.arrive, 0) for c in (mm, rb01)]
+            gathered = master.call(lambda: _step(master.run, 0, 0.0))
+            assert [a.result(5).step for a in arrivals] == [0, 0]
+        assert set(gathered.reports) == {"mm", "rb01"}
+        assert master.run.barrier.failed == {"rb02": "connection closed"}
+
+
+def test_a_malformed_arrival_closes_with_4400_and_fails_the_space(master: Master) -> None:
+    """Spoken with the library's own protocol object, since BarrierClient cannot send junk."""
+    protocol = ClientProtocol(parse_uri(f"ws://127.0.0.1:{master.port}/v1/spaces/barrier"))
+    request = protocol.connect()
+    request.headers.update(master.me("rb01").headers)
+    protocol.send_request(request)
+    with socket.create_connection(("127.0.0.1", master.port), timeout=5) as sock:
+        sock.sendall(b"".join(protocol.data_to_send()))
+        protocol.receive_data(sock.recv(4096))
+        protocol.send_text(b'{"type": "arrive", "step": -1}')
+        sock.sendall(b"".join(protocol.data_to_send()))
+        received: list[Frame] = []
+        while not any(f.opcode is Opcode.CLOSE for f in received):
+            data = sock.recv(4096)
+            if not data:
+                break
+            protocol.receive_data(data)
+            received += [e for e in protocol.events_received() if isinstance(e, Frame)]
+    assert protocol.close_rcvd is not None and protocol.close_rcvd.code == CLOSE_MALFORMED
+    assert master.run.barrier.failed["rb01"] == "sent a malformed arrival"
+
+
+def test_run_steps_carries_each_report_to_the_next_barrier_and_logs_the_stop(
+        master: Master, tmp_path) -> None:
+    """The loop every space's ``__main__`` runs (runespace.startup.run_steps)."""
+    import json
+
+    from runespace.logs import JsonlLog
+    from runespace.startup import run_steps
+
+    log = JsonlLog(tmp_path / "rb01.jsonl")
+    master.run.barrier = StepBarrier(["rb01"])  # this space alone
+    with ThreadPoolExecutor(1) as pool:
+        done = pool.submit(run_steps, master.me("rb01"), log, RobotReport(state="idle"),
+                           lambda release: RobotReport(state=f"did {release.step}"),
+                           lambda: {"note": "bye"})
+        seen = []
+        for k in range(3):
+            gathered = master.call(lambda k=k: master.run.barrier.gather(k, 5.0))
+            seen.append(gathered.reports["rb01"].state)
+            master.loop.call_soon_threadsafe(master.run.barrier.release, k, k * 0.25, 0.25)
+        master.loop.call_soon_threadsafe(master.run.barrier.stop, "over")
+        assert done.result(5) == 3
+    log.close()
+    assert seen == ["idle", "did 0", "did 1"]
+    last = json.loads((tmp_path / "rb01.jsonl").read_text().splitlines()[-1])
+    assert last["event"] == "stopped" and last["step"] == 3 and last["note"] == "bye"
