@@ -54,7 +54,7 @@ def _straight(world: World) -> None:
 
 def _planned(world: World, scenario) -> None:
     """The trajectories of the offline prioritized planner (`rune plan`), with full knowledge."""
-    for plan in plan_scenario(scenario):
+    for plan in plan_scenario(scenario, expansions=400):  # the same paths on every machine
         if plan.trajectory is not None:
             world.set_trajectory(world.index[plan.id], plan.trajectory.waypoints)
 

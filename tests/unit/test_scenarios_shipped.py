@@ -147,7 +147,8 @@ def test_office_has_walls_desks_a_concave_counter_a_pillar_and_one_narrow_doorwa
 def test_rune_plan_finds_every_office_robot_a_way_offline(capsys) -> None:
     from rune_master.cli import main
 
-    assert main(["plan", str(SCENARIOS / "office")]) == 0
+    # Budgeted in expansions, not CPU time, so the answer depends on the seed alone.
+    assert main(["plan", str(SCENARIOS / "office"), "--expansions", "400"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert len(out) == 11 and out[-1].startswith("plan: scenario=office robots=10 found=10 ")
     assert all("arrives at" in line for line in out[:-1])

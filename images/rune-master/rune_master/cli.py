@@ -30,7 +30,7 @@ def _plan(args: argparse.Namespace) -> int:
     if Path(args.problem).is_dir() or args.problem.endswith((".yaml", ".yml")):
         from rune_master.plan_scenario import run_plan_scenario
 
-        return run_plan_scenario(args.problem)
+        return run_plan_scenario(args.problem, args.expansions)
     from robot.planner.problem import run_plan_command
 
     return run_plan_command(args.problem)
@@ -143,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "a scenario offline (FOLDER or .yaml), and print the result")
     p.add_argument("problem", help="a problem JSON file, - for standard input, or a scenario "
                                    "folder or file")
+    p.add_argument("--expansions", type=int, default=None,
+                   help="scenario: budget each plan in expansions, not CPU time (repeatable)")
     p.set_defaults(func=_plan)
     return parser
 

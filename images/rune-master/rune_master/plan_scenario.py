@@ -14,10 +14,14 @@ times in all. Prints one line per robot and a last, machine-readable line::
     plan: scenario=<name> robots=<n> found=<k> arrival_over_ideal_max=<x> plan_ms_max=<y>
 
 Exit status 0 when every robot found a path, 1 otherwise (or when the scenario is invalid).
+The planner is randomised and its budget is CPU time, so a robot that needs a long wait may be
+found in one run and not the next; ``--expansions N`` budgets expansions instead, and the
+result then depends on the scenario's seed alone.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import zlib
 from dataclasses import dataclass
@@ -63,11 +67,17 @@ def _obstacles(scenario: Scenario) -> tuple[list[Disc], list[MovingDisc], list[s
 
 
 def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
-                  ) -> list[RobotPlan]:
-    """Every robot's plan, highest priority first (see the module's docstring)."""
+                  expansions: int | None = None) -> list[RobotPlan]:
+    """Every robot's plan, highest priority first (see the module's docstring).
+
+    With ``expansions`` each attempt stops after that many expansions instead of after the CPU
+    budget ``t``, so the result depends on the scenario's seed alone (not on the machine).
+    """
     p = scenario.planner
     params = PlannerParams(K=p.k, d_min=p.d_min, D_max=p.d_max, l=p.l, t=p.t,
                            algorithm=p.algorithm)
+    if expansions is not None:
+        params = dataclasses.replace(params, t=3600.0, max_expansions=expansions)
     discs, moving, bodies = _obstacles(scenario)
     leaves = scenario.on_arrival == "leave"
     hold = 0.0 if leaves else None
@@ -99,8 +109,8 @@ def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
     return out
 
 
-def run_plan_scenario(path: str) -> int:
-    """The ``rune plan FOLDER|scenario.yaml`` command."""
+def run_plan_scenario(path: str, expansions: int | None = None) -> int:
+    """The ``rune plan FOLDER|scenario.yaml [--expansions N]`` command."""
     target = Path(path)
     file = target / "scenario.yaml" if target.is_dir() else target
     try:
@@ -108,7 +118,7 @@ def run_plan_scenario(path: str) -> int:
     except DefinitionError as e:
         print(e)
         return 1
-    plans = plan_scenario(scenario)
+    plans = plan_scenario(scenario, expansions=expansions)
     for r in plans:
         if r.found and r.arrival_s is not None:
             tries = f" ({r.attempts} attempts)" if r.attempts > 1 else ""
