@@ -325,3 +325,29 @@ def test_the_trajectory_plot_draws_every_shape_to_scale() -> None:
     assert np.allclose(desk.get_xy()[:4], Box(5, 5, 2, 1, 30).corners())
     assert np.allclose(ell.get_xy()[:6], obstacles[2]["shape"]["points"])
     plt.close(fig)
+
+
+# -- the robot --------------------------------------------------------------------------------
+
+
+def test_a_robot_told_of_a_wall_in_its_way_replans_around_its_ends() -> None:
+    from robot.agent import Agent
+    from runespace.messages import HardwareFrame, Settings
+
+    me = Settings(id="rb01", radius=1.0, priority=1, source=(0, 0), destination=(20, 0),
+                  max_velocity=0.5)
+    a = Agent(me, PlannerParams(t=0.2), np.random.default_rng(0))
+    a.update(0, 0.0, (0.0, 0.0))
+    assert len(a.trajectory) == 2  # straight: it knows nothing yet
+    wall = MapManagerMessage(type="detect_obstacle", node="obstacle", id="wall", radius=4.01,
+                             trajectory=[(0.25, 10.0, 0.0)],
+                             shape=ShapeMessage(kind="box", width=0.2, height=8.0))
+    a.hardware(HardwareFrame(step=1, t=0.25, gps=(0.1, 0.0), messages=[wall]))
+    outcome = a.update(1, 0.25, (0.125, 0.0))
+    assert outcome.planned and outcome.found
+    w = a.trajectory.waypoints
+    s = np.linspace(0, 1, 400)[:, None]
+    path = np.vstack([p + s * (q - p) for p, q in zip(w[:-1, 1:], w[1:, 1:], strict=True)])
+    gap = gap_to_polygon(path, Box(10.0, 0.0, 0.2, 8.0).corners())
+    assert gap.min() >= 1.0 - 1e-6  # round one end of the wall, never through it
+    assert np.abs(path[:, 1]).max() > 4.0
