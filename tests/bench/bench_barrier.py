@@ -21,10 +21,13 @@ import time
 
 import numpy as np
 import uvloop
+from websockets.frames import Frame as WsFrame
+from websockets.frames import Opcode
 
 from rune_master.barrier import StepBarrier
 from rune_master.space_endpoint import SpaceEndpoint
 from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity
+from runespace.protocol import encode_arrive
 
 
 class _Run:
@@ -40,20 +43,35 @@ class _Run:
         return next((n for n, t in self.tokens.items() if t == token), None)
 
 
-def space_process(url: str, name: str, start: mp.Barrier, cpu_us: mp.Value) -> None:
+def space_process(url: str, name: str, start: mp.Barrier, cpu_us: mp.Value,
+                  floor: bool) -> None:
     me = SpaceIdentity(url, name, f"token-{name}")
     with BarrierClient(me) as client:
         start.wait(timeout=300)
+        arrive = _floor_arrive(client) if floor else client.arrive
         k = 0
         cpu0 = time.process_time()
         try:
             while True:
-                client.arrive(k)
+                arrive(k)
                 k += 1
         except ExperimentStopped:
             pass
         with cpu_us.get_lock():
             cpu_us.value += (time.process_time() - cpu0) / max(1, k) * 1e6
+
+
+def _floor_arrive(client: BarrierClient):
+    """``--floor``: the least a space can do per step on this socket (frame out, bytes in, no
+    decoding), to tell the cost of processes and the kernel from the client's own."""
+    sock = client._sock
+
+    def arrive(k: int) -> None:
+        sock.sendall(WsFrame(Opcode.TEXT, encode_arrive(k)).serialize(mask=True))
+        if b'"stop"' in sock.recv(1 << 16):
+            raise ExperimentStopped("over")
+
+    return arrive
 
 
 async def master(run: _Run, steps: int, port: int, ready: asyncio.Event) -> list[float]:
@@ -78,7 +96,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-async def bench(spaces: int, steps: int) -> list[float]:
+async def bench(spaces: int, steps: int, floor: bool) -> list[float]:
     names = [f"s{i:03d}" for i in range(spaces)]
     run = _Run(names)
     port = free_port()
@@ -95,7 +113,8 @@ async def bench(spaces: int, steps: int) -> list[float]:
     start = ctx.Barrier(spaces + 1)
     cpu_us = ctx.Value("d", 0.0)
     procs = [ctx.Process(target=space_process,
-                         args=(f"http://127.0.0.1:{port}", n, start, cpu_us), daemon=True)
+                         args=(f"http://127.0.0.1:{port}", n, start, cpu_us, floor),
+                         daemon=True)
              for n in names]
     for p in procs:
         p.start()
@@ -122,12 +141,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spaces", type=int, default=111)
     ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--floor", action="store_true", help=_floor_arrive.__doc__)
     args = ap.parse_args()
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:  # as the master runs
-        rounds = np.array(runner.run(bench(args.spaces, args.steps))) * 1e3
+        rounds = np.array(runner.run(bench(args.spaces, args.steps, args.floor))) * 1e3
     print(f"# {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; rounds after the first:"
           f" mean {rounds.mean():.2f} ms, max {rounds.max():.2f} ms")
-    print(f"barrier: spaces={args.spaces} steps={len(rounds)} "
+    print(f"barrier{'-floor' if args.floor else ''}: spaces={args.spaces} steps={len(rounds)} "
           f"p50_ms={np.percentile(rounds, 50):.2f} p99_ms={np.percentile(rounds, 99):.2f}")
     return 0
 

@@ -20,7 +20,7 @@ from websockets.http11 import Response
 from websockets.protocol import State
 from websockets.uri import parse_uri
 
-from runespace.protocol import Arrive, Release, Report, SpaceConfig, Stop, to_space
+from runespace.protocol import Release, Report, SpaceConfig, Stop, decode_to_space, encode_arrive
 
 
 class ExperimentStopped(Exception):
@@ -84,9 +84,9 @@ class BarrierClient:
 
     def arrive(self, step: int, report: Report | None = None) -> Release:
         """Block until the master releases barrier ``step``; raise when it stops us instead."""
-        self._protocol.send_text(Arrive(step=step, report=report).model_dump_json().encode())
+        self._protocol.send_text(encode_arrive(step, report))
         self._flush()
-        reply = to_space.validate_json(self._next_message())
+        reply = decode_to_space(self._next_message())
         if isinstance(reply, Stop):
             raise ExperimentStopped(reply.reason)
         if reply.step != step:

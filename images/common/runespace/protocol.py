@@ -15,9 +15,11 @@ initialised. The Map Manager's report is the ground truth the master turns into 
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import json
+from dataclasses import dataclass
+from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field
 
 Point = tuple[float, float]
 
@@ -53,23 +55,69 @@ class Arrive(_Message):
     report: Report | None = None
 
 
-class Release(_Message):
-    type: Literal["release"] = "release"
-    step: int = Field(ge=0)
-    t: float = Field(ge=0, description="emulated time t_k in seconds")
-    step_s: float = Field(gt=0, description="emulated length of a step, Δ")
-    connected: list[tuple[str, str]] | None = Field(
-        None, description="for the Map Manager only: the ordered robot pairs connected at t_k")
+def encode_arrive(step: int, report: Report | None = None) -> bytes:
+    """``Arrive(step, report)`` as its JSON, without building the model first.
+
+    The space's side of every step; the master validates what it receives with :class:`Arrive`
+    (a unit test holds the two together).
+    """
+    if step < 0:
+        raise ValueError(f"barrier step must be ≥ 0, not {step}")
+    body = report.model_dump_json().encode() if report is not None else b"null"
+    return b'{"type":"arrive","step":%d,"report":%s}' % (step, body)
 
 
-class Stop(_Message):
-    type: Literal["stop"] = "stop"
+# The master's messages to a space are small, trusted and sent every step to every space: plain
+# frozen dataclasses, decoded with the json module. Built as pydantic models they were most of a
+# space's barrier cost at 100+ spaces on two cores (make bench-barrier).
+@dataclass(frozen=True, slots=True)
+class Release:
+    """"The world is at t_k; do step k." Step k covers emulated time [t, t + step_s)."""
+
+    step: int
+    t: float  # emulated time t_k in seconds
+    step_s: float  # emulated length of a step, Δ
+    #: for the Map Manager only: the ordered robot pairs connected at t_k
+    connected: list[tuple[str, str]] | None = None
+    type: ClassVar[str] = "release"
+
+    def __post_init__(self) -> None:
+        if self.step < 0 or self.t < 0 or self.step_s <= 0:
+            raise ValueError(f"invalid release: step {self.step}, t {self.t}, Δ {self.step_s}")
+
+    def to_json(self) -> bytes:
+        return json.dumps({"type": self.type, "step": self.step, "t": self.t,
+                           "step_s": self.step_s, "connected": self.connected}).encode()
+
+
+@dataclass(frozen=True, slots=True)
+class Stop:
+    """"The experiment is over (or you were failed)."""
+
     reason: str
+    type: ClassVar[str] = "stop"
+
+    def to_json(self) -> bytes:
+        return json.dumps({"type": self.type, "reason": self.reason}).encode()
 
 
 ToMaster = Arrive
-ToSpace = Annotated[Release | Stop, Field(discriminator="type")]
-to_space = TypeAdapter(ToSpace)
+ToSpace = Release | Stop
+
+
+def decode_to_space(data: bytes | str) -> ToSpace:
+    """A Release or a Stop from its JSON; ``ValueError`` for anything else."""
+    try:
+        d = json.loads(data)
+        if d["type"] == "release":
+            connected = d.get("connected")
+            return Release(int(d["step"]), float(d["t"]), float(d["step_s"]),
+                           None if connected is None else [(a, b) for a, b in connected])
+        if d["type"] == "stop":
+            return Stop(str(d["reason"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"malformed message from the master: {e}") from None
+    raise ValueError(f"not a message to a space: {d.get('type')!r}")
 
 
 class SpaceAddress(_Message):

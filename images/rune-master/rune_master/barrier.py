@@ -33,7 +33,7 @@ class Frame:
 
     @classmethod
     def of(cls, message: Release | Stop) -> Frame:
-        return cls(message, message.model_dump_json().encode())
+        return cls(message, message.to_json())
 
     @property
     def stop(self) -> bool:
