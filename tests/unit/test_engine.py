@@ -165,3 +165,22 @@ def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
     links.set_override("a", "c", DeltaQ(1.0, 0.0, 0.0, 0.0))
     assert not links.linked()[0, 2] and ("a", "c") not in links.connected_pairs()
     assert links.clear_override("a", "c") and links.linked()[0, 2]
+
+
+def test_one_long_step_is_one_overrun_and_the_catch_up_is_late_not_overrun():
+    now = [0.0]
+
+    async def sleep(s: float) -> None:
+        now[0] += s
+
+    clock = StepClock(0.25, REALTIME, now=lambda: now[0], sleep=sleep)
+    clock.start()
+    busy = [0.1, 0.1, 0.9, 0.1, 0.1, 0.1, 0.1, 0.1]  # step 2 takes 0.9 s; Δ = 0.25 s
+    overran = []
+    for k, b in enumerate(busy, start=1):
+        now[0] += b
+        overran.append(asyncio.run(clock.wait_release(k, b)))
+    assert overran == [False, False, True, False, False, False, False, False]
+    assert clock.overruns == 1
+    # released at 0.25, 0.5, then 1.4 (due 0.75), 1.5 (1.0), 1.6 (1.25), 1.7 (1.5), 1.8 ≥ due 1.75
+    assert clock.late == 5 and abs(clock.max_lag_s - 0.65) < 1e-9

@@ -219,3 +219,20 @@ def test_a_folder_without_run_json_names_the_file(tmp_path: Path, capsys) -> Non
         load_run(tmp_path)
     assert main([str(tmp_path)]) == 1
     assert "run.json" in capsys.readouterr().err
+
+
+def test_step_profile_adds_up_the_robots_cpu_per_step_and_spreads_the_masters_times():
+    from rune_master.results.summary import step_profile
+
+    master = [{"event": "step", "step": k, "ms": {"spaces": 100.0 + k, "shape": 5.0}}
+              for k in range(1, 101)]
+    mm = [{"event": "step", "step": k, "ms": {"own": 2.0, "wait": 90.0}} for k in range(100)]
+    robots = {r: [{"event": "step", "step": k, "cpu_ms": 3.0 if r == "a" else 1.0,
+                   **({"plan_ms": 2.0} if k == 7 else {})} for k in range(100)]
+              for r in ("a", "b")}
+    p = step_profile(master, mm, robots)
+    assert p["spaces_ms"]["p50"] == 150.5 and p["spaces_ms"]["max"] == 200.0
+    assert p["shape_ms"] == {"p50": 5.0, "p95": 5.0, "max": 5.0}
+    assert p["robots_cpu_ms"]["p50"] == 4.0
+    assert p["robots_planning_ms"]["max"] == 4.0 and p["robots_planning_ms"]["p50"] == 0.0
+    assert p["map_manager_wait_ms"]["p50"] == 90.0

@@ -12,6 +12,7 @@ the Map Manager, and log the step.
 
 from __future__ import annotations
 
+import time
 import zlib
 
 import numpy as np
@@ -48,6 +49,7 @@ class RobotSpace:
 
     def step(self, release: Release) -> RobotReport:
         k, t = release.step, release.t
+        cpu0 = time.process_time()
         frame = self.link.frame(k, FRAME_TIMEOUT_S)
         appeared: list[str] = []
         if frame is None:
@@ -67,7 +69,7 @@ class RobotSpace:
         self._send(k, outcome, appeared, was_arrived)
         trajectory = self.agent.trajectory
         self.link.report(k, trajectory.to_list() if outcome.changed and trajectory else None)
-        self._log_step(k, t, release.step_s, outcome)
+        self._log_step(k, t, release.step_s, outcome, time.process_time() - cpu0)
         return RobotReport(state=self.agent.state, arrived=self.agent.arrived)
 
     def _send(self, k: int, outcome: Outcome, appeared: list[str], was_arrived: bool) -> None:
@@ -92,9 +94,10 @@ class RobotSpace:
         phase = zlib.crc32(f"{self.config.space}>{peer}".encode()) % REFRESH_STEPS
         return k % REFRESH_STEPS == phase
 
-    def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome) -> None:
+    def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome, cpu_s: float) -> None:
         traffic = self.app.take_traffic()
-        fields = {"step": k, "t": t, "position": list(self.position),
+        fields = {"step": k, "t": t, "cpu_ms": round(cpu_s * 1e3, 3),
+                  "position": list(self.position),
                   "velocity": list(self.agent.velocity(t, step_s)), "state": self.agent.state,
                   "neighbours": len(self.agent.neighbours)}
         if outcome.planned:

@@ -1,10 +1,12 @@
 """The step clock: when barrier k may be released, and whether step k overran.
 
 Real time: barrier k is released at wall time t0 + k·Δ (plus time spent paused), so emulated
-and wall time advance together; a step whose arrivals and ΔQ push end after that instant is an
-overrun and is released at once (the schedule stays anchored: later steps catch up).
-As fast as possible: released as soon as everyone arrived. The wall clock and the sleep are
-injected, so tests can drive it without waiting.
+and wall time advance together. A step *overran* when its own work (from the release of k−1 to
+every arrival at k and the ΔQ push) took longer than Δ. A barrier that is ready after its due
+instant is released at once and counted *late*; the schedule stays anchored, so after one long
+step the following ones are released early until the run has caught up (and are late, without
+having overrun). As fast as possible: released as soon as everyone arrived. The wall clock and
+the sleep are injected, so tests can drive it without waiting.
 """
 
 from __future__ import annotations
@@ -31,7 +33,9 @@ class StepClock:
         self._t0: float | None = None
         self._paused_at: float | None = None
         self._paused_total = 0.0
-        self.overruns = 0
+        self.overruns = 0  # steps whose own work took longer than Δ
+        self.late = 0  # barriers released after their due instant
+        self.max_lag_s = 0.0  # the furthest wall time fell behind the schedule
 
     def start(self) -> None:
         self._t0 = self._now()
@@ -49,19 +53,25 @@ class StepClock:
             self._paused_total += self._now() - self._paused_at
             self._paused_at = None
 
-    async def wait_release(self, step: int) -> bool:
-        """Wait until barrier ``step`` may be released; True if the step overran."""
+    async def wait_release(self, step: int, busy_s: float) -> bool:
+        """Wait until barrier ``step`` may be released; True if step ``step − 1`` overran.
+
+        ``busy_s``: how long step ``step − 1`` took, from its release to now.
+        """
         if self.mode == FAST:
             return False
         if self._t0 is None:
             raise RuntimeError("StepClock.start() was not called")
+        overran = step > 0 and busy_s > self.step_s
+        self.overruns += overran
         due = self._t0 + self._paused_total + step * self.step_s
-        late = self._now() - due
-        if late > 0:
-            self.overruns += 1 if step > 0 else 0
-            return step > 0
-        await self._sleep(-late)
-        return False
+        lag = self._now() - due
+        if lag > 0:
+            self.late += step > 0
+            self.max_lag_s = max(self.max_lag_s, lag)
+            return overran
+        await self._sleep(-lag)
+        return overran
 
     def wall_elapsed(self) -> float:
         if self._t0 is None:

@@ -87,8 +87,10 @@ class StepEngine:
     async def run(self) -> str:
         """Step until every robot arrived, the time limit, a stop request, or a lost world."""
         k = 0
+        released_at = time.perf_counter()
         while True:
             gathered = await self.barrier.gather(k, self.timeout_s if k else self.first_timeout_s)
+            gathered_at = time.perf_counter()
             if k == 0:
                 self.clock.start()
                 if self.watch:
@@ -101,15 +103,19 @@ class StepEngine:
             if why:
                 return self._finish(why)
             changed = await self._shape(world)
+            shaped_at = time.perf_counter()
             await self._running.wait()
             if self._stop:
                 return self._finish(self._stop)
-            overrun = await self.clock.wait_release(k)
+            overrun = await self.clock.wait_release(k, shaped_at - released_at)
             t = self.clock.emulated(k)
             special = {self.map_manager: Release(step=k, t=t, step_s=self.clock.step_s,
                                                  connected=self.links.connected_pairs())}
             self.barrier.release(k, t, self.clock.step_s, special)
-            self._record(k, t, changed, overrun, world)
+            # where step k−1's wall time went: the spaces (release → last arrival), ΔQ + shaper
+            took = {"spaces": _ms(gathered_at - released_at), "shape": _ms(shaped_at - gathered_at)}
+            released_at = time.perf_counter()
+            self._record(k, t, changed, overrun, world, took)
             k += 1
 
     def _finished(self, k: int, world: WorldReport | None) -> str | None:
@@ -131,14 +137,14 @@ class StepEngine:
         return await asyncio.to_thread(self.shape, self.links)
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,
-                world: WorldReport | None) -> None:
+                world: WorldReport | None, took: dict[str, float]) -> None:
         s = self.status
         s.step, s.emulated_s, s.overruns, s.changed_pairs = k, t, self.clock.overruns, changed
         if world is not None:
             s.arrived, s.collisions = list(world.arrived), world.collisions
         event = {"event": "step", "step": k, "t": t, "overrun": overrun,
-                 "changed_pairs": changed, "arrived": len(s.arrived),
-                 "live": len(self.barrier.live), "wall": time.time()}
+                 "late": self.clock.late, "changed_pairs": changed, "arrived": len(s.arrived),
+                 "live": len(self.barrier.live), "wall": time.time(), "ms": took}
         if self.watch:
             event["link"] = self._watched()
         self.publish(event)
@@ -155,3 +161,7 @@ class StepEngine:
         self.barrier.stop(why)
         self.publish({"event": "finished", "why": why, "step": self.status.step})
         return why
+
+
+def _ms(seconds: float) -> float:
+    return round(seconds * 1e3, 2)

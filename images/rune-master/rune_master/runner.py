@@ -26,6 +26,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from rune_master.api import control_app
 from rune_master.api_models import ExperimentCreate
+from rune_master.memory import MemoryWatch
 from rune_master.results import write_results
 from rune_master.run import ExperimentRun, scenario_json
 from rune_master.runtime import DockerRuntime
@@ -105,12 +106,15 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
     console.print(f"experiment {run.id}: {len(run.robots)} robots, mode {run.settings.mode}; "
                   f"control API on http://127.0.0.1:{port}/docs")
     watcher = asyncio.create_task(_watch(run, total))
+    memory = MemoryWatch()
+    memory.start()
     testbed.start(run.id)
     with contextlib.suppress(Exception):  # a failed run's reason is in its state and log
         await testbed.tasks[run.id]
     await asyncio.wait_for(watcher, 10) if not watcher.done() else None
     ended = time.time()
     meta = run_metadata(run, body, started, ended)
+    meta["memory"] = memory.stop()
     (out / "run.json").write_text(json.dumps(meta, indent=2))
     (out / "scenario.json").write_text(json.dumps(scenario_json(run.experiment), indent=2))
     run.write_master_log()

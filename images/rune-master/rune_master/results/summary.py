@@ -142,12 +142,47 @@ def stepping(master: list[dict]) -> dict:
     steps = [e for e in master if e.get("event") == "step"]
     if not steps:
         return {"steps": 0, "emulated_s": 0.0, "wall_s": 0.0, "realtime_factor": None,
-                "overrun_steps": 0}
+                "overrun_steps": 0, "late_steps": 0}
     emulated = steps[-1]["t"] - steps[0]["t"]
     wall = steps[-1]["wall"] - steps[0]["wall"]
     return {"steps": len(steps), "emulated_s": round(emulated, 3), "wall_s": round(wall, 3),
             "realtime_factor": round(emulated / wall, 3) if wall > 0 else None,
-            "overrun_steps": sum(1 for e in steps if e.get("overrun"))}
+            "overrun_steps": sum(1 for e in steps if e.get("overrun")),
+            "late_steps": steps[-1].get("late", 0)}
+
+
+def _spread(values: list[float]) -> dict | None:
+    if not values:
+        return None
+    return {"p50": _percentile(values, 50), "p95": _percentile(values, 95),
+            "max": round(float(max(values)), 3)}
+
+
+def step_profile(master: list[dict], mm: list[dict], robots: dict[str, list[dict]]) -> dict:
+    """Where a step's wall time goes, in ms per step (p50, p95, max over the steps).
+
+    ``spaces``: release → last arrival (the spaces' work; the critical path of a step);
+    ``shape``: ΔQ and the shaper. Inside ``spaces``, the Map Manager's own work and its wait for
+    the robots' reports, and the CPU the robots used together (on c cores, more than c·Δ of it
+    cannot fit in a step of Δ).
+    """
+    steps = [e for e in master if e.get("event") == "step" and "ms" in e]
+    mm_steps = [e["ms"] for e in mm if e.get("event") == "step" and "ms" in e]
+    robot_cpu: dict[int, float] = {}
+    planning: dict[int, float] = {}
+    for log in robots.values():
+        for e in log:
+            if e.get("event") == "step" and "cpu_ms" in e:
+                robot_cpu[e["step"]] = robot_cpu.get(e["step"], 0.0) + e["cpu_ms"]
+                planning[e["step"]] = planning.get(e["step"], 0.0) + e.get("plan_ms", 0.0)
+    return {
+        "spaces_ms": _spread([e["ms"]["spaces"] for e in steps]),
+        "shape_ms": _spread([e["ms"]["shape"] for e in steps]),
+        "map_manager_own_ms": _spread([m["own"] for m in mm_steps if "own" in m]),
+        "map_manager_wait_ms": _spread([m["wait"] for m in mm_steps if "wait" in m]),
+        "robots_cpu_ms": _spread(list(robot_cpu.values())),
+        "robots_planning_ms": _spread(list(planning.values())),
+    }
 
 
 def phases(master: list[dict], run: dict) -> dict:
@@ -178,6 +213,8 @@ def summarize(files: RunFiles) -> dict:
         "mode": run.get("mode", scenario.get("mode")), "state": run.get("state"),
         "why": run.get("why"), "step_s": scenario.get("step_ms", 250) / 1000.0,
         **stepping(files.master), **phases(files.master, run),
+        "profile": step_profile(files.master, mm, files.robots),
+        "memory": run.get("memory"),
         "collisions": len(collisions),
         "arrived": sum(r["arrived"] for r in robots), "robot_count": len(robots),
         "robots": robots,
