@@ -12,11 +12,12 @@ ALGO ?= 2
 MODE ?= realtime
 PYTEST_ARGS ?=
 
-.PHONY: help venv images test test-unit lint down scenario lock clean qomet-check \
+.PHONY: help venv images test test-unit lint down scenario scenarios lock clean qomet-check \
         bench-channel bench-shaper bench-planner bench-barrier
 
 help:
 	@echo "make scenario SCEN=scenario5 [ALGO=1|2] [MODE=realtime|fast]  run a thesis scenario"
+	@echo "make scenarios     scenarios 1-5 x algorithms 1, 2 (fast), scenario 5 real time"
 	@echo "make test          lint + every test tier (unit, kernel, containers), as CI runs it"
 	@echo "make test-unit     the pure tests only (no Docker, no root)"
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
@@ -50,6 +51,10 @@ down: $(STAMP)
 
 scenario: images
 	$(RUNE) run scenarios/$(SCEN) --algorithm $(ALGO) --mode $(MODE)
+
+# Scenarios 1-5 with both algorithms in fast mode, then scenario 5 in real time (about 45 min).
+scenarios: images
+	$(PY) tests/bench/bench_scenarios.py
 
 bench-channel: $(STAMP)
 	$(PY) tests/bench/bench_channel.py

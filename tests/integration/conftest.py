@@ -24,7 +24,7 @@ def master(docker_client, robot_image, image_tag, tmp_path, root_user
     testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "compose",
                       tmp_path / "logs")
     config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
-                            log_level="warning", ws="websockets")
+                            log_level="warning")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

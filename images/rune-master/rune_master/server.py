@@ -59,4 +59,4 @@ def serve(host: str, port: int, compose_dir: Path, logs_dir: Path) -> None:
               "anyone with the token controls the testbed")
     app = control_app(make_testbed(compose_dir, logs_dir), token)
     print(f"rune serve: http://{host}:{port}/docs (token in {token_file()} or RUNE_TOKEN)")
-    uvicorn.run(app, host=host, port=port, log_level="info", ws="websockets")
+    uvicorn.run(app, host=host, port=port, log_level="info")
