@@ -56,8 +56,8 @@ def run_one(name: str, algorithm: int, mode: str, results: Path) -> dict | None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
-    ap.add_argument("--algorithms", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
+    ap.add_argument("--algorithms", nargs="*", type=int, default=[1, 2])
     ap.add_argument("--mode", default="fast", choices=("fast", "realtime"))
     ap.add_argument("--realtime", nargs="*", default=["scenario5"],
                     help="scenarios also run in real time with algorithm 2 (default scenario5)")
