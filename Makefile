@@ -83,7 +83,7 @@ qomet-check: $(STAMP)
 	  | diff -q - $(QOMET_VECTORS)/qomet-2.1.0_scenario.xml.out
 	@echo "qomet-check: both reference outputs reproduced"
 
-bench-barrier: images
+bench-barrier: $(STAMP)
 	$(PY) tests/bench/bench_barrier.py
 
 # The Map Manager's collision check and visual sensor per step (scenario 5 and the office).

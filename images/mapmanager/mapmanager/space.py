@@ -64,11 +64,13 @@ class MapManagerSpace:
         cpu0, c0 = time.thread_time(), self.clock()
         messages = self._sense(k, t, release.connected)
         c1 = self.clock()
-        for i, rid in enumerate(self.world.ids):
-            gps = (float(self.world.position[i, 0]), float(self.world.position[i, 1]))
-            frame = HardwareFrame.model_construct(step=k, t=t, gps=gps,
-                                                  messages=messages.get(i, []))
-            self.server.send(rid, encode(frame))
+        frames = [(rid, encode(HardwareFrame.model_construct(
+                      step=k, t=t, gps=(float(self.world.position[i, 0]),
+                                        float(self.world.position[i, 1])),
+                      messages=messages.get(i, []))))
+                  for i, rid in enumerate(self.world.ids)]
+        for rid, data in frames:  # encoded first: each send wakes a robot that takes a core
+            self.server.send(rid, data)
         c2 = self.clock()
         reports, late = self.server.collect(k, REPORT_TIMEOUT_S)
         c3 = self.clock()

@@ -16,7 +16,7 @@ import yaml
 
 from rune_master.definitions import Experiment
 from rune_master.labels import ROLE_KEY, experiment_labels
-from rune_master.runtime import Limits, Runtime, SpaceSpec, space_create_options
+from rune_master.runtime import DEFAULT_LIMITS, Limits, Runtime, SpaceSpec, space_create_options
 from runespace.protocol import SpaceAddress
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
@@ -46,7 +46,7 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
                "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
-                               limits=(limits or {}).get(space.kind, Limits())))
+                               limits=(limits or DEFAULT_LIMITS).get(space.kind, Limits())))
     return specs
 
 
@@ -61,8 +61,8 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
             "hostname": spec.space, "environment": env, "labels": opts["labels"],
             "networks": list(spec.networks), "privileged": False, "cap_drop": ["ALL"],
             "security_opt": ["no-new-privileges"], "init": True,
-            "cpus": spec.limits.cpus, "mem_limit": f"{spec.limits.memory_mb}m",
-            "pids_limit": spec.limits.pids,
+            "cpus": spec.limits.cpus, "cpu_shares": spec.limits.cpu_shares,
+            "mem_limit": f"{spec.limits.memory_mb}m", "pids_limit": spec.limits.pids,
         }
     networks = {name: {"name": name, "internal": True,
                        "labels": experiment_labels(experiment_id, **{ROLE_KEY: role})}

@@ -33,6 +33,14 @@ class Limits:
     cpus: float = 1.0
     memory_mb: int = 256
     pids: int = 256
+    cpu_shares: int = 1024  # the weight of its CPU time against the other spaces' (cgroup)
+
+
+#: The Map Manager is the critical path of every step: it senses, then sends each robot its
+#: frame, and every frame wakes a robot that starts its own step. At equal weight it was
+#: preempted by the robots it had just woken: sending 100 frames took 70 ms (p50) of wall time
+#: for 13 ms of its own CPU in scenario 5 on 2 cores. A higher weight lets it finish first.
+DEFAULT_LIMITS: dict[str, Limits] = {"map_manager": Limits(cpu_shares=16384)}
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +78,7 @@ def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
         "cap_drop": ["ALL"],
         "security_opt": ["no-new-privileges"],
         "nano_cpus": int(spec.limits.cpus * 1e9),
+        "cpu_shares": spec.limits.cpu_shares,
         "mem_limit": f"{spec.limits.memory_mb}m",
         "pids_limit": spec.limits.pids,
         "init": True,  # a space's children are reaped and SIGTERM reaches it
