@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from robot.planner import (
     STATIONARY_EPS_M,
@@ -24,6 +26,16 @@ def test_positions_are_linear_between_waypoints_and_held_at_the_ends() -> None:
     assert traj.position_at(100).tolist() == [5, 9]
     assert traj.positions_at([2, 8]).tolist() == [[0, 0], [5, 9]]
     assert Trajectory.stationary(1, 3, 4).position_at(-5).tolist() == [3, 4]
+
+
+@given(st.lists(st.tuples(st.integers(0, 20), st.floats(-50, 50), st.floats(-50, 50)),
+                min_size=1, max_size=8),
+       st.lists(st.floats(-5, 30), min_size=1, max_size=10))
+def test_position_at_one_time_agrees_with_positions_at(waypoints, times) -> None:
+    traj = Trajectory(sorted(waypoints, key=lambda w: w[0]))  # repeated times included
+    many = traj.positions_at(times)
+    for t, expected in zip(times, many, strict=True):
+        np.testing.assert_allclose(traj.position_at(t), expected, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize(

@@ -95,6 +95,22 @@ def test_neighbourhood_appears_and_disappears_with_the_connected_pairs():
     assert sorted(gone) == [(0, 1), (1, 0)]
 
 
+def test_a_neighbour_outlives_a_short_outage_and_disappears_after_the_timeout():
+    w = world([(0, 0), (5, 0), (9, 0)], [(1, 1), (2, 2), (3, 3)])
+    w.neighbour_timeout_steps = 3
+    both = [("r0", "r1"), ("r1", "r0")]
+    assert sorted(w.neighbourhood(both)[0]) == [(0, 1), (1, 0)]
+    for _ in range(2):  # down for two steps: still neighbours
+        assert w.neighbourhood([("r1", "r0")]) == ([], [])
+    assert w.neighbourhood(both) == ([], [])  # up again: the count starts over
+    assert w.neighbourhood([("r1", "r0")]) == ([], [])
+    assert w.neighbourhood([("r1", "r0")]) == ([], [])
+    assert w.neighbourhood([("r1", "r0")]) == ([], [(0, 1)])  # the third step down in a row
+    assert w.neighbourhood([("r0", "r1"), ("r1", "r0")]) == ([(0, 1)], [])
+    w.arrived[1] = True  # a robot that leaves the field is gone at once
+    assert sorted(w.neighbourhood(both)[1]) == [(0, 1), (1, 0)]
+
+
 def test_a_collision_is_counted_once_when_it_begins_even_between_step_instants():
     w = world([(-10, 0), (10, 0)], [(10, 0), (-10, 0)], vmax=100.0)
     w.set_trajectory(0, np.array([[0, -10, 0], [1, 10, 0]]))  # they pass through each other
@@ -150,8 +166,10 @@ def test_world_reads_the_resolved_scenario_json():
                 "obstacles": [{"id": "obs01", "shape": {"radius": 1.5, "kind": "circle"},
                                "position": [3, 3], "priority": None,
                                "motion": {"waypoints": [[3, 6]], "speed": 0.5, "loop": True}}],
-                "sensors": {"visual_range": 7.0}, "on_arrival": "stay"}
+                "sensors": {"visual_range": 7.0, "neighbour_timeout_s": 1.0}, "step_ms": 300,
+                "on_arrival": "stay"}
     w = World.from_scenario(scenario)
     assert w.ids == ["rb01"] and w.radius.tolist() == [0.5] and w.visual_range == 7.0
+    assert w.neighbour_timeout_steps == 4  # 1 s in steps of 0.3 s, rounded up
     assert not w.leave_on_arrival and w.obstacles.radius.tolist() == [1.5]
     assert w.obstacles.positions_at(2.0).tolist() == [[3.0, 4.0]]

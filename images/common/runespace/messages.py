@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import ipaddress
 import itertools
-import math
 from typing import Annotated, Literal
 
 from pydantic import (
@@ -64,8 +63,7 @@ SpaceId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]{1,64}$")]
 
 
 def _check_waypoints(w: list[Waypoint]) -> list[Waypoint]:
-    if not all(math.isfinite(v) for p in w for v in p):
-        raise ValueError("trajectory waypoints must be finite numbers")
+    # finiteness is the models' allow_inf_nan=False; what is left is the order of the times
     if any(b[0] < a[0] for a, b in itertools.pairwise(w)):
         raise ValueError("trajectory waypoint times must not decrease")
     return w

@@ -21,7 +21,11 @@ shapes meet. Per step the world answers three questions for all robots at once (
 * *WLAN card*: which neighbours appear or disappear, from the master's ``connected`` pairs. The
   world runs no channel model of its own: "connected" has one definition
   (:func:`channel.connected`), evaluated by the master from the ΔQ the shaper applies. Robot a's
-  neighbours are the robots its radio reaches: b with (a, b) connected.
+  neighbours are the robots its radio reaches: b appears the first step (a, b) is connected, and
+  disappears once the pair has been down for ``neighbour_timeout_steps`` steps in a row (or at
+  once when b leaves the field), as a WLAN card drops a station after an inactivity timeout.
+  Without it, shadowing (σ dB drawn afresh every step) made pairs near the edge of range appear
+  and disappear almost every step, and each time the robots forgot and re-learnt each other.
 * *collisions*: any robot and any other body (robot or obstacle) closer than touching at any
   instant of the step. Broad phase: every body's swept volume over the step (a capsule per
   linear piece of its motion; a static shape's prisms) in FCL's ``DynamicAABBTreeCollisionManager``,
@@ -40,6 +44,7 @@ or stays put (``stay``).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -230,12 +235,14 @@ class World:
     radius: Array  # (n,) m
     obstacles: Obstacles
     visual_range: float = 10.0
+    neighbour_timeout_steps: int = 1  # steps a pair is down before its neighbour disappears
     leave_on_arrival: bool = True
     exact_circles: bool = True  # discs by closed form (else through FCL as well)
     arrived: NDArray[np.bool_] = field(init=False)
     velocity: Array = field(init=False)
     seen: NDArray[np.bool_] = field(init=False)  # (n, m): robot was told of obstacle
     neighbours: NDArray[np.bool_] = field(init=False)  # (n, n): b is a's neighbour
+    _down: NDArray[np.int64] = field(init=False)  # (n, n): steps a neighbour's link is down
     collisions: int = field(init=False, default=0)
     fcl_queries: dict[str, int] = field(init=False, default_factory=dict)
     _touching: set[tuple[str, str]] = field(init=False, default_factory=set)
@@ -249,6 +256,7 @@ class World:
         self.velocity = np.zeros_like(self.position)
         self.seen = np.zeros((n, m), dtype=bool)
         self.neighbours = np.zeros((n, n), dtype=bool)
+        self._down = np.zeros((n, n), dtype=np.int64)
         self._traj = np.full((n, 4, 3), np.inf)
         self._count = np.zeros(n, dtype=np.int64)
         self.fcl_queries = {"collide": 0, "sense": 0}
@@ -264,14 +272,17 @@ class World:
 
     @classmethod
     def from_scenario(cls, scenario: dict, *, exact_circles: bool = True) -> World:
-        robots = scenario["robots"]
+        robots, sensors = scenario["robots"], scenario.get("sensors", {})
         return cls(ids=[r["id"] for r in robots],
                    position=np.array([r["source"] for r in robots], dtype=float),
                    destination=np.array([r["destination"] for r in robots], dtype=float),
                    vmax=np.array([r["max_velocity"] for r in robots], dtype=float),
                    radius=np.array([r["radius"] for r in robots], dtype=float),
                    obstacles=Obstacles.from_scenario(scenario.get("obstacles", [])),
-                   visual_range=float(scenario.get("sensors", {}).get("visual_range", 10.0)),
+                   visual_range=float(sensors.get("visual_range", 10.0)),
+                   neighbour_timeout_steps=max(1, math.ceil(
+                       float(sensors.get("neighbour_timeout_s", 0.0)) * 1000.0
+                       / float(scenario.get("step_ms", 250)) - 1e-9)),
                    leave_on_arrival=scenario.get("on_arrival", "leave") == "leave",
                    exact_circles=exact_circles)
 
@@ -404,16 +415,20 @@ class World:
     def neighbourhood(self, connected: list[tuple[str, str]] | None
                       ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
         """(appeared, disappeared) ordered pairs (robot, neighbour) from the connected pairs."""
-        now = np.zeros_like(self.neighbours)
+        up = np.zeros_like(self.neighbours)
         ij = self._pair_indices(connected or [])
         if len(ij):
-            now[ij[:, 0], ij[:, 1]] = True
+            up[ij[:, 0], ij[:, 1]] = True
         present = self.present
-        now &= present[:, None] & present[None, :]
-        np.fill_diagonal(now, False)
+        here = present[:, None] & present[None, :]
+        up &= here
+        np.fill_diagonal(up, False)
+        self._down = np.where(self.neighbours & ~up, self._down + 1, 0)
+        now = up | (self.neighbours & here & (self._down < self.neighbour_timeout_steps))
         appeared = list(zip(*np.nonzero(now & ~self.neighbours), strict=True))
         gone = list(zip(*np.nonzero(self.neighbours & ~now), strict=True))
         self.neighbours = now
+        self._down[~now] = 0
         return ([(int(a), int(b)) for a, b in appeared], [(int(a), int(b)) for a, b in gone])
 
     def _pair_indices(self, pairs: list[tuple[str, str]]) -> NDArray[np.int64]:

@@ -16,6 +16,7 @@ Obstacles, once seen, are remembered. The network side (:mod:`robot.network`) an
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -60,6 +61,12 @@ class Known:
     seq: int = -1
     leaves: bool = False  # gone after the last waypoint (arrived and left the field)
     shape: shapes.Box | shapes.Polygon | None = None
+    wire: list | None = None  # the waypoints as a neighbour sent them (to tell a refresh)
+
+    def same_plan(self, msg: RobotApplicationMessage) -> bool:
+        """The message repeats what is known (neighbours resend their plan every few steps)."""
+        return (self.wire == msg.trajectory and self.radius == msg.radius
+                and self.priority == msg.priority and self.leaves == msg.leaves)
 
 
 @dataclass
@@ -122,8 +129,11 @@ class Agent:
         old = self.robots.get(msg.id)
         if old is not None and msg.seq <= old.seq:
             return False
+        if old is not None and old.same_plan(msg):  # a refresh: nothing to check again
+            self.robots[msg.id] = dataclasses.replace(old, seq=msg.seq)
+            return True
         self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq,
-                                    msg.leaves)
+                                    msg.leaves, wire=msg.trajectory)
         self.stale |= msg.priority > self.settings.priority
         return True
 
@@ -200,7 +210,8 @@ class Agent:
         """The trajectory ends at the destination and the robot then leaves the field."""
         if not self.leave_on_arrival or self.trajectory is None:
             return False
-        return bool(np.allclose(self.trajectory.points[-1], self.settings.destination))
+        (x, y), (dx, dy) = self.trajectory.points[-1].tolist(), self.settings.destination
+        return abs(x - dx) <= 1e-8 + 1e-5 * abs(dx) and abs(y - dy) <= 1e-8 + 1e-5 * abs(dy)
 
     def _moves_after(self, t: float) -> bool:
         assert self.trajectory is not None
@@ -210,8 +221,7 @@ class Agent:
         """Mean velocity over [t, t + dt] along the current trajectory (m/s)."""
         if self.trajectory is None or self.arrived or dt <= 0:
             return (0.0, 0.0)
-        p = self.trajectory.positions_at([t, t + dt])
-        v = (p[1] - p[0]) / dt
+        v = (self.trajectory.position_at(t + dt) - self.trajectory.position_at(t)) / dt
         return (float(v[0]), float(v[1]))
 
 

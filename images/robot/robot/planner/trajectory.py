@@ -8,6 +8,8 @@ the planner and the collision checks rely on that convention.
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -15,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 class Trajectory:
     """An immutable array of ``[t, x, y]`` waypoints with non-decreasing times."""
 
-    __slots__ = ("_w",)
+    __slots__ = ("_t", "_w")
 
     def __init__(self, waypoints: ArrayLike) -> None:
         w = np.array(waypoints, dtype=float)
@@ -27,6 +29,7 @@ class Trajectory:
             raise ValueError("trajectory waypoint times must not decrease")
         w.setflags(write=False)
         self._w = w
+        self._t: list[float] | None = None  # the times as floats, made when first needed
 
     @classmethod
     def stationary(cls, t: float, x: float, y: float) -> Trajectory:
@@ -61,8 +64,18 @@ class Trajectory:
         return f"Trajectory({self._w.tolist()!r})"
 
     def position_at(self, t: float) -> NDArray[np.float64]:
-        """Position ``[x, y]`` at time ``t`` (held at the ends)."""
-        return self.positions_at(np.array([t], dtype=float))[0]
+        """Position ``[x, y]`` at time ``t`` (held at the ends); :meth:`positions_at` for one
+        time, without its array set-up (robots ask this every step)."""
+        if self._t is None:
+            self._t = self._w[:, 0].tolist()
+        times, w = self._t, self._w
+        if t >= times[-1]:
+            return w[-1, 1:].copy()
+        i = bisect.bisect_right(times, t) - 1  # at a repeated time the later segment wins
+        if i < 0:
+            return w[0, 1:].copy()
+        f = (t - times[i]) / (times[i + 1] - times[i])  # times[i] <= t < times[i + 1]
+        return w[i, 1:] * (1.0 - f) + w[i + 1, 1:] * f
 
     def positions_at(self, ts: ArrayLike) -> NDArray[np.float64]:
         """Positions ``(m, 2)`` at the times ``ts`` (held at the ends)."""
@@ -75,7 +88,9 @@ class Trajectory:
         t0, t1 = times[i], times[i + 1]
         span = t1 - t0
         with np.errstate(invalid="ignore", divide="ignore"):
-            f = np.where(span > 0, (ts - t0) / span, 1.0)
+            # a jump (span 0) is taken at its time, not before: ahead of a trajectory that
+            # starts with one, the object still stands at the first waypoint
+            f = np.where(span > 0, (ts - t0) / span, np.where(ts >= t1, 1.0, 0.0))
         f = np.clip(f, 0.0, 1.0)[:, None]
         return pts[i] * (1.0 - f) + pts[i + 1] * f
 
