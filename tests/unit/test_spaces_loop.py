@@ -151,3 +151,22 @@ def test_a_robot_sees_an_obstacle_within_its_visual_range_and_goes_round(tmp_pat
     assert any(e["event"] == "step" and e["step"] == k and e.get("plan_ms") for e in rb)
     assert not [e for e in mm if e["event"] == "collision"]
     assert [e["robot"] for e in mm if e["event"] == "arrival"] == ["rb01"]
+
+
+def test_refreshes_go_only_to_neighbours_that_give_way(tmp_path, app_port):
+    """Side by side on parallel lanes, never in each other's way: the higher-priority robot
+    refreshes its plan to the lower one every few steps; the lower one, once it has heard the
+    other's priority, sends only when its own plan changes."""
+    scenario = _scenario([_robot("rb01", 1, (0, 0), (30, 0)), _robot("rb02", 2, (0, 6), (30, 6))])
+    loop = Loop(scenario, tmp_path, app_port)
+    try:
+        loop.run(40)
+    finally:
+        loop.close()
+
+    def sends(log: list[dict], to: str) -> list[int]:
+        return [e["step"] for e in log if e["event"] == "step" and to in e.get("sent", {})]
+
+    down, up = sends(loop.log("rb02"), "rb01"), sends(loop.log("rb01"), "rb02")
+    assert len(down) >= 40 // 4 - 1, "the higher-priority robot refreshes every 4 steps"
+    assert len(up) <= 3, f"the lower-priority robot sent at steps {up}: not only on change"

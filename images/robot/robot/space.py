@@ -4,10 +4,10 @@ Initialize: connect to the Map Manager over the management network and receive t
 (Table 5.4), bind the application socket on the experiment network. Update, per step k: read the
 Map Manager's hardware frame of step k, drain the neighbours' application messages, plan again if
 needed (:class:`robot.agent.Agent`), send the trajectory to the neighbours — when it changed, to a
-neighbour that just appeared, and to every neighbour every ``REFRESH_STEPS`` steps, each pair at
-its own phase (so that a lost datagram is repaired within a second of emulated time, without a
-message per neighbour per step and without every robot refreshing in the same step) — report to
-the Map Manager, and log the step.
+neighbour that just appeared, and every ``REFRESH_STEPS`` steps to each neighbour that gives way
+to it (lower priority, or not yet heard), each pair at its own phase (so that a lost datagram is
+repaired within a second of emulated time, without a message per neighbour per step and without
+every robot refreshing in the same step) — report to the Map Manager, and log the step.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ class RobotSpace:
             return
         new = set(appeared)
         to = {p: ip for p, ip in self.agent.neighbours.items()
-              if outcome.changed or p in new or self._refresh_due(k, p)}
+              if outcome.changed or p in new or (self._refresh_due(k, p) and self._heeds(p))}
         if not to:
             return
         s = self.agent.settings
@@ -87,6 +87,14 @@ class RobotSpace:
                                           leaves=self.agent.leaves_at_end)
         for peer, ip in to.items():
             self.app.send(peer, ip, message)
+
+    def _heeds(self, peer: str) -> bool:
+        """Does ``peer`` plan round this robot? Only lower priorities give way, so a refresh
+        to a neighbour known to rank higher would repair nothing it uses (a changed plan still
+        goes to every neighbour, as in the thesis)."""
+        known = self.agent.robots.get(peer)
+        mine = self.agent.settings.priority
+        return known is None or known.priority is None or known.priority <= mine
 
     def _refresh_due(self, k: int, peer: str) -> bool:
         """Every REFRESH_STEPS steps per pair, at a phase of its own: refreshes of all robots

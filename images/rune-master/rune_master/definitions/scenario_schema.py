@@ -227,7 +227,7 @@ class PlannerModel(_Section):
 class SensorsModel(_Section):
     visual_range: Positive = 10.0
     neighbour_timeout_s: NonNegative = Field(
-        1.0, description="a neighbour disappears once its link has been down this long "
+        2.0, description="a neighbour disappears once its link has been down this long "
         "(a WLAN card's inactivity timeout; 0: the first step it is down)")
 
 
