@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from robot import agent as agent_module
 from robot.agent import Agent, planner_params
 from robot.network import ApplicationSocket
 from robot.planner import PlannerParams, PlanResult, Trajectory
@@ -196,6 +197,29 @@ def test_the_trajectory_is_checked_again_only_when_knowledge_changed():
     assert a.stale
     a.update(2, 0.5, tuple(a.trajectory.position_at(0.5)))
     assert not a.stale and a.state == "moving"
+
+
+def test_only_what_is_new_is_checked_again_and_a_new_conflict_is_still_found(monkeypatch):
+    checked: list[int] = []
+    real = agent_module.trajectory_collides
+
+    def counting(traj, static, moving, radius, **kw):
+        checked.append(len(static) + len(moving) + len(kw.get("shapes", ())))
+        return real(traj, static, moving, radius, **kw)
+
+    monkeypatch.setattr(agent_module, "trajectory_collides", counting)
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    far = [f"rb{i:02d}" for i in range(10, 40)]  # 30 higher-priority neighbours, far away
+    a.hardware(frame(1, *(neighbour(r, f"10.1.0.{i}") for i, r in enumerate(far, 10))))
+    for i, r in enumerate(far):
+        a.application(app(r, 9, [[0.0, 100.0 + 3 * i, 100.0]]))
+    assert not a.update(1, 0.25, tuple(a.trajectory.position_at(0.25))).planned
+    assert checked == [30]
+    a.hardware(frame(2, neighbour("rb02")))
+    a.application(app("rb02", 9, HEAD_ON))  # one more, in the way
+    assert a.update(2, 0.5, tuple(a.trajectory.position_at(0.5))).planned
+    assert checked == [30, 1], "only the news was checked, and it was enough to replan"
 
 
 def test_a_waiting_higher_priority_robot_is_an_obstacle_for_as_long_as_it_stands():

@@ -96,7 +96,15 @@ class Agent:
     obstacles: dict[str, Known] = field(default_factory=dict)
     robots: dict[str, Known] = field(default_factory=dict)
     retry_at: int | None = None
-    stale: bool = True  # knowledge changed since the trajectory was last checked
+    #: What was learnt since the trajectory was last checked: robot ids (a higher-priority plan,
+    #: or a robot that became a neighbour) and obstacle ids. Only these are checked again.
+    news_robots: set[str] = field(default_factory=set)
+    news_obstacles: set[str] = field(default_factory=set)
+
+    @property
+    def stale(self) -> bool:
+        """Knowledge changed since the trajectory was last checked."""
+        return bool(self.news_robots or self.news_obstacles)
 
     # -- check updates of environment ------------------------------------------------------
     def hardware(self, frame: HardwareFrame) -> list[str]:
@@ -106,7 +114,7 @@ class Agent:
             if m.type == "detect_neighbourhood" and m.id != self.settings.id:
                 if m.id not in self.neighbours:
                     appeared.append(m.id)
-                    self.stale = True
+                    self.news_robots.add(m.id)  # a plan heard before it was a neighbour counts now
                 self.neighbours[m.id] = str(m.ip)
             elif m.type == "disappear_neighbourhood":
                 self.neighbours.pop(m.id, None)
@@ -117,7 +125,7 @@ class Agent:
                     position = m.trajectory[0][1:]
                     body = shapes.shape_from_json(position, m.shape.model_dump())
                 self.obstacles[m.id] = Known(m.radius, Trajectory(m.trajectory), shape=body)
-                self.stale = True
+                self.news_obstacles.add(m.id)
             elif m.type == "management" and m.event == "arrived" and m.id == self.settings.id:
                 self.arrived = True
         return appeared
@@ -134,17 +142,22 @@ class Agent:
             return True
         self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq,
                                     msg.leaves, wire=msg.trajectory)
-        self.stale |= msg.priority > self.settings.priority
+        if msg.priority > self.settings.priority:
+            self.news_robots.add(msg.id)
         return True
 
     # -- planning ---------------------------------------------------------------------------
-    def higher_priority(self) -> list[Known]:
-        return [k for rid, k in self.robots.items() if rid in self.neighbours
+    def higher_priority(self) -> list[tuple[str, Known]]:
+        return [(rid, k) for rid, k in self.robots.items() if rid in self.neighbours
                 and k.priority is not None and k.priority > self.settings.priority]
 
-    def _avoid(self) -> tuple[list[Disc], list[MovingDisc], list[shapes.Box | shapes.Polygon]]:
+    def _avoid(self, robots: set[str] | None = None, obstacles: set[str] | None = None
+               ) -> tuple[list[Disc], list[MovingDisc], list[shapes.Box | shapes.Polygon]]:
+        """What to keep clear of: every known body, or (given ids) only those."""
         static, moving, bodies = [], [], []
-        for o in self.obstacles.values():
+        for oid, o in self.obstacles.items():
+            if obstacles is not None and oid not in obstacles:
+                continue
             if o.shape is not None:
                 bodies.append(o.shape)
             elif len(o.trajectory) == 1:
@@ -153,7 +166,7 @@ class Agent:
             else:
                 moving.append(MovingDisc(o.radius, o.trajectory))
         moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=k.leaves)
-                   for k in self.higher_priority()]
+                   for rid, k in self.higher_priority() if robots is None or rid in robots]
         return static, moving, bodies
 
     @property
@@ -161,12 +174,15 @@ class Agent:
         return 0.0 if self.leave_on_arrival else None
 
     def collides(self, t: float) -> bool:
-        """Does the trajectory from ``t`` on hit what the robot knows? Only asked when the
-        knowledge changed: a trajectory free from t_k on is free from t_{k+1} on, too."""
-        self.stale = False
+        """Does the trajectory from ``t`` on hit what the robot learnt since it was last checked?
+        A trajectory free from t_k on of everything else is free from t_{k+1} on, too; so only
+        the news is checked (in the dense part of scenario 5 a robot has 30 neighbours and
+        hears a changed plan from one of them at a time)."""
+        robots, obstacles = self.news_robots, self.news_obstacles
+        self.news_robots, self.news_obstacles = set(), set()
         if self.trajectory is None:
             return False
-        static, moving, bodies = self._avoid()
+        static, moving, bodies = self._avoid(robots, obstacles)
         if not static and not moving and not bodies:
             return False
         return trajectory_collides(self.trajectory, static, moving, self.settings.radius,
@@ -192,7 +208,8 @@ class Agent:
                                   shapes=bodies, hold_after_arrival=self._hold,
                                   params=self.params)
         started = self.clock()
-        self.stale = False  # a found path avoids all that is known now; a wait is retried
+        self.news_robots.clear()  # a found path avoids all that is known now; a wait is retried
+        self.news_obstacles.clear()
         result = self.planner(problem, self.rng)
         plan_ms = (self.clock() - started) * 1000.0  # wall time; the budget is CPU time
         if result.found and result.trajectory is not None:
