@@ -155,15 +155,18 @@ def test_application_messages_are_lost_at_the_rate_of_the_channel(master):
             assert r.status_code == 200, r.text
 
     _, logs, _ = run(client, _scenario(robots, time_limit_s=250), ["rb01", "rb02"], lossy)
-    for sender, receiver in (("rb01", "rb02"), ("rb02", "rb01")):
+    # rb02 outranks rb01, so it refreshes its plan to rb01 every second; rb01 sends to rb02
+    # only until it has heard rb02 (and when its plan changes): too few to measure a rate.
+    for sender, receiver, enough in (("rb02", "rb01", 150), ("rb01", "rb02", 1)):
         sent = sum(e.get("sent", {}).get(receiver, 0) for e in _steps(logs[sender]))
         got = sum(e.get("received", {}).get(sender, 0) for e in _steps(logs[receiver]))
         lost = sum(e.get("lost", {}).get(sender, 0) for e in _steps(logs[receiver]))
         n = got + lost
-        assert n >= 150, f"{sender}→{receiver}: only {n} messages"
+        assert n >= enough, f"{sender}→{receiver}: only {n} messages"
         assert 0 <= sent - n <= 6, "every message is received or counted lost"
-        sigma = math.sqrt(p * (1 - p) / n)
-        assert abs(lost / n - p) < 4 * sigma, f"{sender}→{receiver}: {lost}/{n} lost"
+        if n >= 150:
+            sigma = math.sqrt(p * (1 - p) / n)
+            assert abs(lost / n - p) < 4 * sigma, f"{sender}→{receiver}: {lost}/{n} lost"
 
 
 GARBAGE = r"""

@@ -106,7 +106,9 @@ class BringUp:
             progress("containers", i + 1, len(specs))
         return directory
 
-    def undo(self) -> None:
-        self.runtime.remove(self.experiment_id)
+    def undo(self) -> list[str]:
+        """Remove everything of the experiment; what could not be removed, one line each."""
+        failed = self.runtime.remove(self.experiment_id)["failed"]
         self.made.clear()
+        return failed
 

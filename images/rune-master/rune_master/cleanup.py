@@ -23,10 +23,14 @@ class Removed:
     def summary(self) -> str:
         text = (f"removed {len(self.containers)} containers, {len(self.networks)} networks, "
                 f"{len(self.volumes)} volumes")
-        for why in self.failed:
-            text += (f"\ncould not remove {why}\n  (an endpoint the Docker daemon lost track of;"
-                     " restarting the daemon clears it)")
-        return text
+        return text + "".join(f"\n{leftover_text(why)}" for why in self.failed)
+
+
+def leftover_text(why: str) -> str:
+    """What to tell a user about a resource teardown could not remove (so far always a network
+    whose endpoint count the engine got wrong after removing many containers)."""
+    return (f"could not remove {why}\n  (an endpoint the Docker daemon lost track of; "
+            "restarting the daemon clears it, then `make down`)")
 
 
 def down(experiment: str | None = None, client: docker.DockerClient | None = None) -> Removed:

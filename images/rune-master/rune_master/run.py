@@ -80,6 +80,7 @@ class ExperimentRun:
         self.tokens = {s.name: secrets.token_urlsafe(24) for s in experiment.definition.spaces}
         self.directory: dict[str, SpaceAddress] = {}
         self.ready = asyncio.Event()
+        self.leftovers: list[str] = []  # what teardown could not remove
         self.barrier = StepBarrier(experiment.definition.names)
         scenario = experiment.scenario
         self.robots = [s.name for s in experiment.definition.robots]
@@ -170,7 +171,9 @@ class ExperimentRun:
             with contextlib.suppress(Exception):
                 await asyncio.to_thread(self.shaper.close)
             self.shaper = None
-        await asyncio.to_thread(self._bringup.undo)
+        self.leftovers = await asyncio.to_thread(self._bringup.undo)
+        if self.leftovers:
+            self.log.publish({"event": "teardown_incomplete", "left": self.leftovers})
 
     # -- helpers ----------------------------------------------------------------------------
     def _shape_step(self, links: LinkTable) -> int:

@@ -26,6 +26,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from rune_master.api import control_app
 from rune_master.api_models import ExperimentCreate
+from rune_master.cleanup import leftover_text
 from rune_master.memory import MemoryWatch
 from rune_master.results import write_results
 from rune_master.run import ExperimentRun, scenario_json
@@ -122,8 +123,12 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
     t0 = time.monotonic()
     await testbed.delete(run.id)
     meta["teardown_s"] = round(time.monotonic() - t0, 3)
+    if run.leftovers:
+        meta["leftovers"] = run.leftovers
     (out / "run.json").write_text(json.dumps(meta, indent=2))
     console.print(f"teardown took {meta['teardown_s']:.1f} s")
+    for why in run.leftovers:
+        console.print(f"[yellow]{leftover_text(why)}[/]")
     if server is not None:
         server.should_exit = True
     _results(out)
