@@ -24,12 +24,23 @@ if ((${#missing[@]})); then
   apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 fi
 
+# A daemon started from here must not keep our open files: a lock its caller holds (as in
+# `flock LOCK make test`) would be held by dockerd for as long as it runs.
+without_our_fds() {
+  local fd
+  for fd in /proc/$BASHPID/fd/*; do
+    fd=${fd##*/}
+    ((fd > 2)) && eval "exec $fd>&-"
+  done
+  "$@"
+}
+
 if ! docker info >/dev/null 2>&1; then
   echo "host/setup.sh: the Docker Engine is not running; starting it"
-  service docker start >/dev/null 2>&1 || true
+  (without_our_fds service docker start >/dev/null 2>&1) || true
   for _ in $(seq 20); do docker info >/dev/null 2>&1 && break; sleep 1; done
   if ! docker info >/dev/null 2>&1; then
-    setsid dockerd >/var/log/dockerd.log 2>&1 </dev/null &
+    (without_our_fds setsid dockerd >/var/log/dockerd.log 2>&1 </dev/null &)
     for _ in $(seq 60); do docker info >/dev/null 2>&1 && break; sleep 1; done
   fi
   docker info >/dev/null 2>&1 || { echo "host/setup.sh: could not start dockerd" \

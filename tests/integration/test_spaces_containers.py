@@ -156,8 +156,9 @@ def test_application_messages_are_lost_at_the_rate_of_the_channel(master):
 
     _, logs, _ = run(client, _scenario(robots, time_limit_s=250), ["rb01", "rb02"], lossy)
     # rb02 outranks rb01, so it refreshes its plan to rb01 every second; rb01 sends to rb02
-    # only until it has heard rb02 (and when its plan changes): too few to measure a rate.
-    for sender, receiver, enough in (("rb02", "rb01", 150), ("rb01", "rb02", 1)):
+    # only until it has heard rb02 (and when its plan changes): a few, perhaps all lost, too
+    # few to measure a rate, but each must still be received or counted lost.
+    for sender, receiver, enough in (("rb02", "rb01", 150), ("rb01", "rb02", 0)):
         sent = sum(e.get("sent", {}).get(receiver, 0) for e in _steps(logs[sender]))
         got = sum(e.get("received", {}).get(sender, 0) for e in _steps(logs[receiver]))
         lost = sum(e.get("lost", {}).get(sender, 0) for e in _steps(logs[receiver]))
