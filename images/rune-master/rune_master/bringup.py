@@ -35,7 +35,9 @@ def network_names(experiment_id: str) -> Networks:
 def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
                 master_url: str, tokens: Mapping[str, str],
                 limits: Mapping[str, Limits] | None = None) -> list[SpaceSpec]:
-    """One container spec per SPACE: robots join both networks, others management only."""
+    """One container spec per SPACE: robots join both networks, others management only.
+    ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds."""
+    by_kind = {**DEFAULT_LIMITS, **(limits or {})}
     specs = []
     for space in exp.definition.spaces:
         networks = [nets.management]
@@ -46,7 +48,7 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
                "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
-                               limits=(limits or DEFAULT_LIMITS).get(space.kind, Limits())))
+                               limits=by_kind.get(space.kind, Limits())))
     return specs
 
 

@@ -157,7 +157,7 @@ class Planner:
 @dataclass(frozen=True, slots=True)
 class Sensors:
     visual_range: float
-    neighbour_timeout_s: float = 2.0
+    neighbour_timeout_s: float
 
 
 @dataclass(frozen=True)
