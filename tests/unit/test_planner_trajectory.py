@@ -80,3 +80,10 @@ def test_a_turn_is_a_heading_change_above_the_threshold_between_moving_segments(
 
 def test_path_length_sums_the_segments() -> None:
     assert path_length(Trajectory([[0, 0, 0], [1, 3, 4], [2, 3, 4], [3, 3, 0]])) == 9.0
+
+
+def test_cut_keeps_the_waypoints_inside_and_interpolates_the_ends():
+    traj = Trajectory([[0.0, 0.0, 0.0], [10.0, 10.0, 0.0], [20.0, 10.0, 10.0]])
+    part = traj.cut(5.0, 15.0)
+    assert part.to_list() == [[5.0, 5.0, 0.0], [10.0, 10.0, 0.0], [15.0, 10.0, 5.0]]
+    assert traj.cut(25.0, 30.0).to_list() == [[25.0, 10.0, 10.0], [30.0, 10.0, 10.0]]

@@ -12,6 +12,7 @@ from robot import agent as agent_module
 from robot.agent import Agent, planner_params
 from robot.network import ApplicationSocket
 from robot.planner import PlannerParams, PlanResult, Trajectory
+from robot.planner.evasion import STAND_CLEAR_S
 from runespace.messages import (
     HardwareFrame,
     MapManagerMessage,
@@ -109,6 +110,84 @@ def test_no_path_means_wait_in_place_and_retry_after_the_wait():
     again = a.update(4, 1.0, (0, 0))
     assert again.planned and not again.changed, "still standing at the same place"
     assert calls == [0.0, 1.0]
+
+
+def _hopeless(problem, rng):
+    return PlanResult(found=False, trajectory=None, arrival_time=None, plan_ms=1.0,
+                      reason="no path found within the budget")
+
+
+#: rb02 (higher priority) drives through (0, 0) at t = 6 s.
+THROUGH = [[0.0, 3.0, 0.0], [66.0, -30.0, 0.0]]
+
+
+def test_no_path_with_a_higher_priority_robot_coming_means_waiting_a_step_aside():
+    a = agent(planner=_hopeless)
+    a.hardware(frame(0, neighbour()))
+    a.application(app("rb02", 9, THROUGH))
+    out = a.update(0, 0.0, (0, 0))
+    assert not out.found and out.changed and out.reason.endswith("; steps aside")
+    assert a.state == "waiting" and len(a.trajectory) == 2
+    assert not a.collides(0.0) and not a.stale
+    rb02 = Trajectory(THROUGH)
+    ts = np.arange(0.0, a.trajectory.end_time + STAND_CLEAR_S, 0.01)
+    gaps = np.linalg.norm(a.trajectory.positions_at(ts) - rb02.positions_at(ts), axis=1)
+    assert gaps.min() > 2.0
+
+
+def test_a_waiting_robot_checks_news_against_the_time_it_stands_there():
+    a = agent(planner=_hopeless, retry_steps=8)
+    a.update(0, 0.0, (0, 0))
+    assert a.state == "waiting" and len(a.trajectory) == 1
+    a.hardware(frame(1, neighbour()))
+    a.application(app("rb02", 9, THROUGH))  # there in 6 s, before the retry at 2 s + 4 s
+    assert a.update(1, 0.25, (0, 0)).planned, "re-planned before the retry was due"
+
+
+#: rb02 (lower priority) 2.6 m ahead, coming toward us along our line.
+ONCOMING = [[0.0, 2.6, 0.0], [45.2, -20.0, 0.0]]
+
+
+def _gap_until(ours: Trajectory, theirs: list, until: float) -> float:
+    ts = np.arange(0.0, until, 0.01)
+    return float(np.linalg.norm(ours.positions_at(ts) - Trajectory(theirs).positions_at(ts),
+                                axis=1).min())
+
+
+def test_a_new_plan_keeps_clear_of_lower_priorities_until_they_can_have_heard_of_it():
+    a = agent()
+    a.hardware(frame(0, neighbour()))
+    a.application(app("rb02", 1, ONCOMING))
+    assert a.update(0, 0.0, (0, 0)).found
+    assert _gap_until(a.trajectory, ONCOMING, agent_module.REACTION_S) > 2.0
+
+
+def test_without_the_reaction_time_that_plan_would_hit_the_lower_priority_robot(monkeypatch):
+    monkeypatch.setattr(agent_module, "REACTION_S", 0.0)
+    a = agent()
+    a.hardware(frame(0, neighbour()))
+    a.application(app("rb02", 1, ONCOMING))
+    assert a.update(0, 0.0, (0, 0)).found
+    assert _gap_until(a.trajectory, ONCOMING, 1.0) < 2.0, "the premise of the test above"
+
+
+def test_only_lower_priorities_near_enough_to_be_hit_soon_are_planned_round():
+    seen = []
+
+    def capture(problem, rng):
+        seen.append(problem.moving)
+        return _hopeless(problem, rng)
+
+    a = agent(planner=capture)
+    a.hardware(frame(0, neighbour("rb02"), neighbour("rb03", "10.1.0.4"),
+                     neighbour("rb04", "10.1.0.5")))
+    a.application(app("rb02", 1, ONCOMING))                # near: planned round for 1 s
+    a.application(app("rb03", 2, [[0.0, 10.0, 5.0]]))     # far away
+    a.application(app("rb04", 3, [[0.0, 1.5, 0.0]]))      # already touching us
+    a.update(0, 0.0, (0, 0))
+    (near,) = seen[0]
+    assert near.leaves_on_arrival and near.trajectory.end_time == agent_module.REACTION_S
+    assert near.trajectory.points[0].tolist() == [2.6, 0.0]
 
 
 def test_arrival_ends_planning():

@@ -4,9 +4,10 @@ Each step the robot (1) takes in the Map Manager's hardware messages and its nei
 application messages ("check updates of environment"), (2) plans again if its trajectory now
 collides with a known obstacle or with the trajectory of a higher-priority neighbour, or if it
 has none yet ("planning", section 3.2.4's prioritized planning: lower priority gives way), and
-(3) keeps the result ("update myself"). When the planner finds no path, the robot stands where
-it is and tries again after ``retry_steps`` steps, as the thesis' robots "wait constant time and
-keep on re-planning".
+(3) keeps the result ("update myself"). When the planner finds no path, the robot waits and tries
+again after ``retry_steps`` steps, as the thesis' robots "wait constant time and keep on
+re-planning"; it waits where it stands, or a step aside if a higher-priority robot is coming
+through (:mod:`robot.planner.evasion`).
 
 What a robot knows of another robot lives only while that robot is its neighbour: on
 disappear-neighbourhood the robot forgets it (it no longer hears it, so the knowledge is stale).
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robot.planner import (
+    CollisionWorld,
     Disc,
     MovingDisc,
     PlannerParams,
@@ -33,10 +35,17 @@ from robot.planner import (
     plan,
     trajectory_collides,
 )
+from robot.planner.evasion import STAND_CLEAR_S, waiting_place
 from runespace import shapes
 from runespace.messages import HardwareFrame, RobotApplicationMessage, Settings
 
 Planner = Callable[[PlanningProblem, np.random.Generator], PlanResult]
+
+#: How long a lower-priority neighbour goes on along the plan it has after ours changed: it hears
+#: the new plan a step later (a refresh later, if the datagram was lost) and acts on it then. A
+#: new plan keeps clear of it for that long; after that, giving way is its job (the office: a
+#: robot that learnt of a desk turned back into the lower-priority robot following it).
+REACTION_S = 1.0
 
 
 def plan_on_own_cpu(problem: PlanningProblem, rng: np.random.Generator) -> PlanResult:
@@ -171,7 +180,16 @@ class Agent:
 
     @property
     def _hold(self) -> float | None:
+        """How long a planned path's end must stay clear: not at all if the robot leaves there."""
         return 0.0 if self.leave_on_arrival else None
+
+    @property
+    def _hold_checked(self) -> float | None:
+        """How long the current trajectory's end must stay clear: as planned, or at a waiting
+        place as long as it was chosen for (the robot re-plans before that)."""
+        if self.leaves_at_end:
+            return 0.0
+        return STAND_CLEAR_S if self.retry_at is not None else None
 
     def collides(self, t: float) -> bool:
         """Does the trajectory from ``t`` on hit what the robot learnt since it was last checked?
@@ -186,7 +204,7 @@ class Agent:
         if not static and not moving and not bodies:
             return False
         return trajectory_collides(self.trajectory, static, moving, self.settings.radius,
-                                   shapes=bodies, since=t, hold_after_arrival=self._hold)
+                                   shapes=bodies, since=t, hold_after_arrival=self._hold_checked)
 
     def update(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
         """Plan if needed; the robot's state for this step is in ``self.state``."""
@@ -200,8 +218,24 @@ class Agent:
             "moving" if self._moves_after(t) else "idle")
         return Outcome()
 
+    def _yielding(self, t: float, position: tuple[float, float]) -> list[MovingDisc]:
+        """Lower-priority neighbours that could be hit within REACTION_S (both at this robot's
+        top speed), as they go on along their plans until then; one already touching is left
+        out (no plan could avoid it)."""
+        s, out = self.settings, []
+        for rid, k in self.robots.items():
+            if rid not in self.neighbours or k.priority is None or k.priority >= s.priority:
+                continue
+            reach = k.radius + s.radius
+            gap = float(np.hypot(*(k.trajectory.position_at(t) - np.asarray(position))))
+            if reach < gap <= reach + 2 * s.max_velocity * REACTION_S:
+                out.append(MovingDisc(k.radius, k.trajectory.cut(t, t + REACTION_S),
+                                      leaves_on_arrival=True))
+        return out
+
     def _plan(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
         static, moving, bodies = self._avoid()
+        moving += self._yielding(t, position)
         s = self.settings
         problem = PlanningProblem(source=position, destination=s.destination, radius=s.radius,
                                   vmax=s.max_velocity, t0=t, static=static, moving=moving,
@@ -215,12 +249,15 @@ class Agent:
         if result.found and result.trajectory is not None:
             self.trajectory, self.retry_at, self.state = result.trajectory, None, "planning"
             return Outcome(True, True, plan_ms, True)
-        before = self.trajectory
-        self.trajectory = Trajectory.stationary(t, *position)
+        world = CollisionWorld(s.radius, static, moving, bodies, self.params.margin)
+        wait = waiting_place(world, position, t, s.max_velocity, s.destination, self.trajectory)
+        before, self.trajectory = self.trajectory, wait.trajectory
         self.retry_at, self.state = step + self.retry_steps, "waiting"
-        still = (before is not None and len(before) == 1
+        still = (not wait.moved and before is not None and len(before) == 1
                  and np.allclose(before.points[0], position))
-        return Outcome(not still, True, plan_ms, False, result.reason)
+        reason = result.reason + ("; steps aside" if wait.moved else
+                                  "" if wait.clear else "; nowhere clear to wait")
+        return Outcome(not still, True, plan_ms, False, reason)
 
     @property
     def leaves_at_end(self) -> bool:

@@ -8,6 +8,7 @@ trajectories of higher-priority robots as moving obstacles. Modules:
 * ``collision`` — exact closed-form checks for discs, ``trajectory_collides`` for replanning;
 * ``shapes`` — boxes and polygons (convex or concave) through python-fcl;
 * ``roadmap`` / ``expansive`` — the milestones and the planner itself (``plan``);
+* ``evasion`` — where to wait when no path is found (aside, if a higher-priority robot comes);
 * ``metrics`` — the one definition of waiting time and turns;
 * ``problem`` — the JSON problem schema and ``rune plan``.
 """

@@ -94,6 +94,12 @@ class Trajectory:
         f = np.clip(f, 0.0, 1.0)[:, None]
         return pts[i] * (1.0 - f) + pts[i + 1] * f
 
+    def cut(self, t_from: float, t_to: float) -> Trajectory:
+        """The part from ``t_from`` to ``t_to``, with the positions at both ends."""
+        inside = self._w[(self._w[:, 0] > t_from) & (self._w[:, 0] < t_to)]
+        return Trajectory([[t_from, *self.position_at(t_from)], *inside,
+                           [t_to, *self.position_at(t_to)]])
+
     def segment_speeds(self) -> NDArray[np.float64]:
         """Speed of every segment (0 for an instantaneous, zero-length one)."""
         d = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
