@@ -7,6 +7,12 @@ in between (as fast as possible mode). One round is the time from the release of
 the moment every space has arrived at barrier k+1: what the barrier itself costs per step.
 
 Last line: ``barrier: spaces=111 steps=<n> p50_ms=<x> p99_ms=<y>`` (target p99 ≤ 10 ms).
+
+``--floor`` keeps the master and the socket but has the spaces only move bytes; ``--native``
+runs the same round in C on both sides (``barrier_floor.c``, built with ``cc``): what the kernel
+and the scheduler alone cost for this many processes on this machine; ``--native --python``
+keeps the C master and makes each space the least a Python process can be
+(``barrier_floor_space.py``).
 """
 
 from __future__ import annotations
@@ -15,9 +21,12 @@ import argparse
 import asyncio
 import multiprocessing as mp
 import os
+import shutil
 import socket
+import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import uvloop
@@ -137,12 +146,40 @@ async def bench(spaces: int, steps: int, floor: bool) -> list[float]:
     return rounds
 
 
+def native(spaces: int, steps: int, python_spaces: bool) -> int:
+    """Build and run ``barrier_floor.c``; its numbers in the benchmark's last-line format."""
+    here = Path(__file__).resolve().parent
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise SystemExit("bench: --native needs a C compiler (cc)")
+    binary = here.parents[1] / ".cache" / "bench" / "barrier_floor"
+    binary.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run([cc, "-O2", "-Wall", "-o", str(binary), str(here / "barrier_floor.c")],
+                   check=True)
+    command = [str(binary), str(spaces), str(steps)]
+    if python_spaces:
+        command.append(f"{sys.executable} {here / 'barrier_floor_space.py'}")
+    out = subprocess.run(command, check=True, capture_output=True, text=True).stdout.split()
+    got = dict(field.split("=") for field in out)
+    print(f"# {os.cpu_count()} cores; CPU per round: the master's {got['master_cpu_ms']} ms, "
+          f"the spaces' together {got['spaces_cpu_ms']} ms (with their start-up)")
+    name = "barrier-native-python" if python_spaces else "barrier-native"
+    print(f"{name}: spaces={spaces} steps={steps} p50_ms={got['p50_ms']} "
+          f"p99_ms={got['p99_ms']}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spaces", type=int, default=111)
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--floor", action="store_true", help=_floor_arrive.__doc__)
+    ap.add_argument("--native", action="store_true", help=native.__doc__)
+    ap.add_argument("--python", action="store_true",
+                    help="with --native: the spaces are minimal Python processes")
     args = ap.parse_args()
+    if args.native:
+        return native(args.spaces, args.steps, args.python)
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:  # as the master runs
         rounds = np.array(runner.run(bench(args.spaces, args.steps, args.floor))) * 1e3
     print(f"# {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; rounds after the first:"

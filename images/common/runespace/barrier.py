@@ -15,12 +15,21 @@ from dataclasses import dataclass
 
 import httpx
 from websockets.client import ClientProtocol
-from websockets.frames import DATA_OPCODES, Frame
+from websockets.frames import DATA_OPCODES, Frame, Opcode
 from websockets.http11 import Response
 from websockets.protocol import State
 from websockets.uri import parse_uri
 
-from runespace.protocol import Release, Report, SpaceConfig, Stop, decode_to_space, encode_arrive
+from runespace.protocol import (
+    MAX_MESSAGE,
+    Release,
+    Report,
+    SpaceConfig,
+    Stop,
+    decode_to_space,
+    encode_arrive,
+)
+from runespace.wsframes import FrameSplitter, text_frame
 
 
 class ExperimentStopped(Exception):
@@ -57,36 +66,44 @@ def fetch_config(me: SpaceIdentity, timeout_s: float = 10.0) -> SpaceConfig:
 class BarrierClient:
     """Arrive at barrier k and wait for its release, over one persistent WebSocket.
 
-    The socket is driven from the calling thread through the ``websockets`` library's Sans-I/O
-    protocol: one ``send`` and one blocking ``recv`` per step. (Its threaded sync client wakes a
-    reader thread and then the caller for every message; with 100+ spaces on two cores those
-    wake-ups were most of a barrier round.)
+    The socket is driven from the calling thread: one ``send`` and one blocking ``recv`` per
+    step. The ``websockets`` library's Sans-I/O protocol does the handshake and every frame that
+    is not a plain data frame (:mod:`runespace.wsframes` takes those; its threaded sync client
+    woke a reader thread and then the caller for every message, and with 100+ spaces on two
+    cores those wake-ups were most of a barrier round).
     """
 
     def __init__(self, me: SpaceIdentity, open_timeout_s: float = 30.0) -> None:
         ws_url = "ws" + me.master_url.removeprefix("http") + "/v1/spaces/barrier"
         uri = parse_uri(ws_url)
-        self._protocol = ClientProtocol(uri, max_size=2**24)
-        self._events: deque[Response | Frame] = deque()
+        self._protocol = ClientProtocol(uri, max_size=MAX_MESSAGE)
         self._sock = socket.create_connection((uri.host, uri.port), timeout=open_timeout_s)
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         request = self._protocol.connect()
         request.headers.update(me.headers)
         self._protocol.send_request(request)
         self._flush()
-        while not isinstance(self._next_event(), Response):
+        while not any(isinstance(e, Response) for e in self._receive_with_protocol()):
             pass
         if self._protocol.handshake_exc is not None:
             self._sock.close()
             raise ConnectionError(f"the master refused the barrier channel of {me.space}: "
                                   f"{self._protocol.handshake_exc}")
+        # The master sends nothing after its 101 until it answers the first arrival, so the
+        # protocol holds no bytes of a frame: from here the splitter reads the stream.
+        self._frames = FrameSplitter(masked=False, max_size=MAX_MESSAGE)
+        self._messages: deque[bytes] = deque()
+        self._parts: list[bytes] = []  # a fragmented message, as the protocol passes it on
         self._sock.settimeout(None)  # a step may take as long as the master needs
 
     def arrive(self, step: int, report: Report | None = None) -> Release:
         """Block until the master releases barrier ``step``; raise when it stops us instead."""
-        self._protocol.send_text(encode_arrive(step, report))
-        self._flush()
-        reply = decode_to_space(self._next_message())
+        if self._protocol.state is not State.OPEN:
+            raise ConnectionError(f"the barrier channel is {self._protocol.state.name.lower()}")
+        self._sock.sendall(text_frame(encode_arrive(step, report), mask=True))
+        while not self._messages:
+            self._receive()
+        reply = decode_to_space(self._messages.popleft())
         if isinstance(reply, Stop):
             raise ExperimentStopped(reply.reason)
         if reply.step != step:
@@ -114,26 +131,34 @@ class BarrierClient:
                 with contextlib.suppress(OSError):  # the master may have closed it already
                     self._sock.shutdown(socket.SHUT_WR)
 
-    def _next_event(self) -> Response | Frame:
-        while not self._events:
+    def _receive_with_protocol(self, data: bytes | None = None) -> list:
+        """Feed ``data`` (default: the next bytes from the socket) to the protocol; its events."""
+        if data is None:
             data = self._sock.recv(1 << 16)
-            if data:
-                self._protocol.receive_data(data)
-            else:
+            if not data:
                 self._protocol.receive_eof()
-            self._flush()  # a close frame or a pong the protocol answers by itself
-            self._events.extend(self._protocol.events_received())
-            if not self._events and (not data or self._protocol.state is State.CLOSED):
-                raise ConnectionError("the master closed the barrier channel: "
-                                      f"{self._protocol.close_exc}")
-        return self._events.popleft()
+        if data:
+            self._protocol.receive_data(data)
+        self._flush()  # a close frame or a pong the protocol answers by itself
+        events = self._protocol.events_received()
+        if not events and (not data or self._protocol.state is State.CLOSED):
+            raise ConnectionError("the master closed the barrier channel: "
+                                  f"{self._protocol.close_exc}")
+        return events
 
-    def _next_message(self) -> bytes:
-        parts: list[bytes] = []
-        while True:
-            frame = self._next_event()
-            if not isinstance(frame, Frame) or frame.opcode not in DATA_OPCODES:
-                continue  # pings and the like; the protocol answered them
-            parts.append(frame.data)
-            if frame.fin:
-                return b"".join(parts)
+    def _receive(self) -> None:
+        """The next bytes from the socket, cut into messages."""
+        data = self._sock.recv(1 << 16)
+        if not data:
+            self._receive_with_protocol(b"")  # raises: the master is gone
+        for taken, chunk in self._frames.feed(data):
+            if taken:
+                self._messages.append(chunk)
+                continue
+            for frame in self._receive_with_protocol(chunk):
+                if isinstance(frame, Frame) and (frame.opcode in DATA_OPCODES
+                                                 or frame.opcode is Opcode.CONT):
+                    self._parts.append(frame.data)
+                    if frame.fin:
+                        self._messages.append(b"".join(self._parts))
+                        self._parts = []

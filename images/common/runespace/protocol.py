@@ -24,6 +24,11 @@ from pydantic import BaseModel, ConfigDict, Field
 Point = tuple[float, float]
 
 
+#: The largest barrier message either side accepts (a Map Manager's report at 100+ robots is
+#: tens of kB).
+MAX_MESSAGE = 2**24
+
+
 class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 

@@ -9,7 +9,8 @@ Why not the control API's FastAPI/uvicorn stack: a barrier round is one small me
 for every space, and with 100+ spaces on two cores the per-message cost of the ASGI layers (and
 of a task per connection) was most of the round (``make bench-barrier``: p99 37 ms with uvicorn,
 28 ms with the ``websockets`` asyncio server). Here each connection is an :class:`asyncio.Protocol`
-driving the ``websockets`` library's Sans-I/O :class:`~websockets.server.ServerProtocol`: an
+driving the ``websockets`` library's Sans-I/O :class:`~websockets.server.ServerProtocol` for the
+handshake and every frame but plain data frames, which :mod:`runespace.wsframes` takes: an
 arrival is handled inside ``data_received`` with no task, and a release writes the same
 pre-encoded frame to every space (server frames are unmasked, so one encoding fits all).
 """
@@ -23,14 +24,14 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
-from websockets.frames import Frame as WsFrame
 from websockets.frames import Opcode
 from websockets.http11 import Request
 from websockets.protocol import State
 from websockets.server import ServerProtocol
 
 from rune_master.barrier import Frame
-from runespace.protocol import Arrive
+from runespace.protocol import MAX_MESSAGE, Arrive
+from runespace.wsframes import FrameSplitter, text_frame
 
 if TYPE_CHECKING:
     from rune_master.run import ExperimentRun
@@ -44,7 +45,6 @@ CONFIG_PATH = "/v1/spaces/self"
 BARRIER_PATH = "/v1/spaces/barrier"
 #: Close codes a space sees (4000 + the HTTP status they stand for).
 CLOSE_MALFORMED = 4400
-MAX_MESSAGE = 2**24  # a Map Manager's report at 100+ robots is tens of kB
 
 
 class _Wire:
@@ -57,7 +57,7 @@ class _Wire:
     def of(self, frame: Frame) -> bytes:
         if frame is not self._frame:
             self._frame = frame
-            self._bytes = WsFrame(Opcode.TEXT, frame.data).serialize(mask=False)
+            self._bytes = text_frame(frame.data, mask=False)
         return self._bytes
 
 
@@ -73,14 +73,24 @@ class _SpaceConnection(asyncio.Protocol):
         self.space: str | None = None
         self.stopped = False  # the space was sent a Stop: its going away is no failure
         self.config_task: asyncio.Future[None] | None = None
+        self.frames: FrameSplitter | None = None  # once the barrier channel is open
 
     # -- asyncio.Protocol -------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]  # (uvloop's is no subclass)
 
     def data_received(self, data: bytes) -> None:
-        self.ws.receive_data(data)
-        self._handle_events()
+        if self.frames is None:
+            self.ws.receive_data(data)
+            self._handle_events()
+            return
+        for taken, chunk in self.frames.feed(data):
+            if taken:
+                if self.ws.state is State.OPEN:  # nothing counts after a close frame
+                    self._on_arrival(chunk)
+            else:
+                self.ws.receive_data(chunk)
+                self._handle_events()
 
     def eof_received(self) -> bool:
         self.ws.receive_eof()
@@ -117,6 +127,9 @@ class _SpaceConnection(asyncio.Protocol):
             self.ws.send_response(response)
             if response.status_code == 101:
                 self.run, self.space = found
+                # A space sends its first frame only after our 101, so the protocol holds
+                # no part of a frame: from here the splitter reads the stream.
+                self.frames = FrameSplitter(masked=True, max_size=MAX_MESSAGE)
 
     async def _send_config(self, run: ExperimentRun, space: str) -> None:
         await run.ready.wait()  # the directory is complete once every space is up
@@ -139,6 +152,7 @@ class _SpaceConnection(asyncio.Protocol):
             self.run.barrier.disconnect(self.space, "sent a malformed arrival")
             self.stopped = True
             self.ws.send_close(CLOSE_MALFORMED, str(e)[:120])
+            self._flush()
             return
         self.run.barrier.arrive_nowait(self.space, arrive.step, arrive.report, self._reply)
 
