@@ -180,10 +180,12 @@ def test_only_lower_priorities_near_enough_to_be_hit_soon_are_planned_round():
 
     a = agent(planner=capture)
     a.hardware(frame(0, neighbour("rb02"), neighbour("rb03", "10.1.0.4"),
-                     neighbour("rb04", "10.1.0.5")))
+                     neighbour("rb04", "10.1.0.5"), neighbour("rb06", "10.1.0.6")))
     a.application(app("rb02", 1, ONCOMING))                # near: planned round for 1 s
     a.application(app("rb03", 2, [[0.0, 10.0, 5.0]]))     # far away
     a.application(app("rb04", 3, [[0.0, 1.5, 0.0]]))      # already touching us
+    left = app("rb06", 4, [[-5.0, 5.0, 0.0], [-1.0, 2.5, 0.0]])
+    a.application(left.model_copy(update={"leaves": True}))  # arrived there and left
     a.update(0, 0.0, (0, 0))
     (near,) = seen[0]
     assert near.leaves_on_arrival and near.trajectory.end_time == agent_module.REACTION_S

@@ -132,13 +132,14 @@ class BarrierClient:
                     self._sock.shutdown(socket.SHUT_WR)
 
     def _receive_with_protocol(self, data: bytes | None = None) -> list:
-        """Feed ``data`` (default: the next bytes from the socket) to the protocol; its events."""
+        """Feed ``data`` (default: the next bytes from the socket; ``b""``: the end of the
+        stream) to the protocol; its events."""
         if data is None:
             data = self._sock.recv(1 << 16)
-            if not data:
-                self._protocol.receive_eof()
         if data:
             self._protocol.receive_data(data)
+        else:
+            self._protocol.receive_eof()
         self._flush()  # a close frame or a pong the protocol answers by itself
         events = self._protocol.events_received()
         if not events and (not data or self._protocol.state is State.CLOSED):
@@ -150,7 +151,9 @@ class BarrierClient:
         """The next bytes from the socket, cut into messages."""
         data = self._sock.recv(1 << 16)
         if not data:
-            self._receive_with_protocol(b"")  # raises: the master is gone
+            self._receive_with_protocol(b"")
+            raise ConnectionError("the master closed the barrier channel: "
+                                  f"{self._protocol.close_exc}")
         for taken, chunk in self._frames.feed(data):
             if taken:
                 self._messages.append(chunk)

@@ -6,8 +6,10 @@ collides with a known obstacle or with the trajectory of a higher-priority neigh
 has none yet ("planning", section 3.2.4's prioritized planning: lower priority gives way), and
 (3) keeps the result ("update myself"). When the planner finds no path, the robot waits and tries
 again after ``retry_steps`` steps, as the thesis' robots "wait constant time and keep on
-re-planning"; it waits where it stands, or a step aside if a higher-priority robot is coming
-through (:mod:`robot.planner.evasion`).
+re-planning"; it waits where it stands, or, if a higher-priority robot is coming through, as far
+along its trajectory as is safe or a step aside (:mod:`robot.planner.evasion`). A new plan keeps
+clear of lower-priority neighbours close by for :data:`REACTION_S`, until they can have heard
+of it.
 
 What a robot knows of another robot lives only while that robot is its neighbour: on
 disappear-neighbourhood the robot forgets it (it no longer hears it, so the knowledge is stale).
@@ -226,10 +228,13 @@ class Agent:
         for rid, k in self.robots.items():
             if rid not in self.neighbours or k.priority is None or k.priority >= s.priority:
                 continue
+            until = t + REACTION_S
+            if k.leaves:  # it arrives and leaves the field before that
+                until = min(until, k.trajectory.end_time)
             reach = k.radius + s.radius
             gap = float(np.hypot(*(k.trajectory.position_at(t) - np.asarray(position))))
-            if reach < gap <= reach + 2 * s.max_velocity * REACTION_S:
-                out.append(MovingDisc(k.radius, k.trajectory.cut(t, t + REACTION_S),
+            if until > t and reach < gap <= reach + 2 * s.max_velocity * REACTION_S:
+                out.append(MovingDisc(k.radius, k.trajectory.cut(t, until),
                                       leaves_on_arrival=True))
         return out
 
