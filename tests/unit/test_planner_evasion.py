@@ -25,7 +25,7 @@ def _closest_approach(ours: Trajectory, theirs: MovingDisc, until: float) -> flo
 def test_a_robot_in_nobodys_way_waits_where_it_stands():
     world = CollisionWorld(R, static=[Disc(5.0, 5.0, 1.0)], moving=[THROUGH])
     wait = waiting_place(world, (0.0, 8.0), 0.0, VMAX, (20.0, 8.0))
-    assert wait.clear and not wait.moved
+    assert wait.how == "in place" and not wait.moved
     assert wait.trajectory.to_list() == [[0.0, 0.0, 8.0]]
 
 
@@ -33,7 +33,7 @@ def test_a_robot_on_a_higher_priority_path_steps_aside_and_stays_clear():
     world = CollisionWorld(R, moving=[THROUGH])
     assert not world.hold_free(np.array([0.0, 0.0]), 0.0, STAND_CLEAR_S), "the premise"
     wait = waiting_place(world, (0.0, 0.0), 0.0, VMAX, (-20.0, 0.0))
-    assert wait.clear and wait.moved
+    assert wait.how == "a step aside" and wait.moved
     assert _closest_approach(wait.trajectory, THROUGH, 60.0) > 2 * R
     (t0, *p0), (t1, *p1) = wait.trajectory.to_list()
     assert (t0, p0) == (0.0, [0.0, 0.0])
@@ -46,7 +46,7 @@ def test_a_step_aside_does_not_go_through_a_wall():
     walls = [BoxObstacle(0.0, 3.1, 40.0, 0.2, 0.0), BoxObstacle(0.0, -3.1, 40.0, 0.2, 0.0)]
     world = CollisionWorld(R, moving=[THROUGH], shapes=walls)
     wait = waiting_place(world, (0.0, 0.5), 0.0, VMAX, (-20.0, 0.0))
-    assert wait.clear and wait.moved
+    assert wait.how == "a step aside"
     there = wait.trajectory.end_time
     assert _closest_approach(wait.trajectory, THROUGH, there + STAND_CLEAR_S) > 2 * R
     assert CollisionWorld(R, shapes=walls).static_edges_free(
@@ -61,7 +61,7 @@ def test_nowhere_clear_means_standing_still_and_saying_so():
     world = CollisionWorld(R, moving=[soon], shapes=box)
     assert world.points_free(np.zeros((1, 2)), np.zeros(1))[0], "the premise: clear now"
     wait = waiting_place(world, (0.0, 0.0), 0.0, VMAX, (10.0, 0.0))
-    assert not wait.clear and not wait.moved
+    assert wait.how == "in place, nowhere clear" and not wait.moved
     assert wait.trajectory.to_list() == [[0.0, 0.0, 0.0]]
 
 
@@ -74,7 +74,7 @@ def test_a_robot_that_learnt_of_a_wall_ahead_goes_on_as_far_as_it_safely_can():
     world = CollisionWorld(R, moving=[down], shapes=[wall])
     position = (1.0, 0.0)
     wait = waiting_place(world, position, 2.0, VMAX, (20.0, 0.0), current=ours)
-    assert wait.clear and wait.moved
+    assert wait.how == "along its trajectory"
     assert np.allclose(wait.trajectory.points[:, 1], 0.0), "it stays on its trajectory"
     assert 10.0 <= wait.trajectory.points[-1, 0] < 12.0 - 0.1 - R, "as far as it can"
     assert _closest_approach(wait.trajectory, down, 80.0) > 2 * R

@@ -126,7 +126,7 @@ def test_no_path_with_a_higher_priority_robot_coming_means_waiting_a_step_aside(
     a.hardware(frame(0, neighbour()))
     a.application(app("rb02", 9, THROUGH))
     out = a.update(0, 0.0, (0, 0))
-    assert not out.found and out.changed and out.reason.endswith("; steps aside")
+    assert not out.found and out.changed and out.reason.endswith("; waits a step aside")
     assert a.state == "waiting" and len(a.trajectory) == 2
     assert not a.collides(0.0) and not a.stale
     rb02 = Trajectory(THROUGH)

@@ -260,8 +260,7 @@ class Agent:
         self.retry_at, self.state = step + self.retry_steps, "waiting"
         still = (not wait.moved and before is not None and len(before) == 1
                  and np.allclose(before.points[0], position))
-        reason = result.reason + ("; steps aside" if wait.moved else
-                                  "" if wait.clear else "; nowhere clear to wait")
+        reason = result.reason if wait.how == "in place" else f"{result.reason}; waits {wait.how}"
         return Outcome(not still, True, plan_ms, False, reason)
 
     @property

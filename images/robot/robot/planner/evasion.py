@@ -37,8 +37,11 @@ AHEAD_S = 20.0
 @dataclass(frozen=True)
 class Wait:
     trajectory: Trajectory
-    clear: bool  # False: nowhere clear was found and the robot stands where it is
-    moved: bool  # the robot steps aside
+    how: str  # "in place", "along its trajectory", "a step aside" or "in place, nowhere clear"
+
+    @property
+    def moved(self) -> bool:
+        return len(self.trajectory) > 1
 
 
 def waiting_place(world: CollisionWorld, position: tuple[float, float], t: float, vmax: float,
@@ -48,19 +51,20 @@ def waiting_place(world: CollisionWorld, position: tuple[float, float], t: float
     p = np.asarray(position, dtype=float)
     here = Trajectory.stationary(t, *position)
     if world.hold_free(p, t, t + STAND_CLEAR_S):
-        return Wait(here, clear=True, moved=False)
+        return Wait(here, "in place")
     on_it = current is not None and np.allclose(current.position_at(t), p, atol=1e-3)
     along = _stops_along(world, current, t) if on_it else []
     ends, arrivals = _steps_aside(p, t, vmax, destination)
     free = np.flatnonzero(world.edges_free(np.broadcast_to(p, ends.shape), np.full(len(ends), t),
                                            ends, arrivals))
     aside = [Trajectory([[t, *position], [arrivals[i], *ends[i]]]) for i in free]
+    candidates = [(c, "along its trajectory") for c in along] + [(c, "a step aside") for c in aside]
     for hold in (None, STAND_CLEAR_S):  # clear for good first
-        for trajectory in (*along, *aside):
+        for trajectory, how in candidates:
             t_end, end = trajectory.end_time, trajectory.points[-1]
             if world.hold_free(end, t_end, None if hold is None else t_end + hold):
-                return Wait(trajectory, clear=True, moved=True)
-    return Wait(here, clear=False, moved=False)
+                return Wait(trajectory, how)
+    return Wait(here, "in place, nowhere clear")
 
 
 def _stops_along(world: CollisionWorld, current: Trajectory, t: float) -> list[Trajectory]:
