@@ -192,6 +192,21 @@ def test_only_lower_priorities_near_enough_to_be_hit_soon_are_planned_round():
     assert near.trajectory.points[0].tolist() == [2.6, 0.0]
 
 
+def test_a_lower_priority_robot_that_waits_on_our_path_is_kept_clear_of():
+    a = agent()
+    a.update(0, 0.0, (0, 0))
+    a.hardware(frame(1, neighbour()))
+    stuck = app("rb02", 1, [[0.25, 8.0, 0.0]]).model_copy(update={"waiting": True})
+    assert a.application(stuck) and a.stale, "a robot that cannot give way is news"
+    out = a.update(1, 0.25, tuple(a.trajectory.position_at(0.25)))
+    assert out.planned and out.found
+    ts = np.arange(0.25, a.trajectory.end_time + 5.0, 0.01)
+    assert np.linalg.norm(a.trajectory.positions_at(ts) - [8.0, 0.0], axis=1).min() > 2.0
+    moving_on = stuck.model_copy(update={"seq": 1, "waiting": False})  # it found a path
+    assert a.application(moving_on) and not a.stale
+    assert a.waiting_lower() == []
+
+
 def test_arrival_ends_planning():
     a = agent()
     a.update(0, 0.0, (0, 0))

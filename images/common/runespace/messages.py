@@ -182,6 +182,9 @@ class RobotApplicationMessage(_Message):
     step: int = Field(ge=0)
     leaves: bool = Field(False, description="the trajectory ends at the sender's destination, "
                          "where it leaves the field; otherwise it stays at its last waypoint")
+    waiting: bool = Field(False, description="the sender found no path and waits there: it "
+                          "cannot give way, so every robot keeps clear of it, whatever its "
+                          "priority")
 
 
 ToRobot = Annotated[Settings | HardwareFrame, Field(discriminator="kind")]

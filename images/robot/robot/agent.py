@@ -7,9 +7,10 @@ has none yet ("planning", section 3.2.4's prioritized planning: lower priority g
 (3) keeps the result ("update myself"). When the planner finds no path, the robot waits and tries
 again after ``retry_steps`` steps, as the thesis' robots "wait constant time and keep on
 re-planning"; it waits where it stands, or, if a higher-priority robot is coming through, as far
-along its trajectory as is safe or a step aside (:mod:`robot.planner.evasion`). A new plan keeps
-clear of lower-priority neighbours close by for :data:`REACTION_S`, until they can have heard
-of it.
+along its trajectory as is safe or a step aside (:mod:`robot.planner.evasion`), and says that it
+waits: a robot that cannot give way is kept clear of by every robot, whatever its priority. A new
+plan keeps clear of lower-priority neighbours close by for :data:`REACTION_S`, until they can
+have heard of it.
 
 What a robot knows of another robot lives only while that robot is its neighbour: on
 disappear-neighbourhood the robot forgets it (it no longer hears it, so the knowledge is stale).
@@ -73,11 +74,13 @@ class Known:
     leaves: bool = False  # gone after the last waypoint (arrived and left the field)
     shape: shapes.Box | shapes.Polygon | None = None
     wire: list | None = None  # the waypoints as a neighbour sent them (to tell a refresh)
+    waiting: bool = False  # (robots) it found no path and waits: it cannot give way
 
     def same_plan(self, msg: RobotApplicationMessage) -> bool:
         """The message repeats what is known (neighbours resend their plan every few steps)."""
         return (self.wire == msg.trajectory and self.radius == msg.radius
-                and self.priority == msg.priority and self.leaves == msg.leaves)
+                and self.priority == msg.priority and self.leaves == msg.leaves
+                and self.waiting == msg.waiting)
 
 
 @dataclass
@@ -152,8 +155,8 @@ class Agent:
             self.robots[msg.id] = dataclasses.replace(old, seq=msg.seq)
             return True
         self.robots[msg.id] = Known(msg.radius, Trajectory(msg.trajectory), msg.priority, msg.seq,
-                                    msg.leaves, wire=msg.trajectory)
-        if msg.priority > self.settings.priority:
+                                    msg.leaves, wire=msg.trajectory, waiting=msg.waiting)
+        if msg.priority > self.settings.priority or msg.waiting:
             self.news_robots.add(msg.id)
         return True
 
@@ -161,6 +164,13 @@ class Agent:
     def higher_priority(self) -> list[tuple[str, Known]]:
         return [(rid, k) for rid, k in self.robots.items() if rid in self.neighbours
                 and k.priority is not None and k.priority > self.settings.priority]
+
+    def waiting_lower(self) -> list[tuple[str, Known]]:
+        """Lower-priority neighbours that found no path: they cannot give way, so they are
+        kept clear of where they wait until they send a new plan (the office: a robot turned
+        back into one that had just failed to plan and stood in the corridor)."""
+        return [(rid, k) for rid, k in self.robots.items() if rid in self.neighbours
+                and k.waiting and k.priority is not None and k.priority < self.settings.priority]
 
     def _avoid(self, robots: set[str] | None = None, obstacles: set[str] | None = None
                ) -> tuple[list[Disc], list[MovingDisc], list[shapes.Box | shapes.Polygon]]:
@@ -178,6 +188,8 @@ class Agent:
                 moving.append(MovingDisc(o.radius, o.trajectory))
         moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=k.leaves)
                    for rid, k in self.higher_priority() if robots is None or rid in robots]
+        moving += [MovingDisc(k.radius, k.trajectory)  # it stays there until it says otherwise
+                   for rid, k in self.waiting_lower() if robots is None or rid in robots]
         return static, moving, bodies
 
     @property
@@ -226,7 +238,8 @@ class Agent:
         out (no plan could avoid it)."""
         s, out = self.settings, []
         for rid, k in self.robots.items():
-            if rid not in self.neighbours or k.priority is None or k.priority >= s.priority:
+            if (rid not in self.neighbours or k.priority is None or k.priority >= s.priority
+                    or k.waiting):  # a waiting one is kept clear of anyway
                 continue
             until = t + REACTION_S
             if k.leaves:  # it arrives and leaves the field before that

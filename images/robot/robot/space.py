@@ -84,7 +84,8 @@ class RobotSpace:
         s = self.agent.settings
         message = RobotApplicationMessage(id=s.id, priority=s.priority, radius=s.radius,
                                           trajectory=trajectory.to_list(), seq=0, step=k,
-                                          leaves=self.agent.leaves_at_end)
+                                          leaves=self.agent.leaves_at_end,
+                                          waiting=self.agent.retry_at is not None)
         for peer, ip in to.items():
             self.app.send(peer, ip, message)
 
