@@ -161,16 +161,20 @@ class Agent:
         return True
 
     # -- planning ---------------------------------------------------------------------------
-    def higher_priority(self) -> list[tuple[str, Known]]:
+    def _ranked(self, higher: bool) -> list[tuple[str, Known]]:
+        """Neighbours whose plan and priority are known, above (or below) this robot's."""
+        mine = self.settings.priority
         return [(rid, k) for rid, k in self.robots.items() if rid in self.neighbours
-                and k.priority is not None and k.priority > self.settings.priority]
+                and k.priority is not None and (k.priority > mine if higher else k.priority < mine)]
+
+    def higher_priority(self) -> list[tuple[str, Known]]:
+        return self._ranked(higher=True)
 
     def waiting_lower(self) -> list[tuple[str, Known]]:
         """Lower-priority neighbours that found no path: they cannot give way, so they are
         kept clear of where they wait until they send a new plan (the office: a robot turned
         back into one that had just failed to plan and stood in the corridor)."""
-        return [(rid, k) for rid, k in self.robots.items() if rid in self.neighbours
-                and k.waiting and k.priority is not None and k.priority < self.settings.priority]
+        return [(rid, k) for rid, k in self._ranked(higher=False) if k.waiting]
 
     def _avoid(self, robots: set[str] | None = None, obstacles: set[str] | None = None
                ) -> tuple[list[Disc], list[MovingDisc], list[shapes.Box | shapes.Polygon]]:
@@ -237,9 +241,8 @@ class Agent:
         top speed), as they go on along their plans until then; one already touching is left
         out (no plan could avoid it)."""
         s, out = self.settings, []
-        for rid, k in self.robots.items():
-            if (rid not in self.neighbours or k.priority is None or k.priority >= s.priority
-                    or k.waiting):  # a waiting one is kept clear of anyway
+        for _, k in self._ranked(higher=False):
+            if k.waiting:  # kept clear of anyway
                 continue
             until = t + REACTION_S
             if k.leaves:  # it arrives and leaves the field before that
