@@ -12,8 +12,8 @@ ALGO ?= 2
 MODE ?= realtime
 PYTEST_ARGS ?=
 
-.PHONY: help venv images test test-unit lint down scenario scenarios lock clean qomet-check \
-        bench-channel bench-shaper bench-planner bench-barrier
+.PHONY: help venv images vm-assets test test-unit lint down scenario scenarios lock clean \
+        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn
 
 help:
 	@echo "make scenario SCEN=scenario5 [ALGO=1|2] [MODE=realtime|fast]  run a thesis scenario"
@@ -22,7 +22,7 @@ help:
 	@echo "make test-unit     the pure tests only (no Docker, no root)"
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier  benchmarks"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn  benchmarks"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
 
@@ -40,7 +40,11 @@ images: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-test: lint images
+# The netem test VM (this kernel has no sch_netem): qemu, a Debian kernel, an initramfs (cached).
+vm-assets: $(STAMP)
+	bash tests/vm/build.sh
+
+test: lint images vm-assets
 	$(VENV)/bin/pytest $(PYTEST_ARGS)
 
 test-unit: $(STAMP)
@@ -74,8 +78,8 @@ $(BENCH_VENV)/.installed: pyproject.toml requirements/constraints.txt
 bench-planner: $(BENCH_VENV)/.installed
 	$(BENCH_VENV)/bin/python tests/bench/bench_planner.py
 
-# Both QOMET reference outputs, reproduced byte for byte (needs ../shared/vectors/qomet).
-QOMET_VECTORS ?= ../shared/vectors/qomet
+# Both QOMET reference outputs, reproduced byte for byte (QOMET's files, in tests/vectors).
+QOMET_VECTORS ?= tests/vectors/qomet
 qomet-check: $(STAMP)
 	$(PY) -m channel qomet $(QOMET_VECTORS)/qomet-1.3.1_scenario.xml --compat qomet-1.3 \
 	  | diff -q - $(QOMET_VECTORS)/qomet-1.3.1_scenario.xml.out
@@ -85,6 +89,11 @@ qomet-check: $(STAMP)
 
 bench-barrier: $(STAMP)
 	$(PY) tests/bench/bench_barrier.py
+
+# Teardown churn: 30 bring-up/teardown cycles of a 2-robot experiment and 5 of scenario 4,
+# counting the networks the engine left stuck (one `churn: {...}` line per scenario).
+bench-churn: images
+	$(VENV)/bin/pytest -s -p no:cacheprovider tests/integration/test_teardown_churn.py
 
 # The Map Manager's collision check and visual sensor per step (scenario 5 and the office).
 .PHONY: bench-world

@@ -60,6 +60,20 @@ def robot_image(docker_client, image_tag) -> str:
     return ref
 
 
+@pytest.fixture(scope="session")
+def netem_vm():
+    """The netem VM harness (``tests/vm``), built by ``make test`` (``tests/vm/build.sh``)."""
+    import sys
+
+    sys.path.insert(0, str(REPO / "tests" / "vm"))
+    import netemvm
+
+    reason = netemvm.vm_available()
+    if reason is not None:
+        _unavailable(f"netem VM: {reason}")
+    return netemvm
+
+
 @pytest.fixture()
 def root_user() -> None:
     if os.geteuid() != 0:
@@ -69,8 +83,22 @@ def root_user() -> None:
 @pytest.fixture()
 def experiment_id(docker_client) -> Iterator[str]:
     """A fresh experiment id whose labelled resources are removed after the test."""
-    from rune_master.runtime import DockerRuntime
+    from leftovers import remove_and_check
 
     exp = f"t{uuid.uuid4().hex[:8]}"
     yield exp
-    DockerRuntime(docker_client).remove(exp)
+    remove_and_check(docker_client, exp)
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """Networks the engine miscounted during the session: its bug, said apart from ours."""
+    try:
+        from leftovers import ENGINE_MISCOUNTS
+    except ImportError:  # the integration tier did not run
+        return
+    if ENGINE_MISCOUNTS:
+        terminalreporter.section("the Docker Engine's own leftovers (moby/moby#42119)")
+        for name in ENGINE_MISCOUNTS:
+            terminalreporter.write_line(
+                f"network {name}: the daemon counts endpoints no container has; not a test's "
+                "leftover. Restart the daemon, then `make down`.")

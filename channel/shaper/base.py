@@ -102,6 +102,13 @@ IfIndex = Callable[[str, str], int]
 Describe = Callable[[int], What]
 
 
+def _inode(path: str) -> int | None:
+    try:
+        return os.stat(path).st_ino
+    except OSError:
+        return None
+
+
 def run_in_netns(
     netns: str,
     argv: Sequence[str],
@@ -141,6 +148,7 @@ class Attachment:
     layout: dict[str, Peer]
     rtnl: RtnlSocket
     undo: list[Callable[[], None]] = field(default_factory=list)
+    netns_inode: int | None = None  # which namespace ``netns`` named at attach
 
     def __post_init__(self) -> None:
         peers = list(self.layout.values())
@@ -154,6 +162,18 @@ class Attachment:
 
     def where(self) -> str:
         return f"node {self.node_id} ({self.ifname} in {self.netns})"
+
+    def netns_in_place(self) -> bool:
+        """Does ``netns`` still name the namespace we attached to? Once the container's
+        process has exited, ``/proc/<pid>/ns/net`` is gone (or, pid reused, names another
+        namespace) while our netlink socket keeps the old one alive until we close it: what we
+        made there goes with it, and nothing may be run through the path."""
+        if self.netns_inode is None:
+            return os.path.exists(self.netns)
+        try:
+            return os.stat(self.netns).st_ino == self.netns_inode
+        except OSError:
+            return False
 
 
 class KernelShaper:
@@ -192,7 +212,8 @@ class KernelShaper:
         except OSError as err:
             rtnl.close()
             raise ShaperError(f"node {node_id}: {err}") from err
-        att = Attachment(node_id, path, ifname, ifindex, layout, rtnl)
+        att = Attachment(node_id, path, ifname, ifindex, layout, rtnl,
+                         netns_inode=_inode(path))
         try:
             self._build(att)
         except Exception:
@@ -231,8 +252,12 @@ class KernelShaper:
         """Backend part of apply: put the changed rows into effect (override)."""
         raise NotImplementedError
 
+    def _check_alive(self) -> None:
+        """Raise ShaperError if a part the backend needs every step has gone (override)."""
+
     def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
         """Apply one sender's row (peers not named keep their ΔQ); returns pairs changed."""
+        self._check_alive()
         att = self._node(node_id)
         try:
             wanted = shaping_spec(row, att.layout)
@@ -260,6 +285,7 @@ class KernelShaper:
         ``linked`` False marks pairs with no link. Rows of nodes that are not attached are
         ignored; an attached sender's peer missing from ``nodes`` is an error.
         """
+        self._check_alive()
         key = tuple(nodes)
         try:
             q_all = quantise_arrays(loss, delay_ms, jitter_ms, bandwidth_bps, linked)
@@ -361,8 +387,21 @@ class KernelShaper:
             raise ShaperError(f"{att.where()}: {err}") from err
 
     def _delete_nft(self, att: Attachment) -> None:
-        if os.path.exists(att.netns):
-            self._run(att.netns, ["nft", "-f", "-"], rules.nft_delete(), True)
+        self._undo_in_netns(att, ["nft", "-f", "-"], rules.nft_delete())
+
+    def _undo_in_netns(
+        self, att: Attachment, argv: Sequence[str], input: str | None = None
+    ) -> subprocess.CompletedProcess[str] | None:
+        """Run a teardown command in the sender's netns; None when the namespace has gone
+        (before or while it ran: the container's process exits as its space stops)."""
+        if not att.netns_in_place():
+            return None
+        try:
+            return self._run(att.netns, argv, input, True)
+        except ShaperError:
+            if att.netns_in_place():
+                raise
+            return None
 
     @staticmethod
     def _close_socket(att: Attachment) -> None:

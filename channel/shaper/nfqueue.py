@@ -123,6 +123,16 @@ class SchedulerClient:
             entries = many_entries(slots[part], ips[part], rows[part])
             self._send(MANY_HEAD.pack(b"M", len(rows[part])) + entries)
 
+    def check_alive(self) -> None:
+        """ShaperError if the scheduler process has exited: without it the experiment network
+        passes nothing (no ``--queue-bypass``), so a run must stop rather than go on blind."""
+        rc = self.process.poll()
+        if rc is not None:
+            how = f"killed by signal {-rc}" if rc < 0 else f"exit status {rc}"
+            raise ShaperError(f"the nfqueue shaper's user-space scheduler "
+                              f"(channel.shaper.scheduler, pid {self.process.pid}) has exited "
+                              f"({how}); the experiment network passes nothing without it")
+
     def fence(self, timeout_s: float) -> None:
         self._seq += 1
         self._send(b"S" + struct.pack("!I", self._seq))
@@ -191,13 +201,15 @@ class NfqueueShaper(KernelShaper):
         att.undo.append(lambda: self._delete_queue_rule(att, spec, had_filter.returncode == 0))
 
     def _delete_queue_rule(self, att: Attachment, spec: Sequence[str], had_filter: bool) -> None:
-        self._run(att.netns, ["iptables", "-w", "-D", "OUTPUT", *spec], None, True)
+        if self._undo_in_netns(att, ["iptables", "-w", "-D", "OUTPUT", *spec]) is None:
+            return  # the namespace goes, with the rule, when we let go of it
         if had_filter:
             return
-        dump = self._run(att.netns, ["iptables-save", "-t", "filter"], None, True).stdout
-        if not any(line.startswith("-A ") for line in dump.splitlines()):
+        dump = self._undo_in_netns(att, ["iptables-save", "-t", "filter"])
+        rules_left = dump is None or any(x.startswith("-A ") for x in dump.stdout.splitlines())
+        if not rules_left:
             # iptables-nft made the table for our rule; leave the netns as we found it
-            self._run(att.netns, ["nft", "delete", "table", "ip", "filter"], None, True)
+            self._undo_in_netns(att, ["nft", "delete", "table", "ip", "filter"])
 
     def _release_slot(self, att: Attachment) -> None:
         slot = self._slots.pop(att.node_id, None)
@@ -228,6 +240,10 @@ class NfqueueShaper(KernelShaper):
             batches.append((att, htb[h0 * size : h1 * size], describe))
             att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]
         self._send_batches(batches)
+
+    def _check_alive(self) -> None:
+        if self._scheduler is not None:
+            self._scheduler.check_alive()
 
     def flush(self, timeout_s: float = 1.0) -> None:
         if self._scheduler is not None:

@@ -9,6 +9,7 @@ from collections.abc import Iterator
 import httpx
 import pytest
 import uvicorn
+from leftovers import assert_nothing_left
 
 from rune_master.api import control_app
 from rune_master.runtime import DockerRuntime
@@ -21,8 +22,8 @@ TOKEN = "test-token-123"
 def master(docker_client, robot_image, image_tag, tmp_path, root_user
            ) -> Iterator[tuple[httpx.Client, Testbed, object]]:
     """(client with the token, the testbed, tmp_path); every labelled resource goes after."""
-    testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "compose",
-                      tmp_path / "logs")
+    testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "results",
+                      tmp_path / "compose")
     config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
                             log_level="warning")
     server = uvicorn.Server(config)
@@ -34,7 +35,9 @@ def master(docker_client, robot_image, image_tag, tmp_path, root_user
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}",
                           headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
     yield client, testbed, tmp_path
-    server.should_exit = True
-    thread.join(60)
-    for exp in list(testbed.runs):  # only this test's experiments: others may be running
-        DockerRuntime(docker_client).remove(exp)
+    ids = list(testbed.runs)  # this test's experiments (others may be running on the engine)
+    server.should_exit = True  # the lifespan's end deletes every run: each tears itself down
+    thread.join(300)
+    assert not thread.is_alive(), "the master did not shut down within 300 s"
+    for exp in ids:
+        assert_nothing_left(docker_client, exp)

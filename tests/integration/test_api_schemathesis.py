@@ -28,8 +28,8 @@ TOKEN = "fuzz-token"
 def _app():
     import docker
 
-    testbed = Testbed(DockerRuntime(docker.from_env()), "0.1.0", "/tmp/rune-fuzz/compose",
-                      "/tmp/rune-fuzz/logs")
+    testbed = Testbed(DockerRuntime(docker.from_env()), "0.1.0", "/tmp/rune-fuzz/results",
+                      "/tmp/rune-fuzz/compose")
     return control_app(testbed, TOKEN)
 
 

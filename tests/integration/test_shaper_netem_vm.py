@@ -13,9 +13,6 @@ Reproduce: ``.venv/bin/pytest -s -m root tests/integration/test_shaper_netem_vm.
 from __future__ import annotations
 
 import json
-import os
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -93,20 +90,8 @@ print(json.dumps(out))
 """
 
 
-def _vm():
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from tests.vm import netemvm
-
-    return netemvm
-
-
-def test_netem_backend_fidelity_in_a_netem_kernel() -> None:
-    netemvm = _vm()
-    reason = netemvm.vm_available()
-    if reason:
-        if os.environ.get("RUNE_ALLOW_SKIP") == "1":
-            pytest.skip(reason)
-        pytest.fail(f"{reason} (set RUNE_ALLOW_SKIP=1 to skip instead)")
+def test_netem_backend_fidelity_in_a_netem_kernel(netem_vm) -> None:
+    netemvm = netem_vm
     result = netemvm.run_in_vm(SCRIPT, timeout_s=600, clock="icount")
     assert result.returncode == 0, result.stderr[-3000:]
     out = json.loads(result.stdout.strip().splitlines()[-1])

@@ -8,10 +8,12 @@ has no privilege, no capability and no Docker socket.
 from __future__ import annotations
 
 import json
+from ipaddress import IPv4Network
 
 import pytest
 
 from rune_master.runtime import DockerRuntime, SpaceSpec
+from rune_master.subnets import BLOCK_PREFIX, DEFAULT_POOL, pick_subnets
 
 pytestmark = pytest.mark.docker
 
@@ -48,8 +50,9 @@ print(json.dumps(out))
 
 
 def _start_pair(runtime: DockerRuntime, exp: str, image: str) -> tuple[str, str, str, str]:
-    mgmt = runtime.create_network(exp, f"rune-{exp}-management", "management")
-    expn = runtime.create_network(exp, f"rune-{exp}-experiment", "experiment")
+    blocks = pick_subnets(exp, 2, runtime.used_subnets())
+    mgmt = runtime.create_network(exp, f"rune-{exp}-management", "management", blocks[0])
+    expn = runtime.create_network(exp, f"rune-{exp}-experiment", "experiment", blocks[1])
     names = []
     for space in ("rb01", "rb02"):
         spec = SpaceSpec(experiment=exp, space=space, kind="robot", image=image,
@@ -100,3 +103,6 @@ def test_space_networks_are_labelled_and_internal(docker_client, robot_image, ex
         assert net.attrs["Labels"]["rune.experiment"] == experiment_id
         assert net.attrs["Labels"]["rune.role"] == role
         assert net.attrs["Internal"] is True
+        # its own block of the pool, never one of the engine's default pools
+        subnet = IPv4Network(net.attrs["IPAM"]["Config"][0]["Subnet"])
+        assert subnet.subnet_of(DEFAULT_POOL) and subnet.prefixlen == BLOCK_PREFIX

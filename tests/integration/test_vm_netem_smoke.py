@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import statistics
 import sys
 from pathlib import Path
@@ -68,16 +67,6 @@ def test_binomial_interval_covers_mean_and_narrows_with_alpha() -> None:
     assert binomial_interval(10, 0.0, 1e-4) == (0, 0)
 
 
-def require_vm() -> None:
-    """Fail in CI (the VM must be built there), skip with the reason elsewhere."""
-    reason = netemvm.vm_available()
-    if reason is None:
-        return
-    if os.environ.get("CI"):
-        pytest.fail(f"netem VM not available in CI: {reason}")
-    pytest.skip(reason)
-
-
 def run_probe(clock: netemvm.Clock, count: int) -> dict:
     result = netemvm.run_in_vm(str(PROBE), timeout_s=300,
                                args=[str(DELAY_MS), str(LOSS * 100), str(count), "10",
@@ -97,8 +86,7 @@ def check_loss(report: dict) -> None:
     assert len(report["unshaped_rtt_ms"]) == report["unshaped_sent"]  # default class: no loss
 
 
-def test_netem_delay_and_loss_exact_on_virtual_clock() -> None:
-    require_vm()
+def test_netem_delay_and_loss_exact_on_virtual_clock(netem_vm) -> None:
     report = run_probe("icount", count=200)
     rtt = sorted(report["rtt_ms"])
     p95 = statistics.quantiles(rtt, n=20)[-1]
@@ -110,8 +98,7 @@ def test_netem_delay_and_loss_exact_on_virtual_clock() -> None:
     assert report["udp_goodput_bps"] == pytest.approx(EXPECTED_GOODPUT_BPS, rel=0.03)
 
 
-def test_netem_delay_holds_on_host_clock() -> None:
-    require_vm()
+def test_netem_delay_holds_on_host_clock(netem_vm) -> None:
     report = run_probe("realtime", count=100)
     rtt = sorted(report["rtt_ms"])
     assert rtt[0] >= DELAY_MS

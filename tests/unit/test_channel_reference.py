@@ -1,8 +1,8 @@
 """The model against QOMET's own outputs, row by row and column by column.
 
-The reference scenarios and outputs live outside the repository (``../shared/vectors/qomet``
-from the repo root); the full comparison skips, saying so, when they are absent. A few rows are
-carried here as literal figures and recomputed through the model API, so something always runs.
+The reference scenarios and outputs are QOMET's own, carried in ``tests/vectors/qomet`` (BSD
+licence, ``LICENSE.qomet`` beside them). A few rows are also written here as literal figures and
+recomputed through the model API, so a change to the model shows where it bites.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from channel.model import WlanModel
 from channel.radio import Compat, Environment, Radio
 from channel.scenario import load_scenario, simulate
 
-VECTORS = Path(__file__).resolve().parents[2].parent / "shared" / "vectors" / "qomet"
+VECTORS = Path(__file__).resolve().parents[1] / "vectors" / "qomet"
 CASES = [
     ("qomet-1.3.1_scenario.xml", Compat.QOMET_1_3),
     ("qomet-2.1.0_scenario.xml", Compat.QOMET_2_1),
@@ -35,14 +35,8 @@ def _tolerance(text: str) -> float:
     return 0.5 * 10.0**-decimals + 1e-12
 
 
-def _needs_vectors() -> None:
-    if not VECTORS.is_dir():
-        pytest.skip(f"QOMET reference vectors not found at {VECTORS} (they are not in the repo)")
-
-
 @pytest.mark.parametrize(("name", "compat"), CASES)
 def test_every_row_and_column_matches_reference(name: str, compat: Compat) -> None:
-    _needs_vectors()
     expected = _data_rows((VECTORS / f"{name}.out").read_text().splitlines())
     ours = _data_rows(list(simulate(load_scenario(VECTORS / name), compat)))
     assert len(ours) == len(expected)
@@ -56,7 +50,6 @@ def test_every_row_and_column_matches_reference(name: str, compat: Compat) -> No
 
 @pytest.mark.parametrize(("name", "compat"), CASES)
 def test_output_text_is_identical_to_reference(name: str, compat: Compat) -> None:
-    _needs_vectors()
     expected = (VECTORS / f"{name}.out").read_text().splitlines()
     assert list(simulate(load_scenario(VECTORS / name), compat)) == expected
 

@@ -16,7 +16,7 @@ from channel import PRESETS, WlanModel
 from rune_master.barrier import StepBarrier
 from rune_master.clock import FAST, REALTIME, StepClock
 from rune_master.engine import StepEngine
-from rune_master.links import LinkTable
+from rune_master.links import LinkTable, StepLinks
 from runespace.protocol import Release, RobotReport, Stop, WorldReport
 
 ROBOTS = ("rb01", "rb02")
@@ -30,8 +30,8 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
                       np.random.default_rng(1))
     applied: list[tuple[str, dict]] = []
 
-    def shape(table: LinkTable) -> int:  # what the shaper would be handed, per robot
-        rows = {r: table.row(r) for r in table.nodes}
+    def shape(step: StepLinks) -> int:  # what the shaper would be handed, per robot
+        rows = {r: {d: step.delta_q(r, d) for d in links.peers[r]} for r in step.nodes}
         applied.extend(rows.items())
         return sum(len(row) for row in rows.values())
 
@@ -152,7 +152,8 @@ def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
     links = LinkTable(model, nodes, {"a": ["b", "c"], "b": ["a"], "c": ["a"]},
                       np.random.default_rng(0))
     links.update({"a": (0, 0), "b": (3, 0), "c": (0, 4)}, {})
-    loss, delay, _, bandwidth, linked = links.matrices()
+    step = links.snapshot()
+    linked = step.linked
     assert linked[0, 1] and linked[0, 2] and linked[1, 0]
     assert not linked[1, 2] and not linked[2, 1]  # no conduit between b and c
     assert links.delta_q("b", "c").cut
@@ -160,8 +161,10 @@ def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
 
     links.set_override("a", "b", DeltaQ(loss=0.3, delay_ms=20.0, jitter_ms=0.0,
                                         bandwidth_bps=2e6))
-    loss, delay, _, bandwidth, linked = links.matrices()
-    assert (loss[0, 1], delay[0, 1], bandwidth[0, 1]) == (0.3, 20.0, 2e6) and linked[0, 1]
+    assert not step.linked[0, 1] or step.loss[0, 1] != 0.3  # taken before: unchanged
+    step = links.snapshot()
+    assert (step.loss[0, 1], step.delay_ms[0, 1], step.bandwidth_bps[0, 1]) == (0.3, 20.0, 2e6)
+    assert step.linked[0, 1] and step.delta_q("a", "b").loss == 0.3
     links.set_override("a", "c", DeltaQ(1.0, 0.0, 0.0, 0.0))
     assert not links.linked()[0, 2] and ("a", "c") not in links.connected_pairs()
     assert links.clear_override("a", "c") and links.linked()[0, 2]

@@ -85,6 +85,7 @@ class FakeScheduler:
         self.updates: list[tuple[int, list[tuple[bytes, int, int, int]]]] = []
         self.slots: set[int] = set()
         self.fenced = 0
+        self.gone = False
 
     def attach(self, slot: int, netns: str, queue_num: int) -> None:
         self.slots.add(slot)
@@ -107,6 +108,10 @@ class FakeScheduler:
 
     def fence(self, timeout_s: float) -> None:
         self.fenced += 1
+
+    def check_alive(self) -> None:
+        if self.gone:
+            raise ShaperError("scheduler gone")
 
     def close(self) -> None:
         pass
@@ -193,6 +198,20 @@ def test_nfqueue_step_is_a_table_update_unless_the_rate_changes() -> None:
     assert msg_types(rtnl.batches[-1]) == [RTM_NEWTCLASS]
     shaper.apply("r1", {"r4": NO_LINK})  # a cut leaves HTB alone
     assert len(rtnl.batches) == netlink_before + 1
+
+
+def test_nfqueue_step_fails_once_the_scheduler_is_gone_even_with_nothing_to_change() -> None:
+    shaper, _, _, sched = make(NfqueueShaper)
+    row = {p: dq() for p in PEERS}
+    shaper.apply("r1", row)
+    assert shaper.apply("r1", row) == 0
+    sched.gone = True
+    with pytest.raises(ShaperError, match="scheduler gone"):
+        shaper.apply("r1", row)  # nothing changed, and still the step fails
+    names = list(PEERS)
+    zeros = np.zeros((1 + len(names), 1 + len(names)))
+    with pytest.raises(ShaperError, match="scheduler gone"):
+        shaper.apply_matrix(["r1", *names], zeros, zeros, zeros, zeros + 1e6)
 
 
 def test_teardown_undoes_everything_in_reverse() -> None:

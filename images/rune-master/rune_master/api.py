@@ -55,7 +55,8 @@ def status_of(run: ExperimentRun) -> ExperimentStatus:
         id=run.id, state=run.state, why=run.why, step=s.step if s else -1,
         emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
         overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
-        robots_arrived=len(s.arrived) if s else 0, spaces=spaces)
+        robots_arrived=len(s.arrived) if s else 0, spaces=spaces, results=str(run.folder),
+        leftovers=[x.text() for x in run.leftovers])
 
 
 def control_app(testbed: Testbed, token: str) -> FastAPI:

@@ -47,7 +47,7 @@ class SpaceStatus(BaseModel):
 class ExperimentStatus(BaseModel):
     id: str
     state: str
-    why: str | None
+    why: str | None = Field(description="why it stopped or failed, in one line")
     step: int
     emulated_s: float
     mode: str
@@ -55,6 +55,9 @@ class ExperimentStatus(BaseModel):
     shaper_backend: str | None
     robots_arrived: int
     spaces: list[SpaceStatus]
+    results: str = Field(description="the run's results folder (run.json, logs, summary)")
+    leftovers: list[str] = Field(default_factory=list,
+                                 description="what teardown could not remove, one line each")
 
 
 class LinkQuality(_Body):

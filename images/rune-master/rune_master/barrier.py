@@ -60,6 +60,7 @@ class StepBarrier:
         self._changed = asyncio.Event()
         self._gathering: int | None = None  # the step gather() waits for
         self._stopped: Frame | None = None
+        self._interrupted = False
 
     # -- the spaces' side -------------------------------------------------------------------
     def arrive_nowait(self, space: str, step: int, report: Report | None, reply: Reply) -> None:
@@ -97,6 +98,8 @@ class StepBarrier:
         failed_before = set(self.failed)
         self._gathering = step
         while not self.live <= self._arrivals.get(step, {}).keys():
+            if self._interrupted:  # the run is ending: nobody is failed for being late
+                break
             remaining = deadline - loop.time()
             if remaining <= 0:
                 for space in self.live - self._arrivals.get(step, {}).keys():
@@ -120,6 +123,11 @@ class StepBarrier:
         special = special or {}
         for space, reply in self._waiting.pop(step, {}).items():
             reply(Frame.of(special[space]) if space in special else everyone)
+
+    def interrupt(self) -> None:
+        """End the current (and any later) gather now, with whoever has arrived."""
+        self._interrupted = True
+        self._changed.set()
 
     def fail(self, space: str, why: str) -> None:
         self.live.discard(space)

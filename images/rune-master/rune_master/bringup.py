@@ -16,10 +16,21 @@ import yaml
 
 from rune_master.definitions import Experiment
 from rune_master.labels import ROLE_KEY, experiment_labels
-from rune_master.runtime import DEFAULT_LIMITS, Limits, Runtime, SpaceSpec, space_create_options
+from rune_master.runtime import (
+    DEFAULT_LIMITS,
+    Leftover,
+    Limits,
+    Progress,
+    Runtime,
+    SpaceSpec,
+    space_create_options,
+)
+from rune_master.subnets import SubnetInUse, pick_subnets
 from runespace.protocol import SpaceAddress
 
-Progress = Callable[[str, int, int], None]  # (what, done, total)
+#: Tries at a pair of free blocks: another master may take the same block between our look at
+#: what is in use and the engine's create.
+SUBNET_TRIES = 5
 
 
 @dataclass(frozen=True)
@@ -84,21 +95,38 @@ def write_compose(doc: dict, folder: Path, experiment_id: str) -> Path:
 
 @dataclass
 class BringUp:
-    """Carry out a plan on a runtime; ``undo()`` removes what was made, in reverse order."""
+    """Carry out a plan on a runtime; ``undo()`` removes everything of the experiment."""
 
     runtime: Runtime
     experiment_id: str
     made: list[str] = field(default_factory=list)
+    spaces_made: list[str] = field(default_factory=list)
 
     def networks(self, nets: Networks) -> None:
-        for name, role in ((nets.management, "management"), (nets.experiment, "experiment")):
-            self.runtime.create_network(self.experiment_id, name, role)
-            self.made.append(f"network {name}")
+        """Both networks, each on a block of its own (:mod:`rune_master.subnets`)."""
+        roles = ((nets.management, "management"), (nets.experiment, "experiment"))
+        for attempt in range(SUBNET_TRIES):
+            used = self.runtime.used_subnets()
+            blocks = pick_subnets(self.experiment_id, len(roles), used)
+            try:
+                for (name, role), block in zip(roles, blocks, strict=True):
+                    if f"network {name}" in self.made:
+                        continue
+                    self.runtime.create_network(self.experiment_id, name, role, block)
+                    self.made.append(f"network {name}")
+                return
+            except SubnetInUse:
+                if attempt == SUBNET_TRIES - 1:
+                    raise
 
-    def spaces(self, specs: list[SpaceSpec], progress: Progress) -> dict[str, SpaceAddress]:
-        """Start every space; returns where each can be reached."""
+    def spaces(self, specs: list[SpaceSpec], progress: Progress,
+               check: Callable[[], None] = lambda: None) -> dict[str, SpaceAddress]:
+        """Start every space; returns where each can be reached. ``check`` runs before each
+        one and may raise to end bring-up there (a stop asked for meanwhile)."""
         directory = {}
         for i, spec in enumerate(specs):
+            check()
+            self.spaces_made.append(spec.space)
             self.runtime.run_space(spec)
             self.made.append(f"container {spec.container_name}")
             ips = self.runtime.addresses(spec.container_name)
@@ -108,9 +136,9 @@ class BringUp:
             progress("containers", i + 1, len(specs))
         return directory
 
-    def undo(self) -> list[str]:
-        """Remove everything of the experiment; what could not be removed, one line each."""
-        failed = self.runtime.remove(self.experiment_id)["failed"]
+    def undo(self, progress: Progress | None = None) -> list[Leftover]:
+        """Remove everything labelled with the experiment; returns what could not be."""
+        left = self.runtime.remove(self.experiment_id, progress).left
         self.made.clear()
-        return failed
+        return left
 

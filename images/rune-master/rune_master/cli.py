@@ -9,13 +9,25 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
+from rune_master.defaults import COMPOSE_DIR, CONTROL_PORT, RESULTS_DIR
+
 
 def _down(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
     from rune_master.cleanup import down
 
-    removed = down(experiment=args.experiment)
+    with Progress(transient=True) as progress:
+        bars: dict[str, object] = {}
+
+        def show(what: str, done: int, total: int) -> None:
+            if what not in bars:
+                bars[what] = progress.add_task(what, total=total)
+            progress.update(bars[what], completed=done)
+
+        removed = down(experiment=args.experiment, progress=show)
     print(removed.summary())
-    return 1 if removed.failed else 0
+    return 1 if removed.left else 0
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -94,7 +106,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from rune_master.server import serve
 
-    serve(args.host, args.port, Path(args.compose_dir), Path(args.logs_dir))
+    serve(args.host, args.port, Path(args.compose_dir), Path(args.results))
     return 0
 
 
@@ -104,11 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="serve the REST control API (localhost, token required)")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8470)
-    p.add_argument("--compose-dir", default="compose/generated",
+    p.add_argument("--port", type=int, default=CONTROL_PORT)
+    p.add_argument("--compose-dir", default=str(COMPOSE_DIR),
                    help="where the compose file of each experiment is written")
-    p.add_argument("--logs-dir", default="results/runs",
-                   help="where each experiment's logs are collected")
+    p.add_argument("--results", default=str(RESULTS_DIR),
+                   help="each experiment's results folder goes in here")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("down", help="remove every container, network and volume the testbed made")
@@ -124,19 +136,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="a folder holding scenario.yaml and experiment.rune")
     p.add_argument("--algorithm", type=int, choices=(1, 2), help="default: the scenario's")
     p.add_argument("--mode", choices=("realtime", "fast"), help="default: the scenario's")
-    p.add_argument("--results", default="results", help="results go to RESULTS/<scenario>-<t>/")
-    p.add_argument("--port", type=int, default=8470, help="control API port while it runs")
+    p.add_argument("--results", default=str(RESULTS_DIR),
+                   help="results go to RESULTS/<scenario>-<t>/")
+    p.add_argument("--port", type=int, default=CONTROL_PORT,
+                   help="control API port while it runs")
     p.set_defaults(func=_run)
 
     p = sub.add_parser("status", help="state of the experiments of a running master")
     p.add_argument("id", nargs="?", help="one experiment (default: all)")
-    p.add_argument("--port", type=int, default=8470)
+    p.add_argument("--port", type=int, default=CONTROL_PORT)
     p.set_defaults(func=_status)
 
     p = sub.add_parser("logs", help="fetch an experiment's logs as a tar.gz")
     p.add_argument("id")
     p.add_argument("-o", "--output", help="file to write (default: ID-logs.tar.gz)")
-    p.add_argument("--port", type=int, default=8470)
+    p.add_argument("--port", type=int, default=CONTROL_PORT)
     p.set_defaults(func=_logs)
 
     p = sub.add_parser("plan", help="solve one planning problem (JSON), or plan every robot of "

@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 
 from rune_master.barrier import StepBarrier
 from rune_master.clock import StepClock
-from rune_master.links import LinkTable
+from rune_master.links import LinkTable, StepLinks
 from runespace.protocol import Release, WorldReport
 
-ShapeStep = Callable[[LinkTable], int]  # apply this step's ΔQ; returns pairs changed
+ShapeStep = Callable[[StepLinks], int]  # apply this step's ΔQ; returns pairs changed
 Publish = Callable[[dict], None]
 
 
@@ -82,6 +82,7 @@ class StepEngine:
     def request_stop(self, why: str) -> None:
         self._stop = why
         self._running.set()
+        self.barrier.interrupt()  # a gather waiting out a long timeout ends now
 
     # -- the loop ---------------------------------------------------------------------------
     async def run(self) -> str:
@@ -102,20 +103,21 @@ class StepEngine:
             why = self._finished(k, world)
             if why:
                 return self._finish(why)
-            changed = await self._shape(world)
+            changed, links = await self._shape(world)
             shaped_at = time.perf_counter()
             await self._running.wait()
             if self._stop:
                 return self._finish(self._stop)
             overrun = await self.clock.wait_release(k, shaped_at - released_at)
             t = self.clock.emulated(k)
+            connected = links.connected_pairs() if links is not None else []
             special = {self.map_manager: Release(step=k, t=t, step_s=self.clock.step_s,
-                                                 connected=self.links.connected_pairs())}
+                                                 connected=connected)}
             self.barrier.release(k, t, self.clock.step_s, special)
             # where step k−1's wall time went: the spaces (release → last arrival), ΔQ + shaper
             took = {"spaces": _ms(gathered_at - released_at), "shape": _ms(shaped_at - gathered_at)}
             released_at = time.perf_counter()
-            self._record(k, t, changed, overrun, world, took)
+            self._record(k, t, changed, overrun, world, took, links)
             k += 1
 
     def _finished(self, k: int, world: WorldReport | None) -> str | None:
@@ -129,15 +131,17 @@ class StepEngine:
             return f"time limit of {self.time_limit_s:g} s reached"
         return None
 
-    async def _shape(self, world: WorldReport | None) -> int:
+    async def _shape(self, world: WorldReport | None) -> tuple[int, StepLinks | None]:
         if world is None:
-            return 0
+            return 0, None
         self.links.update(world.positions, world.velocities)
+        links = self.links.snapshot()
         # netlink sends block: keep them off the loop that serves the barrier
-        return await asyncio.to_thread(self.shape, self.links)
+        return await asyncio.to_thread(self.shape, links), links
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,
-                world: WorldReport | None, took: dict[str, float]) -> None:
+                world: WorldReport | None, took: dict[str, float],
+                links: StepLinks | None) -> None:
         s = self.status
         s.step, s.emulated_s, s.overruns, s.changed_pairs = k, t, self.clock.overruns, changed
         if world is not None:
@@ -145,13 +149,13 @@ class StepEngine:
         event = {"event": "step", "step": k, "t": t, "overrun": overrun,
                  "late": self.clock.late, "changed_pairs": changed, "arrived": len(s.arrived),
                  "live": len(self.barrier.live), "wall": time.time(), "ms": took}
-        if self.watch:
-            event["link"] = self._watched()
+        if self.watch and links is not None:
+            event["link"] = self._watched(links)
         self.publish(event)
 
-    def _watched(self) -> dict:
+    def _watched(self, links: StepLinks) -> dict:
         """The watched pair's ΔQ as applied this step (overrides and CONDUITs included)."""
-        dq = self.links.delta_q(*self.watch)
+        dq = links.delta_q(*self.watch)
         return {"loss": round(dq.loss, 6), "delay_ms": round(dq.delay_ms, 4),
                 "jitter_ms": round(dq.jitter_ms, 4), "bandwidth_bps": round(dq.bandwidth_bps),
                 "linked": not dq.cut}

@@ -4,6 +4,13 @@
 (:mod:`.bringup`), the barrier (:mod:`.barrier`), links and ΔQ (:mod:`.links`), the shaper
 (:mod:`channel.shaper`) and the step loop (:mod:`.engine`). The space endpoint it serves is bound
 to the experiment's management network only, and every space authenticates with its own token.
+
+Every run ends the same way, whether it finished, was stopped, or failed anywhere in bring-up or
+stepping (:meth:`ExperimentRun.start`): the spaces are told to stop, their logs are collected,
+the shaper and every container and network are removed, and ``run.json`` (with the reason and
+what teardown left) and the summary are written into the run's results folder. A failure is
+never swallowed: the state becomes ``failed`` with a one-line reason, the traceback goes to the
+master's log, and an ``error`` event is published.
 """
 
 from __future__ import annotations
@@ -12,44 +19,54 @@ import asyncio
 import contextlib
 import io
 import json
+import platform
 import secrets
 import subprocess
 import tarfile
 import time
-from collections.abc import Callable
+import traceback
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
-from channel.shaper import Shaper
+from channel.shaper import Shaper, ShaperError
 from rune_master import conduits
 from rune_master.barrier import StepBarrier
 from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
 from rune_master.clock import StepClock
+from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
 from rune_master.definitions import Experiment
 from rune_master.engine import StepEngine
-from rune_master.links import LinkTable, wlan_model
-from rune_master.runtime import Runtime
+from rune_master.links import LinkTable, StepLinks, wlan_model
+from rune_master.memory import MemoryWatch
+from rune_master.runtime import Leftover, Runtime
 from runespace.protocol import SpaceAddress, SpaceConfig
 
 SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
 STATES = ("created", "starting", "running", "paused", "stopping", "stopped", "failed")
 
 
+#: Serve the space endpoint on (address, port); returns the listening server once it is bound.
+ServeSpaces = Callable[[str, int], Awaitable[asyncio.AbstractServer]]
+
+
 @dataclass
 class RunSettings:
     image_tag: str
     mode: str
-    space_port: int = 8471
+    results_dir: Path  # this run's folder: run.json, scenario.json, logs/<id>/, summary, plots
+    space_port: int = SPACE_PORT
     barrier_timeout_s: float = 10.0
     # barrier 0 waits for every space to start (imports, config, sockets): on a loaded 2-core
     # host 100 Python processes take minutes, so it grows with the number of spaces
     first_barrier_timeout_s: float = 120.0
     first_barrier_per_space_s: float = 1.0
     shaper_backend: str = "auto"
-    compose_dir: Path = Path("compose/generated")
-    logs_dir: Path = Path("results/runs")  # <logs_dir>/<experiment id>/<space>/…
+    compose_dir: Path = COMPOSE_DIR
+    write_summary: bool = True  # summary.json and the plots, once the run is over
 
 
 @dataclass
@@ -80,7 +97,7 @@ class ExperimentRun:
         self.tokens = {s.name: secrets.token_urlsafe(24) for s in experiment.definition.spaces}
         self.directory: dict[str, SpaceAddress] = {}
         self.ready = asyncio.Event()
-        self.leftovers: list[str] = []  # what teardown could not remove
+        self.leftovers: list[Leftover] = []  # what teardown could not remove
         self.barrier = StepBarrier(experiment.definition.names)
         scenario = experiment.scenario
         self.robots = [s.name for s in experiment.definition.robots]
@@ -92,9 +109,15 @@ class ExperimentRun:
         self.shaper_backend: str | None = None
         self.engine: StepEngine | None = None
         self._bringup = BringUp(runtime, experiment_id)
-        self._task: asyncio.Task | None = None
         self._attached: set[str] = set()
         self.compose_file: Path | None = None
+        self.started: float | None = None
+        self.ended: float | None = None
+        self.teardown_s: float | None = None
+        self.results_error: str | None = None
+        self._memory: MemoryWatch | None = None
+        self._server: asyncio.AbstractServer | None = None
+        self._stop_request: str | None = None  # a stop asked for during bring-up
 
     # -- what a space asks ------------------------------------------------------------------
     def space_of_token(self, token: str) -> str | None:
@@ -110,27 +133,50 @@ class ExperimentRun:
                            scenario=scenario_json(self.experiment))
 
     # -- lifecycle --------------------------------------------------------------------------
-    async def start(self, serve_spaces: Callable[[str, int], asyncio.Task]) -> None:
-        """Bring everything up, then step until the end; on failure, tear down what was made."""
-        self._set("starting")
+    async def start(self, serve_spaces: ServeSpaces) -> None:
+        """Bring everything up and step until the end; then, however it ended, finish.
+
+        Never raises for a failure of the run itself: that is the state ``failed`` and its
+        reason. Cancelling the task finishes the run too (and is then passed on).
+        """
+        self.started = time.time()
+        self._memory = MemoryWatch()
+        self._memory.start()
+        cancelled = False
         try:
-            nets = network_names(self.id)
-            await asyncio.to_thread(self._bringup.networks, nets)
-            gateway = await asyncio.to_thread(self.runtime.gateway, nets.management)
-            server = serve_spaces(gateway, self.settings.space_port)
-            url = f"http://{gateway}:{self.settings.space_port}"
-            specs = plan_spaces(self.experiment, self.id, self.settings.image_tag, nets, url,
-                                self.tokens)
-            self.compose_file = await asyncio.to_thread(
-                self._write_compose, compose_document(specs, nets, self.id))
-            self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress)
-            await asyncio.to_thread(self._enforce_conduits, gateway)
-            await asyncio.to_thread(self._attach_shaper, nets)
+            self._set("starting")
+            self._write_run_files()
+            await self._bring_up(serve_spaces)
+            self._set("running")
+            assert self.engine is not None
+            outcome, why = "stopped", await self.engine.run()
+        except _StopRequested as stop:
+            outcome, why = "stopped", str(stop)
+        except asyncio.CancelledError:
+            cancelled = True
+            outcome, why = "failed", self._failed("cancelled", None)
         except Exception as e:
-            self.log.publish({"event": "bringup_failed", "why": str(e)})
-            await self.teardown()
-            self._set("failed", f"bring-up failed: {e}")
-            raise
+            outcome, why = "failed", self._failed(self._phase(), e)
+        await self._finish(outcome, why)
+        if cancelled:
+            raise asyncio.CancelledError
+
+    async def _bring_up(self, serve_spaces: ServeSpaces) -> None:
+        nets = network_names(self.id)
+        await asyncio.to_thread(self._bringup.networks, nets)
+        gateway = await asyncio.to_thread(self.runtime.gateway, nets.management)
+        self._server = await serve_spaces(gateway, self.settings.space_port)
+        url = f"http://{gateway}:{self.settings.space_port}"
+        specs = plan_spaces(self.experiment, self.id, self.settings.image_tag, nets, url,
+                            self.tokens)
+        self.compose_file = await asyncio.to_thread(
+            self._write_compose, compose_document(specs, nets, self.id))
+        self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress,
+                                                 self._check_stop)
+        self._check_stop()
+        await asyncio.to_thread(self._enforce_conduits, gateway)
+        await asyncio.to_thread(self._attach_shaper, nets)
+        self._check_stop()
         self.ready.set()
         self.engine = StepEngine(
             barrier=self.barrier, clock=self.clock, links=self.links,
@@ -140,13 +186,40 @@ class ExperimentRun:
             first_barrier_timeout_s=self.settings.first_barrier_timeout_s
             + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish)
-        self._set("running")
-        try:
-            why = await self.engine.run()
-            await asyncio.to_thread(self.collect_logs)
-            self._set("stopped", why)
-        finally:
-            server.cancel()
+
+    def _phase(self) -> str:
+        if self.engine is None:
+            return "bring-up"
+        return f"step {self.engine.status.step + 1}"
+
+    def _failed(self, phase: str, error: BaseException | None) -> str:
+        """The one-line reason of a failure; the traceback goes to the master's log."""
+        why = phase if error is None else f"{phase}: {type(error).__name__}: {error}"
+        event: dict = {"event": "error", "why": why}
+        if error is not None:
+            event["traceback"] = "".join(traceback.format_exception(error))
+        self.log.publish(event)
+        return why
+
+    async def _finish(self, outcome: str, why: str) -> None:
+        """Stop the spaces, collect their logs, tear down, write the results: every step is
+        tried whatever the one before it did, and what fails is recorded, not raised."""
+        self._set("stopping", why)
+        self.barrier.stop(why)
+        if self._server is not None:
+            self._server.close()
+        for what, step in (("logs", self.collect_logs), ("teardown", self._teardown_sync)):
+            try:
+                await asyncio.to_thread(step)
+            except Exception as e:
+                self.leftovers.append(Leftover(what, self.id, f"{type(e).__name__}: {e}"))
+                self.log.publish({"event": "error", "why": f"{what}: {type(e).__name__}: {e}",
+                                  "traceback": traceback.format_exc()})
+        self.ended = time.time()
+        self._set(outcome, why)
+        await asyncio.to_thread(self._write_run_files)
+        if self.settings.write_summary:
+            await asyncio.to_thread(self._write_summary)
 
     def pause(self) -> None:
         self._require("running")
@@ -161,22 +234,38 @@ class ExperimentRun:
         self._set("running")
 
     def stop(self, why: str = "stopped by the user") -> None:
-        if self.engine is not None and self.state in ("running", "paused"):
-            self._set("stopping")
+        if self.state == "starting":  # bring-up stops at its next step and tears down
+            self._stop_request = why
+        elif self.engine is not None and self.state in ("running", "paused"):
+            self._set("stopping", why)
             self.engine.request_stop(why)
 
-    async def teardown(self) -> None:
+    def _check_stop(self) -> None:
+        """Called between the steps of bring-up (from its thread too): a stop ends it there."""
+        if self._stop_request is not None:
+            raise _StopRequested(self._stop_request)
+
+    @property
+    def over(self) -> bool:
+        return self.state in ("stopped", "failed")
+
+    def _teardown_sync(self) -> None:
         """Shaper state, then containers and networks (logs are collected before this)."""
+        t0 = time.monotonic()
         if self.shaper is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.to_thread(self.shaper.close)
+            try:
+                self.shaper.close()
+            except (ShaperError, OSError) as e:  # what it could not undo, said, not hidden
+                self.leftovers.append(Leftover("shaper state", self.shaper.name, str(e)))
             self.shaper = None
-        self.leftovers = await asyncio.to_thread(self._bringup.undo)
+        self.leftovers += self._bringup.undo(self._progress)
+        self.teardown_s = round(time.monotonic() - t0, 3)
         if self.leftovers:
-            self.log.publish({"event": "teardown_incomplete", "left": self.leftovers})
+            self.log.publish({"event": "teardown_incomplete",
+                              "left": [x.as_json() for x in self.leftovers]})
 
     # -- helpers ----------------------------------------------------------------------------
-    def _shape_step(self, links: LinkTable) -> int:
+    def _shape_step(self, links: StepLinks) -> int:
         """One step's ΔQ into the shaper; robots that failed are detached first."""
         if self.shaper is None:
             return 0
@@ -184,9 +273,9 @@ class ExperimentRun:
             with contextlib.suppress(Exception):  # its netns may be gone with its container
                 self.shaper.detach(robot)
             self._attached.discard(robot)
-        loss, delay, jitter, bandwidth, linked = links.matrices()
-        return self.shaper.apply_matrix(links.nodes, loss, delay, jitter, bandwidth,
-                                        linked=linked)
+        return self.shaper.apply_matrix(links.nodes, links.loss, links.delay_ms,
+                                        links.jitter_ms, links.bandwidth_bps,
+                                        linked=links.linked)
 
     def _enforce_conduits(self, master_ip: str) -> None:
         for space, address in self.directory.items():
@@ -226,15 +315,60 @@ class ExperimentRun:
         if self.state != state:
             raise InvalidState(f"experiment {self.id} is {self.state}, not {state}")
 
+    # -- results ----------------------------------------------------------------------------
+    @property
+    def folder(self) -> Path:
+        return self.settings.results_dir
+
     @property
     def logs_path(self) -> Path:
-        return self.settings.logs_dir / self.id
+        return self.folder / "logs" / self.id
+
+    def metadata(self) -> dict:
+        """``run.json``: what ran, how it ended, and what teardown left."""
+        scenario = self.experiment.scenario
+        meta = {
+            "experiment": self.id, "scenario": scenario.name, "scenario_file": scenario.file,
+            "definition_file": self.experiment.definition.file, "mode": self.settings.mode,
+            "algorithm": scenario.planner.algorithm, "seed": scenario.seed,
+            "shaper_backend": self.shaper_backend, "state": self.state, "why": self.why,
+            "versions": {"rune-testbed": self.settings.image_tag,
+                         "python": platform.python_version(), "kernel": platform.release()},
+            "started": _iso(self.started), "ended": _iso(self.ended),
+            "robots": len(self.robots), "spaces": len(self.experiment.definition.spaces),
+            "map_manager": self.experiment.map_manager.name,
+            "teardown_s": self.teardown_s,
+            "leftovers": [x.as_json() for x in self.leftovers],
+        }
+        if self._memory is not None and self.ended is not None:
+            meta["memory"] = self._memory.stop()
+        if self.results_error:
+            meta["results_error"] = self.results_error
+        return meta
+
+    def _write_run_files(self) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        (self.folder / "run.json").write_text(json.dumps(self.metadata(), indent=2) + "\n")
+        (self.folder / "scenario.json").write_text(
+            json.dumps(scenario_json(self.experiment), indent=2) + "\n")
+        self.write_master_log()
+
+    def _write_summary(self) -> None:
+        from rune_master.results import write_results
+
+        try:
+            write_results(self.folder)
+        except Exception as e:  # the logs are on disk: `python -m rune_master.results` redoes it
+            self.results_error = f"{type(e).__name__}: {e}"
+            self.log.publish({"event": "results_failed", "why": self.results_error})
+            self._write_run_files()
 
     def collect_logs(self) -> Path:
         """Copy every space's /var/log/rune out of its container, and write the master's log."""
         folder = self.logs_path
         folder.mkdir(parents=True, exist_ok=True)
-        for i, space in enumerate(self.experiment.definition.names):
+        names = [n for n in self.experiment.definition.names if n in self._started()]
+        for i, space in enumerate(names):
             data = self.runtime.archive(f"rune-{self.id}-{space}", SPACE_LOG_DIR)
             if data:  # the archive holds "rune/…": keep what is inside it
                 with tarfile.open(fileobj=io.BytesIO(data)) as tar:
@@ -242,9 +376,13 @@ class ExperimentRun:
                     for m in members:
                         m.name = m.name.split("/", 1)[1]
                     tar.extractall(folder / space, members=members, filter="data")
-            self._progress("logs", i + 1, len(self.experiment.definition.names))
+            self._progress("logs", i + 1, len(names))
         self.write_master_log()
         return folder
+
+    def _started(self) -> set[str]:
+        """Spaces whose container bring-up made (all of them once bring-up is through)."""
+        return set(self._bringup.spaces_made)
 
     def write_master_log(self) -> Path:
         path = self.logs_path / "master.jsonl"
@@ -261,6 +399,10 @@ class ExperimentRun:
         return buf.getvalue()
 
 
+def _iso(t: float | None) -> str | None:
+    return None if t is None else datetime.fromtimestamp(t, UTC).isoformat()
+
+
 def interface_with_address(pid: int, ip: str | None) -> str:
     """The interface holding ``ip`` in a process's netns (Docker's ethN order is not fixed)."""
     out = subprocess.run(["nsenter", f"--net=/proc/{pid}/ns/net", "ip", "-o", "-4", "addr",
@@ -274,6 +416,10 @@ def interface_with_address(pid: int, ip: str | None) -> str:
 
 class InvalidState(RuntimeError):
     """A control call that the experiment's current state does not allow."""
+
+
+class _StopRequested(Exception):
+    """A stop asked for while the experiment was still being brought up."""
 
 
 def scenario_json(exp: Experiment) -> dict:

@@ -14,16 +14,21 @@ memory and pids. Shaping a robot's WLAN happens from outside its namespace (see
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from ipaddress import IPv4Network
 from typing import Any, Protocol
 
 import docker
 import docker.errors
+import docker.types
 from docker.models.containers import Container
 from docker.models.networks import Network
 
 from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
+from rune_master.subnets import SubnetInUse, gateway_of, host_routes
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,17 +91,70 @@ def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class Leftover:
+    """A resource teardown could not remove, and whether the engine's own bug is the cause."""
+
+    resource: str  # "container", "network" or "volume"
+    name: str
+    why: str
+    #: the engine refuses to remove a network for endpoints it no longer has (moby/moby#42119,
+    #: #43286; fixed in Engine 28.1 by #49736): only a restart of the daemon recounts them
+    engine_miscount: bool = False
+
+    def text(self) -> str:
+        if self.engine_miscount:
+            return (f"could not remove {self.resource} {self.name}: the Docker daemon counts "
+                    "endpoints on it that no container has (moby/moby#42119); restarting the "
+                    "daemon clears it, then `make down`")
+        return f"could not remove {self.resource} {self.name}: {self.why}"
+
+    def as_json(self) -> dict[str, object]:
+        return {"resource": self.resource, "name": self.name, "why": self.why,
+                "engine_miscount": self.engine_miscount}
+
+
+@dataclass
+class Removed:
+    """What a teardown removed, and what it left behind."""
+
+    containers: list[str] = field(default_factory=list)
+    networks: list[str] = field(default_factory=list)
+    volumes: list[str] = field(default_factory=list)
+    left: list[Leftover] = field(default_factory=list)
+
+    def summary(self) -> str:
+        text = (f"removed {len(self.containers)} containers, {len(self.networks)} networks, "
+                f"{len(self.volumes)} volumes")
+        return text + "".join(f"\n{x.text()}" for x in self.left)
+
+
+Progress = Callable[[str, int, int], None]  # (what, done, total)
+
+
 class Runtime(Protocol):
     """What the testbed asks of a container engine."""
 
-    def create_network(self, experiment: str, name: str, role: str) -> str: ...
+    def used_subnets(self) -> list[IPv4Network]: ...
+    def create_network(self, experiment: str, name: str, role: str,
+                       subnet: IPv4Network) -> str: ...
     def gateway(self, network: str) -> str: ...
     def run_space(self, spec: SpaceSpec) -> str: ...
     def addresses(self, container: str) -> dict[str, str]: ...
     def pid(self, container: str) -> int: ...
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]: ...
     def archive(self, container: str, path: str) -> bytes | None: ...
-    def remove(self, experiment: str | None = None) -> dict[str, list[str]]: ...
+    def remove(self, experiment: str | None = None,
+               progress: Progress | None = None) -> Removed: ...
+
+
+#: Containers stopped or removed at once. The engine serialises much of this internally; a few
+#: requests in flight hide its latency without piling work on two cores.
+TEARDOWN_CONCURRENCY = 8
+#: A space that ignores SIGTERM this long is killed (spaces exit at the Stop, before teardown).
+STOP_TIMEOUT_S = 2
+#: Tries to remove a network, with the pause after each failed one.
+NETWORK_RETRY_S = (0.2, 0.5, 1.0, 2.0)
 
 
 class DockerRuntime:
@@ -105,11 +163,28 @@ class DockerRuntime:
     def __init__(self, client: docker.DockerClient) -> None:
         self.client = client
 
-    def create_network(self, experiment: str, name: str, role: str) -> str:
-        """A bridge network no outside host can reach; returns its name."""
-        net: Network = self.client.networks.create(
-            name, driver="bridge", internal=True, check_duplicate=True,
-            labels=experiment_labels(experiment, **{ROLE_KEY: role}))
+    def used_subnets(self) -> list[IPv4Network]:
+        """Every subnet the engine's networks hold, and the host's routes."""
+        used = host_routes()
+        for net in self.client.networks.list():
+            for config in (net.attrs.get("IPAM") or {}).get("Config") or []:
+                with contextlib.suppress(KeyError, ValueError):
+                    used.append(IPv4Network(config["Subnet"], strict=False))
+        return used
+
+    def create_network(self, experiment: str, name: str, role: str,
+                       subnet: IPv4Network) -> str:
+        """A bridge network on its own ``subnet`` that no outside host can reach."""
+        ipam = docker.types.IPAMConfig(pool_configs=[
+            docker.types.IPAMPool(subnet=str(subnet), gateway=gateway_of(subnet))])
+        try:
+            net: Network = self.client.networks.create(
+                name, driver="bridge", internal=True, check_duplicate=True, ipam=ipam,
+                labels=experiment_labels(experiment, **{ROLE_KEY: role}))
+        except docker.errors.APIError as e:
+            if "overlap" in str(e.explanation or e):
+                raise SubnetInUse(f"{subnet} for {name}: {e.explanation}") from e
+            raise
         return str(net.name)
 
     def gateway(self, network: str) -> str:
@@ -151,43 +226,117 @@ class DockerRuntime:
             return None
         return b"".join(stream)
 
-    def remove(self, experiment: str | None = None) -> dict[str, list[str]]:
-        """Remove containers, then networks, then volumes carrying our labels."""
+    def remove(self, experiment: str | None = None,
+               progress: Progress | None = None) -> Removed:
+        """Remove our containers, networks and volumes (of one experiment, or all of them).
+
+        In the order that gives the engine least to get wrong: stop every container (its
+        endpoints are released as it stops), disconnect every container from every network of
+        ours (a stopped container's disconnect only edits its configuration, so the removal
+        touches no network), remove the containers a few at a time, then the networks, retried
+        while anything still hangs on them, then the volumes.
+        """
         filters = selector(experiment)
-        removed: dict[str, list[str]] = {"containers": [], "networks": [], "volumes": [],
-                                         "failed": []}
-        for c in self.client.containers.list(all=True, filters=filters):
-            _ignore_gone(lambda c=c: c.remove(force=True, v=True))
-            removed["containers"].append(c.name)
-        for n in self.client.networks.list(filters=filters):
-            try:
-                self._remove_network(n)
-            except docker.errors.APIError as e:
-                removed["failed"].append(f"network {n.name}: {e.explanation or e}")
-                continue
-            removed["networks"].append(str(n.name))
+        done = Removed()
+        containers = self.client.containers.list(all=True, filters=filters)
+        networks = self.client.networks.list(filters=filters)
+        report = progress or (lambda what, i, n: None)
+        self._each(containers, self._stop, done, "container", "stopping", report)
+        for net in networks:
+            self._disconnect_all(net, containers)
+        self._each(containers, self._remove_container, done, "container", "removing", report)
+        done.containers = [c.name for c in containers
+                           if c.name not in {x.name for x in done.left}]
+        for net in networks:
+            left = self._remove_network(net)
+            if left is None:
+                done.networks.append(str(net.name))
+            else:
+                done.left.append(left)
         for v in self.client.volumes.list(filters=filters):
             _ignore_gone(lambda v=v: v.remove(force=True))
-            removed["volumes"].append(str(v.name))
-        return removed
+            done.volumes.append(str(v.name))
+        return done
 
+    @staticmethod
+    def _each(containers: Sequence[Container], action: Callable[[Container], None],
+              done: Removed, resource: str, what: str, progress: Progress) -> None:
+        """``action`` on every container, a few at a time; failures become leftovers."""
+        if not containers:
+            return
 
-    def _remove_network(self, net: Network) -> None:
-        """Remove a network even if something still hangs on it (a container made by a run that
-        was dying while we listed, or one not of ours that a user attached)."""
-        for _ in range(3):
+        def one(c: Container) -> None:
             try:
-                _ignore_gone(net.remove)
+                action(c)
+            except docker.errors.APIError as e:
+                done.left.append(Leftover(resource, str(c.name), str(e.explanation or e)))
+
+        with ThreadPoolExecutor(TEARDOWN_CONCURRENCY, thread_name_prefix="teardown") as pool:
+            for i, _ in enumerate(pool.map(one, containers), start=1):
+                progress(what, i, len(containers))
+
+    @staticmethod
+    def _stop(c: Container) -> None:
+        """Stop a container that still runs; one that will not stop is removed by force."""
+        with contextlib.suppress(docker.errors.APIError):
+            c.reload()
+            if c.status in ("running", "paused", "restarting"):
+                c.stop(timeout=STOP_TIMEOUT_S)
+
+    def _disconnect_all(self, net: Network, containers: Iterable[Container]) -> None:
+        """Every endpoint off ``net``: those it lists, and every container of ours on it."""
+        with contextlib.suppress(docker.errors.NotFound):
+            net.reload()
+        names = set(net.attrs.get("Containers") or {})
+        names |= {c.id for c in containers
+                  if net.name in (c.attrs.get("NetworkSettings") or {}).get("Networks", {})}
+        for cid in names:
+            with contextlib.suppress(docker.errors.APIError):
+                net.disconnect(cid, force=True)
+
+    @staticmethod
+    def _remove_container(c: Container) -> None:
+        for pause in NETWORK_RETRY_S:
+            try:
+                _ignore_gone(lambda: c.remove(force=True, v=True))
                 return
             except docker.errors.APIError as e:
-                if e.status_code != 403:  # 403: the network still has active endpoints
+                if e.status_code != 409:  # 409: another teardown is already removing it
                     raise
-                with contextlib.suppress(docker.errors.NotFound):
-                    net.reload()
-                    for container_id in list(net.attrs.get("Containers") or {}):
-                        with contextlib.suppress(docker.errors.APIError):
-                            net.disconnect(container_id, force=True)
-        _ignore_gone(net.remove)
+                time.sleep(pause)
+        _ignore_gone(lambda: c.remove(force=True, v=True))
+
+    def _remove_network(self, net: Network) -> Leftover | None:
+        """Remove a network, retried while something still hangs on it; None when it is gone.
+
+        What still refuses after the retries is told apart: endpoints the network still lists
+        (something of ours, or a user's container, holds it) from none at all, the engine's
+        drifted endpoint count that only a daemon restart fixes.
+        """
+        error: docker.errors.APIError | None = None
+        for pause in NETWORK_RETRY_S:
+            try:
+                _ignore_gone(net.remove)
+                return None
+            except docker.errors.APIError as e:
+                if e.status_code != 403:  # 403: the network still has active endpoints
+                    return Leftover("network", str(net.name), str(e.explanation or e))
+                error = e
+            self._disconnect_all(net, ())
+            time.sleep(pause)
+        try:
+            _ignore_gone(net.remove)
+            return None
+        except docker.errors.APIError as e:
+            error = e
+        with contextlib.suppress(docker.errors.NotFound):
+            net.reload()
+        attached = sorted((v or {}).get("Name", k)
+                          for k, v in (net.attrs.get("Containers") or {}).items())
+        if attached:
+            return Leftover("network", str(net.name), f"still attached: {', '.join(attached)}")
+        return Leftover("network", str(net.name), str(error.explanation or error),
+                        engine_miscount=True)
 
 
 def _ignore_gone(action: Any) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import socket
 from pathlib import Path
 
 import docker
@@ -16,8 +17,6 @@ import uvicorn
 from rune_master.api import control_app
 from rune_master.runtime import DockerRuntime
 from rune_master.testbed import Testbed
-
-DEFAULT_PORT = 8470
 
 
 def token_file() -> Path:
@@ -48,15 +47,30 @@ def image_tag() -> str:
     return version("rune-testbed")
 
 
-def make_testbed(compose_dir: Path, logs_dir: Path) -> Testbed:
-    return Testbed(DockerRuntime(docker.from_env()), image_tag(), compose_dir, logs_dir)
+def bind_control_port(port: int, host: str = "127.0.0.1") -> socket.socket:
+    """The control API's listening socket, bound now; a taken port is an error naming it."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise SystemExit(f"rune: cannot listen on {host}:{port} for the control API "
+                         f"({e.strerror}); another master may be running: pick a free port "
+                         "with --port") from None
+    sock.listen(128)
+    sock.setblocking(False)
+    return sock
 
 
-def serve(host: str, port: int, compose_dir: Path, logs_dir: Path) -> None:
+def serve(host: str, port: int, compose_dir: Path, results_dir: Path) -> None:
     token = control_token()
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"rune serve: the control API listens on {host}, beyond this host; "
               "anyone with the token controls the testbed")
-    app = control_app(make_testbed(compose_dir, logs_dir), token)
-    print(f"rune serve: http://{host}:{port}/docs (token in {token_file()} or RUNE_TOKEN)")
-    uvicorn.run(app, host=host, port=port, log_level="info")
+    sock = bind_control_port(port, host)
+    testbed = Testbed(DockerRuntime(docker.from_env()), image_tag(), results_dir, compose_dir)
+    app = control_app(testbed, token)
+    print(f"rune serve: http://{host}:{port}/docs (token in {token_file()} or RUNE_TOKEN); "
+          f"results in {results_dir}/")
+    uvicorn.Server(uvicorn.Config(app, log_level="info")).run(sockets=[sock])

@@ -7,13 +7,16 @@ API layer); the Docker runtime and the shaper factory are injected so tests can 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import secrets
 from collections.abc import Callable
+from datetime import UTC, datetime
 from pathlib import Path
 
 from channel.shaper import BACKENDS, Shaper
 from rune_master.api_models import ExperimentCreate
+from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
 from rune_master.definitions import (
     Experiment,
     load_definition,
@@ -22,9 +25,12 @@ from rune_master.definitions import (
     parse_scenario,
 )
 from rune_master.definitions.experiment import combine
-from rune_master.run import ExperimentRun, RunSettings
+from rune_master.run import ExperimentRun, InvalidState, RunSettings
 from rune_master.runtime import Runtime
-from rune_master.space_endpoint import serve_spaces_task
+from rune_master.space_endpoint import SpaceEndpoint
+
+#: How long ``delete`` waits for a run to stop and tear down before cancelling it.
+DELETE_TIMEOUT_S = 300.0
 
 
 class UnknownExperiment(KeyError):
@@ -49,25 +55,37 @@ def read_experiment(body: ExperimentCreate) -> Experiment:
 class Testbed:
     __test__ = False  # not a pytest class, despite the name
 
-    def __init__(self, runtime: Runtime, image_tag: str, compose_dir: Path, logs_dir: Path,
-                 shaper_factory: Callable[[str], Shaper] = BACKENDS.create) -> None:
+    def __init__(self, runtime: Runtime, image_tag: str, results_dir: Path = RESULTS_DIR,
+                 compose_dir: Path = COMPOSE_DIR,
+                 shaper_factory: Callable[[str], Shaper] = BACKENDS.create,
+                 write_summary: bool = True) -> None:
         self.runtime = runtime
         self.image_tag = image_tag
-        self.compose_dir = compose_dir
-        self.logs_dir = logs_dir
+        self.results_dir = Path(results_dir)
+        self.compose_dir = Path(compose_dir)
         self.shaper_factory = shaper_factory
+        self.write_summary = write_summary
         self.runs: dict[str, ExperimentRun] = {}
         self.tasks: dict[str, asyncio.Task] = {}
+        self._endpoint = SpaceEndpoint(self.space_of_token)
 
     def create(self, body: ExperimentCreate) -> ExperimentRun:
         experiment = read_experiment(body)
         exp_id = "e" + secrets.token_hex(4)
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
+                               results_dir=self._folder(experiment.scenario.name, exp_id),
                                shaper_backend=body.shaper, compose_dir=self.compose_dir,
-                               logs_dir=self.logs_dir)
+                               write_summary=self.write_summary)
         run = ExperimentRun(exp_id, experiment, self.runtime, self.shaper_factory, settings)
         self.runs[exp_id] = run
         return run
+
+    def _folder(self, scenario: str, exp_id: str) -> Path:
+        """A results folder of its own: ``<scenario>-<UTC time>``, the id added on a clash."""
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        folder = self.results_dir / f"{scenario}-{stamp}"
+        taken = folder.exists() or any(r.folder == folder for r in self.runs.values())
+        return folder.with_name(f"{folder.name}-{exp_id}") if taken else folder
 
     def get(self, exp_id: str) -> ExperimentRun:
         try:
@@ -75,17 +93,17 @@ class Testbed:
         except KeyError:
             raise UnknownExperiment(exp_id) from None
 
-    def start(self, exp_id: str) -> None:
+    def start(self, exp_id: str) -> asyncio.Task:
         run = self.get(exp_id)
         if run.state != "created":
-            from rune_master.run import InvalidState
-
             raise InvalidState(f"experiment {exp_id} is {run.state}; only a created one starts")
-        self.tasks[exp_id] = asyncio.create_task(run.start(self._serve_spaces))
+        task = self.tasks[exp_id] = asyncio.create_task(run.start(self._serve_spaces),
+                                                        name=f"experiment {exp_id}")
+        return task
 
-    def _serve_spaces(self, host: str, port: int) -> asyncio.Task:
+    async def _serve_spaces(self, host: str, port: int) -> asyncio.AbstractServer:
         """The space endpoint, bound to one management network's gateway address only."""
-        return serve_spaces_task(self.space_of_token, host, port)
+        return await self._endpoint.serve(host, port)
 
     def space_of_token(self, token: str) -> tuple[ExperimentRun, str] | None:
         for run in self.runs.values():
@@ -94,16 +112,25 @@ class Testbed:
                 return run, space
         return None
 
+    async def wait(self, exp_id: str) -> ExperimentRun:
+        """Until the run is over (stopped or failed, torn down, results written)."""
+        task = self.tasks.get(exp_id)
+        if task is not None:
+            await asyncio.shield(task)
+        return self.get(exp_id)
+
     async def delete(self, exp_id: str) -> None:
+        """Stop the run if it runs, wait for its teardown, and forget it."""
         run = self.get(exp_id)
         run.stop("deleted")
         task = self.tasks.pop(exp_id, None)
-        if task is not None:
+        if task is not None and not task.done():
             try:
-                await asyncio.wait_for(task, 30)
-            except Exception:  # the run's own failure is already in its log
+                await asyncio.wait_for(asyncio.shield(task), DELETE_TIMEOUT_S)
+            except TimeoutError:  # stuck: cancelling still finishes it (teardown, run.json)
                 task.cancel()
-        await run.teardown()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         del self.runs[exp_id]
 
     async def close(self) -> None:
