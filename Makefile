@@ -39,6 +39,7 @@ images: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 # The netem test VM (this kernel has no sch_netem): qemu, a Debian kernel, an initramfs (cached).
 vm-assets: $(STAMP)

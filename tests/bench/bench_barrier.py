@@ -1,8 +1,8 @@
 """Barrier round trip with 111 spaces as real processes: ``make bench-barrier``.
 
 The master side is the project's own: :class:`StepBarrier` behind the space endpoint
-(:mod:`rune_master.space_endpoint`) on 127.0.0.1. Each space is a separate
-process running :class:`runespace.barrier.BarrierClient`, arriving at every barrier with no work
+(:mod:`rune_master.space_endpoint`) on 127.0.0.1. Each space is a separate process
+running :class:`runespace.barrier_client.BarrierClient`, arriving at every barrier with no work
 in between (as fast as possible mode). One round is the time from the release of barrier k to
 the moment every space has arrived at barrier k+1: what the barrier itself costs per step.
 
@@ -35,7 +35,7 @@ from websockets.frames import Opcode
 
 from rune_master.barrier import StepBarrier
 from rune_master.space_endpoint import SpaceEndpoint
-from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity
+from runespace.barrier_client import BarrierClient, ExperimentStopped, SpaceIdentity
 from runespace.protocol import encode_arrive
 
 
@@ -118,7 +118,7 @@ async def bench(spaces: int, steps: int, floor: bool) -> list[float]:
     # Not fork: a child forked here inherits the server's sockets (so a closed connection never
     # ends) and its event loop. The fork server starts clean and forks the spaces from there.
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["runespace.barrier"])
+    ctx.set_forkserver_preload(["runespace.barrier_client"])
     start = ctx.Barrier(spaces + 1)
     cpu_us = ctx.Value("d", 0.0)
     procs = [ctx.Process(target=space_process,

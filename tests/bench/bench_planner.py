@@ -41,10 +41,10 @@ from robot.planner import (
     MovingDisc,
     PlannerParams,
     PlanningProblem,
-    Trajectory,
     plan,
     trajectory_collides,
 )
+from runespace.trajectory import Trajectory
 
 ROBOT_RADIUS, VMAX = 1.0, 0.5
 ORCA_INFLATE_M = 0.5

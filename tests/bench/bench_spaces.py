@@ -27,9 +27,9 @@ import numpy as np
 
 from mapmanager.space import MapManagerSpace
 from rune_master.definitions import load_scenario
-from rune_master.run import scenario_json
 from runespace.messages import RobotManagementMessage, decode, encode, to_map_manager
 from runespace.protocol import Release, SpaceAddress, SpaceConfig
+from runespace.scenario import Scenario
 
 REPO = Path(__file__).resolve().parents[2]
 STEP_S = 0.25
@@ -67,18 +67,19 @@ class NullServer:
 
 
 class Experiment:
-    def __init__(self, scenario: dict) -> None:
+    def __init__(self, scenario: Scenario) -> None:
         directory = [SpaceAddress(name="map_manager", kind="map_manager",
                                   management_ip="10.0.0.1")]
-        directory += [SpaceAddress(name=r["id"], kind="robot", management_ip=f"10.0.1.{i % 250}",
+        directory += [SpaceAddress(name=r.id, kind="robot", management_ip=f"10.0.1.{i % 250}",
                                    experiment_ip=f"10.1.{i // 250}.{i % 250 + 2}")
-                      for i, r in enumerate(scenario["robots"])]
+                      for i, r in enumerate(scenario.robots)]
         config = SpaceConfig(experiment="bench", space="map_manager", kind="map_manager",
-                             step_s=STEP_S, directory=directory, scenario=scenario)
+                             step_s=STEP_S, directory=directory, scenario=scenario.to_json())
         self.server = NullServer()
         self.log = NullLog()
-        self.space = MapManagerSpace(config, self.server, self.log)  # type: ignore[arg-type]
-        self.robots = scenario["robots"]
+        self.space = MapManagerSpace(config, scenario, self.server,  # type: ignore[arg-type]
+                                     self.log)  # type: ignore[arg-type]
+        self.robots = scenario.robots
 
     def reports(self, k: int, replan_every: int) -> list[bytes]:
         """Each robot's report line of step k: a fresh straight trajectory now and then."""
@@ -87,11 +88,11 @@ class Experiment:
         for i, r in enumerate(self.robots):
             traj = None
             if (k + i) % replan_every == 0 or k == 0:
-                p, d = w.position[i], np.asarray(r["destination"], float)
-                ts = k * STEP_S + np.linspace(0, np.linalg.norm(d - p) / r["max_velocity"], 6)
+                p, d = w.position[i], np.asarray(r.destination, float)
+                ts = k * STEP_S + np.linspace(0, np.linalg.norm(d - p) / r.max_velocity, 6)
                 pts = p + (d - p) * np.linspace(0, 1, 6)[:, None]
                 traj = np.column_stack([ts, pts]).tolist()
-            lines.append(encode(RobotManagementMessage(id=r["id"], step=k, trajectory=traj)))
+            lines.append(encode(RobotManagementMessage(id=r.id, step=k, trajectory=traj)))
         return lines
 
     def connected(self) -> list[tuple[str, str]]:
@@ -104,7 +105,7 @@ class Experiment:
 
 
 def measure(steps: int, replan_every: int) -> tuple[list[float], list[float], Experiment]:
-    scenario = scenario_json_of(REPO / "scenarios/scenario5/scenario.yaml")
+    scenario = load_scenario(REPO / "scenarios/scenario5/scenario.yaml")
     exp = Experiment(scenario)
     wall, cpu = [], []
     for k in range(steps):
@@ -115,15 +116,6 @@ def measure(steps: int, replan_every: int) -> tuple[list[float], list[float], Ex
         wall.append((time.perf_counter() - w0) * 1000)
         cpu.append((time.thread_time() - c0) * 1000)
     return wall, cpu, exp
-
-
-def scenario_json_of(path: Path) -> dict:
-    class _Exp:
-        pass
-
-    exp = _Exp()
-    exp.scenario = load_scenario(path)  # type: ignore[attr-defined]
-    return scenario_json(exp)  # type: ignore[arg-type]
 
 
 def main() -> int:

@@ -28,21 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from mapmanager.world import World
+from robot.offline import plan_scenario
 from rune_master.definitions import load_scenario
-from rune_master.plan_scenario import plan_scenario
-from rune_master.run import scenario_json
 
 REPO = Path(__file__).resolve().parents[2]
 STEP_S = 0.25
-
-
-def _json(scenario) -> dict:
-    class _Exp:
-        pass
-
-    exp = _Exp()
-    exp.scenario = scenario  # type: ignore[attr-defined]
-    return scenario_json(exp)  # type: ignore[arg-type]
 
 
 def _straight(world: World) -> None:
@@ -61,7 +51,7 @@ def _planned(world: World, scenario) -> None:
 
 def measure(name: str, steps: int, fcl_circles: bool) -> dict[str, float]:
     scenario = load_scenario(REPO / "scenarios" / name / "scenario.yaml")
-    world = World.from_scenario(_json(scenario), exact_circles=not fcl_circles)
+    world = World.from_scenario(scenario, exact_circles=not fcl_circles)
     if any(o.shape.kind != "circle" for o in scenario.obstacles):
         _planned(world, scenario)
     else:

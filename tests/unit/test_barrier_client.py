@@ -12,7 +12,7 @@ import pytest
 from websockets.frames import Frame, Opcode
 from websockets.server import ServerProtocol
 
-from runespace.barrier import BarrierClient, SpaceIdentity
+from runespace.barrier_client import BarrierClient, SpaceIdentity
 from runespace.protocol import Release
 
 Script = Callable[[socket.socket, ServerProtocol], None]

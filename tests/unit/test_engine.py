@@ -17,7 +17,7 @@ from rune_master.barrier import StepBarrier
 from rune_master.clock import FAST, REALTIME, StepClock
 from rune_master.engine import StepEngine
 from rune_master.links import LinkTable, StepLinks
-from runespace.protocol import Release, RobotReport, Stop, WorldReport
+from runespace.protocol import Release, Stop, WorldReport
 
 ROBOTS = ("rb01", "rb02")
 
@@ -61,7 +61,7 @@ async def robot(barrier: StepBarrier, name: str, quit_after: int | None = None) 
     releases = []
     k = 0
     while quit_after is None or k < quit_after:
-        reply = await barrier.arrive(name, k, RobotReport(state="moving"))
+        reply = await barrier.arrive(name, k, None)
         if isinstance(reply, Stop):
             return releases
         releases.append(reply)

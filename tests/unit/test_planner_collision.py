@@ -13,9 +13,9 @@ from robot.planner import (
     Disc,
     MovingDisc,
     PolygonObstacle,
-    Trajectory,
     trajectory_collides,
 )
+from runespace.trajectory import Trajectory
 
 coord = st.floats(-20, 20, allow_nan=False)
 point = st.tuples(coord, coord)

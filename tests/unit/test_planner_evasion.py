@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot.planner import BoxObstacle, CollisionWorld, Disc, MovingDisc, Trajectory
+from robot.planner import BoxObstacle, CollisionWorld, Disc, MovingDisc
 from robot.planner.evasion import STAND_CLEAR_S, waiting_place
+from runespace.trajectory import Trajectory
 
 R = 1.0
 VMAX = 0.5

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robot.planner import Trajectory, trajectory_collides
+from robot.planner import trajectory_collides
 from robot.planner.problem import ProblemError, parse_problem, run_plan_command
+from runespace.trajectory import Trajectory
 
 SCENARIO1 = {
     "robot": {"radius": 1.0, "vmax": 0.5, "source": [-20, 20], "destination": [20, -20], "t0": 0},

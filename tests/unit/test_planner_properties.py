@@ -12,16 +12,9 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from robot.planner import (
-    BoxObstacle,
-    Disc,
-    MovingDisc,
-    PlannerParams,
-    PlanningProblem,
-    Trajectory,
-    plan,
-    turn_count,
-)
+from robot.planner import BoxObstacle, Disc, MovingDisc, PlannerParams, PlanningProblem, plan
+from runespace.metrics import turn_count
+from runespace.trajectory import Trajectory
 
 # ---------------------------------------------------------------------------------------------
 # Independent checker

@@ -13,11 +13,11 @@ from robot.planner import (
     MovingDisc,
     PlannerParams,
     PlanningProblem,
-    Trajectory,
     plan,
     shortcut,
     trajectory_collides,
 )
+from runespace.trajectory import Trajectory
 
 CROSSING = PlanningProblem(
     source=(-20, 20),

@@ -7,14 +7,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from robot.planner import (
+from runespace.metrics import (
     STATIONARY_EPS_M,
     TURN_THRESHOLD_DEG,
-    Trajectory,
     path_length,
     turn_count,
     waiting_time,
 )
+from runespace.trajectory import Trajectory
 
 
 def test_positions_are_linear_between_waypoints_and_held_at_the_ends() -> None:

@@ -9,7 +9,6 @@ from hypothesis import strategies as st
 from runespace.protocol import (
     Arrive,
     Release,
-    RobotReport,
     Stop,
     WorldReport,
     decode_to_space,
@@ -19,7 +18,7 @@ from runespace.protocol import (
 names = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), min_size=1,
                 max_size=8)
 points = st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6))
-reports = st.none() | st.builds(RobotReport, state=names, arrived=st.booleans()) | st.builds(
+reports = st.none() | st.builds(
     WorldReport, positions=st.dictionaries(names, points, max_size=5),
     arrived=st.lists(names, max_size=3), collisions=st.integers(0, 10))
 

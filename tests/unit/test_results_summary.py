@@ -18,10 +18,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robot.planner import Trajectory, turn_count, waiting_time
 from rune_master.results import ResultsError, load_run, summarize, write_results
 from rune_master.results.__main__ import main
 from rune_master.results.summary import restore_corners
+from runespace.metrics import turn_count, waiting_time
+from runespace.trajectory import Trajectory
 
 STEP_S = 0.25
 VMAX = 0.5

@@ -144,11 +144,11 @@ def test_office_has_walls_desks_a_concave_counter_a_pillar_and_one_narrow_doorwa
     assert rooms == {(True, False), (False, True)}  # every robot crosses the corridor
 
 
-def test_rune_plan_finds_every_office_robot_a_way_offline(capsys) -> None:
+def test_rune_plan_finds_every_office_robot_a_way_offline(capfd) -> None:
     from rune_master.cli import main
 
     # Budgeted in expansions, not CPU time, so the answer depends on the seed alone.
     assert main(["plan", str(SCENARIOS / "office"), "--expansions", "400"]) == 0
-    out = capsys.readouterr().out.splitlines()
+    out = capfd.readouterr().out.splitlines()  # the robot's planner runs as its own process
     assert len(out) == 11 and out[-1].startswith("plan: scenario=office robots=10 found=10 ")
     assert all("arrives at" in line for line in out[:-1])

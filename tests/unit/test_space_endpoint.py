@@ -21,8 +21,8 @@ from websockets.uri import parse_uri
 
 from rune_master.barrier import StepBarrier
 from rune_master.space_endpoint import CLOSE_MALFORMED, SpaceEndpoint
-from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
-from runespace.protocol import RobotReport, SpaceConfig
+from runespace.barrier_client import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
+from runespace.protocol import SpaceConfig, WorldReport
 
 SPACES = ("mm", "rb01", "rb02")
 
@@ -99,6 +99,11 @@ def test_config_needs_a_space_token_and_waits_for_ready(master: Master) -> None:
     assert config.space == "rb01" and config.step_s == 0.25
 
 
+def _world(space: str, k: int) -> WorldReport:
+    """A report that says which space made it at which step."""
+    return WorldReport(positions={space: (float(k), 0.0)}, collisions=k + 1)
+
+
 def test_a_round_releases_every_space_with_t_k(master: Master) -> None:
     steps = 5
 
@@ -106,7 +111,7 @@ def test_a_round_releases_every_space_with_t_k(master: Master) -> None:
         seen = []
         with BarrierClient(master.me(name)) as client:
             for k in range(steps):
-                seen.append(client.arrive(k, RobotReport(state=f"at {k}")).t)
+                seen.append(client.arrive(k, _world(name, k)).t)
             with pytest.raises(ExperimentStopped):
                 client.arrive(steps)
         return seen
@@ -116,7 +121,7 @@ def test_a_round_releases_every_space_with_t_k(master: Master) -> None:
         for k in range(steps):
             gathered = master.call(lambda k=k: _step(master.run, k, k * 0.25))
             assert set(gathered.reports) == set(SPACES)
-            assert gathered.reports["rb02"] == RobotReport(state=f"at {k}")
+            assert gathered.reports["rb02"] == _world("rb02", k)
             assert not master.run.barrier.failed
 
         async def stop_after_all_arrived() -> None:
@@ -198,17 +203,17 @@ def test_run_steps_carries_each_report_to_the_next_barrier_and_logs_the_stop(
     log = JsonlLog(tmp_path / "rb01.jsonl")
     master.run.barrier = StepBarrier(["rb01"])  # this space alone
     with ThreadPoolExecutor(1) as pool:
-        done = pool.submit(run_steps, master.me("rb01"), log, RobotReport(state="idle"),
-                           lambda release: RobotReport(state=f"did {release.step}"),
+        done = pool.submit(run_steps, master.me("rb01"), log, _world("rb01", -1),
+                           lambda release: _world("rb01", release.step),
                            lambda: {"note": "bye"})
         seen = []
         for k in range(3):
             gathered = master.call(lambda k=k: master.run.barrier.gather(k, 5.0))
-            seen.append(gathered.reports["rb01"].state)
+            seen.append(gathered.reports["rb01"].collisions)
             master.loop.call_soon_threadsafe(master.run.barrier.release, k, k * 0.25, 0.25)
         master.loop.call_soon_threadsafe(master.run.barrier.stop, "over")
         assert done.result(5) == 3
     log.close()
-    assert seen == ["idle", "did 0", "did 1"]
+    assert seen == [0, 1, 2]  # the first report, then what each step made
     last = json.loads((tmp_path / "rb01.jsonl").read_text().splitlines()[-1])
     assert last["event"] == "stopped" and last["step"] == 3 and last["note"] == "bye"

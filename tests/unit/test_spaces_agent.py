@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from robot import agent as agent_module
-from robot.agent import Agent, planner_params
+from robot.agent import Agent
 from robot.network import ApplicationSocket
-from robot.planner import PlannerParams, PlanResult, Trajectory
+from robot.planner import PlannerParams, PlanResult
 from robot.planner.evasion import STAND_CLEAR_S
 from runespace.messages import (
     HardwareFrame,
@@ -20,6 +20,7 @@ from runespace.messages import (
     Settings,
     encode,
 )
+from runespace.trajectory import Trajectory
 
 SETTINGS = Settings(id="rb01", radius=1.0, priority=5, source=(0, 0), destination=(20, 0),
                     max_velocity=0.5)
@@ -216,10 +217,12 @@ def test_arrival_ends_planning():
     assert a.velocity(40.0, 0.25) == (0.0, 0.0)
 
 
-def test_planner_params_come_from_the_scenario_json():
-    p = planner_params({"algorithm": 1, "k": 12, "d_min": 0.4, "d_max": 6.0, "l": 9.0,
-                        "t": 0.1})
+def test_planner_params_come_from_the_scenarios_planner_section():
+    from runespace.scenario import Planner
+
+    p = PlannerParams.of(Planner(algorithm=1, k=12, d_min=0.4, d_max=6.0, l=9.0, t=0.1))
     assert (p.K, p.d_min, p.D_max, p.l, p.t, p.algorithm) == (12, 0.4, 6.0, 9.0, 0.1, 1)
+    assert PlannerParams.of(Planner(1, 12, 0.4, 6.0, 9.0, 0.1), patience=None).patience is None
 
 
 @pytest.fixture()

@@ -12,12 +12,15 @@ import threading
 
 import numpy as np
 import pytest
+import yaml
 
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
 from robot.space import RobotSpace
+from rune_master.definitions import parse_scenario
 from runespace.logs import JsonlLog, read_jsonl
 from runespace.protocol import Release, SpaceAddress, SpaceConfig
+from runespace.scenario import Scenario
 
 STEP_S = 0.25
 RANGE_M = 18.0
@@ -29,12 +32,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _scenario(robots: list[dict], obstacles: list[dict] = ()) -> dict:
-    return {"name": "t", "robots": robots, "obstacles": list(obstacles),
-            "planner": {"algorithm": 2, "k": 10, "d_min": 0.5, "d_max": 5.0, "l": 10.0,
-                        "t": 0.2},
-            "sensors": {"visual_range": 10.0}, "step_ms": 250, "time_limit_s": 120.0,
-            "mode": "fast", "on_arrival": "leave", "seed": 1}
+def _scenario(robots: list[dict], obstacles: list[dict] = ()) -> Scenario:
+    """Resolved by the master's own parser, every default filled in, as a run would be."""
+    return parse_scenario(yaml.safe_dump({
+        "name": "t", "environment": {"preset": "indoor"}, "robots": robots,
+        "obstacles": list(obstacles), "step_ms": 250, "time_limit_s": 120.0, "mode": "fast",
+        "on_arrival": "leave", "seed": 1,
+        "planner": {"algorithm": 2, "K": 10, "d_min": 0.5, "D_max": 5.0, "l": 10.0, "t": 0.2},
+        "sensors": {"visual_range": 10.0}}))
 
 
 def _robot(rid: str, priority: int, src, dst) -> dict:
@@ -45,28 +50,28 @@ def _robot(rid: str, priority: int, src, dst) -> dict:
 class Loop:
     """A Map Manager and its robots on 127.0.0.x, released by the test."""
 
-    def __init__(self, scenario: dict, tmp_path, app_port: int) -> None:
+    def __init__(self, scenario: Scenario, tmp_path, app_port: int) -> None:
         directory = [SpaceAddress(name="map_manager", kind="map_manager",
                                   management_ip="127.0.0.1")]
-        directory += [SpaceAddress(name=r["id"], kind="robot", management_ip="127.0.0.1",
+        directory += [SpaceAddress(name=r.id, kind="robot", management_ip="127.0.0.1",
                                    experiment_ip=f"127.0.0.{i + 2}")
-                      for i, r in enumerate(scenario["robots"])]
+                      for i, r in enumerate(scenario.robots)]
         self.logs = tmp_path
         port = _free_port()
 
         def config(space: str, kind: str) -> SpaceConfig:
             return SpaceConfig(experiment="x", space=space, kind=kind, step_s=STEP_S,
-                               directory=directory, scenario=scenario)
+                               directory=directory, scenario=scenario.to_json())
 
         mm_log = JsonlLog(tmp_path / "map_manager.jsonl")
         server = ManagementServer("127.0.0.1", port, robot_settings(scenario), mm_log.write)
         accepting = threading.Thread(target=server.accept_all, args=(10.0,))
         accepting.start()
-        self.robots = [RobotSpace(config(r["id"], "robot"), JsonlLog(tmp_path / f"{r['id']}.jsonl"),
+        self.robots = [RobotSpace(config(r.id, "robot"), JsonlLog(tmp_path / f"{r.id}.jsonl"),
                                   management_port=port, application_port=app_port)
-                       for r in scenario["robots"]]
+                       for r in scenario.robots]
         accepting.join()
-        self.mm = MapManagerSpace(config("map_manager", "map_manager"), server, mm_log)
+        self.mm = MapManagerSpace(config("map_manager", "map_manager"), scenario, server, mm_log)
         self.server = server
 
     def connected(self) -> list[tuple[str, str]]:
@@ -135,8 +140,7 @@ def test_two_robots_meet_exchange_and_the_lower_priority_one_gives_way(tmp_path,
 
 
 def test_a_robot_sees_an_obstacle_within_its_visual_range_and_goes_round(tmp_path, app_port):
-    obstacle = {"id": "obs01", "shape": {"radius": 1.0, "kind": "circle"},
-                "position": [20.0, 0.0], "priority": None, "motion": None}
+    obstacle = {"id": "obs01", "radius": 1.0, "position": [20.0, 0.0]}
     loop = Loop(_scenario([_robot("rb01", 1, (0, 0), (35, 0))], [obstacle]), tmp_path, app_port)
     try:
         loop.run(400)

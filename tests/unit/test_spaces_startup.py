@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from runespace.barrier import SpaceIdentity
+from runespace.barrier_client import SpaceIdentity
 from runespace.logs import JsonlLog, read_jsonl
 from runespace.startup import config_with_retries, log_crash
 

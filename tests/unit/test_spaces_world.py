@@ -6,7 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mapmanager.world import ObstacleMotion, Obstacles, World, closest_approach
+from mapmanager.world import Obstacles, World, closest_approach
+from rune_master.definitions import parse_scenario
+from runespace.motion import ObstacleMotion
+from runespace.scenario import Scenario
 
 
 def world(positions, destinations, *, obstacles=(), vmax=0.5, radius=1.0, leave=True,
@@ -160,15 +163,18 @@ def test_a_looping_obstacle_moves_round_and_tells_its_future():
     assert once.trajectory_from(0.0, 50.0) == [[0.0, 0.0, 0.0], [2.0, 4.0, 0.0]]
 
 
-def test_world_reads_the_resolved_scenario_json():
-    scenario = {"robots": [{"id": "rb01", "priority": 1, "radius": 0.5, "source": [0, 0],
-                            "destination": [5, 5], "max_velocity": 0.3}],
-                "obstacles": [{"id": "obs01", "shape": {"radius": 1.5, "kind": "circle"},
-                               "position": [3, 3], "priority": None,
-                               "motion": {"waypoints": [[3, 6]], "speed": 0.5, "loop": True}}],
-                "sensors": {"visual_range": 7.0, "neighbour_timeout_s": 1.0}, "step_ms": 300,
-                "on_arrival": "stay"}
-    w = World.from_scenario(scenario)
+def test_world_reads_the_resolved_scenario_as_the_master_sends_it():
+    resolved = parse_scenario("""
+environment: {preset: indoor}
+robots: [{id: rb01, priority: 1, radius: 0.5, source: [0, 0], destination: [5, 5],
+          max_velocity: 0.3}]
+obstacles: [{id: obs01, radius: 1.5, position: [3, 3],
+             moving: {waypoints: [[3, 6]], speed: 0.5, loop: true}}]
+sensors: {visual_range: 7.0, neighbour_timeout_s: 1.0}
+step_ms: 300
+on_arrival: stay
+""")
+    w = World.from_scenario(Scenario.from_json(resolved.to_json()))
     assert w.ids == ["rb01"] and w.radius.tolist() == [0.5] and w.visual_range == 7.0
     assert w.neighbour_timeout_steps == 4  # 1 s in steps of 0.3 s, rounded up
     assert not w.leave_on_arrival and w.obstacles.radius.tolist() == [1.5]

@@ -9,6 +9,8 @@ import pytest
 from test_shapes import gap_to_polygon, star
 
 from mapmanager.world import Obstacles, World
+from rune_master.definitions import parse_scenario
+from runespace.scenario import Scenario
 from runespace.shapes import Box, Polygon, bounding_circle
 
 
@@ -173,18 +175,16 @@ def test_a_robot_follows_its_trajectory_round_a_corner_within_a_step() -> None:
     assert [c.b for c in collisions] == ["o0"]
 
 
-def test_world_reads_shapes_from_the_resolved_scenario_json() -> None:
-    scenario = {"robots": [{"id": "rb01", "priority": 1, "radius": 0.5, "source": [0, 0],
-                            "destination": [5, 5], "max_velocity": 0.3}],
-                "obstacles": [
-                    {"id": "desk", "shape": {"kind": "box", "width": 2.0, "height": 1.0,
-                                             "angle_deg": 30.0},
-                     "position": [3, 3], "priority": None, "motion": None},
-                    {"id": "ell", "shape": {"kind": "polygon",
-                                            "points": [[0, 3], [4, 3], [4, 4], [1, 4], [1, 6],
-                                                       [0, 6]]},
-                     "position": [1.5, 4.0], "priority": None, "motion": None}]}
-    w = World.from_scenario(scenario)
+def test_world_reads_shapes_from_the_resolved_scenario() -> None:
+    resolved = parse_scenario("""
+environment: {preset: indoor}
+robots: [{id: rb01, priority: 1, radius: 0.5, source: [0, 0], destination: [9, 9],
+          max_velocity: 0.3}]
+obstacles:
+  - {id: desk, shape: box, position: [3, 3], width: 2.0, height: 1.0, angle_deg: 30.0}
+  - {id: ell, shape: polygon, points: [[0, 3], [4, 3], [4, 4], [1, 4], [1, 6], [0, 6]]}
+""")
+    w = World.from_scenario(Scenario.from_json(resolved.to_json()))
     assert isinstance(w.obstacles.bodies[0], Box) and isinstance(w.obstacles.bodies[1], Polygon)
     assert w.obstacles.shape_json(0) == {"kind": "box", "width": 2.0, "height": 1.0,
                                          "angle_deg": 30.0}

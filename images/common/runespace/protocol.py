@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Annotated, ClassVar, Literal
+from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -43,15 +43,9 @@ class WorldReport(_Message):
     collisions: int = Field(0, ge=0, description="collisions detected so far")
 
 
-class RobotReport(_Message):
-    """A robot's own view at t_k, for the master's status and the run's summary."""
-
-    kind: Literal["robot"] = "robot"
-    state: str = Field(description="moving, waiting, planning, arrived, ...")
-    arrived: bool = False
-
-
-Report = Annotated[WorldReport | RobotReport, Field(discriminator="kind")]
+#: What a space hands the master at a barrier: the Map Manager its world; a robot nothing (its
+#: state reaches the master through the Map Manager, which knows where it really is).
+Report = WorldReport
 
 
 class Arrive(_Message):

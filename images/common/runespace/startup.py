@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import httpx
 
-from runespace.barrier import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
+from runespace.barrier_client import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
 from runespace.logs import JsonlLog
 from runespace.protocol import Release, Report, SpaceConfig
 

@@ -10,9 +10,10 @@ import sys
 
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
-from runespace.barrier import SpaceIdentity
+from runespace.barrier_client import SpaceIdentity
 from runespace.logs import JsonlLog
 from runespace.messages import MANAGEMENT_PORT
+from runespace.scenario import Scenario
 from runespace.startup import config_with_retries, log_crash, run_steps
 
 CONNECT_TIMEOUT_S = 120.0
@@ -22,15 +23,16 @@ def main() -> int:
     me = SpaceIdentity.from_env()
     config = config_with_retries(me)
     log = JsonlLog.for_space(me.space)
+    scenario = Scenario.from_json(config.scenario)  # once: every space reads the same model
     own = next(a for a in config.directory if a.name == config.space)
-    server = ManagementServer(own.management_ip, MANAGEMENT_PORT,
-                              robot_settings(config.scenario), log.write)
+    server = ManagementServer(own.management_ip, MANAGEMENT_PORT, robot_settings(scenario),
+                              log.write)
     try:
         try:
             missing = server.accept_all(CONNECT_TIMEOUT_S)
             log.write("initialised", robots=sorted(server.robots), missing=missing)
             log.flush()
-            space = MapManagerSpace(config, server, log)
+            space = MapManagerSpace(config, scenario, server, log)
         except Exception:
             log_crash(log, "initialise")
             raise

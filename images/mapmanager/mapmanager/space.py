@@ -31,27 +31,27 @@ from mapmanager.world import Collision, Sighting, World
 from runespace.logs import JsonlLog
 from runespace.messages import HardwareFrame, MapManagerMessage, Settings, ShapeMessage, encode
 from runespace.protocol import Release, SpaceConfig, WorldReport
+from runespace.scenario import Scenario
 
 REPORT_TIMEOUT_S = 5.0
 
 
-def robot_settings(scenario: dict) -> dict[str, Settings]:
+def robot_settings(scenario: Scenario) -> dict[str, Settings]:
     """Table 5.4 for every robot of the scenario."""
-    return {r["id"]: Settings(id=r["id"], radius=r["radius"], priority=r["priority"],
-                              source=tuple(r["source"]), destination=tuple(r["destination"]),
-                              max_velocity=r["max_velocity"])
-            for r in scenario["robots"]}
+    return {r.id: Settings(id=r.id, radius=r.radius, priority=r.priority, source=r.source,
+                           destination=r.destination, max_velocity=r.max_velocity)
+            for r in scenario.robots}
 
 
 class MapManagerSpace:
-    def __init__(self, config: SpaceConfig, server: ManagementServer, log: JsonlLog,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
-        self.world = World.from_scenario(config.scenario)
+    def __init__(self, config: SpaceConfig, scenario: Scenario, server: ManagementServer,
+                 log: JsonlLog, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.world = World.from_scenario(scenario)
         self.server = server
         self.log = log
         self.clock = clock
         self.ips = {a.name: a.experiment_ip for a in config.directory if a.experiment_ip}
-        self.horizon_s = float(config.scenario.get("time_limit_s", 600.0))
+        self.horizon_s = scenario.time_limit_s
         self.news: dict[int, list[MapManagerMessage]] = defaultdict(list)  # for the next frame
 
     def report(self) -> WorldReport:

@@ -52,67 +52,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from runespace import shapes
+from runespace.motion import ObstacleMotion
+from runespace.scenario import Circle, Scenario
+from runespace.scenario import Obstacle as ObstacleSpec
 from runespace.shapes import FclPart, Scene
 
 Array = NDArray[np.float64]
 ARRIVE_EPS_M = 1e-3  # a robot this close to its destination has arrived
 _SPEED_SLACK = 1e-9  # relative: a trajectory exactly at vmax is not clipped by rounding
 _LENGTH_SLACK_M = 1e-9  # absolute, for the same reason
-MAX_OBSTACLE_WAYPOINTS = 200
-
-
-class ObstacleMotion:
-    """An obstacle visiting waypoints at constant speed; with ``loop`` it returns and repeats."""
-
-    def __init__(self, start: Array, waypoints: Array, speed: float, loop: bool) -> None:
-        pts = np.vstack([start, waypoints] + ([start] if loop else []))
-        lengths = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        self.points = pts
-        self.times = np.concatenate([[0.0], np.cumsum(lengths / speed)])
-        self.loop = loop and self.times[-1] > 0
-
-    @property
-    def period(self) -> float:
-        return float(self.times[-1])
-
-    def position_at(self, t: float) -> Array:
-        tau = t % self.period if self.loop else min(t, self.period)
-        return np.array([np.interp(tau, self.times, self.points[:, 0]),
-                         np.interp(tau, self.times, self.points[:, 1])])
-
-    def turns_between(self, t_from: float, t_to: float) -> list[float]:
-        """Times strictly between ``t_from`` and ``t_to`` at which the obstacle turns."""
-        if self.period <= 0:
-            return []
-        if not self.loop:
-            return [float(tv) for tv in self.times[1:-1] if t_from < tv < t_to]
-        out = []
-        first = np.floor(t_from / self.period) * self.period
-        for c in itertools.count():
-            for tv in self.times[:-1]:
-                at = float(first + c * self.period + tv)
-                if at >= t_to:
-                    return out
-                if at > t_from:
-                    out.append(at)
-        return out  # pragma: no cover - the loop returns
-
-    def trajectory_from(self, t: float, horizon_s: float) -> list[list[float]]:
-        """Timed waypoints from ``t`` on, for ``horizon_s`` seconds (looping unrolled)."""
-        out = [[t, *self.position_at(t).tolist()]]
-        cycle0 = np.floor(t / self.period) * self.period if self.loop else 0.0
-        for c in itertools.count():
-            for tv, p in zip(self.times[1:], self.points[1:], strict=True):
-                at = cycle0 + c * self.period + tv
-                if at > t:
-                    out.append([float(at), float(p[0]), float(p[1])])
-                if at > t + horizon_s or len(out) >= MAX_OBSTACLE_WAYPOINTS:
-                    return out
-            if not self.loop:
-                return out
-        return out  # pragma: no cover - the loop returns
-
-
 @dataclass
 class Obstacles:
     """The obstacles: discs (``radius``, which may move) and static shapes (``bodies``).
@@ -149,26 +97,22 @@ class Obstacles:
         return np.array([j for j in range(len(self.ids)) if j not in self.bodies], dtype=np.int64)
 
     @classmethod
-    def from_scenario(cls, obstacles: list[dict]) -> Obstacles:
+    def from_scenario(cls, obstacles: tuple[ObstacleSpec, ...]) -> Obstacles:
         motions, bodies = {}, {}
         radius = []
         for j, o in enumerate(obstacles):
-            shape = o["shape"]
-            if shape.get("kind", "circle") == "circle":
-                radius.append(float(shape["radius"]))
+            if isinstance(o.shape, Circle):
+                radius.append(o.shape.radius)
             else:
-                body = shapes.shape_from_json(o["position"], shape)
+                body = o.geometry()
                 bodies[j] = body
                 radius.append(shapes.bounding_circle(body)[1])
-            m = o.get("motion")
-            if m:
+            if o.motion is not None:
                 if j in bodies:
-                    raise ValueError(f"obstacle {o['id']}: only circles can move")
-                motions[j] = ObstacleMotion(np.asarray(o["position"], float),
-                                            np.asarray(m["waypoints"], float).reshape(-1, 2),
-                                            float(m["speed"]), bool(m["loop"]))
-        return cls(ids=[o["id"] for o in obstacles], radius=np.array(radius, dtype=float),
-                   start=np.array([o["position"] for o in obstacles], dtype=float).reshape(-1, 2),
+                    raise ValueError(f"obstacle {o.id}: only circles can move")
+                motions[j] = ObstacleMotion.of(o)
+        return cls(ids=[o.id for o in obstacles], radius=np.array(radius, dtype=float),
+                   start=np.array([o.position for o in obstacles], dtype=float).reshape(-1, 2),
                    motions=motions, bodies=bodies)
 
 
@@ -271,19 +215,19 @@ class World:
         self._shape_scene = Scene([(n + j, p) for j, parts in self._parts.items() for p in parts])
 
     @classmethod
-    def from_scenario(cls, scenario: dict, *, exact_circles: bool = True) -> World:
-        robots, sensors = scenario["robots"], scenario.get("sensors", {})
-        return cls(ids=[r["id"] for r in robots],
-                   position=np.array([r["source"] for r in robots], dtype=float),
-                   destination=np.array([r["destination"] for r in robots], dtype=float),
-                   vmax=np.array([r["max_velocity"] for r in robots], dtype=float),
-                   radius=np.array([r["radius"] for r in robots], dtype=float),
-                   obstacles=Obstacles.from_scenario(scenario.get("obstacles", [])),
-                   visual_range=float(sensors.get("visual_range", 10.0)),
+    def from_scenario(cls, scenario: Scenario, *, exact_circles: bool = True) -> World:
+        robots = scenario.robots
+        return cls(ids=[r.id for r in robots],
+                   position=np.array([r.source for r in robots], dtype=float).reshape(-1, 2),
+                   destination=np.array([r.destination for r in robots],
+                                        dtype=float).reshape(-1, 2),
+                   vmax=np.array([r.max_velocity for r in robots], dtype=float),
+                   radius=np.array([r.radius for r in robots], dtype=float),
+                   obstacles=Obstacles.from_scenario(scenario.obstacles),
+                   visual_range=scenario.sensors.visual_range,
                    neighbour_timeout_steps=max(1, math.ceil(
-                       float(sensors.get("neighbour_timeout_s", 0.0)) * 1000.0
-                       / float(scenario.get("step_ms", 250)) - 1e-9)),
-                   leave_on_arrival=scenario.get("on_arrival", "leave") == "leave",
+                       scenario.sensors.neighbour_timeout_s * 1000.0 / scenario.step_ms - 1e-9)),
+                   leave_on_arrival=scenario.on_arrival == "leave",
                    exact_circles=exact_circles)
 
     # -- trajectories -----------------------------------------------------------------------

@@ -5,9 +5,8 @@ from __future__ import annotations
 import sys
 
 from robot.space import RobotSpace
-from runespace.barrier import SpaceIdentity
+from runespace.barrier_client import SpaceIdentity
 from runespace.logs import JsonlLog
-from runespace.protocol import RobotReport
 from runespace.startup import config_with_retries, log_crash, run_steps
 
 
@@ -22,7 +21,7 @@ def main() -> int:
             log_crash(log, "start")
             raise
         log.flush()
-        run_steps(me, log, RobotReport(state="idle"), space.step)
+        run_steps(me, log, None, space.step)
     finally:
         log.close()
     return 0

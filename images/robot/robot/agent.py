@@ -34,13 +34,13 @@ from robot.planner import (
     PlannerParams,
     PlanningProblem,
     PlanResult,
-    Trajectory,
     plan,
     trajectory_collides,
 )
 from robot.planner.evasion import STAND_CLEAR_S, waiting_place
 from runespace import shapes
 from runespace.messages import HardwareFrame, RobotApplicationMessage, Settings
+from runespace.trajectory import Trajectory
 
 Planner = Callable[[PlanningProblem, np.random.Generator], PlanResult]
 
@@ -297,10 +297,3 @@ class Agent:
             return (0.0, 0.0)
         v = (self.trajectory.position_at(t + dt) - self.trajectory.position_at(t)) / dt
         return (float(v[0]), float(v[1]))
-
-
-def planner_params(scenario_planner: dict) -> PlannerParams:
-    """The scenario's chapter-3 parameters (YAML ``K``/``D_max`` are ``k``/``d_max`` in JSON)."""
-    p = scenario_planner
-    return PlannerParams(K=int(p["k"]), d_min=float(p["d_min"]), D_max=float(p["d_max"]),
-                         l=float(p["l"]), t=float(p["t"]), algorithm=int(p["algorithm"]))

@@ -17,11 +17,13 @@ import zlib
 
 import numpy as np
 
-from robot.agent import Agent, Outcome, planner_params
+from robot.agent import Agent, Outcome
 from robot.network import ApplicationSocket, ManagementLink
+from robot.planner import PlannerParams
 from runespace.logs import JsonlLog
 from runespace.messages import APPLICATION_PORT, MANAGEMENT_PORT, RobotApplicationMessage
-from runespace.protocol import Release, RobotReport, SpaceConfig
+from runespace.protocol import Release, SpaceConfig
+from runespace.scenario import Scenario
 
 REFRESH_STEPS = 4
 FRAME_TIMEOUT_S = 10.0
@@ -40,14 +42,14 @@ class RobotSpace:
         log.write("settings", **settings.model_dump())
         self.app = ApplicationSocket(me.experiment_ip or me.management_ip, application_port,
                                      log.write)
-        scenario = config.scenario
-        seed = [int(scenario.get("seed", 0)), zlib.crc32(config.space.encode())]
-        self.agent = Agent(settings, planner_params(scenario["planner"]),
+        scenario = Scenario.from_json(config.scenario)
+        seed = [scenario.seed, zlib.crc32(config.space.encode())]
+        self.agent = Agent(settings, PlannerParams.of(scenario.planner),
                            np.random.default_rng(seed),
-                           leave_on_arrival=scenario.get("on_arrival", "leave") == "leave")
+                           leave_on_arrival=scenario.on_arrival == "leave")
         self.position = settings.source
 
-    def step(self, release: Release) -> RobotReport:
+    def step(self, release: Release) -> None:
         k, t = release.step, release.t
         cpu0 = time.process_time()
         frame = self.link.frame(k, FRAME_TIMEOUT_S)
@@ -70,7 +72,6 @@ class RobotSpace:
         trajectory = self.agent.trajectory
         self.link.report(k, trajectory.to_list() if outcome.changed and trajectory else None)
         self._log_step(k, t, release.step_s, outcome, time.process_time() - cpu0)
-        return RobotReport(state=self.agent.state, arrived=self.agent.arrived)
 
     def _send(self, k: int, outcome: Outcome, appeared: list[str], was_arrived: bool) -> None:
         trajectory = self.agent.trajectory

@@ -37,15 +37,26 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _plan(args: argparse.Namespace) -> int:
+    """Planning is the robot's: its offline planner runs as its own process (``robot.offline``)
+    and gets the scenario as a space does, resolved, as JSON."""
+    import json
+    import subprocess
     from pathlib import Path
 
-    if Path(args.problem).is_dir() or args.problem.endswith((".yaml", ".yml")):
-        from rune_master.plan_scenario import run_plan_scenario
+    offline = [sys.executable, "-m", "robot.offline"]
+    if not (Path(args.problem).is_dir() or args.problem.endswith((".yaml", ".yml"))):
+        return subprocess.run([*offline, "--problem", args.problem]).returncode
+    from rune_master.definitions import DefinitionError, load_scenario
 
-        return run_plan_scenario(args.problem, args.expansions)
-    from robot.planner.problem import run_plan_command
-
-    return run_plan_command(args.problem)
+    target = Path(args.problem)
+    try:
+        scenario = load_scenario(target / "scenario.yaml" if target.is_dir() else target)
+    except DefinitionError as e:
+        print(e)
+        return 1
+    budget = [] if args.expansions is None else ["--expansions", str(args.expansions)]
+    return subprocess.run([*offline, *budget], input=json.dumps(scenario.to_json()),
+                          text=True).returncode
 
 
 def _run(args: argparse.Namespace) -> int:

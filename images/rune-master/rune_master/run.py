@@ -130,7 +130,7 @@ class ExperimentRun:
         kind = self.experiment.definition.space(space).kind
         return SpaceConfig(experiment=self.id, space=space, kind=kind,
                            step_s=self.clock.step_s, directory=list(self.directory.values()),
-                           scenario=scenario_json(self.experiment))
+                           scenario=self.experiment.scenario.to_json())
 
     # -- lifecycle --------------------------------------------------------------------------
     async def start(self, serve_spaces: ServeSpaces) -> None:
@@ -350,7 +350,7 @@ class ExperimentRun:
         self.folder.mkdir(parents=True, exist_ok=True)
         (self.folder / "run.json").write_text(json.dumps(self.metadata(), indent=2) + "\n")
         (self.folder / "scenario.json").write_text(
-            json.dumps(scenario_json(self.experiment), indent=2) + "\n")
+            json.dumps(self.experiment.scenario.to_json(), indent=2) + "\n")
         self.write_master_log()
 
     def _write_summary(self) -> None:
@@ -420,18 +420,3 @@ class InvalidState(RuntimeError):
 
 class _StopRequested(Exception):
     """A stop asked for while the experiment was still being brought up."""
-
-
-def scenario_json(exp: Experiment) -> dict:
-    """The resolved scenario as plain JSON for the spaces (dataclasses, tuples → lists)."""
-    import dataclasses
-
-    def plain(value):
-        if dataclasses.is_dataclass(value):
-            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)
-                    if f.name not in ("where", "file")}
-        if isinstance(value, (list, tuple)):
-            return [plain(v) for v in value]
-        return value
-
-    return plain(exp.scenario)

@@ -2,32 +2,21 @@
 
 One expansive tree in configuration-time space (x, y, t) grown from the robot's position;
 *Algorithm 1* (Connection1) or *Algorithm 2* (Connection2); prioritized planning by treating the
-trajectories of higher-priority robots as moving obstacles. Modules:
+trajectories of higher-priority robots as moving obstacles. Trajectories (timed waypoints, the
+common currency of robots and results) and the path metrics are :mod:`runespace`'s. Modules:
 
-* ``trajectory`` — timed waypoints ``[t, x, y]`` (the common currency of robots and results);
 * ``collision`` — exact closed-form checks for discs, ``trajectory_collides`` for replanning;
 * ``shapes`` — boxes and polygons (convex or concave) through python-fcl;
 * ``roadmap`` / ``expansive`` — the milestones and the planner itself (``plan``);
 * ``evasion`` — where to wait when no path is found (aside, if a higher-priority robot comes);
-* ``metrics`` — the one definition of waiting time and turns;
 * ``problem`` — the JSON problem schema and ``rune plan``.
 """
 
 from robot.planner.collision import CollisionWorld, Disc, MovingDisc, trajectory_collides
 from robot.planner.expansive import PlannerParams, PlanningProblem, PlanResult, plan, shortcut
-from robot.planner.metrics import (
-    STATIONARY_EPS_M,
-    TURN_THRESHOLD_DEG,
-    path_length,
-    turn_count,
-    waiting_time,
-)
 from robot.planner.shapes import BoxObstacle, PolygonObstacle
-from robot.planner.trajectory import Trajectory
 
 __all__ = [
-    "STATIONARY_EPS_M",
-    "TURN_THRESHOLD_DEG",
     "BoxObstacle",
     "CollisionWorld",
     "Disc",
@@ -36,11 +25,7 @@ __all__ = [
     "PlannerParams",
     "PlanningProblem",
     "PolygonObstacle",
-    "Trajectory",
-    "path_length",
     "plan",
     "shortcut",
     "trajectory_collides",
-    "turn_count",
-    "waiting_time",
 ]

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot.planner.shapes import StaticShape, StaticShapeSet
-from robot.planner.trajectory import Trajectory
+from runespace.trajectory import Trajectory
 
 Array = NDArray[np.float64]
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot.planner.collision import CollisionWorld
-from robot.planner.trajectory import Trajectory
+from runespace.trajectory import Trajectory
 
 #: How long a waiting place must stay clear after the robot got there (s).
 STAND_CLEAR_S = 4.0

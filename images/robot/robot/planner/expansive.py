@@ -44,7 +44,8 @@ from robot.planner.guide import Guide, guide_for
 from robot.planner.roadmap import Roadmap
 from robot.planner.shapes import StaticShape
 from robot.planner.smoothing import shortcut, tighten
-from robot.planner.trajectory import Trajectory
+from runespace import scenario
+from runespace.trajectory import Trajectory
 
 Array = NDArray[np.float64]
 Clock = Callable[[], float]
@@ -84,6 +85,15 @@ class PlannerParams:
     patience: int | None = 24
     max_expansions: int | None = None
     margin: float = 1e-6
+
+    @classmethod
+    def of(cls, planner: scenario.Planner, **overrides: float | int | bool | None
+           ) -> PlannerParams:
+        """A scenario's chapter-3 parameters (its ``k`` and ``d_max`` are K and D_max here);
+        ``overrides`` replace any field, those of the scenario too."""
+        given = {"K": planner.k, "d_min": planner.d_min, "D_max": planner.d_max, "l": planner.l,
+                 "t": planner.t, "algorithm": planner.algorithm}
+        return cls(**{**given, **overrides})  # type: ignore[arg-type]
 
     @classmethod
     def thesis(cls, **overrides: float | int | bool | None) -> PlannerParams:

@@ -48,8 +48,8 @@ from pydantic import (
 from robot.planner.collision import Disc, MovingDisc
 from robot.planner.expansive import PlannerParams, PlanningProblem, PlanResult, plan
 from robot.planner.shapes import BoxObstacle, PolygonObstacle, StaticShape
-from robot.planner.trajectory import Trajectory
 from runespace.shapes import polygon_problem
+from runespace.trajectory import Trajectory
 
 Point = tuple[float, float]
 

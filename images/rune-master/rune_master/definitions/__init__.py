@@ -27,7 +27,8 @@ from rune_master.definitions.modules import (
 )
 from rune_master.definitions.rune import MAX_SPACES, expand_range, load_definition, parse_definition
 from rune_master.definitions.scenario import PRESETS, load_scenario, parse_scenario
-from rune_master.definitions.scenario_model import (
+from rune_master.definitions.scenario_schema import ScenarioModel, scenario_json_schema
+from runespace.scenario import (
     Circle,
     Environment,
     Motion,
@@ -38,7 +39,6 @@ from rune_master.definitions.scenario_model import (
     Scenario,
     Sensors,
 )
-from rune_master.definitions.scenario_schema import ScenarioModel, scenario_json_schema
 
 __all__ = [
     "KINDS",

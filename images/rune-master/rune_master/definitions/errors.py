@@ -11,17 +11,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from runespace.scenario import Position  # the scenario's objects carry where they were read
 
-@dataclass(frozen=True, slots=True)
-class Position:
-    """A place in a text file; ``line`` and ``col`` count from 1."""
-
-    file: str
-    line: int
-    col: int
-
-    def __str__(self) -> str:
-        return f"{self.file}:{self.line}:{self.col}"
+__all__ = ["DefinitionError", "Position", "Problem"]
 
 
 @dataclass(frozen=True, slots=True)

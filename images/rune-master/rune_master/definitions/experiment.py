@@ -18,7 +18,7 @@ from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.modules import ModuleRegistry
 from rune_master.definitions.rune import load_definition
 from rune_master.definitions.scenario import load_scenario
-from rune_master.definitions.scenario_model import Robot, Scenario
+from runespace.scenario import Robot, Scenario
 
 
 @dataclass(frozen=True)

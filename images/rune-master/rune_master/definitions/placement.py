@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rune_master.definitions.scenario_model import Circle, Obstacle, Robot
 from rune_master.definitions.scenario_schema import RandomModel
+from runespace.scenario import Circle, Obstacle, Robot
 
 _BATCH = 32
 _MAX_BATCHES = 400

@@ -32,7 +32,16 @@ from channel.presets import PRESETS as CHANNEL_PRESETS
 from rune_master.definitions import yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.placement import PlacementError, place_random
-from rune_master.definitions.scenario_model import (
+from rune_master.definitions.scenario_schema import (
+    SHAPES,
+    BoxObstacleModel,
+    EnvironmentModel,
+    ObstacleModel,
+    PolygonObstacleModel,
+    ScenarioModel,
+)
+from runespace import shapes
+from runespace.scenario import (
     Box,
     Circle,
     Environment,
@@ -45,15 +54,6 @@ from rune_master.definitions.scenario_model import (
     Scenario,
     Sensors,
 )
-from rune_master.definitions.scenario_schema import (
-    SHAPES,
-    BoxObstacleModel,
-    EnvironmentModel,
-    ObstacleModel,
-    PolygonObstacleModel,
-    ScenarioModel,
-)
-from runespace import shapes
 
 #: Environment presets: Table 6.1's α and σ, with the transmit power that gives Table 6.2's
 #: range. The values are channel's (:mod:`channel.presets`), the one place they are defined.

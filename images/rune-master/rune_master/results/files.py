@@ -57,10 +57,9 @@ def _scenario(folder: Path, run: dict) -> dict:
     if path.exists():
         return _json(path)
     from rune_master.definitions import load_experiment
-    from rune_master.run import scenario_json
 
     try:
-        return scenario_json(load_experiment(run["scenario_file"], run["definition_file"]))
+        return load_experiment(run["scenario_file"], run["definition_file"]).scenario.to_json()
     except (KeyError, OSError) as e:
         raise ResultsError(f"{path}: missing, and run.json names no readable scenario ({e})"
                            ) from None

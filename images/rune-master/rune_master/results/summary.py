@@ -8,7 +8,7 @@ the scenario checks rely on (where each robot first saw an obstacle or a neighbo
 
 A robot's path is what the Map Manager moved it along: its GPS position at every step
 (``[t, x, y]``, the robot's own step log) up to its arrival. Waiting and turns are the planner's
-own measures (:mod:`robot.planner.metrics`) applied to that path. One care is needed for turns:
+own measures (:mod:`runespace.metrics`) applied to that path. One care is needed for turns:
 a corner of the planned path that falls between two samples is cut by one chord, so the heading
 changes twice (two halves of the turn, each of which may or may not pass the threshold). Such a
 chord — two consecutive bends turning the same way, with straight motion on both sides — is
@@ -22,8 +22,8 @@ import math
 
 import numpy as np
 
-from robot.planner.metrics import STATIONARY_EPS_M, path_length, turn_count, waiting_time
-from robot.planner.trajectory import Trajectory
+from runespace.metrics import STATIONARY_EPS_M, path_length, turn_count, waiting_time
+from runespace.trajectory import Trajectory
 from rune_master.results.files import RunFiles
 
 #: A heading change below this (radians) is straight motion (float noise of the interpolation).

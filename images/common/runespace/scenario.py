@@ -6,6 +6,11 @@ random placement has become concrete robots and obstacles, and every robot has i
 speed and priority. Coordinates are metres in the field's frame; times are seconds unless a name
 says ``_ms``.
 
+The master resolves a scenario file into it (``rune_master.definitions``: YAML, schema and every
+default, once) and hands it to the spaces as JSON (:meth:`Scenario.to_json`); each space decodes
+that once (:meth:`Scenario.from_json`), which needs every field: no space has a default of its
+own to fall back on.
+
 Obstacle shapes are a union (:data:`Shape`): :class:`Circle`, :class:`Box` (centred on the
 obstacle's position, rotated) and :class:`Polygon` (absolute vertices, convex or concave; the
 obstacle's position is its centroid). Code that needs a size uses ``bounding_radius``; geometry
@@ -14,15 +19,28 @@ obstacle's position is its centroid). Code that needs a size uses ``bounding_rad
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from rune_master.definitions.errors import Position
 from runespace import shapes
 
 Point = tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Position:
+    """A place in a text file; ``line`` and ``col`` count from 1 (where a definition was read)."""
+
+    file: str
+    line: int
+    col: int
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.line}:{self.col}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,3 +210,62 @@ class Scenario:
     @property
     def step_s(self) -> float:
         return self.step_ms / 1000.0
+
+    # -- the wire form: what the spaces get, and what results folders keep ------------------
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON (tuples as lists); file positions are left out: they are the master's."""
+        return _plain(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Scenario:
+        """The inverse of :meth:`to_json`; a missing field is a ``KeyError`` naming it."""
+        env, radio = d["environment"], d["environment"]["radio"]
+        return cls(
+            name=d["name"],
+            environment=Environment(
+                preset=env["preset"], alpha=env["alpha"], sigma=env["sigma"],
+                wall_db=env["wall_db"], noise_dbm=env["noise_dbm"],
+                radio=Radio(**{f.name: radio[f.name] for f in dataclasses.fields(Radio)}),
+                interference=env["interference"]),
+            robots=tuple(Robot(r["id"], r["priority"], r["radius"], _point(r["source"]),
+                               _point(r["destination"]), r["max_velocity"])
+                         for r in d["robots"]),
+            obstacles=tuple(_obstacle(o) for o in d["obstacles"]),
+            planner=Planner(**{f.name: d["planner"][f.name] for f in dataclasses.fields(Planner)}),
+            sensors=Sensors(**{f.name: d["sensors"][f.name] for f in dataclasses.fields(Sensors)}),
+            step_ms=d["step_ms"], time_limit_s=d["time_limit_s"], mode=d["mode"],
+            on_arrival=d["on_arrival"], seed=d["seed"], description=d["description"])
+
+
+_NOT_ON_THE_WIRE = ("where", "file")
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)
+                if f.name not in _NOT_ON_THE_WIRE}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _point(xy: Any) -> Point:
+    return (float(xy[0]), float(xy[1]))
+
+
+def _shape(d: dict[str, Any]) -> Shape:
+    kind = d["kind"]
+    if kind == "circle":
+        return Circle(d["radius"])
+    if kind == "box":
+        return Box(d["width"], d["height"], d["angle_deg"])
+    if kind == "polygon":
+        return Polygon(tuple(_point(p) for p in d["points"]))
+    raise ValueError(f"unknown obstacle shape {kind!r}")
+
+
+def _obstacle(d: dict[str, Any]) -> Obstacle:
+    m = d["motion"]
+    motion = None if m is None else Motion(tuple(_point(w) for w in m["waypoints"]),
+                                           m["speed"], m["loop"])
+    return Obstacle(d["id"], _shape(d["shape"]), _point(d["position"]), d["priority"], motion)

@@ -1,5 +1,10 @@
 """``rune plan FOLDER``: plan every robot of a scenario offline (no Docker), to check feasibility.
 
+The master's CLI resolves the scenario file (so its errors name FILE:LINE:COL) and hands the
+resolved scenario to this module as JSON on standard input, as it hands it to the spaces:
+``python -m robot.offline [--expansions N] < scenario.json``; ``--problem FILE`` (``-``: stdin)
+solves one planning problem instead (:mod:`robot.planner.problem`).
+
 Prioritized planning as the robots do it (section 3.2.4), but with full knowledge: robots plan
 in order of priority, highest first, each knowing every obstacle of the scenario (discs, boxes,
 polygons; moving ones by their routes) and the trajectories of all higher-priority robots. It
@@ -21,19 +26,22 @@ result then depends on the scenario's seed alone.
 
 from __future__ import annotations
 
-import dataclasses
+import argparse
+import json
+import sys
 import time
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from mapmanager.world import ObstacleMotion
-from robot.planner import Disc, MovingDisc, PlannerParams, PlanningProblem, Trajectory, plan
-from rune_master.definitions import DefinitionError, load_scenario
-from rune_master.definitions.scenario_model import Circle, Scenario
+from robot.planner import Disc, MovingDisc, PlannerParams, PlanningProblem, plan
+from robot.planner.problem import run_plan_command
 from runespace import shapes
+from runespace.motion import ObstacleMotion
+from runespace.scenario import Circle, Scenario
+from runespace.trajectory import Trajectory
 
 
 @dataclass(frozen=True)
@@ -57,11 +65,7 @@ def _obstacles(scenario: Scenario) -> tuple[list[Disc], list[MovingDisc], list[s
         elif ob.motion is None:
             discs.append(Disc(ob.position[0], ob.position[1], ob.shape.radius))
         else:
-            m = ob.motion
-            motion = ObstacleMotion(np.asarray(ob.position, float),
-                                    np.asarray(m.waypoints, float).reshape(-1, 2), m.speed,
-                                    m.loop)
-            route = motion.trajectory_from(0.0, scenario.time_limit_s)
+            route = ObstacleMotion.of(ob).trajectory_from(0.0, scenario.time_limit_s)
             moving.append(MovingDisc(ob.shape.radius, Trajectory(route)))
     return discs, moving, bodies
 
@@ -73,11 +77,8 @@ def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
     With ``expansions`` each attempt stops after that many expansions instead of after the CPU
     budget ``t``, so the result depends on the scenario's seed alone (not on the machine).
     """
-    p = scenario.planner
-    params = PlannerParams(K=p.k, d_min=p.d_min, D_max=p.d_max, l=p.l, t=p.t,
-                           algorithm=p.algorithm)
-    if expansions is not None:
-        params = dataclasses.replace(params, t=3600.0, max_expansions=expansions)
+    params = (PlannerParams.of(scenario.planner) if expansions is None
+              else PlannerParams.of(scenario.planner, t=3600.0, max_expansions=expansions))
     discs, moving, bodies = _obstacles(scenario)
     leaves = scenario.on_arrival == "leave"
     hold = 0.0 if leaves else None
@@ -109,15 +110,8 @@ def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
     return out
 
 
-def run_plan_scenario(path: str, expansions: int | None = None) -> int:
-    """The ``rune plan FOLDER|scenario.yaml [--expansions N]`` command."""
-    target = Path(path)
-    file = target / "scenario.yaml" if target.is_dir() else target
-    try:
-        scenario = load_scenario(file)
-    except DefinitionError as e:
-        print(e)
-        return 1
+def report(scenario: Scenario, expansions: int | None = None) -> int:
+    """Plan the scenario, print a line per robot and the summary line; 0 if all found a path."""
     plans = plan_scenario(scenario, expansions=expansions)
     for r in plans:
         if r.found and r.arrival_s is not None:
@@ -134,3 +128,18 @@ def run_plan_scenario(path: str, expansions: int | None = None) -> int:
           f"arrival_over_ideal_max={ratio:.3f} "
           f"plan_ms_max={max((r.plan_ms for r in plans), default=0.0):.1f}")
     return 0 if len(found) == len(plans) else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m robot.offline", description=__doc__)
+    parser.add_argument("--expansions", type=int, default=None,
+                        help="budget each plan in expansions, not CPU time (repeatable)")
+    parser.add_argument("--problem", help="solve this one problem JSON file (-: stdin)")
+    args = parser.parse_args(argv)
+    if args.problem:
+        return run_plan_command(args.problem)
+    return report(Scenario.from_json(json.load(sys.stdin)), args.expansions)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot.planner.trajectory import Trajectory
+from runespace.trajectory import Trajectory
 
 #: Heading change (degrees) above which two consecutive moving segments count as one turn.
 TURN_THRESHOLD_DEG = 10.0
