@@ -8,6 +8,7 @@ the tests fail loudly, unless RUNE_ALLOW_SKIP=1 asks for a skip (for a laptop wi
 from __future__ import annotations
 
 import os
+import sys
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +16,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+# Test support shared by every tier (namespace lab, packet probes, fakes): not product code.
+sys.path.insert(0, str(REPO / "tests" / "support"))
 
 
 def _unavailable(reason: str) -> None:
@@ -63,8 +66,6 @@ def robot_image(docker_client, image_tag) -> str:
 @pytest.fixture(scope="session")
 def netem_vm():
     """The netem VM harness (``tests/vm``), built by ``make test`` (``tests/vm/build.sh``)."""
-    import sys
-
     sys.path.insert(0, str(REPO / "tests" / "vm"))
     import netemvm
 

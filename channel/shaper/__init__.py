@@ -5,16 +5,16 @@ spec step and its quantisation), ``rules.py`` (nft/iptables text, broadcast poli
 ``netem.py`` and ``nfqueue.py`` (the two kernel backends), ``scheduler.py`` (the user-space
 delay line for kernels without sch_netem), ``batch.py``/``step.py`` (the vectorised per-step
 path), ``netlink.py`` (sockets per netns, messages packed by hand) and ``neighbours.py``
-(room in the host-wide ARP table for n·(n−1) pairs). ``lab.py`` and
-``measure.py`` serve the kernel-tier tests and the benchmark.
+(room in the host-wide ARP table for n·(n−1) pairs). The namespaces it works in are
+:class:`channel.netns.Netns` objects; the tests' namespace lab, packet probes and a recording
+shaper live under ``tests/support``.
 
 Typical use by the master::
 
     name = choose_backend(settings.shaper)         # "auto" probes the kernel
     shaper = BACKENDS.create(name)
-    shaper.attach("robot3", pid, "eth1", {"robot4": "10.1.0.5", ...})
-    shaper.apply_matrix(names, q.loss, q.delay_ms, q.jitter_ms, q.bandwidth_bps,
-                        linked)                     # every step, all senders at once
+    shaper.attach("robot3", LocalNetns.of_pid(pid), "eth1", {"robot4": "10.1.0.5", ...})
+    shaper.apply_matrix(matrix)                     # every step: a DeltaQMatrix, all senders
     shaper.apply("robot3", row)                     # or one sender from DeltaQ records
     shaper.close()                                  # removes everything it made
 
@@ -26,11 +26,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from channel.shaper.base import Shaper, ShaperError, netns_path
+from channel.shaper.base import Shaper, ShaperError
 from channel.shaper.netem import NetemShaper
 from channel.shaper.nfqueue import NfqueueShaper
 from channel.shaper.probe import probe_backend
-from channel.shaper.record import RecordingShaper
 from channel.shaper.spec import QuantisedDeltaQ, quantise, shaping_spec
 
 AUTO = "auto"
@@ -63,7 +62,6 @@ class BackendRegistry:
 BACKENDS = BackendRegistry()
 BACKENDS.register("netem", NetemShaper)
 BACKENDS.register("nfqueue", NfqueueShaper)
-BACKENDS.register("record", RecordingShaper)
 
 
 def choose_backend(
@@ -87,11 +85,9 @@ __all__ = [
     "NetemShaper",
     "NfqueueShaper",
     "QuantisedDeltaQ",
-    "RecordingShaper",
     "Shaper",
     "ShaperError",
     "choose_backend",
-    "netns_path",
     "probe_backend",
     "quantise",
     "shaping_spec",

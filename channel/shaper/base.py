@@ -2,8 +2,8 @@
 
 A shaper programs the egress of each robot's experiment interface, inside the robot's network
 namespace, from that robot's row of ΔQ. The robot container stays unprivileged: the master
-(root, on the host) calls the shaper with the container's netns (``/proc/<pid>/ns/net``, the
-pid from ``docker inspect``) and interface name; the shaper enters the netns itself.
+(root, on the host), or a node's agent, calls the shaper with the container's namespace
+(:class:`channel.netns.Netns`) and interface name; the shaper works in it from outside.
 
 Per sender the kernel side is: an nft table (``rules.py``: drops broadcast/multicast, IPv6
 and non-peers, sets skb priority = the peer's HTB class), a root HTB qdisc on the interface
@@ -12,46 +12,40 @@ jitter and loss need (a netem leaf, or the user-space scheduler). Attach leaves 
 CUT until the first ``apply``: a pair nobody has computed ΔQ for passes nothing. Attach also
 makes room for every pair in the host's ARP table, which all namespaces share (``neighbours.py``).
 
-Side effects go through two injected choke points (STYLE item 6): ``rtnl_open(netns_path)``
-for netlink sockets (kept open per namespace; nothing forks per step) and ``run(netns, argv,
-input, check)`` for the few commands run at attach/detach (nft, iptables).
+Every side effect in a namespace goes through its :class:`~channel.netns.Netns`: netlink
+sockets (kept open per namespace; nothing forks per step) and the few commands run at attach
+and teardown (nft, iptables). Tests hand in a fake one.
 """
 
 from __future__ import annotations
 
-import os
 import select
-import subprocess
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from channel.deltaq import DeltaQ
+from channel.deltaq import DeltaQ, DeltaQMatrix
+from channel.netns import Netns, NetnsError
 from channel.shaper import rules
-from channel.shaper.batch import CUT_ROW, as_row, from_row, quantise_arrays
+from channel.shaper.batch import as_row, from_row, quantise_arrays
 from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.netlink import (
     NetlinkError,
     Request,
-    RtnlSocket,
-    What,
     htb_class,
     htb_qdisc_add,
-    ifindex_in,
     root_qdisc_delete,
 )
 from channel.shaper.spec import (
     MIN_RATE_BPS,
-    Peer,
     QuantisedDeltaQ,
     htb_burst_bytes,
     htb_quantum,
     layout_peers,
     shaping_spec,
 )
-from channel.shaper.step import Changes, MatrixPlan, plan_matrix
+from channel.shaper.step import Attachment, Changes, Describe, MatrixPlan, plan_matrix
 
 
 class ShaperError(RuntimeError):
@@ -64,116 +58,36 @@ class Shaper(Protocol):
 
     name: str
 
-    def attach(
-        self, node_id: str, netns: str | int, ifname: str, peers: Mapping[str, str]
-    ) -> None: ...
+    def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
+        """Take over ``ifname``'s egress in ``netns``; ``peers`` maps peer id → its IPv4."""
+        ...
 
-    def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int: ...
+    def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
+        """One sender's row (peers not named keep theirs); returns the pairs changed."""
+        ...
 
-    def apply_matrix(
-        self,
-        nodes: Sequence[str],
-        loss: np.ndarray,
-        delay_ms: np.ndarray,
-        jitter_ms: np.ndarray,
-        bandwidth_bps: np.ndarray,
-        linked: np.ndarray | None = None,
-    ) -> int: ...
+    def apply_matrix(self, matrix: DeltaQMatrix) -> int:
+        """A whole step for every attached sender; returns the pairs changed."""
+        ...
 
-    def flush(self, timeout_s: float = 1.0) -> None: ...
+    def flush(self, timeout_s: float = 1.0) -> None:
+        """Every apply so far is in effect when this returns."""
+        ...
 
     def detach(self, node_id: str) -> None: ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Undo everything; ShaperError lists what could not be undone."""
+        ...
 
 
-def netns_path(netns: str | int) -> str:
-    """A netns given as a path, or as a pid whose netns to use (``/proc/<pid>/ns/net``)."""
-    if isinstance(netns, int):
-        if netns <= 0:
-            raise ValueError(f"not a pid: {netns}")
-        return f"/proc/{netns}/ns/net"
-    return netns
-
-
-Runner = Callable[[str, Sequence[str], str | None, bool], subprocess.CompletedProcess[str]]
-RtnlOpen = Callable[[str], RtnlSocket]
-IfIndex = Callable[[str, str], int]
-Describe = Callable[[int], What]
-
-
-def _inode(path: str) -> int | None:
+def quantise_step(matrix: DeltaQMatrix) -> np.ndarray:
+    """Every pair of a step, quantised (n × n × ``batch.FIELDS``); a bad value names itself."""
     try:
-        return os.stat(path).st_ino
-    except OSError:
-        return None
-
-
-def run_in_netns(
-    netns: str,
-    argv: Sequence[str],
-    input: str | None = None,
-    check: bool = True,
-    timeout_s: float | None = 120.0,
-) -> subprocess.CompletedProcess[str]:
-    """Run a command inside a netns (attach/detach only; never in the per-step path)."""
-    try:
-        proc = subprocess.run(
-            ["nsenter", f"--net={netns}", *argv],
-            input=input,
-            capture_output=True,
-            text=True,
-            timeout=timeout_s,
-        )
-    except (OSError, subprocess.TimeoutExpired) as err:
-        raise ShaperError(f"{' '.join(argv)} in {netns}: {err}") from err
-    if check and proc.returncode != 0:
-        raise ShaperError(f"{' '.join(argv)} in {netns} failed: {proc.stderr.strip()}")
-    return proc
-
-
-@dataclass
-class Attachment:
-    """One sender: where it lives, its peers, and the ΔQ last applied to each.
-
-    Per-peer state is kept in arrays in layout order (peer ``i`` has class minor ``i + 1``):
-    ``applied`` holds quantised rows (``batch.FIELDS``), ``htb_rate`` the rate its HTB class
-    has now.
-    """
-
-    node_id: str
-    netns: str
-    ifname: str
-    ifindex: int
-    layout: dict[str, Peer]
-    rtnl: RtnlSocket
-    undo: list[Callable[[], None]] = field(default_factory=list)
-    netns_inode: int | None = None  # which namespace ``netns`` named at attach
-
-    def __post_init__(self) -> None:
-        peers = list(self.layout.values())
-        self.peer_ids = [p.peer_id for p in peers]
-        self.index = {p: i for i, p in enumerate(self.peer_ids)}
-        self.minors = np.array([p.minor for p in peers], dtype=np.int64)
-        self.classids = np.array([p.classid for p in peers], dtype=np.int64)
-        self.ips = np.array([p.ip_packed for p in peers], dtype="S4")
-        self.applied = np.tile(CUT_ROW, (len(peers), 1))
-        self.htb_rate = np.full(len(peers), MIN_RATE_BPS, dtype=np.int64)
-
-    def where(self) -> str:
-        return f"node {self.node_id} ({self.ifname} in {self.netns})"
-
-    def netns_in_place(self) -> bool:
-        """Does ``netns`` still name the namespace we attached to? Once the container's
-        process has exited, ``/proc/<pid>/ns/net`` is gone (or, pid reused, names another
-        namespace) while our netlink socket keeps the old one alive until we close it: what we
-        made there goes with it, and nothing may be run through the path."""
-        if self.netns_inode is None:
-            return os.path.exists(self.netns)
-        try:
-            return os.stat(self.netns).st_ino == self.netns_inode
-        except OSError:
-            return False
+        return quantise_arrays(matrix.loss, matrix.delay_ms, matrix.jitter_ms,
+                               matrix.bandwidth_bps, matrix.linked)
+    except ValueError as err:
+        raise ShaperError(f"ΔQ matrix over {len(matrix.nodes)} nodes: {err}") from err
 
 
 class KernelShaper:
@@ -181,39 +95,28 @@ class KernelShaper:
 
     name = "kernel"
 
-    def __init__(
-        self,
-        run: Runner = run_in_netns,
-        rtnl_open: RtnlOpen = RtnlSocket.open,
-        ifindex: IfIndex = ifindex_in,
-        neighbours: NeighbourTable | None = None,
-    ) -> None:
-        self._run = run
-        self._rtnl_open = rtnl_open
-        self._ifindex = ifindex
+    def __init__(self, neighbours: NeighbourTable | None = None) -> None:
         self._neighbours = NeighbourTable() if neighbours is None else neighbours
         self._nodes: dict[str, Attachment] = {}
         self._generation = 0
         self._plan: MatrixPlan | None = None
 
-    def attach(self, node_id: str, netns: str | int, ifname: str, peers: Mapping[str, str]) -> None:
+    def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
         if node_id in self._nodes:
             raise ShaperError(f"node {node_id} is already attached")
-        path = netns_path(netns)
         try:
             layout = layout_peers(peers)
             # one ARP entry per pair, in a table all namespaces share (neighbours.py)
             self._neighbours.ensure(len(layout) + sum(len(a.layout) for a in self._nodes.values()))
-            rtnl = self._rtnl_open(path)
-        except (OSError, ValueError) as err:
+            rtnl = netns.rtnl()
+        except (OSError, ValueError, NetnsError) as err:
             raise ShaperError(f"node {node_id}: {err}") from err
         try:
-            ifindex = self._ifindex(path, ifname)
-        except OSError as err:
+            ifindex = netns.ifindex(ifname)
+        except (OSError, NetnsError) as err:
             rtnl.close()
             raise ShaperError(f"node {node_id}: {err}") from err
-        att = Attachment(node_id, path, ifname, ifindex, layout, rtnl,
-                         netns_inode=_inode(path))
+        att = Attachment(node_id, netns, ifname, ifindex, layout, rtnl)
         try:
             self._build(att)
         except Exception:
@@ -224,12 +127,7 @@ class KernelShaper:
 
     def _build(self, att: Attachment) -> None:
         att.undo.append(lambda: self._close_socket(att))
-        self._run(
-            att.netns,
-            ["nft", "-f", "-"],
-            rules.nft_ruleset(att.node_id, att.ifname, att.layout),
-            True,
-        )
+        self._run(att, ["nft", "-f", "-"], rules.nft_ruleset(att.node_id, att.ifname, att.layout))
         att.undo.append(lambda: self._delete_nft(att))
         self._transact(att, [Request(htb_qdisc_add(att.ifindex), "add root htb qdisc")])
         att.undo.append(lambda: self._delete_root(att))
@@ -269,30 +167,17 @@ class KernelShaper:
         changes = Changes([att], np.zeros(int(mask.sum()), dtype=np.int64), idx[mask], q[mask])
         return self._put(changes)
 
-    def apply_matrix(
-        self,
-        nodes: Sequence[str],
-        loss: np.ndarray,
-        delay_ms: np.ndarray,
-        jitter_ms: np.ndarray,
-        bandwidth_bps: np.ndarray,
-        linked: np.ndarray | None = None,
-    ) -> int:
-        """Apply a whole step: n×n arrays indexed [sender, receiver] in the order of ``nodes``.
+    def apply_matrix(self, matrix: DeltaQMatrix) -> int:
+        """Apply a whole step, every attached sender's row of ``matrix`` at once.
 
         The master's fast path (the ΔQ model's own arrays, no DeltaQ objects): one vectorised
         quantisation and comparison for all pairs, then one batch per sender with changes.
-        ``linked`` False marks pairs with no link. Rows of nodes that are not attached are
-        ignored; an attached sender's peer missing from ``nodes`` is an error.
+        Rows of nodes that are not attached are ignored; an attached sender's peer missing from
+        ``matrix.nodes`` is an error.
         """
         self._check_alive()
-        key = tuple(nodes)
-        try:
-            q_all = quantise_arrays(loss, delay_ms, jitter_ms, bandwidth_bps, linked)
-        except ValueError as err:
-            raise ShaperError(f"ΔQ matrix over {len(key)} nodes: {err}") from err
-        if q_all.shape[:2] != (len(key), len(key)):
-            raise ShaperError(f"ΔQ matrix is {q_all.shape[:2]}, nodes are {len(key)}")
+        key = matrix.nodes
+        q_all = quantise_step(matrix)
         plan = self._plan
         if plan is None or plan.nodes != key or plan.generation != self._generation:
             try:
@@ -389,17 +274,25 @@ class KernelShaper:
     def _delete_nft(self, att: Attachment) -> None:
         self._undo_in_netns(att, ["nft", "-f", "-"], rules.nft_delete())
 
-    def _undo_in_netns(
-        self, att: Attachment, argv: Sequence[str], input: str | None = None
-    ) -> subprocess.CompletedProcess[str] | None:
-        """Run a teardown command in the sender's netns; None when the namespace has gone
-        (before or while it ran: the container's process exits as its space stops)."""
-        if not att.netns_in_place():
+    @staticmethod
+    def _run(att: Attachment, argv: Sequence[str], input: str | None = None) -> str:
+        """A command in the sender's namespace (attach only); its output."""
+        try:
+            return att.netns.run(argv, input, True).stdout
+        except NetnsError as err:
+            raise ShaperError(f"node {att.node_id}: {err}") from err
+
+    def _undo_in_netns(self, att: Attachment, argv: Sequence[str],
+                       input: str | None = None) -> str | None:
+        """A teardown command in the sender's namespace; None when the namespace has gone
+        (before or while it ran: the container's process exits as its space stops), for what
+        we made there goes with it."""
+        if not att.netns.in_place():
             return None
         try:
-            return self._run(att.netns, argv, input, True)
+            return self._run(att, argv, input)
         except ShaperError:
-            if att.netns_in_place():
+            if att.netns.in_place():
                 raise
             return None
 

@@ -13,8 +13,6 @@ jitter (µs), loss (ppm). Cut rows are canonical (``CUT_ROW``), as in ``spec.CUT
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from channel.shaper import netlink as nl
@@ -22,21 +20,19 @@ from channel.shaper.spec import (
     CUT,
     DELAY_QUANTUM_US,
     LOSS_QUANTUM_PPM,
-    MAX_RATE_BPS,
-    MIN_FRAME_BYTES,
     MIN_RATE_BPS,
-    NETEM_BACKLOG_PACKETS,
     PPM,
+    RATE_OF_STEP,
     QuantisedDeltaQ,
-    quantise_rate,
+    htb_burst_bytes,
+    htb_quantum,
+    htb_rates,
+    netem_limits,
+    rate_steps,
 )
 
 FIELDS = ("cut", "rate_bps", "delay_us", "jitter_us", "loss_ppm")
 CUT_ROW = np.array([1, 0, 0, 0, PPM], dtype=np.int64)
-_LOG_STEP = math.log(1.01)
-#: rate for each log-scale step k, from the scalar function so both paths agree exactly
-_K_MAX = 3200
-_RATES = np.array([quantise_rate(1.01**k) for k in range(_K_MAX)], dtype=np.int64)
 
 
 def as_row(q: QuantisedDeltaQ) -> tuple[int, int, int, int, int]:
@@ -79,12 +75,10 @@ def quantise_arrays(
     cut = (finite_loss >= 1.0) | ~(bw > 0.0) | (loss_ppm >= PPM)
     if linked is not None:
         cut |= ~np.asarray(linked, dtype=bool)
-    safe_bw = np.where(cut, MIN_RATE_BPS, np.clip(bw, MIN_RATE_BPS, MAX_RATE_BPS))
-    k = np.clip(np.round(np.log(safe_bw) / _LOG_STEP).astype(np.int64), 0, _K_MAX - 1)
     steps = 1000 // DELAY_QUANTUM_US
     out = np.empty((*loss.shape, 5), dtype=np.int64)
     out[..., 0] = cut
-    out[..., 1] = _RATES[k]
+    out[..., 1] = RATE_OF_STEP[rate_steps(np.where(cut, MIN_RATE_BPS, bw))]
     out[..., 2] = np.round(np.where(cut, 0.0, delay) * steps).astype(np.int64) * DELAY_QUANTUM_US
     out[..., 3] = np.round(np.where(cut, 0.0, jitter) * steps).astype(np.int64) * DELAY_QUANTUM_US
     out[..., 4] = loss_ppm
@@ -92,16 +86,14 @@ def quantise_arrays(
     return out
 
 
-def htb_rates(q: np.ndarray) -> np.ndarray:
-    """The HTB rate of each row: its rate, the minimum for cut rows (``spec.htb_rate_of``)."""
-    return np.where(q[:, 0] != 0, MIN_RATE_BPS, q[:, 1])
+def row_htb_rates(q: np.ndarray) -> np.ndarray:
+    """The HTB rate of each quantised row (``spec.htb_rates``)."""
+    return htb_rates(q[:, 0], q[:, 1])
 
 
-def netem_limits(q: np.ndarray) -> np.ndarray:
-    """``spec.netem_limit`` per row."""
-    in_flight = q[:, 1] / 8 * (q[:, 2] + q[:, 3]) / 1e6
-    limits = NETEM_BACKLOG_PACKETS + np.ceil(in_flight / MIN_FRAME_BYTES).astype(np.int64)
-    return np.where(q[:, 0] != 0, NETEM_BACKLOG_PACKETS, limits)
+def row_netem_limits(q: np.ndarray) -> np.ndarray:
+    """The netem queue limit of each quantised row (``spec.netem_limits``)."""
+    return netem_limits(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
 
 
 _HDR = [("len", "<u4"), ("type", "<u2"), ("flags", "<u2"), ("seq", "<u4"), ("pid", "<u4"),
@@ -138,10 +130,11 @@ def _header(arr: np.ndarray, msg_type: int, flags: int, ifindex: int, first_seq:
 
 
 def htb_class_batch(
-    ifindex: int, classids: np.ndarray, rates_bps: np.ndarray, first_seq: int
+    ifindex: int | np.ndarray, classids: np.ndarray, rates_bps: np.ndarray, first_seq: int
 ) -> bytes:
     """HTB class *changes* (no ACK asked) for rates below 2³² bytes/s, as one buffer."""
-    rate_bytes = np.asarray(rates_bps, dtype=np.int64) // 8
+    rates_bps = np.asarray(rates_bps, dtype=np.int64)
+    rate_bytes = rates_bps // 8
     if (rate_bytes >= nl.U32_MAX).any():
         raise ValueError("rates of 2³² bytes/s or more need the scalar builder")
     arr = np.zeros(len(rate_bytes), dtype=HTB_CLASS)
@@ -151,7 +144,7 @@ def htb_class_batch(
     arr["kind_len"], arr["kind_type"], arr["kind"] = 8, nl.TCA_KIND, b"htb\0"
     arr["opt_len"], arr["opt_type"] = 52, nl.TCA_OPTIONS
     arr["parms_len"], arr["parms_type"] = 48, nl.TCA_HTB_PARMS
-    burst = rate_bytes // 1000 + 1600  # spec.htb_burst_bytes
+    burst = htb_burst_bytes(rates_bps)
     ticks = np.minimum(
         burst * 1_000_000_000 // np.maximum(rate_bytes, 1) // nl.PSCHED_TICK_NS, nl.U32_MAX
     )
@@ -159,23 +152,24 @@ def htb_class_batch(
         arr[side + "linklayer"] = nl.TC_LINKLAYER_ETHERNET
         arr[side + "rate"] = rate_bytes
     arr["buffer"] = arr["cbuffer"] = ticks
-    arr["quantum"] = np.clip(rate_bytes // 10, 1514, 200_000)  # spec.htb_quantum
+    arr["quantum"] = htb_quantum(rates_bps)
     return arr.tobytes()
 
 
-def netem_batch(ifindex: int, minors: np.ndarray, q: np.ndarray, first_seq: int) -> bytes:
-    """netem leaf *changes* (no ACK asked) for quantised rows ``q`` of classes ``minors``."""
-    minors = np.asarray(minors, dtype=np.int64)
-    arr = np.zeros(len(minors), dtype=NETEM)
+def netem_batch(ifindex: int | np.ndarray, handles: np.ndarray, classids: np.ndarray,
+                q: np.ndarray, first_seq: int) -> bytes:
+    """netem leaf *changes* (no ACK asked) for quantised rows ``q``: the leaves ``handles``
+    under the HTB classes ``classids`` (``spec.Peer``)."""
+    arr = np.zeros(len(q), dtype=NETEM)
     _header(arr, nl.RTM_NEWQDISC, nl.NLM_F_REQUEST, ifindex, first_seq)
-    arr["handle"] = (0x1000 + minors) << 16  # spec.Peer.netem_handle
-    arr["parent"] = (1 << 16) | minors
+    arr["handle"] = handles
+    arr["parent"] = classids
     arr["kind_len"], arr["kind_type"], arr["kind"] = 10, nl.TCA_KIND, b"netem\0\0\0"
     arr["opt_len"], arr["opt_type"] = 52, nl.TCA_OPTIONS
     delay_ns, jitter_ns = q[:, 2] * 1000, q[:, 3] * 1000
     arr["latency"] = np.minimum(delay_ns // nl.PSCHED_TICK_NS, nl.U32_MAX)
     arr["jitter"] = np.minimum(jitter_ns // nl.PSCHED_TICK_NS, nl.U32_MAX)
-    arr["limit"] = netem_limits(q)
+    arr["limit"] = row_netem_limits(q)
     prob = np.where(q[:, 0] != 0, 1.0, q[:, 4] / PPM)
     arr["loss"] = np.minimum(np.round(prob * nl.U32_MAX), nl.U32_MAX).astype(np.uint32)
     arr["lat64_len"], arr["lat64_type"], arr["lat64"] = 12, nl.TCA_NETEM_LATENCY64, delay_ns

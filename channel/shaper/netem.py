@@ -13,20 +13,11 @@ A step's changes for one sender go to the kernel as one netlink batch, packed by
 
 from __future__ import annotations
 
-import numpy as np
-
-from channel.shaper.base import Attachment, KernelShaper
-from channel.shaper.batch import HTB_CLASS, NETEM, htb_class_batch, htb_rates, netem_batch
+from channel.shaper.base import KernelShaper
+from channel.shaper.batch import NETEM, netem_batch, row_htb_rates
 from channel.shaper.netlink import BATCH_SEQ_BASE, Request, loss_to_u32, netem_qdisc
-from channel.shaper.spec import (
-    CUT,
-    QuantisedDeltaQ,
-    netem_limit,
-)
-from channel.shaper.step import Changes
-
-#: HTB class id of peer index i is CLASS_BASE + i + 1 (class 1:(i+1), see spec.layout_peers).
-CLASS_BASE = 0x10000
+from channel.shaper.spec import CUT, QuantisedDeltaQ, netem_limit
+from channel.shaper.step import Attachment, Changes, HtbMoves
 
 
 def netem_request(att: Attachment, peer_id: str, q: QuantisedDeltaQ, create: bool) -> Request:
@@ -55,30 +46,28 @@ class NetemShaper(KernelShaper):
 
     def _program(self, changes: Changes) -> None:
         """One batch per changed sender: its moved HTB rates, then its changed netem leaves."""
-        rates = htb_rates(changes.rows)
-        moved = rates != changes.gather([a.htb_rate for a in changes.atts])
-        ifindex = np.array([a.ifindex for a in changes.atts], dtype=np.int64)
-        m_owner, m_peer, m_rates = changes.owner[moved], changes.peer[moved], rates[moved]
-        n_moved = len(m_owner)
-        htb = htb_class_batch(ifindex[m_owner], CLASS_BASE + m_peer + 1, m_rates, BATCH_SEQ_BASE)
+        rates = row_htb_rates(changes.rows)
+        htb = HtbMoves.of(changes, rates != changes.gather([a.htb_rate for a in changes.atts]),
+                          rates)
+        ifindex = [a.ifindex for a in changes.atts]
+        first_leaf = BATCH_SEQ_BASE + len(htb)  # leaves are numbered after every class change
         leaves = netem_batch(
-            ifindex[changes.owner], changes.peer + 1, changes.rows, BATCH_SEQ_BASE + n_moved
+            [ifindex[k] for k in changes.owner],
+            changes.gather([a.netem_handles for a in changes.atts]),
+            changes.gather([a.classids for a in changes.atts]),
+            changes.rows,
+            first_leaf,
         )
-        h_edges, n_edges = changes.bounds(m_owner), changes.bounds()
-        h_size, n_size = HTB_CLASS.itemsize, NETEM.itemsize
+        n_edges, size = changes.bounds(), NETEM.itemsize
         batches = []
         for k, _ in changes.groups():
             att = changes.atts[k]
-            h0, h1 = int(h_edges[k]), int(h_edges[k + 1])
-            payload = htb[h0 * h_size : h1 * h_size]
-            payload += leaves[int(n_edges[k]) * n_size : int(n_edges[k + 1]) * n_size]
+            payload = htb.part(k) + leaves[int(n_edges[k]) * size : int(n_edges[k + 1]) * size]
 
-            def describe(seq: int, att: Attachment = att) -> tuple[str, ...]:
-                j = seq - BATCH_SEQ_BASE
-                if 0 <= j < n_moved:
-                    return ("change htb class of peer", att.peer_ids[m_peer[j]])
-                return ("change netem leaf of peer", att.peer_ids[changes.peer[j - n_moved]])
+            def describe(seq: int, k: int = k, att: Attachment = att) -> tuple[str, ...]:
+                return htb.describe(k, seq) or (
+                    "change netem leaf of peer", att.peer_ids[changes.peer[seq - first_leaf]])
 
             batches.append((att, payload, describe))
-            att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]
+            htb.commit(k)
         self._send_batches(batches)

@@ -361,12 +361,3 @@ def _new_socket() -> socket.socket:
         sock.close()
         raise
     return sock
-
-
-def ifindex_in(netns_path: str, ifname: str) -> int:
-    """The interface index of ``ifname`` inside ``netns_path``."""
-    with entered_netns(netns_path):
-        try:
-            return socket.if_nametoindex(ifname)
-        except OSError as err:
-            raise OSError(errno.ENODEV, f"no interface {ifname!r} in {netns_path}") from err

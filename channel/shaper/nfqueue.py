@@ -27,20 +27,10 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from channel.shaper import rules
-from channel.shaper.base import (
-    Attachment,
-    IfIndex,
-    KernelShaper,
-    RtnlOpen,
-    Runner,
-    ShaperError,
-    run_in_netns,
-)
-from channel.shaper.batch import CUT_ROW, HTB_CLASS, htb_class_batch, many_entries, update_entries
+from channel.shaper.base import KernelShaper, ShaperError
+from channel.shaper.batch import CUT_ROW, many_entries, update_entries
 from channel.shaper.neighbours import NeighbourTable
-from channel.shaper.netem import CLASS_BASE
-from channel.shaper.netlink import BATCH_SEQ_BASE, RtnlSocket, ifindex_in
-from channel.shaper.step import Changes
+from channel.shaper.step import Attachment, Changes, HtbMoves
 from channel.shaper.wire import CONTROL_BUFFER, MANY_HEAD, UPDATE_HEAD
 
 QUEUE_NUM = 7301
@@ -164,14 +154,11 @@ class NfqueueShaper(KernelShaper):
 
     def __init__(
         self,
-        run: Runner = run_in_netns,
-        rtnl_open: RtnlOpen = RtnlSocket.open,
-        ifindex: IfIndex = ifindex_in,
         scheduler: Callable[[], SchedulerClient] = SchedulerClient,
         queue_num: int = QUEUE_NUM,
         neighbours: NeighbourTable | None = None,
     ) -> None:
-        super().__init__(run, rtnl_open, ifindex, neighbours)
+        super().__init__(neighbours)
         self._new_scheduler = scheduler
         self._scheduler: SchedulerClient | None = None
         self._queue_num = queue_num
@@ -187,7 +174,7 @@ class NfqueueShaper(KernelShaper):
     def _setup(self, att: Attachment) -> None:
         slot = self._next_slot
         self._next_slot += 1
-        self.scheduler.attach(slot, att.netns, self._queue_num)
+        self.scheduler.attach(slot, att.netns.path, self._queue_num)
         self._slots[att.node_id] = slot
         att.undo.append(lambda: self._release_slot(att))
         cut = np.tile(CUT_ROW, (len(att.peer_ids), 1))
@@ -195,9 +182,9 @@ class NfqueueShaper(KernelShaper):
         self._add_queue_rule(att)
 
     def _add_queue_rule(self, att: Attachment) -> None:
-        had_filter = self._run(att.netns, ["nft", "list", "table", "ip", "filter"], None, False)
+        had_filter = att.netns.run(["nft", "list", "table", "ip", "filter"], None, False)
         spec = rules.iptables_queue_rule(att.node_id, att.ifname, self._queue_num)
-        self._run(att.netns, ["iptables", "-w", "-A", "OUTPUT", *spec], None, True)
+        self._run(att, ["iptables", "-w", "-A", "OUTPUT", *spec])
         att.undo.append(lambda: self._delete_queue_rule(att, spec, had_filter.returncode == 0))
 
     def _delete_queue_rule(self, att: Attachment, spec: Sequence[str], had_filter: bool) -> None:
@@ -206,7 +193,7 @@ class NfqueueShaper(KernelShaper):
         if had_filter:
             return
         dump = self._undo_in_netns(att, ["iptables-save", "-t", "filter"])
-        rules_left = dump is None or any(x.startswith("-A ") for x in dump.stdout.splitlines())
+        rules_left = dump is None or any(x.startswith("-A ") for x in dump.splitlines())
         if not rules_left:
             # iptables-nft made the table for our rule; leave the netns as we found it
             self._undo_in_netns(att, ["nft", "delete", "table", "ip", "filter"])
@@ -225,20 +212,15 @@ class NfqueueShaper(KernelShaper):
         moved = (changes.rows[:, 0] == 0) & (changes.rows[:, 1] != old)
         if not moved.any():
             return
-        ifindex = np.array([a.ifindex for a in changes.atts], dtype=np.int64)
-        m_owner, m_peer = changes.owner[moved], changes.peer[moved]
-        m_rates = changes.rows[moved, 1]
-        htb = htb_class_batch(ifindex[m_owner], CLASS_BASE + m_peer + 1, m_rates, BATCH_SEQ_BASE)
-        edges, size = changes.bounds(m_owner), HTB_CLASS.itemsize
+        htb = HtbMoves.of(changes, moved, changes.rows[:, 1])
         batches = []
-        for k in np.flatnonzero(np.diff(edges)):
-            att, h0, h1 = changes.atts[k], int(edges[k]), int(edges[k + 1])
+        for k in htb.senders():
 
-            def describe(seq: int, att: Attachment = att) -> tuple[str, ...]:
-                return ("change htb class of peer", att.peer_ids[m_peer[seq - BATCH_SEQ_BASE]])
+            def describe(seq: int, k: int = k) -> tuple[str, ...]:
+                return htb.describe(k, seq) or ("change htb class, message", str(seq))
 
-            batches.append((att, htb[h0 * size : h1 * size], describe))
-            att.htb_rate[m_peer[h0:h1]] = m_rates[h0:h1]
+            batches.append((changes.atts[k], htb.part(k), describe))
+            htb.commit(k)
         self._send_batches(batches)
 
     def _check_alive(self) -> None:

@@ -27,6 +27,10 @@ import ipaddress
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from channel.deltaq import DeltaQ
 
@@ -73,16 +77,22 @@ CUT = QuantisedDeltaQ(cut=True, rate_bps=0, delay_us=0, jitter_us=0, loss_ppm=PP
 
 
 _LOG_STEP = math.log(RATE_STEP)
-_RATE_OF_STEP: dict[int, int] = {}
+#: The rate of step k of the log scale, for every step up to MAX_RATE_BPS.
+RATE_OF_STEP = np.array([max(MIN_RATE_BPS, round(RATE_STEP**k))
+                         for k in range(round(math.log(MAX_RATE_BPS) / _LOG_STEP) + 1)],
+                        dtype=np.int64)
+
+
+def rate_steps(bandwidth_bps: ArrayLike) -> NDArray[np.int64]:
+    """The nearest step of the rate scale, for one rate or an array of them (the one rule both
+    the per-pair and the whole-matrix quantisation use)."""
+    clipped = np.clip(np.asarray(bandwidth_bps, dtype=np.float64), MIN_RATE_BPS, MAX_RATE_BPS)
+    return np.rint(np.log(clipped) / _LOG_STEP).astype(np.int64)
 
 
 def quantise_rate(bandwidth_bps: float) -> int:
     """Round a rate to the nearest 1 % step of the log scale, floored at MIN_RATE_BPS."""
-    k = round(math.log(min(max(bandwidth_bps, MIN_RATE_BPS), MAX_RATE_BPS)) / _LOG_STEP)
-    rate = _RATE_OF_STEP.get(k)
-    if rate is None:
-        rate = _RATE_OF_STEP[k] = max(MIN_RATE_BPS, round(RATE_STEP**k))
-    return rate
+    return int(RATE_OF_STEP[rate_steps(bandwidth_bps)])
 
 
 def _reject(dq: DeltaQ) -> ValueError:
@@ -181,28 +191,42 @@ def changed(
     return {peer: q for peer, q in wanted.items() if applied.get(peer) != q}
 
 
-def netem_limit(q: QuantisedDeltaQ) -> int:
+# The functions below take one value or numpy arrays of them (the per-step path packs whole
+# batches with them), so each rule is written once.
+
+
+def netem_limits(cut: ArrayLike, rate_bps: ArrayLike, delay_us: ArrayLike,
+                 jitter_us: ArrayLike) -> NDArray[np.int64]:
     """netem queue limit (packets) that covers rate × (delay + jitter) of minimum-size frames.
 
     Under HTB, netem is the class's only queue: it holds the packets waiting out their delay
     plus the rate limiter's backlog, so the limit is the first term plus NETEM_BACKLOG_PACKETS.
     """
-    if q.cut:
-        return NETEM_BACKLOG_PACKETS
-    in_flight_bytes = q.rate_bps / 8 * (q.delay_us + q.jitter_us) / 1e6
-    return NETEM_BACKLOG_PACKETS + math.ceil(in_flight_bytes / MIN_FRAME_BYTES)
+    in_flight = (np.asarray(rate_bps) / 8 * (np.asarray(delay_us) + np.asarray(jitter_us))
+                 / 1e6)
+    limits = NETEM_BACKLOG_PACKETS + np.ceil(in_flight / MIN_FRAME_BYTES).astype(np.int64)
+    return np.where(np.asarray(cut) != 0, NETEM_BACKLOG_PACKETS, limits)
 
 
-def htb_burst_bytes(rate_bps: int) -> int:
+def netem_limit(q: QuantisedDeltaQ) -> int:
+    """:func:`netem_limits` of one quantised pair."""
+    return int(netem_limits(q.cut, q.rate_bps, q.delay_us, q.jitter_us))
+
+
+def htb_burst_bytes(rate_bps: ArrayLike) -> Any:
     """HTB burst as tc computes its default: one timer tick (1 ms) of rate plus an MTU."""
-    return rate_bps // 8 // 1000 + 1600
+    return np.asarray(rate_bps, dtype=np.int64) // 8 // 1000 + 1600
 
 
-def htb_quantum(rate_bps: int) -> int:
+def htb_quantum(rate_bps: ArrayLike) -> Any:
     """DRR quantum: rate/r2q (r2q = 10) clamped to [MTU, 200000] so HTB never warns."""
-    return max(1514, min(200_000, rate_bps // 8 // 10))
+    return np.clip(np.asarray(rate_bps, dtype=np.int64) // 8 // 10, 1514, 200_000)
+
+
+def htb_rates(cut: ArrayLike, rate_bps: ArrayLike) -> Any:
+    """The HTB rate a pair gets: its rate, or the minimum for a cut pair (netem drops all)."""
+    return np.where(np.asarray(cut) != 0, MIN_RATE_BPS, rate_bps)
 
 
 def htb_rate_of(q: QuantisedDeltaQ) -> int:
-    """The HTB rate a pair gets: its rate, or the minimum for a cut pair (netem drops all)."""
-    return MIN_RATE_BPS if q.cut else q.rate_bps
+    return int(htb_rates(q.cut, q.rate_bps))

@@ -1,21 +1,61 @@
-"""One step's changes across many senders, as flat arrays grouped by sender.
+"""The state of each attached sender, and one step's changes across many senders.
 
-Both apply paths end here: ``apply`` (one sender, a mapping) and ``apply_matrix`` (every
-sender, the ΔQ model's arrays). Backends receive a ``Changes`` and pack one netlink batch per
-sender that has changes (and, for the nfqueue backend, one scheduler message for the whole
-step), so the per-step cost is a few numpy operations plus one ``sendmsg`` per changed sender.
+:class:`Attachment` is one sender as the shaper keeps it: where it lives, its peers' layout,
+and the ΔQ last applied to each peer. Both apply paths end in a :class:`Changes`: ``apply``
+(one sender, a mapping) and ``apply_matrix`` (every sender, the ΔQ model's arrays), as flat
+arrays grouped by sender. Backends receive it and pack one netlink batch per sender that has
+changes (and, for the nfqueue backend, one scheduler message for the whole step), so the per-step
+cost is a few numpy operations plus one ``sendmsg`` per changed sender; the HTB part of that
+batch is the same for both backends (:class:`HtbMoves`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from channel.netns import Netns
+from channel.shaper.batch import CUT_ROW, HTB_CLASS, htb_class_batch
+from channel.shaper.netlink import BATCH_SEQ_BASE
+from channel.shaper.spec import MIN_RATE_BPS, Peer
+
 if TYPE_CHECKING:
-    from channel.shaper.base import Attachment
+    from channel.shaper.netlink import RtnlSocket
+
+
+@dataclass
+class Attachment:
+    """One sender: where it lives, its peers, and the ΔQ last applied to each.
+
+    Per-peer state is kept in arrays in layout order (peer ``i`` has class minor ``i + 1``):
+    ``applied`` holds quantised rows (``batch.FIELDS``), ``htb_rate`` the rate its HTB class
+    has now; ``classids`` and ``netem_handles`` are the layout's (``spec.Peer``), the one place
+    they are derived.
+    """
+
+    node_id: str
+    netns: Netns
+    ifname: str
+    ifindex: int
+    layout: dict[str, Peer]
+    rtnl: RtnlSocket
+    undo: list[Callable[[], None]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        peers = list(self.layout.values())
+        self.peer_ids = [p.peer_id for p in peers]
+        self.index = {p: i for i, p in enumerate(self.peer_ids)}
+        self.classids = np.array([p.classid for p in peers], dtype=np.int64)
+        self.netem_handles = np.array([p.netem_handle for p in peers], dtype=np.int64)
+        self.ips = np.array([p.ip_packed for p in peers], dtype="S4")
+        self.applied = np.tile(CUT_ROW, (len(peers), 1))
+        self.htb_rate = np.full(len(peers), MIN_RATE_BPS, dtype=np.int64)
+
+    def where(self) -> str:
+        return f"node {self.node_id} ({self.ifname} in {self.netns.path})"
 
 
 @dataclass
@@ -87,3 +127,53 @@ class Changes:
         """Record the rows as applied, sender by sender."""
         for k, part in self.groups():
             self.atts[k].applied[self.peer[part]] = self.rows[part]
+
+
+Describe = Callable[[int], tuple[str, ...]]  # sequence number → what that message did
+
+
+@dataclass
+class HtbMoves:
+    """The changed pairs whose HTB class rate moves this step, packed as one buffer of class
+    changes, grouped by sender; both backends put each sender's part first in its batch."""
+
+    changes: Changes
+    owner: np.ndarray
+    peer: np.ndarray
+    rates: np.ndarray
+    payload: bytes
+    edges: np.ndarray  # start of each sender's messages in ``payload``; len(atts) + 1
+
+    @classmethod
+    def of(cls, changes: Changes, moved: np.ndarray, rates: np.ndarray) -> HtbMoves:
+        """``moved`` (bool per change): which pairs' classes get ``rates`` (per change)."""
+        owner, peer, new = changes.owner[moved], changes.peer[moved], rates[moved]
+        ifindex = np.array([a.ifindex for a in changes.atts], dtype=np.int64)
+        classids = changes.gather([a.classids for a in changes.atts])[moved]
+        payload = htb_class_batch(ifindex[owner], classids, new, BATCH_SEQ_BASE)
+        return cls(changes, owner, peer, new, payload, changes.bounds(owner))
+
+    def __len__(self) -> int:
+        return len(self.owner)
+
+    def part(self, k: int) -> bytes:
+        """Sender ``k``'s class changes (numbered from BATCH_SEQ_BASE across all senders)."""
+        size = HTB_CLASS.itemsize
+        return self.payload[int(self.edges[k]) * size : int(self.edges[k + 1]) * size]
+
+    def senders(self) -> Iterator[int]:
+        """The senders with at least one moved class."""
+        for k in np.flatnonzero(np.diff(self.edges)):
+            yield int(k)
+
+    def describe(self, k: int, seq: int) -> tuple[str, ...] | None:
+        """What message ``seq`` of sender ``k``'s batch did, if it is one of these."""
+        j = seq - BATCH_SEQ_BASE
+        if int(self.edges[k]) <= j < int(self.edges[k + 1]):
+            return ("change htb class of peer", self.changes.atts[k].peer_ids[self.peer[j]])
+        return None
+
+    def commit(self, k: int) -> None:
+        """Record sender ``k``'s classes at their new rates (once its batch is sent)."""
+        part = slice(int(self.edges[k]), int(self.edges[k + 1]))
+        self.changes.atts[k].htb_rate[self.peer[part]] = self.rates[part]

@@ -35,13 +35,16 @@ import tempfile
 import time
 import uuid
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 
-from channel.deltaq import DeltaQ
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "support"))
+from netnslab import NetnsLab
+
+from channel.deltaq import DeltaQ, DeltaQMatrix
 from channel.shaper import BACKENDS, choose_backend
 from channel.shaper.base import KernelShaper
-from channel.shaper.lab import NetnsLab
 from channel.shaper.rules import tc_htb_batch, tc_netem_batch
 from channel.shaper.spec import shaping_spec
 
@@ -86,7 +89,8 @@ def rows_of(names: list[str], quality: Quality) -> dict[str, dict[str, DeltaQ]]:
 def timed_apply(shaper: KernelShaper, names: list[str], quality: Quality) -> tuple[float, int]:
     """The master's fast path: one apply_matrix per step, then flush (all in effect)."""
     start = time.perf_counter()
-    pairs = shaper.apply_matrix(names, *quality)
+    n = len(names)
+    pairs = shaper.apply_matrix(DeltaQMatrix(tuple(names), *quality, np.ones((n, n), bool)))
     shaper.flush(timeout_s=30)
     return (time.perf_counter() - start) * 1e3, pairs
 
@@ -150,7 +154,7 @@ def attach_all(shaper: KernelShaper, lab: NetnsLab) -> float:
     start = time.perf_counter()
     for me in lab.nodes:
         peers: Mapping[str, str] = {o.name: o.ip for o in lab.nodes if o is not me}
-        shaper.attach(me.name, me.netns_path, me.ifname, peers)
+        shaper.attach(me.name, me.ns, me.ifname, peers)
     return (time.perf_counter() - start) * 1e3
 
 

@@ -19,10 +19,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
+from measure import binomial_acceptance
 
 from channel.deltaq import DeltaQ
+from channel.netns import LocalNetns
 from channel.shaper import BACKENDS, probe_backend
-from channel.shaper.measure import binomial_acceptance
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.usefixtures("root_user")]
 
@@ -123,8 +124,8 @@ def test_unprivileged_robots_are_shaped_from_outside(robots: list[Robot]) -> Non
     before = netns_state(a.pid)
     shaper = BACKENDS.create(probe_backend())
     try:
-        shaper.attach(a.name, a.pid, a.ifname, {b.name: b.ip})
-        shaper.attach(b.name, b.pid, b.ifname, {a.name: a.ip})
+        shaper.attach(a.name, LocalNetns.of_pid(a.pid), a.ifname, {b.name: b.ip})
+        shaper.attach(b.name, LocalNetns.of_pid(b.pid), b.ifname, {a.name: a.ip})
         shaper.apply(a.name, {b.name: DeltaQ(0.10, 20.0, 0.0, 2e6)})
         shaper.apply(b.name, {a.name: DeltaQ(0.0, 20.0, 0.0, 2e6)})
         shaper.flush()

@@ -26,13 +26,13 @@ import time
 import uuid
 from collections.abc import Iterator
 
+import measure as m
 import pytest
+from netnslab import NetnsLab
 
 from channel.deltaq import NO_LINK, DeltaQ
 from channel.shaper import BACKENDS, NetemShaper, NfqueueShaper, ShaperError, probe_backend
-from channel.shaper import measure as m
 from channel.shaper.base import KernelShaper
-from channel.shaper.lab import NetnsLab
 
 pytestmark = [pytest.mark.root, pytest.mark.usefixtures("root_user")]
 
@@ -56,7 +56,7 @@ def shaper(lab: NetnsLab) -> Iterator[KernelShaper]:
     try:
         for me in lab.nodes:
             peers = {o.name: o.ip for o in lab.nodes if o is not me}
-            made.attach(me.name, me.netns_path, me.ifname, peers)
+            made.attach(me.name, me.ns, me.ifname, peers)
         yield made
     finally:
         made.close()
@@ -102,7 +102,7 @@ def test_teardown_leaves_the_netns_as_it_was(lab: NetnsLab) -> None:
     node = lab.nodes[0]
     before = snapshot(node.netns)
     shaper = BACKENDS.create(probe_backend())
-    shaper.attach(node.name, node.netns_path, node.ifname, {"n1": lab.nodes[1].ip})
+    shaper.attach(node.name, node.ns, node.ifname, {"n1": lab.nodes[1].ip})
     shaper.apply(node.name, {"n1": dq(5.0, loss=0.01, bw=3e6)})
     during = snapshot(node.netns)
     assert during["qdisc"] != before["qdisc"] and "rune-shaper" in during["nft"]
@@ -116,7 +116,7 @@ def test_failed_attach_leaves_the_netns_as_it_was(lab: NetnsLab) -> None:
     node = lab.nodes[0]
     before = snapshot(node.netns)
     with pytest.raises(ShaperError, match="netem"):
-        NetemShaper().attach(node.name, node.netns_path, node.ifname, {"n1": lab.nodes[1].ip})
+        NetemShaper().attach(node.name, node.ns, node.ifname, {"n1": lab.nodes[1].ip})
     assert snapshot(node.netns) == before
 
 
@@ -265,7 +265,7 @@ def test_broadcast_multicast_and_non_peers_are_dropped(lab: NetnsLab) -> None:
     try:
         send_group_traffic(lab, sock)
         unshaped = sink.packets
-        shaper.attach("n0", n0.netns_path, n0.ifname, {"n1": n1.ip})  # n2 is not a peer
+        shaper.attach("n0", n0.ns, n0.ifname, {"n1": n1.ip})  # n2 is not a peer
         shaper.apply("n0", {"n1": dq(1.0)})
         shaper.flush()
         send_group_traffic(lab, sock)
@@ -291,7 +291,7 @@ def test_a_refused_step_change_raises_and_names_the_peer(lab: NetnsLab) -> None:
     node = lab.nodes[0]
     shaper = BACKENDS.create(probe_backend())
     try:
-        shaper.attach(node.name, node.netns_path, node.ifname, {"n1": lab.nodes[1].ip})
+        shaper.attach(node.name, node.ns, node.ifname, {"n1": lab.nodes[1].ip})
         shaper.apply(node.name, {"n1": dq(5.0, bw=2e6)})
         # someone removes the shaper's qdisc behind its back: the next change must fail loudly
         subprocess.run(
@@ -314,7 +314,7 @@ def test_a_dead_scheduler_fails_loudly_and_closed(lab: NetnsLab) -> None:
     live = m.Sink(m.udp_socket(n1.netns_path, n1.ip, PORT)).start()
     sock = client(lab, 0)
     try:
-        shaper.attach(n0.name, n0.netns_path, n0.ifname, {"n1": n1.ip})
+        shaper.attach(n0.name, n0.ns, n0.ifname, {"n1": n1.ip})
         shaper.apply(n0.name, {"n1": dq(1.0)})
         shaper.flush()
         shaper.scheduler.process.kill()  # the process this shaper started, by its handle

@@ -15,18 +15,18 @@ from __future__ import annotations
 import json
 
 import pytest
-
-from channel.shaper.measure import binomial_acceptance
+from measure import binomial_acceptance
 
 pytestmark = [pytest.mark.root, pytest.mark.slow, pytest.mark.usefixtures("root_user")]
 
 SCRIPT = r"""
-import json, socket, subprocess, time
+import json, socket, subprocess, sys, time
+sys.path.insert(0, "tests/support")  # the guest runs in the repository, as the host does
 from channel.deltaq import NO_LINK, DeltaQ
+from channel.netns import LocalNetns
 from channel.shaper import NetemShaper, probe_backend
-from channel.shaper.base import run_in_netns
-from channel.shaper import measure as m
-from channel.shaper.lab import NetnsLab
+import measure as m
+from netnslab import NetnsLab
 
 def snapshot(ns):
     cmd = "tc qdisc show; tc class show dev exp0; tc filter show dev exp0; nft list ruleset"
@@ -45,11 +45,11 @@ with NetnsLab("vmt", 4) as lab:
     before = snapshot(n0.netns)
     # no command timeout: under the icount clock an idle guest (waiting on 9p) skips ahead
     # to the next timer, so a timeout would fire however quickly nft really finishes
-    shaper = NetemShaper(run=lambda ns, argv, inp, check: run_in_netns(ns, argv, inp, check, None))
+    shaper = NetemShaper()
     try:
         for me in (n0, n1, n2):
             peers = {o.name: o.ip for o in (n0, n1, n2) if o is not me}
-            shaper.attach(me.name, me.netns_path, me.ifname, peers)
+            shaper.attach(me.name, LocalNetns(me.netns_path, timeout_s=None), me.ifname, peers)
         shaper.apply("n0", {"n1": DeltaQ(0.10, 20.0, 0.0, 2e6), "n2": DeltaQ(0.0, 5.0, 0.0, 2e6)})
         shaper.apply("n1", {"n0": DeltaQ(0.0, 20.0, 0.0, 2e6)})
         shaper.apply("n2", {"n0": DeltaQ(0.0, 5.0, 0.0, 2e6)})

@@ -20,12 +20,13 @@ import time
 import uuid
 from collections.abc import Iterator
 
+import measure as m
 import numpy as np
 import pytest
+from netnslab import NetnsLab
 
+from channel.deltaq import DeltaQMatrix
 from channel.shaper import NfqueueShaper, probe_backend
-from channel.shaper import measure as m
-from channel.shaper.lab import NetnsLab
 from channel.shaper.neighbours import KERNEL_DEFAULTS, SYSCTL, read_sysctl, write_sysctl
 
 pytestmark = [pytest.mark.root, pytest.mark.usefixtures("root_user")]
@@ -61,10 +62,10 @@ def link_steps(n: int) -> list[np.ndarray]:
 
 def apply_step(shaper: NfqueueShaper, names: list[str], linked: np.ndarray) -> int:
     shape = linked.shape
-    return shaper.apply_matrix(
-        names, np.zeros(shape), np.full(shape, 2.0), np.zeros(shape), np.full(shape, 10e6),
-        linked=linked,
-    )  # fmt: skip
+    return shaper.apply_matrix(DeltaQMatrix(
+        tuple(names), np.zeros(shape), np.full(shape, 2.0), np.zeros(shape),
+        np.full(shape, 10e6), linked,
+    ))  # fmt: skip
 
 
 class Receivers:
@@ -120,7 +121,7 @@ def test_every_linked_pair_of_many_namespaces_delivers(default_thresholds: None)
             names = [x.name for x in lab.nodes]
             for me in lab.nodes:
                 peers = {o.name: o.ip for o in lab.nodes if o is not me}
-                shaper.attach(me.name, me.netns_path, me.ifname, peers)
+                shaper.attach(me.name, me.ns, me.ifname, peers)
             steps = link_steps(N)
             for linked in steps:
                 apply_step(shaper, names, linked)

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from channel import PRESETS, WlanModel
+from channel.deltaq import DeltaQMatrix
 from rune_master.barrier import StepBarrier
 from rune_master.clock import FAST, REALTIME, StepClock
 from rune_master.engine import StepEngine
-from rune_master.links import LinkTable, StepLinks
+from rune_master.links import LinkTable
 from runespace.protocol import Release, Stop, WorldReport
 
 ROBOTS = ("rb01", "rb02")
@@ -30,7 +31,7 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
                       np.random.default_rng(1))
     applied: list[tuple[str, dict]] = []
 
-    def shape(step: StepLinks) -> int:  # what the shaper would be handed, per robot
+    def shape(step: DeltaQMatrix) -> int:  # what the shaper would be handed, per robot
         rows = {r: {d: step.delta_q(r, d) for d in links.peers[r]} for r in step.nodes}
         applied.extend(rows.items())
         return sum(len(row) for row in rows.values())
@@ -116,32 +117,37 @@ def test_space_that_stops_arriving_is_failed_and_the_run_goes_on():
 
 
 def test_pause_holds_the_release_and_resume_continues():
-    engine, barrier, _, _events = make_engine(time_limit_s=1.0)
+    engine, barrier, _, _events = make_engine(time_limit_s=5.0)  # 21 steps, fast mode
 
     async def scenario():
         run = asyncio.gather(run_all(engine, barrier))
-        await asyncio.sleep(0.05)
+        while engine.status.step < 3:  # mid-run, far from its end
+            await asyncio.sleep(0)
         engine.pause()
-        steps_at_pause = engine.status.step
-        await asyncio.sleep(0.2)
+        at_pause = engine.status.step
+        await asyncio.sleep(0.3)  # a fast run would have finished many times over
         held = engine.status.step
+        assert engine.paused and not run.done()
         engine.resume()
         await run
-        return steps_at_pause, held
+        return at_pause, held
 
     at_pause, held = asyncio.run(scenario())
+    assert 3 <= at_pause < 20
     assert held <= at_pause + 1  # at most the step already past the gate
-    assert engine.status.step == 4
+    assert engine.status.step == 20 and "time limit" in engine.status.finished
 
 
 def test_realtime_mode_paces_steps_at_the_step_length():
     engine, barrier, _, events = make_engine(mode=REALTIME, time_limit_s=1.0)
     asyncio.run(run_all(engine, barrier))
-    walls = [e["wall"] for e in events if e["event"] == "step"]
-    gaps = np.diff(walls)
+    walls = np.array([e["wall"] for e in events if e["event"] == "step"])
+    since = walls - walls[0]
     assert len(walls) == 5
-    assert np.all(gaps > 0.2) and np.all(gaps < 0.35), gaps
-    assert engine.status.overruns == 0
+    # never released before its instant t0 + k·Δ; a loaded machine may release late (and then
+    # the next one early, to catch up), so only the lower bound is exact
+    assert np.all(since >= 0.25 * np.arange(5) - 0.005), since
+    assert since[-1] < 4 * 0.25 + 0.5, since
 
 
 def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():

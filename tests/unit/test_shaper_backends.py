@@ -3,81 +3,32 @@
 from __future__ import annotations
 
 import os
-import socket
-import struct
-import subprocess
-from collections.abc import Sequence
 
 import numpy as np
 import pytest
+from fakes import FakeNetns, FakeRtnl
 from pyroute2.netlink.rtnl.tcmsg import tcmsg
+from recording_shaper import RecordingShaper
 
-from channel.deltaq import NO_LINK, DeltaQ
+from channel.deltaq import NO_LINK, DeltaQ, DeltaQMatrix
 from channel.shaper import (
     BACKENDS,
     NetemShaper,
     NfqueueShaper,
-    RecordingShaper,
     Shaper,
     ShaperError,
     choose_backend,
 )
-from channel.shaper.netlink import NLM_F_ACK, RTM_DELQDISC, RTM_NEWQDISC, RTM_NEWTCLASS, Request
+from channel.shaper.netlink import RTM_DELQDISC, RTM_NEWQDISC, RTM_NEWTCLASS, Request
 from channel.shaper.wire import ENTRY
 
 PEERS = {f"r{i}": f"10.0.0.{i}" for i in range(2, 6)}
-
-
-class FakeRtnl:
-    def __init__(self) -> None:
-        self.batches: list[list[Request]] = []
-        self.closed = False
-        self._wakeup, self._other = socket.socketpair()
-
-    def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
-        self.batches.append(list(requests))
-
-    def fileno(self) -> int:
-        return self._wakeup.fileno()  # a real fd that select() finds idle: no errors queued
-
-    def drain_errors(self, describe: object) -> None:
-        raise AssertionError("select said nothing was queued")
-
-    def send_batch(self, payload: bytes) -> None:
-        requests = split(payload)
-        assert not any(flags_of(r) & NLM_F_ACK for r in requests), "step path waits for no ACK"
-        self.batches.append(requests)
-
-    def close(self) -> None:
-        self.closed = True
-        self._wakeup.close()
-        self._other.close()
-
-
-def split(payload: bytes) -> list[Request]:
-    out, offset = [], 0
-    while offset < len(payload):
-        (length,) = struct.unpack_from("=I", payload, offset)
-        out.append(Request(payload[offset : offset + length], "batched"))
-        offset += length
-    return out
 
 
 def flags_of(request: Request) -> int:
     msg = tcmsg(request.message)
     msg.decode()
     return msg["header"]["flags"]
-
-
-class FakeRunner:
-    def __init__(self) -> None:
-        self.calls: list[tuple[str, list[str], str | None]] = []
-
-    def __call__(
-        self, netns: str, argv: Sequence[str], input: str | None, check: bool
-    ) -> subprocess.CompletedProcess[str]:
-        self.calls.append((netns, list(argv), input))
-        return subprocess.CompletedProcess(list(argv), 1 if "list" in argv else 0, "", "")
 
 
 class FakeScheduler:
@@ -121,15 +72,27 @@ def dq(delay: float = 10.0, loss: float = 0.0, bw: float = 2e6) -> DeltaQ:
     return DeltaQ(loss=loss, delay_ms=delay, jitter_ms=0.0, bandwidth_bps=bw)
 
 
-def make(kind: type) -> tuple[Shaper, FakeRtnl, FakeRunner, FakeScheduler]:
-    rtnl, runner, sched = FakeRtnl(), FakeRunner(), FakeScheduler()
-    common = {"run": runner, "rtnl_open": lambda path: rtnl, "ifindex": lambda p, i: 9}
-    if kind is NfqueueShaper:
-        shaper = NfqueueShaper(**common, scheduler=lambda: sched)  # type: ignore[arg-type]
-    else:
-        shaper = kind(**common)
-    shaper.attach("r1", os.getpid(), "eth1", PEERS)
-    return shaper, rtnl, runner, sched
+class Runs:
+    """The commands run in the sender's namespace, as (argv, input), with its path."""
+
+    def __init__(self, netns: FakeNetns) -> None:
+        self.netns = netns
+
+    @property
+    def calls(self) -> list[tuple[str, list[str], str | None]]:
+        return [(self.netns.path, argv, input) for argv, input in self.netns.calls]
+
+
+def make(kind: type) -> tuple[Shaper, FakeRtnl, Runs, FakeScheduler]:
+    netns, sched = FakeNetns(f"/proc/{os.getpid()}/ns/net"), FakeScheduler()
+    shaper = NfqueueShaper(scheduler=lambda: sched) if kind is NfqueueShaper else kind()
+    shaper.attach("r1", netns, "eth1", PEERS)
+    return shaper, netns.rtnl_socket, Runs(netns), sched
+
+
+def matrix(nodes, loss, delay, jitter, bw, linked=None) -> DeltaQMatrix:
+    linked = np.ones(np.shape(loss), dtype=bool) if linked is None else linked
+    return DeltaQMatrix(tuple(nodes), loss, delay, jitter, bw, linked)
 
 
 def msg_types(batch: list[Request]) -> list[int]:
@@ -211,7 +174,7 @@ def test_nfqueue_step_fails_once_the_scheduler_is_gone_even_with_nothing_to_chan
     names = list(PEERS)
     zeros = np.zeros((1 + len(names), 1 + len(names)))
     with pytest.raises(ShaperError, match="scheduler gone"):
-        shaper.apply_matrix(["r1", *names], zeros, zeros, zeros, zeros + 1e6)
+        shaper.apply_matrix(matrix(["r1", *names], zeros, zeros, zeros, zeros + 1e6))
 
 
 def test_teardown_undoes_everything_in_reverse() -> None:
@@ -235,13 +198,13 @@ def test_unknown_node_and_double_attach_are_errors() -> None:
     with pytest.raises(ShaperError, match="r9 is not attached"):
         shaper.apply("r9", {})
     with pytest.raises(ShaperError, match="already attached"):
-        shaper.attach("r1", 1, "eth1", PEERS)
+        shaper.attach("r1", FakeNetns("/proc/1/ns/net"), "eth1", PEERS)
     with pytest.raises(ShaperError, match="zz"):
         shaper.apply("r1", {"zz": dq()})
 
 
 def test_registry_lists_names_and_a_setting_forces_the_backend() -> None:
-    assert {"netem", "nfqueue", "record"} <= set(BACKENDS.names())
+    assert {"netem", "nfqueue"} <= set(BACKENDS.names())
     with pytest.raises(ValueError, match=r"known: .*netem"):
         BACKENDS.create("netme")
     assert choose_backend("nfqueue", probe=lambda: "netem") == "nfqueue"
@@ -252,7 +215,7 @@ def test_registry_lists_names_and_a_setting_forces_the_backend() -> None:
 
 def test_recording_shaper_runs_the_same_diff() -> None:
     shaper = RecordingShaper()
-    shaper.attach("r1", "/run/netns/x", "eth1", PEERS)
+    shaper.attach("r1", FakeNetns("/run/netns/x"), "eth1", PEERS)
     assert shaper.apply("r1", {p: dq() for p in PEERS}) == 4
     assert shaper.apply("r1", {"r2": dq(delay=10.04)}) == 0
     assert shaper.apply("r1", {"r2": dq(delay=11.0)}) == 1
@@ -268,18 +231,19 @@ def test_apply_matrix_programs_only_changed_pairs_of_attached_senders() -> None:
     delay = np.full((n, n), 10.0)
     jitter = np.zeros((n, n))
     bw = np.full((n, n), 2e6)
-    assert shaper.apply_matrix(nodes, loss, delay, jitter, bw) == 4  # only r1 is attached
-    assert shaper.apply_matrix(nodes, loss, delay + 0.01, jitter, bw) == 0  # below a quantum
+    assert shaper.apply_matrix(matrix(nodes, loss, delay, jitter, bw)) == 4  # only r1 attached
+    assert shaper.apply_matrix(matrix(nodes, loss, delay + 0.01, jitter, bw)) == 0  # < quantum
     delay[0, 2] = 30.0  # r1 → r3
     delay[1, 0] = 99.0  # r2 → r1: r2 is not attached here
-    assert shaper.apply_matrix(nodes, loss, delay, jitter, bw) == 1
+    assert shaper.apply_matrix(matrix(nodes, loss, delay, jitter, bw)) == 1
     assert sched.updates[-1][1] == [(bytes([10, 0, 0, 3]), 0, 30_000, 0)]
     linked = np.ones((n, n), dtype=bool)
     linked[0, 3] = False
-    assert shaper.apply_matrix(nodes, loss, delay, jitter, bw, linked) == 1
+    assert shaper.apply_matrix(matrix(nodes, loss, delay, jitter, bw, linked)) == 1
     assert shaper.applied("r1")["r4"].cut
     with pytest.raises(ShaperError, match="missing"):
-        shaper.apply_matrix(["r1", "r2"], loss[:2, :2], delay[:2, :2], jitter[:2, :2], bw[:2, :2])
+        shaper.apply_matrix(matrix(["r1", "r2"], loss[:2, :2], delay[:2, :2], jitter[:2, :2],
+                                   bw[:2, :2]))
 
 
 def test_matrix_and_mapping_paths_agree() -> None:
@@ -294,7 +258,7 @@ def test_matrix_and_mapping_paths_agree() -> None:
         rng.random((n, n)),
         rng.random((n, n)) * 5e7,
     )
-    a.apply_matrix(nodes, loss, delay, jitter, bw)
+    a.apply_matrix(matrix(nodes, loss, delay, jitter, bw))
     b.apply(
         "r1",
         {
@@ -308,10 +272,11 @@ def test_matrix_and_mapping_paths_agree() -> None:
 
 def test_recording_shaper_matrix_path_matches_the_kernel_backends() -> None:
     rec = RecordingShaper()
-    rec.attach("r1", "/run/netns/x", "eth1", PEERS)
+    rec.attach("r1", FakeNetns("/run/netns/x"), "eth1", PEERS)
     kernel, _, _, _ = make(NetemShaper)
     nodes = ["r1", *PEERS]
     rng = np.random.default_rng(5)
     arrays = [rng.random((5, 5)) * s for s in (0.3, 40.0, 3.0, 5e7)]
-    assert rec.apply_matrix(nodes, *arrays) == kernel.apply_matrix(nodes, *arrays) == 4
+    assert rec.apply_matrix(matrix(nodes, *arrays)) == kernel.apply_matrix(
+        matrix(nodes, *arrays)) == 4
     assert rec.applied["r1"] == kernel.applied("r1")

@@ -10,7 +10,7 @@ import pytest
 from channel.deltaq import DeltaQ
 from channel.shaper import batch
 from channel.shaper import netlink as nl
-from channel.shaper.spec import htb_burst_bytes, htb_quantum, netem_limit, quantise
+from channel.shaper.spec import Peer, htb_burst_bytes, htb_quantum, netem_limit, quantise
 from channel.shaper.wire import ENTRY
 
 
@@ -67,7 +67,10 @@ def test_netem_batch_equals_scalar_messages() -> None:
         np.array([2e6, 54e6, 1e6]),
     )
     minors = np.array([1, 2, 3])
-    packed = batch.netem_batch(9, minors, rows, first_seq=5)
+    peers = [Peer(f"p{m}", f"10.0.0.{m}", int(m)) for m in minors]
+    handles = np.array([p.netem_handle for p in peers])
+    classids = np.array([p.classid for p in peers])
+    packed = batch.netem_batch(9, handles, classids, rows, first_seq=5)
     want = b""
     for i, row in enumerate(rows):
         q = batch.from_row(row)

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import os
-import subprocess
-from collections.abc import Sequence
 
 import pytest
+from fakes import FakeNetns
 
 from channel.shaper import NetemShaper, ShaperError
 from channel.shaper.neighbours import (
@@ -71,22 +70,12 @@ def test_unreadable_sysctl_assumes_the_defaults() -> None:
         sysctl.table().ensure(2450)
 
 
-class NoRtnl:
-    def transact(self, requests: Sequence[object], ignore: frozenset[int] = frozenset()) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def ok(netns: str, argv: Sequence[str], input: str | None, check: bool):
-    return subprocess.CompletedProcess(list(argv), 0, "", "")
-
-
 def shaper_with(table: NeighbourTable) -> NetemShaper:
-    return NetemShaper(
-        run=ok, rtnl_open=lambda path: NoRtnl(), ifindex=lambda p, i: 3, neighbours=table
-    )  # type: ignore[arg-type]
+    return NetemShaper(neighbours=table)
+
+
+def ns() -> FakeNetns:
+    return FakeNetns(f"/proc/{os.getpid()}/ns/net")
 
 
 def peers_of(me: int, n: int) -> dict[str, str]:
@@ -98,7 +87,7 @@ def test_attach_makes_room_for_every_pair_attached_so_far() -> None:
     shaper = shaper_with(sysctl.table())
     n = 30
     for i in range(n):
-        shaper.attach(f"r{i}", os.getpid(), "eth1", peers_of(i, n))
+        shaper.attach(f"r{i}", ns(), "eth1", peers_of(i, n))
     soft = sysctl.values[SYSCTL.format(2)]  # type: ignore[index]
     assert soft >= n * (n - 1) + HEADROOM
     assert sysctl.values[SYSCTL.format(3)] >= 2 * soft  # type: ignore[index]
@@ -106,7 +95,7 @@ def test_attach_makes_room_for_every_pair_attached_so_far() -> None:
 
 def test_attach_fails_loudly_when_the_table_cannot_grow() -> None:
     shaper = shaper_with(FakeSysctl({2: 512, 3: 1024}, writable=False).table())
-    shaper.attach("r0", os.getpid(), "eth1", peers_of(0, 200))
+    shaper.attach("r0", ns(), "eth1", peers_of(0, 200))
     with pytest.raises(ShaperError, match="node r1: the host's ARP table must hold 398"):
-        shaper.attach("r1", os.getpid(), "eth1", peers_of(1, 200))
+        shaper.attach("r1", ns(), "eth1", peers_of(1, 200))
     assert shaper.attached() == ["r0"]

@@ -6,8 +6,8 @@ import socket
 
 import numpy as np
 import pytest
+from measure import binomial_acceptance
 
-from channel.shaper.measure import binomial_acceptance
 from channel.shaper.scheduler import DelayLine, Scheduler
 from channel.shaper.wire import decode_update, encode_update
 

@@ -11,8 +11,9 @@ it goes when the container goes.
 from __future__ import annotations
 
 import json
-import subprocess
 from collections.abc import Iterable
+
+from channel.netns import Netns, NetnsError
 
 NFT_TABLE = "rune_conduits"
 
@@ -43,9 +44,9 @@ def management_ruleset(space: str, ifname: str, master_ip: str,
     ])
 
 
-def enforce(pid: int, ruleset: str) -> None:
-    """Load the ruleset in the netns of ``pid`` (bring-up only, never per step)."""
-    done = subprocess.run(["nsenter", f"--net=/proc/{pid}/ns/net", "nft", "-f", "-"],
-                          input=ruleset, capture_output=True, text=True, timeout=30)
-    if done.returncode != 0:
-        raise RuntimeError(f"conduit rules for pid {pid} refused: {done.stderr.strip()}")
+def enforce(netns: Netns, ruleset: str) -> None:
+    """Load the ruleset in a space's namespace (bring-up only, never per step)."""
+    try:
+        netns.run(["nft", "-f", "-"], ruleset)
+    except NetnsError as err:
+        raise RuntimeError(f"conduit rules refused: {err}") from err

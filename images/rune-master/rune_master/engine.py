@@ -22,12 +22,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from channel.deltaq import DeltaQMatrix
 from rune_master.barrier import StepBarrier
 from rune_master.clock import StepClock
-from rune_master.links import LinkTable, StepLinks
+from rune_master.links import LinkTable
 from runespace.protocol import Release, WorldReport
 
-ShapeStep = Callable[[StepLinks], int]  # apply this step's ΔQ; returns pairs changed
+ShapeStep = Callable[[DeltaQMatrix], int]  # apply this step's ΔQ; returns pairs changed
 Publish = Callable[[dict], None]
 
 
@@ -131,7 +132,7 @@ class StepEngine:
             return f"time limit of {self.time_limit_s:g} s reached"
         return None
 
-    async def _shape(self, world: WorldReport | None) -> tuple[int, StepLinks | None]:
+    async def _shape(self, world: WorldReport | None) -> tuple[int, DeltaQMatrix | None]:
         if world is None:
             return 0, None
         self.links.update(world.positions, world.velocities)
@@ -141,7 +142,7 @@ class StepEngine:
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,
                 world: WorldReport | None, took: dict[str, float],
-                links: StepLinks | None) -> None:
+                links: DeltaQMatrix | None) -> None:
         s = self.status
         s.step, s.emulated_s, s.overruns, s.changed_pairs = k, t, self.clock.overruns, changed
         if world is not None:
@@ -153,7 +154,7 @@ class StepEngine:
             event["link"] = self._watched(links)
         self.publish(event)
 
-    def _watched(self, links: StepLinks) -> dict:
+    def _watched(self, links: DeltaQMatrix) -> dict:
         """The watched pair's ΔQ as applied this step (overrides and CONDUITs included)."""
         dq = links.delta_q(*self.watch)
         return {"loss": round(dq.loss, 6), "delay_ms": round(dq.delay_ms, 4),

@@ -10,12 +10,11 @@ detect/disappear-neighbourhood messages (the one definition: :func:`channel.conn
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from channel import WlanModel, connected
-from channel.deltaq import NO_LINK, DeltaQ
+from channel.deltaq import NO_LINK, DeltaQ, DeltaQMatrix
 from channel.model import PairQuality
 from channel.radio import Environment, Radio, Standard
 from rune_master.definitions import Scenario
@@ -31,37 +30,6 @@ def wlan_model(scenario: Scenario, nodes: Sequence[str]) -> WlanModel:
                               noise_dbm=env.noise_dbm)
     return WlanModel([radio] * len(nodes), environment, packet_size=env.radio.packet_size,
                      interference=env.interference)
-
-
-@dataclass(frozen=True)
-class StepLinks:
-    """One step's ΔQ as the shaper applies it: n×n arrays indexed [sender, receiver] in the
-    order of ``nodes``, overrides and CONDUITs in.
-
-    Taken on the event loop once per step (:meth:`LinkTable.snapshot`), then handed to the
-    shaper's thread: an override set meanwhile (``PUT /links``) takes effect at the next step
-    instead of changing the table under the shaper's feet, and the Map Manager's connected pairs
-    come from the same arrays the shaper applied.
-    """
-
-    nodes: tuple[str, ...]
-    loss: np.ndarray
-    delay_ms: np.ndarray
-    jitter_ms: np.ndarray
-    bandwidth_bps: np.ndarray
-    linked: np.ndarray  # bool: the pair has a link at all
-
-    def delta_q(self, src: str, dst: str) -> DeltaQ:
-        i, j = self.nodes.index(src), self.nodes.index(dst)
-        if not self.linked[i, j]:
-            return NO_LINK
-        return DeltaQ(float(self.loss[i, j]), float(self.delay_ms[i, j]),
-                      float(self.jitter_ms[i, j]), float(self.bandwidth_bps[i, j]))
-
-    def connected_pairs(self) -> list[tuple[str, str]]:
-        """Ordered pairs that are connected, by name (for the Map Manager)."""
-        return [(self.nodes[i], self.nodes[j])
-                for i, j in zip(*np.nonzero(self.linked), strict=True)]
 
 
 class LinkTable:
@@ -114,9 +82,12 @@ class LinkTable:
         linked = self.linked()
         return [(self.nodes[i], self.nodes[j]) for i, j in zip(*np.nonzero(linked), strict=True)]
 
-    def snapshot(self) -> StepLinks:
+    def snapshot(self) -> DeltaQMatrix:
         """This step's ΔQ as arrays, overrides in (the shaper's fast path: no per-pair Python
-        objects); a copy, so nothing done to the table later reaches it."""
+        objects). Taken on the event loop once per step, then handed to the shaper's thread: a
+        copy, so an override set meanwhile (``PUT /links``) takes effect at the next step
+        instead of changing the table under the shaper's feet, and the Map Manager's connected
+        pairs come from the same arrays the shaper applied."""
         if self.quality is None:
             raise RuntimeError("no ΔQ yet: update() first")
         q = self.quality
@@ -126,7 +97,7 @@ class LinkTable:
             i, j = self.index[src], self.index[dst]
             loss[i, j], delay[i, j], jitter[i, j] = dq.loss, dq.delay_ms, dq.jitter_ms
             bandwidth[i, j] = dq.bandwidth_bps
-        return StepLinks(self.nodes, loss, delay, jitter, bandwidth, self.linked())
+        return DeltaQMatrix(self.nodes, loss, delay, jitter, bandwidth, self.linked())
 
     def set_override(self, src: str, dst: str, dq: DeltaQ) -> None:
         self._check(src, dst)

@@ -21,7 +21,6 @@ import io
 import json
 import platform
 import secrets
-import subprocess
 import tarfile
 import time
 import traceback
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from channel.deltaq import DeltaQMatrix
 from channel.shaper import Shaper, ShaperError
 from rune_master import conduits
 from rune_master.barrier import StepBarrier
@@ -40,9 +40,9 @@ from rune_master.clock import StepClock
 from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
 from rune_master.definitions import Experiment
 from rune_master.engine import StepEngine
-from rune_master.links import LinkTable, StepLinks, wlan_model
+from rune_master.links import LinkTable, wlan_model
 from rune_master.memory import MemoryWatch
-from rune_master.runtime import Leftover, Runtime
+from rune_master.runtime import Leftover, Runtime, container_name
 from runespace.protocol import SpaceAddress, SpaceConfig
 
 SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
@@ -265,7 +265,7 @@ class ExperimentRun:
                               "left": [x.as_json() for x in self.leftovers]})
 
     # -- helpers ----------------------------------------------------------------------------
-    def _shape_step(self, links: StepLinks) -> int:
+    def _shape_step(self, matrix: DeltaQMatrix) -> int:
         """One step's ΔQ into the shaper; robots that failed are detached first."""
         if self.shaper is None:
             return 0
@@ -273,17 +273,16 @@ class ExperimentRun:
             with contextlib.suppress(Exception):  # its netns may be gone with its container
                 self.shaper.detach(robot)
             self._attached.discard(robot)
-        return self.shaper.apply_matrix(links.nodes, links.loss, links.delay_ms,
-                                        links.jitter_ms, links.bandwidth_bps,
-                                        linked=links.linked)
+        return self.shaper.apply_matrix(matrix)
 
     def _enforce_conduits(self, master_ip: str) -> None:
         for space, address in self.directory.items():
-            pid = self.runtime.pid(f"rune-{self.id}-{space}")
-            ifname = interface_with_address(pid, address.management_ip)
+            netns = self.runtime.netns(container_name(self.id, space))
+            ifname = netns.interface_with(address.management_ip)
             allowed = [self.directory[p].management_ip
                        for p in self.experiment.definition.peers(space)]
-            conduits.enforce(pid, conduits.management_ruleset(space, ifname, master_ip, allowed))
+            conduits.enforce(netns, conduits.management_ruleset(space, ifname, master_ip,
+                                                                allowed))
 
     def _attach_shaper(self, nets) -> None:
         from channel.shaper import choose_backend
@@ -293,9 +292,9 @@ class ExperimentRun:
         self.log.publish({"event": "shaper", "backend": self.shaper_backend})
         for i, robot in enumerate(self.robots):
             peers = {p: self.directory[p].experiment_ip for p in self.links.peers[robot]}
-            pid = self.runtime.pid(f"rune-{self.id}-{robot}")
-            ifname = interface_with_address(pid, self.directory[robot].experiment_ip)
-            self.shaper.attach(robot, pid, ifname, peers)
+            netns = self.runtime.netns(container_name(self.id, robot))
+            ifname = netns.interface_with(self.directory[robot].experiment_ip)
+            self.shaper.attach(robot, netns, ifname, peers)
             self._attached.add(robot)
             self._progress("shaper", i + 1, len(self.robots))
 
@@ -369,7 +368,7 @@ class ExperimentRun:
         folder.mkdir(parents=True, exist_ok=True)
         names = [n for n in self.experiment.definition.names if n in self._started()]
         for i, space in enumerate(names):
-            data = self.runtime.archive(f"rune-{self.id}-{space}", SPACE_LOG_DIR)
+            data = self.runtime.archive(container_name(self.id, space), SPACE_LOG_DIR)
             if data:  # the archive holds "rune/…": keep what is inside it
                 with tarfile.open(fileobj=io.BytesIO(data)) as tar:
                     members = [m for m in tar.getmembers() if "/" in m.name]
@@ -401,17 +400,6 @@ class ExperimentRun:
 
 def _iso(t: float | None) -> str | None:
     return None if t is None else datetime.fromtimestamp(t, UTC).isoformat()
-
-
-def interface_with_address(pid: int, ip: str | None) -> str:
-    """The interface holding ``ip`` in a process's netns (Docker's ethN order is not fixed)."""
-    out = subprocess.run(["nsenter", f"--net=/proc/{pid}/ns/net", "ip", "-o", "-4", "addr",
-                          "show"], capture_output=True, text=True, check=True, timeout=10).stdout
-    for line in out.splitlines():
-        fields = line.split()
-        if len(fields) > 3 and fields[3].split("/")[0] == ip:
-            return fields[1].split("@")[0]
-    raise RuntimeError(f"no interface with address {ip} in the netns of pid {pid}")
 
 
 class InvalidState(RuntimeError):

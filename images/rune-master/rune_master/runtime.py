@@ -2,7 +2,8 @@
 
 containerlab and Kathará put their engine behind an interface and watched it grow to 30+ methods
 that every fake then had to implement; this one stays at what bring-up and teardown need:
-make a network, run a space, find its network namespace, exec in it, list and remove by label.
+make a network, run a space, find its network namespace (:class:`channel.netns.Netns`, the one
+way into a namespace), exec in it, list and remove by label.
 The Docker client is injected (STYLE: no ``docker.from_env()`` inside constructors).
 
 What a space container may do is decided here, once, by :func:`space_create_options`: no
@@ -27,6 +28,7 @@ import docker.types
 from docker.models.containers import Container
 from docker.models.networks import Network
 
+from channel.netns import LocalNetns, Netns
 from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
 from rune_master.subnets import SubnetInUse, gateway_of, host_routes
 
@@ -48,6 +50,11 @@ class Limits:
 DEFAULT_LIMITS: dict[str, Limits] = {"map_manager": Limits(cpu_shares=16384)}
 
 
+def container_name(experiment: str, space: str) -> str:
+    """The container of one space (names are per experiment, so runs never collide)."""
+    return f"rune-{experiment}-{space}"
+
+
 @dataclass(frozen=True, slots=True)
 class SpaceSpec:
     """Everything needed to start one space: plain data, built from the experiment definition."""
@@ -64,7 +71,7 @@ class SpaceSpec:
 
     @property
     def container_name(self) -> str:
-        return f"rune-{self.experiment}-{self.space}"
+        return container_name(self.experiment, self.space)
 
 
 def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
@@ -141,7 +148,7 @@ class Runtime(Protocol):
     def gateway(self, network: str) -> str: ...
     def run_space(self, spec: SpaceSpec) -> str: ...
     def addresses(self, container: str) -> dict[str, str]: ...
-    def pid(self, container: str) -> int: ...
+    def netns(self, container: str) -> Netns: ...
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]: ...
     def archive(self, container: str, path: str) -> bytes | None: ...
     def remove(self, experiment: str | None = None,
@@ -206,13 +213,13 @@ class DockerRuntime:
         nets = c.attrs["NetworkSettings"]["Networks"]
         return {name: info["IPAddress"] for name, info in nets.items()}
 
-    def pid(self, container: str) -> int:
-        """Host pid of the container's init: ``/proc/<pid>/ns/net`` is its network namespace."""
+    def netns(self, container: str) -> Netns:
+        """The container's network namespace (that of its init, by pid, on this host)."""
         c = self.client.containers.get(container)
         pid = int(c.attrs["State"]["Pid"])
         if pid <= 0:
             raise RuntimeError(f"container {container} is not running")
-        return pid
+        return LocalNetns.of_pid(pid)
 
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
         result = self.client.containers.get(container).exec_run(list(cmd))

@@ -1,18 +1,17 @@
 """A shaper that touches nothing and records what it would apply: for the master's tests.
 
 It runs the same pure path as the real backends (layout, quantisation, diff), so a test of
-the master can check which pairs changed per step without root.
+the master can check which pairs changed per step without root. Test support, not product.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
-import numpy as np
-
-from channel.deltaq import DeltaQ
-from channel.shaper.base import ShaperError, netns_path
-from channel.shaper.batch import from_row, quantise_arrays
+from channel.deltaq import DeltaQ, DeltaQMatrix
+from channel.netns import Netns
+from channel.shaper.base import ShaperError, quantise_step
+from channel.shaper.batch import from_row
 from channel.shaper.spec import CUT, Peer, QuantisedDeltaQ, changed, layout_peers, shaping_spec
 
 
@@ -25,14 +24,14 @@ class RecordingShaper:
         self.applied: dict[str, dict[str, QuantisedDeltaQ]] = {}
         self.log: list[tuple[str, dict[str, QuantisedDeltaQ]]] = []
 
-    def attach(self, node_id: str, netns: str | int, ifname: str, peers: Mapping[str, str]) -> None:
+    def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
         if node_id in self.layouts:
             raise ShaperError(f"node {node_id} is already attached")
         try:
             self.layouts[node_id] = layout_peers(peers)
         except ValueError as err:
             raise ShaperError(f"node {node_id}: {err}") from err
-        self.where[node_id] = (netns_path(netns), ifname)
+        self.where[node_id] = (netns.path, ifname)
         self.applied[node_id] = dict.fromkeys(peers, CUT)
 
     def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
@@ -47,20 +46,10 @@ class RecordingShaper:
             self.log.append((node_id, delta))
         return len(delta)
 
-    def apply_matrix(
-        self,
-        nodes: Sequence[str],
-        loss: np.ndarray,
-        delay_ms: np.ndarray,
-        jitter_ms: np.ndarray,
-        bandwidth_bps: np.ndarray,
-        linked: np.ndarray | None = None,
-    ) -> int:
+    def apply_matrix(self, matrix: DeltaQMatrix) -> int:
         """Same contract as ``KernelShaper.apply_matrix`` (same quantisation, same diff)."""
-        try:
-            q_all = quantise_arrays(loss, delay_ms, jitter_ms, bandwidth_bps, linked)
-        except ValueError as err:
-            raise ShaperError(f"ΔQ matrix over {len(nodes)} nodes: {err}") from err
+        nodes = matrix.nodes
+        q_all = quantise_step(matrix)
         position = {n: j for j, n in enumerate(nodes)}
         total = 0
         for i, node in enumerate(nodes):

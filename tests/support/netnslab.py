@@ -1,5 +1,7 @@
 """A namespace lab: N network namespaces on one bridge, for kernel-tier tests and benchmarks.
 
+Test support (``tests/support`` is on the tests' import path), not part of the product.
+
 It stands in for N robot containers on the experiment network (each namespace has one
 interface, ``exp0``, on a bridge that lives in its own namespace, so nothing touches the
 host's interfaces). Every name it makes carries the lab's prefix and is recorded, and
@@ -14,6 +16,8 @@ import ipaddress
 import os
 import subprocess
 from dataclasses import dataclass, field
+
+from channel.netns import LocalNetns
 
 IFNAME = "exp0"
 
@@ -35,6 +39,11 @@ class LabNode:
     @property
     def netns_path(self) -> str:
         return f"/run/netns/{self.netns}"
+
+    @property
+    def ns(self) -> LocalNetns:
+        """The node's namespace as the shaper takes it."""
+        return LocalNetns(self.netns_path)
 
 
 @dataclass

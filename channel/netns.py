@@ -1,0 +1,146 @@
+"""A network namespace, as everything done inside one reaches it: the one seam for namespaces.
+
+A space's container holds no capability; what the testbed does to its network is done from
+outside, in its namespace: bring-up asks which interface holds an address, the CONDUIT rules
+are loaded there with nft, and the shaper opens netlink sockets there, runs nft and iptables
+there, and has the NFQUEUE scheduler bind a queue there. All of it goes through a
+:class:`Netns`: the master does it on its own host, a node's agent does it on its node, and
+tests hand in a fake that records what was asked.
+
+:class:`LocalNetns` is the real one: a namespace of this host by its path
+(``/proc/<pid>/ns/net``). Netlink sockets and interface look-ups enter the namespace on the
+calling thread only (``setns(2)``, no fork); the few commands (nft, iptables) fork
+``nsenter``, and only at attach and teardown, never per step.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import socket
+import struct
+import subprocess
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    from channel.shaper.netlink import RtnlSocket
+
+SIOCGIFADDR = 0x8915
+
+
+class NetnsError(RuntimeError):
+    """Something asked of a namespace failed; the message names the namespace and the ask."""
+
+
+@runtime_checkable
+class Netns(Protocol):
+    """One network namespace."""
+
+    #: where tools that enter namespaces themselves find it (nsenter, the NFQUEUE scheduler)
+    path: str
+
+    def run(self, argv: Sequence[str], input: str | None = None,
+            check: bool = True) -> subprocess.CompletedProcess[str]:
+        """Run a command inside it (attach and teardown only, never per step)."""
+        ...
+
+    def rtnl(self) -> RtnlSocket:
+        """A NETLINK_ROUTE socket bound to it (it stays bound however long it is kept)."""
+        ...
+
+    def ifindex(self, ifname: str) -> int:
+        """The index of interface ``ifname`` in it."""
+        ...
+
+    def interface_with(self, ip: str) -> str:
+        """The name of the interface holding IPv4 address ``ip`` (Docker's ethN order is not
+        fixed, so the experiment and management interfaces are found by address)."""
+        ...
+
+    def in_place(self) -> bool:
+        """Is ``path`` still this namespace? Once a container's process has exited,
+        ``/proc/<pid>/ns/net`` is gone (or, the pid reused, names another one), while a socket
+        of ours may keep the namespace itself alive: nothing may then be run through the path."""
+        ...
+
+
+def pid_netns(pid: int) -> str:
+    """The path of a process's network namespace."""
+    if pid <= 0:
+        raise ValueError(f"not a pid: {pid}")
+    return f"/proc/{pid}/ns/net"
+
+
+class LocalNetns:
+    """A network namespace of this host, by path; which one it is is fixed when it is made."""
+
+    def __init__(self, path: str, timeout_s: float | None = 120.0) -> None:
+        self.path = path
+        self.timeout_s = timeout_s
+        try:
+            self._inode = os.stat(path).st_ino
+        except OSError as err:
+            raise NetnsError(f"no network namespace at {path}: {err.strerror}") from err
+
+    @classmethod
+    def of_pid(cls, pid: int) -> LocalNetns:
+        return cls(pid_netns(pid))
+
+    def __repr__(self) -> str:
+        return f"LocalNetns({self.path!r})"
+
+    def run(self, argv: Sequence[str], input: str | None = None,
+            check: bool = True) -> subprocess.CompletedProcess[str]:
+        if not self.in_place():
+            raise NetnsError(f"{' '.join(argv)}: the namespace at {self.path} is gone")
+        try:
+            done = subprocess.run(["nsenter", f"--net={self.path}", *argv], input=input,
+                                  capture_output=True, text=True, timeout=self.timeout_s)
+        except (OSError, subprocess.TimeoutExpired) as err:
+            raise NetnsError(f"{' '.join(argv)} in {self.path}: {err}") from err
+        if check and done.returncode != 0:
+            raise NetnsError(f"{' '.join(argv)} in {self.path} failed: {done.stderr.strip()}")
+        return done
+
+    def rtnl(self) -> RtnlSocket:
+        from channel.shaper.netlink import RtnlSocket
+
+        return RtnlSocket.open(self.path)
+
+    def ifindex(self, ifname: str) -> int:
+        from channel.shaper.netlink import entered_netns
+
+        with entered_netns(self.path):
+            try:
+                return socket.if_nametoindex(ifname)
+            except OSError as err:
+                raise NetnsError(f"no interface {ifname!r} in {self.path}") from err
+
+    def interface_with(self, ip: str) -> str:
+        from channel.shaper.netlink import entered_netns
+
+        with entered_netns(self.path):
+            probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                for _, name in socket.if_nameindex():
+                    if _ipv4_of(probe, name) == ip:
+                        return name
+            finally:
+                probe.close()
+        raise NetnsError(f"no interface with address {ip} in {self.path}")
+
+    def in_place(self) -> bool:
+        try:
+            return os.stat(self.path).st_ino == self._inode
+        except OSError:
+            return False
+
+
+def _ipv4_of(sock: socket.socket, ifname: str) -> str | None:
+    """An interface's (first) IPv4 address, by ioctl: no netlink dump, no fork."""
+    try:
+        raw = fcntl.ioctl(sock.fileno(), SIOCGIFADDR, struct.pack("256s", ifname.encode()[:15]))
+    except OSError:  # no IPv4 address (lo has one; a fresh veth may not)
+        return None
+    return socket.inet_ntoa(raw[20:24])

@@ -1,0 +1,182 @@
+"""Fakes for the edges the master and the shaper do not own: a namespace, a container engine.
+
+A :class:`FakeNetns` records every command asked of it and hands out :class:`FakeRtnl` sockets
+that keep the netlink messages sent, so a test can read what would have reached the kernel. A
+:class:`FakeRuntime` stands in for the Docker Engine: networks and containers are entries in
+dicts, each container has a FakeNetns, and every call is recorded in order. Test support, not
+product code.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import subprocess
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from ipaddress import IPv4Network
+
+from channel.netns import NetnsError
+from channel.shaper.netlink import NLM_F_ACK, Request
+from rune_master.runtime import Leftover, Progress, Removed, SpaceSpec
+
+
+class FakeRtnl:
+    """A netlink socket that keeps what is sent: ``transact`` batches and step batches."""
+
+    def __init__(self) -> None:
+        self.batches: list[list[Request]] = []
+        self.closed = False
+        self._wakeup, self._other = socket.socketpair()
+
+    def transact(self, requests: Sequence[Request], ignore: frozenset[int] = frozenset()) -> None:
+        self.batches.append(list(requests))
+
+    def fileno(self) -> int:
+        return self._wakeup.fileno()  # a real fd that select() finds idle: no errors queued
+
+    def drain_errors(self, describe: object) -> None:
+        raise AssertionError("select said nothing was queued")
+
+    def send_batch(self, payload: bytes) -> None:
+        requests = split(payload)
+        flags = [struct.unpack_from("=IHH", r.message)[2] for r in requests]
+        assert not any(f & NLM_F_ACK for f in flags), "the step path waits for no ACK"
+        self.batches.append(requests)
+
+    def close(self) -> None:
+        self.closed = True
+        self._wakeup.close()
+        self._other.close()
+
+
+def split(payload: bytes) -> list[Request]:
+    """The netlink messages packed in one batch."""
+    out, offset = [], 0
+    while offset < len(payload):
+        (length,) = struct.unpack_from("=I", payload, offset)
+        out.append(Request(payload[offset : offset + length], "batched"))
+        offset += length
+    return out
+
+
+@dataclass
+class FakeNetns:
+    """A namespace: its interfaces by address, the commands run in it, its netlink socket."""
+
+    path: str
+    interfaces: dict[str, str] = field(default_factory=dict)  # IPv4 → interface name
+    calls: list[tuple[list[str], str | None]] = field(default_factory=list)
+    rtnl_socket: FakeRtnl = field(default_factory=FakeRtnl)
+    gone: bool = False
+    #: what a command answers: (argv) → (returncode, stdout); default: 0, "" (1 for `nft list`)
+    answer: Callable[[list[str]], tuple[int, str]] | None = None
+
+    def run(self, argv: Sequence[str], input: str | None = None,
+            check: bool = True) -> subprocess.CompletedProcess[str]:
+        if self.gone:
+            raise NetnsError(f"{' '.join(argv)}: the namespace at {self.path} is gone")
+        self.calls.append((list(argv), input))
+        code, out = self.answer(list(argv)) if self.answer else (int("list" in argv), "")
+        if check and code:
+            raise NetnsError(f"{' '.join(argv)} in {self.path} failed: refused")
+        return subprocess.CompletedProcess(list(argv), code, out, "")
+
+    def rtnl(self) -> FakeRtnl:
+        return self.rtnl_socket
+
+    def ifindex(self, ifname: str) -> int:
+        return 9
+
+    def interface_with(self, ip: str) -> str:
+        try:
+            return self.interfaces[ip]
+        except KeyError:
+            raise NetnsError(f"no interface with address {ip} in {self.path}") from None
+
+    def in_place(self) -> bool:
+        return not self.gone
+
+
+@dataclass
+class FakeContainer:
+    spec: SpaceSpec
+    addresses: dict[str, str]  # network → IPv4
+    netns: FakeNetns
+    logs: bytes | None = None  # the tar the archive of /var/log/rune returns
+
+
+class FakeRuntime:
+    """The container engine as dicts; ``calls`` lists every request in order."""
+
+    def __init__(self, fail_on: Callable[[str, str], bool] = lambda call, name: False) -> None:
+        self.networks: dict[str, tuple[str, str, IPv4Network]] = {}  # name → (exp, role, net)
+        self.containers: dict[str, FakeContainer] = {}
+        self.removed: dict[str, FakeContainer] = {}  # what remove() took away, to look at after
+        self.removed_networks: dict[str, tuple[str, str, IPv4Network]] = {}
+        self.calls: list[tuple[str, str]] = []
+        self.fail_on = fail_on  # (call, name) → raise there
+        self.stuck: set[str] = set()  # networks that will not go (the engine's miscount)
+
+    def _call(self, call: str, name: str) -> None:
+        self.calls.append((call, name))
+        if self.fail_on(call, name):
+            raise RuntimeError(f"injected: {call} {name} refused")
+
+    def used_subnets(self) -> list[IPv4Network]:
+        return [n for _, _, n in self.networks.values()]
+
+    def create_network(self, experiment: str, name: str, role: str,
+                       subnet: IPv4Network) -> str:
+        self._call("create_network", name)
+        self.networks[name] = (experiment, role, subnet)
+        return name
+
+    def gateway(self, network: str) -> str:
+        return str(next(self.networks[network][2].hosts()))
+
+    def run_space(self, spec: SpaceSpec) -> str:
+        self._call("run_space", spec.container_name)
+        addresses, interfaces = {}, {}
+        for i, net in enumerate(spec.networks):
+            hosts = self.networks[net][2].hosts()
+            for _ in range(2 + len([c for c in self.containers.values()
+                                    if net in c.addresses])):
+                ip = str(next(hosts))
+            addresses[net], interfaces[ip] = ip, f"eth{i}"
+        self.containers[spec.container_name] = FakeContainer(
+            spec, addresses, FakeNetns(f"/proc/fake/{spec.space}/ns/net", interfaces))
+        return spec.container_name
+
+    def addresses(self, container: str) -> dict[str, str]:
+        return dict(self.containers[container].addresses)
+
+    def netns(self, container: str) -> FakeNetns:
+        self._call("netns", container)
+        return self.containers[container].netns
+
+    def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
+        return 0, ""
+
+    def archive(self, container: str, path: str) -> bytes | None:
+        self._call("archive", container)
+        c = self.containers.get(container)  # none: never made (the engine says NotFound)
+        return None if c is None else c.logs
+
+    def remove(self, experiment: str | None = None,
+               progress: Progress | None = None) -> Removed:
+        self._call("remove", experiment or "*")
+        done = Removed()
+        for name, c in list(self.containers.items()):
+            if experiment in (None, c.spec.experiment):
+                self.removed[name] = self.containers.pop(name)
+                done.containers.append(name)
+        for name, (exp, _, _) in list(self.networks.items()):
+            if experiment in (None, exp):
+                if name in self.stuck:
+                    done.left.append(Leftover("network", name, "has active endpoints",
+                                              engine_miscount=True))
+                    continue
+                self.removed_networks[name] = self.networks.pop(name)
+                done.networks.append(name)
+        return done
