@@ -2,12 +2,13 @@
 
 Two halves, each pure where it can be:
 
-* the ΔQ model (QOMET's, see ``../shared/QOMET_MODEL.md``): node positions and radio settings in,
-  for every ordered pair loss, delay, jitter and bandwidth out (:mod:`channel.deltaq` holds the
-  record both halves speak). :class:`WlanModel` steps it, :func:`connected` is the one
-  definition of "a link exists" (neighbour detection and the shaper both use it), and
-  :mod:`channel.presets` holds the thesis' indoor/outdoor environments with their ranges;
-  :mod:`channel.scenario` reads QOMET's XML scenarios and writes its ``.out`` format;
+* the ΔQ model (QOMET's, specified in ``docs/qomet-model.md``): node positions and radio
+  settings in, for every ordered pair loss, delay, jitter and bandwidth out
+  (:mod:`channel.deltaq` holds the record both halves speak). :class:`WlanModel` steps it,
+  :func:`connected` is the one definition of "a link exists" (neighbour detection and the
+  shaper both use it), and :mod:`channel.presets` holds the thesis' indoor/outdoor environments
+  with their ranges; :mod:`channel.scenario` reads QOMET's XML scenarios and writes its
+  ``.out`` format;
 * the shapers (:mod:`channel.shaper`): a sender's row of ΔQ in, tc / netfilter state of that
   sender's experiment interface out.
 """

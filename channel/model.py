@@ -7,7 +7,7 @@ loss rate, delay, jitter and bandwidth, row = sender, column = receiver. The ste
 from the rate state it carries over (as QOMET does) and the shadowing drawn from the caller's
 ``numpy.random.Generator``; there is no I/O and no Python loop over pairs.
 
-How the pieces map onto ``../shared/QOMET_MODEL.md``:
+How the pieces map onto ``docs/qomet-model.md``:
 
 * §1-2 received power, noise and SNR: one n×n expression; shadowing N(0, σ) per ordered pair.
 * §3 FER at any rate: ``exp(ln c_k + Th_k − SNR − 100)`` through the packet-size rule of the

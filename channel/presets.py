@@ -4,7 +4,7 @@ The thesis (table 6.1/6.2) uses QOMET with indoor α = 5.6, σ = 2.0 and outdoor
 σ = 2.0, and reports ranges of ≈ 18.3 m and ≈ 100 m. QOMET has no range parameter: a link ends
 where its loss becomes intolerable, and with QOMET's defaults (Pt 20 dBm, cisco_abg) the FER
 cap at 1 Mb/s is reached at 23.05 m (α 5.6) and 198.9 m (α 3.32). The two ranges need link
-budgets of 70.70 dB and 66.40 dB (``../shared/QOMET_MODEL.md`` §8), so no single transmit power
+budgets of 70.70 dB and 66.40 dB (``docs/qomet-model.md`` §8), so no single transmit power
 gives both. The project keeps ONE definition of "connected" (:func:`channel.model.connected`:
 loss rate at the lowest rate below 1 %) and gives each preset its own transmit power:
 

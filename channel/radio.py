@@ -3,7 +3,7 @@
 Everything here is plain, frozen data plus the tables computed once from it (per-rate receiver
 sensitivity, FER constants, frame-exchange durations and back-off sums), so the per-step model in
 :mod:`channel.model` only gathers and multiplies. The numbers are QOMET's (deltaQ ``wlan.c``,
-summarised in ``../shared/QOMET_MODEL.md`` sections 2-6); units are dBm, dB, m and µs.
+summarised in ``docs/qomet-model.md`` sections 2-6); units are dBm, dB, m and µs.
 
 Compatibility modes reproduce the behaviour of a given QOMET release, quirks included:
 

@@ -1,4 +1,4 @@
-"""ΔQ → shaping spec: the pure half of the shaper (STYLE items 4 and 5).
+"""ΔQ → shaping spec: the pure half of the shaper (no kernel here, so it is tested alone).
 
 Nothing here touches the kernel. The backends turn these values into netlink messages, nft
 rulesets and scheduler table entries; unit tests check them here.

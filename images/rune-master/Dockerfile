@@ -1,7 +1,10 @@
 # The RUNE-like master: REST control API, step barrier, ΔQ push into the robots' namespaces.
-# It is the one container that needs the Docker socket and CAP_NET_ADMIN (see README).
+# It works from outside the spaces, so unlike them it needs the host's pid and network namespaces,
+# the capabilities to enter and shape them, and the engine's socket (README, "The master in its
+# image"):
+#   docker run --pid host --network host --cap-add NET_ADMIN --cap-add SYS_ADMIN \
+#     --cap-add SYS_PTRACE -v /var/run/docker.sock:/var/run/docker.sock rune-master:TAG serve
 ARG APP_IMAGE
 FROM ${APP_IMAGE}
-EXPOSE 8470
 ENTRYPOINT ["/opt/rune/bin/rune"]
-CMD ["serve", "--host", "0.0.0.0", "--port", "8470"]
+CMD ["serve"]

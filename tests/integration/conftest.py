@@ -12,7 +12,7 @@ import uvicorn
 from leftovers import assert_nothing_left
 
 from rune_master.api import control_app
-from rune_master.runtime import DockerRuntime
+from rune_master.containers import DockerRuntime
 from rune_master.testbed import Testbed
 
 TOKEN = "test-token-123"

@@ -17,7 +17,7 @@ from schemathesis.specs.openapi.checks import (
 )
 
 from rune_master.api import control_app
-from rune_master.runtime import DockerRuntime
+from rune_master.containers import DockerRuntime
 from rune_master.testbed import Testbed
 
 pytestmark = [pytest.mark.docker]

@@ -11,8 +11,8 @@ import subprocess
 import pytest
 from leftovers import assert_nothing_left
 
+from rune_master.containers import DockerRuntime, SpaceSpec
 from rune_master.labels import experiment_labels, selector
-from rune_master.runtime import DockerRuntime, SpaceSpec
 from rune_master.subnets import pick_subnets
 
 pytestmark = pytest.mark.docker

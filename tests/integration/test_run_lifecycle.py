@@ -24,8 +24,8 @@ from waiting import wait_for
 
 from channel.deltaq import DeltaQ
 from channel.shaper import BACKENDS, ShaperError, quantise
-from rune_master.runner import run_scenario
-from rune_master.runtime import DockerRuntime, SpaceSpec
+from rune_master.containers import DockerRuntime, SpaceSpec
+from rune_master.run_command import run_scenario
 from rune_master.testbed import Testbed
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from rune_master.runner import run_scenario
+from rune_master.run_command import run_scenario
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 

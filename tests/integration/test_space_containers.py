@@ -1,6 +1,6 @@
 """Two robot containers on the two labelled networks: they reach each other, unprivileged.
 
-This is the envelope every space runs in (rune_master.runtime.space_create_options), checked on a
+This is the envelope every space runs in (rune_master.containers.space_create_options), checked on a
 real engine: management and experiment networks both carry traffic between spaces, and a robot
 has no privilege, no capability and no Docker socket.
 """
@@ -12,7 +12,7 @@ from ipaddress import IPv4Network
 
 import pytest
 
-from rune_master.runtime import DockerRuntime, SpaceSpec
+from rune_master.containers import DockerRuntime, SpaceSpec
 from rune_master.subnets import BLOCK_PREFIX, DEFAULT_POOL, pick_subnets
 
 pytestmark = pytest.mark.docker

@@ -19,7 +19,7 @@ import pytest
 from leftovers import assert_nothing_left
 
 from rune_master.api_models import ExperimentCreate
-from rune_master.runtime import DockerRuntime
+from rune_master.containers import DockerRuntime
 from rune_master.testbed import Testbed
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,

@@ -18,7 +18,7 @@ from ipaddress import IPv4Network
 
 from channel.netns import NetnsError
 from channel.shaper.netlink import NLM_F_ACK, Request
-from rune_master.runtime import Leftover, Progress, Removed, SpaceSpec
+from rune_master.containers import Leftover, Progress, Removed, SpaceSpec
 
 
 class FakeRtnl:

@@ -16,8 +16,8 @@ from channel import PRESETS, WlanModel
 from channel.deltaq import DeltaQMatrix
 from rune_master.barrier import StepBarrier
 from rune_master.clock import FAST, REALTIME, StepClock
+from rune_master.deltaq_table import DeltaQTable
 from rune_master.engine import StepEngine
-from rune_master.links import LinkTable
 from runespace.protocol import Release, Stop, WorldReport
 
 ROBOTS = ("rb01", "rb02")
@@ -27,7 +27,7 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
     indoor = PRESETS["indoor"]
     model = WlanModel([indoor.radio] * 2, indoor.environment.__class__(alpha=5.6, sigma_db=0.0),
                       interference=False)
-    links = LinkTable(model, ROBOTS, {"rb01": ["rb02"], "rb02": ["rb01"]},
+    links = DeltaQTable(model, ROBOTS, {"rb01": ["rb02"], "rb02": ["rb01"]},
                       np.random.default_rng(1))
     applied: list[tuple[str, dict]] = []
 
@@ -38,9 +38,10 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
 
     events: list[dict] = []
     barrier = StepBarrier(["mm", *ROBOTS])
-    engine = StepEngine(barrier=barrier, clock=StepClock(0.25, mode), links=links,
+    engine = StepEngine(barrier=barrier, clock=StepClock(0.25, mode), deltaq=links,
                         shape=shape,
                         map_manager="mm", robots=ROBOTS, barrier_timeout_s=timeout_s,
+                        first_barrier_timeout_s=timeout_s,
                         time_limit_s=time_limit_s, publish=events.append)
     return engine, barrier, applied, events
 
@@ -155,7 +156,7 @@ def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
     model = WlanModel([indoor.radio] * 3, indoor.environment.__class__(alpha=5.6, sigma_db=0.0),
                       interference=False)
     nodes = ("a", "b", "c")
-    links = LinkTable(model, nodes, {"a": ["b", "c"], "b": ["a"], "c": ["a"]},
+    links = DeltaQTable(model, nodes, {"a": ["b", "c"], "b": ["a"], "c": ["a"]},
                       np.random.default_rng(0))
     links.update({"a": (0, 0), "b": (3, 0), "c": (0, 4)}, {})
     step = links.snapshot()

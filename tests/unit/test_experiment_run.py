@@ -20,7 +20,7 @@ from recording_shaper import RecordingShaper
 from channel.shaper import ShaperError
 from rune_master.api_models import ExperimentCreate
 from rune_master.barrier import StepBarrier
-from rune_master.run import ExperimentRun, RunSettings
+from rune_master.lifecycle import ExperimentRun, RunSettings
 from rune_master.testbed import read_experiment
 from runespace.protocol import Stop, WorldReport
 
@@ -249,10 +249,10 @@ def test_robots_that_failed_are_detached_before_the_shaper_gets_the_step(tmp_pat
     for robot in run.robots:
         run._attached.add(robot)
         shaper.attach(robot, runtime_netns(robot), "eth1",
-                      {p: f"10.0.0.{i + 2}" for i, p in enumerate(run.links.peers[robot])})
+                      {p: f"10.0.0.{i + 2}" for i, p in enumerate(run.deltaq.peers[robot])})
     run.barrier.fail("rb02", "missed barrier 4")
-    run.links.update({"rb01": (0, 0), "rb02": (0, 5), "rb03": (0, 10)}, {})
-    changed = run._shape_step(run.links.snapshot())
+    run.deltaq.update({"rb01": (0, 0), "rb02": (0, 5), "rb03": (0, 10)}, {})
+    changed = run._shape_step(run.deltaq.snapshot())
     assert set(shaper.layouts) == {"rb01", "rb03"} and run._attached == {"rb01", "rb03"}
     assert changed == 2  # rb01 → rb02 and rb03 → rb01 come into range; rb02 sends nothing
 

@@ -3,7 +3,7 @@
 RUNE kept every space in lock-step; here a space holds one WebSocket to the master's
 ``/v1/spaces/barrier`` endpoint for the whole run (a persistent channel is what makes a barrier
 round of a few milliseconds possible with 100+ spaces; a new HTTP request per step costs tens of
-milliseconds, see ENVIRONMENT.md). One JSON object per message, defined here once:
+milliseconds: docs/design.md, "The barrier"). One JSON object per message, defined here once:
 
     space  → master   Arrive(step=k, report=...)     "I have finished step k−1, here is my report"
     master → space    Release(step=k, t=t_k, ...)    "the world is at t_k; do step k"

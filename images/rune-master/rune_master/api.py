@@ -30,7 +30,7 @@ from rune_master.api_models import (
     SpaceStatus,
 )
 from rune_master.definitions import DefinitionError
-from rune_master.run import ExperimentRun, InvalidState
+from rune_master.lifecycle import ExperimentRun, InvalidState
 from rune_master.testbed import Testbed, UnknownExperiment
 
 bearer = HTTPBearer(auto_error=False)
@@ -132,14 +132,14 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
 def _links_routes(app: FastAPI, testbed: Testbed) -> None:
     @app.get("/v1/experiments/{exp_id}/links", response_model=list[Link])
     async def links(exp_id: str) -> list[Link]:
-        table = testbed.get(exp_id).links
+        table = testbed.get(exp_id).deltaq
         return [Link(src=s, dst=d, quality=LinkQuality.of(table.delta_q(s, d)),
                      overridden=(s, d) in table.overrides)
                 for s in table.nodes for d in table.peers[s]]
 
     @app.put("/v1/experiments/{exp_id}/links/{src}/{dst}", response_model=Link)
     async def override(exp_id: str, src: str, dst: str, body: LinkQuality) -> Link:
-        table = testbed.get(exp_id).links
+        table = testbed.get(exp_id).deltaq
         try:
             table.set_override(src, dst, body.delta_q())
         except KeyError as e:
@@ -148,7 +148,7 @@ def _links_routes(app: FastAPI, testbed: Testbed) -> None:
 
     @app.delete("/v1/experiments/{exp_id}/links/{src}/{dst}", status_code=204)
     async def clear(exp_id: str, src: str, dst: str) -> Response:
-        table = testbed.get(exp_id).links
+        table = testbed.get(exp_id).deltaq
         try:
             if not table.clear_override(src, dst):
                 raise HTTPException(404, f"no override on {src} → {dst}")

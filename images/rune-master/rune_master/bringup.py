@@ -14,9 +14,7 @@ from pathlib import Path
 
 import yaml
 
-from rune_master.definitions import Experiment
-from rune_master.labels import ROLE_KEY, experiment_labels
-from rune_master.runtime import (
+from rune_master.containers import (
     DEFAULT_LIMITS,
     Leftover,
     Limits,
@@ -25,6 +23,8 @@ from rune_master.runtime import (
     SpaceSpec,
     space_create_options,
 )
+from rune_master.definitions import Experiment
+from rune_master.labels import ROLE_KEY, experiment_labels
 from rune_master.subnets import SubnetInUse, pick_subnets
 from runespace.protocol import SpaceAddress
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import docker
 
-from rune_master.runtime import DockerRuntime, Progress, Removed
+from rune_master.containers import DockerRuntime, Progress, Removed
 
 
 def down(experiment: str | None = None, client: docker.DockerClient | None = None,

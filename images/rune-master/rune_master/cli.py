@@ -64,7 +64,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from rune_master.definitions.validate import run_validate
-    from rune_master.runner import run_scenario
+    from rune_master.run_command import run_scenario
 
     folder = Path(args.scenario.rstrip("/"))
     status = run_validate([str(folder)])

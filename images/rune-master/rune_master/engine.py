@@ -1,6 +1,6 @@
 """The step engine: RUNE's lock-step, one experiment at a time.
 
-One step k, in this order (DESIGN.md "Data path of one step"):
+One step k, in this order (docs/design.md, "One step"):
 
 1. gather barrier k: every live space has arrived; the Map Manager's report holds the
    ground-truth positions at t_k (a space that misses the timeout is failed, the run goes on);
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from channel.deltaq import DeltaQMatrix
 from rune_master.barrier import StepBarrier
 from rune_master.clock import StepClock
-from rune_master.links import LinkTable
+from rune_master.deltaq_table import DeltaQTable
 from runespace.protocol import Release, WorldReport
 
 ShapeStep = Callable[[DeltaQMatrix], int]  # apply this step's ΔQ; returns pairs changed
@@ -44,14 +44,14 @@ class EngineStatus:
 
 
 class StepEngine:
-    def __init__(self, *, barrier: StepBarrier, clock: StepClock, links: LinkTable,
+    def __init__(self, *, barrier: StepBarrier, clock: StepClock, deltaq: DeltaQTable,
                  shape: ShapeStep, map_manager: str, robots: Sequence[str],
-                 barrier_timeout_s: float, time_limit_s: float, publish: Publish,
-                 first_barrier_timeout_s: float = 60.0,
+                 barrier_timeout_s: float, first_barrier_timeout_s: float,
+                 time_limit_s: float, publish: Publish,
                  watch: tuple[str, str] | None = None) -> None:
         self.barrier = barrier
         self.clock = clock
-        self.links = links
+        self.deltaq = deltaq
         self.shape = shape
         self.map_manager = map_manager
         self.robots = tuple(robots)
@@ -104,21 +104,21 @@ class StepEngine:
             why = self._finished(k, world)
             if why:
                 return self._finish(why)
-            changed, links = await self._shape(world)
+            changed, matrix = await self._shape(world)
             shaped_at = time.perf_counter()
             await self._running.wait()
             if self._stop:
                 return self._finish(self._stop)
             overrun = await self.clock.wait_release(k, shaped_at - released_at)
             t = self.clock.emulated(k)
-            connected = links.connected_pairs() if links is not None else []
+            connected = matrix.connected_pairs() if matrix is not None else []
             special = {self.map_manager: Release(step=k, t=t, step_s=self.clock.step_s,
                                                  connected=connected)}
             self.barrier.release(k, t, self.clock.step_s, special)
             # where step k−1's wall time went: the spaces (release → last arrival), ΔQ + shaper
             took = {"spaces": _ms(gathered_at - released_at), "shape": _ms(shaped_at - gathered_at)}
             released_at = time.perf_counter()
-            self._record(k, t, changed, overrun, world, took, links)
+            self._record(k, t, changed, overrun, world, took, matrix)
             k += 1
 
     def _finished(self, k: int, world: WorldReport | None) -> str | None:
@@ -135,14 +135,14 @@ class StepEngine:
     async def _shape(self, world: WorldReport | None) -> tuple[int, DeltaQMatrix | None]:
         if world is None:
             return 0, None
-        self.links.update(world.positions, world.velocities)
-        links = self.links.snapshot()
+        self.deltaq.update(world.positions, world.velocities)
+        matrix = self.deltaq.snapshot()
         # netlink sends block: keep them off the loop that serves the barrier
-        return await asyncio.to_thread(self.shape, links), links
+        return await asyncio.to_thread(self.shape, matrix), matrix
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,
                 world: WorldReport | None, took: dict[str, float],
-                links: DeltaQMatrix | None) -> None:
+                matrix: DeltaQMatrix | None) -> None:
         s = self.status
         s.step, s.emulated_s, s.overruns, s.changed_pairs = k, t, self.clock.overruns, changed
         if world is not None:
@@ -150,13 +150,13 @@ class StepEngine:
         event = {"event": "step", "step": k, "t": t, "overrun": overrun,
                  "late": self.clock.late, "changed_pairs": changed, "arrived": len(s.arrived),
                  "live": len(self.barrier.live), "wall": time.time(), "ms": took}
-        if self.watch and links is not None:
-            event["link"] = self._watched(links)
+        if self.watch and matrix is not None:
+            event["link"] = self._watched(matrix)
         self.publish(event)
 
-    def _watched(self, links: DeltaQMatrix) -> dict:
+    def _watched(self, matrix: DeltaQMatrix) -> dict:
         """The watched pair's ΔQ as applied this step (overrides and CONDUITs included)."""
-        dq = links.delta_q(*self.watch)
+        dq = matrix.delta_q(*self.watch)
         return {"loss": round(dq.loss, 6), "delay_ms": round(dq.delay_ms, 4),
                 "jitter_ms": round(dq.jitter_ms, 4), "bandwidth_bps": round(dq.bandwidth_bps),
                 "linked": not dq.cut}

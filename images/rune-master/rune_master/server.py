@@ -15,7 +15,7 @@ import docker
 import uvicorn
 
 from rune_master.api import control_app
-from rune_master.runtime import DockerRuntime
+from rune_master.containers import DockerRuntime
 from rune_master.testbed import Testbed
 
 

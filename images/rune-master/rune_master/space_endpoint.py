@@ -34,7 +34,7 @@ from runespace.protocol import MAX_MESSAGE, Arrive
 from runespace.wsframes import FrameSplitter, text_frame
 
 if TYPE_CHECKING:
-    from rune_master.run import ExperimentRun
+    from rune_master.lifecycle import ExperimentRun
 
 log = logging.getLogger(__name__)
 

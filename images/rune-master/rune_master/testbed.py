@@ -1,6 +1,6 @@
 """The testbed: every experiment this master runs, and the one place the API calls into.
 
-The routers in :mod:`.api` translate HTTP into calls on :class:`Testbed` (STYLE item 10: a thin
+The routers in :mod:`.api` translate HTTP into calls on :class:`Testbed` (a thin
 API layer); the Docker runtime and the shaper factory are injected so tests can swap them.
 """
 
@@ -16,6 +16,7 @@ from pathlib import Path
 
 from channel.shaper import BACKENDS, Shaper
 from rune_master.api_models import ExperimentCreate
+from rune_master.containers import Runtime
 from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
 from rune_master.definitions import (
     Experiment,
@@ -25,8 +26,7 @@ from rune_master.definitions import (
     parse_scenario,
 )
 from rune_master.definitions.experiment import combine
-from rune_master.run import ExperimentRun, InvalidState, RunSettings
-from rune_master.runtime import Runtime
+from rune_master.lifecycle import ExperimentRun, InvalidState, RunSettings
 from rune_master.space_endpoint import SpaceEndpoint
 
 #: How long ``delete`` waits for a run to stop and tear down before cancelling it.

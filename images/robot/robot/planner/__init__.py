@@ -6,7 +6,7 @@ trajectories of higher-priority robots as moving obstacles. Trajectories (timed 
 common currency of robots and results) and the path metrics are :mod:`runespace`'s. Modules:
 
 * ``collision`` — exact closed-form checks for discs, ``trajectory_collides`` for replanning;
-* ``shapes`` — boxes and polygons (convex or concave) through python-fcl;
+* ``fcl_obstacles`` — boxes and polygons (convex or concave) through python-fcl;
 * ``roadmap`` / ``expansive`` — the milestones and the planner itself (``plan``);
 * ``evasion`` — where to wait when no path is found (aside, if a higher-priority robot comes);
 * ``problem`` — the JSON problem schema and ``rune plan``.
@@ -14,7 +14,7 @@ common currency of robots and results) and the path metrics are :mod:`runespace`
 
 from robot.planner.collision import CollisionWorld, Disc, MovingDisc, trajectory_collides
 from robot.planner.expansive import PlannerParams, PlanningProblem, PlanResult, plan, shortcut
-from robot.planner.shapes import BoxObstacle, PolygonObstacle
+from robot.planner.fcl_obstacles import BoxObstacle, PolygonObstacle
 
 __all__ = [
     "BoxObstacle",

@@ -14,7 +14,7 @@ waypoint before it and at its last waypoint after it, unless it ``leaves_on_arri
 obstacle's centre; touching exactly at the sum of radii is allowed only with ``margin = 0``.
 
 Other static shapes (boxes, convex or concave polygons) are delegated to python-fcl
-(``robot.planner.shapes``).
+(``robot.planner.fcl_obstacles``).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from robot.planner.shapes import StaticShape, StaticShapeSet
+from robot.planner.fcl_obstacles import StaticShape, StaticShapeSet
 from runespace.trajectory import Trajectory
 
 Array = NDArray[np.float64]

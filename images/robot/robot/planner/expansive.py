@@ -40,9 +40,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot.planner.collision import CollisionWorld, Disc, MovingDisc
+from robot.planner.fcl_obstacles import StaticShape
 from robot.planner.guide import Guide, guide_for
 from robot.planner.roadmap import Roadmap
-from robot.planner.shapes import StaticShape
 from robot.planner.smoothing import shortcut, tighten
 from runespace import scenario
 from runespace.trajectory import Trajectory

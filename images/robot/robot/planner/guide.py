@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot.planner.collision import Disc
-from robot.planner.shapes import StaticShape, StaticShapeSet
+from robot.planner.fcl_obstacles import StaticShape, StaticShapeSet
 from runespace.shapes import Circle, convex_gap, convex_parts
 
 Array = NDArray[np.float64]

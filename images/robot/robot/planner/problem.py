@@ -47,7 +47,7 @@ from pydantic import (
 
 from robot.planner.collision import Disc, MovingDisc
 from robot.planner.expansive import PlannerParams, PlanningProblem, PlanResult, plan
-from robot.planner.shapes import BoxObstacle, PolygonObstacle, StaticShape
+from robot.planner.fcl_obstacles import BoxObstacle, PolygonObstacle, StaticShape
 from runespace.shapes import polygon_problem
 from runespace.trajectory import Trajectory
 

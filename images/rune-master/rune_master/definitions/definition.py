@@ -1,6 +1,6 @@
 """The parsed experiment: frozen SPACEs and the directed CONDUITs between them.
 
-This is plain data (STYLE.md item 1): the testbed builds containers and networks from it, tests
+This is plain data: the testbed builds containers and networks from it, tests
 build it by hand. Conduits are stored expanded — every pattern and range of the file already
 replaced by the ordered pairs it stands for — so a consumer never needs to know the compact
 syntax. A conduit is directed, as in RUNE: ``(a, b)`` lets ``a`` send to ``b``.

@@ -6,7 +6,7 @@ to an image and a *kind*. The kind tells the master how to treat the space: exac
 ``map_manager`` per experiment, one ``robot`` per robot of the scenario, and ``space`` for any
 other program that only takes part in the step barrier and the conduits.
 
-The registry is an instance, not a module-level table (STYLE.md item 8): a test or a user builds
+The registry is an instance, not a module-level table: a test or a user builds
 their own from :func:`default_registry` and ``register()``s more patterns; a RUNE file can add its
 own with a ``BGNMODULELIST`` section. When several patterns match, the one registered last wins,
 so a user's pattern overrides the defaults. An unknown module is an error that lists the valid

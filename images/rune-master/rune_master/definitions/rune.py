@@ -1,6 +1,6 @@
 """RUNE definition files: parse, expand the compact forms, resolve modules → ExperimentDefinition.
 
-Parse raw, then resolve (STYLE.md item 2): :mod:`.rune_syntax` checks the shape of the text; this
+Parse raw, then resolve: :mod:`.rune_syntax` checks the shape of the text; this
 module gives the arguments their meaning and checks references:
 
 * ``SPACE(rb[001-100], local, robot.so.1)`` — a *range* ``[lo-hi]`` in a name stands for

@@ -1,12 +1,12 @@
 """Scenario files: YAML → pydantic raw model → resolved :class:`Scenario`, errors with lines.
 
-Loading goes in three steps (STYLE.md item 2):
+Loading goes in three steps (raw, checked, resolved), so each kind of error has one place:
 
 1. *compose*: the YAML node tree, which keeps a line and column for every value
    (:mod:`.yaml_nodes`); YAML syntax errors and duplicate keys are reported here;
 2. *validate*: :class:`~.scenario_schema.ScenarioModel` checks types and ranges; each pydantic
    error's path (``robots[2].radius``) is mapped back to its node's line;
-3. *resolve*: presets filled in (Table 6.1 plus the radio settings of QOMET_MODEL.md §8),
+3. *resolve*: presets filled in (Table 6.1 plus the radio settings of docs/qomet-model.md §8),
    robot defaults applied, random placement expanded from its seed, ids and priorities checked
    for uniqueness, sources and destinations checked against the fixed obstacles.
 

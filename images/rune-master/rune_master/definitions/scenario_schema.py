@@ -1,6 +1,6 @@
 """The scenario file's schema: pydantic v2 models that mirror the YAML one to one.
 
-These models are the *raw* stage (STYLE.md item 2): they check types, ranges and the
+These models are the *raw* stage: they check types, ranges and the
 relations inside one section, and fill the defaults the thesis gives (Table 6.3: radius 1.0 m,
 0.5 m/s, visual sensor 10 m, step 250 ms). :mod:`.scenario` resolves them into the frozen domain
 objects the testbed uses (presets filled in, random placement expanded, ids cross-checked).
@@ -35,7 +35,7 @@ NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
 Id = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,62}$")]
 
-#: Receiver adapters of QOMET and the 802.11 standards each supports (QOMET_MODEL.md §2).
+#: Receiver adapters of QOMET and the 802.11 standards each supports (docs/qomet-model.md §2).
 ADAPTER_STANDARDS: dict[str, tuple[str, ...]] = {
     "orinoco": ("b",),
     "dei80211mr": ("b",),

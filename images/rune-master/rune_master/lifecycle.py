@@ -1,7 +1,7 @@
 """One experiment's life: created → starting → running ⇄ paused → stopping → stopped | failed.
 
 :class:`ExperimentRun` ties the parts together and owns no idea of its own: bring-up
-(:mod:`.bringup`), the barrier (:mod:`.barrier`), links and ΔQ (:mod:`.links`), the shaper
+(:mod:`.bringup`), the barrier (:mod:`.barrier`), the ΔQ table (:mod:`.deltaq_table`), the shaper
 (:mod:`channel.shaper`) and the step loop (:mod:`.engine`). The space endpoint it serves is bound
 to the experiment's management network only, and every space authenticates with its own token.
 
@@ -37,12 +37,12 @@ from rune_master import conduits
 from rune_master.barrier import StepBarrier
 from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
 from rune_master.clock import StepClock
+from rune_master.containers import Leftover, Runtime, container_name
 from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
 from rune_master.definitions import Experiment
+from rune_master.deltaq_table import DeltaQTable, wlan_model
 from rune_master.engine import StepEngine
-from rune_master.links import LinkTable, wlan_model
 from rune_master.memory import MemoryWatch
-from rune_master.runtime import Leftover, Runtime, container_name
 from runespace.protocol import SpaceAddress, SpaceConfig
 
 SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
@@ -102,7 +102,7 @@ class ExperimentRun:
         scenario = experiment.scenario
         self.robots = [s.name for s in experiment.definition.robots]
         conduits = {r: experiment.definition.peers(r) for r in self.robots}
-        self.links = LinkTable(wlan_model(scenario, self.robots), self.robots, conduits,
+        self.deltaq = DeltaQTable(wlan_model(scenario, self.robots), self.robots, conduits,
                                np.random.default_rng(scenario.seed))
         self.clock = StepClock(scenario.step_ms / 1000.0, settings.mode)
         self.shaper: Shaper | None = None
@@ -115,9 +115,11 @@ class ExperimentRun:
         self.ended: float | None = None
         self.teardown_s: float | None = None
         self.results_error: str | None = None
+        self.finish_errors: list[str] = []  # what went wrong while finishing (logs, teardown)
         self._memory: MemoryWatch | None = None
         self._server: asyncio.AbstractServer | None = None
         self._stop_request: str | None = None  # a stop asked for during bring-up
+        self._outcome: tuple[str, str] | None = None  # how it ended, once it has
 
     # -- what a space asks ------------------------------------------------------------------
     def space_of_token(self, token: str) -> str | None:
@@ -179,7 +181,7 @@ class ExperimentRun:
         self._check_stop()
         self.ready.set()
         self.engine = StepEngine(
-            barrier=self.barrier, clock=self.clock, links=self.links,
+            barrier=self.barrier, clock=self.clock, deltaq=self.deltaq,
             shape=self._shape_step,
             map_manager=self.experiment.map_manager.name, robots=self.robots,
             barrier_timeout_s=self.settings.barrier_timeout_s,
@@ -212,14 +214,18 @@ class ExperimentRun:
             try:
                 await asyncio.to_thread(step)
             except Exception as e:
-                self.leftovers.append(Leftover(what, self.id, f"{type(e).__name__}: {e}"))
-                self.log.publish({"event": "error", "why": f"{what}: {type(e).__name__}: {e}",
+                problem = f"{what}: {type(e).__name__}: {e}"
+                self.finish_errors.append(problem)
+                if what == "teardown":  # whatever it had not removed yet is still there
+                    self.leftovers.append(Leftover("experiment", self.id, problem))
+                self.log.publish({"event": "error", "why": problem,
                                   "traceback": traceback.format_exc()})
         self.ended = time.time()
-        self._set(outcome, why)
+        self._outcome = (outcome, why)  # what run.json records; the state follows once written
         await asyncio.to_thread(self._write_run_files)
         if self.settings.write_summary:
             await asyncio.to_thread(self._write_summary)
+        self._set(outcome, why)  # "stopped" or "failed": torn down, and everything on disk
 
     def pause(self) -> None:
         self._require("running")
@@ -291,7 +297,7 @@ class ExperimentRun:
         self.shaper = self.shaper_factory(self.shaper_backend)
         self.log.publish({"event": "shaper", "backend": self.shaper_backend})
         for i, robot in enumerate(self.robots):
-            peers = {p: self.directory[p].experiment_ip for p in self.links.peers[robot]}
+            peers = {p: self.directory[p].experiment_ip for p in self.deltaq.peers[robot]}
             netns = self.runtime.netns(container_name(self.id, robot))
             ifname = netns.interface_with(self.directory[robot].experiment_ip)
             self.shaper.attach(robot, netns, ifname, peers)
@@ -326,11 +332,12 @@ class ExperimentRun:
     def metadata(self) -> dict:
         """``run.json``: what ran, how it ended, and what teardown left."""
         scenario = self.experiment.scenario
+        state, why = self._outcome or (self.state, self.why)
         meta = {
             "experiment": self.id, "scenario": scenario.name, "scenario_file": scenario.file,
             "definition_file": self.experiment.definition.file, "mode": self.settings.mode,
             "algorithm": scenario.planner.algorithm, "seed": scenario.seed,
-            "shaper_backend": self.shaper_backend, "state": self.state, "why": self.why,
+            "shaper_backend": self.shaper_backend, "state": state, "why": why,
             "versions": {"rune-testbed": self.settings.image_tag,
                          "python": platform.python_version(), "kernel": platform.release()},
             "started": _iso(self.started), "ended": _iso(self.ended),
@@ -343,6 +350,8 @@ class ExperimentRun:
             meta["memory"] = self._memory.stop()
         if self.results_error:
             meta["results_error"] = self.results_error
+        if self.finish_errors:
+            meta["finish_errors"] = list(self.finish_errors)
         return meta
 
     def _write_run_files(self) -> None:
@@ -371,10 +380,7 @@ class ExperimentRun:
             data = self.runtime.archive(container_name(self.id, space), SPACE_LOG_DIR)
             if data:  # the archive holds "rune/…": keep what is inside it
                 with tarfile.open(fileobj=io.BytesIO(data)) as tar:
-                    members = [m for m in tar.getmembers() if "/" in m.name]
-                    for m in members:
-                        m.name = m.name.split("/", 1)[1]
-                    tar.extractall(folder / space, members=members, filter="data")
+                    tar.extractall(folder / space, members=_log_files(tar))
             self._progress("logs", i + 1, len(names))
         self.write_master_log()
         return folder
@@ -396,6 +402,23 @@ class ExperimentRun:
         with tarfile.open(fileobj=buf, mode="w:gz") as tar:
             tar.add(self.logs_path, arcname=self.id)
         return buf.getvalue()
+
+
+def _log_files(tar: tarfile.TarFile) -> list[tarfile.TarInfo]:
+    """The plain files and folders under the archive's top folder, renamed to lie below it.
+
+    A space's archive is untrusted: nothing but regular files and directories, and no name
+    that climbs out (what ``filter="data"`` does, which the images' Python 3.11.2 lacks).
+    """
+    out = []
+    for m in tar.getmembers():
+        name = m.name.split("/", 1)[1] if "/" in m.name else ""
+        if not name or name.startswith("/") or ".." in name.split("/"):
+            continue
+        if m.isfile() or m.isdir():
+            m.name, m.mode = name, m.mode & 0o755
+            out.append(m)
+    return out
 
 
 def _iso(t: float | None) -> str | None:

@@ -1,4 +1,4 @@
-"""The links of one experiment: ΔQ of every ordered robot pair, step by step.
+"""The ΔQ table of one experiment: ΔQ of every ordered robot pair, step by step.
 
 It owns the QOMET model instance (with its per-pair rate state), the user's overrides
 (``PUT /links/{src}/{dst}``, until ``DELETE``), and the CONDUIT rule on the experiment network: a
@@ -32,7 +32,7 @@ def wlan_model(scenario: Scenario, nodes: Sequence[str]) -> WlanModel:
                      interference=env.interference)
 
 
-class LinkTable:
+class DeltaQTable:
     def __init__(self, model: WlanModel, nodes: Sequence[str],
                  conduits: Mapping[str, Sequence[str]], rng: np.random.Generator) -> None:
         self.model = model

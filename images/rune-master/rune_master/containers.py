@@ -4,7 +4,7 @@ containerlab and Kathará put their engine behind an interface and watched it gr
 that every fake then had to implement; this one stays at what bring-up and teardown need:
 make a network, run a space, find its network namespace (:class:`channel.netns.Netns`, the one
 way into a namespace), exec in it, list and remove by label.
-The Docker client is injected (STYLE: no ``docker.from_env()`` inside constructors).
+The Docker client is injected (no ``docker.from_env()`` inside constructors), so tests choose.
 
 What a space container may do is decided here, once, by :func:`space_create_options`: no
 ``--privileged``, every capability dropped, ``no-new-privileges``, no Docker socket, bounded CPU,

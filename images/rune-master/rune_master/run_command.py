@@ -26,9 +26,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from rune_master.api import control_app
 from rune_master.api_models import ExperimentCreate
+from rune_master.containers import DockerRuntime
 from rune_master.defaults import CONTROL_PORT
-from rune_master.run import ExperimentRun
-from rune_master.runtime import DockerRuntime
+from rune_master.lifecycle import ExperimentRun
 from rune_master.server import bind_control_port, control_token, image_tag
 from rune_master.testbed import Testbed
 
