@@ -124,7 +124,7 @@ class LocalNetns:
             probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
                 for _, name in socket.if_nameindex():
-                    if _ipv4_of(probe, name) == ip:
+                    if interface_ipv4(probe, name) == ip:
                         return name
             finally:
                 probe.close()
@@ -137,8 +137,9 @@ class LocalNetns:
             return False
 
 
-def _ipv4_of(sock: socket.socket, ifname: str) -> str | None:
-    """An interface's (first) IPv4 address, by ioctl: no netlink dump, no fork."""
+def interface_ipv4(sock: socket.socket, ifname: str) -> str | None:
+    """An interface's (first) IPv4 address in the caller's namespace, by ioctl on ``sock`` (any
+    AF_INET socket): no netlink dump, no fork."""
     try:
         raw = fcntl.ioctl(sock.fileno(), SIOCGIFADDR, struct.pack("256s", ifname.encode()[:15]))
     except OSError:  # no IPv4 address (lo has one; a fresh veth may not)

@@ -19,6 +19,7 @@ from ipaddress import IPv4Network
 from channel.netns import NetnsError
 from channel.shaper.netlink import NLM_F_ACK, Request
 from rune_master.containers import Leftover, Progress, Removed, SpaceSpec
+from rune_master.placement import Node
 
 
 class FakeRtnl:
@@ -122,6 +123,9 @@ class FakeRuntime:
         self.calls.append((call, name))
         if self.fail_on(call, name):
             raise RuntimeError(f"injected: {call} {name} refused")
+
+    def nodes(self) -> tuple[list[Node], str, bool]:
+        return [Node("fake")], "fake", False
 
     def used_subnets(self) -> list[IPv4Network]:
         return [n for _, _, n in self.networks.values()]

@@ -18,7 +18,7 @@ from rune_master.definitions import (
     parse_scenario,
     scenario_json_schema,
 )
-from rune_master.definitions.placement import PlacementError, place_random
+from rune_master.definitions.random_layout import PlacementError, place_random
 from rune_master.definitions.scenario_schema import RandomModel
 
 MINIMAL = """\

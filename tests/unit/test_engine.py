@@ -31,7 +31,7 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
                       np.random.default_rng(1))
     applied: list[tuple[str, dict]] = []
 
-    def shape(step: DeltaQMatrix) -> int:  # what the shaper would be handed, per robot
+    async def shape(step: DeltaQMatrix) -> int:  # what the shaper would be handed, per robot
         rows = {r: {d: step.delta_q(r, d) for d in links.peers[r]} for r in step.nodes}
         applied.extend(rows.items())
         return sum(len(row) for row in rows.values())

@@ -243,21 +243,26 @@ def test_a_network_the_engine_will_not_remove_is_said_and_kept_apart(tmp_path):
 
 
 def test_robots_that_failed_are_detached_before_the_shaper_gets_the_step(tmp_path):
+    from rune_master.nodework import NodeWork, SpaceOnNode
+
     run = make_run(tmp_path, FakeRuntime())
     shaper = RecordingShaper()
-    run.shaper = shaper
-    for robot in run.robots:
-        run._attached.add(robot)
-        shaper.attach(robot, runtime_netns(robot), "eth1",
-                      {p: f"10.0.0.{i + 2}" for i, p in enumerate(run.deltaq.peers[robot])})
+    run.node_work = NodeWork(shaper, "10.0.0.1")
+    run.node_work.prepare([
+        SpaceOnNode(robot, runtime_netns(robot), f"10.0.1.{i}", f"10.0.0.{i + 2}", (),
+                    {p: f"10.0.0.{j + 2}" for j, p in enumerate(run.robots)
+                     if p in run.deltaq.peers[robot]})
+        for i, robot in enumerate(run.robots)])
     run.barrier.fail("rb02", "missed barrier 4")
     run.deltaq.update({"rb01": (0, 0), "rb02": (0, 5), "rb03": (0, 10)}, {})
-    changed = run._shape_step(run.deltaq.snapshot())
-    assert set(shaper.layouts) == {"rb01", "rb03"} and run._attached == {"rb01", "rb03"}
+    changed = asyncio.run(run._shape_step(run.deltaq.snapshot()))
+    assert set(shaper.layouts) == {"rb01", "rb03"} and run.node_work.attached == {"rb01", "rb03"}
     assert changed == 2  # rb01 → rb02 and rb03 → rb01 come into range; rb02 sends nothing
 
 
 def runtime_netns(robot: str):
     from fakes import FakeNetns
 
-    return FakeNetns(f"/proc/fake/{robot}/ns/net")
+    i = int(robot[2:])
+    return FakeNetns(f"/proc/fake/{robot}/ns/net",
+                     {f"10.0.1.{i - 1}": "eth0", f"10.0.0.{i + 1}": "eth1"})

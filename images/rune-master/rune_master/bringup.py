@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from ipaddress import IPv4Network
 from pathlib import Path
 
 import yaml
@@ -44,10 +45,12 @@ def network_names(experiment_id: str) -> Networks:
 
 
 def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
-                master_url: str, tokens: Mapping[str, str],
+                master_url: str | Callable[[str], str], tokens: Mapping[str, str],
                 limits: Mapping[str, Limits] | None = None) -> list[SpaceSpec]:
     """One container spec per SPACE: robots join both networks, others management only.
-    ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds."""
+    ``master_url`` is where the spaces reach the barrier (one for all, or per space: its
+    node's agent); ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds."""
+    url_of = master_url if callable(master_url) else (lambda space: master_url)
     by_kind = {**DEFAULT_LIMITS, **(limits or {})}
     specs = []
     for space in exp.definition.spaces:
@@ -55,7 +58,7 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
         if space.kind == "robot":
             networks.append(nets.experiment)
         image = space.image if ":" in space.image else f"{space.image}:{tag}"
-        env = {"RUNE_MASTER_URL": master_url, "RUNE_SPACE": space.name,
+        env = {"RUNE_MASTER_URL": url_of(space.name), "RUNE_SPACE": space.name,
                "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
@@ -84,8 +87,10 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
     return {"version": "2.4", "services": services, "networks": networks}
 
 
-def write_compose(doc: dict, folder: Path, experiment_id: str) -> Path:
-    path = folder / experiment_id / "docker-compose.yml"
+def write_compose(doc: dict, folder: Path, experiment_id: str,
+                  file: str = "docker-compose.yml") -> Path:
+    """The compose (or, across nodes, stack) file of an experiment, for a user to read."""
+    path = folder / experiment_id / file
     path.parent.mkdir(parents=True, exist_ok=True)
     header = ("# Written by the rune master for experiment " + experiment_id + ".\n"
               "# The same containers it started; tokens are per run and not written here.\n")
@@ -102,8 +107,11 @@ class BringUp:
     made: list[str] = field(default_factory=list)
     spaces_made: list[str] = field(default_factory=list)
 
-    def networks(self, nets: Networks) -> None:
-        """Both networks, each on a block of its own (:mod:`rune_master.subnets`)."""
+    def networks(self, nets: Networks,
+                 create: Callable[[str, str, str, IPv4Network], str] | None = None) -> None:
+        """Both networks, each on a block of its own (:mod:`rune_master.subnets`); ``create``
+        (experiment, name, role, subnet) makes one, by default the runtime's bridge."""
+        make = create or self.runtime.create_network
         roles = ((nets.management, "management"), (nets.experiment, "experiment"))
         for attempt in range(SUBNET_TRIES):
             used = self.runtime.used_subnets()
@@ -112,7 +120,7 @@ class BringUp:
                 for (name, role), block in zip(roles, blocks, strict=True):
                     if f"network {name}" in self.made:
                         continue
-                    self.runtime.create_network(self.experiment_id, name, role, block)
+                    make(self.experiment_id, name, role, block)
                     self.made.append(f"network {name}")
                 return
             except SubnetInUse:

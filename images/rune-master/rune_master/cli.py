@@ -95,6 +95,12 @@ def _api(args: argparse.Namespace, method: str, path: str):
     return response
 
 
+def _agent(args: argparse.Namespace) -> int:
+    from rune_master.agent import main
+
+    return main()
+
+
 def _status(args: argparse.Namespace) -> int:
     import json
 
@@ -152,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=CONTROL_PORT,
                    help="control API port while it runs")
     p.set_defaults(func=_run)
+
+    p = sub.add_parser("agent", help="one node's agent of an experiment across a swarm (the "
+                                     "master deploys it; configured by its environment)")
+    p.set_defaults(func=_agent)
 
     p = sub.add_parser("status", help="state of the experiments of a running master")
     p.add_argument("id", nargs="?", help="one experiment (default: all)")

@@ -2,10 +2,12 @@
 
 On the experiment network the shaper already passes nothing to a non-peer (its peers are the
 conduit's). The management network is unshaped, so each space's netns gets one nft table that,
-on the management interface's egress, accepts: the master (barrier, config), replies of
-connections the other side opened, and the spaces a CONDUIT(this, other) names; and drops the
-rest. The master writes it from outside the netns at bring-up (the space holds no capability);
-it goes when the container goes.
+on egress, accepts: loopback; the experiment interface (the shaper's own table decides there);
+the barrier endpoint (the master, or on another host its node's agent); replies of connections
+the other side opened; and, on the management interface, the spaces a CONDUIT(this, other)
+names. Everything else is dropped, whatever interface it would leave by (an overlay network
+gives a container one more, towards its node). The table is written from outside the netns at
+bring-up (the space holds no capability); it goes when the container goes.
 """
 
 from __future__ import annotations
@@ -18,12 +20,13 @@ from channel.netns import Netns, NetnsError
 NFT_TABLE = "rune_conduits"
 
 
-def management_ruleset(space: str, ifname: str, master_ip: str,
-                       allowed: Iterable[str]) -> str:
-    """``nft -f -`` input: egress on ``ifname`` only to the master and the conduit peers."""
+def management_ruleset(space: str, ifname: str, master_ip: str, allowed: Iterable[str],
+                       experiment_ifname: str | None = None) -> str:
+    """``nft -f -`` input: egress only to the barrier endpoint and the conduit peers."""
     ips = sorted(set(allowed))
     tag = json.dumps(f"rune-conduits space={space}")
     elements = [f"    elements = {{ {', '.join(ips)} }}"] if ips else []
+    experiment = [f'    oifname "{experiment_ifname}" accept'] if experiment_ifname else []
     return "\n".join([
         f"table inet {NFT_TABLE} {{",
         f"  comment {tag}",
@@ -33,10 +36,11 @@ def management_ruleset(space: str, ifname: str, master_ip: str,
         "  }",
         "  chain egress {",
         "    type filter hook output priority 0; policy accept;",
-        f'    oifname != "{ifname}" accept',
+        '    oifname "lo" accept',
+        *experiment,
         f"    ip daddr {master_ip} accept",
         "    ct state established,related accept",
-        "    ip daddr @conduit_peers accept",
+        f'    oifname "{ifname}" ip daddr @conduit_peers accept',
         f"    drop comment {tag}",
         "  }",
         "}",

@@ -30,6 +30,7 @@ from docker.models.networks import Network
 
 from channel.netns import LocalNetns, Netns
 from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
+from rune_master.placement import Node
 from rune_master.subnets import SubnetInUse, gateway_of, host_routes
 
 
@@ -128,11 +129,14 @@ class Removed:
     containers: list[str] = field(default_factory=list)
     networks: list[str] = field(default_factory=list)
     volumes: list[str] = field(default_factory=list)
+    services: list[str] = field(default_factory=list)
     left: list[Leftover] = field(default_factory=list)
 
     def summary(self) -> str:
         text = (f"removed {len(self.containers)} containers, {len(self.networks)} networks, "
                 f"{len(self.volumes)} volumes")
+        if self.services:
+            text += f", {len(self.services)} swarm services"
         return text + "".join(f"\n{x.text()}" for x in self.left)
 
 
@@ -142,6 +146,7 @@ Progress = Callable[[str, int, int], None]  # (what, done, total)
 class Runtime(Protocol):
     """What the testbed asks of a container engine."""
 
+    def nodes(self) -> tuple[list[Node], str, bool]: ...
     def used_subnets(self) -> list[IPv4Network]: ...
     def create_network(self, experiment: str, name: str, role: str,
                        subnet: IPv4Network) -> str: ...
@@ -162,6 +167,7 @@ TEARDOWN_CONCURRENCY = 8
 STOP_TIMEOUT_S = 2
 #: Tries to remove a network, with the pause after each failed one.
 NETWORK_RETRY_S = (0.2, 0.5, 1.0, 2.0)
+OVERLAY_RETRY_S = (0.5, 1.0, 2.0, 2.0, 5.0, 5.0, 10.0, 10.0, 15.0)
 
 
 class DockerRuntime:
@@ -169,6 +175,12 @@ class DockerRuntime:
 
     def __init__(self, client: docker.DockerClient) -> None:
         self.client = client
+
+    def nodes(self) -> tuple[list[Node], str, bool]:
+        """The engine's nodes, the master's own, and whether the engine is a swarm manager."""
+        from rune_master.swarm import engine_nodes
+
+        return engine_nodes(self.client)
 
     def used_subnets(self) -> list[IPv4Network]:
         """Every subnet the engine's networks hold, and the host's routes."""
@@ -245,9 +257,10 @@ class DockerRuntime:
         """
         filters = selector(experiment)
         done = Removed()
+        report = progress or (lambda what, i, n: None)
+        self._remove_services(filters, done, report)
         containers = self.client.containers.list(all=True, filters=filters)
         networks = self.client.networks.list(filters=filters)
-        report = progress or (lambda what, i, n: None)
         self._each(containers, self._stop, done, "container", "stopping", report)
         for net in networks:
             self._disconnect_all(net, containers)
@@ -264,6 +277,22 @@ class DockerRuntime:
             _ignore_gone(lambda v=v: v.remove(force=True))
             done.volumes.append(str(v.name))
         return done
+
+    def _remove_services(self, filters: dict, done: Removed, progress: Progress) -> None:
+        """On a swarm manager: the experiment's services first (their tasks go on every node;
+        the overlays are free once they have)."""
+        try:
+            services = self.client.services.list(filters=filters)
+        except docker.errors.APIError:  # not a swarm manager: there are none
+            return
+        for i, service in enumerate(services, start=1):
+            try:
+                _ignore_gone(service.remove)
+                done.services.append(str(service.name))
+            except docker.errors.APIError as e:
+                done.left.append(Leftover("service", str(service.name),
+                                          str(e.explanation or e)))
+            progress("removing services", i, len(services))
 
     @staticmethod
     def _each(containers: Sequence[Container], action: Callable[[Container], None],
@@ -321,7 +350,9 @@ class DockerRuntime:
         drifted endpoint count that only a daemon restart fixes.
         """
         error: docker.errors.APIError | None = None
-        for pause in NETWORK_RETRY_S:
+        # an overlay is held until the tasks of the removed services have stopped on every node
+        overlay = net.attrs.get("Driver") == "overlay"
+        for pause in OVERLAY_RETRY_S if overlay else NETWORK_RETRY_S:
             try:
                 _ignore_gone(net.remove)
                 return None
@@ -343,7 +374,7 @@ class DockerRuntime:
         if attached:
             return Leftover("network", str(net.name), f"still attached: {', '.join(attached)}")
         return Leftover("network", str(net.name), str(error.explanation or error),
-                        engine_miscount=True)
+                        engine_miscount=not overlay)
 
 
 def _ignore_gone(action: Any) -> None:

@@ -9,8 +9,11 @@ from pathlib import Path
 
 #: The control API's port on 127.0.0.1 (``rune serve``, and ``rune run`` while it runs).
 CONTROL_PORT = 8470
-#: The space endpoint's port, on each experiment's own management gateway address.
+#: The space endpoint's port, on each experiment's own management gateway address (one host),
+#: or on each node's address, where its agent relays the barrier (several).
 SPACE_PORT = 8471
+#: Where the agents of an experiment that spans nodes connect to the master.
+AGENT_PORT = 8472
 #: Where each run's results folder is made (``<dir>/<scenario>-<UTC time>/``).
 RESULTS_DIR = Path("results")
 #: Where the compose file of each experiment is written (``<dir>/<id>/docker-compose.yml``).

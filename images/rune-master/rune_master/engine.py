@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 
 from channel.deltaq import DeltaQMatrix
@@ -28,7 +28,7 @@ from rune_master.clock import StepClock
 from rune_master.deltaq_table import DeltaQTable
 from runespace.protocol import Release, WorldReport
 
-ShapeStep = Callable[[DeltaQMatrix], int]  # apply this step's ΔQ; returns pairs changed
+ShapeStep = Callable[[DeltaQMatrix], Awaitable[int]]  # apply this step's ΔQ: pairs changed
 Publish = Callable[[dict], None]
 
 
@@ -137,8 +137,7 @@ class StepEngine:
             return 0, None
         self.deltaq.update(world.positions, world.velocities)
         matrix = self.deltaq.snapshot()
-        # netlink sends block: keep them off the loop that serves the barrier
-        return await asyncio.to_thread(self.shape, matrix), matrix
+        return await self.shape(matrix), matrix
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,
                 world: WorldReport | None, took: dict[str, float],

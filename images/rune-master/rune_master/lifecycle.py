@@ -16,9 +16,9 @@ master's log, and an ``error`` event is published.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import io
 import json
+import os
 import platform
 import secrets
 import tarfile
@@ -28,12 +28,12 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from channel.deltaq import DeltaQMatrix
-from channel.shaper import Shaper, ShaperError
-from rune_master import conduits
+from channel.shaper import Shaper
 from rune_master.barrier import StepBarrier
 from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
 from rune_master.clock import StepClock
@@ -43,11 +43,16 @@ from rune_master.definitions import Experiment
 from rune_master.deltaq_table import DeltaQTable, wlan_model
 from rune_master.engine import StepEngine
 from rune_master.memory import MemoryWatch
+from rune_master.nodework import NodeWork, SpaceOnNode
+from rune_master.placement import Placement, place
 from runespace.protocol import SpaceAddress, SpaceConfig
 
 SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
 STATES = ("created", "starting", "running", "paused", "stopping", "stopped", "failed")
 
+
+if TYPE_CHECKING:
+    from rune_master.cluster import Cluster
 
 #: Serve the space endpoint on (address, port); returns the listening server once it is bound.
 ServeSpaces = Callable[[str, int], Awaitable[asyncio.AbstractServer]]
@@ -67,6 +72,9 @@ class RunSettings:
     shaper_backend: str = "auto"
     compose_dir: Path = COMPOSE_DIR
     write_summary: bool = True  # summary.json and the plots, once the run is over
+    #: each node's engine socket, for its agent (a swarm template: ``{{.Node.Hostname}}``)
+    node_socket: str = field(default_factory=lambda: os.environ.get(
+        "RUNE_NODE_SOCKET", "/var/run/docker.sock"))
 
 
 @dataclass
@@ -85,8 +93,10 @@ class EventLog:
 
 class ExperimentRun:
     def __init__(self, experiment_id: str, experiment: Experiment, runtime: Runtime,
-                 shaper_factory: Callable[[str], Shaper], settings: RunSettings) -> None:
+                 shaper_factory: Callable[[str], Shaper], settings: RunSettings,
+                 placement: Placement | None = None) -> None:
         self.id = experiment_id
+        self.placement = placement  # each space's node (all local unless it spans a swarm)
         self.experiment = experiment
         self.runtime = runtime
         self.shaper_factory = shaper_factory
@@ -107,9 +117,10 @@ class ExperimentRun:
         self.clock = StepClock(scenario.step_ms / 1000.0, settings.mode)
         self.shaper: Shaper | None = None
         self.shaper_backend: str | None = None
+        self.node_work: NodeWork | None = None  # the namespaces' work, here on one host
+        self.cluster: Cluster | None = None  # the agents, when the experiment spans nodes
         self.engine: StepEngine | None = None
         self._bringup = BringUp(runtime, experiment_id)
-        self._attached: set[str] = set()
         self.compose_file: Path | None = None
         self.started: float | None = None
         self.ended: float | None = None
@@ -164,6 +175,26 @@ class ExperimentRun:
             raise asyncio.CancelledError
 
     async def _bring_up(self, serve_spaces: ServeSpaces) -> None:
+        if self.placement is None:
+            nodes, local, _ = await asyncio.to_thread(self.runtime.nodes)
+            self.placement = place(self.experiment.definition, nodes, local)
+        if self.placement.spans_nodes:
+            await self._bring_up_across_nodes()
+        else:
+            await self._bring_up_here(serve_spaces)
+        self._check_stop()
+        self.ready.set()
+        self.engine = StepEngine(
+            barrier=self.barrier, clock=self.clock, deltaq=self.deltaq,
+            shape=self._shape_step,
+            map_manager=self.experiment.map_manager.name, robots=self.robots,
+            barrier_timeout_s=self.settings.barrier_timeout_s,
+            first_barrier_timeout_s=self.settings.first_barrier_timeout_s
+            + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
+            time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish)
+
+    async def _bring_up_here(self, serve_spaces: ServeSpaces) -> None:
+        """One engine: bridge networks, a container per space, their namespaces from here."""
         nets = network_names(self.id)
         await asyncio.to_thread(self._bringup.networks, nets)
         gateway = await asyncio.to_thread(self.runtime.gateway, nets.management)
@@ -176,18 +207,58 @@ class ExperimentRun:
         self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress,
                                                  self._check_stop)
         self._check_stop()
-        await asyncio.to_thread(self._enforce_conduits, gateway)
-        await asyncio.to_thread(self._attach_shaper, nets)
+        await asyncio.to_thread(self._prepare_namespaces, gateway)
+
+    async def _bring_up_across_nodes(self) -> None:
+        """A swarm: agents, images, overlays, a service per space, its node's agent prepares
+        its namespaces (:mod:`rune_master.cluster`)."""
+        assert self.placement is not None
+        from rune_master.cluster import Cluster
+        from rune_master.swarm import Swarm, stack_document
+
+        nodes, _, _ = await asyncio.to_thread(self.runtime.nodes)
+        swarm = Swarm(self.runtime.client)  # type: ignore[attr-defined]
+        self.cluster = Cluster(swarm, self.id, self.placement, nodes, self.robots,
+                               self.barrier, self.log.publish)
+        self.log.publish({"event": "placement", "nodes": {
+            n: self.placement.spaces_on(n) for n in self.placement.nodes}})
+        tag = self.settings.image_tag
+        await self.cluster.start_agents(f"rune-master:{tag}", self.settings.node_socket)
         self._check_stop()
-        self.ready.set()
-        self.engine = StepEngine(
-            barrier=self.barrier, clock=self.clock, deltaq=self.deltaq,
-            shape=self._shape_step,
-            map_manager=self.experiment.map_manager.name, robots=self.robots,
-            barrier_timeout_s=self.settings.barrier_timeout_s,
-            first_barrier_timeout_s=self.settings.first_barrier_timeout_s
-            + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
-            time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish)
+        nets = network_names(self.id)
+        specs = plan_spaces(self.experiment, self.id, tag, nets, self.cluster.space_url,
+                            self.tokens)
+        images = await asyncio.to_thread(
+            lambda: {i: swarm.client.images.get(i).id for i in {s.image for s in specs}})
+        await self.cluster.welcome(images, self._progress)
+        mtu = self.cluster.mtu
+        overlays: dict[str, tuple[str, object, bool]] = {}
+
+        def overlay(experiment: str, name: str, role: str, subnet) -> str:
+            overlays[name] = (role, subnet, role == "experiment")
+            return swarm.create_overlay(experiment, name, role, subnet, mtu,
+                                        internal=role == "experiment")
+
+        await asyncio.to_thread(self._bringup.networks, nets, overlay)
+        self.compose_file = await asyncio.to_thread(
+            self._write_compose, stack_document(specs, self.placement.of, overlays, mtu,
+                                                f"rune-master:{tag}",
+                                                self.settings.node_socket, self.id),
+            "stack.yml")
+        self._check_stop()
+        self._bringup.spaces_made += [s.space for s in specs]
+        self.directory = await self.cluster.run_spaces(specs, self._progress)
+        self._check_stop()
+        spaces = {}
+        for space in self.directory:
+            on = self._on_node(space, netns=None)
+            spaces[space] = {"name": space, "management_ip": on.management_ip,
+                             "experiment_ip": on.experiment_ip,
+                             "may_send_to": list(on.may_send_to), "peers": dict(on.peers),
+                             "token": self.tokens[space],
+                             "config": self.config_for(space).model_dump(mode="json")}
+        self.shaper_backend = await self.cluster.prepare(spaces, self.settings.shaper_backend)
+        self.log.publish({"event": "shaper", "backend": self.shaper_backend})
 
     def _phase(self) -> str:
         if self.engine is None:
@@ -207,25 +278,54 @@ class ExperimentRun:
         """Stop the spaces, collect their logs, tear down, write the results: every step is
         tried whatever the one before it did, and what fails is recorded, not raised."""
         self._set("stopping", why)
+        # The shaper lets go of the spaces' namespaces while their processes still hold them:
+        # a namespace that outlives its container's exit is what Docker 20.10 miscounts.
+        await self._attempt("shaper", self._close_shaping)
         self.barrier.stop(why)
         if self._server is not None:
             self._server.close()
-        for what, step in (("logs", self.collect_logs), ("teardown", self._teardown_sync)):
-            try:
-                await asyncio.to_thread(step)
-            except Exception as e:
-                problem = f"{what}: {type(e).__name__}: {e}"
-                self.finish_errors.append(problem)
-                if what == "teardown":  # whatever it had not removed yet is still there
-                    self.leftovers.append(Leftover("experiment", self.id, problem))
-                self.log.publish({"event": "error", "why": problem,
-                                  "traceback": traceback.format_exc()})
+        await self._attempt("logs", self._collect_logs)
+        if self.cluster is not None:
+            self.cluster.endpoint.close()
+        await self._attempt("teardown", lambda: asyncio.to_thread(self._teardown_sync))
         self.ended = time.time()
         self._outcome = (outcome, why)  # what run.json records; the state follows once written
         await asyncio.to_thread(self._write_run_files)
         if self.settings.write_summary:
             await asyncio.to_thread(self._write_summary)
         self._set(outcome, why)  # "stopped" or "failed": torn down, and everything on disk
+
+    async def _attempt(self, what: str, step: Callable[[], Awaitable[None]]) -> None:
+        """One step of finishing; a failure is recorded and the next step still runs."""
+        try:
+            await step()
+        except Exception as e:
+            problem = f"{what}: {type(e).__name__}: {e}"
+            self.finish_errors.append(problem)
+            if what in ("teardown", "shaper"):  # whatever it had not undone is still there
+                self.leftovers.append(Leftover(what, self.id, problem))
+            self.log.publish({"event": "error", "why": problem,
+                              "traceback": traceback.format_exc()})
+
+    async def _close_shaping(self) -> None:
+        """The shaper's state, here or on every node; what it could not undo is said."""
+        if self.cluster is not None:
+            problems = await self.cluster.close()
+            name = self.shaper_backend or "shaper"
+        elif self.node_work is not None:
+            problems = await asyncio.to_thread(self.node_work.close)
+            name = self.node_work.shaper.name
+        else:
+            return
+        self.node_work = None
+        self.leftovers += [Leftover("shaper state", name, p) for p in problems]
+
+    async def _collect_logs(self) -> None:
+        if self.cluster is None:
+            await asyncio.to_thread(self.collect_logs)
+            return
+        archives = await self.cluster.collect_logs()
+        await asyncio.to_thread(self.collect_logs, archives.get)
 
     def pause(self) -> None:
         self._require("running")
@@ -256,14 +356,8 @@ class ExperimentRun:
         return self.state in ("stopped", "failed")
 
     def _teardown_sync(self) -> None:
-        """Shaper state, then containers and networks (logs are collected before this)."""
+        """Containers (or services) and networks (the shaper and the logs are done before)."""
         t0 = time.monotonic()
-        if self.shaper is not None:
-            try:
-                self.shaper.close()
-            except (ShaperError, OSError) as e:  # what it could not undo, said, not hidden
-                self.leftovers.append(Leftover("shaper state", self.shaper.name, str(e)))
-            self.shaper = None
         self.leftovers += self._bringup.undo(self._progress)
         self.teardown_s = round(time.monotonic() - t0, 3)
         if self.leftovers:
@@ -271,43 +365,43 @@ class ExperimentRun:
                               "left": [x.as_json() for x in self.leftovers]})
 
     # -- helpers ----------------------------------------------------------------------------
-    def _shape_step(self, matrix: DeltaQMatrix) -> int:
-        """One step's ΔQ into the shaper; robots that failed are detached first."""
-        if self.shaper is None:
+    async def _shape_step(self, matrix: DeltaQMatrix) -> int:
+        """One step's ΔQ into the shaper (here, or every node's); robots that failed are
+        detached first."""
+        if self.cluster is not None:
+            return await self.cluster.shape(matrix, set(self.barrier.live))
+        if self.node_work is None:
             return 0
-        for robot in self._attached - self.barrier.live:
-            with contextlib.suppress(Exception):  # its netns may be gone with its container
-                self.shaper.detach(robot)
-            self._attached.discard(robot)
-        return self.shaper.apply_matrix(matrix)
+        # netlink sends block: keep them off the loop that serves the barrier
+        return await asyncio.to_thread(self.node_work.shape, matrix, set(self.barrier.live))
 
-    def _enforce_conduits(self, master_ip: str) -> None:
-        for space, address in self.directory.items():
-            netns = self.runtime.netns(container_name(self.id, space))
-            ifname = netns.interface_with(address.management_ip)
-            allowed = [self.directory[p].management_ip
-                       for p in self.experiment.definition.peers(space)]
-            conduits.enforce(netns, conduits.management_ruleset(space, ifname, master_ip,
-                                                                allowed))
-
-    def _attach_shaper(self, nets) -> None:
+    def _prepare_namespaces(self, master_ip: str) -> None:
+        """CONDUIT rules in every space's namespace, then the shaper on every robot's."""
         from channel.shaper import choose_backend
 
         self.shaper_backend = choose_backend(self.settings.shaper_backend)
         self.shaper = self.shaper_factory(self.shaper_backend)
         self.log.publish({"event": "shaper", "backend": self.shaper_backend})
-        for i, robot in enumerate(self.robots):
-            peers = {p: self.directory[p].experiment_ip for p in self.deltaq.peers[robot]}
-            netns = self.runtime.netns(container_name(self.id, robot))
-            ifname = netns.interface_with(self.directory[robot].experiment_ip)
-            self.shaper.attach(robot, netns, ifname, peers)
-            self._attached.add(robot)
-            self._progress("shaper", i + 1, len(self.robots))
+        self.node_work = NodeWork(self.shaper, master_ip)
+        self.node_work.prepare(
+            [self._on_node(s, self.runtime.netns(container_name(self.id, s)))
+             for s in self.directory], self._progress)
 
-    def _write_compose(self, doc: dict) -> Path:
+    def _on_node(self, space: str, netns) -> SpaceOnNode:
+        address = self.directory[space]
+        robots = set(self.robots)
+        peers = self.experiment.definition.peers(space)
+        return SpaceOnNode(
+            name=space, netns=netns,
+            management_ip=address.management_ip, experiment_ip=address.experiment_ip,
+            may_send_to=tuple(self.directory[p].management_ip for p in peers),
+            peers={p: self.directory[p].experiment_ip for p in self.deltaq.peers.get(space, ())
+                   if p in robots and self.directory[p].experiment_ip})
+
+    def _write_compose(self, doc: dict, file: str = "docker-compose.yml") -> Path:
         from rune_master.bringup import write_compose
 
-        return write_compose(doc, self.settings.compose_dir, self.id)
+        return write_compose(doc, self.settings.compose_dir, self.id, file)
 
     def _progress(self, what: str, done: int, total: int) -> None:
         self.log.publish({"event": "progress", "what": what, "done": done, "total": total})
@@ -344,6 +438,9 @@ class ExperimentRun:
             "robots": len(self.robots), "spaces": len(self.experiment.definition.spaces),
             "map_manager": self.experiment.map_manager.name,
             "teardown_s": self.teardown_s,
+            "placement": (None if self.placement is None else
+                          {n: self.placement.spaces_on(n) for n in self.placement.nodes}),
+            "nodes_lost": dict(self.cluster.lost) if self.cluster is not None else {},
             "leftovers": [x.as_json() for x in self.leftovers],
         }
         if self._memory is not None and self.ended is not None:
@@ -371,13 +468,16 @@ class ExperimentRun:
             self.log.publish({"event": "results_failed", "why": self.results_error})
             self._write_run_files()
 
-    def collect_logs(self) -> Path:
-        """Copy every space's /var/log/rune out of its container, and write the master's log."""
+    def collect_logs(self, archive_of: Callable[[str], bytes | None] | None = None) -> Path:
+        """Copy every space's /var/log/rune out of its container (``archive_of`` gives a
+        space's archive; by default the runtime's), and write the master's log."""
         folder = self.logs_path
         folder.mkdir(parents=True, exist_ok=True)
         names = [n for n in self.experiment.definition.names if n in self._started()]
+        archive = archive_of or (lambda space: self.runtime.archive(
+            container_name(self.id, space), SPACE_LOG_DIR))
         for i, space in enumerate(names):
-            data = self.runtime.archive(container_name(self.id, space), SPACE_LOG_DIR)
+            data = archive(space)
             if data:  # the archive holds "rune/…": keep what is inside it
                 with tarfile.open(fileobj=io.BytesIO(data)) as tar:
                     tar.extractall(folder / space, members=_log_files(tar))

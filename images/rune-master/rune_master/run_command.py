@@ -28,6 +28,7 @@ from rune_master.api import control_app
 from rune_master.api_models import ExperimentCreate
 from rune_master.containers import DockerRuntime
 from rune_master.defaults import CONTROL_PORT
+from rune_master.definitions import DefinitionError
 from rune_master.lifecycle import ExperimentRun
 from rune_master.server import bind_control_port, control_token, image_tag
 from rune_master.testbed import Testbed
@@ -78,7 +79,12 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
     listening = bind_control_port(port)  # before anything starts: a taken port fails at once
     port = listening.getsockname()[1]
     testbed = testbed or Testbed(DockerRuntime(docker.from_env()), image_tag(), results)
-    run = testbed.create(body)
+    try:
+        run = testbed.create(body)
+    except DefinitionError as e:  # a SPACE on a node that is not there: nothing is started
+        listening.close()
+        console.print(str(e))
+        return 1
     server = _control_server(testbed, listening)
     loop = asyncio.get_running_loop()
     loop.add_signal_handler(signal.SIGINT, run.stop, "interrupted (Ctrl-C)")

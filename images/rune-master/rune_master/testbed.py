@@ -27,6 +27,7 @@ from rune_master.definitions import (
 )
 from rune_master.definitions.experiment import combine
 from rune_master.lifecycle import ExperimentRun, InvalidState, RunSettings
+from rune_master.placement import place
 from rune_master.space_endpoint import SpaceEndpoint
 
 #: How long ``delete`` waits for a run to stop and tear down before cancelling it.
@@ -70,13 +71,18 @@ class Testbed:
         self._endpoint = SpaceEndpoint(self.space_of_token)
 
     def create(self, body: ExperimentCreate) -> ExperimentRun:
+        """A new run, nothing started yet; a problem with either file, or a SPACE whose host
+        names no usable node, is a DefinitionError naming FILE:LINE:COL."""
         experiment = read_experiment(body)
+        nodes, local, _ = self.runtime.nodes()
+        placement = place(experiment.definition, nodes, local)
         exp_id = "e" + secrets.token_hex(4)
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
                                results_dir=self._folder(experiment.scenario.name, exp_id),
                                shaper_backend=body.shaper, compose_dir=self.compose_dir,
                                write_summary=self.write_summary)
-        run = ExperimentRun(exp_id, experiment, self.runtime, self.shaper_factory, settings)
+        run = ExperimentRun(exp_id, experiment, self.runtime, self.shaper_factory, settings,
+                            placement)
         self.runs[exp_id] = run
         return run
 

@@ -8,7 +8,7 @@ An experiment is described by two files, as in the thesis:
   names to container images (:mod:`.rune_syntax` → :mod:`.rune`, :mod:`.modules`);
 * a **scenario file** (``scenario.yaml``, chapter 6.1): environment, robots, obstacles, random
   placement, planner, sensors, timing (:mod:`.scenario_schema` → :mod:`.scenario`,
-  :mod:`.placement`).
+  :mod:`.random_layout`).
 
 Both are parsed raw, then resolved into frozen data (:class:`ExperimentDefinition`,
 :class:`Scenario`); :func:`load_experiment` cross-checks the two. Every problem is a

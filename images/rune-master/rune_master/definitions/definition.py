@@ -17,8 +17,10 @@ from rune_master.definitions.errors import Position
 class Space:
     """One space: ``name`` runs ``module`` (an ``image`` of the given ``kind``) on ``host``.
 
-    ``host`` is ``local`` for the local engine, or the node (address or name) of a multi-host
-    engine. ``where`` is the SPACE statement's position in its file, for later error messages.
+    ``host`` is ``local`` (the master's node), ``any`` (the master spreads such spaces over the
+    ready nodes), or a node's host name or address (:mod:`rune_master.placement`). ``where``
+    and ``host_where`` are the positions of the name and the host in the file, for later
+    error messages.
     """
 
     name: str
@@ -27,6 +29,7 @@ class Space:
     kind: str
     image: str
     where: Position | None = field(default=None, compare=False, repr=False)
+    host_where: Position | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)

@@ -156,7 +156,8 @@ def _expand_space(st: Statement, registry: ModuleRegistry, problems: list[Proble
         return [Space(n, host_arg.text, module_arg.text, "", "", name_arg.where) for n in names]
     if len(hosts) == 1:
         hosts = hosts * len(names)
-    return [Space(n, h, module_arg.text, binding.kind, binding.image, name_arg.where)
+    return [Space(n, h, module_arg.text, binding.kind, binding.image, name_arg.where,
+                  host_arg.where)
             for n, h in zip(names, hosts, strict=True)]
 
 

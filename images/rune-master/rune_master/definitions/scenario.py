@@ -31,7 +31,7 @@ from pydantic import ValidationError
 from channel.presets import PRESETS as CHANNEL_PRESETS
 from rune_master.definitions import yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
-from rune_master.definitions.placement import PlacementError, place_random
+from rune_master.definitions.random_layout import PlacementError, place_random
 from rune_master.definitions.scenario_schema import (
     SHAPES,
     BoxObstacleModel,

@@ -1,0 +1,313 @@
+"""``rune agent``: one node's part of an experiment that spans several nodes.
+
+The master deploys it as a global service (:mod:`rune_master.swarm`), one task per node, on the
+node's host network, with the host's ``/proc`` (the spaces' namespaces) and the node's engine
+socket. It holds one WebSocket to the master (:mod:`rune_master.agent_protocol`) and:
+
+* loads the images its node lacks, streamed from the master (no registry needed);
+* serves its node's spaces their configuration and the barrier, on the node's address (the same
+  endpoint as the master's own, :mod:`rune_master.space_endpoint`), relaying: one message to the
+  master when its spaces have all arrived, one from it with every space's release;
+* does what is done inside its spaces' namespaces (:class:`~rune_master.nodework.NodeWork`):
+  CONDUIT tables, the shaper (either backend, probed on this node), each step's changed pairs;
+* sends the spaces' logs when the run is over, and undoes the shaper's state.
+
+When the master goes away, so does the agent: its spaces cannot step without it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlparse
+
+import docker
+import docker.errors
+from websockets.asyncio.client import ClientConnection, connect
+
+from channel.netns import LocalNetns, interface_ipv4
+from channel.shaper import BACKENDS, choose_backend, probe_backend
+from rune_master import agent_protocol as wire
+from rune_master.barrier import Frame, Reply
+from rune_master.nodework import NodeWork, SpaceOnNode
+from rune_master.space_endpoint import SpaceEndpoint
+from rune_master.swarm import HOST_PROC, NODE_SOCKET
+from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
+
+#: A space that has not arrived this long after the first of its node's spaces is left to
+#: the master's timeout: the others are sent on without it.
+PARTIAL_AFTER_S = 1.0
+LOG_DIR = "/var/log/rune"
+
+
+class RelayBarrier:
+    """The barrier as a node's spaces see it (``StepBarrier``'s face to the space endpoint):
+    arrivals go to the master in one message per step, its releases come back to each space."""
+
+    def __init__(self, spaces: set[str], send: Callable[[str], None]) -> None:
+        self.live = set(spaces)
+        self.send = send
+        self._arrived: dict[int, dict[str, Report | None]] = {}
+        self._waiting: dict[str, Reply] = {}
+        self._timers: dict[int, asyncio.TimerHandle] = {}
+        self._stopped: Frame | None = None
+
+    def arrive_nowait(self, space: str, step: int, report: Report | None, reply: Reply) -> None:
+        if self._stopped is not None:
+            reply(self._stopped)
+            return
+        if space not in self.live:
+            reply(Frame.of(Stop(reason=f"space {space} is out of the run")))
+            return
+        pending = self._arrived.setdefault(step, {})
+        pending[space] = report
+        self._waiting[space] = reply
+        if self.live <= pending.keys():
+            self._flush(step)
+        elif step not in self._timers:
+            loop = asyncio.get_running_loop()
+            self._timers[step] = loop.call_later(PARTIAL_AFTER_S, self._flush, step)
+
+    def disconnect(self, space: str, why: str = "connection closed") -> None:
+        if space in self.live:
+            self.live.discard(space)
+            self._waiting.pop(space, None)
+            self.send(wire.text("gone", space=space, why=why))
+            for step, pending in list(self._arrived.items()):
+                if self.live <= pending.keys():
+                    self._flush(step)
+
+    def _flush(self, step: int) -> None:
+        timer = self._timers.pop(step, None)
+        if timer is not None:
+            timer.cancel()
+        batch = self._arrived.pop(step, {})
+        if batch:
+            reports = {s: r.model_dump_json() for s, r in batch.items() if r is not None}
+            self.send(wire.text("arrived", step=step, spaces=list(batch), reports=reports))
+
+    def release(self, spaces: list[str], everyone: str, special: dict[str, str]) -> None:
+        """The master's frames: ``special`` for some spaces, ``everyone`` for the rest."""
+        frames: dict[str, Frame] = {}
+        for space in spaces:
+            data = special.get(space, everyone)
+            frame = frames.get(data)
+            if frame is None:
+                frame = frames[data] = Frame(decode_to_space(data), data.encode())
+            if frame.stop:
+                self._stopped = self._stopped or frame
+            reply = self._waiting.pop(space, None)
+            if reply is not None:
+                reply(frame)
+        if self._stopped is not None:  # the run is over: everyone still waiting is told
+            for reply in self._waiting.values():
+                reply(self._stopped)
+            self._waiting.clear()
+
+
+@dataclass
+class LocalSpace:
+    """One of this node's spaces, as the master described it in ``prepare``."""
+
+    name: str
+    container: str
+    token: str
+    config: SpaceConfig
+
+
+class NodeRun:
+    """This node's share of the run, as the space endpoint asks it (``ExperimentRun``'s face)."""
+
+    def __init__(self) -> None:
+        self.ready = asyncio.Event()
+        self.barrier: RelayBarrier | None = None
+        self.spaces: dict[str, LocalSpace] = {}
+
+    def config_for(self, space: str) -> SpaceConfig:
+        return self.spaces[space].config
+
+    def space_of_token(self, token: str) -> tuple[NodeRun, str] | None:
+        for s in self.spaces.values():
+            if s.token == token:
+                return self, s.name
+        return None
+
+
+class Agent:
+    """One connection to the master, and what it asks of this node."""
+
+    def __init__(self, ws: ClientConnection, node: str, engine: docker.DockerClient,
+                 master: str) -> None:
+        self.ws = ws
+        self.node = node
+        self.master = master  # the master's address, as this node reaches it
+        self.engine = engine
+        self.run = NodeRun()
+        self.work: NodeWork | None = None
+        self.matrix: wire.NodeMatrix | None = None
+        self.server: asyncio.AbstractServer | None = None
+        self._sends: set[asyncio.Task] = set()
+        self._image: tuple[str, Path] | None = None  # (tag, file) of the image being received
+
+    def send(self, message: str | bytes) -> None:
+        """Queue a message from a callback (the relay); order is kept by the connection."""
+        task = asyncio.get_running_loop().create_task(self.ws.send(message))
+        self._sends.add(task)
+        task.add_done_callback(self._sends.discard)
+
+    async def hello(self) -> None:
+        images = {}
+        for image in self.engine.images.list():
+            for tag in image.tags:
+                images[tag] = image.id
+        await self.ws.send(wire.text("hello", node=self.node, mtu=underlay_mtu(self.master),
+                                     backend=probe_backend(), images=images))
+
+    async def serve(self) -> None:
+        async for message in self.ws:
+            header, payload = wire.decode(message)
+            kind = header["type"]
+            try:
+                await self.handle(kind, header, payload)
+            except Exception as e:
+                await self.ws.send(wire.text("error", about=kind,
+                                             why=f"{type(e).__name__}: {e}"))
+
+    async def handle(self, kind: str, header: dict, payload: bytes) -> None:
+        if kind == "welcome":
+            endpoint = SpaceEndpoint(self.run.space_of_token)
+            self.server = await endpoint.serve(header["address"], header["port"])
+            need = [tag for tag, image_id in header["images"].items()
+                    if not self._has_image(tag, image_id)]
+            await self.ws.send(wire.text("listening", need=need))
+        elif kind == "image":
+            await self.ws.send(await asyncio.to_thread(self._receive_image, header, payload))
+        elif kind == "prepare":
+            t0 = time.perf_counter()
+            backend = await asyncio.to_thread(self._prepare, header)
+            self.run.ready.set()
+            await self.ws.send(wire.text("prepared", backend=backend,
+                                         ms=round((time.perf_counter() - t0) * 1e3, 1)))
+        elif kind == "shape":
+            t0 = time.perf_counter()
+            changed = await asyncio.to_thread(self._shape, header, payload)
+            await self.ws.send(wire.text("shaped", step=header["step"], changed=changed,
+                                         ms=round((time.perf_counter() - t0) * 1e3, 3)))
+        elif kind == "release":
+            assert self.run.barrier is not None
+            self.run.barrier.release(header["spaces"], header["everyone"], header["special"])
+        elif kind == "collect_logs":
+            for name, data in await asyncio.to_thread(self._archives):
+                await self.ws.send(wire.binary("logs", data, space=name))
+            await self.ws.send(wire.text("logs_done"))
+        elif kind == "close":
+            problems = await asyncio.to_thread(self.work.close) if self.work else []
+            self.work = None
+            await self.ws.send(wire.text("closed", problems=problems))
+
+    # -- the node's side of each request -----------------------------------------------------
+    def _has_image(self, tag: str, image_id: str) -> bool:
+        try:
+            return self.engine.images.get(tag).id == image_id
+        except docker.errors.ImageNotFound:
+            return False
+
+    def _receive_image(self, header: dict, payload: bytes) -> str:
+        """A chunk of ``docker save``; the last one loads the whole into the node's engine."""
+        tag = header["tag"]
+        if self._image is None or self._image[0] != tag:
+            self._image = (tag, Path(tempfile.mkstemp(prefix="rune-image-")[1]))
+        path = self._image[1]
+        with path.open("ab") as f:
+            f.write(payload)
+        if not header["last"]:
+            return wire.text("image_chunk", tag=tag)
+        try:
+            with path.open("rb") as f:
+                self.engine.images.load(f)
+        finally:
+            path.unlink(missing_ok=True)
+            self._image = None
+        return wire.text("image_loaded", tag=tag)
+
+    def _prepare(self, header: dict) -> str:
+        spaces = header["spaces"]
+        self.run.spaces = {s["name"]: LocalSpace(s["name"], s["container"], s["token"],
+                                                 SpaceConfig.model_validate(s["config"]))
+                           for s in spaces}
+        self.run.barrier = RelayBarrier(set(self.run.spaces), self.send)
+        backend = choose_backend(header["backend"])
+        self.work = NodeWork(BACKENDS.create(backend), header["barrier_ip"])
+        self.matrix = wire.NodeMatrix(tuple(header["robots"]))
+        self.work.prepare([SpaceOnNode(
+            name=s["name"], netns=LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net"),
+            management_ip=s["management_ip"], experiment_ip=s["experiment_ip"],
+            may_send_to=tuple(s["may_send_to"]), peers=s["peers"]) for s in spaces])
+        return backend
+
+    def _shape(self, header: dict, payload: bytes) -> int:
+        assert self.work is not None and self.matrix is not None
+        matrix = self.matrix.update(payload)
+        return self.work.shape(matrix, set(header["live"]))
+
+    def _archives(self) -> list[tuple[str, bytes]]:
+        out = []
+        for s in self.run.spaces.values():
+            try:
+                stream, _ = self.engine.containers.get(s.container).get_archive(LOG_DIR)
+            except docker.errors.NotFound:
+                continue
+            out.append((s.name, b"".join(stream)))
+        return out
+
+
+def underlay_mtu(toward: str) -> int:
+    """The MTU of the interface this node reaches ``toward`` (the master) by."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((toward, 9))
+        ip = probe.getsockname()[0]
+        for _, name in socket.if_nameindex():
+            if interface_ipv4(probe, name) == ip:
+                return int(Path(f"/sys/class/net/{name}/mtu").read_text())
+    except OSError:
+        pass
+    finally:
+        probe.close()
+    return 1500
+
+
+async def run_agent(url: str, token: str, node: str, engine: docker.DockerClient) -> int:
+    headers = {"Authorization": f"Bearer {token}"}
+    async with connect(url, additional_headers=headers, max_size=wire.MAX_MESSAGE,
+                       ping_interval=2, ping_timeout=10) as ws:
+        agent = Agent(ws, node, engine, urlparse(url).hostname or "")
+        await agent.hello()
+        try:
+            await agent.serve()
+        finally:
+            if agent.work is not None:  # the master is gone: leave the namespaces as found
+                await asyncio.to_thread(agent.work.close)
+            if agent.server is not None:
+                agent.server.close()
+    return 0
+
+
+def main() -> int:
+    """The agent's entry point (``rune agent``), configured by the service's environment."""
+    try:
+        url, token = os.environ["RUNE_MASTER_AGENT_URL"], os.environ["RUNE_AGENT_TOKEN"]
+        node = os.environ["RUNE_NODE"]
+    except KeyError as missing:
+        print(f"rune agent: {missing} is not set; the master deploys the agent with it",
+              file=sys.stderr)
+        return 2
+    engine = docker.DockerClient(base_url=f"unix://{NODE_SOCKET}")
+    return asyncio.run(run_agent(url, token, node, engine))

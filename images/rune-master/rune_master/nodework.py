@@ -1,0 +1,77 @@
+"""What is done inside the namespaces of one node's spaces: CONDUIT tables and the shaper.
+
+On one host the master does it itself; with several, each node's agent (``rune agent``) does
+it for the spaces on its node, with the same code: a space is described by a
+:class:`SpaceOnNode` (its namespace, addresses, what its CONDUITs allow), and :class:`NodeWork`
+prepares them (nft table on the management side, the shaper on the experiment interface), hands
+the shaper each step's ΔQ, detaches robots that failed, and undoes it all at the end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+from channel.deltaq import DeltaQMatrix
+from channel.netns import Netns, NetnsError
+from channel.shaper import Shaper, ShaperError
+from rune_master import conduits
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class SpaceOnNode:
+    """One space as its node's work needs it."""
+
+    name: str
+    netns: Netns
+    management_ip: str
+    experiment_ip: str | None  # robots only
+    may_send_to: tuple[str, ...]  # management addresses of the spaces its CONDUITs name
+    peers: Mapping[str, str] = field(default_factory=dict)  # robot peers → experiment address
+
+
+class NodeWork:
+    """The spaces of one node: CONDUIT rules at bring-up, the shaper every step."""
+
+    def __init__(self, shaper: Shaper, barrier_ip: str) -> None:
+        self.shaper = shaper
+        self.barrier_ip = barrier_ip  # where the spaces reach the barrier endpoint
+        self.attached: set[str] = set()
+
+    def prepare(self, spaces: Sequence[SpaceOnNode],
+                progress: Progress = lambda what, done, total: None) -> None:
+        """Every space's CONDUIT table, then the shaper on every robot's experiment interface."""
+        for i, s in enumerate(spaces):
+            ifname = s.netns.interface_with(s.management_ip)
+            exp_ifname = s.netns.interface_with(s.experiment_ip) if s.experiment_ip else None
+            conduits.enforce(s.netns, conduits.management_ruleset(
+                s.name, ifname, self.barrier_ip, s.may_send_to, exp_ifname))
+            progress("conduits", i + 1, len(spaces))
+        robots = [s for s in spaces if s.experiment_ip]
+        for i, s in enumerate(robots):
+            assert s.experiment_ip is not None
+            self.shaper.attach(s.name, s.netns, s.netns.interface_with(s.experiment_ip),
+                               s.peers)
+            self.attached.add(s.name)
+            progress("shaper", i + 1, len(robots))
+
+    def shape(self, matrix: DeltaQMatrix, live: set[str]) -> int:
+        """One step's ΔQ; robots that are no longer live are detached first."""
+        for robot in self.attached - live:
+            with contextlib.suppress(ShaperError, NetnsError):  # its netns may be gone
+                self.shaper.detach(robot)
+            self.attached.discard(robot)
+        return self.shaper.apply_matrix(matrix)
+
+    def close(self) -> list[str]:
+        """Undo the shaper's state; what could not be undone, one line each."""
+        try:
+            self.shaper.close()
+        except (ShaperError, OSError) as e:
+            return [str(e)]
+        finally:
+            self.attached.clear()
+        return []

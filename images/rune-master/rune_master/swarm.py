@@ -1,0 +1,245 @@
+"""Docker Swarm for an experiment that spans several nodes: overlays, one service per space.
+
+When the engine the master talks to (``DOCKER_HOST``, or the Docker context) is a swarm manager
+and the definition places spaces on other nodes (:mod:`rune_master.placement`), the experiment
+runs as swarm services rather than containers:
+
+* the management and experiment networks are attachable overlays with the experiment's own
+  subnets and labels; the experiment one is ``internal``; their MTU is the underlay's less
+  VXLAN's 50 bytes;
+* each space is a service of one replica, pinned to its node (``node.hostname == NAME``), never
+  restarted (a space that dies is failed, as on one host), ``endpoint_mode: dnsrr`` (no IPVS on
+  these kernels; the robots talk to addresses, not to a virtual IP), with the same security
+  envelope as a space container (no capability, an init, bounded CPU and memory), from an
+  image the node holds (no registry is asked);
+* every node runs the experiment's agent (``rune agent``), a global service on the node's host
+  network with the capabilities to enter the spaces' namespaces, the host's ``/proc`` and the
+  node's engine socket (for the spaces' logs and the images the node lacks).
+
+Why services and not containers on the overlays: the master has one engine to talk to, the
+manager; swarm places, starts and removes the tasks on every node, and a user can read and
+deploy the same thing from the stack file the master writes (``compose/generated/<id>/``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from ipaddress import IPv4Network
+from typing import Any
+
+import docker
+import docker.errors
+import docker.types
+
+from rune_master.containers import SpaceSpec
+from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels
+from rune_master.placement import Node
+from rune_master.subnets import SubnetInUse, gateway_of
+
+#: VXLAN's header, taken from the underlay's MTU for an overlay's.
+VXLAN_OVERHEAD = 50
+#: Where the agent finds the host's processes (their namespaces), and its node's engine.
+HOST_PROC = "/host/proc"
+NODE_SOCKET = "/var/run/docker.sock"
+#: How long a space's task may take to run (swarm schedules, the node starts it).
+TASK_START_TIMEOUT_S = 300.0
+
+
+def engine_nodes(client: docker.DockerClient) -> tuple[list[Node], str, bool]:
+    """The engine's nodes, the master's own node, and whether the engine is a swarm manager."""
+    info = client.info()
+    swarm = info.get("Swarm") or {}
+    if swarm.get("LocalNodeState") != "active" or not swarm.get("ControlAvailable"):
+        return [Node(str(info.get("Name", "local")))], str(info.get("Name", "local")), False
+    nodes, local = [], ""
+    for n in client.nodes.list():
+        a = n.attrs
+        hostname = a["Description"]["Hostname"]
+        state, availability = a["Status"]["State"], a["Spec"].get("Availability", "active")
+        why = "" if state == "ready" and availability == "active" else (
+            state if state != "ready" else availability)
+        nodes.append(Node(hostname, a["Status"].get("Addr", ""), not why, why))
+        if a["ID"] == swarm.get("NodeID"):
+            local = hostname
+    return nodes, local, True
+
+
+@dataclass(frozen=True)
+class Task:
+    """Where a space's service runs now."""
+
+    state: str
+    node_id: str
+    container_id: str
+    pid: int
+    addresses: dict[str, str]  # network name → IPv4
+    error: str = ""
+
+
+def service_name(experiment: str, space: str) -> str:
+    return f"rune-{experiment}-{space}"
+
+
+def space_service_options(spec: SpaceSpec, node: str) -> dict[str, Any]:
+    """Keyword arguments for ``services.create``: a space container's envelope, as a service."""
+    return {
+        "image": spec.image,
+        "name": service_name(spec.experiment, spec.space),
+        "hostname": spec.space,
+        "command": list(spec.entrypoint) if spec.entrypoint is not None else None,
+        "args": list(spec.command) if spec.command is not None else None,
+        "env": [f"{k}={v}" for k, v in spec.environment.items()],
+        "labels": experiment_labels(spec.experiment, **{SPACE_KEY: spec.space,
+                                                         ROLE_KEY: spec.kind}),
+        "container_labels": experiment_labels(spec.experiment, **{SPACE_KEY: spec.space,
+                                                                   ROLE_KEY: spec.kind}),
+        "networks": list(spec.networks),
+        "constraints": [f"node.hostname=={node}"],
+        "restart_policy": docker.types.RestartPolicy(condition="none"),
+        "endpoint_spec": docker.types.EndpointSpec(mode="dnsrr"),
+        "resources": docker.types.Resources(cpu_limit=int(spec.limits.cpus * 1e9),
+                                            mem_limit=spec.limits.memory_mb * 2**20),
+        "cap_drop": ["ALL"],
+        "init": True,
+    }
+
+
+def agent_service_options(experiment: str, image: str, environment: Mapping[str, str],
+                          node_socket: str = NODE_SOCKET) -> dict[str, Any]:
+    """The experiment's agent, on every node: host network, the namespaces' capabilities."""
+    labels = experiment_labels(experiment, **{ROLE_KEY: "agent"})
+    return {
+        "image": image,
+        "name": f"rune-{experiment}-agent",
+        "args": ["agent"],
+        "env": [f"{k}={v}" for k, v in environment.items()] + ["RUNE_NODE={{.Node.Hostname}}"],
+        "labels": labels,
+        "container_labels": labels,
+        "mode": docker.types.ServiceMode("global"),
+        "networks": ["host"],
+        "restart_policy": docker.types.RestartPolicy(condition="none"),
+        "cap_add": ["NET_ADMIN", "SYS_ADMIN", "SYS_PTRACE"],
+        "mounts": [docker.types.Mount(HOST_PROC, "/proc", type="bind", read_only=True),
+                   docker.types.Mount(NODE_SOCKET, node_socket, type="bind")],
+        "init": True,
+    }
+
+
+class Swarm:
+    """The swarm operations of an experiment that spans nodes, on the manager's engine."""
+
+    def __init__(self, client: docker.DockerClient) -> None:
+        self.client = client
+
+    def create_overlay(self, experiment: str, name: str, role: str, subnet: IPv4Network,
+                       mtu: int, internal: bool) -> str:
+        ipam = docker.types.IPAMConfig(pool_configs=[
+            docker.types.IPAMPool(subnet=str(subnet), gateway=gateway_of(subnet))])
+        try:
+            self.client.networks.create(
+                name, driver="overlay", attachable=True, internal=internal, ipam=ipam,
+                check_duplicate=True, scope="swarm",
+                options={"com.docker.network.driver.mtu": str(mtu)},
+                labels=experiment_labels(experiment, **{ROLE_KEY: role}))
+        except docker.errors.APIError as e:
+            if "overlap" in str(e.explanation or e):
+                raise SubnetInUse(f"{subnet} for {name}: {e.explanation}") from e
+            raise
+        return name
+
+    def deploy_agents(self, experiment: str, image: str, environment: Mapping[str, str],
+                      node_socket: str) -> str:
+        options = agent_service_options(experiment, image, environment, node_socket)
+        self.client.services.create(**options)
+        return str(options["name"])
+
+    def run_space(self, spec: SpaceSpec, node: str) -> str:
+        options = space_service_options(spec, node)
+        self.client.services.create(**options)
+        return str(options["name"])
+
+    def task(self, service: str) -> Task | None:
+        """The newest task of a one-replica service (None before swarm made one)."""
+        tasks = self.client.services.get(service).tasks()
+        if not tasks:
+            return None
+        t = max(tasks, key=lambda x: x.get("CreatedAt", ""))
+        status = t.get("Status", {})
+        container = status.get("ContainerStatus") or {}
+        addresses = {}
+        for attachment in t.get("NetworksAttachments") or []:
+            name = attachment["Network"]["Spec"]["Name"]
+            if attachment.get("Addresses"):
+                addresses[name] = attachment["Addresses"][0].split("/")[0]
+        return Task(status.get("State", ""), t.get("NodeID", ""),
+                    container.get("ContainerID", ""), int(container.get("PID") or 0),
+                    addresses, status.get("Err", ""))
+
+    def wait_running(self, services: Sequence[str],
+                     timeout_s: float = TASK_START_TIMEOUT_S) -> dict[str, Task]:
+        """Every service's task once it runs; a task that fails or is refused is an error."""
+        deadline = time.monotonic() + timeout_s
+        running: dict[str, Task] = {}
+        while len(running) < len(services):
+            for service in services:
+                if service in running:
+                    continue
+                task = self.task(service)
+                if task is None:
+                    continue
+                if task.state == "running" and task.pid > 0:
+                    running[service] = task
+                elif task.state in ("failed", "rejected", "shutdown", "complete", "orphaned"):
+                    raise RuntimeError(f"service {service}: task {task.state}: {task.error}")
+            if time.monotonic() > deadline:
+                missing = sorted(set(services) - set(running))
+                raise TimeoutError(f"{len(missing)} space services not running after "
+                                   f"{timeout_s:g} s: {', '.join(missing[:5])}")
+            if len(running) < len(services):
+                time.sleep(0.5)
+        return running
+
+    def node_hostnames(self) -> dict[str, str]:
+        """Node id → host name."""
+        return {n.id: n.attrs["Description"]["Hostname"] for n in self.client.nodes.list()}
+
+
+def stack_document(specs: Sequence[SpaceSpec], placement: Mapping[str, str],
+                   networks: Mapping[str, tuple[str, IPv4Network, bool]], mtu: int,
+                   agent_image: str, node_socket: str, experiment: str) -> dict[str, Any]:
+    """The stack file of the same services (``docker stack deploy -c FILE NAME``): the spaces,
+    the agent and the overlays; the tokens are per run and left out."""
+    services: dict[str, Any] = {}
+    for spec in specs:
+        labels = experiment_labels(experiment, **{SPACE_KEY: spec.space, ROLE_KEY: spec.kind})
+        services[spec.space] = {
+            "image": spec.image, "hostname": spec.space, "init": True, "cap_drop": ["ALL"],
+            "environment": {k: v for k, v in spec.environment.items()
+                            if k != "RUNE_SPACE_TOKEN"},
+            "networks": list(spec.networks), "labels": labels,
+            "deploy": {"replicas": 1, "endpoint_mode": "dnsrr", "labels": labels,
+                       "placement": {"constraints": [f"node.hostname=={placement[spec.space]}"]},
+                       "restart_policy": {"condition": "none"},
+                       "resources": {"limits": {"cpus": str(spec.limits.cpus),
+                                                "memory": f"{spec.limits.memory_mb}M"}}},
+        }
+    agent_labels = experiment_labels(experiment, **{ROLE_KEY: "agent"})
+    services["agent"] = {
+        "image": agent_image, "command": ["agent"], "init": True,
+        "cap_add": ["NET_ADMIN", "SYS_ADMIN", "SYS_PTRACE"],
+        "environment": {"RUNE_NODE": "{{.Node.Hostname}}", "RUNE_EXPERIMENT": experiment},
+        "volumes": [f"/proc:{HOST_PROC}:ro", f"{node_socket}:{NODE_SOCKET}"],
+        "networks": ["hostnet"], "labels": agent_labels,
+        "deploy": {"mode": "global", "restart_policy": {"condition": "none"},
+                   "labels": agent_labels},
+    }
+    nets: dict[str, Any] = {"hostnet": {"external": True, "name": "host"}}
+    for name, (role, subnet, internal) in networks.items():
+        nets[name] = {"name": name, "driver": "overlay", "attachable": True,
+                      "internal": internal, "driver_opts": {"com.docker.network.driver.mtu":
+                                                            str(mtu)},
+                      "ipam": {"config": [{"subnet": str(subnet)}]},
+                      "labels": experiment_labels(experiment, **{ROLE_KEY: role})}
+    return {"version": "3.8", "services": services, "networks": nets}
