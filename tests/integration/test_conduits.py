@@ -11,6 +11,7 @@ import json
 import time
 
 import pytest
+from container_probes import PYTHON, RECEIVE_LABELLED, SEND_LABELLED
 from waiting import wait_for
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
@@ -37,30 +38,6 @@ CONDUIT(map_manager, rb*)
 ENDCONDUITLIST
 """
 
-LISTEN = """
-import socket
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-s.bind(("0.0.0.0", 9100))
-with open("/tmp/received", "a") as out:
-    while True:
-        data, peer = s.recvfrom(2048)
-        out.write(data.decode() + "\\n")
-        out.flush()
-"""
-
-SEND = """
-import socket, sys, time
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-for _ in range(20):
-    for label, ip in zip(sys.argv[1::2], sys.argv[2::2]):
-        try:
-            s.sendto(label.encode(), (ip, 9100))
-        except OSError as e:  # an nft drop on egress shows as EPERM here
-            print(label, e)
-    time.sleep(0.01)
-"""
-
-
 def test_traffic_without_a_conduit_is_dropped_on_both_networks(master, docker_client):
     client, testbed, _ = master
     exp = client.post("/v1/experiments", json={"scenario_text": SCENARIO,
@@ -72,13 +49,13 @@ def test_traffic_without_a_conduit_is_dropped_on_both_networks(master, docker_cl
     name = {s: f"rune-{exp}-{s}" for s in directory}
     for space in ("rb02", "map_manager"):
         docker_client.containers.get(name[space]).exec_run(
-            ["/opt/rune/bin/python", "-c", LISTEN], detach=True)
+            [PYTHON, "-c", RECEIVE_LABELLED], detach=True)
     time.sleep(1.0)
     targets = ["rb02-management", directory["rb02"].management_ip,
                "rb02-experiment", directory["rb02"].experiment_ip,
                "mm-management", directory["map_manager"].management_ip]
     sent = docker_client.containers.get(name["rb01"]).exec_run(
-        ["/opt/rune/bin/python", "-c", SEND, *targets])
+        [PYTHON, "-c", SEND_LABELLED, *targets])
     assert sent.exit_code == 0, sent.output
     time.sleep(1.0)
 

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
+from container_probes import ECHO, PROBE, PYTHON
 from measure import binomial_acceptance
 
 from channel.deltaq import DeltaQ
@@ -27,42 +28,6 @@ from channel.shaper import BACKENDS, probe_backend
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.usefixtures("root_user")]
 
-PYTHON = "/opt/rune/bin/python"
-PORT = 9000
-ECHO = textwrap.dedent(f"""
-    import socket
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("0.0.0.0", {PORT}))
-    while True:
-        data, addr = s.recvfrom(2048)
-        s.sendto(data, addr)
-""")
-PROBE = textwrap.dedent("""
-    import json, socket, struct, sys, threading, time
-    dst, count, interval = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rtt = {}
-    def rx():
-        s.settimeout(1.0)
-        while True:
-            try:
-                data = s.recv(2048)
-            except socket.timeout:
-                return
-            seq, t = struct.unpack("!Id", data[:12])
-            rtt[seq] = (time.monotonic() - t) * 1e3
-    th = threading.Thread(target=rx)
-    start = time.monotonic()
-    for i in range(count):
-        while time.monotonic() < start + i * interval:
-            time.sleep(0.0005)
-        s.sendto(struct.pack("!Id", i, time.monotonic()) + bytes(52), (dst, 9000))
-        if i == 0:
-            th.start()
-    th.join()
-    v = sorted(rtt.values())
-    print(json.dumps({"sent": count, "received": len(v), "p50": v[len(v) // 2] if v else None}))
-""")
 NETLINK_ATTEMPT = textwrap.dedent("""
     import socket
     from channel.shaper import netlink as nl

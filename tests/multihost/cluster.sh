@@ -12,6 +12,7 @@
 #   cluster.sh down               remove every trace (safe to run twice and after a crash)
 #   cluster.sh status             one line per node; exit 0 only if every node is in the swarm
 #   cluster.sh env                `export DOCKER_HOST=...` for the manager, to `eval`
+#   cluster.sh crash K            node K's machine crashes (cut off, every process killed)
 #
 # Fixed names and places (node K, K = 1..N):
 #   /var/lib/rune-cluster/nodeK        data-root; also daemon.json and dockerd.log
@@ -546,6 +547,29 @@ cmd_status() {
 cmd_env() {
   [[ -S $(node_sock 1) ]] || die "the cluster is not up (no $(node_sock 1))"
   echo "export DOCKER_HOST=unix://$(node_sock 1)"
+  # each node's engine socket, for the testbed's agent on it (a swarm template per node)
+  echo "export RUNE_NODE_SOCKET='$RUN_DIR/{{.Node.Hostname}}.sock'"
+}
+
+# Node K's machine crashes: cut off from the others at once, then its engine and everything it
+# ran killed (no clean shutdown, no leaving the swarm). `down` still removes what is left.
+cmd_crash() {
+  need_root_and_tools
+  local k=${1:-}
+  if ! [[ $k =~ ^[0-9]+$ && -e $(node_config "$k") ]]; then
+    die "usage: cluster.sh crash K (K: a node of the cluster)"
+  fi
+  ip link set "$(veth_name "$k")" down 2>/dev/null || true
+  local pid left
+  pid=$(node_dockerd_pid "$k")
+  if [[ -n $pid ]]; then kill_tree "$pid"; fi
+  for _ in 1 2 3; do
+    left=$(node_leftover_pids "$k" | sort -u | live_pids)
+    [[ -n $left ]] || break
+    for pid in $left; do kill_tree "$pid"; done
+    sleep 0.5
+  done
+  log "crash: node$k is off the network and its processes are killed"
 }
 
 main() {
@@ -556,7 +580,8 @@ main() {
     down) cmd_down ;;
     status) cmd_status ;;
     env) cmd_env ;;
-    *) die "usage: cluster.sh up N [IMAGE ...] | down | status | env" ;;
+    crash) cmd_crash "$@" ;;
+    *) die "usage: cluster.sh up N [IMAGE ...] | down | status | env | crash K" ;;
   esac
 }
 

@@ -22,11 +22,10 @@ from pathlib import Path
 import docker
 import docker.errors
 import pytest
+from clusterctl import RUN_DIR, cluster
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow, pytest.mark.multihost]
 
-SCRIPT = Path(__file__).resolve().parent / "cluster.sh"
-RUN_DIR = Path("/run/rune-cluster")
 STATE_DIR = Path("/var/lib/rune-cluster")
 HOST_PIDFILE = Path("/var/run/docker.pid")
 NODES = 3
@@ -77,12 +76,6 @@ for i in range(pings):
         pass
 print(json.dumps({"peer": peer, "sent": pings, "rtts_ms": rtts}))
 """
-
-
-def cluster(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    """Run cluster.sh; dockerds it starts must not hold our pipes (or this would never return)."""
-    return subprocess.run(["bash", str(SCRIPT), *args], capture_output=True, text=True,
-                          timeout=timeout, stdin=subprocess.DEVNULL, check=False)
 
 
 def _processes_naming(*needles: str) -> dict[int, str]:
@@ -225,7 +218,9 @@ def test_status_and_env(swarm):
                                     "manager"]
     env = cluster("env")
     assert env.returncode == 0, env.stderr
-    assert env.stdout.strip() == f"export DOCKER_HOST=unix://{RUN_DIR}/node1.sock"
+    assert env.stdout.splitlines() == [
+        f"export DOCKER_HOST=unix://{RUN_DIR}/node1.sock",
+        f"export RUNE_NODE_SOCKET='{RUN_DIR}/{{{{.Node.Hostname}}}}.sock'"]
 
 
 def test_every_image_on_every_node(nodes, swarm):

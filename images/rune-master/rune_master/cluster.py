@@ -48,8 +48,9 @@ if TYPE_CHECKING:
 
 #: How long the master waits for every node's agent to say hello.
 AGENTS_TIMEOUT_S = 120.0
-#: How long an agent may take to apply one step's ΔQ.
-SHAPE_TIMEOUT_S = 10.0
+#: How long an agent may take to apply one step's ΔQ before its node counts as lost (a full
+#: reprogram of 110 robots takes tens of milliseconds).
+SHAPE_TIMEOUT_S = 5.0
 
 
 class AgentLink:
@@ -70,6 +71,11 @@ class AgentLink:
     # -- requests ----------------------------------------------------------------------------
     def send(self, message: str | bytes) -> None:
         task = asyncio.get_running_loop().create_task(self._send(message))
+        self._sends.add(task)
+        task.add_done_callback(self._sends.discard)
+
+    def send_close(self) -> None:
+        task = asyncio.get_running_loop().create_task(self.ws.close())
         self._sends.add(task)
         task.add_done_callback(self._sends.discard)
 
@@ -147,6 +153,13 @@ class AgentLink:
                             special=special))
 
 
+#: Keep-alive of each agent's connection: a node that stops answering for this long (and one
+#: second to close) is lost, well inside the barrier's timeout, so that its spaces fail as
+#: the node's, at that step.
+PING_INTERVAL_S = 1.0
+PING_TIMEOUT_S = 4.0
+
+
 class AgentsEndpoint:
     """Where the experiment's agents connect (``/v1/agents``, with the agent token)."""
 
@@ -158,7 +171,8 @@ class AgentsEndpoint:
 
     async def start(self, host: str, port: int) -> None:
         self._server = await serve(self._handler, host, port, process_request=self._check,
-                                   max_size=wire.MAX_MESSAGE, ping_interval=2, ping_timeout=10)
+                                   max_size=wire.MAX_MESSAGE, ping_interval=PING_INTERVAL_S,
+                                   ping_timeout=PING_TIMEOUT_S, close_timeout=1)
 
     def _check(self, connection: ServerConnection, request: Request) -> Response | None:
         given = request.headers.get("Authorization", "").removeprefix("Bearer ").strip()
@@ -230,6 +244,7 @@ class Cluster:
         self._sent = np.broadcast_to(CUT_ROW, (n, n, len(CUT_ROW))).copy()
         self._live: dict[str, list[str]] = {}  # the live robots each agent was last told of
         self._step = 0
+        self._ending = False
 
     # -- bring-up ----------------------------------------------------------------------------
     async def start_agents(self, image: str, node_socket: str) -> str:
@@ -266,7 +281,8 @@ class Cluster:
 
     async def _stream_image(self, link: AgentLink, tag: str) -> None:
         chunks = await asyncio.to_thread(
-            lambda: self.swarm.client.images.get(tag).save(chunk_size=wire.IMAGE_CHUNK))
+            lambda: self.swarm.client.images.get(tag).save(chunk_size=wire.IMAGE_CHUNK,
+                                                            named=tag))  # keep the tag
         iterator = iter(chunks)
         chunk = next(iterator, b"")
         while True:
@@ -340,9 +356,10 @@ class Cluster:
         for link in waiting:
             try:
                 header, _ = await link.expect("shaped", SHAPE_TIMEOUT_S)
-            except ConnectionError:
-                continue  # its spaces are failed with the node (_node_lost)
-            except (TimeoutError, RuntimeError) as e:
+            except (ConnectionError, TimeoutError) as e:  # the node is gone: not the run
+                self._node_lost(link.node, str(e))
+                continue
+            except RuntimeError as e:  # the node's kernel refused: as on one host, the run
                 raise ShaperError(str(e)) from e
             total += int(header["changed"])
             slowest = max(slowest, float(header["ms"]))
@@ -352,9 +369,12 @@ class Cluster:
 
     def _node_lost(self, node: str, why: str) -> None:
         """A node's agent is gone (its engine, its host): its spaces are failed now."""
-        if node in self.lost or self.barrier is None:
+        if node in self.lost or self._ending:
             return
         self.lost[node] = why
+        link = self.links.get(node)
+        if link is not None and not link.closed.is_set():  # nothing more is taken from it
+            link.send_close()
         spaces = self.placement.spaces_on(node)
         self.publish({"event": "node_lost", "node": node, "why": why, "spaces": spaces})
         for space in spaces:
@@ -374,6 +394,11 @@ class Cluster:
                     break
                 out[header["space"]] = payload
         return out
+
+    def disconnect(self) -> None:
+        """The end: every agent's connection closes (and each agent exits); not a loss."""
+        self._ending = True
+        self.endpoint.close()
 
     async def close(self) -> list[str]:
         """Every agent undoes its shaper's state (the connections stay, for the logs); what

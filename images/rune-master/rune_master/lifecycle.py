@@ -286,7 +286,7 @@ class ExperimentRun:
             self._server.close()
         await self._attempt("logs", self._collect_logs)
         if self.cluster is not None:
-            self.cluster.endpoint.close()
+            self.cluster.disconnect()
         await self._attempt("teardown", lambda: asyncio.to_thread(self._teardown_sync))
         self.ended = time.time()
         self._outcome = (outcome, why)  # what run.json records; the state follows once written

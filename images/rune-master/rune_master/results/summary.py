@@ -215,6 +215,9 @@ def summarize(files: RunFiles) -> dict:
         **stepping(files.master), **phases(files.master, run),
         "profile": step_profile(files.master, mm, files.robots),
         "memory": run.get("memory"),
+        "placement": run.get("placement"),
+        "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
+                       for node, why in (run.get("nodes_lost") or {}).items()},
         "collisions": len(collisions),
         "arrived": sum(r["arrived"] for r in robots), "robot_count": len(robots),
         "robots": robots,

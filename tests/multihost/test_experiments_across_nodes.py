@@ -1,0 +1,326 @@
+"""Experiments across a swarm of three engines, for real (``tests/multihost/cluster.sh``).
+
+The master runs here, talking to the swarm's manager (node1) as ``DOCKER_HOST`` would make it;
+each node's agent shapes and relays for the spaces on it. Checked, with real containers,
+packets and nodes:
+
+* scenario 3 with its spaces spread over every node (``any``): every robot arrives, nothing
+  collides; a node that lacks the robot image gets it from the master;
+* what crosses the experiment network between robots on different nodes is their ΔQ (RTT, loss,
+  rate, within the single-host shaper tests' tolerances), and a pair no CONDUIT joins passes
+  nothing on either network;
+* a SPACE placed on a node that is not there is an error naming its position and the nodes, and
+  nothing is started anywhere;
+* a master killed with SIGKILL is cleaned up by ``rune down`` on every node;
+* a node whose machine crashes mid-run: its spaces are failed, the run goes on and finishes
+  with results that say which node and which spaces (last: it takes node3 down);
+* and afterwards nothing labelled is left on any node.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import docker
+import pytest
+from clusterctl import MANAGER, NODE_SOCKET, cluster, node_client
+from container_probes import BLAST, ECHO, PORT, PROBE, PYTHON, RECEIVE_LABELLED, SEND_LABELLED, SINK
+from measure import binomial_acceptance
+
+from channel.deltaq import DeltaQ
+from rune_master.api_models import ExperimentCreate
+from rune_master.containers import DockerRuntime
+from rune_master.definitions import DefinitionError
+from rune_master.labels import selector
+from rune_master.testbed import Testbed
+
+pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow, pytest.mark.multihost]
+
+REPO = Path(__file__).resolve().parents[2]
+NAMES = ("node1", "node2", "node3")
+
+
+@pytest.fixture(scope="module")
+def swarm(image_tag, robot_image) -> Iterator[dict[str, docker.DockerClient]]:
+    """Three nodes with the testbed's images; ``down`` at the end, whatever happened."""
+    if os.geteuid() != 0:
+        pytest.fail("needs root (network namespaces, engines, a bridge)")
+    images = [f"{n}:{image_tag}" for n in ("robot", "mapmanager", "rune-master")]
+    up = cluster("up", "3", *images)
+    assert up.returncode == 0, up.stderr
+    os.environ["RUNE_NODE_SOCKET"] = NODE_SOCKET
+    try:
+        yield {n: node_client(n) for n in NAMES}
+    finally:
+        os.environ.pop("RUNE_NODE_SOCKET", None)
+        down = cluster("down")
+        assert down.returncode == 0, down.stderr
+
+
+@pytest.fixture()
+def testbed(swarm, image_tag, tmp_path) -> Testbed:
+    return Testbed(DockerRuntime(docker.DockerClient(base_url=MANAGER)), image_tag,
+                   tmp_path / "results", tmp_path / "compose")
+
+
+def nothing_labelled(nodes: dict[str, docker.DockerClient], wait_s: float = 90) -> list[str]:
+    """Whatever of ours is still on any node that is up, once swarm has had ``wait_s`` to reap
+    the tasks of the services teardown removed (each node removes its own, a little later)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        left = _labelled(nodes)
+        if not left or time.monotonic() > deadline:
+            return left
+        time.sleep(1)
+
+
+def _labelled(nodes: dict[str, docker.DockerClient]) -> list[str]:
+    left = [f"service {s.name}" for s in nodes["node1"].services.list(filters=selector())]
+    for name, client in nodes.items():
+        try:
+            left += [f"{name}: container {c.name}"
+                     for c in client.containers.list(all=True, filters=selector())]
+            left += [f"{name}: network {n.name}" for n in client.networks.list(filters=selector())]
+        except docker.errors.DockerException:  # a crashed node
+            continue
+    return left
+
+
+def run_to_the_end(testbed: Testbed, body: ExperimentCreate, during=None):
+    async def go():
+        run = testbed.create(body)
+        task = testbed.start(run.id)
+        if during is not None:
+            await during(run)
+        await testbed.wait(run.id)
+        assert task.done()
+        return run
+
+    return asyncio.run(go())
+
+
+def folder_with(tmp_path: Path, scenario: Path, definition: str) -> Path:
+    folder = tmp_path / "experiment"
+    folder.mkdir(exist_ok=True)
+    (folder / "scenario.yaml").write_text(scenario.read_text())
+    (folder / "experiment.rune").write_text(definition)
+    return folder
+
+
+ANYWHERE = """
+BGNSPACELIST
+SPACE(map_manager, local, map_manager.so.1)
+SPACE(rb[01-{last:02d}], any, robot.so.1)
+ENDSPACELIST
+BGNCONDUITLIST
+CONDUIT(rb*, map_manager)
+CONDUIT(map_manager, rb*)
+CONDUIT(rb*, rb*)
+ENDCONDUITLIST
+"""
+
+
+def test_scenario3_across_three_nodes_every_robot_arrives(swarm, testbed, tmp_path,
+                                                          image_tag):
+    scenario = REPO / "scenarios/scenario3/scenario.yaml"
+    robots = sum(1 for line in scenario.read_text().splitlines() if "{id: rb" in line)
+    folder = folder_with(tmp_path, scenario, ANYWHERE.format(last=robots))
+    swarm["node3"].images.remove(f"robot:{image_tag}")  # node3 gets it from the master
+    run = run_to_the_end(testbed, ExperimentCreate(
+        scenario=str(folder / "scenario.yaml"), definition=str(folder / "experiment.rune"),
+        mode="fast"))
+    meta = json.loads((run.folder / "run.json").read_text())
+    summary = json.loads((run.folder / "summary.json").read_text())
+    assert meta["state"] == "stopped", meta["why"]
+    assert set(meta["placement"]) == set(NAMES)  # spaces on every node
+    assert all(meta["placement"][n] for n in NAMES)
+    assert summary["arrived"] == robots and summary["collisions"] == 0, summary
+    sent = [e for e in run.log.events if e["event"] == "image_sent"]
+    assert {(e["node"], e["image"]) for e in sent} == {("node3", f"robot:{image_tag}")}
+    assert swarm["node3"].images.get(f"robot:{image_tag}")
+    assert (run.settings.compose_dir / run.id / "stack.yml").exists()
+    assert nothing_labelled(swarm) == []
+
+
+FIDELITY = """
+name: fidelity
+environment: {preset: indoor}
+mode: realtime
+time_limit_s: 600
+robots:  # far from their goals: the run steps while we measure
+  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [0.0, 280.0]}
+  - {id: rb02, priority: 2, source: [6.0, 0.0], destination: [6.0, 280.0]}
+  - {id: rb03, priority: 3, source: [3.0, 4.0], destination: [3.0, 284.0]}
+"""
+# rb01 (node2) and rb02 (node3) may talk; rb03 (node3) reaches only the Map Manager
+PAIR_AND_STRANGER = """
+BGNSPACELIST
+SPACE(map_manager, node1, map_manager.so.1)
+SPACE(rb01, node2, robot.so.1)
+SPACE(rb[02-03], node3, robot.so.1)
+ENDSPACELIST
+BGNCONDUITLIST
+CONDUIT(rb*, map_manager)
+CONDUIT(map_manager, rb*)
+CONDUIT(rb01, rb02)
+CONDUIT(rb02, rb01)
+ENDCONDUITLIST
+"""
+
+
+def _exec(node: docker.DockerClient, container: str, source: str, *args: str,
+          detach: bool = False, parse: bool = True):
+    """Run a probe in a space's container on its node; its JSON line, when it prints one."""
+    result = node.containers.get(container).exec_run([PYTHON, "-c", source, *args],
+                                                     detach=detach)
+    if detach:
+        return None
+    assert result.exit_code == 0, result.output
+    return json.loads(result.output.decode().strip().splitlines()[-1]) if parse else None
+
+
+def test_what_crosses_between_nodes_is_the_pairs_delta_q(swarm, testbed):
+    async def measure(run) -> None:
+        while run.engine is None or run.engine.status.step < 4:
+            assert not run.over, run.why
+            await asyncio.sleep(0.2)
+        # the pair's ΔQ, set as a user would (PUT /links); rb01 → rb02 lossy, back clean
+        run.deltaq.set_override("rb01", "rb02", DeltaQ(0.10, 20.0, 0.0, 2e6))
+        run.deltaq.set_override("rb02", "rb01", DeltaQ(0.0, 20.0, 0.0, 2e6))
+        step = run.engine.status.step
+        while run.engine.status.step < step + 3:
+            await asyncio.sleep(0.1)
+        results.update(await asyncio.to_thread(probe, run))
+        run.stop("measured")
+
+    def probe(run) -> dict:
+        c = {s: t.container_id for s, t in run.cluster.tasks.items()}
+        ip = {s: a.experiment_ip for s, a in run.directory.items()}
+        mgmt = {s: a.management_ip for s, a in run.directory.items()}
+        n2, n3 = swarm["node2"], swarm["node3"]
+        _exec(n3, c["rb02"], ECHO, detach=True)
+        _exec(n2, c["rb01"], RECEIVE_LABELLED, detach=True)
+        time.sleep(0.5)
+        out = {"rtt": _exec(n2, c["rb01"], PROBE, ip["rb02"], "1000", "0.004")}
+        # the clean direction, rb02 → rb01, offered twice its 2 Mbit/s
+        with ThreadPoolExecutor(1) as pool:
+            sink = pool.submit(_exec, n2, c["rb01"], SINK, str(PORT + 1), "3")
+            time.sleep(0.5)
+            _exec(n3, c["rb02"], BLAST, ip["rb01"], str(PORT + 1), "4e6", "3.5", "1200")
+            out["rate"] = sink.result(30)
+        _exec(n3, c["rb03"], SEND_LABELLED, "experiment", ip["rb01"], "management",
+              mgmt["rb01"], parse=False)
+        time.sleep(1)
+        got = n2.containers.get(c["rb01"]).exec_run(["cat", "/tmp/received"])
+        out["stranger"] = got.output.decode().split() if got.exit_code == 0 else []
+        return out
+
+    results: dict = {}
+    body = ExperimentCreate(scenario_text=FIDELITY, definition_text=PAIR_AND_STRANGER)
+    run = run_to_the_end(testbed, body, measure)
+    assert run.state == "stopped", run.why
+    rtt = results["rtt"]
+    lost = rtt["sent"] - rtt["received"]
+    lo, hi = binomial_acceptance(rtt["sent"], 0.10)
+    print(f"\nnode2 → node3 UDP RTT p50 {rtt['p50']:.2f} ms (want 40±5), lost {lost}/"
+          f"{rtt['sent']} (99% interval {lo}..{hi}); stranger's datagrams: "
+          f"{results['stranger']}")
+    # HTB counts whole frames: 1200 bytes of payload are 1242 on the wire
+    on_wire = results["rate"]["bps"] * 1242 / 1200
+    print(f"rb02 → rb01 at twice 2 Mbit/s: {on_wire / 1e6:.2f} Mbit/s on the wire")
+    assert abs(rtt["p50"] - 40.0) <= 5.0
+    assert lo <= lost <= hi
+    assert abs(on_wire - 2e6) <= 0.15 * 2e6
+    assert results["stranger"] == [], "no CONDUIT, no traffic, on either network"
+    assert nothing_labelled(swarm) == []
+
+
+def test_a_space_on_a_node_that_is_not_there_starts_nothing(swarm, testbed):
+    definition = PAIR_AND_STRANGER.replace("SPACE(rb01, node2,", "SPACE(rb01, node9,")
+    with pytest.raises(DefinitionError) as e:
+        testbed.create(ExperimentCreate(scenario_text=FIDELITY, definition_text=definition))
+    (problem,) = e.value.problems
+    assert str(problem).startswith("<definition_text>:4:13: SPACE rb01: no node 'node9'")
+    assert all(f"{n} (10.199.0.1{n[-1]}): ready" in str(problem) for n in NAMES)
+    assert not testbed.runs and nothing_labelled(swarm) == []
+
+
+def test_rune_down_after_a_killed_master_leaves_nothing_on_any_node(swarm, tmp_path):
+    port = 18471
+    env = {**os.environ, "RUNE_TOKEN": "mh-crash", "DOCKER_HOST": MANAGER,
+           "RUNE_NODE_SOCKET": NODE_SOCKET}
+    rune = [sys.executable, "-m", "rune_master.cli"]
+    master = subprocess.Popen([*rune, "serve", "--port", str(port), "--results",
+                               str(tmp_path / "results"), "--compose-dir",
+                               str(tmp_path / "compose")], env=env, cwd=REPO,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    import httpx
+
+    try:
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60,
+                              headers={"Authorization": "Bearer mh-crash"})
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if client.get("/v1/experiments").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, "rune serve did not answer"
+            time.sleep(0.2)
+        exp = client.post("/v1/experiments", json={"scenario_text": FIDELITY,
+                                                   "definition_text": PAIR_AND_STRANGER})
+        assert exp.status_code == 201, exp.text
+        exp_id = exp.json()["id"]
+        client.post(f"/v1/experiments/{exp_id}/start")
+        deadline = time.monotonic() + 300
+        while client.get(f"/v1/experiments/{exp_id}").json()["step"] < 2:
+            assert time.monotonic() < deadline, client.get(f"/v1/experiments/{exp_id}").text
+            time.sleep(0.5)
+        assert _labelled(swarm), "the experiment runs on the nodes"
+    finally:
+        master.send_signal(signal.SIGKILL)
+        master.wait(30)
+    down = subprocess.run([*rune, "down"], env=env, cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert down.returncode == 0, down.stdout + down.stderr
+    assert "swarm services" in down.stdout
+    assert nothing_labelled(swarm) == []
+
+
+def test_a_node_that_crashes_mid_run_fails_its_spaces_and_the_run_finishes(swarm, testbed):
+    async def crash_node3(run) -> None:
+        while run.engine is None or run.engine.status.step < 8:
+            assert not run.over, run.why
+            await asyncio.sleep(0.2)
+        done = await asyncio.to_thread(cluster, "crash", "3")
+        assert done.returncode == 0, done.stderr
+        step = run.engine.status.step
+        while run.engine.status.step < step + 20:  # the others step on
+            assert not run.over, run.why
+            await asyncio.sleep(0.2)
+        run.stop("enough after the crash")
+
+    body = ExperimentCreate(scenario_text=FIDELITY, definition_text=PAIR_AND_STRANGER)
+    run = run_to_the_end(testbed, body, crash_node3)
+    meta = json.loads((run.folder / "run.json").read_text())
+    assert meta["state"] == "stopped", meta["why"]
+    assert set(meta["nodes_lost"]) == {"node3"}
+    assert {"rb02", "rb03"} <= set(run.barrier.failed) and "rb01" not in run.barrier.failed
+    assert all("node node3 lost" in run.barrier.failed[s] for s in ("rb02", "rb03"))
+    lost = [e for e in run.log.events if e["event"] == "node_lost"]
+    assert lost and lost[0]["node"] == "node3" and set(lost[0]["spaces"]) == {"rb02", "rb03"}
+    summary = json.loads((run.folder / "summary.json").read_text())
+    assert summary["steps"] > 28
+    assert set(summary["nodes_lost"]) == {"node3"}
+    assert set(summary["nodes_lost"]["node3"]["spaces"]) == {"rb02", "rb03"}
+    assert nothing_labelled({n: swarm[n] for n in ("node1", "node2")}) == []
