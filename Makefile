@@ -22,7 +22,7 @@ help:
 	@echo "make test-unit     the pure tests only (no Docker, no root)"
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn  benchmarks"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
 
@@ -90,6 +90,12 @@ qomet-check: $(STAMP)
 
 bench-barrier: $(STAMP)
 	$(PY) tests/bench/bench_barrier.py
+
+# Scenario 5 on the host's engine, then across a local three-node swarm (tests/multihost), in
+# real time: the swarm's overhead (last line `multihost: nodes=3 robots=100 ...`).
+.PHONY: bench-multihost
+bench-multihost: images
+	$(PY) tests/bench/bench_multihost.py
 
 # Teardown churn: 30 bring-up/teardown cycles of a 2-robot experiment and 5 of scenario 4,
 # counting the networks the engine left stuck (one `churn: {...}` line per scenario).

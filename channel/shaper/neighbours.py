@@ -18,6 +18,7 @@ small; it goes through an injected read/write pair so tests need no root.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -60,9 +61,17 @@ class NeighbourTable:
 
     read: ReadSysctl = read_sysctl
     write: WriteSysctl = write_sysctl
+    present: Callable[[], bool] = lambda: os.path.exists(SYSCTL.format(3))
 
     def ensure(self, pairs: int) -> dict[int, int]:
-        """Make room for ``pairs`` neighbour entries; returns what it raised (k → value)."""
+        """Make room for ``pairs`` neighbour entries; returns what it raised (k → value).
+
+        Outside the initial network namespace the setting is not there to read or write (a
+        node's own namespace, as in ``tests/multihost``): it is the host's, and whoever runs in
+        the host's namespace raises it (the master does, for the pairs of the whole run).
+        """
+        if not self.present():
+            return {}
         current = {}
         for k, default in KERNEL_DEFAULTS.items():
             try:

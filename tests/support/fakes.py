@@ -162,6 +162,10 @@ class FakeRuntime:
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
         return 0, ""
 
+    def wait_stopped(self, container: str, timeout_s: float) -> bool:
+        self._call("wait_stopped", container)
+        return True
+
     def archive(self, container: str, path: str) -> bytes | None:
         self._call("archive", container)
         c = self.containers.get(container)  # none: never made (the engine says NotFound)

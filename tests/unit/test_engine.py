@@ -194,3 +194,24 @@ def test_one_long_step_is_one_overrun_and_the_catch_up_is_late_not_overrun():
     assert clock.overruns == 1
     # released at 0.25, 0.5, then 1.4 (due 0.75), 1.5 (1.0), 1.6 (1.25), 1.7 (1.5), 1.8 ≥ due 1.75
     assert clock.late == 5 and abs(clock.max_lag_s - 0.65) < 1e-9
+
+
+def test_an_owner_that_stops_the_spaces_itself_finds_them_waiting_and_stops_one_at_a_time():
+    async def scenario():
+        engine, barrier, _, events = make_engine(time_limit_s=1.0)
+        engine.stop_spaces_at_end = False
+        tasks = [asyncio.ensure_future(t) for t in
+                 (map_manager(barrier, []), robot(barrier, "rb01"), robot(barrier, "rb02"))]
+        why = await engine.run()
+        await asyncio.sleep(0.05)
+        assert "time limit" in why and not any(t.done() for t in tasks)  # all at the barrier
+        finished = next(e for e in events if e["event"] == "finished")
+        assert finished["master_cpu_s"] >= 0
+        assert barrier.stop_space("rb01", why)  # waiting: its Stop now, alone
+        await asyncio.sleep(0.05)
+        assert [t.done() for t in tasks] == [False, True, False]
+        assert not barrier.stop_space("rb01", why)  # gone: nothing waits
+        barrier.stop(why)
+        await asyncio.gather(*tasks)
+
+    asyncio.run(scenario())

@@ -35,8 +35,8 @@ class FakeSysctl:
         if self.values is not None:
             self.values[path] = value
 
-    def table(self) -> NeighbourTable:
-        return NeighbourTable(read=self.read, write=self.write)
+    def table(self, present: bool = True) -> NeighbourTable:
+        return NeighbourTable(read=self.read, write=self.write, present=lambda: present)
 
 
 def test_small_runs_fit_the_kernel_defaults() -> None:
@@ -68,6 +68,12 @@ def test_unreadable_sysctl_assumes_the_defaults() -> None:
     assert sysctl.table().ensure(12) == {}  # nothing to raise: no write, no error
     with pytest.raises(OSError, match="gc_thresh3 ≥ 5412"):
         sysctl.table().ensure(2450)
+
+
+def test_outside_the_hosts_namespace_the_setting_is_the_hosts_to_make() -> None:
+    sysctl = FakeSysctl({2: 512, 3: 1024}, writable=False)
+    assert sysctl.table(present=False).ensure(9900) == {}  # a node's netns: not there at all
+    assert sysctl.writes == []
 
 
 def shaper_with(table: NeighbourTable) -> NetemShaper:

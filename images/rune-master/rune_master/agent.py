@@ -36,6 +36,8 @@ from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
 from rune_master import agent_protocol as wire
 from rune_master.barrier import Frame, Reply
+from rune_master.containers import wait_stopped
+from rune_master.defaults import SPACE_EXIT_TIMEOUT_S
 from rune_master.nodework import NodeWork, SpaceOnNode
 from rune_master.space_endpoint import SpaceEndpoint
 from rune_master.swarm import HOST_PROC, NODE_SOCKET
@@ -92,6 +94,15 @@ class RelayBarrier:
         if batch:
             reports = {s: r.model_dump_json() for s, r in batch.items() if r is not None}
             self.send(wire.text("arrived", step=step, spaces=list(batch), reports=reports))
+
+    def stop_space(self, space: str, reason: str) -> bool:
+        """Its Stop now, if it waits; True then."""
+        reply = self._waiting.pop(space, None)
+        self.live.discard(space)
+        if reply is None:
+            return False
+        reply(Frame.of(Stop(reason=reason)))
+        return True
 
     def release(self, spaces: list[str], everyone: str, special: dict[str, str]) -> None:
         """The master's frames: ``special`` for some spaces, ``everyone`` for the rest."""
@@ -203,6 +214,9 @@ class Agent:
         elif kind == "release":
             assert self.run.barrier is not None
             self.run.barrier.release(header["spaces"], header["everyone"], header["special"])
+        elif kind == "stop_spaces":
+            await self._stop_spaces(header["reason"])
+            await self.ws.send(wire.text("spaces_stopped"))
         elif kind == "collect_logs":
             for name, data in await asyncio.to_thread(self._archives):
                 await self.ws.send(wire.binary("logs", data, space=name))
@@ -213,6 +227,17 @@ class Agent:
             await self.ws.send(wire.text("closed", problems=problems))
 
     # -- the node's side of each request -----------------------------------------------------
+    async def _stop_spaces(self, reason: str) -> None:
+        """One at a time, each exited before the next is told (as the master does on one
+        host: many exits at once are what the engine miscounts)."""
+        barrier = self.run.barrier
+        if barrier is None:
+            return
+        for s in self.run.spaces.values():
+            if barrier.stop_space(s.name, reason):
+                await asyncio.to_thread(wait_stopped, self.engine, s.container,
+                                        SPACE_EXIT_TIMEOUT_S)
+
     def _has_image(self, tag: str, image_id: str) -> bool:
         try:
             return self.engine.images.get(tag).id == image_id

@@ -60,13 +60,14 @@ class StepBarrier:
         self._changed = asyncio.Event()
         self._gathering: int | None = None  # the step gather() waits for
         self._stopped: Frame | None = None
+        self._stopped_spaces: dict[str, Frame] = {}  # told to stop before the others
         self._interrupted = False
 
     # -- the spaces' side -------------------------------------------------------------------
     def arrive_nowait(self, space: str, step: int, report: Report | None, reply: Reply) -> None:
         """Record ``space`` at barrier ``step``; ``reply`` gets the release (or a Stop)."""
-        if self._stopped is not None:
-            reply(self._stopped)
+        if self._stopped is not None or space in self._stopped_spaces:
+            reply(self._stopped or self._stopped_spaces[space])
             return
         if space not in self.live:
             why = self.failed.get(space, "not a space of this experiment")
@@ -133,6 +134,17 @@ class StepBarrier:
         self.live.discard(space)
         self.failed[space] = why
         self._changed.set()
+
+    def stop_space(self, space: str, reason: str) -> bool:
+        """End the run for one space: its Stop now if it waits, else at its next arrival;
+        True if it was waiting (it is on its way out)."""
+        frame = self._stopped_spaces.setdefault(space, Frame.of(Stop(reason=reason)))
+        for replies in self._waiting.values():
+            reply = replies.pop(space, None)
+            if reply is not None:
+                reply(frame)
+                return True
+        return False
 
     def stop(self, reason: str) -> None:
         """End the run: every waiting and every future arrival gets a Stop."""

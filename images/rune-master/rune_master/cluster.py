@@ -36,6 +36,7 @@ from channel.deltaq import DeltaQMatrix
 from channel.shaper import ShaperError
 from channel.shaper.base import quantise_step
 from channel.shaper.batch import CUT_ROW
+from channel.shaper.neighbours import NeighbourTable
 from rune_master import agent_protocol as wire
 from rune_master.barrier import Frame, StepBarrier
 from rune_master.defaults import AGENT_PORT, SPACE_PORT
@@ -317,6 +318,11 @@ class Cluster:
     async def prepare(self, spaces: dict[str, dict], backend: str) -> str:
         """Each node's spaces (``spaces``: the per-space part of ``prepare``): CONDUIT tables,
         shaper; returns the backend the nodes chose (one name, or several joined by ``+``)."""
+        # The host's ARP table holds every pair of the run when the nodes share this host's
+        # kernel (tests/multihost); on other machines each agent checks its own host's.
+        with contextlib.suppress(OSError):
+            n = len(self.robots)
+            NeighbourTable().ensure(n * (n - 1))
         for node, link in self.links.items():
             mine = [{**spaces[s], "pid": self.tasks[s].pid,
                      "container": self.tasks[s].container_id}
@@ -394,6 +400,23 @@ class Cluster:
                     break
                 out[header["space"]] = payload
         return out
+
+    def report(self) -> dict:
+        """What the agents cost (for run.json): the slowest node's apply time, each step a
+        step's ΔQ went out (``results.summary`` makes the spread of it)."""
+        return {"nodes": sorted(self.links), "apply_ms": [ms for ms in self.apply_ms if ms]}
+
+    async def stop_spaces(self, why: str) -> None:
+        """Each node stops its spaces one at a time (its engine has the same bug with many
+        exits at once); the nodes at once."""
+        live = [link for node, link in self.links.items()
+                if node not in self.lost and not link.closed.is_set()]
+        for link in live:
+            link.send(wire.text("stop_spaces", reason=why))
+        for link in live:
+            with contextlib.suppress(TimeoutError, ConnectionError, RuntimeError):
+                await link.expect("spaces_stopped", 30 + 10 * len(
+                    self.placement.spaces_on(link.node)))
 
     def disconnect(self) -> None:
         """The end: every agent's connection closes (and each agent exits); not a loss."""

@@ -156,6 +156,7 @@ class Runtime(Protocol):
     def netns(self, container: str) -> Netns: ...
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]: ...
     def archive(self, container: str, path: str) -> bytes | None: ...
+    def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def remove(self, experiment: str | None = None,
                progress: Progress | None = None) -> Removed: ...
 
@@ -236,6 +237,11 @@ class DockerRuntime:
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
         result = self.client.containers.get(container).exec_run(list(cmd))
         return int(result.exit_code), result.output.decode(errors="replace")
+
+    def wait_stopped(self, container: str, timeout_s: float) -> bool:
+        """Until the container has stopped (and the engine released its network, which it
+        does before it says so); False if it still runs after ``timeout_s``."""
+        return wait_stopped(self.client, container, timeout_s)
 
     def archive(self, container: str, path: str) -> bytes | None:
         """A tar of ``path`` in the container (running or exited); None if it has none."""
@@ -375,6 +381,17 @@ class DockerRuntime:
             return Leftover("network", str(net.name), f"still attached: {', '.join(attached)}")
         return Leftover("network", str(net.name), str(error.explanation or error),
                         engine_miscount=not overlay)
+
+
+def wait_stopped(client: docker.DockerClient, container: str, timeout_s: float) -> bool:
+    """Until ``container`` (name or id) on ``client``'s engine has stopped; False on timeout."""
+    try:
+        client.containers.get(container).wait(timeout=timeout_s)
+    except docker.errors.NotFound:
+        return True
+    except OSError:  # the SDK's read timed out (requests' errors are OSErrors): it still runs
+        return False
+    return True
 
 
 def _ignore_gone(action: Any) -> None:

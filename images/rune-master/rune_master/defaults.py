@@ -18,3 +18,6 @@ AGENT_PORT = 8472
 RESULTS_DIR = Path("results")
 #: Where the compose file of each experiment is written (``<dir>/<id>/docker-compose.yml``).
 COMPOSE_DIR = Path("compose/generated")
+#: How long a space told to stop may take to exit before the next one is told (spaces stop one
+#: at a time, here and on every node's agent: see ``ExperimentRun._stop_spaces``).
+SPACE_EXIT_TIMEOUT_S = 10.0

@@ -48,7 +48,8 @@ class StepEngine:
                  shape: ShapeStep, map_manager: str, robots: Sequence[str],
                  barrier_timeout_s: float, first_barrier_timeout_s: float,
                  time_limit_s: float, publish: Publish,
-                 watch: tuple[str, str] | None = None) -> None:
+                 watch: tuple[str, str] | None = None,
+                 stop_spaces_at_end: bool = True) -> None:
         self.barrier = barrier
         self.clock = clock
         self.deltaq = deltaq
@@ -60,12 +61,16 @@ class StepEngine:
         self.first_timeout_s = max(first_barrier_timeout_s, barrier_timeout_s)
         self.time_limit_s = time_limit_s
         self.publish = publish
+        #: tell every space to stop when the run ends; an owner that stops them itself (one
+        #: at a time, ``ExperimentRun``) leaves them waiting at the last barrier instead
+        self.stop_spaces_at_end = stop_spaces_at_end
         self.watch = watch if watch is not None else (
             (self.robots[0], self.robots[1]) if len(self.robots) > 1 else None)
         self.status = EngineStatus()
         self._running = asyncio.Event()
         self._running.set()
         self._stop: str | None = None
+        self._cpu0: float | None = None  # the master's CPU time when stepping began
 
     # -- control ----------------------------------------------------------------------------
     def pause(self) -> None:
@@ -95,6 +100,7 @@ class StepEngine:
             gathered_at = time.perf_counter()
             if k == 0:
                 self.clock.start()
+                self._cpu0 = time.process_time()
                 if self.watch:
                     self.publish({"event": "link_watch", "src": self.watch[0],
                                   "dst": self.watch[1]})
@@ -162,8 +168,12 @@ class StepEngine:
 
     def _finish(self, why: str) -> str:
         self.status.finished = why
-        self.barrier.stop(why)
-        self.publish({"event": "finished", "why": why, "step": self.status.step})
+        if self.stop_spaces_at_end:
+            self.barrier.stop(why)
+        cpu = None if self._cpu0 is None else round(time.process_time() - self._cpu0, 3)
+        # the master's own CPU over the stepping (all its threads): what it costs per step
+        self.publish({"event": "finished", "why": why, "step": self.status.step,
+                      "master_cpu_s": cpu})
         return why
 
 

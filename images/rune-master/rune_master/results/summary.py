@@ -142,13 +142,17 @@ def stepping(master: list[dict]) -> dict:
     steps = [e for e in master if e.get("event") == "step"]
     if not steps:
         return {"steps": 0, "emulated_s": 0.0, "wall_s": 0.0, "realtime_factor": None,
-                "overrun_steps": 0, "late_steps": 0}
+                "overrun_steps": 0, "late_steps": 0, "master_cpu_ms_per_step": None}
     emulated = steps[-1]["t"] - steps[0]["t"]
     wall = steps[-1]["wall"] - steps[0]["wall"]
+    finished = next((e for e in master if e.get("event") == "finished"), {})
+    cpu = finished.get("master_cpu_s")
     return {"steps": len(steps), "emulated_s": round(emulated, 3), "wall_s": round(wall, 3),
             "realtime_factor": round(emulated / wall, 3) if wall > 0 else None,
             "overrun_steps": sum(1 for e in steps if e.get("overrun")),
-            "late_steps": steps[-1].get("late", 0)}
+            "late_steps": steps[-1].get("late", 0),
+            "master_cpu_ms_per_step": (round(cpu * 1e3 / len(steps), 3)
+                                       if cpu is not None else None)}
 
 
 def _spread(values: list[float]) -> dict | None:
@@ -213,7 +217,8 @@ def summarize(files: RunFiles) -> dict:
         "mode": run.get("mode", scenario.get("mode")), "state": run.get("state"),
         "why": run.get("why"), "step_s": scenario.get("step_ms", 250) / 1000.0,
         **stepping(files.master), **phases(files.master, run),
-        "profile": step_profile(files.master, mm, files.robots),
+        "profile": {**step_profile(files.master, mm, files.robots),
+                    "agent_apply_ms": _spread((run.get("agents") or {}).get("apply_ms") or [])},
         "memory": run.get("memory"),
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}

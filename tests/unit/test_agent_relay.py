@@ -1,0 +1,122 @@
+"""The barrier relayed through a node's agent, and the master–agent wire, without a swarm.
+
+The relay is the agent's face of the barrier to its node's spaces (``RelayBarrier``) and the
+master's per-node link to it (``AgentLink``): one message up when the node's spaces are all in,
+one message down with every release. The step's ΔQ changes travel as packed arrays.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+
+from channel.deltaq import DeltaQMatrix
+from rune_master import agent_protocol as wire
+from rune_master.agent import RelayBarrier
+from rune_master.barrier import Frame, StepBarrier
+from rune_master.cluster import AgentLink
+from runespace.protocol import Release, Stop, WorldReport
+
+
+def test_a_nodes_arrivals_go_up_in_one_message_once_all_are_in():
+    async def scenario():
+        sent: list[dict] = []
+        relay = RelayBarrier({"rb01", "rb02", "map_manager"}, lambda m: sent.append(json.loads(m)))
+        got: dict[str, Frame] = {}
+        world = WorldReport(positions={"rb01": (1.0, 2.0)})
+        relay.arrive_nowait("rb01", 3, None, lambda f: got.setdefault("rb01", f))
+        relay.arrive_nowait("map_manager", 3, world, lambda f: got.setdefault("map_manager", f))
+        assert sent == []  # rb02 is not in yet
+        relay.arrive_nowait("rb02", 3, None, lambda f: got.setdefault("rb02", f))
+        (up,) = sent
+        assert up["type"] == "arrived" and up["step"] == 3
+        assert sorted(up["spaces"]) == ["map_manager", "rb01", "rb02"]
+        assert WorldReport.model_validate_json(up["reports"]["map_manager"]) == world
+        everyone = Release(step=3, t=0.75, step_s=0.25).to_json().decode()
+        special = Release(step=3, t=0.75, step_s=0.25, connected=[("rb01", "rb02")])
+        relay.release(["rb01", "rb02", "map_manager"], everyone,
+                      {"map_manager": special.to_json().decode()})
+        assert got["rb01"].message == Release(3, 0.75, 0.25) and got["rb01"] is got["rb02"]
+        assert got["map_manager"].message.connected == [("rb01", "rb02")]
+
+    asyncio.run(scenario())
+
+
+def test_a_late_space_does_not_hold_its_node_back_and_a_gone_one_is_said():
+    async def scenario():
+        sent: list[dict] = []
+        relay = RelayBarrier({"rb01", "rb02"}, lambda m: sent.append(json.loads(m)))
+        relay.arrive_nowait("rb01", 0, None, lambda f: None)
+        await asyncio.sleep(1.2)  # PARTIAL_AFTER_S: what is in goes up
+        assert [m["spaces"] for m in sent] == [["rb01"]]
+        relay.disconnect("rb02", "connection closed")
+        assert sent[-1] == {"type": "gone", "space": "rb02", "why": "connection closed"}
+        relay.arrive_nowait("rb01", 1, None, lambda f: None)  # alone now: at once
+        assert sent[-1]["type"] == "arrived" and sent[-1]["spaces"] == ["rb01"]
+
+    asyncio.run(scenario())
+
+
+def test_a_stop_ends_every_wait_and_every_later_arrival():
+    async def scenario():
+        relay = RelayBarrier({"rb01", "rb02", "rb03"}, lambda m: None)
+        got: dict[str, Frame] = {}
+        relay.arrive_nowait("rb01", 5, None, lambda f: got.setdefault("rb01", f))
+        assert relay.stop_space("rb01", "one at a time") and got["rb01"].stop
+        assert not relay.stop_space("rb02", "one at a time")  # not waiting: nothing to do now
+        relay.arrive_nowait("rb03", 5, None, lambda f: got.setdefault("rb03", f))
+        stop = Stop(reason="over").to_json().decode()
+        relay.release(["rb03"], stop, {})
+        assert got["rb03"].stop
+        relay.arrive_nowait("rb02", 6, None, lambda f: got.setdefault("rb02", f))
+        assert got["rb02"].message == Stop(reason="over")
+
+    asyncio.run(scenario())
+
+
+class FakeConnection:
+    def __init__(self) -> None:
+        self.sent: list[str | bytes] = []
+
+    async def send(self, message: str | bytes) -> None:
+        self.sent.append(message)
+
+
+def test_the_master_answers_a_node_with_one_message_for_all_its_spaces():
+    async def scenario():
+        barrier = StepBarrier(["map_manager", "rb01", "rb02"])
+        ws = FakeConnection()
+        link = AgentLink("node2", ws, {"type": "hello"})  # type: ignore[arg-type]
+        link.barrier = barrier
+        world = WorldReport(positions={"rb01": (0.0, 0.0), "rb02": (5.0, 0.0)})
+        link._arrived({"type": "arrived", "step": 0, "spaces": ["map_manager", "rb01", "rb02"],
+                       "reports": {"map_manager": world.model_dump_json()}})
+        gathered = await barrier.gather(0, 1.0)
+        assert gathered.reports["map_manager"] == world and gathered.reports["rb01"] is None
+        special = {"map_manager": Release(step=0, t=0.0, step_s=0.25, connected=[])}
+        barrier.release(0, 0.0, 0.25, special)
+        await asyncio.sleep(0.01)  # the flush runs after the release loop
+        (down,) = ws.sent
+        message = json.loads(down)
+        assert message["type"] == "release" and sorted(message["spaces"]) == [
+            "map_manager", "rb01", "rb02"]
+        assert json.loads(message["everyone"])["connected"] is None
+        assert json.loads(message["special"]["map_manager"])["connected"] == []
+
+    asyncio.run(scenario())
+
+
+def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
+    nodes = ("rb01", "rb02", "rb03")
+    rng = np.random.default_rng(0)
+    full = DeltaQMatrix(nodes, rng.random((3, 3)), rng.random((3, 3)) * 50, rng.random((3, 3)),
+                        rng.random((3, 3)) * 1e7, rng.random((3, 3)) > 0.3)
+    i, j = np.array([0, 2]), np.array([1, 0])
+    header, payload = wire.decode(wire.binary("shape", wire.pack_changes(full, i, j), step=7))
+    assert header == {"type": "shape", "step": 7}
+    copy = wire.NodeMatrix(nodes).update(payload)
+    for a, b in zip(i, j, strict=True):
+        assert copy.delta_q(nodes[a], nodes[b]) == full.delta_q(nodes[a], nodes[b])
+    assert not copy.linked[1, 2], "pairs no change named stay without a link"
