@@ -12,7 +12,7 @@ ALGO ?= 2
 MODE ?= realtime
 PYTEST_ARGS ?=
 
-.PHONY: help venv images vm-assets test test-unit lint down scenario scenarios lock clean \
+.PHONY: help venv images vm-assets test test-unit lint down verify scenario scenarios lock clean \
         qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn
 
 help:
@@ -22,6 +22,7 @@ help:
 	@echo "make test-unit     the pure tests only (no Docker, no root)"
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
+	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
 	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
@@ -45,14 +46,19 @@ lint: $(STAMP)
 vm-assets: $(STAMP)
 	bash tests/vm/build.sh
 
+# Ends with `rune down --verify`: whatever the tests did, nothing of the testbed may be left.
 test: lint images vm-assets
-	$(VENV)/bin/pytest $(PYTEST_ARGS)
+	status=0; $(VENV)/bin/pytest $(PYTEST_ARGS) || status=$$?; \
+	  $(RUNE) down --verify || status=1; exit $$status
 
 test-unit: $(STAMP)
 	$(VENV)/bin/pytest tests/unit $(PYTEST_ARGS)
 
 down: $(STAMP)
 	$(RUNE) down
+
+verify: $(STAMP)
+	$(RUNE) verify
 
 scenario: images
 	$(RUNE) run scenarios/$(SCEN) --algorithm $(ALGO) --mode $(MODE)

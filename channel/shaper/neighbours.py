@@ -10,23 +10,30 @@ a pair whose first packet came too late never gets an entry and never delivers, 
 ΔQ says it is connected (50 robots: 1,058 of 2,450 pairs dead). Past ``gc_thresh2`` forced
 GC evicts idle entries and every pair re-ARPs.
 
-So attach raises both thresholds (never lowers them) to hold the attached pairs plus
-``HEADROOM`` for everything else on the host (the management network, Docker's bridges).
-Writing the sysctl is a host-wide side effect, made only when the current values are too
-small; it goes through an injected read/write pair so tests need no root.
+So attach raises both thresholds to hold the attached pairs plus ``HEADROOM`` for everything
+else on the host (the management network, Docker's bridges). Writing the sysctl is a host-wide
+side effect, made only when the current values are too small; it goes through an injected
+read/write pair so tests need no root. A run never lowers them (another run may need them), but
+the value found before the first raise is recorded in ``RECORD`` (under /run: it outlives a
+killed master and goes with a reboot, as the sysctl does), so that ``rune down``, which ends
+every run, puts it back, and ``rune verify`` reports it while it is raised.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 SYSCTL = "/proc/sys/net/ipv4/neigh/default/gc_thresh{}"
 #: Entries left for the host's other neighbours, beyond the robots' pairs.
 HEADROOM = 256
 #: The kernel's defaults, assumed where the sysctl cannot be read (not the initial netns).
 KERNEL_DEFAULTS = {2: 512, 3: 1024}
+#: The values before the testbed first raised them: sysctl path → value.
+RECORD = Path("/run/rune-testbed/neighbour-thresholds.json")
 
 ReadSysctl = Callable[[str], int]
 WriteSysctl = Callable[[str, int], None]
@@ -62,6 +69,7 @@ class NeighbourTable:
     read: ReadSysctl = read_sysctl
     write: WriteSysctl = write_sysctl
     present: Callable[[], bool] = lambda: os.path.exists(SYSCTL.format(3))
+    record: Path | None = RECORD  # None: do not record (tests with fake sysctls)
 
     def ensure(self, pairs: int) -> dict[int, int]:
         """Make room for ``pairs`` neighbour entries; returns what it raised (k → value).
@@ -79,6 +87,8 @@ class NeighbourTable:
             except (OSError, ValueError):
                 current[k] = default
         raise_to = thresholds_needed(pairs, current)
+        if raise_to and self.record is not None:
+            _remember(self.record, {SYSCTL.format(k): current[k] for k in raise_to})
         try:
             for k in sorted(raise_to, reverse=True):  # thresh3 first: keep thresh2 ≤ thresh3
                 self.write(SYSCTL.format(k), raise_to[k])
@@ -89,3 +99,50 @@ class NeighbourTable:
                 f"{2 * (pairs + HEADROOM)} in the host's network namespace ({err})"
             ) from err
         return raise_to
+
+
+def _recorded(record: Path) -> dict[str, int]:
+    try:
+        return {str(k): int(v) for k, v in json.loads(record.read_text()).items()}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+def _remember(record: Path, before: Mapping[str, int]) -> None:
+    """Keep the first value seen of each sysctl (a later raise must not overwrite it)."""
+    kept = _recorded(record)
+    merged = {**before, **kept}
+    if merged != kept:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        record.write_text(json.dumps(merged))
+
+
+def raised(record: Path = RECORD, read: ReadSysctl = read_sysctl) -> dict[str, tuple[int, int]]:
+    """The thresholds still above what they were before the testbed: path → (before, now)."""
+    out = {}
+    for path, before in _recorded(record).items():
+        try:
+            now = read(path)
+        except (OSError, ValueError):
+            continue
+        if now != before:
+            out[path] = (before, now)
+    return out
+
+
+def restore(record: Path = RECORD, read: ReadSysctl = read_sysctl,
+            write: WriteSysctl = write_sysctl) -> dict[str, int]:
+    """Put back what the testbed raised (when no run needs it: ``rune down``); returns what it
+    wrote. What cannot be written stays recorded, to be reported."""
+    changed = raised(record, read)
+    written = {}
+    # thresh2 first going down: keep thresh2 ≤ thresh3 at every moment
+    for path in sorted(changed):
+        try:
+            write(path, changed[path][0])
+            written[path] = changed[path][0]
+        except (OSError, ValueError):
+            pass
+    if written.keys() == changed.keys():
+        record.unlink(missing_ok=True)
+    return written

@@ -34,6 +34,9 @@ from channel.shaper.step import Attachment, Changes, HtbMoves
 from channel.shaper.wire import CONTROL_BUFFER, MANY_HEAD, UPDATE_HEAD
 
 QUEUE_NUM = 7301
+#: The first answer also waits for the scheduler's interpreter to start, which on a loaded host
+#: (a swarm node whose 33 robots boot at once, on 2 cores) took more than 10 s.
+STARTUP_TIMEOUT_S = 60.0
 #: Scheduler rows per control message (18 bytes each: well inside its 1 MiB receive buffer).
 MANY_PER_MESSAGE = 32_768
 SO_SNDBUFFORCE = 32
@@ -65,6 +68,7 @@ class SchedulerClient:
         theirs.close()
         self._sock = ours
         self._timeout = timeout_s
+        self._answered = False  # until its first answer, the process may still be starting
         self._seq = 0
 
     def _send(self, message: bytes) -> None:
@@ -91,7 +95,9 @@ class SchedulerClient:
 
     def _call(self, op: bytes, slot: int, tail: bytes = b"") -> None:
         self._send(op + struct.pack("!H", slot) + tail)
-        error = self._reply(op.lower(), self._timeout)[2:].decode()
+        timeout = self._timeout if self._answered else max(self._timeout, STARTUP_TIMEOUT_S)
+        error = self._reply(op.lower(), timeout)[2:].decode()
+        self._answered = True
         if error:
             raise ShaperError(f"user-space scheduler, slot {slot}: {error}")
 

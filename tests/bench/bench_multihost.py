@@ -27,20 +27,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "support"))
 from clusterctl import MANAGER, NODE_SOCKET, cluster  # noqa: E402
+from rune_text import rune_definition  # noqa: E402
 
 RUNE = ROOT / ".venv" / "bin" / "rune"
 SCENARIO = ROOT / "scenarios" / "scenario5"
-SPREAD = """# Scenario 5 over the swarm: the Map Manager on the master's node, robots anywhere.
-BGNSPACELIST
-SPACE(map_manager, local, map_manager.so.1)
-SPACE(rb[001-100], any, robot.so.1)
-ENDSPACELIST
-BGNCONDUITLIST
-CONDUIT(rb*, map_manager)
-CONDUIT(map_manager, rb*)
-CONDUIT(rb*, rb*)
-ENDCONDUITLIST
-"""
+# Scenario 5 over the swarm: the Map Manager on the master's node, robots anywhere.
+SPREAD = rune_definition({"rb[001-100]": "any"})
 
 
 def run(folder: Path, results: Path, env: dict[str, str], what: str) -> dict:
@@ -65,6 +57,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", default=str(ROOT / "results" / "bench-multihost"))
     ap.add_argument("--keep-cluster", action="store_true", help="do not `down` at the end")
+    ap.add_argument("--single", metavar="RESULTS_DIR",
+                    help="a single-engine scenario 5 run already made on this machine (its "
+                         "results folder) instead of running one first")
     args = ap.parse_args()
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
@@ -72,7 +67,11 @@ def main() -> int:
                               "print(m.version('rune-testbed'))"],
                              capture_output=True, text=True, check=True).stdout.strip()
     host_env = {k: v for k, v in os.environ.items() if k != "DOCKER_HOST"}
-    single = run(SCENARIO, results, host_env, "one engine")
+    if args.single:
+        single = json.loads((Path(args.single) / "summary.json").read_text())
+        single["exit"] = 0 if single.get("state") == "stopped" else 1
+    else:
+        single = run(SCENARIO, results, host_env, "one engine")
 
     up = cluster("up", "3", *(f"{n}:{version}" for n in ("robot", "mapmanager", "rune-master")))
     if up.returncode != 0:

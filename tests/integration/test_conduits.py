@@ -12,6 +12,7 @@ import time
 
 import pytest
 from container_probes import PYTHON, RECEIVE_LABELLED, SEND_LABELLED
+from rune_text import rune_definition
 from waiting import wait_for
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
@@ -26,17 +27,7 @@ robots:
   - {id: rb02, priority: 2, source: [0.0, 5.0], destination: [30.0, 5.0]}
 """
 
-DEFINITION = """
-BGNSPACELIST
-SPACE(map_manager, local, map_manager.so.1)
-SPACE(rb01, local, robot.so.1)
-SPACE(rb02, local, robot.so.1)
-ENDSPACELIST
-BGNCONDUITLIST
-CONDUIT(rb*, map_manager)
-CONDUIT(map_manager, rb*)
-ENDCONDUITLIST
-"""
+DEFINITION = rune_definition({"rb01": "local", "rb02": "local"}, conduits=())
 
 def test_traffic_without_a_conduit_is_dropped_on_both_networks(master, docker_client):
     client, testbed, _ = master

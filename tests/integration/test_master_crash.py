@@ -71,14 +71,19 @@ def test_rune_down_cleans_up_after_a_master_killed_with_sigkill(repo_root, docke
     finally:
         master.send_signal(signal.SIGKILL)
         master.wait(30)
-    down = subprocess.run([*rune, "down"], env=env, cwd=repo_root, capture_output=True,
+    left = subprocess.run([*rune, "verify"], env=env, cwd=repo_root, capture_output=True,
                           text=True, timeout=300)
-    assert down.returncode == 0 or "counts endpoints" in down.stdout, down.stdout + down.stderr
+    assert left.returncode == 1 and f"container rune-{exp}-rb01" in left.stdout, left.stdout
+    assert f"network   rune-{exp}-experiment" in left.stdout, left.stdout
+    # the scheduler goes with its master: its control socket closed
+    wait_for(lambda: subprocess.run(["pgrep", "-f", "channel.shaper.scheduler"]).returncode,
+             10, "the shaper's scheduler to exit with its master")
+    down = subprocess.run([*rune, "down", "--verify"], env=env, cwd=repo_root,
+                          capture_output=True, text=True, timeout=300)
+    if "counts endpoints" not in down.stdout:  # the engine's miscount: its own, listed apart
+        assert down.returncode == 0, down.stdout + down.stderr
+        assert "nothing of the testbed is left on this machine" in down.stdout, down.stdout
     assert_nothing_left(docker_client)
-    leftover = subprocess.run(["pgrep", "-f", "channel.shaper.scheduler"], capture_output=True,
-                              text=True).stdout.split()
-    wait_for(lambda: not [p for p in leftover if os.path.exists(f"/proc/{p}")], 10,
-             "the shaper's scheduler to exit with its master")
 
 
 def _up(client: httpx.Client) -> bool:

@@ -20,6 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 from leftovers import assert_nothing_left
+from rune_text import rune_definition
 from waiting import wait_for
 
 from channel.deltaq import DeltaQ
@@ -100,11 +101,7 @@ def test_a_runtime_failing_at_the_3rd_of_10_spaces_fails_bringup_and_leaves_noth
                        f"destination: [{3 * i}.0, 30.0]}}" for i in range(1, 10))
     (folder / "scenario.yaml").write_text(f"name: ten\nenvironment: {{preset: indoor}}\n"
                                           f"time_limit_s: 60\nrobots:\n{robots}\n")
-    (folder / "experiment.rune").write_text(
-        "BGNSPACELIST\nSPACE(map_manager, local, map_manager.so.1)\n"
-        "SPACE(rb[01-09], local, robot.so.1)\nENDSPACELIST\nBGNCONDUITLIST\n"
-        "CONDUIT(rb*, map_manager)\nCONDUIT(map_manager, rb*)\nCONDUIT(rb*, rb*)\n"
-        "ENDCONDUITLIST\n")
+    (folder / "experiment.rune").write_text(rune_definition({"rb[01-09]": "local"}))
     results = tmp_path / "results"
     testbed = Testbed(RuntimeFailingAt(docker_client, 3), image_tag, results,
                       tmp_path / "compose")
@@ -149,17 +146,7 @@ robots:  # side by side, 8 m apart, for a kilometre: connected, and far from arr
   - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [0.0, 1000.0]}
   - {id: rb02, priority: 2, source: [8.0, 0.0], destination: [8.0, 1000.0]}
 """
-PAIR = """
-BGNSPACELIST
-SPACE(map_manager, local, map_manager.so.1)
-SPACE(rb[01-02], local, robot.so.1)
-ENDSPACELIST
-BGNCONDUITLIST
-CONDUIT(rb*, map_manager)
-CONDUIT(map_manager, rb*)
-CONDUIT(rb*, rb*)
-ENDCONDUITLIST
-"""
+PAIR = rune_definition({"rb[01-02]": "local"})
 
 
 def test_overrides_put_and_deleted_while_a_fast_run_steps_never_race_the_shaper(master):

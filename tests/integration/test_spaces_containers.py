@@ -14,6 +14,7 @@ import tarfile
 from collections import Counter
 
 import pytest
+from rune_text import rune_definition
 from waiting import wait_for
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
@@ -40,11 +41,8 @@ robots:
 
 
 def _definition(robots: list[str]) -> str:
-    spaces = "\n".join(f"SPACE({r}, local, robot.so.1)" for r in robots)
-    conduits = [f"CONDUIT({r}, map_manager)\nCONDUIT(map_manager, {r})" for r in robots]
-    conduits += [f"CONDUIT({a}, {b})" for a in robots for b in robots if a != b]
-    return (f"BGNSPACELIST\nSPACE(map_manager, local, map_manager.so.1)\n{spaces}\n"
-            f"ENDSPACELIST\nBGNCONDUITLIST\n" + "\n".join(conduits) + "\nENDCONDUITLIST\n")
+    return rune_definition(dict.fromkeys(robots, "local"),
+                           [(a, b) for a in robots for b in robots if a != b])
 
 
 def run(client, scenario: str, robots: list[str], during=None, timeout_s: float = 240):

@@ -208,14 +208,16 @@ engine_answers() {
 # Start node K's dockerd detached: in its netns (nsenter, not `ip netns exec`, which remounts
 # /sys and dockerd then stops with "Devices cgroup isn't mounted"), with a UTS namespace of its
 # own whose hostname is nodeK (the swarm's node.hostname), its own session, no terminal, output
-# to its log, and none of our fds.
+# to its log, and none of our fds. DOCKER_SERVICE_PREFER_OFFLINE_IMAGE=1: a swarm task otherwise
+# tries to pull its image even when the node has it, and with no registry reachable it sits in
+# "preparing" for minutes (measured here: 30 services, all ~195 s) before using the local one.
 start_engine() {
   local k=$1 name
   name=$(node_name "$k")
   mkdir -p "$(node_data_root "$k")" "$(node_exec_root "$k")"
   write_config "$k"
   # shellcheck disable=SC2016  # $1 and $2 are the inner sh's own arguments
-  local inner='hostname "$1" && exec dockerd --config-file "$2"'
+  local inner='hostname "$1" && DOCKER_SERVICE_PREFER_OFFLINE_IMAGE=1 exec dockerd --config-file "$2"'
   (without_our_fds setsid -f nsenter --net="/run/netns/$(netns_name "$k")" unshare --uts \
     sh -c "$inner" sh "$name" "$(node_config "$k")" \
     </dev/null >>"$(node_log "$k")" 2>&1)

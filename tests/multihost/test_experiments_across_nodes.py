@@ -35,6 +35,7 @@ import pytest
 from clusterctl import MANAGER, NODE_SOCKET, cluster, node_client
 from container_probes import BLAST, ECHO, PORT, PROBE, PYTHON, RECEIVE_LABELLED, SEND_LABELLED, SINK
 from measure import binomial_acceptance
+from rune_text import rune_definition
 
 from channel.deltaq import DeltaQ
 from rune_master.api_models import ExperimentCreate
@@ -116,24 +117,15 @@ def folder_with(tmp_path: Path, scenario: Path, definition: str) -> Path:
     return folder
 
 
-ANYWHERE = """
-BGNSPACELIST
-SPACE(map_manager, local, map_manager.so.1)
-SPACE(rb[01-{last:02d}], any, robot.so.1)
-ENDSPACELIST
-BGNCONDUITLIST
-CONDUIT(rb*, map_manager)
-CONDUIT(map_manager, rb*)
-CONDUIT(rb*, rb*)
-ENDCONDUITLIST
-"""
+def anywhere(robots: int) -> str:
+    return rune_definition({f"rb[01-{robots:02d}]": "any"})
 
 
 def test_scenario3_across_three_nodes_every_robot_arrives(swarm, testbed, tmp_path,
                                                           image_tag):
     scenario = REPO / "scenarios/scenario3/scenario.yaml"
     robots = sum(1 for line in scenario.read_text().splitlines() if "{id: rb" in line)
-    folder = folder_with(tmp_path, scenario, ANYWHERE.format(last=robots))
+    folder = folder_with(tmp_path, scenario, anywhere(robots))
     swarm["node3"].images.remove(f"robot:{image_tag}")  # node3 gets it from the master
     run = run_to_the_end(testbed, ExperimentCreate(
         scenario=str(folder / "scenario.yaml"), definition=str(folder / "experiment.rune"),
@@ -162,19 +154,8 @@ robots:  # far from their goals: the run steps while we measure
   - {id: rb03, priority: 3, source: [3.0, 4.0], destination: [3.0, 284.0]}
 """
 # rb01 (node2) and rb02 (node3) may talk; rb03 (node3) reaches only the Map Manager
-PAIR_AND_STRANGER = """
-BGNSPACELIST
-SPACE(map_manager, node1, map_manager.so.1)
-SPACE(rb01, node2, robot.so.1)
-SPACE(rb[02-03], node3, robot.so.1)
-ENDSPACELIST
-BGNCONDUITLIST
-CONDUIT(rb*, map_manager)
-CONDUIT(map_manager, rb*)
-CONDUIT(rb01, rb02)
-CONDUIT(rb02, rb01)
-ENDCONDUITLIST
-"""
+PAIR_AND_STRANGER = rune_definition({"rb01": "node2", "rb[02-03]": "node3"},
+                                    [("rb01", "rb02"), ("rb02", "rb01")], map_manager="node1")
 
 
 def _exec(node: docker.DockerClient, container: str, source: str, *args: str,

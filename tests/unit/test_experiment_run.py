@@ -16,6 +16,7 @@ from pathlib import Path
 
 from fakes import FakeRuntime
 from recording_shaper import RecordingShaper
+from rune_text import rune_definition
 
 from channel.shaper import ShaperError
 from rune_master.api_models import ExperimentCreate
@@ -35,19 +36,8 @@ robots:
   - {id: rb03, priority: 3, source: [0.0, 10.0], destination: [30.0, 10.0]}
 """
 # rb03 may send to rb01 only; rb01 and rb02 to each other; everyone to and from the Map Manager
-DEFINITION = """
-BGNSPACELIST
-SPACE(map_manager, local, map_manager.so.1)
-SPACE(rb[01-03], local, robot.so.1)
-ENDSPACELIST
-BGNCONDUITLIST
-CONDUIT(rb*, map_manager)
-CONDUIT(map_manager, rb*)
-CONDUIT(rb01, rb02)
-CONDUIT(rb02, rb01)
-CONDUIT(rb03, rb01)
-ENDCONDUITLIST
-"""
+DEFINITION = rune_definition({"rb[01-03]": "local"},
+                             [("rb01", "rb02"), ("rb02", "rb01"), ("rb03", "rb01")])
 
 
 class Endpoint:

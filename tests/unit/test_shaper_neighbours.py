@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 from fakes import FakeNetns
@@ -13,6 +14,8 @@ from channel.shaper.neighbours import (
     KERNEL_DEFAULTS,
     SYSCTL,
     NeighbourTable,
+    raised,
+    restore,
     thresholds_needed,
 )
 
@@ -35,8 +38,9 @@ class FakeSysctl:
         if self.values is not None:
             self.values[path] = value
 
-    def table(self, present: bool = True) -> NeighbourTable:
-        return NeighbourTable(read=self.read, write=self.write, present=lambda: present)
+    def table(self, present: bool = True, record: Path | None = None) -> NeighbourTable:
+        return NeighbourTable(read=self.read, write=self.write, present=lambda: present,
+                              record=record)
 
 
 def test_small_runs_fit_the_kernel_defaults() -> None:
@@ -74,6 +78,28 @@ def test_outside_the_hosts_namespace_the_setting_is_the_hosts_to_make() -> None:
     sysctl = FakeSysctl({2: 512, 3: 1024}, writable=False)
     assert sysctl.table(present=False).ensure(9900) == {}  # a node's netns: not there at all
     assert sysctl.writes == []
+
+
+def test_the_value_before_the_first_raise_is_recorded_and_put_back(tmp_path) -> None:
+    record = tmp_path / "thresholds.json"
+    sysctl = FakeSysctl({2: 512, 3: 1024})
+    sysctl.table(record=record).ensure(2450)  # 50 robots
+    sysctl.table(record=record).ensure(9900)  # then 100: the first values stay recorded
+    t2, t3 = SYSCTL.format(2), SYSCTL.format(3)
+    assert raised(record, sysctl.read) == {t2: (512, 10156), t3: (1024, 20312)}
+    assert restore(record, sysctl.read, sysctl.write) == {t2: 512, t3: 1024}
+    assert sysctl.writes[-2:] == [(t2, 512), (t3, 1024)]  # thresh2 first on the way down
+    assert sysctl.values == {t2: 512, t3: 1024} and not record.exists()
+    assert raised(record, sysctl.read) == {}
+
+
+def test_what_cannot_be_put_back_stays_recorded(tmp_path) -> None:
+    record = tmp_path / "thresholds.json"
+    sysctl = FakeSysctl({2: 512, 3: 1024})
+    sysctl.table(record=record).ensure(2450)
+    sysctl.writable = False
+    assert restore(record, sysctl.read, sysctl.write) == {}
+    assert record.exists() and len(raised(record, sysctl.read)) == 2
 
 
 def shaper_with(table: NeighbourTable) -> NetemShaper:

@@ -2,16 +2,24 @@
 
 It needs no state from a master that may have died: everything the testbed made is found by its
 labels (:mod:`rune_master.labels`), and removed in the order :meth:`DockerRuntime.remove` gives.
+Removing everything ends every run, so the host settings the shaper raised for them are put back
+too (``channel.shaper.neighbours``); what is left after that, ``rune_master.verify`` finds.
 """
 
 from __future__ import annotations
 
 import docker
 
+from channel.shaper import neighbours
 from rune_master.containers import DockerRuntime, Progress, Removed
 
 
 def down(experiment: str | None = None, client: docker.DockerClient | None = None,
-         progress: Progress | None = None) -> Removed:
-    """Remove every labelled container, network and volume (of one experiment, or all)."""
-    return DockerRuntime(client or docker.from_env()).remove(experiment, progress)
+         progress: Progress | None = None) -> tuple[Removed, dict[str, int]]:
+    """Remove every labelled container, network and volume (of one experiment, or all); with
+    all of them gone, the raised host sysctls are put back (returned: path → value)."""
+    removed = DockerRuntime(client or docker.from_env()).remove(experiment, progress)
+    # a network only the engine's miscount holds runs nothing: the settings may go back
+    ended = experiment is None and all(x.engine_miscount for x in removed.left)
+    restored = neighbours.restore() if ended else {}
+    return removed, restored

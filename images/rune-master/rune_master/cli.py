@@ -25,9 +25,25 @@ def _down(args: argparse.Namespace) -> int:
                 bars[what] = progress.add_task(what, total=total)
             progress.update(bars[what], completed=done)
 
-        removed = down(experiment=args.experiment, progress=show)
+        removed, restored = down(experiment=args.experiment, progress=show)
     print(removed.summary())
-    return 1 if removed.left else 0
+    for path, value in restored.items():
+        print(f"put back {path} = {value}")
+    if not args.verify:
+        return 1 if removed.left else 0
+    # the engine's own miscount is said apart (above), not counted as ours
+    return _verify(args, engines={x.name for x in removed.left if x.engine_miscount})
+
+
+def _verify(args: argparse.Namespace, engines: set[str] | None = None) -> int:
+    import docker
+
+    from rune_master.verify import report, traces
+
+    found = [t for t in traces(docker.from_env())
+             if not (t.kind == "network" and t.name in (engines or set()))]
+    print(report(found))
+    return 1 if found else 0
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -142,7 +158,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("down", help="remove every container, network and volume the testbed made")
     p.add_argument("--experiment", help="only this experiment id (default: all of them)")
+    p.add_argument("--verify", action="store_true",
+                   help="then list what the testbed left on this machine; exit 1 if anything is (a "
+                        "network the engine miscounts is named above, not counted)")
     p.set_defaults(func=_down)
+
+    p = sub.add_parser("verify", help="list what the testbed left on this machine: labelled "
+                                      "resources, scheduler processes, nft tables and NFQUEUE "
+                                      "rules in live namespaces, raised sysctls (exit 1 if any)")
+    p.set_defaults(func=_verify)
 
     p = sub.add_parser("validate", help="check RUNE definition and scenario files")
     p.add_argument("files", nargs="+",

@@ -329,9 +329,16 @@ class Cluster:
                     for s in self.placement.spaces_on(node)]
             link.send(wire.text("prepare", spaces=mine, robots=list(self.robots),
                                 backend=backend, barrier_ip=self.nodes[node].addr))
+        # every node's answer before any failure is raised: an error left unread would be
+        # taken later for the answer to another request
+        replies = await asyncio.gather(*(link.expect("prepared", 600)
+                                         for link in self.links.values()),
+                                       return_exceptions=True)
+        failed = [r for r in replies if isinstance(r, BaseException)]
+        if failed:
+            raise type(failed[0])("; ".join(str(e) for e in failed))
         backends = set()
-        for link in self.links.values():
-            header, _ = await link.expect("prepared", 600)
+        for link, (header, _) in zip(self.links.values(), replies, strict=True):
             backends.add(header["backend"])
             self.publish({"event": "node_prepared", "node": link.node, "ms": header["ms"],
                           "backend": header["backend"]})

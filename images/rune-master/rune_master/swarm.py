@@ -24,6 +24,7 @@ deploy the same thing from the stack file the master writes (``compose/generated
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from ipaddress import IPv4Network
@@ -160,50 +161,62 @@ class Swarm:
         self.client.services.create(**options)
         return str(options["name"])
 
-    def task(self, service: str) -> Task | None:
-        """The newest task of a one-replica service (None before swarm made one)."""
-        tasks = self.client.services.get(service).tasks()
-        if not tasks:
-            return None
-        t = max(tasks, key=lambda x: x.get("CreatedAt", ""))
-        status = t.get("Status", {})
-        container = status.get("ContainerStatus") or {}
-        addresses = {}
-        for attachment in t.get("NetworksAttachments") or []:
-            name = attachment["Network"]["Spec"]["Name"]
-            if attachment.get("Addresses"):
-                addresses[name] = attachment["Addresses"][0].split("/")[0]
-        return Task(status.get("State", ""), t.get("NodeID", ""),
-                    container.get("ContainerID", ""), int(container.get("PID") or 0),
-                    addresses, status.get("Err", ""))
+    def tasks(self, services: Sequence[str]) -> dict[str, Task]:
+        """The newest task of each one-replica service that has one, in one request."""
+        newest: dict[str, dict] = {}
+        wanted = set(services)  # the name filter matches prefixes too
+        by_id = {s.id: s.name for s in self.client.services.list(filters={"name": list(services)})
+                 if s.name in wanted}
+        if not by_id:  # an empty filter would match every task of the swarm
+            return {}
+        for t in self.client.api.tasks(filters={"service": list(by_id)}):
+            name = by_id.get(t.get("ServiceID", ""))
+            if name is not None and t.get("CreatedAt", "") >= newest.get(name, {}).get(
+                    "CreatedAt", ""):
+                newest[name] = t
+        return {name: _task(t) for name, t in newest.items()}
 
     def wait_running(self, services: Sequence[str],
                      timeout_s: float = TASK_START_TIMEOUT_S) -> dict[str, Task]:
         """Every service's task once it runs; a task that fails or is refused is an error."""
         deadline = time.monotonic() + timeout_s
-        running: dict[str, Task] = {}
-        while len(running) < len(services):
-            for service in services:
-                if service in running:
-                    continue
-                task = self.task(service)
-                if task is None:
-                    continue
-                if task.state == "running" and task.pid > 0:
-                    running[service] = task
-                elif task.state in ("failed", "rejected", "shutdown", "complete", "orphaned"):
+        wanted = set(services)
+        while True:
+            tasks = self.tasks(services)
+            for service, task in tasks.items():
+                if task.state in ("failed", "rejected", "shutdown", "complete", "orphaned"):
                     raise RuntimeError(f"service {service}: task {task.state}: {task.error}")
+            running = {s: t for s, t in tasks.items() if t.state == "running" and t.pid > 0}
+            if running.keys() == wanted:
+                return running
             if time.monotonic() > deadline:
-                missing = sorted(set(services) - set(running))
-                raise TimeoutError(f"{len(missing)} space services not running after "
-                                   f"{timeout_s:g} s: {', '.join(missing[:5])}")
-            if len(running) < len(services):
-                time.sleep(0.5)
-        return running
+                missing = sorted(wanted - running.keys())
+                states = Counter(tasks[s].state if s in tasks else "no task" for s in missing)
+                hint = ("; a task stays 'preparing' while its node tries to pull the image: "
+                        "without a registry, set DOCKER_SERVICE_PREFER_OFFLINE_IMAGE=1 in each "
+                        "node's dockerd environment (docs/multihost.md)"
+                        if "preparing" in states else "")
+                raise TimeoutError(
+                    f"{len(missing)} space services not running after {timeout_s:g} s ("
+                    + ", ".join(f"{n} {state}" for state, n in states.most_common())
+                    + f"): {', '.join(missing[:5])}{hint}")
+            time.sleep(0.5)
 
     def node_hostnames(self) -> dict[str, str]:
         """Node id → host name."""
         return {n.id: n.attrs["Description"]["Hostname"] for n in self.client.nodes.list()}
+
+
+def _task(t: Mapping[str, Any]) -> Task:
+    status = t.get("Status", {})
+    container = status.get("ContainerStatus") or {}
+    addresses = {}
+    for attachment in t.get("NetworksAttachments") or []:
+        name = attachment["Network"]["Spec"]["Name"]
+        if attachment.get("Addresses"):
+            addresses[name] = attachment["Addresses"][0].split("/")[0]
+    return Task(status.get("State", ""), t.get("NodeID", ""), container.get("ContainerID", ""),
+                int(container.get("PID") or 0), addresses, status.get("Err", ""))
 
 
 def stack_document(specs: Sequence[SpaceSpec], placement: Mapping[str, str],
