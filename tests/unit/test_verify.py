@@ -1,6 +1,6 @@
 """``rune verify``'s finders on a fake /proc and fake command output (the engine, the real
 namespaces and the real sysctls are the integration tier's: ``test_master_crash.py``,
-``tests/kernel/test_verify_namespaces.py``)."""
+``tests/integration/test_verify_leftovers.py``)."""
 
 from __future__ import annotations
 
