@@ -230,7 +230,8 @@ def test_a_space_on_a_node_that_is_not_there_starts_nothing(swarm, testbed):
     with pytest.raises(DefinitionError) as e:
         testbed.create(ExperimentCreate(scenario_text=FIDELITY, definition_text=definition))
     (problem,) = e.value.problems
-    assert str(problem).startswith("<definition_text>:4:13: SPACE rb01: no node 'node9'")
+    line = definition.splitlines().index("SPACE(rb01, node9, robot.so.1)") + 1
+    assert str(problem).startswith(f"<definition_text>:{line}:13: SPACE rb01: no node 'node9'")
     assert all(f"{n} (10.199.0.1{n[-1]}): ready" in str(problem) for n in NAMES)
     assert not testbed.runs and nothing_labelled(swarm) == []
 
