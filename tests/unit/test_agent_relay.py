@@ -120,3 +120,15 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
     for a, b in zip(i, j, strict=True):
         assert copy.delta_q(nodes[a], nodes[b]) == full.delta_q(nodes[a], nodes[b])
     assert not copy.linked[1, 2], "pairs no change named stay without a link"
+
+
+def test_spaces_stop_one_at_a_time_robots_first_and_only_the_waiting_are_waited_for():
+    from rune_master.nodework import stop_one_at_a_time
+
+    told, waited = [], []
+    asyncio.run(stop_one_at_a_time(
+        ["map_manager", "rb02", "rb01"], {"rb01", "rb02"},
+        tell=lambda s: told.append(s) or s != "rb01",  # rb01 is not at the barrier
+        wait_stopped=lambda s, timeout_s: waited.append(s) or True))
+    assert told == ["rb02", "rb01", "map_manager"]
+    assert waited == ["rb02", "map_manager"]

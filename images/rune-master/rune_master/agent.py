@@ -37,8 +37,7 @@ from channel.shaper import BACKENDS, choose_backend, probe_backend
 from rune_master import agent_protocol as wire
 from rune_master.barrier import Frame, Reply
 from rune_master.containers import wait_stopped
-from rune_master.defaults import SPACE_EXIT_TIMEOUT_S
-from rune_master.nodework import NodeWork, SpaceOnNode
+from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.space_endpoint import SpaceEndpoint
 from rune_master.swarm import HOST_PROC, NODE_SOCKET
 from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
@@ -228,15 +227,16 @@ class Agent:
 
     # -- the node's side of each request -----------------------------------------------------
     async def _stop_spaces(self, reason: str) -> None:
-        """One at a time, each exited before the next is told (as the master does on one
-        host: many exits at once are what the engine miscounts)."""
+        """This node's spaces, one at a time, as the master does on one host."""
         barrier = self.run.barrier
-        if barrier is None:
+        if barrier is None or self.matrix is None:
             return
-        for s in self.run.spaces.values():
-            if barrier.stop_space(s.name, reason):
-                await asyncio.to_thread(wait_stopped, self.engine, s.container,
-                                        SPACE_EXIT_TIMEOUT_S)
+        containers = {s.name: s.container for s in self.run.spaces.values()}
+        await stop_one_at_a_time(
+            containers, self.matrix.nodes,
+            tell=lambda space: barrier.stop_space(space, reason),
+            wait_stopped=lambda space, timeout_s: wait_stopped(
+                self.engine, containers[space], timeout_s))
 
     def _has_image(self, tag: str, image_id: str) -> bool:
         try:

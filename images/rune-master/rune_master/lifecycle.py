@@ -38,12 +38,12 @@ from rune_master.barrier import StepBarrier
 from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
 from rune_master.clock import StepClock
 from rune_master.containers import Leftover, Runtime, container_name
-from rune_master.defaults import COMPOSE_DIR, SPACE_EXIT_TIMEOUT_S, SPACE_PORT
+from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
 from rune_master.definitions import Experiment
 from rune_master.deltaq_table import DeltaQTable, wlan_model
 from rune_master.engine import StepEngine
 from rune_master.memory import MemoryWatch
-from rune_master.nodework import NodeWork, SpaceOnNode
+from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
 from runespace.protocol import SpaceAddress, SpaceConfig
 
@@ -311,21 +311,18 @@ class ExperimentRun:
                               "traceback": traceback.format_exc()})
 
     async def _stop_spaces(self, why: str) -> None:
-        """Each space is told to stop, and exits, one at a time: Docker 20.10 miscounts the
-        endpoints of a network when many of its containers exit at once (moby/moby#42119;
-        measured here: 5 of 92 such teardowns of 50 containers left a network it would not
-        remove, none of 40 one at a time). Robots first, the Map Manager last."""
+        """The spaces stop one at a time (``nodework.stop_one_at_a_time``), here or on every
+        node."""
         if self.cluster is not None:
             await self.cluster.stop_spaces(why)
             return
         started = self._started()
-        order = [*self.robots, *(s for s in self.experiment.definition.names
-                                 if s not in self.robots)]
-        for i, space in enumerate(s for s in order if s in started):
-            if self.barrier.stop_space(space, why):  # waiting at the barrier: it exits now
-                await asyncio.to_thread(self.runtime.wait_stopped,
-                                        container_name(self.id, space), SPACE_EXIT_TIMEOUT_S)
-            self._progress("stopping spaces", i + 1, len(started))
+        await stop_one_at_a_time(
+            [s for s in self.experiment.definition.names if s in started], self.robots,
+            tell=lambda space: self.barrier.stop_space(space, why),
+            wait_stopped=lambda space, timeout_s: self.runtime.wait_stopped(
+                container_name(self.id, space), timeout_s),
+            progress=self._progress)
 
     async def _close_shaping(self) -> None:
         """The shaper's state, here or on every node; what it could not undo is said."""
