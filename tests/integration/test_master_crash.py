@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 import time
 
-import httpx
 import pytest
 from leftovers import assert_nothing_left
+from master_process import assert_down_leaves_nothing, rune, rune_serve
 from waiting import wait_for
 
 from rune_master.labels import selector
@@ -52,42 +49,17 @@ def test_a_killed_space_is_failed_within_the_timeout_and_the_others_go_on(
 def test_rune_down_cleans_up_after_a_master_killed_with_sigkill(repo_root, docker_client,
                                                                 robot_image, root_user,
                                                                 tmp_path):
-    port = 18470
-    env = {**os.environ, "RUNE_TOKEN": "crash-test-token"}
-    rune = [sys.executable, "-m", "rune_master.cli"]
-    master = subprocess.Popen([*rune, "serve", "--port", str(port), "--compose-dir",
-                               str(tmp_path / "compose"), "--results", str(tmp_path / "results")],
-                              env=env, cwd=repo_root, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    try:
-        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30,
-                              headers={"Authorization": "Bearer crash-test-token"})
-        wait_for(lambda: _up(client), 60, "rune serve to listen")
+    with rune_serve(repo_root, tmp_path, 18470, "crash-test-token") as (client, env):
         exp = client.post("/v1/experiments", json=scenario_body(repo_root)).json()["id"]
         client.post(f"/v1/experiments/{exp}/start")
         wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 2, 120,
                  "steps")
         assert docker_client.containers.list(all=True, filters=selector(exp))
-    finally:
-        master.send_signal(signal.SIGKILL)
-        master.wait(30)
-    left = subprocess.run([*rune, "verify"], env=env, cwd=repo_root, capture_output=True,
-                          text=True, timeout=300)
+    left = rune(repo_root, env, "verify")
     assert left.returncode == 1 and f"container rune-{exp}-rb01" in left.stdout, left.stdout
     assert f"network   rune-{exp}-experiment" in left.stdout, left.stdout
     # the scheduler goes with its master: its control socket closed
     wait_for(lambda: subprocess.run(["pgrep", "-f", "channel.shaper.scheduler"]).returncode,
              10, "the shaper's scheduler to exit with its master")
-    down = subprocess.run([*rune, "down", "--verify"], env=env, cwd=repo_root,
-                          capture_output=True, text=True, timeout=300)
-    if "counts endpoints" not in down.stdout:  # the engine's miscount: its own, listed apart
-        assert down.returncode == 0, down.stdout + down.stderr
-        assert "nothing of the testbed is left on this machine" in down.stdout, down.stdout
+    assert_down_leaves_nothing(repo_root, env)
     assert_nothing_left(docker_client)
-
-
-def _up(client: httpx.Client) -> bool:
-    try:
-        return client.get("/v1/experiments").status_code == 200
-    except httpx.HTTPError:
-        return False

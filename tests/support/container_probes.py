@@ -118,3 +118,24 @@ RECEIVE_LABELLED = textwrap.dedent(f"""
             out.write(data.decode() + "\\n")
             out.flush()
 """)
+
+#: ARGS: COUNT DST... COUNT datagrams to each DST's echo (interleaved); the answers per DST.
+REACH = textwrap.dedent(f"""
+    import json, socket, sys, time
+    count, dsts = int(sys.argv[1]), sys.argv[2:]
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for i in range(count):
+        for dst in dsts:
+            s.sendto(b"reach", (dst, {PORT}))
+        time.sleep(0.02)
+    got = dict.fromkeys(dsts, 0)
+    s.settimeout(1.5)
+    try:
+        while True:
+            data, (ip, _) = s.recvfrom(2048)
+            if ip in got:
+                got[ip] += 1
+    except socket.timeout:
+        pass
+    print(json.dumps(got))
+""")

@@ -166,6 +166,9 @@ class FakeRuntime:
         self._call("wait_stopped", container)
         return True
 
+    def control(self, container: str, op: str) -> None:
+        self._call(op, container)
+
     def archive(self, container: str, path: str) -> bytes | None:
         self._call("archive", container)
         c = self.containers.get(container)  # none: never made (the engine says NotFound)

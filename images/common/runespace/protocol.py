@@ -78,6 +78,9 @@ class Release:
     step_s: float  # emulated length of a step, Δ
     #: for the Map Manager only: the ordered robot pairs connected at t_k
     connected: list[tuple[str, str]] | None = None
+    #: for the Map Manager only: the robots that are out of the run (failed or killed), as of
+    #: t_k; the Map Manager stops them where they are (they stay in its world as obstacles)
+    out: list[str] | None = None
     type: ClassVar[str] = "release"
 
     def __post_init__(self) -> None:
@@ -86,7 +89,8 @@ class Release:
 
     def to_json(self) -> bytes:
         return json.dumps({"type": self.type, "step": self.step, "t": self.t,
-                           "step_s": self.step_s, "connected": self.connected}).encode()
+                           "step_s": self.step_s, "connected": self.connected,
+                           "out": self.out}).encode()
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,9 +113,10 @@ def decode_to_space(data: bytes | str) -> ToSpace:
     try:
         d = json.loads(data)
         if d["type"] == "release":
-            connected = d.get("connected")
+            connected, out = d.get("connected"), d.get("out")  # either missing: None
             return Release(int(d["step"]), float(d["t"]), float(d["step_s"]),
-                           None if connected is None else [(a, b) for a, b in connected])
+                           None if connected is None else [(a, b) for a, b in connected],
+                           None if out is None else [str(r) for r in out])
         if d["type"] == "stop":
             return Stop(str(d["reason"]))
     except (KeyError, TypeError, ValueError) as e:

@@ -50,15 +50,19 @@ class ManagementServer:
         self.selector = selectors.DefaultSelector()
         self.selector.register(self.listener, selectors.EVENT_READ, None)
         self.robots: dict[str, _Peer] = {}  # by robot id, once it said hello
+        self.forgotten: set[str] = set()  # robots out of the run: never waited for again
         self._pending: list[RobotManagementMessage] = []
 
     # -- connections ------------------------------------------------------------------------
     def accept_all(self, timeout_s: float) -> list[str]:
         """Wait until every robot of the scenario said hello (or the timeout); the missing."""
         deadline = self.clock() + timeout_s
-        while len(self.robots) < len(self.settings) and self.clock() < deadline:
+        while self._missing() and self.clock() < deadline:
             self._poll(min(0.5, max(0.0, deadline - self.clock())))
-        return sorted(set(self.settings) - set(self.robots))
+        return sorted(self._missing())
+
+    def _missing(self) -> set[str]:
+        return set(self.settings) - set(self.robots) - self.forgotten
 
     def _accept(self) -> None:
         try:
@@ -70,7 +74,8 @@ class ManagementServer:
         self.selector.register(sock, selectors.EVENT_READ, _Peer(sock))
 
     def _hello(self, peer: _Peer, hello: Hello) -> None:
-        if hello.id not in self.settings or hello.id in self.robots:
+        if (hello.id not in self.settings or hello.id in self.robots
+                or hello.id in self.forgotten):
             self.log("dropped", source="management", reason=f"unexpected hello from {hello.id!r}")
             self._close(peer)
             return
@@ -85,6 +90,20 @@ class ManagementServer:
         if peer.robot and self.robots.get(peer.robot) is peer:
             del self.robots[peer.robot]
             self.log("robot_disconnected", robot=peer.robot)
+
+    def forget(self, robot: str) -> None:
+        """A robot out of the run: close its connection (it may still be open, e.g. a paused
+        container's) and drop what it sent, so that :meth:`collect` no longer waits for it and
+        a hello from it again is refused."""
+        if robot in self.forgotten:
+            return
+        self.forgotten.add(robot)
+        self._pending = [m for m in self._pending if m.id != robot]
+        peer = self.robots.pop(robot, None)
+        if peer is not None:
+            self.selector.unregister(peer.sock)
+            peer.sock.close()
+        self.log("robot_forgotten", robot=robot, connected=peer is not None)
 
     # -- per step ---------------------------------------------------------------------------
     def send(self, robot: str, line: bytes) -> bool:

@@ -11,6 +11,11 @@ After release k (the world at t_k, and the master's connected pairs at t_k):
 4. move every robot to t_{k+1} (capped at its max velocity), detect collisions on the way, and
    hand the positions to the master at barrier k+1.
 
+A robot the release names as out of the run (failed or killed) is stopped first: it stays where
+it is as a body of the world (:meth:`World.stop_robots`), its connection is closed and never
+waited for again, it gets no frames, and the other robots are told of it as of a static disc
+obstacle (``detect_obstacle`` with a single waypoint) when it comes within their visual range.
+
 Events go to the space's JSON-lines log with the robot's position and the distance involved; one
 ``step`` line per step holds the step's cost in milliseconds: wall time of each part (``wait`` is
 the robots' planning, not the Map Manager's work; ``own`` is everything else) and ``cpu``, the
@@ -27,7 +32,7 @@ from collections.abc import Callable
 import numpy as np
 
 from mapmanager.management import ManagementServer
-from mapmanager.world import Collision, Sighting, World
+from mapmanager.world import Collision, Sighting, StoppedSighting, World
 from runespace.logs import JsonlLog
 from runespace.messages import HardwareFrame, MapManagerMessage, Settings, ShapeMessage, encode
 from runespace.protocol import Release, SpaceConfig, WorldReport
@@ -62,13 +67,16 @@ class MapManagerSpace:
     def step(self, release: Release) -> WorldReport:
         k, t = release.step, release.t
         cpu0, c0 = time.thread_time(), self.clock()
+        if release.out:
+            self._stop_out(k, t, release.out)
         messages = self._sense(k, t, release.connected)
         c1 = self.clock()
+        stopped = self.world.stopped
         frames = [(rid, encode(HardwareFrame.model_construct(
                       step=k, t=t, gps=(float(self.world.position[i, 0]),
                                         float(self.world.position[i, 1])),
                       messages=messages.get(i, []))))
-                  for i, rid in enumerate(self.world.ids)]
+                  for i, rid in enumerate(self.world.ids) if not stopped[i]]
         for rid, data in frames:  # encoded first: each send wakes a robot that takes a core
             self.server.send(rid, data)
         c2 = self.clock()
@@ -89,6 +97,16 @@ class MapManagerSpace:
         self.log.flush()
         return report
 
+    def _stop_out(self, k: int, t: float, out: list[str]) -> None:
+        """Robots out of the run: stopped where they are, and not waited for any more."""
+        w = self.world
+        for i in w.stop_robots(out):
+            self.log.write("robot_out", step=k, t=t, robot=w.ids[i],
+                           position=w.position[i].tolist())
+        for rid in out:  # also one that arrived and left the field (forget is idempotent)
+            if rid in w.index:
+                self.server.forget(rid)
+
     def _sense(self, k: int, t: float, connected: list[tuple[str, str]] | None
                ) -> dict[int, list[MapManagerMessage]]:
         w = self.world
@@ -97,6 +115,9 @@ class MapManagerSpace:
         for s in w.sense_obstacles(t):
             out[s.robot].append(self._obstacle_message(s, t))
             self._log_sighting(k, t, s)
+        for r in w.sense_stopped(t):
+            out[r.robot].append(self._stopped_message(r, t))
+            self._log_stopped_sighting(k, t, r)
         appeared, gone = w.neighbourhood(connected)
         for a, b in appeared:
             out[a].append(_message(type="detect_neighbourhood", node="robot",
@@ -116,6 +137,13 @@ class MapManagerSpace:
                         radius=float(obs.radius[s.obstacle]),
                         trajectory=obs.trajectory(s.obstacle, t, self.horizon_s),
                         shape=None if shape is None else ShapeMessage.model_construct(**shape))
+
+    def _stopped_message(self, s: StoppedSighting, t: float) -> MapManagerMessage:
+        """A stopped robot, as a static disc obstacle (a one-waypoint trajectory)."""
+        w = self.world
+        x, y = (float(v) for v in w.position[s.stopped])
+        return _message(type="detect_obstacle", node="obstacle", id=w.ids[s.stopped],
+                        radius=float(w.radius[s.stopped]), trajectory=[[t, x, y]], shape=None)
 
     def _news(self, k: int, t: float, collisions: list[Collision], arrivals: list[int]) -> None:
         w = self.world
@@ -139,6 +167,12 @@ class MapManagerSpace:
                        obstacle=w.obstacles.ids[s.obstacle],
                        position=w.position[s.robot].tolist(), distance=round(s.distance, 4),
                        gap=round(s.gap, 4))
+
+    def _log_stopped_sighting(self, k: int, t: float, s: StoppedSighting) -> None:
+        w = self.world
+        self.log.write("detect_obstacle", step=k, t=t, robot=w.ids[s.robot],
+                       obstacle=w.ids[s.stopped], position=w.position[s.robot].tolist(),
+                       distance=round(s.distance, 4), gap=round(s.gap, 4), stopped_robot=True)
 
     def _log_pair(self, event: str, k: int, t: float, a: int, b: int) -> None:
         w = self.world

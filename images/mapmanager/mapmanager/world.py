@@ -39,12 +39,20 @@ shapes meet. Per step the world answers three questions for all robots at once (
 ``fcl_queries`` holds the FCL calls of the last collision check and sensing (broad-phase queries
 and narrow-phase calls). On arrival a robot leaves the field (``on_arrival: leave``, as if docked)
 or stays put (``stay``).
+
+A robot out of the run (its space failed or was killed: :meth:`World.stop_robots`) *stops*: it
+stays where it is, a body in the field (what runs into it, or what it is in the way of, is a
+collision as any other), with its radio off (its pairs count as down, so it leaves its
+neighbours' neighbourhoods through the timeout, and never appears again) and no sensing of its
+own. The others see it as a static disc, once, when its nearest point comes within their visual
+range (:meth:`World.sense_stopped`). It never arrives.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -125,6 +133,16 @@ class Sighting:
 
 
 @dataclass(frozen=True)
+class StoppedSighting:
+    """A stopped robot seen by another robot: indices into ``World.ids`` (not obstacles)."""
+
+    robot: int  # the observer
+    stopped: int  # the stopped robot
+    distance: float  # centre to centre, m
+    gap: float  # observer's centre to the stopped robot's nearest point, m
+
+
+@dataclass(frozen=True)
 class Collision:
     a: str
     b: str
@@ -183,8 +201,10 @@ class World:
     leave_on_arrival: bool = True
     exact_circles: bool = True  # discs by closed form (else through FCL as well)
     arrived: NDArray[np.bool_] = field(init=False)
+    stopped: NDArray[np.bool_] = field(init=False)  # (n,): out of the run, standing still
     velocity: Array = field(init=False)
     seen: NDArray[np.bool_] = field(init=False)  # (n, m): robot was told of obstacle
+    seen_stopped: NDArray[np.bool_] = field(init=False)  # (n, n): a was told of stopped b
     neighbours: NDArray[np.bool_] = field(init=False)  # (n, n): b is a's neighbour
     _down: NDArray[np.int64] = field(init=False)  # (n, n): steps a neighbour's link is down
     collisions: int = field(init=False, default=0)
@@ -197,8 +217,10 @@ class World:
         n, m = len(self.ids), len(self.obstacles.ids)
         self.index = {r: i for i, r in enumerate(self.ids)}
         self.arrived = np.zeros(n, dtype=bool)
+        self.stopped = np.zeros(n, dtype=bool)
         self.velocity = np.zeros_like(self.position)
         self.seen = np.zeros((n, m), dtype=bool)
+        self.seen_stopped = np.zeros((n, n), dtype=bool)
         self.neighbours = np.zeros((n, n), dtype=bool)
         self._down = np.zeros((n, n), dtype=np.int64)
         self._traj = np.full((n, 4, 3), np.inf)
@@ -232,7 +254,10 @@ class World:
 
     # -- trajectories -----------------------------------------------------------------------
     def set_trajectory(self, robot: int, waypoints: Array) -> None:
-        """The robot's newest trajectory (validated ``(k, 3)`` array of ``[t, x, y]``)."""
+        """The robot's newest trajectory (validated ``(k, 3)`` array of ``[t, x, y]``); a
+        stopped robot's is ignored."""
+        if self.stopped[robot]:
+            return
         w = np.asarray(waypoints, dtype=float).reshape(-1, 3)
         if len(w) > self._traj.shape[1]:
             grown = np.full((len(self.ids), max(len(w), 2 * self._traj.shape[1]), 3), np.inf)
@@ -275,12 +300,28 @@ class World:
         """Robots in the field (an arrived robot that left is not)."""
         return ~(self.arrived & self.leave_on_arrival)
 
+    def stop_robots(self, ids: Iterable[str]) -> list[int]:
+        """Stop the named robots where they are (out of the run); the indices newly stopped.
+
+        Idempotent; names that are not robots, and robots that arrived and left the field, are
+        passed over. A stopped robot keeps its place in the field (it is ``present``) but no
+        trajectory, no velocity and no radio.
+        """
+        new = [i for i in dict.fromkeys(self.index.get(r) for r in ids)
+               if i is not None and not self.stopped[i] and self.present[i]]
+        if new:
+            self.stopped[new] = True
+            self._traj[new] = np.inf
+            self._count[new] = 0
+            self.velocity[new] = 0.0
+        return new
+
     def advance(self, t_from: float, t_to: float) -> tuple[list[Collision], list[int]]:
         """Move every robot from ``t_from`` to ``t_to``; the collisions begun and the arrivals."""
         dt = t_to - t_from
         old = self.position
         in_field = self.present
-        moving = in_field & ~self.arrived
+        moving = in_field & ~self.arrived & ~self.stopped
         target = self.targets(t_to)
         step = target - old
         dist = np.linalg.norm(step, axis=1)
@@ -327,7 +368,7 @@ class World:
         centres = obs.positions_at(t)
         d = np.linalg.norm(self.position[:, None, :] - centres[None, :, :], axis=2)
         gap = np.full_like(d, np.inf)
-        looking = self.present & ~self.seen.all(axis=1)
+        looking = self.present & ~self.stopped & ~self.seen.all(axis=1)
         discs = obs.discs
         if len(discs) and self.exact_circles:
             gap[:, discs] = d[:, discs] - obs.radius[None, discs]
@@ -356,16 +397,35 @@ class World:
         return [Sighting(int(r), int(o), float(d[r, o]), float(gap[r, o]))
                 for r, o in zip(*np.nonzero(new), strict=True)]
 
+    def sense_stopped(self, t: float) -> list[StoppedSighting]:
+        """Stopped robots that come into another robot's visual range for the first time at
+        ``t``: seen as a static disc, once per (observer, stopped robot)."""
+        cols = np.flatnonzero(self.stopped & self.present)
+        if len(cols) == 0:
+            return []
+        looking = self.present & ~self.stopped
+        d = np.linalg.norm(self.position[:, None, :] - self.position[None, cols, :], axis=2)
+        gap = d - self.radius[None, cols]
+        new = (gap <= self.visual_range) & ~self.seen_stopped[:, cols] & looking[:, None]
+        rows, which = np.nonzero(new)
+        self.seen_stopped[rows, cols[which]] = True
+        return [StoppedSighting(int(r), int(cols[c]), float(d[r, c]), float(gap[r, c]))
+                for r, c in zip(rows, which, strict=True)]
+
     def neighbourhood(self, connected: list[tuple[str, str]] | None
                       ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-        """(appeared, disappeared) ordered pairs (robot, neighbour) from the connected pairs."""
+        """(appeared, disappeared) ordered pairs (robot, neighbour) from the connected pairs.
+
+        A stopped robot's pairs are down whatever ``connected`` says (its radio is off): it
+        appears to nobody, and disappears from its neighbours after the timeout."""
         up = np.zeros_like(self.neighbours)
         ij = self._pair_indices(connected or [])
         if len(ij):
             up[ij[:, 0], ij[:, 1]] = True
         present = self.present
         here = present[:, None] & present[None, :]
-        up &= here
+        live = present & ~self.stopped
+        up &= live[:, None] & live[None, :]
         np.fill_diagonal(up, False)
         self._down = np.where(self.neighbours & ~up, self._down + 1, 0)
         now = up | (self.neighbours & here & (self._down < self.neighbour_timeout_steps))

@@ -36,7 +36,7 @@ from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
 from rune_master import agent_protocol as wire
 from rune_master.barrier import Frame, Reply
-from rune_master.containers import wait_stopped
+from rune_master.containers import CONTROL_OPS, wait_stopped
 from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.space_endpoint import SpaceEndpoint
 from rune_master.swarm import HOST_PROC, NODE_SOCKET
@@ -213,6 +213,13 @@ class Agent:
         elif kind == "release":
             assert self.run.barrier is not None
             self.run.barrier.release(header["spaces"], header["everyone"], header["special"])
+        elif kind == "control":  # a fault: kill, pause or thaw one of this node's spaces
+            if header["op"] not in CONTROL_OPS:
+                raise ValueError(f"unknown container operation {header['op']!r}")
+            container = self.run.spaces[header["space"]].container
+            await asyncio.to_thread(
+                lambda: getattr(self.engine.containers.get(container), header["op"])())
+            await self.ws.send(wire.text("controlled", space=header["space"], op=header["op"]))
         elif kind == "stop_spaces":
             await self._stop_spaces(header["reason"])
             await self.ws.send(wire.text("spaces_stopped"))

@@ -17,6 +17,8 @@ a JSON header with a ``type``, then the payload.
     master → agent    shape (binary: header {step, count})     this step's changed pairs
     agent  → master   shaped {step, changed, ms}               applied, and how long it took
     master → agent    release {step, everyone, special}        the frames for its spaces
+    master → agent    control {op, space}                      a fault: kill, pause, unpause
+    agent  → master   controlled {op, space}
     master → agent    collect_logs {}                          after the stop
     agent  → master   logs (binary: header {space}) … logs_done {}
     master → agent    close {}                                 undo the shaper's state

@@ -24,12 +24,14 @@ from rune_master.api_models import (
     ExperimentCreate,
     ExperimentCreated,
     ExperimentStatus,
+    FaultStatus,
     Link,
     LinkQuality,
     Problem,
     SpaceStatus,
 )
-from rune_master.definitions import DefinitionError
+from rune_master.definitions import DefinitionError, FaultModel
+from rune_master.faults import FaultRejected
 from rune_master.lifecycle import ExperimentRun, InvalidState
 from rune_master.testbed import Testbed, UnknownExperiment
 
@@ -125,6 +127,7 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
         return Response(status_code=204)
 
     _links_routes(app, testbed)
+    _faults_routes(app, testbed)
     _stream_routes(app, testbed)
     return app
 
@@ -155,6 +158,32 @@ def _links_routes(app: FastAPI, testbed: Testbed) -> None:
         except KeyError as e:
             raise HTTPException(404, e.args[0]) from None
         return Response(status_code=204)
+
+
+def _faults_routes(app: FastAPI, testbed: Testbed) -> None:
+    @app.get("/v1/experiments/{exp_id}/faults", response_model=list[FaultStatus])
+    async def faults(exp_id: str) -> list[FaultStatus]:
+        """The journal: every fault planned, posted, in force or over, with its outcome."""
+        return [FaultStatus(**r) for r in testbed.get(exp_id).faults.journal_json()]
+
+    @app.post("/v1/experiments/{exp_id}/faults", status_code=201,
+              response_model=list[FaultStatus])
+    async def inject(exp_id: str, body: FaultModel | list[FaultModel]) -> list[FaultStatus]:
+        """One fault or a list, as in the scenario's ``faults:``; without ``at_s``: at the next
+        step. Checked like the file's, against the faults planned or in force (422)."""
+        run = testbed.get(exp_id)
+        if run.state not in ("running", "paused"):
+            raise InvalidState(f"experiment {exp_id} is {run.state}; faults go into a running "
+                               "one (a scenario's faults: list plans them before)")
+        models = body if isinstance(body, list) else [body]
+        try:
+            added = run.faults.post(models)
+        except FaultRejected as e:
+            raise HTTPException(422, [
+                {"loc": ["body", *loc], "msg": message, "type": "value_error"}
+                for loc, message in e.problems]) from None
+        records = {r["id"]: r for r in run.faults.journal_json()}
+        return [FaultStatus(**records[f.id]) for f in added]
 
 
 def _stream_routes(app: FastAPI, testbed: Testbed) -> None:

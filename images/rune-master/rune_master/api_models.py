@@ -86,3 +86,23 @@ class Link(BaseModel):
 
 class Problem(BaseModel):
     detail: str
+
+
+class FaultStatus(BaseModel):
+    """One fault of the journal (``faults.jsonl`` has each transition as it happened)."""
+
+    id: str = Field(description="'3': the scenario's third fault; '3.2': its 2nd repetition; "
+                    "'api1': posted")
+    kind: Literal["kill", "pause", "partition", "isolate", "link"]
+    description: str
+    planned_step: int
+    for_s: float | None
+    targets: list[str] = Field(description="the spaces it acts on (drawn, for a random one)")
+    groups: list[list[str]] | None = Field(None, description="a partition's sides")
+    link: dict | None = None
+    outcome: Literal["planned", "applied", "healing", "healed", "skipped", "failed"]
+    applied_step: int | None
+    applied_wall: float | None = Field(description="UNIX time it was applied")
+    healed_step: int | None
+    why: str | None = Field(description="why it was skipped or failed, or how it healed")
+    where: str = Field(description="FILE:LINE:COL of its item, or 'api'")

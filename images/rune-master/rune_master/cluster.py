@@ -52,6 +52,8 @@ AGENTS_TIMEOUT_S = 120.0
 #: How long an agent may take to apply one step's ΔQ before its node counts as lost (a full
 #: reprogram of 110 robots takes tens of milliseconds).
 SHAPE_TIMEOUT_S = 5.0
+#: How long an agent may take to kill, pause or thaw one container.
+CONTROL_TIMEOUT_S = 30.0
 
 
 class AgentLink:
@@ -379,6 +381,15 @@ class Cluster:
         self._sent = q
         self.apply_ms.append(slowest)
         return total
+
+    async def control(self, op: str, space: str) -> None:
+        """A fault on one space's container (kill, pause, unpause), by its node's agent."""
+        node = self.placement.of[space]
+        if node in self.lost:
+            raise RuntimeError(f"node {node} is lost: {self.lost[node]}")
+        link = self.links[node]
+        link.send(wire.text("control", op=op, space=space))
+        await link.expect("controlled", CONTROL_TIMEOUT_S)
 
     def _node_lost(self, node: str, why: str) -> None:
         """A node's agent is gone (its engine, its host): its spaces are failed now."""

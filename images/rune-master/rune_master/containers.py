@@ -157,6 +157,7 @@ class Runtime(Protocol):
     def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]: ...
     def archive(self, container: str, path: str) -> bytes | None: ...
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
+    def control(self, container: str, op: str) -> None: ...
     def remove(self, experiment: str | None = None,
                progress: Progress | None = None) -> Removed: ...
 
@@ -166,6 +167,8 @@ class Runtime(Protocol):
 TEARDOWN_CONCURRENCY = 8
 #: A space that ignores SIGTERM this long is killed (spaces exit at the Stop, before teardown).
 STOP_TIMEOUT_S = 2
+#: What a fault may do to a space's container (``Runtime.control``).
+CONTROL_OPS = ("kill", "pause", "unpause")
 #: Tries to remove a network, with the pause after each failed one.
 NETWORK_RETRY_S = (0.2, 0.5, 1.0, 2.0)
 OVERLAY_RETRY_S = (0.5, 1.0, 2.0, 2.0, 5.0, 5.0, 10.0, 10.0, 15.0)
@@ -242,6 +245,12 @@ class DockerRuntime:
         """Until the container has stopped (and the engine released its network, which it
         does before it says so); False if it still runs after ``timeout_s``."""
         return wait_stopped(self.client, container, timeout_s)
+
+    def control(self, container: str, op: str) -> None:
+        """A fault on the container: ``kill`` (SIGKILL), ``pause`` (freeze), ``unpause``."""
+        if op not in CONTROL_OPS:
+            raise ValueError(f"unknown container operation {op!r}")
+        getattr(self.client.containers.get(container), op)()
 
     def archive(self, container: str, path: str) -> bytes | None:
         """A tar of ``path`` in the container (running or exited); None if it has none."""
@@ -322,6 +331,8 @@ class DockerRuntime:
         """Stop a container that still runs; one that will not stop is removed by force."""
         with contextlib.suppress(docker.errors.APIError):
             c.reload()
+            if c.status == "paused":  # a fault froze it: it could not take the signal
+                c.unpause()
             if c.status in ("running", "paused", "restarting"):
                 c.stop(timeout=STOP_TIMEOUT_S)
 

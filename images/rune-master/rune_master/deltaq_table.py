@@ -1,15 +1,20 @@
 """The ΔQ table of one experiment: ΔQ of every ordered robot pair, step by step.
 
-It owns the QOMET model instance (with its per-pair rate state), the user's overrides
-(``PUT /links/{src}/{dst}``, until ``DELETE``), and the CONDUIT rule on the experiment network: a
-pair no CONDUIT connects has no link at all, whatever the radio says. What it hands on is, per
+It owns the QOMET model instance (with its per-pair rate state), the overrides, and the CONDUIT
+rule on the experiment network: a pair no CONDUIT connects has no link at all, whatever the radio
+says. Overrides come in two layers that the shaper and the Map Manager see alike: the user's
+(``PUT /links/{src}/{dst}``, a whole ΔQ, until ``DELETE``), then the faults' (a partition, an
+isolation, a link fault: some fields of some pairs, keyed by the fault, until it heals), so a
+fault that heals never undoes a user's override. A robot out of the run (failed, killed) is
+silenced: its radio is off, every pair to or from it is cut. What it hands on is, per
 sender, the row of ΔQ the shaper applies, and the connected pairs the Map Manager turns into
 detect/disappear-neighbourhood messages (the one definition: :func:`channel.connected`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import dataclasses
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -45,6 +50,9 @@ class DeltaQTable:
             self._conduit[self.index[src], [self.index[d] for d in dsts]] = True
         self.rng = rng
         self.overrides: dict[tuple[str, str], DeltaQ] = {}
+        #: fault id → pair → the ΔQ fields it forces (the later fault wins a field)
+        self.fault_overrides: dict[str, dict[tuple[int, int], dict[str, float]]] = {}
+        self.silenced: frozenset[str] = frozenset()
         self.quality: PairQuality | None = None
 
     def update(self, positions: Mapping[str, tuple[float, float]],
@@ -57,25 +65,36 @@ class DeltaQTable:
         self.quality = self.model.step(pos, vel, self.rng)
 
     def delta_q(self, src: str, dst: str) -> DeltaQ:
-        """The ΔQ the shaper applies from ``src`` to ``dst`` now."""
-        if (src, dst) in self.overrides:
-            return self.overrides[(src, dst)]
-        if dst not in self.peers.get(src, ()) or self.quality is None:
+        """The ΔQ the shaper applies from ``src`` to ``dst`` now (what :meth:`snapshot` has)."""
+        if src in self.silenced or dst in self.silenced:
             return NO_LINK
-        return self.quality.delta_q(self.index[src], self.index[dst])
+        if (src, dst) in self.overrides:
+            dq = self.overrides[(src, dst)]
+        elif dst not in self.peers.get(src, ()) or self.quality is None:
+            dq = NO_LINK
+        else:
+            dq = self.quality.delta_q(self.index[src], self.index[dst])
+        forced = self._forced().get((self.index[src], self.index[dst]))
+        if forced:
+            return DeltaQ(**{**dataclasses.asdict(dq), **forced})
+        return dq
 
     def row(self, src: str) -> dict[str, DeltaQ]:
         """One sender's row, keyed by the peers its CONDUITs allow."""
         return {dst: self.delta_q(src, dst) for dst in self.peers[src]}
 
     def linked(self) -> np.ndarray:
-        """n×n: True where a pair has a link now (radio, conduit and overrides agree)."""
-        if self.quality is None:
-            return np.zeros_like(self._conduit)
-        linked = connected(self.quality) & self._conduit
-        for (src, dst), dq in self.overrides.items():
-            linked[self.index[src], self.index[dst]] = not dq.cut
-        return linked
+        """n×n: True where a pair has a link now (radio, conduit, overrides, faults agree)."""
+        return self.snapshot().linked if self.quality is not None \
+            else np.zeros_like(self._conduit)
+
+    def _forced(self) -> dict[tuple[int, int], dict[str, float]]:
+        """Every pair a fault holds, with its fields (faults in the order they were set)."""
+        forced: dict[tuple[int, int], dict[str, float]] = {}
+        for pairs in self.fault_overrides.values():
+            for pair, fields in pairs.items():
+                forced[pair] = {**forced.get(pair, {}), **fields}
+        return forced
 
     def connected_pairs(self) -> list[tuple[str, str]]:
         """Ordered pairs that are connected now, by name (for the Map Manager)."""
@@ -93,11 +112,25 @@ class DeltaQTable:
         q = self.quality
         loss, delay = q.loss.copy(), q.delay_ms.copy()
         jitter, bandwidth = q.jitter_ms.copy(), q.bandwidth_bps.copy()
+        arrays = {"loss": loss, "delay_ms": delay, "jitter_ms": jitter, "bandwidth_bps": bandwidth}
+        linked = connected(q) & self._conduit
         for (src, dst), dq in list(self.overrides.items()):
             i, j = self.index[src], self.index[dst]
             loss[i, j], delay[i, j], jitter[i, j] = dq.loss, dq.delay_ms, dq.jitter_ms
             bandwidth[i, j] = dq.bandwidth_bps
-        return DeltaQMatrix(self.nodes, loss, delay, jitter, bandwidth, self.linked())
+            linked[i, j] = not dq.cut
+        for (i, j), fields in self._forced().items():
+            for name, value in fields.items():
+                arrays[name][i, j] = value
+            # a fault only takes a link away: fields it leaves keep the radio's (out of range
+            # stays cut), and one that cuts (loss 1, no bandwidth) ends the link
+            linked[i, j] &= not DeltaQ(loss[i, j], delay[i, j], jitter[i, j], bandwidth[i, j]).cut
+        for name in self.silenced:
+            i = self.index[name]
+            linked[i, :] = linked[:, i] = False
+            loss[i, :] = loss[:, i] = 1.0
+            bandwidth[i, :] = bandwidth[:, i] = 0.0
+        return DeltaQMatrix(self.nodes, loss, delay, jitter, bandwidth, linked)
 
     def set_override(self, src: str, dst: str, dq: DeltaQ) -> None:
         self._check(src, dst)
@@ -106,6 +139,20 @@ class DeltaQTable:
     def clear_override(self, src: str, dst: str) -> bool:
         self._check(src, dst)
         return self.overrides.pop((src, dst), None) is not None
+
+    def set_fault(self, fault: str, pairs: Mapping[tuple[str, str], Mapping[str, float]]) -> None:
+        """A fault's fields on these ordered pairs, until :meth:`clear_fault`."""
+        for pair in pairs:
+            self._check(*pair)
+        self.fault_overrides[fault] = {(self.index[a], self.index[b]): dict(f)
+                                       for (a, b), f in pairs.items()}
+
+    def clear_fault(self, fault: str) -> bool:
+        return self.fault_overrides.pop(fault, None) is not None
+
+    def silence(self, robots: Iterable[str]) -> None:
+        """Robots out of the run: every pair to or from them is cut from now on."""
+        self.silenced = frozenset(r for r in robots if r in self.index)
 
     def _check(self, src: str, dst: str) -> None:
         for name in (src, dst):

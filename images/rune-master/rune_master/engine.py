@@ -21,6 +21,7 @@ import asyncio
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from channel.deltaq import DeltaQMatrix
 from rune_master.barrier import StepBarrier
@@ -32,6 +33,12 @@ ShapeStep = Callable[[DeltaQMatrix], Awaitable[int]]  # apply this step's ΔQ: p
 Publish = Callable[[dict], None]
 
 
+class StepHook(Protocol):
+    """What happens between gathering barrier k and its ΔQ (the faults due at step k)."""
+
+    async def at_step(self, step: int) -> None: ...
+
+
 @dataclass
 class EngineStatus:
     step: int = -1
@@ -41,6 +48,7 @@ class EngineStatus:
     collisions: int = 0
     changed_pairs: int = 0
     finished: str | None = None  # why the run ended, once it has
+    failed: bool = False  # it ended because the world was lost (the Map Manager failed)
 
 
 class StepEngine:
@@ -49,7 +57,7 @@ class StepEngine:
                  barrier_timeout_s: float, first_barrier_timeout_s: float,
                  time_limit_s: float, publish: Publish,
                  watch: tuple[str, str] | None = None,
-                 stop_spaces_at_end: bool = True) -> None:
+                 stop_spaces_at_end: bool = True, hook: StepHook | None = None) -> None:
         self.barrier = barrier
         self.clock = clock
         self.deltaq = deltaq
@@ -66,6 +74,7 @@ class StepEngine:
         self.stop_spaces_at_end = stop_spaces_at_end
         self.watch = watch if watch is not None else (
             (self.robots[0], self.robots[1]) if len(self.robots) > 1 else None)
+        self.hook = hook
         self.status = EngineStatus()
         self._running = asyncio.Event()
         self._running.set()
@@ -106,10 +115,14 @@ class StepEngine:
                                   "dst": self.watch[1]})
             for space, why in gathered.failed_now.items():
                 self.publish({"event": "space_failed", "space": space, "why": why, "step": k})
+            if self.hook is not None:
+                await self.hook.at_step(k)
             world = gathered.reports.get(self.map_manager)
             why = self._finished(k, world)
             if why:
                 return self._finish(why)
+            out = sorted(r for r in self.robots if r in self.barrier.failed)
+            self.deltaq.silence(out)  # a robot out of the run has no radio
             changed, matrix = await self._shape(world)
             shaped_at = time.perf_counter()
             await self._running.wait()
@@ -119,7 +132,7 @@ class StepEngine:
             t = self.clock.emulated(k)
             connected = matrix.connected_pairs() if matrix is not None else []
             special = {self.map_manager: Release(step=k, t=t, step_s=self.clock.step_s,
-                                                 connected=connected)}
+                                                 connected=connected, out=out)}
             self.barrier.release(k, t, self.clock.step_s, special)
             # where step k−1's wall time went: the spaces (release → last arrival), ΔQ + shaper
             took = {"spaces": _ms(gathered_at - released_at), "shape": _ms(shaped_at - gathered_at)}
@@ -131,9 +144,13 @@ class StepEngine:
         if self._stop:
             return self._stop
         if self.map_manager in self.barrier.failed:
+            self.status.failed = True
             return f"the Map Manager failed: {self.barrier.failed[self.map_manager]}"
-        if world is not None and self.robots and set(self.robots) <= set(world.arrived):
-            return "every robot arrived"
+        live = [r for r in self.robots if r in self.barrier.live]
+        if world is not None and self.robots and set(live) <= set(world.arrived):
+            out = len(self.robots) - len(live)
+            return "every robot arrived" if not out else \
+                f"every live robot arrived ({out} out of the run)"
         if self.clock.emulated(k) > self.time_limit_s:
             return f"time limit of {self.time_limit_s:g} s reached"
         return None

@@ -42,6 +42,7 @@ from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
 from rune_master.definitions import Experiment
 from rune_master.deltaq_table import DeltaQTable, wlan_model
 from rune_master.engine import StepEngine
+from rune_master.faults import JOURNAL, FaultInjector
 from rune_master.memory import MemoryWatch
 from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
@@ -116,6 +117,11 @@ class ExperimentRun:
         self.deltaq = DeltaQTable(wlan_model(scenario, self.robots), self.robots, conduits,
                                np.random.default_rng(scenario.seed))
         self.clock = StepClock(scenario.step_ms / 1000.0, settings.mode)
+        self.faults = FaultInjector(
+            experiment.faults, self.barrier, self.deltaq, self._container_fault,
+            self.clock.step_s, spaces=experiment.definition.names, robots=self.robots,
+            map_manager=experiment.map_manager.name, journal=settings.results_dir / JOURNAL,
+            publish=self.log.publish)
         self.shaper: Shaper | None = None
         self.shaper_backend: str | None = None
         self.node_work: NodeWork | None = None  # the namespaces' work, here on one host
@@ -163,7 +169,8 @@ class ExperimentRun:
             await self._bring_up(serve_spaces)
             self._set("running")
             assert self.engine is not None
-            outcome, why = "stopped", await self.engine.run()
+            why = await self.engine.run()
+            outcome = "failed" if self.engine.status.failed else "stopped"
         except _StopRequested as stop:
             outcome, why = "stopped", str(stop)
         except asyncio.CancelledError:
@@ -193,7 +200,7 @@ class ExperimentRun:
             first_barrier_timeout_s=self.settings.first_barrier_timeout_s
             + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish,
-            stop_spaces_at_end=False)
+            stop_spaces_at_end=False, hook=self.faults)
 
     async def _bring_up_here(self, serve_spaces: ServeSpaces) -> None:
         """One engine: bridge networks, a container per space, their namespaces from here."""
@@ -280,6 +287,8 @@ class ExperimentRun:
         """Stop the spaces, collect their logs, tear down, write the results: every step is
         tried whatever the one before it did, and what fails is recorded, not raised."""
         self._set("stopping", why)
+        # what a fault froze is thawed first: a frozen space could not take its Stop
+        await self._attempt("faults", lambda: self.faults.close(why))
         # The shaper undoes its state while the spaces' processes still hold their namespaces
         # (once they exit, the paths are gone), then the spaces go, one at a time.
         await self._attempt("shaper", self._close_shaping)
@@ -343,6 +352,13 @@ class ExperimentRun:
             return
         archives = await self.cluster.collect_logs()
         await asyncio.to_thread(self.collect_logs, archives.get)
+
+    async def _container_fault(self, op: str, space: str) -> None:
+        """A fault on one space's container (kill, pause, unpause), here or on its node."""
+        if self.cluster is not None:
+            await self.cluster.control(op, space)
+        else:
+            await asyncio.to_thread(self.runtime.control, container_name(self.id, space), op)
 
     def pause(self) -> None:
         self._require("running")

@@ -21,9 +21,9 @@ from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
 from rune_master.definitions import (
     Experiment,
     load_definition,
-    load_scenario,
+    load_scenario_file,
     parse_definition,
-    parse_scenario,
+    read_scenario,
 )
 from rune_master.definitions.experiment import combine
 from rune_master.lifecycle import ExperimentRun, InvalidState, RunSettings
@@ -41,8 +41,8 @@ class UnknownExperiment(KeyError):
 def read_experiment(body: ExperimentCreate) -> Experiment:
     """Both files of an experiment, from paths or inline text; DefinitionError on any problem."""
     experiment = combine(
-        lambda: (load_scenario(body.scenario) if body.scenario
-                 else parse_scenario(body.scenario_text or "", "<scenario_text>")),
+        lambda: (load_scenario_file(body.scenario) if body.scenario
+                 else read_scenario(body.scenario_text or "", "<scenario_text>")),
         lambda: (load_definition(body.definition) if body.definition
                  else parse_definition(body.definition_text or "", "<definition_text>")))
     scenario = experiment.scenario
@@ -50,7 +50,7 @@ def read_experiment(body: ExperimentCreate) -> Experiment:
         planner = dataclasses.replace(scenario.planner,
                                       algorithm=body.algorithm or scenario.planner.algorithm)
         scenario = dataclasses.replace(scenario, mode=body.mode or scenario.mode, planner=planner)
-    return Experiment(scenario, experiment.definition)
+    return dataclasses.replace(experiment, scenario=scenario)
 
 
 class Testbed:

@@ -18,6 +18,7 @@ Both are parsed raw, then resolved into frozen data (:class:`ExperimentDefinitio
 from rune_master.definitions.definition import ExperimentDefinition, Space
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.experiment import Experiment, cross_check, load_experiment
+from rune_master.definitions.faults import Fault, FaultModel
 from rune_master.definitions.modules import (
     KINDS,
     ModuleBinding,
@@ -26,7 +27,14 @@ from rune_master.definitions.modules import (
     default_registry,
 )
 from rune_master.definitions.rune import MAX_SPACES, expand_range, load_definition, parse_definition
-from rune_master.definitions.scenario import PRESETS, load_scenario, parse_scenario
+from rune_master.definitions.scenario import (
+    PRESETS,
+    ScenarioFile,
+    load_scenario,
+    load_scenario_file,
+    parse_scenario,
+    read_scenario,
+)
 from rune_master.definitions.scenario_schema import ScenarioModel, scenario_json_schema
 from runespace.scenario import (
     Circle,
@@ -49,6 +57,8 @@ __all__ = [
     "Environment",
     "Experiment",
     "ExperimentDefinition",
+    "Fault",
+    "FaultModel",
     "ModuleBinding",
     "ModuleRegistry",
     "Motion",
@@ -59,6 +69,7 @@ __all__ = [
     "Radio",
     "Robot",
     "Scenario",
+    "ScenarioFile",
     "ScenarioModel",
     "Sensors",
     "Space",
@@ -69,7 +80,9 @@ __all__ = [
     "load_definition",
     "load_experiment",
     "load_scenario",
+    "load_scenario_file",
     "parse_definition",
     "parse_scenario",
+    "read_scenario",
     "scenario_json_schema",
 ]

@@ -15,9 +15,10 @@ from pathlib import Path
 
 from rune_master.definitions.definition import ExperimentDefinition, Space
 from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.faults import Fault, contradictions, resolve_faults
 from rune_master.definitions.modules import ModuleRegistry
 from rune_master.definitions.rune import load_definition
-from rune_master.definitions.scenario import load_scenario
+from rune_master.definitions.scenario import ScenarioFile, load_scenario_file
 from runespace.scenario import Robot, Scenario
 
 
@@ -25,6 +26,7 @@ from runespace.scenario import Robot, Scenario
 class Experiment:
     scenario: Scenario
     definition: ExperimentDefinition
+    faults: tuple[Fault, ...] = ()  # the scenario's ``faults:``, resolved against the spaces
 
     @property
     def map_manager(self) -> Space:
@@ -41,29 +43,44 @@ def load_experiment(
     scenario_path: str | Path, definition_path: str | Path, registry: ModuleRegistry | None = None
 ) -> Experiment:
     """Load both files and cross-check them; raises DefinitionError listing every problem."""
-    return combine(lambda: load_scenario(scenario_path),
+    return combine(lambda: load_scenario_file(scenario_path),
                    lambda: load_definition(definition_path, registry))
 
 
-def combine(read_scenario: Callable[[], Scenario],
+def combine(read_scenario: Callable[[], ScenarioFile],
             read_definition: Callable[[], ExperimentDefinition]) -> Experiment:
     """Read both halves (from files or text), then cross-check; every problem of both at once."""
     problems: list[Problem] = []
-    scenario = definition = None
+    file = definition = None
     try:
-        scenario = read_scenario()
+        file = read_scenario()
     except DefinitionError as exc:
         problems += exc.problems
     try:
         definition = read_definition()
     except DefinitionError as exc:
         problems += exc.problems
-    if scenario is None or definition is None:
+    if file is None or definition is None:
         raise DefinitionError(problems)
-    problems = cross_check(scenario, definition)
+    problems = cross_check(file.scenario, definition)
     if problems:
         raise DefinitionError(problems)
-    return Experiment(scenario, definition)
+    faults = _faults(file, definition)
+    return Experiment(file.scenario, definition, tuple(faults))
+
+
+def _faults(file: ScenarioFile, definition: ExperimentDefinition) -> list[Fault]:
+    """The scenario's faults against the definition's spaces; any problem is raised."""
+    robots = [s.name for s in definition.robots]
+    step_s = file.scenario.step_s
+    faults, problems = resolve_faults(
+        file.faults, spaces=definition.names, robots=robots,
+        map_manager=definition.map_managers[0].name, step_s=step_s, locate=file.locate,
+        where=file.where)
+    problems += contradictions(faults, robots, step_s, file.locate)
+    if problems:
+        raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
+    return faults
 
 
 def cross_check(scenario: Scenario, definition: ExperimentDefinition) -> list[Problem]:

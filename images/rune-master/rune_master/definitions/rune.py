@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import difflib
 import re
+from collections.abc import Sequence
 from fnmatch import fnmatchcase
 from pathlib import Path
 
@@ -197,24 +198,29 @@ def _conduits(
 
 def _select(arg: Arg, spaces: dict[str, Space], problems: list[Problem]) -> list[str] | None:
     """The space names one CONDUIT endpoint stands for, or None after reporting a problem."""
-    text = arg.text
+    try:
+        return select_spaces(arg.text, list(spaces))
+    except ValueError as exc:
+        problems.append(Problem(arg.where, str(exc)))
+        return None
+
+
+def select_spaces(text: str, names: Sequence[str]) -> list[str]:
+    """The names ``text`` stands for among ``names``: a glob pattern, a ``[lo-hi]`` range or
+    one name (a CONDUIT endpoint, a fault's target); ValueError saying what is wrong."""
     if is_pattern(text):
-        matched = [n for n in spaces if fnmatchcase(n, text)]
+        matched = [n for n in names if fnmatchcase(n, text)]
         if not matched:
-            problems.append(Problem(arg.where, f"pattern {text!r} matches no space"))
-            return None
+            raise ValueError(f"pattern {text!r} matches no space")
         return matched
-    names = _expanded(arg, problems)
-    if names is None:
-        return None
-    missing = [n for n in names if n not in spaces]
+    expanded = expand_range(text)
+    missing = [n for n in expanded if n not in names]
     if missing:
-        problems.append(Problem(arg.where, _unknown(missing, text, spaces)))
-        return None
-    return names
+        raise ValueError(_unknown(missing, text, names))
+    return expanded
 
 
-def _unknown(missing: list[str], text: str, spaces: dict[str, Space]) -> str:
+def _unknown(missing: list[str], text: str, spaces: Sequence[str]) -> str:
     if missing[0] != text:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
         return f"unknown space {missing[0]!r}{more} (from range {text!r}); no SPACE defines it"

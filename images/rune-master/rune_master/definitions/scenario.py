@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ from pydantic import ValidationError
 from channel.presets import PRESETS as CHANNEL_PRESETS
 from rune_master.definitions import yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.faults import FaultModel, Locate
 from rune_master.definitions.random_layout import PlacementError, place_random
 from rune_master.definitions.scenario_schema import (
     SHAPES,
@@ -66,18 +68,43 @@ PRESETS: dict[str, dict[str, Any]] = {
 PLAIN = {"sigma": 0.0, "pt_dbm": 20.0}
 
 
+@dataclass(frozen=True)
+class ScenarioFile:
+    """A scenario file as read: the resolved scenario, and its ``faults:`` still to be resolved
+    against the RUNE file (they name spaces, which only the definition has)."""
+
+    scenario: Scenario
+    faults: tuple[FaultModel, ...] = ()
+    locate: Callable[[int], Locate] = lambda i: _nowhere
+    where: Callable[[int], Position | None] = lambda i: None
+
+
+def _nowhere(loc: tuple[str | int, ...], message: str) -> Problem:
+    return Problem(Position("<scenario>", 1, 1), message)
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read, validate and resolve a scenario file; raises DefinitionError listing the problems."""
+    return load_scenario_file(path).scenario
+
+
+def load_scenario_file(path: str | Path) -> ScenarioFile:
+    """:func:`load_scenario`, with the file's faults."""
     file = str(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise DefinitionError.at(file, 1, 1, f"cannot read scenario file: {exc}") from exc
-    return parse_scenario(text, file)
+    return read_scenario(text, file)
 
 
 def parse_scenario(text: str, file: str = "<string>") -> Scenario:
     """Validate and resolve a scenario given as YAML text."""
+    return read_scenario(text, file).scenario
+
+
+def read_scenario(text: str, file: str = "<string>") -> ScenarioFile:
+    """:func:`parse_scenario`, with the file's faults."""
     root = yaml_nodes.compose(text, file)
     if root is None:
         raise DefinitionError.at(file, 1, 1, "empty scenario file: expected a mapping with "
@@ -90,7 +117,10 @@ def parse_scenario(text: str, file: str = "<string>") -> Scenario:
         problems.extend(_pydantic_problems(exc, root, file))
     if problems:
         raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
-    return _resolve(model, _Locator(root, file), _default_name(file))
+    where = _Locator(root, file)
+    return ScenarioFile(_resolve(model, where, _default_name(file)), tuple(model.faults),
+                        lambda i: lambda loc, message: where.problem(("faults", i, *loc), message),
+                        lambda i: where.at("faults", i))
 
 
 def _default_name(file: str) -> str:

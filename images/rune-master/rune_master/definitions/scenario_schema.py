@@ -27,6 +27,7 @@ from pydantic import (
     model_validator,
 )
 
+from rune_master.definitions.faults import FaultModel
 from runespace.shapes import polygon_problem
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -248,6 +249,7 @@ class ScenarioModel(_Section):
     mode: Literal["realtime", "fast"] = "realtime"
     on_arrival: Literal["leave", "stay"] = "leave"
     seed: int = Field(0, ge=0, description="root seed of the run (shadowing, planner)")
+    faults: list[FaultModel] = Field([], description="what breaks, and when (docs/faults.md)")
 
     @model_validator(mode="after")
     def _has_robots(self) -> ScenarioModel:
