@@ -13,7 +13,7 @@ MODE ?= realtime
 PYTEST_ARGS ?=
 
 .PHONY: help venv images vm-assets test test-unit lint down verify scenario scenarios lock clean \
-        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn
+        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn faults
 
 help:
 	@echo "make scenario SCEN=scenario5 [ALGO=1|2] [MODE=realtime|fast]  run a thesis scenario"
@@ -24,6 +24,7 @@ help:
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
 	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost"
+	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
 
@@ -66,6 +67,11 @@ scenario: images
 # Scenarios 1-5 with both algorithms in fast mode, then scenario 5 in real time (about 45 min).
 scenarios: images
 	$(PY) tests/bench/bench_scenarios.py
+
+# A seeded fault campaign: scenarios 3 and 4 in fast mode, every kind of fault (about 10 min).
+SEED ?= 1
+faults: images
+	$(PY) tests/bench/bench_faults.py --seed $(SEED)
 
 bench-channel: $(STAMP)
 	$(PY) tests/bench/bench_channel.py

@@ -101,7 +101,7 @@ class FaultInjector:
     records: dict[str, FaultRecord] = field(default_factory=dict)
     step: int = -1  # the last step the injector has seen (gathered)
     _posted: int = 0
-    _thaws: set[asyncio.Task] = field(default_factory=set)
+    _thaws: dict[str, asyncio.Task] = field(default_factory=dict)  # fault id → its thaw
     _closed: bool = False
 
     def __post_init__(self) -> None:
@@ -189,9 +189,10 @@ class FaultInjector:
             await asyncio.sleep(record.fault.for_s or 0.0)
             await self._thaw(record)
 
-        task = asyncio.get_running_loop().create_task(thaw(), name=f"thaw {record.fault.id}")
-        self._thaws.add(task)
-        task.add_done_callback(self._thaws.discard)
+        fid = record.fault.id
+        task = asyncio.get_running_loop().create_task(thaw(), name=f"thaw {fid}")
+        self._thaws[fid] = task
+        task.add_done_callback(lambda _: self._thaws.pop(fid, None))
 
     async def _thaw(self, record: FaultRecord, why: str | None = None) -> None:
         if record.outcome != "applied":
@@ -253,12 +254,14 @@ class FaultInjector:
             return at
 
         self._posted += 1
+        post = f"api{self._posted}"
         faults, _ = resolve_faults(
             models, spaces=self.spaces, robots=self.robots, map_manager=self.map_manager,
             step_s=self.step_s, locate=locate, now_step=self.step + 1,
-            id_prefix=f"api{self._posted}-" if len(models) > 1 else f"api{self._posted}",
-            where=lambda i: None)
-        held = [r.fault for r in self.records.values() if r.outcome in ("planned", "applied")]
+            ids=lambda i: post if len(models) == 1 else f"{post}-{i + 1}")
+        # what is planned or in force, with the targets a random one drew
+        held = [dataclasses.replace(r.fault, targets=r.targets) for r in self.records.values()
+                if r.outcome in ("planned", "applied", "healing")]
         contradictions(faults, self.robots, self.step_s, locate, held)
         if problems:
             raise FaultRejected(problems)
@@ -273,8 +276,11 @@ class FaultInjector:
     async def close(self, why: str) -> None:
         """The run is over: thaw what is frozen, heal the network faults, skip the rest."""
         self._closed = True
-        for task in list(self._thaws):
-            task.cancel()
+        for fid, task in list(self._thaws.items()):
+            if self.records[fid].outcome == "healing":  # its unpause is under way: let it end
+                await asyncio.gather(task, return_exceptions=True)
+            else:
+                task.cancel()
         for record in list(self.records.values()):
             if record.outcome == "applied" and record.fault.kind == "pause":
                 await self._thaw(record, f"the run ended: {why}")

@@ -30,6 +30,7 @@ from rune_master.containers import DockerRuntime
 from rune_master.defaults import CONTROL_PORT
 from rune_master.definitions import DefinitionError
 from rune_master.lifecycle import ExperimentRun
+from rune_master.results.summary import faults_line
 from rune_master.server import bind_control_port, control_token, image_tag
 from rune_master.testbed import Testbed
 
@@ -114,6 +115,8 @@ def report(run: ExperimentRun) -> None:
         s = json.loads(summary.read_text())
         console.print(f"{s['arrived']}/{s['robot_count']} robots arrived, {s['collisions']} "
                       f"collisions, {s['steps']} steps, realtime factor {s['realtime_factor']}")
+        if line := faults_line(s):
+            console.print(line)
     elif run.results_error:
         console.print(f"[yellow]summary not written: {run.results_error}")
     if run.teardown_s is not None:

@@ -49,7 +49,8 @@ class RandomTarget(_Body):
 
     random: int = Field(ge=1, le=1024, description="how many spaces to pick")
     seed: int = Field(0, ge=0, description="the choice's seed (each repetition draws anew)")
-    among: Name = Field("*", description="a name, range or pattern to pick from")
+    among: Name | None = Field(None, description="a name, range or pattern to pick from; "
+                               "none: every robot (the Map Manager only if named)")
 
 
 Target = Name | RandomTarget
@@ -107,8 +108,7 @@ class FaultModel(_Body):
             raise ValueError("a pause needs for_s (how long the container stays frozen)")
         if self.count > 1 and self.every_s is None:
             raise ValueError(f"count {self.count} needs every_s")
-        if self.every_s is not None and self.for_s is not None and kind != "pause" \
-                and self.for_s > self.every_s:
+        if self.every_s is not None and self.for_s is not None and self.for_s > self.every_s:
             raise ValueError(f"for_s ({self.for_s:g}) is longer than every_s "
                              f"({self.every_s:g}): each repetition would overlap the next")
         return self
@@ -131,7 +131,7 @@ class Random:
 class Fault:
     """One fault instance: a kind, a target, the step it is planned for."""
 
-    id: str  # "3": the file's third fault; "3.2": its second repetition; "api-1": posted
+    id: str  # "3": the file's third fault; "3.2": its second repetition; "api1": posted
     kind: str
     step: int  # planned step (at_s snapped)
     for_s: float | None
@@ -192,12 +192,14 @@ Locate = Callable[[tuple[str | int, ...], str], Problem]
 def resolve_faults(models: Sequence[FaultModel], *, spaces: Sequence[str],
                    robots: Sequence[str], map_manager: str, step_s: float,
                    locate: Callable[[int], Locate], now_step: int | None = None,
-                   id_prefix: str = "", where: Callable[[int], Position | None] = lambda i: None
+                   ids: Callable[[int], str] = lambda i: str(i + 1),
+                   where: Callable[[int], Position | None] = lambda i: None
                    ) -> tuple[list[Fault], list[Problem]]:
     """Every model as its instances (repetitions expanded), and every problem found.
 
     ``locate(i)`` places a problem inside the i-th model; ``now_step`` is the step a fault
     without ``at_s`` happens at (a file needs ``at_s``; a posted one is never planned before it);
+    ``ids(i)`` names the i-th (a file's: its number; ``.r`` is added for each repetition);
     ``where(i)`` is the i-th item's place in its file.
     """
     faults: list[Fault] = []
@@ -220,13 +222,14 @@ def resolve_faults(models: Sequence[FaultModel], *, spaces: Sequence[str],
         if kind in ("kill", "pause", "isolate"):
             if isinstance(value, RandomTarget):
                 try:
-                    among = select_spaces(value.among, pool)
+                    among = select_spaces(value.among, pool) if value.among else list(robots)
                 except ValueError as e:
                     problems.append(at((kind, "among"), _for_kind(e, value.among, kind, spaces)))
                     continue
                 if value.random > len(among):
+                    pool_text = f"{value.among!r} matches" if value.among else "there are"
                     problems.append(at((kind, "random"), f"{value.random} to pick, but "
-                                       f"{value.among!r} matches {len(among)}"))
+                                       f"{pool_text} {len(among)}"))
                 rand = Random(value.random, value.seed, tuple(among))
             else:
                 try:
@@ -234,7 +237,7 @@ def resolve_faults(models: Sequence[FaultModel], *, spaces: Sequence[str],
                 except ValueError as e:
                     problems.append(at((kind,), _for_kind(e, value, kind, spaces)))
         elif kind == "partition":
-            groups, problem = _groups(model.partition or [], robots)
+            groups, problem = _groups(model.partition or [], robots, spaces)
             if problem:
                 problems.append(at(("partition", *problem[0]), problem[1]))
         else:
@@ -250,14 +253,14 @@ def resolve_faults(models: Sequence[FaultModel], *, spaces: Sequence[str],
             continue
         every = model.every_s or 0.0
         for r in range(model.count):
-            fid = f"{id_prefix}{i + 1}" + (f".{r + 1}" if model.count > 1 else "")
+            fid = ids(i) + (f".{r + 1}" if model.count > 1 else "")
             step = first + round(r * every / step_s)
             faults.append(Fault(fid, kind, step, model.for_s, targets, rand, groups,
                                 model.link, i, where(i), r))
     return faults, problems
 
 
-def _groups(partition: list[list[str]], robots: Sequence[str]
+def _groups(partition: list[list[str]], robots: Sequence[str], spaces: Sequence[str]
             ) -> tuple[tuple[tuple[str, ...], ...], tuple[tuple[int | str, ...], str] | None]:
     """The partition's groups with the unlisted robots as one more, or the first problem."""
     seen: dict[str, int] = {}
@@ -268,7 +271,7 @@ def _groups(partition: list[list[str]], robots: Sequence[str]
             try:
                 chosen = select_spaces(text, robots)
             except ValueError as e:
-                return (), ((g, n), str(e) + " (a partition groups robots)")
+                return (), ((g, n), _for_kind(e, text, "partition", spaces))
             for name in chosen:
                 if name in seen:
                     return (), ((g, n), f"{name!r} is in group {seen[name] + 1} and group "

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rune_master.results import ResultsError, write_results
+from rune_master.results.summary import faults_line
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -28,6 +29,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         summaries.append(s)
         print(f"{folder}: {s['arrived']}/{s['robot_count']} arrived, {s['collisions']} "
               f"collisions, {s['steps']} steps, realtime factor {s['realtime_factor']}")
+        if line := faults_line(s):
+            print(f"{folder}: {line}")
     if args.compare:
         from rune_master.results.plots import time_to_goal
 

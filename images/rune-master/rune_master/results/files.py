@@ -4,8 +4,10 @@
 ``scenario.json`` (the resolved scenario: random placements made concrete) and
 ``logs/<experiment id>/`` — the master's ``master.jsonl`` and every space's own JSON-lines log
 under ``<space>/`` (the archive copied out of the container; older runs kept a ``rune/`` level,
-so a space's log is looked for anywhere below its folder). Everything the summary and the plots
-show is computed from these files, so a folder can be summarised again long after the run.
+so a space's log is looked for anywhere below its folder), and ``faults.jsonl`` when the run
+had faults (one line per transition of a fault, see :mod:`rune_master.faults`; none, or an
+empty file: no faults). Everything the summary and the plots show is computed from these files,
+so a folder can be summarised again long after the run.
 """
 
 from __future__ import annotations
@@ -15,6 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from runespace.logs import read_jsonl
+
+#: The fault journal in a results folder, and the outcomes a line of it may record.
+FAULTS_FILE = "faults.jsonl"
+FAULT_OUTCOMES = ("applied", "healed", "skipped", "failed")
 
 
 class ResultsError(ValueError):
@@ -29,6 +35,8 @@ class RunFiles:
     master: list[dict]
     map_manager: list[dict]
     robots: dict[str, list[dict]] = field(default_factory=dict)  # robot id → its log
+    faults: list[dict] = field(default_factory=list)  # faults.jsonl's readable lines, in order
+    faults_unreadable: int = 0  # lines of faults.jsonl skipped (not JSON, or not a transition)
 
     def master_events(self, kind: str) -> list[dict]:
         return [e for e in self.master if e.get("event") == kind]
@@ -49,6 +57,37 @@ def _json(path: Path) -> dict:
 def _space_log(logs: Path, space: str) -> list[dict]:
     found = sorted((logs / space).rglob(f"{space}.jsonl")) if (logs / space).is_dir() else []
     return read_jsonl(found[0]) if found else []
+
+
+def _number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _fault_line(text: str) -> dict | None:
+    """One transition of the journal, or None when the line is not one (torn, or not JSON)."""
+    try:
+        e = json.loads(text)
+    except json.JSONDecodeError:
+        return None
+    if not (isinstance(e, dict) and isinstance(e.get("fault"), str | int)
+            and e.get("outcome") in FAULT_OUTCOMES and isinstance(e.get("step"), int)
+            and _number(e.get("t"))):
+        return None
+    targets = e.get("targets")
+    return {**e, "fault": str(e["fault"]), "kind": str(e.get("kind") or "unknown"),
+            "targets": [str(t) for t in targets] if isinstance(targets, list) else []}
+
+
+def read_faults(folder: Path) -> tuple[list[dict], int]:
+    """``faults.jsonl``'s transitions in the order written, and how many lines were skipped
+    (a blank line is not counted; a missing file is a run without faults)."""
+    try:
+        text = (Path(folder) / FAULTS_FILE).read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        return [], 0
+    lines = [line for line in text.splitlines() if line.strip()]
+    readable = [e for e in map(_fault_line, lines) if e is not None]
+    return readable, len(lines) - len(readable)
 
 
 def _scenario(folder: Path, run: dict) -> dict:
@@ -79,5 +118,7 @@ def load_run(folder: Path) -> RunFiles:
     robots = {rid: _space_log(logs, rid) for rid in ids}
     others = sorted(p.name for p in logs.iterdir() if p.is_dir() and p.name not in ids)
     mm = run.get("map_manager") or (others[0] if others else "map_manager")
+    faults, unreadable = read_faults(folder)
     return RunFiles(folder=folder, run=run, scenario=scenario, master=read_jsonl(master),
-                    map_manager=_space_log(logs, mm), robots=robots)
+                    map_manager=_space_log(logs, mm), robots=robots, faults=faults,
+                    faults_unreadable=unreadable)

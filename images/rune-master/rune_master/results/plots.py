@@ -8,7 +8,15 @@
   top speed, per robot (Figure 7.1; with several runs, one bar group per run and the ideal);
 * ``waiting_turns.png`` — waiting time and number of turns per robot (Figures 7.2 and 7.3);
 * ``link_<src>_<dst>.png`` — the watched pair's ΔQ against emulated time: loss, delay and
-  jitter, bandwidth; spans without a link are shaded.
+  jitter, bandwidth; spans without a link are shaded;
+* ``progress.png`` (a run with faults only) — every robot's distance to its destination, and
+  the robots arrived and the spaces live, against emulated time.
+
+The faults of the run (the summary's ``faults`` section) are drawn on every figure against
+emulated time: each interval a fault was in force is a light translucent span in its kind's
+colour (:data:`FAULT_COLOURS`; one never healed reaches the end of the plot), a kill — an
+instant — a vertical line, with one legend entry per kind present. On the trajectories a killed
+robot's last logged position is an ``X`` with its id.
 
 Everything is drawn from the summary and the results folder's files, with the Agg backend (no
 display is needed, in CI or in a container).
@@ -34,6 +42,11 @@ from runespace.shapes import shape_from_json
 LABEL_MAX = 20  # more robots than this: ids are not written on the map
 DPI = 110
 
+#: The colour of a kind of fault on the time plots (a span of it is drawn at FAULT_ALPHA).
+FAULT_COLOURS = {"kill": "tab:red", "pause": "tab:orange", "partition": "tab:purple",
+                 "isolate": "tab:brown", "link": "tab:olive"}
+FAULT_ALPHA = 0.18
+
 
 def _colours(n: int) -> list:
     cmap = plt.get_cmap("tab10" if n <= 10 else "tab20" if n <= 20 else "turbo")
@@ -44,6 +57,33 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=DPI, bbox_inches="tight")  # legends below an axis stay in
     plt.close(fig)
     return path
+
+
+def _intervals(summary: dict) -> list[dict]:
+    return (summary.get("faults") or {}).get("intervals") or []
+
+
+def shade_faults(ax, intervals: Sequence[dict], end_t: float, step_s: float,
+                 legend: bool = True, annotate: bool = False) -> None:
+    """Every fault interval on a time axis: a span from ``from_t`` to ``to_t`` (never healed:
+    ``end_t``; at least a step wide), a kill a vertical line. Artists carry the gid
+    ``fault:<id>``; ``legend``: one entry per kind; ``annotate``: kills name their targets."""
+    seen: set[str] = set()
+    for i in intervals:
+        kind, colour = i["kind"], FAULT_COLOURS.get(i["kind"], "tab:gray")
+        label = f"fault: {kind}" if legend and kind not in seen else None
+        seen.add(kind)
+        if kind == "kill":
+            ax.axvline(i["from_t"], color=colour, lw=1.2, alpha=0.8, label=label, zorder=1,
+                       gid=f"fault:{i['fault']}")
+            if annotate:
+                ax.annotate(f"kill {', '.join(i['targets'])}", (i["from_t"], 0.98),
+                            xycoords=ax.get_xaxis_transform(), rotation=90, fontsize=7,
+                            ha="right", va="top", color=colour)
+            continue
+        to = i["to_t"] if i["to_t"] is not None else max(end_t, i["from_t"])
+        ax.axvspan(i["from_t"], max(to, i["from_t"] + step_s), color=colour, alpha=FAULT_ALPHA,
+                   lw=0, label=label, zorder=0, gid=f"fault:{i['fault']}")
 
 
 def _obstacle_patch(o: dict) -> Patch:
@@ -74,9 +114,11 @@ def trajectories(files: RunFiles, summary: dict, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(size, size))
     _draw_obstacles(ax, files.scenario.get("obstacles", []))
     sightings = {d["robot"]: d for d in summary.get("detections", [])}
+    killed = {t: i["from_step"] for i in _intervals(summary) if i["kind"] == "kill"
+              for t in i["targets"]}
     for r, colour in zip(robots, _colours(len(robots)), strict=True):
-        pts = np.array([e["position"] for e in files.robots.get(r["id"], [])
-                        if e.get("event") == "step"] or [r["source"]], dtype=float)
+        steps = [e for e in files.robots.get(r["id"], []) if e.get("event") == "step"]
+        pts = np.array([e["position"] for e in steps] or [r["source"]], dtype=float)
         lw = 1.4 if len(robots) <= 20 else 0.8
         ax.plot(pts[:, 0], pts[:, 1], color=colour, lw=lw, zorder=4)
         ax.plot(*r["source"], "o", color=colour, ms=5, zorder=5)
@@ -87,6 +129,12 @@ def trajectories(files: RunFiles, summary: dict, path: Path) -> Path:
         if len(robots) <= LABEL_MAX:
             ax.annotate(r["id"], r["source"], textcoords="offset points", xytext=(4, 4),
                         fontsize=8, color=colour, zorder=6)
+        if r["id"] in killed and steps:  # where it stopped: its last position before the kill
+            last = [e for e in steps if e["step"] <= killed[r["id"]]] or steps
+            ax.plot(*last[-1]["position"], "X", color=colour, mec="k", mew=0.6, ms=10,
+                    zorder=7, gid=f"killed:{r['id']}")
+            ax.annotate(r["id"], last[-1]["position"], textcoords="offset points",
+                        xytext=(6, -10), fontsize=8, fontweight="bold", color=colour, zorder=7)
     ax.margins(0.06)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, lw=0.3)
@@ -99,6 +147,8 @@ def trajectories(files: RunFiles, summary: dict, path: Path) -> Path:
     ax.plot([], [], "*", color="0.3", label="destination")
     if sightings:
         ax.plot([], [], "^", color="0.3", label="first obstacle sighting")
+    if any(r["id"] in killed for r in robots):
+        ax.plot([], [], "X", color="0.3", mec="k", mew=0.6, label="killed (fault)")
     ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
@@ -170,9 +220,11 @@ def link_series(master: list[dict]) -> tuple[tuple[str, str] | None, dict[str, n
 
 
 def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path],
-                 arrivals: dict[str, float] | None = None) -> Path | None:
+                 arrivals: dict[str, float] | None = None, faults: Sequence[dict] = (),
+                 step_s: float = 0.25) -> Path | None:
     """Loss, delay/jitter and bandwidth of the watched pair (None if the run watched none);
-    the pair's arrivals are marked (an arrived robot that leaves the field has no link)."""
+    the pair's arrivals are marked (an arrived robot that leaves the field has no link), and
+    the fault intervals (the summary's ``faults.intervals``) shaded."""
     pair, s = link_series(master)
     if pair is None or len(s["t"]) == 0:
         return None
@@ -196,17 +248,75 @@ def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path]
         if down.any():
             ax.fill_between(t, 0, 1, where=down, transform=ax.get_xaxis_transform(),
                             color="0.85", step="mid", label="no link" if ax is axes[0] else None)
+    for ax in axes:
+        shade_faults(ax, faults, float(t.max()), step_s, legend=ax is axes[0],
+                     annotate=ax is axes[0])
     for robot in pair:
         if (arrivals or {}).get(robot) is not None:
             for ax in axes:
                 ax.axvline(arrivals[robot], color="0.3", ls=":", lw=1)
             axes[0].annotate(f"{robot} arrived", (arrivals[robot], 50), rotation=90,
                              fontsize=7, ha="right", va="center")
-    if down.any():
+    if faults:  # the kinds and "no link" beside the plot, off the curves
+        axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    elif down.any():
         axes[0].legend(fontsize=8)
     axes[0].set_title(f"ΔQ from {pair[0]} to {pair[1]} over emulated time", fontsize=10)
     fig.tight_layout()
     return _save(fig, path_for(pair))
+
+
+def progress(files: RunFiles, summary: dict, path: Path) -> Path | None:
+    """Every robot's distance to its destination (top) and the robots arrived and the spaces
+    live (bottom) against emulated time, the fault intervals shaded (None: no step logged)."""
+    robots = files.scenario.get("robots", [])
+    steps = [e for e in files.master if e.get("event") == "step"]
+    if not steps:
+        return None
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
+                             gridspec_kw={"height_ratios": [2, 1]})
+    killed = {t: i["from_step"] for i in _intervals(summary) if i["kind"] == "kill"
+              for t in i["targets"]}
+    end_t = float(steps[-1]["t"])
+    for r, colour in zip(robots, _colours(len(robots)), strict=True):
+        log = [e for e in files.robots.get(r["id"], []) if e.get("event") == "step"]
+        if not log:
+            continue
+        settings = next((e for e in files.robots[r["id"]] if e.get("event") == "settings"), r)
+        dst = np.asarray(settings["destination"], dtype=float)
+        t = np.array([e["t"] for e in log], dtype=float)
+        d = np.linalg.norm(np.array([e["position"] for e in log], dtype=float) - dst, axis=1)
+        end_t = max(end_t, float(t[-1]))
+        axes[0].plot(t, d, color=colour, lw=1.2 if len(robots) <= 20 else 0.6,
+                     label=r["id"] if len(robots) <= LABEL_MAX else None)
+        if r["id"] in killed:
+            k = max(int(np.searchsorted([e["step"] for e in log], killed[r["id"]], "right")) - 1,
+                    0)
+            axes[0].plot(t[k], d[k], "X", color=colour, mec="k", mew=0.6, ms=8, zorder=5)
+    axes[0].set_ylabel("distance to destination (m)")
+    axes[0].set_ylim(bottom=0)
+    t = np.array([e["t"] for e in steps], dtype=float)
+    axes[1].step(t, [e.get("arrived", 0) for e in steps], where="post", color="tab:green",
+                 label="robots arrived")
+    axes[1].step(t, [e.get("live", 0) for e in steps], where="post", color="0.3",
+                 label="spaces live")
+    axes[1].set_ylabel("count")
+    axes[1].set_ylim(bottom=0)
+    axes[1].yaxis.get_major_locator().set_params(integer=True)
+    axes[1].set_xlabel("emulated time (s)")
+    intervals = _intervals(summary)
+    for ax in axes:
+        ax.grid(True, lw=0.3)
+        shade_faults(ax, intervals, end_t, summary.get("step_s", 0.25), legend=ax is axes[1],
+                     annotate=ax is axes[0])
+    if len(robots) <= LABEL_MAX:
+        axes[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                       ncol=1 if len(robots) <= 12 else 2)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axes[0].set_title(f"{summary['scenario']}: progress and faults over emulated time",
+                      fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
 
 
 def draw_all(files: RunFiles, summary: dict) -> list[Path]:
@@ -216,5 +326,8 @@ def draw_all(files: RunFiles, summary: dict) -> list[Path]:
                           out / "time_to_goal.png"),
              waiting_turns(summary, out / "waiting_turns.png")]
     arrivals = {r["id"]: r["time_to_goal_s"] for r in summary["robots"]}
-    link = link_quality(files.master, lambda p: out / f"link_{p[0]}_{p[1]}.png", arrivals)
-    return paths + ([link] if link else [])
+    link = link_quality(files.master, lambda p: out / f"link_{p[0]}_{p[1]}.png", arrivals,
+                        _intervals(summary), summary.get("step_s", 0.25))
+    faulty = (summary.get("faults") or {}).get("injected")
+    more = progress(files, summary, out / "progress.png") if faulty else None
+    return paths + [p for p in (link, more) if p]

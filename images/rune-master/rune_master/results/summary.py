@@ -14,6 +14,13 @@ changes twice (two halves of the turn, each of which may or may not pass the thr
 chord — two consecutive bends turning the same way, with straight motion on both sides — is
 put back to its corner (the intersection of the straight parts) before counting; a corner that
 falls on a sample, a re-plan (which starts from a sample) and stops need no repair.
+
+The faults of the run (``faults``) come from its journal, ``faults.jsonl``: how many were
+injected (distinct ids) and how many were applied, healed, skipped or failed (a fault counts
+once per outcome it reached; a healed fault was applied), the same per kind, every interval a
+fault was in force (applied → healed, ``to_step`` None when it never was: a kill, or a fault the
+run's end left in force unhealed), and every fault's last outcome and why. The journal's torn
+or malformed lines are skipped and counted (``unreadable_lines``).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import numpy as np
 
 from runespace.metrics import STATIONARY_EPS_M, path_length, turn_count, waiting_time
 from runespace.trajectory import Trajectory
-from rune_master.results.files import RunFiles
+from rune_master.results.files import FAULT_OUTCOMES, RunFiles
 
 #: A heading change below this (radians) is straight motion (float noise of the interpolation).
 BEND_EPS_RAD = 1e-4
@@ -202,6 +209,70 @@ def phases(master: list[dict], run: dict) -> dict:
             "teardown_s": run.get("teardown_s")}
 
 
+#: The kinds of fault, in the order the summary and the plots list them.
+FAULT_KINDS = ("kill", "pause", "partition", "isolate", "link")
+
+
+def _t(v) -> float:
+    return round(float(v), 3)
+
+
+def fault_summary(journal: list[dict], unreadable: int = 0, step_s: float = 0.25) -> dict:
+    """The ``faults`` section from the journal's transitions (in the order they were written)."""
+    lines: dict[str, list[dict]] = {}
+    for e in journal:
+        lines.setdefault(e["fault"], []).append(e)
+    intervals: list[dict] = []
+    open_: dict[str, dict] = {}
+    for e in journal:
+        fid = e["fault"]
+        if e["outcome"] == "applied":
+            open_[fid] = {"fault": fid, "kind": e["kind"], "description": e.get("description"),
+                          "targets": e["targets"], "from_step": e["step"], "from_t": _t(e["t"]),
+                          "to_step": None, "to_t": None}
+            intervals.append(open_[fid])
+        elif e["outcome"] == "healed":
+            span = open_.pop(fid, None)
+            if span is None and isinstance(e.get("applied_step"), int):  # its applied line lost
+                span = {"fault": fid, "kind": e["kind"], "description": e.get("description"),
+                        "targets": e["targets"], "from_step": e["applied_step"],
+                        "from_t": _t(e["applied_step"] * step_s)}
+                intervals.append(span)
+            if span is not None:
+                span.update(to_step=e["step"], to_t=_t(e["t"]))
+    intervals.sort(key=lambda i: i["from_step"])  # stable: journal order within a step
+    reached = {fid: {e["outcome"] for e in ls} for fid, ls in lines.items()}
+    for got in reached.values():
+        if "healed" in got:
+            got.add("applied")
+    kind_of = {fid: ls[0]["kind"] for fid, ls in lines.items()}
+    order = {k: i for i, k in enumerate(FAULT_KINDS)}
+    kinds = sorted(set(kind_of.values()), key=lambda k: (order.get(k, len(order)), k))
+
+    def count(ids) -> dict:
+        return {o: sum(1 for fid in ids if o in reached[fid]) for o in FAULT_OUTCOMES}
+
+    last = [{"fault": fid, "kind": kind_of[fid], "description": ls[-1].get("description"),
+             "targets": next((e["targets"] for e in reversed(ls) if e["targets"]), []),
+             "outcome": ls[-1]["outcome"], "why": ls[-1].get("why"), "step": ls[-1]["step"],
+             "t": _t(ls[-1]["t"]), "where": ls[-1].get("where")} for fid, ls in lines.items()]
+    return {"injected": len(lines), **count(lines),
+            "by_kind": {k: count([f for f in lines if kind_of[f] == k]) for k in kinds},
+            "intervals": intervals, "list": last, "unreadable_lines": unreadable}
+
+
+def faults_line(summary: dict) -> str | None:
+    """``faults: 7 injected, 7 applied, 5 healed, 0 skipped, 0 failed`` (None: no faults)."""
+    f = summary.get("faults") or {}
+    if not f.get("injected") and not f.get("unreadable_lines"):
+        return None
+    text = f"faults: {f['injected']} injected, " + ", ".join(f"{f[o]} {o}"
+                                                              for o in FAULT_OUTCOMES)
+    if f.get("unreadable_lines"):
+        text += f" ({f['unreadable_lines']} unreadable lines in faults.jsonl)"
+    return text
+
+
 def summarize(files: RunFiles) -> dict:
     run, scenario, mm = files.run, files.scenario, files.map_manager
     arrivals = {}
@@ -211,11 +282,12 @@ def summarize(files: RunFiles) -> dict:
     collisions = [e for e in mm if e.get("event") == "collision"]
     robots = [robot_summary(r, files.robots.get(r["id"], []), arrivals.get(r["id"]))
               for r in scenario.get("robots", [])]
+    step_s = scenario.get("step_ms", 250) / 1000.0
     return {
         "scenario": run.get("scenario", scenario.get("name")), "experiment": run.get("experiment"),
         "algorithm": run.get("algorithm", scenario.get("planner", {}).get("algorithm")),
         "mode": run.get("mode", scenario.get("mode")), "state": run.get("state"),
-        "why": run.get("why"), "step_s": scenario.get("step_ms", 250) / 1000.0,
+        "why": run.get("why"), "step_s": step_s,
         **stepping(files.master), **phases(files.master, run),
         "profile": {**step_profile(files.master, mm, files.robots),
                     "agent_apply_ms": _spread((run.get("agents") or {}).get("apply_ms") or [])},
@@ -228,4 +300,5 @@ def summarize(files: RunFiles) -> dict:
         "robots": robots,
         "detections": first_sightings(mm, "detect_obstacle", "obstacle"),
         "neighbour_detections": first_sightings(mm, "detect_neighbourhood", "neighbour"),
+        "faults": fault_summary(files.faults, files.faults_unreadable, step_s),
     }
