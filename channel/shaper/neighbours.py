@@ -16,7 +16,8 @@ side effect, made only when the current values are too small; it goes through an
 read/write pair so tests need no root. A run never lowers them (another run may need them), but
 the value found before the first raise is recorded in ``RECORD`` (under /run: it outlives a
 killed master and goes with a reboot, as the sysctl does), so that ``rune down``, which ends
-every run, puts it back, and ``rune verify`` reports it while it is raised.
+every run, puts it back (so does the teardown of a run that leaves no other experiment's
+container on the engine), and ``rune verify`` reports it while it is raised.
 """
 
 from __future__ import annotations

@@ -122,7 +122,9 @@ def test_partition_and_isolation_block_exactly_their_pairs_and_heal(master, dock
 
     partition = _inject(client, exp, {"for_s": 25, "partition": [["rb01", "rb02"], ["rb03"]]})
     assert partition["groups"] == [["rb01", "rb02"], ["rb03"], ["rb04"]]
-    step = client.get(f"/v1/experiments/{exp}").json()["step"]
+    status = client.get(f"/v1/experiments/{exp}").json()
+    assert status["faults_in_force"] == [f"{partition['id']}: partition rb01,rb02 | rb03 | rb04"]
+    step = status["step"]
     assert matrix.blocked() == _across(("rb01", "rb02"), ("rb03",), ("rb04",))
     # the management network is untouched: the barrier and the Map Manager's round go on
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 8, 30,

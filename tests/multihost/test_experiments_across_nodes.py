@@ -33,14 +33,24 @@ from pathlib import Path
 import docker
 import pytest
 from clusterctl import MANAGER, NODE_SOCKET, cluster, node_client
-from container_probes import BLAST, ECHO, PORT, PROBE, PYTHON, RECEIVE_LABELLED, SEND_LABELLED, SINK
+from container_probes import (
+    BLAST,
+    ECHO,
+    PORT,
+    PROBE,
+    PYTHON,
+    REACH,
+    RECEIVE_LABELLED,
+    SEND_LABELLED,
+    SINK,
+)
 from measure import binomial_acceptance
 from rune_text import rune_definition
 
 from channel.deltaq import DeltaQ
 from rune_master.api_models import ExperimentCreate
 from rune_master.containers import DockerRuntime
-from rune_master.definitions import DefinitionError
+from rune_master.definitions import DefinitionError, FaultModel
 from rune_master.labels import selector
 from rune_master.testbed import Testbed
 
@@ -222,6 +232,53 @@ def test_what_crosses_between_nodes_is_the_pairs_delta_q(swarm, testbed):
     assert lo <= lost <= hi
     assert abs(on_wire - 2e6) <= 0.15 * 2e6
     assert results["stranger"] == [], "no CONDUIT, no traffic, on either network"
+    assert nothing_labelled(swarm) == []
+
+
+def test_faults_reach_the_spaces_on_their_nodes(swarm, testbed):
+    """A pause thawed and a kill, each by its node's agent; a partition between robots on two
+    nodes cuts what crosses, and heals."""
+    async def inject(run) -> None:
+        while run.engine is None or run.engine.status.step < 4:
+            assert not run.over, run.why
+            await asyncio.sleep(0.2)
+        c = {s: t.container_id for s, t in run.cluster.tasks.items()}
+        ip = {s: a.experiment_ip for s, a in run.directory.items()}
+        _exec(swarm["node3"], c["rb02"], ECHO, detach=True)
+        await asyncio.sleep(0.5)
+        out["before"] = _exec(swarm["node2"], c["rb01"], REACH, "10", ip["rb02"])[ip["rb02"]]
+        (cut,) = run.faults.post([FaultModel(for_s=8, partition=[["rb01"]])])
+        (pause,) = run.faults.post([FaultModel(for_s=1.0, pause="rb03")])
+        while run.faults.records[pause.id].outcome != "healed":
+            await asyncio.sleep(0.1)
+        out["during"] = _exec(swarm["node2"], c["rb01"], REACH, "10", ip["rb02"])[ip["rb02"]]
+        while run.faults.records[cut.id].outcome != "healed":
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(1.0)
+        out["after"] = _exec(swarm["node2"], c["rb01"], REACH, "10", ip["rb02"])[ip["rb02"]]
+        (kill,) = run.faults.post([FaultModel(kill="rb01")])
+        while run.faults.records[kill.id].outcome != "applied":
+            await asyncio.sleep(0.1)
+        node2 = swarm["node2"].containers.get(c["rb01"])
+        node2.reload()
+        out["killed"] = node2.status
+        step = run.engine.status.step
+        while run.engine.status.step < step + 4:
+            await asyncio.sleep(0.1)
+        run.stop("faults checked")
+
+    out: dict = {}
+    body = ExperimentCreate(scenario_text=FIDELITY, definition_text=rune_definition(
+        {"rb01": "node2", "rb[02-03]": "node3"}, map_manager="node1"))
+    run = run_to_the_end(testbed, body, inject)
+    assert run.state == "stopped", run.why
+    assert out["before"] > 0 and out["during"] == 0 and out["after"] > 0, out
+    assert out["killed"] == "exited", out
+    assert run.barrier.failed["rb01"].startswith("killed by fault")
+    journal = [json.loads(x) for x in (run.folder / "faults.jsonl").read_text().splitlines()]
+    assert [(e["kind"], e["outcome"]) for e in journal] == [
+        ("partition", "applied"), ("pause", "applied"), ("pause", "healed"),
+        ("partition", "healed"), ("kill", "applied")], journal
     assert nothing_labelled(swarm) == []
 
 

@@ -169,6 +169,9 @@ class FakeRuntime:
     def control(self, container: str, op: str) -> None:
         self._call(op, container)
 
+    def in_use(self) -> bool:
+        return bool(self.containers)
+
     def archive(self, container: str, path: str) -> bytes | None:
         self._call("archive", container)
         c = self.containers.get(container)  # none: never made (the engine says NotFound)

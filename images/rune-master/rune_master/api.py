@@ -58,7 +58,7 @@ def status_of(run: ExperimentRun) -> ExperimentStatus:
         emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
         overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
         robots_arrived=len(s.arrived) if s else 0, spaces=spaces, results=str(run.folder),
-        leftovers=[x.text() for x in run.leftovers])
+        leftovers=[x.text() for x in run.leftovers], faults_in_force=run.faults.in_force())
 
 
 def control_app(testbed: Testbed, token: str) -> FastAPI:

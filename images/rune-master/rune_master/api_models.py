@@ -58,6 +58,9 @@ class ExperimentStatus(BaseModel):
     results: str = Field(description="the run's results folder (run.json, logs, summary)")
     leftovers: list[str] = Field(default_factory=list,
                                  description="what teardown could not remove, one line each")
+    faults_in_force: list[str] = Field(default_factory=list,
+                                       description="the faults applied and not healed, one "
+                                       "line each (GET …/faults has them all)")
 
 
 class LinkQuality(_Body):

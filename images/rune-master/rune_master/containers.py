@@ -158,6 +158,7 @@ class Runtime(Protocol):
     def archive(self, container: str, path: str) -> bytes | None: ...
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def control(self, container: str, op: str) -> None: ...
+    def in_use(self) -> bool: ...
     def remove(self, experiment: str | None = None,
                progress: Progress | None = None) -> Removed: ...
 
@@ -251,6 +252,10 @@ class DockerRuntime:
         if op not in CONTROL_OPS:
             raise ValueError(f"unknown container operation {op!r}")
         getattr(self.client.containers.get(container), op)()
+
+    def in_use(self) -> bool:
+        """Whether any experiment (of any master) still has a container on this engine."""
+        return bool(self.client.containers.list(all=True, filters=selector()))
 
     def archive(self, container: str, path: str) -> bytes | None:
         """A tar of ``path`` in the container (running or exited); None if it has none."""

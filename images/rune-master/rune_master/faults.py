@@ -272,6 +272,11 @@ class FaultInjector:
     def journal_json(self) -> list[dict]:
         return [r.as_json() for r in self.records.values()]
 
+    def in_force(self) -> list[str]:
+        """``"3: pause rb09"`` for every fault applied and not healed (a kill stays)."""
+        return [f"{r.fault.id}: {dataclasses.replace(r.fault, targets=r.targets).describe()}"
+                for r in self.records.values() if r.outcome in ("applied", "healing")]
+
     # -- the end ----------------------------------------------------------------------------
     async def close(self, why: str) -> None:
         """The run is over: thaw what is frozen, heal the network faults, skip the rest."""

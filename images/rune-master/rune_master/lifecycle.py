@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from channel.deltaq import DeltaQMatrix
-from channel.shaper import Shaper
+from channel.shaper import Shaper, neighbours
 from rune_master.barrier import StepBarrier
 from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
 from rune_master.clock import StepClock
@@ -392,6 +392,10 @@ class ExperimentRun:
         """Containers (or services) and networks (the shaper and the logs are done before)."""
         t0 = time.monotonic()
         self.leftovers += self._bringup.undo(self._progress)
+        if self.cluster is None and not self.leftovers and not self.runtime.in_use():
+            # the last run out puts back the host settings the shaper raised (as rune down)
+            for path, value in neighbours.restore().items():
+                self.log.publish({"event": "sysctl_restored", "path": path, "value": value})
         self.teardown_s = round(time.monotonic() - t0, 3)
         if self.leftovers:
             self.log.publish({"event": "teardown_incomplete",
