@@ -1,11 +1,11 @@
 """A seeded fault campaign: ``make faults`` (scenarios 3 and 4, fast mode, every kind of fault).
 
-For each run the campaign draws a fault list from its seed (kills of random robots, once and
-repeated, pauses under the barrier timeout, partitions, isolations, link faults on one field),
-writes it into a copy of the scenario's ``faults:``, and runs the user's own command
-(``rune run <folder> --mode fast``), then ``rune verify``. The last run ends by killing the
-Map Manager, so the campaign also sees a run fail cleanly and the faults it never reached
-skipped. One line per run, then the last line:
+For each run the campaign draws a fault list from its seed (a kill, a random kill repeated, a
+pause under the barrier timeout, a partition, isolations, link faults on one field, then a pause
+of the robot killed, which is skipped), writes it into a copy of the scenario's ``faults:``, and
+runs the user's own command (``rune run <folder> --mode fast``), then ``rune verify``. The last
+run ends by killing the Map Manager, so the campaign also sees a run fail cleanly and the fault
+it never reached skipped. One line per run, then the last line:
 
     faults: runs=<n> injected=<n> applied=<n> healed=<n> skipped=<n> leaked=<n> lost_logs=<n>
             collisions=<n> failed=<n> seed=<s> journal=<digest>
@@ -47,7 +47,8 @@ def robots_of(folder: Path) -> list[str]:
 
 def draw_faults(rng: np.random.Generator, robots: list[str], kill_map_manager: bool
                 ) -> list[dict]:
-    """Eight faults of every kind in slots of their own, in a seeded order."""
+    """Eight faults of every kind in slots of their own, in a seeded order; then a pause of
+    the robot killed (skipped); in the last run the Map Manager killed and one more (skipped)."""
     def robot() -> str:
         return str(rng.choice(robots))
 
@@ -56,11 +57,12 @@ def draw_faults(rng: np.random.Generator, robots: list[str], kill_map_manager: b
         return robots[int(a)], robots[int(b)]
 
     half = [str(r) for r in rng.permutation(robots)[: len(robots) // 2]]
+    victim = robot()
     field, value = [("loss", 1.0), ("delay_ms", 50.0), ("jitter_ms", 10.0),
                     ("bandwidth_bps", 2e5)][int(rng.integers(4))]
     src, dst = pair()
     kinds = [
-        {"kill": {"random": 1, "seed": int(rng.integers(1 << 16))}},
+        {"kill": victim},
         {"for_s": 1.5, "pause": robot()},  # wall seconds, well under the barrier timeout
         {"for_s": 4, "partition": [half]},
         {"for_s": 4, "isolate": robot()},
@@ -71,8 +73,12 @@ def draw_faults(rng: np.random.Generator, robots: list[str], kill_map_manager: b
     ]
     order = [*rng.permutation(len(kinds) - 1).tolist(), len(kinds) - 1]  # repeats go last
     faults = [{"at_s": FIRST_S + SLOT_S * slot, **kinds[k]} for slot, k in enumerate(order)]
-    if kill_map_manager:
-        faults.append({"at_s": FIRST_S + SLOT_S * (len(faults) + 1), "kill": "map_manager"})
+    # the killed robot is out of the run by then: this one is skipped, not an error
+    faults.append({"at_s": FIRST_S + SLOT_S * (len(kinds) + 1), "for_s": 1.0, "pause": victim})
+    if kill_map_manager:  # and what comes after the Map Manager is gone is skipped too
+        end = FIRST_S + SLOT_S * (len(kinds) + 2)
+        faults += [{"at_s": end, "kill": "map_manager"},
+                   {"at_s": end + SLOT_S, "for_s": 2, "isolate": robot()}]
     return faults
 
 

@@ -215,3 +215,60 @@ def test_an_owner_that_stops_the_spaces_itself_finds_them_waiting_and_stops_one_
         await asyncio.gather(*tasks)
 
     asyncio.run(scenario())
+
+
+def test_a_failed_robot_is_silenced_and_named_to_the_map_manager():
+    """After rb02 misses a barrier, its pairs are cut and every release to the Map Manager
+    names it out of the run (so it stops waiting for it and keeps it as an obstacle)."""
+    engine, barrier, applied, _ = make_engine(time_limit_s=2.0, timeout_s=0.2)
+    _, seen, _ = asyncio.run(run_all(engine, barrier, quit_after=3))
+    outs = {k: release.out for k, _, release in seen}
+    assert all(outs[k] == [] for k in range(3)) and all(outs[k] == ["rb02"] for k in outs
+                                                         if k > 3), outs
+    last = dict(applied)["rb01"]["rb02"]
+    assert last.cut and engine.deltaq.silenced == {"rb02"}
+
+
+class Hook:
+    def __init__(self, barrier: StepBarrier, fail_at: int, space: str) -> None:
+        self.barrier, self.fail_at, self.space, self.steps = barrier, fail_at, space, []
+
+    async def at_step(self, step: int) -> None:
+        self.steps.append(step)
+        if step == self.fail_at:
+            self.barrier.fail(self.space, "killed by fault 1")
+
+
+def test_the_hook_runs_every_step_and_a_lost_map_manager_fails_the_run():
+    engine, barrier, _, _ = make_engine(time_limit_s=5.0)
+    engine.hook = hook = Hook(barrier, 3, "mm")
+    why, seen, _ = asyncio.run(run_all(engine, barrier))
+    assert hook.steps == [0, 1, 2, 3]
+    assert why == "the Map Manager failed: killed by fault 1" and engine.status.failed
+    assert [k for k, _, _ in seen] == [0, 1, 2]  # step 3 is never released
+
+
+def test_every_live_robot_arrived_ends_the_run_without_the_dead_one():
+    engine, barrier, _, _ = make_engine(time_limit_s=60.0)
+    engine.hook = Hook(barrier, 2, "rb02")
+
+    async def map_manager_where_rb01_arrives(seen: list) -> None:
+        k = 0
+        while True:
+            world = WorldReport(positions={"rb01": (0.0, 0.0), "rb02": (5.0, 0.0)},
+                                arrived=["rb01"] if k >= 4 else [])
+            reply = await barrier.arrive("mm", k, world)
+            if isinstance(reply, Stop):
+                return
+            seen.append(k)
+            k += 1
+
+    async def go():
+        seen: list = []
+        why, *_ = await asyncio.gather(engine.run(), map_manager_where_rb01_arrives(seen),
+                                       robot(barrier, "rb01"), robot(barrier, "rb02"))
+        return why, seen
+
+    why, seen = asyncio.run(go())
+    assert why == "every live robot arrived (1 out of the run)" and not engine.status.failed
+    assert seen == [0, 1, 2, 3]

@@ -4,6 +4,7 @@ One step k, in this order (docs/design.md, "One step"):
 
 1. gather barrier k: every live space has arrived; the Map Manager's report holds the
    ground-truth positions at t_k (a space that misses the timeout is failed, the run goes on);
+   then the hook (the faults due at k), and the robots out of the run are silenced;
 2. ΔQ: the link table runs the QOMET model once for all ordered pairs;
 3. shape: every robot's row goes to the shaper, which touches only the pairs that changed;
 4. wait for the release instant (real time: t0 + k·Δ; fast: now), holding here while paused;
