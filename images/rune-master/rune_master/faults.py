@@ -159,11 +159,11 @@ class FaultInjector:
     def _pairs(self, record: FaultRecord) -> dict[tuple[str, str], dict[str, float]] | None:
         f = record.fault
         if f.kind == "link":
-            ends = [e for e in (f.link.src, f.link.dst) if e not in self.barrier.live]
+            record.targets = (f.link.src, f.link.dst)
+            ends = [e for e in record.targets if e not in self.barrier.live]
             if ends:
                 self._end(record, "skipped", self.step, self._out_of_run(ends))
                 return None
-            record.targets = (f.link.src, f.link.dst)
             return {pair: f.link.fields() for pair in f.link_pairs()}
         if f.kind == "isolate":
             drawn = dataclasses.replace(f, targets=record.targets)  # the live, the drawn
