@@ -13,7 +13,7 @@ MODE ?= realtime
 PYTEST_ARGS ?=
 
 .PHONY: help venv images vm-assets test test-unit lint down verify scenario scenarios lock clean \
-        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn faults
+        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn bench-view faults
 
 help:
 	@echo "make scenario SCEN=scenario5 [ALGO=1|2] [MODE=realtime|fast]  run a thesis scenario"
@@ -23,7 +23,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost|bench-view"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
@@ -67,6 +67,10 @@ scenario: images
 # Scenarios 1-5 with both algorithms in fast mode, then scenario 5 in real time (about 45 min).
 scenarios: images
 	$(PY) tests/bench/bench_scenarios.py
+
+# The live view over scenario 5 in real time: bytes per step, drawing time, the README's picture.
+bench-view: images
+	$(PY) tests/bench/bench_view.py
 
 # A seeded fault campaign: scenarios 3 and 4 in fast mode, every kind of fault (about 10 min).
 SEED ?= 1

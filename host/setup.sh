@@ -5,8 +5,10 @@
 #   libnetfilter-queue-dev builds NetfilterQueue (the shaper's nfqueue backend)
 #   iptables nftables iproute2  the shaper and the conduits
 #   gcc make               the wheelhouse and the entry points
+#   chromium chromium-driver  the live view's browser tests (headless, through selenium)
 set -euo pipefail
-packages=(debootstrap libnetfilter-queue-dev iptables nftables iproute2 make gcc)
+packages=(debootstrap libnetfilter-queue-dev iptables nftables iproute2 make gcc
+          chromium chromium-driver)
 
 missing=()
 for p in "${packages[@]}"; do

@@ -23,7 +23,7 @@ from runespace.messages import (
     decode,
     to_robot,
 )
-from runespace.protocol import Release, SpaceAddress, SpaceConfig, decode_to_space
+from runespace.protocol import Release, SpaceAddress, SpaceConfig, WorldReport, decode_to_space
 
 STEP_S = 0.25
 
@@ -269,3 +269,18 @@ def test_the_map_manager_stops_a_robot_out_of_the_run_and_tells_the_others_of_it
     assert server.forgotten == ["rb02"] and "rb02" not in server.sent
     assert len([e for e in log.events if e["event"] in ("robot_out", "detect_obstacle")]) == 2
     assert report.positions["rb02"] == (8.0, 0.0)
+
+
+def test_the_report_carries_the_plans_that_changed_in_the_step():
+    """What the master's live view draws: a robot's new trajectory in the step it reported it,
+    nothing of one that reported none, and nothing more the next step."""
+    space, server, _ = _space()
+    plan = [(0.0, 0.0, 0.0), (10.0, 5.0, 0.0), (60.0, 30.0, 0.0)]
+    server.reports = [RobotManagementMessage(id="rb01", step=0, trajectory=plan),
+                      RobotManagementMessage(id="rb02", step=0)]
+    report = space.step(Release(step=0, t=0.0, step_s=0.25, connected=[]))
+    assert report.plans == {"rb01": plan}
+    assert space.step(Release(step=1, t=0.25, step_s=0.25, connected=[])).plans == {}
+    # on the wire to the master and back
+    assert WorldReport.model_validate_json(report.model_dump_json()).plans["rb01"][1] \
+        == (10.0, 5.0, 0.0)

@@ -41,6 +41,9 @@ class WorldReport(_Message):
     velocities: dict[str, Point] = Field(default_factory=dict)
     arrived: list[str] = Field(default_factory=list, description="robots at their destination")
     collisions: int = Field(0, ge=0, description="collisions detected so far")
+    plans: dict[str, list[tuple[float, float, float]]] = Field(
+        default_factory=dict, description="[t, x, y] waypoints of each robot whose trajectory "
+        "changed in the step (what the master's live view draws)")
 
 
 #: What a space hands the master at a barrier: the Map Manager its world; a robot nothing (its

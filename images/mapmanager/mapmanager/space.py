@@ -59,10 +59,10 @@ class MapManagerSpace:
         self.horizon_s = scenario.time_limit_s
         self.news: dict[int, list[MapManagerMessage]] = defaultdict(list)  # for the next frame
 
-    def report(self) -> WorldReport:
+    def report(self, plans: dict[str, list] | None = None) -> WorldReport:
         w = self.world
         return WorldReport(positions=w.present_positions(), velocities=w.present_velocities(),
-                           arrived=w.arrived_ids(), collisions=w.collisions)
+                           arrived=w.arrived_ids(), collisions=w.collisions, plans=plans or {})
 
     def step(self, release: Release) -> WorldReport:
         k, t = release.step, release.t
@@ -82,12 +82,16 @@ class MapManagerSpace:
         c2 = self.clock()
         reports, late = self.server.collect(k, REPORT_TIMEOUT_S)
         c3 = self.clock()
+        plans = {}
         for r in reports:
             if r.trajectory is not None:
-                self.world.set_trajectory(self.world.index[r.id], np.array(r.trajectory))
+                i = self.world.index[r.id]
+                self.world.set_trajectory(i, np.array(r.trajectory))
+                if (plan := self.world.trajectory(i)) is not None:  # a stopped robot has none
+                    plans[r.id] = plan
         collisions, arrivals = self.world.advance(t, t + release.step_s)
         self._news(k, t + release.step_s, collisions, arrivals)
-        report = self.report()
+        report = self.report(plans)
         c4 = self.clock()
         self.log.write("step", step=k, t=t, present=int(self.world.present.sum()),
                        reports=len(reports), late=late,

@@ -2,7 +2,8 @@
 
 * The **control API** (``control_app``): for the researcher. Bound to 127.0.0.1 by default; every
   call needs ``Authorization: Bearer <token>`` (``RUNE_TOKEN``, or the token file ``rune serve``
-  writes for the CLI). OpenAPI at ``/docs``.
+  writes for the CLI), or the cookie the live view's sign-in sets (:mod:`rune_master.view`:
+  the pages at ``/`` and ``/v1/experiments/{id}/view``). OpenAPI at ``/docs``.
 * The **space endpoint** (:mod:`rune_master.space_endpoint`): for the spaces only, bound to an
   experiment's management network; each space presents its own token.
 """
@@ -11,14 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import json
-import secrets
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import Annotated
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from rune_master.api_models import (
     ExperimentCreate,
@@ -34,17 +32,8 @@ from rune_master.definitions import DefinitionError, FaultModel
 from rune_master.faults import FaultRejected
 from rune_master.lifecycle import ExperimentRun, InvalidState
 from rune_master.testbed import Testbed, UnknownExperiment
-
-bearer = HTTPBearer(auto_error=False)
-Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
-
-
-def _token_checker(token: str) -> Callable:
-    def check(creds: Credentials) -> None:
-        if creds is None or not secrets.compare_digest(creds.credentials, token):
-            raise HTTPException(401, "missing or wrong bearer token",
-                                headers={"WWW-Authenticate": "Bearer"})
-    return check
+from rune_master.view.auth import token_checker
+from rune_master.view.routes import view_routes
 
 
 def status_of(run: ExperimentRun) -> ExperimentStatus:
@@ -68,7 +57,7 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
         await testbed.close()  # a master that exits leaves nothing running
 
     app = FastAPI(title="rune master", version="0.1.0", lifespan=lifespan,
-                  dependencies=[Depends(_token_checker(token))],
+                  dependencies=[Depends(token_checker(token))],  # bearer or cookie
                   responses={400: {"description": "the body is not JSON at all"},
                              401: {"model": Problem, "description": "no or wrong token"},
                              404: {"model": Problem, "description": "no such experiment"},
@@ -129,6 +118,7 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
     _links_routes(app, testbed)
     _faults_routes(app, testbed)
     _stream_routes(app, testbed)
+    view_routes(app, testbed, token)
     return app
 
 

@@ -9,7 +9,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from rune_master.defaults import COMPOSE_DIR, CONTROL_PORT, RESULTS_DIR
+from rune_master.defaults import COMPOSE_DIR, CONTROL_PORT, RESULTS_DIR, VIEW_PORT
 
 
 def _down(args: argparse.Namespace) -> int:
@@ -143,6 +143,15 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rune_master.server import serve_view
+
+    serve_view(Path(args.results), args.host, args.port)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rune", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -155,6 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default=str(RESULTS_DIR),
                    help="each experiment's results folder goes in here")
     p.set_defaults(func=_serve)
+
+    p = sub.add_parser("view", help="replay a finished run in the browser: the live view's page "
+                                    "over its results folder, with a time slider")
+    p.add_argument("results", help="a run's results folder (run.json, scenario.json, logs/)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=VIEW_PORT)
+    p.set_defaults(func=_view)
 
     p = sub.add_parser("down", help="remove every container, network and volume the testbed made")
     p.add_argument("--experiment", help="only this experiment id (default: all of them)")

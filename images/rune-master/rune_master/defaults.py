@@ -14,6 +14,8 @@ CONTROL_PORT = 8470
 SPACE_PORT = 8471
 #: Where the agents of an experiment that spans nodes connect to the master.
 AGENT_PORT = 8472
+#: ``rune view``'s port on 127.0.0.1 (a replay of a results folder), clear of a running master.
+VIEW_PORT = 8473
 #: Where each run's results folder is made (``<dir>/<scenario>-<UTC time>/``).
 RESULTS_DIR = Path("results")
 #: Where the compose file of each experiment is written (``<dir>/<id>/docker-compose.yml``).

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -38,6 +38,11 @@ class StepHook(Protocol):
     """What happens between gathering barrier k and its ΔQ (the faults due at step k)."""
 
     async def at_step(self, step: int) -> None: ...
+
+
+#: Once a step, after its release: (k, t_k, the Map Manager's report, the ΔQ applied, the
+#: robots out of the run); the live view's feed.
+Observe = Callable[[int, float, WorldReport | None, DeltaQMatrix | None, Collection[str]], None]
 
 
 @dataclass
@@ -58,7 +63,8 @@ class StepEngine:
                  barrier_timeout_s: float, first_barrier_timeout_s: float,
                  time_limit_s: float, publish: Publish,
                  watch: tuple[str, str] | None = None,
-                 stop_spaces_at_end: bool = True, hook: StepHook | None = None) -> None:
+                 stop_spaces_at_end: bool = True, hook: StepHook | None = None,
+                 observe: Observe | None = None) -> None:
         self.barrier = barrier
         self.clock = clock
         self.deltaq = deltaq
@@ -76,6 +82,7 @@ class StepEngine:
         self.watch = watch if watch is not None else (
             (self.robots[0], self.robots[1]) if len(self.robots) > 1 else None)
         self.hook = hook
+        self.observe = observe
         self.status = EngineStatus()
         self._running = asyncio.Event()
         self._running.set()
@@ -176,6 +183,8 @@ class StepEngine:
         if self.watch and matrix is not None:
             event["link"] = self._watched(matrix)
         self.publish(event)
+        if self.observe is not None:
+            self.observe(k, t, world, matrix, self.deltaq.silenced)
 
     def _watched(self, matrix: DeltaQMatrix) -> dict:
         """The watched pair's ΔQ as applied this step (overrides and CONDUITs included)."""

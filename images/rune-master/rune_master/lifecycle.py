@@ -46,6 +46,7 @@ from rune_master.faults import JOURNAL, FaultInjector
 from rune_master.memory import MemoryWatch
 from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
+from rune_master.view.live import LiveView
 from runespace.protocol import SpaceAddress, SpaceConfig
 
 SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
@@ -122,6 +123,7 @@ class ExperimentRun:
             self.clock.step_s, spaces=experiment.definition.names, robots=self.robots,
             map_manager=experiment.map_manager.name, journal=settings.results_dir / JOURNAL,
             publish=self.log.publish)
+        self.view = LiveView(scenario)  # what the pages at …/view draw, step by step
         self.shaper: Shaper | None = None
         self.shaper_backend: str | None = None
         self.node_work: NodeWork | None = None  # the namespaces' work, here on one host
@@ -200,7 +202,7 @@ class ExperimentRun:
             first_barrier_timeout_s=self.settings.first_barrier_timeout_s
             + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish,
-            stop_spaces_at_end=False, hook=self.faults)
+            stop_spaces_at_end=False, hook=self.faults, observe=self.view.observe)
 
     async def _bring_up_here(self, serve_spaces: ServeSpaces) -> None:
         """One engine: bridge networks, a container per space, their namespaces from here."""

@@ -1,4 +1,5 @@
-"""``rune serve``: the control API on localhost, with a bearer token the CLI can find.
+"""``rune serve``: the control API on localhost, with a bearer token the CLI can find; and
+``rune view``: the live view's page over a finished run's results folder, with the same token.
 
 The token comes from ``RUNE_TOKEN`` or is generated once and written (mode 0600) to the token
 file, ``$XDG_CONFIG_HOME/rune/token`` by default, where ``rune status`` and friends read it.
@@ -74,3 +75,26 @@ def serve(host: str, port: int, compose_dir: Path, results_dir: Path) -> None:
     print(f"rune serve: http://{host}:{port}/docs (token in {token_file()} or RUNE_TOKEN); "
           f"results in {results_dir}/")
     uvicorn.Server(uvicorn.Config(app, log_level="info")).run(sockets=[sock])
+
+
+def serve_view(folder: Path, host: str, port: int) -> None:
+    """``rune view``: the view's page over one results folder (a replay, with a slider)."""
+    from rune_master.results import ResultsError
+    from rune_master.view.replay import Replay
+    from rune_master.view.routes import replay_app
+
+    print(f"rune view: reading {folder} (the links are computed again from the positions: "
+          "about 5 ms a step at 100 robots)")
+    try:
+        replay = Replay(folder)
+    except ResultsError as e:
+        raise SystemExit(f"rune view: {e}") from None
+    token = control_token()
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"rune view: listening on {host}, beyond this host; anyone with the token sees it")
+    sock = bind_control_port(port, host)
+    print(f"rune view: {replay.steps} steps of {replay.scene.name} ({folder})")
+    print(f"rune view: http://{host}:{port}/v1/experiments/{replay.experiment}/view "
+          f"(sign in with the token in {token_file()} or RUNE_TOKEN)")
+    uvicorn.Server(uvicorn.Config(replay_app(replay, token), log_level="warning")).run(
+        sockets=[sock])

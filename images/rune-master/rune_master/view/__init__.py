@@ -1,0 +1,16 @@
+"""The live view: a page, served by the master itself, that draws an experiment as it runs.
+
+One encoder, two sources (docs/design.md, "The live view"):
+
+* :mod:`.frames` — one step of the world as the page draws it (:class:`~.frames.Snapshot`:
+  positions to the centimetre, each robot's state, the WLAN links with their loss in 5 %
+  levels, the moving obstacles) and the frames sent for it: a full one first, then per step
+  only what changed (:func:`~.frames.delta_frame`);
+* :mod:`.live` — the source of a running experiment: the step engine hands it each step's
+  world and ΔQ (:meth:`~.live.LiveView.observe`); the page's streams read it;
+* :mod:`.replay` — the source of a finished run, from its results folder alone (``rune view``);
+* :mod:`.routes` — the pages, the sign-in, and the frames over HTTP, for both;
+* :mod:`.auth` — the token as a bearer header or as the sign-in cookie;
+* ``static/`` — one HTML, one JS and one CSS file, hand-written, drawn on a ``<canvas>``: no
+  framework, nothing fetched from anywhere but the master.
+"""
