@@ -31,7 +31,7 @@ from rune_master.defaults import CONTROL_PORT
 from rune_master.definitions import DefinitionError
 from rune_master.lifecycle import ExperimentRun
 from rune_master.results.summary import faults_line
-from rune_master.server import bind_control_port, control_token, image_tag
+from rune_master.server import bind_control_port, control_token, image_tag, token_source
 from rune_master.testbed import Testbed
 
 console = Console(stderr=True)
@@ -92,7 +92,9 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
     loop.add_signal_handler(signal.SIGTERM, run.stop, "terminated")
     total = int(run.experiment.scenario.time_limit_s / run.clock.step_s) + 1
     console.print(f"experiment {run.id}: {len(run.robots)} robots, mode {run.settings.mode}; "
-                  f"control API on http://127.0.0.1:{port}/docs")
+                  f"control API on http://127.0.0.1:{port}/docs; live view on "
+                  f"http://127.0.0.1:{port}/v1/experiments/{run.id}/view (sign in with the "
+                  f"token in {token_source()})")
     watcher = asyncio.create_task(_watch(run, total))
     try:
         testbed.start(run.id)

@@ -25,6 +25,11 @@ def token_file() -> Path:
     return base / "rune" / "token"
 
 
+def token_source() -> str:
+    """Where a user finds the control API's token (to sign in to the live view)."""
+    return "$RUNE_TOKEN" if os.environ.get("RUNE_TOKEN") else str(token_file())
+
+
 def control_token(create: bool = True) -> str:
     """The control API's token: RUNE_TOKEN, else the token file (made if ``create``)."""
     if os.environ.get("RUNE_TOKEN"):
