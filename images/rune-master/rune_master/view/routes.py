@@ -117,13 +117,13 @@ def page_routes(app: FastAPI, token: str, exists: Callable[[str], bool]) -> None
         return Response(pages.static[name], media_type=_STATIC_TYPES[name],
                         headers={**PAGE_HEADERS, "Cache-Control": "no-cache"})
 
+    async def favicon(request: Request) -> Response:
+        return Response(status_code=204)  # none; said so, not a 404 in the browser's console
+
     app.add_route("/", index, methods=["GET"])
     app.add_route("/v1/experiments/{exp_id}/view", view, methods=["GET"])
     app.add_route("/v1/signin", signin, methods=["POST"])
     app.add_route("/v1/signout", signout, methods=["POST"])
-    async def favicon(request: Request) -> Response:
-        return Response(status_code=204)  # none; said so, not a 404 in the browser's console
-
     app.add_route("/view/static/{name}", static, methods=["GET"])
     app.add_route("/favicon.ico", favicon, methods=["GET"])
 
