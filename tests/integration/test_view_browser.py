@@ -34,7 +34,7 @@ from browser import (
     sign_in,
     wait_js,
 )
-from view_support import THREE, grid_scenario, moving_world, write_run
+from view_support import PAIR, THREE, grid_scenario, moving_world, write_run
 
 from rune_master.view.auth import COOKIE
 from rune_master.view.replay import Replay
@@ -46,15 +46,6 @@ TOKEN = "browser-token-5e1f7a"
 #: the page's state colours (view.js COLOURS), as RGB
 COLOURS = {"moving": (0x1F, 0x77, 0xB4), "waiting": (0xFF, 0x7F, 0x0E),
            "arrived": (0x2C, 0xA0, 0x2C), "failed": (0xD6, 0x27, 0x28)}
-
-PAIR = """
-name: scenario2
-environment: {preset: indoor}
-robot_defaults: {radius: 1.0, max_velocity: 0.5}
-robots:
-  - {id: rb01, priority: 1, source: [-20.0, 20.0], destination: [20.0, -20.0]}
-  - {id: rb02, priority: 2, source: [20.0, -20.0], destination: [-20.0, 20.0]}
-"""
 
 
 def _unavailable(reason: str) -> None:  # as tests/conftest.py: fail loudly unless asked

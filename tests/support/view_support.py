@@ -32,6 +32,16 @@ obstacles:
   - {id: wall, shape: polygon, points: [[-5, -5], [-4, -5], [-4, 15], [-5, 15]]}
 """
 
+# scenario 2's two robots, crossing head-on (the run is synthetic: they drive straight through)
+PAIR = """
+name: scenario2
+environment: {preset: indoor}
+robot_defaults: {radius: 1.0, max_velocity: 0.5}
+robots:
+  - {id: rb01, priority: 1, source: [-20.0, 20.0], destination: [20.0, -20.0]}
+  - {id: rb02, priority: 2, source: [20.0, -20.0], destination: [-20.0, 20.0]}
+"""
+
 
 
 @dataclass(frozen=True)

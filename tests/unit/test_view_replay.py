@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 from fastapi.testclient import TestClient
-from view_support import Decoded, write_run
+from view_support import PAIR, Decoded, write_run
 
 from rune_master.results import ResultsError
 from rune_master.view.auth import COOKIE
@@ -12,16 +12,6 @@ from rune_master.view.replay import Replay
 from rune_master.view.routes import CSP, replay_app
 
 TOKEN = "replay-token-42"
-
-# scenario 2's two robots, crossing head-on (the run is synthetic: they drive straight through)
-PAIR = """
-name: scenario2
-environment: {preset: indoor}
-robot_defaults: {radius: 1.0, max_velocity: 0.5}
-robots:
-  - {id: rb01, priority: 1, source: [-20.0, 20.0], destination: [20.0, -20.0]}
-  - {id: rb02, priority: 2, source: [20.0, -20.0], destination: [-20.0, 20.0]}
-"""
 
 
 def decoded(replay: Replay, upto: int | None = None) -> Decoded:
