@@ -43,7 +43,6 @@ robots:
 """
 
 
-
 @dataclass(frozen=True)
 class PlannedReport:
     """A WorldReport with the field the live view can draw once the Map Manager sends it:
