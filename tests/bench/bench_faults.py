@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from rune_master.results.files import read_faults
+
 ROOT = Path(__file__).resolve().parents[2]
 RUNE = ROOT / ".venv" / "bin" / "rune"
 #: (scenario, runs); the last run of all ends with the Map Manager killed.
@@ -91,12 +93,6 @@ def prepare(scenario: str, faults: list[dict], into: Path) -> Path:
     return folder
 
 
-def journal_of(results: Path) -> list[dict]:
-    path = results / "faults.jsonl"
-    lines = path.read_text().splitlines() if path.exists() else []
-    return [json.loads(line) for line in lines if line.strip()]
-
-
 def lost_logs(results: Path) -> list[str]:
     meta = json.loads((results / "run.json").read_text())
     logs = results / "logs" / meta["experiment"]
@@ -131,7 +127,7 @@ def main() -> int:
             verify = subprocess.run([str(RUNE), "verify"], cwd=ROOT, capture_output=True,
                                     text=True)
             leaked = 0 if verify.returncode == 0 else max(1, len(verify.stdout.splitlines()) - 1)
-            journal = journal_of(results)
+            journal, _ = read_faults(results)
             summary = json.loads((results / "summary.json").read_text())
             last_outcome = {e["fault"]: e["outcome"] for e in journal}
             counts = {o: sum(1 for e in journal if e["outcome"] == o)

@@ -27,6 +27,8 @@ from master_process import assert_down_leaves_nothing, rune, rune_serve
 from rune_text import rune_definition
 from waiting import wait_for
 
+from runespace.logs import read_jsonl
+
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 
 ROBOTS = ("rb01", "rb02", "rb03", "rb04")
@@ -154,10 +156,6 @@ def _scenario3_with(repo_root: Path, tmp_path: Path, faults: str) -> Path:
     return folder
 
 
-def _jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 def test_a_robot_killed_in_scenario3_stays_an_obstacle_that_the_others_avoid(
         master, repo_root):
     client, testbed, tmp_path = master
@@ -177,11 +175,11 @@ def test_a_robot_killed_in_scenario3_stays_an_obstacle_that_the_others_avoid(
     summary = json.loads((run.folder / "summary.json").read_text())
     assert summary["collisions"] == 0, summary
     assert summary["faults"]["applied"] == 1, summary["faults"]
-    (journal,) = [e for e in _jsonl(run.folder / "faults.jsonl") if e["outcome"] == "applied"]
+    (journal,) = [e for e in read_jsonl(run.folder / "faults.jsonl") if e["outcome"] == "applied"]
     assert journal["targets"] == ["rb03"] and journal["step"] == 20
 
     logs = run.logs_path
-    mm = _jsonl(logs / "map_manager" / "map_manager.jsonl")
+    mm = read_jsonl(logs / "map_manager" / "map_manager.jsonl")
     (out,) = [e for e in mm if e["event"] == "robot_out"]
     assert out["robot"] == "rb03" and out["step"] == 20
     dead = out["position"]
@@ -191,7 +189,7 @@ def test_a_robot_killed_in_scenario3_stays_an_obstacle_that_the_others_avoid(
     arrived = {e["robot"] for e in mm if e["event"] == "arrival"}
     assert arrived == {f"rb{i:02d}" for i in range(1, 11)} - {"rb03"}
     # rb09 plans again at the step it is told of rb03, and passes clear of it
-    rb09 = _jsonl(logs / "rb09" / "rb09.jsonl")
+    rb09 = read_jsonl(logs / "rb09" / "rb09.jsonl")
     told = next(e["step"] for e in rb09 if e["event"] == "hardware" and e.get("id") == "rb03")
     assert told == sighted["rb09"]["step"]
     planned = [e for e in rb09 if e["event"] == "step" and e["step"] == told]
@@ -199,7 +197,7 @@ def test_a_robot_killed_in_scenario3_stays_an_obstacle_that_the_others_avoid(
     gap = min(math.dist(e["position"], dead) for e in rb09 if e["event"] == "step")
     assert gap >= 2.0, f"rb09 came within {gap:.2f} m of the dead rb03 (radii 1 + 1)"
     # the dead robot's logs, up to the kill, were collected
-    rb03 = _jsonl(logs / "rb03" / "rb03.jsonl")
+    rb03 = read_jsonl(logs / "rb03" / "rb03.jsonl")
     assert max(e.get("step", -1) for e in rb03) >= 15
 
 
@@ -244,7 +242,7 @@ def test_killing_the_map_manager_fails_the_run_cleanly_with_its_results(master):
     assert meta["state"] == "failed" and meta["leftovers"] == []
     assert (run.folder / "summary.json").exists()
     assert (run.logs_path / "map_manager" / "map_manager.jsonl").exists()
-    assert [e["outcome"] for e in _jsonl(run.folder / "faults.jsonl")] == ["applied"]
+    assert [e["outcome"] for e in read_jsonl(run.folder / "faults.jsonl")] == ["applied"]
 
 
 def test_bad_faults_over_rest_are_422_naming_the_field(master):
@@ -272,9 +270,9 @@ def test_rune_down_leaves_nothing_after_the_master_dies_during_a_partition_and_a
         _inject(client, exp, {"for_s": 300, "link": {"src": "rb01", "dst": "rb02",
                                                       "delay_ms": 40, "both": True}})
         journal = next((tmp_path / "results").glob("*/faults.jsonl"))
-        assert [e["outcome"] for e in _jsonl(journal)] == ["applied", "applied"]
+        assert [e["outcome"] for e in read_jsonl(journal)] == ["applied", "applied"]
     # the journal survives its master: both faults applied, neither healed
-    assert [(e["kind"], e["outcome"]) for e in _jsonl(journal)] == [
+    assert [(e["kind"], e["outcome"]) for e in read_jsonl(journal)] == [
         ("partition", "applied"), ("link", "applied")]
     assert rune(repo_root, env, "verify").returncode == 1, "the run's containers are still there"
     assert_down_leaves_nothing(repo_root, env)

@@ -53,6 +53,7 @@ from rune_master.containers import DockerRuntime
 from rune_master.definitions import DefinitionError, FaultModel
 from rune_master.labels import selector
 from rune_master.testbed import Testbed
+from runespace.logs import read_jsonl
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow, pytest.mark.multihost]
 
@@ -275,7 +276,7 @@ def test_faults_reach_the_spaces_on_their_nodes(swarm, testbed):
     assert out["before"] > 0 and out["during"] == 0 and out["after"] > 0, out
     assert out["killed"] == "exited", out
     assert run.barrier.failed["rb01"].startswith("killed by fault")
-    journal = [json.loads(x) for x in (run.folder / "faults.jsonl").read_text().splitlines()]
+    journal = read_jsonl(run.folder / "faults.jsonl")
     assert [(e["kind"], e["outcome"]) for e in journal] == [
         ("partition", "applied"), ("pause", "applied"), ("pause", "healed"),
         ("partition", "healed"), ("kill", "applied")], journal

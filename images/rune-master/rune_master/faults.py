@@ -44,10 +44,11 @@ from rune_master.definitions.faults import (
     resolve_faults,
 )
 from rune_master.deltaq_table import DeltaQTable
+from rune_master.results.files import FAULTS_FILE
 
 #: What a link is, cut: as ``channel.deltaq.NO_LINK``, in the table's fields.
 CUT = {"loss": 1.0, "bandwidth_bps": 0.0}
-JOURNAL = "faults.jsonl"
+JOURNAL = FAULTS_FILE  # the results folder's name for it, read by rune_master.results
 
 #: Act on one space's container: ("kill" | "pause" | "unpause", space).
 ContainerControl = Callable[[str, str], Awaitable[None]]
