@@ -33,7 +33,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml requirements/constraints.txt host/setup.sh
 	bash host/setup.sh
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c requirements/constraints.txt -e '.[dev]'
+	$(PY) -m pip install -q -c requirements/constraints.txt -e '.[dev,analysis]'
 	touch $@
 
 images: $(STAMP)
@@ -126,7 +126,7 @@ bench-world: $(STAMP)
 # Resolve the dependencies of pyproject.toml afresh and pin them (review the diff, then commit).
 lock:
 	rm -rf .cache/lock-venv && $(PYTHON) -m venv .cache/lock-venv
-	.cache/lock-venv/bin/pip install -q '.[dev]'
+	.cache/lock-venv/bin/pip install -q '.[dev,analysis]'
 	{ echo "# Exact versions of every Python dependency (runtime and dev), for the host venv and the image wheelhouse."; \
 	  echo "# Regenerate with 'make lock' (resolves pyproject.toml afresh from PyPI)."; \
 	  .cache/lock-venv/bin/pip freeze --exclude rune-testbed | grep -v -i '^cython=='; } > requirements/constraints.txt

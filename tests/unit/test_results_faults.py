@@ -146,13 +146,13 @@ def test_the_command_prints_one_faults_line(tmp_path: Path, capsys) -> None:
 def figures(monkeypatch) -> dict:
     """Every figure the plots save, by file name (still inspectable once closed)."""
     saved: dict = {}
-    real = plots_module._save
+    real = plots_module.save_figure
 
     def keep(fig, path: Path) -> Path:
         saved[Path(path).name] = fig
         return real(fig, path)
 
-    monkeypatch.setattr(plots_module, "_save", keep)
+    monkeypatch.setattr(plots_module, "save_figure", keep)
     return saved
 
 

@@ -162,7 +162,10 @@ class Obstacle:
 
 @dataclass(frozen=True, slots=True)
 class Planner:
-    """Chapter 3's parameters; YAML ``K`` and ``D_max`` are ``k`` and ``d_max`` here."""
+    """Chapter 3's parameters; YAML ``K`` and ``D_max`` are ``k`` and ``d_max`` here.
+
+    ``setting``: ``project`` (this project's additions to the planner on) or ``thesis``
+    (section 3.2 as written: ``PlannerParams.thesis()``)."""
 
     algorithm: int
     k: int
@@ -170,6 +173,7 @@ class Planner:
     d_max: float
     l: float  # noqa: E741 - the thesis' name
     t: float
+    setting: str = "project"
 
 
 @dataclass(frozen=True, slots=True)

@@ -22,6 +22,10 @@ class ExperimentCreate(_Body):
     definition_text: str | None = Field(None, description="the RUNE definition itself")
     mode: Literal["realtime", "fast"] | None = Field(None, description="overrides the scenario")
     algorithm: Literal[1, 2] | None = Field(None, description="overrides the planner algorithm")
+    planner_setting: Literal["project", "thesis"] | None = Field(
+        None, description="overrides the planner setting (thesis: section 3.2 as written)")
+    seed: int | None = Field(None, ge=0, description="overrides the run's root seed "
+                             "(shadowing, planner); a random layout keeps its own seed")
     shaper: str = Field("auto", description="shaper backend: auto (probe the kernel) or a name")
 
     @model_validator(mode="after")

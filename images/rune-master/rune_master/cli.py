@@ -92,7 +92,63 @@ def _run(args: argparse.Namespace) -> int:
     # own loop (make bench-barrier).
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
         return runner.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
-                                       args.port))
+                                       args.port, planner_setting=args.planner, seed=args.seed))
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from rune_master.reproduction import analyse_only, reproduce
+    from rune_master.reproduction.matrix import RunKey
+
+    out = Path(args.out)
+    if args.analyse_only:
+        lines = analyse_only(out, Path(args.runs) if args.runs else None)
+    else:
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        total = len(args.scenarios) * len(args.settings) * 2 * len(seeds)
+        console = Console()
+        started = time.monotonic()
+        ran: list[float] = []
+        with Progress(TextColumn("{task.description}"), BarColumn(),
+                      TextColumn("{task.completed}/{task.total} runs {task.fields[eta]}"),
+                      TimeElapsedColumn(), console=console) as progress:
+            bar = progress.add_task("reproduce", total=total, eta="")
+
+            def on_run(key: RunKey, record: dict, reused: bool) -> None:
+                if not reused:
+                    ran.append(record.get("wall_s") or 0.0)
+                done = progress.tasks[bar].completed + 1
+                left = total - done
+                eta = (f"about {left * sum(ran) / len(ran) / 60:.0f} min left"
+                       if ran and left else "")
+                progress.update(bar, advance=1, eta=eta)
+                arrived = f"{record.get('arrived')}/{record.get('robot_count')} arrived, " \
+                    f"{record.get('collisions')} collisions" if record.get("robots") else ""
+                how = "kept" if reused else f"{record.get('wall_s', 0):.0f} s"
+                progress.console.print(f"{key.name}: {record.get('state')} {arrived} ({how})"
+                                       + ("" if record.get("state") == "stopped"
+                                          else f" — {record.get('why')}"))
+
+            lines = reproduce(out, Path(args.scenarios_dir), args.scenarios, args.settings,
+                              seeds, on_run=on_run)
+        console.print(f"{len(ran)} runs in {(time.monotonic() - started) / 60:.1f} min "
+                      f"({total - len(ran)} kept from {out}/runs.jsonl)")
+    print(f"statistics, table and figures in {out}")
+    for line in lines:
+        print(line)
+    return 0
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is below 0")
+    return value
 
 
 def _api(args: argparse.Namespace, method: str, path: str):
@@ -193,11 +249,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="a folder holding scenario.yaml and experiment.rune")
     p.add_argument("--algorithm", type=int, choices=(1, 2), help="default: the scenario's")
     p.add_argument("--mode", choices=("realtime", "fast"), help="default: the scenario's")
+    p.add_argument("--planner", choices=("project", "thesis"),
+                   help="planner setting (thesis: section 3.2 as written); default: the scenario's")
+    p.add_argument("--seed", type=_non_negative, help="the run's root seed (shadowing, planner); "
+                   "default: the scenario's")
     p.add_argument("--results", default=str(RESULTS_DIR),
                    help="results go to RESULTS/<scenario>-<t>/")
     p.add_argument("--port", type=int, default=CONTROL_PORT,
                    help="control API port while it runs")
     p.set_defaults(func=_run)
+
+    p = sub.add_parser("reproduce", help="chapter 7 over many seeds: scenarios x planner "
+                       "settings x algorithms 1, 2 x seeds in fast mode, then statistics and "
+                       "figures (resumes from OUT/runs.jsonl)")
+    p.add_argument("--scenarios", nargs="+", default=["scenario3", "scenario4"])
+    p.add_argument("--settings", nargs="+", choices=("thesis", "project"),
+                   default=["thesis", "project"])
+    p.add_argument("--seeds", type=_non_negative, default=20, help="how many (default 20)")
+    p.add_argument("--first-seed", type=_non_negative, default=1)
+    p.add_argument("--scenarios-dir", default="scenarios")
+    p.add_argument("--out", default=str(RESULTS_DIR / "reproduce"),
+                   help="runs, runs.jsonl, statistics.json, table.md and the figures")
+    p.add_argument("--analyse-only", action="store_true",
+                   help="run nothing: statistics and figures of the runs recorded already")
+    p.add_argument("--runs", help="with --analyse-only: a runs.jsonl elsewhere "
+                   "(e.g. docs/reproduction/runs.jsonl)")
+    p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("agent", help="one node's agent of an experiment across a swarm (the "
                                      "master deploys it; configured by its environment)")

@@ -469,7 +469,8 @@ class ExperimentRun:
         meta = {
             "experiment": self.id, "scenario": scenario.name, "scenario_file": scenario.file,
             "definition_file": self.experiment.definition.file, "mode": self.settings.mode,
-            "algorithm": scenario.planner.algorithm, "seed": scenario.seed,
+            "algorithm": scenario.planner.algorithm,
+            "planner_setting": scenario.planner.setting, "seed": scenario.seed,
             "shaper_backend": self.shaper_backend, "state": state, "why": why,
             "versions": {"rune-testbed": self.settings.image_tag,
                          "python": platform.python_version(), "kernel": platform.release()},

@@ -46,10 +46,12 @@ def read_experiment(body: ExperimentCreate) -> Experiment:
         lambda: (load_definition(body.definition) if body.definition
                  else parse_definition(body.definition_text or "", "<definition_text>")))
     scenario = experiment.scenario
-    if body.mode or body.algorithm:
-        planner = dataclasses.replace(scenario.planner,
-                                      algorithm=body.algorithm or scenario.planner.algorithm)
-        scenario = dataclasses.replace(scenario, mode=body.mode or scenario.mode, planner=planner)
+    planner = dataclasses.replace(
+        scenario.planner, algorithm=body.algorithm or scenario.planner.algorithm,
+        setting=body.planner_setting or scenario.planner.setting)
+    scenario = dataclasses.replace(
+        scenario, mode=body.mode or scenario.mode, planner=planner,
+        seed=scenario.seed if body.seed is None else body.seed)
     return dataclasses.replace(experiment, scenario=scenario)
 
 

@@ -89,10 +89,13 @@ class PlannerParams:
     @classmethod
     def of(cls, planner: scenario.Planner, **overrides: float | int | bool | None
            ) -> PlannerParams:
-        """A scenario's chapter-3 parameters (its ``k`` and ``d_max`` are K and D_max here);
-        ``overrides`` replace any field, those of the scenario too."""
+        """A scenario's chapter-3 parameters (its ``k`` and ``d_max`` are K and D_max here),
+        with the project's additions off when its ``setting`` is ``thesis``; ``overrides``
+        replace any field, those of the scenario too."""
         given = {"K": planner.k, "d_min": planner.d_min, "D_max": planner.d_max, "l": planner.l,
                  "t": planner.t, "algorithm": planner.algorithm}
+        if planner.setting == "thesis":
+            return cls.thesis(**{**given, **overrides})
         return cls(**{**given, **overrides})  # type: ignore[arg-type]
 
     @classmethod

@@ -220,7 +220,7 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
     return Scenario(
         name=model.name or default_name, environment=resolve_environment(model.environment),
         robots=robots, obstacles=obstacles,
-        planner=Planner(p.algorithm, p.K, p.d_min, p.D_max, p.l, p.t),
+        planner=Planner(p.algorithm, p.K, p.d_min, p.D_max, p.l, p.t, p.setting),
         sensors=Sensors(model.sensors.visual_range, model.sensors.neighbour_timeout_s),
         step_ms=model.step_ms,
         time_limit_s=model.time_limit_s, mode=model.mode, on_arrival=model.on_arrival,

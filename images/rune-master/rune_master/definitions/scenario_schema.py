@@ -217,6 +217,9 @@ class PlannerModel(_Section):
     l: Positive = Field(  # noqa: E741 - the thesis' name
         10.0, description="Connection1 links milestones within l of the goal")
     t: Positive = Field(0.2, description="planning budget per call, seconds")
+    setting: Literal["project", "thesis"] = Field(
+        "project", description="project: this project's additions to the planner on "
+        "(goal-directed expansion, shortcut, early stops); thesis: section 3.2 as written")
 
     @model_validator(mode="after")
     def _distances(self) -> PlannerModel:

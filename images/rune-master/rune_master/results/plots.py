@@ -53,7 +53,7 @@ def _colours(n: int) -> list:
     return [cmap(i if n <= 20 else i / max(n - 1, 1)) for i in range(n)]
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     fig.savefig(path, dpi=DPI, bbox_inches="tight")  # legends below an axis stay in
     plt.close(fig)
     return path
@@ -151,15 +151,15 @@ def trajectories(files: RunFiles, summary: dict, path: Path) -> Path:
         ax.plot([], [], "X", color="0.3", mec="k", mew=0.6, label="killed (fault)")
     ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _bar_figure(n: int, rows: int = 1):
+def bar_figure(n: int, rows: int = 1):
     width = min(max(6.0, 0.35 * n + 2.0), 24.0)
     return plt.subplots(rows, 1, figsize=(width, 3.2 * rows + 0.6), squeeze=False)
 
 
-def _ticks(ax, ids: list[str]) -> None:
+def robot_ticks(ax, ids: list[str]) -> None:
     ax.set_xticks(np.arange(len(ids)))
     ax.set_xticklabels(ids, rotation=90 if len(ids) > 12 else 0, fontsize=7 if len(ids) > 30 else 8)
     ax.set_xlim(-0.6, len(ids) - 0.4)
@@ -169,7 +169,7 @@ def _ticks(ax, ids: list[str]) -> None:
 def time_to_goal(summaries: Sequence[dict], labels: Sequence[str], path: Path) -> Path:
     """Figure 7.1: one bar per run and one for the ideal, per robot (no bar: not arrived)."""
     ids = [r["id"] for r in summaries[0]["robots"]]
-    fig, axes = _bar_figure(len(ids))
+    fig, axes = bar_figure(len(ids))
     ax = axes[0, 0]
     groups = len(summaries) + 1
     w = 0.8 / groups
@@ -181,19 +181,19 @@ def time_to_goal(summaries: Sequence[dict], labels: Sequence[str], path: Path) -
                label=label)
     ideal = [r["ideal_s"] for r in summaries[0]["robots"]]
     ax.bar(x + (groups - 1) / 2 * w, ideal, w, label="ideal (straight, top speed)", color="0.7")
-    _ticks(ax, ids)
+    robot_ticks(ax, ids)
     ax.set_ylabel("time from source to destination (s)")
     ax.set_title(f"{summaries[0]['scenario']}: time to goal per robot", fontsize=10)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12 if len(ids) <= 12
                                                                else -0.22), ncol=groups)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def waiting_turns(summary: dict, path: Path) -> Path:
     """Figures 7.2/7.3: waiting time (top) and number of turns (bottom) per robot."""
     ids = [r["id"] for r in summary["robots"]]
-    fig, axes = _bar_figure(len(ids), rows=2)
+    fig, axes = bar_figure(len(ids), rows=2)
     x = np.arange(len(ids))
     axes[0, 0].bar(x, [r["waiting_s"] for r in summary["robots"]], 0.6, color="tab:orange")
     axes[0, 0].set_ylabel("waiting time (s)")
@@ -201,12 +201,12 @@ def waiting_turns(summary: dict, path: Path) -> Path:
     axes[1, 0].set_ylabel("turns")
     axes[1, 0].yaxis.get_major_locator().set_params(integer=True)
     for ax in axes[:, 0]:
-        _ticks(ax, ids)
+        robot_ticks(ax, ids)
         ax.set_ylim(bottom=0, top=max(ax.get_ylim()[1], 1.0))
     axes[0, 0].set_title(f"{summary['scenario']}: waiting time and turns per robot "
                          f"(algorithm {summary['algorithm']})", fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def link_series(master: list[dict]) -> tuple[tuple[str, str] | None, dict[str, np.ndarray]]:
@@ -263,7 +263,7 @@ def link_quality(master: list[dict], path_for: Callable[[tuple[str, str]], Path]
         axes[0].legend(fontsize=8)
     axes[0].set_title(f"ΔQ from {pair[0]} to {pair[1]} over emulated time", fontsize=10)
     fig.tight_layout()
-    return _save(fig, path_for(pair))
+    return save_figure(fig, path_for(pair))
 
 
 def progress(files: RunFiles, summary: dict, path: Path) -> Path | None:
@@ -316,7 +316,7 @@ def progress(files: RunFiles, summary: dict, path: Path) -> Path | None:
     axes[0].set_title(f"{summary['scenario']}: progress and faults over emulated time",
                       fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def draw_all(files: RunFiles, summary: dict) -> list[Path]:

@@ -286,6 +286,9 @@ def summarize(files: RunFiles) -> dict:
     return {
         "scenario": run.get("scenario", scenario.get("name")), "experiment": run.get("experiment"),
         "algorithm": run.get("algorithm", scenario.get("planner", {}).get("algorithm")),
+        "planner_setting": run.get("planner_setting",
+                                   scenario.get("planner", {}).get("setting", "project")),
+        "seed": run.get("seed", scenario.get("seed")),
         "mode": run.get("mode", scenario.get("mode")), "state": run.get("state"),
         "why": run.get("why"), "step_s": step_s,
         **stepping(files.master), **phases(files.master, run),

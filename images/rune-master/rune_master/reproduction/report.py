@@ -1,0 +1,91 @@
+"""The reproduction in words: ``statistics.json``, a Markdown table, and the ``reproduce:`` lines.
+
+One ``reproduce:`` line per scenario and setting (the last lines ``rune reproduce`` prints)::
+
+    reproduce: scenario=… setting=… seeds=… alg1_turns=… alg2_turns=… alg1_wait_s=…
+               alg2_wait_s=… p_turns=… p_wait=…
+
+``seeds`` is the number of seeds both algorithms completed (the pairs the tests use); the values
+are means over each algorithm's complete runs; ``p_*`` are Wilcoxon signed-rank p-values of
+Algorithm 1 against Algorithm 2 on those pairs (:mod:`.statistics`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+from rune_master.reproduction.statistics import (
+    MEASURES,
+    Cell,
+    CellStats,
+    Comparison,
+    Estimate,
+)
+
+
+def _num(x: float, digits: int = 2) -> str:
+    return "nan" if math.isnan(x) else f"{x:.{digits}f}"
+
+
+def _p(p: float) -> str:
+    return "nan" if math.isnan(p) else f"{p:.3g}"
+
+
+def lines(cells: Mapping[Cell, CellStats],
+          comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]]) -> list[str]:
+    out = []
+    for (scenario, setting), by_measure in comparisons.items():
+        one, two = cells[Cell(scenario, setting, 1)], cells[Cell(scenario, setting, 2)]
+        out.append(
+            f"reproduce: scenario={scenario} setting={setting} "
+            f"seeds={by_measure['turns'].pairs} "
+            f"alg1_turns={_num(one.estimate('turns').mean, 1)} "
+            f"alg2_turns={_num(two.estimate('turns').mean, 1)} "
+            f"alg1_wait_s={_num(one.estimate('wait_s').mean)} "
+            f"alg2_wait_s={_num(two.estimate('wait_s').mean)} "
+            f"p_turns={_p(by_measure['turns'].p)} p_wait={_p(by_measure['wait_s'].p)}")
+    return out
+
+
+def _estimate_json(e: Estimate) -> dict:
+    return {"n": e.n, "mean": e.mean, "ci95": [e.lo, e.hi], "sd": e.sd}
+
+
+def as_json(cells: Mapping[Cell, CellStats],
+            comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]]) -> dict:
+    """``statistics.json`` (NaN written as null by the caller's ``json.dumps`` default)."""
+    return {
+        "cells": [{"scenario": c.scenario, "setting": c.setting, "algorithm": c.algorithm,
+                   "runs": s.runs, "complete": s.complete, "incomplete": s.incomplete,
+                   "failed": s.failed, "collisions": s.collisions,
+                   "measures": {m: _estimate_json(s.estimate(m)) for m in MEASURES}}
+                  for c, s in cells.items()],
+        "comparisons": [{"scenario": scenario, "setting": setting,
+                         "measures": {m: {"pairs": c.pairs,
+                                          "alg1_minus_alg2": _estimate_json(c.difference),
+                                          "p_wilcoxon": c.p_wilcoxon, "p_t": c.p_t}
+                                      for m, c in by_measure.items()}}
+                        for (scenario, setting), by_measure in comparisons.items()],
+    }
+
+
+def markdown(cells: Mapping[Cell, CellStats],
+             comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]]) -> str:
+    """Two tables: every cell's means with 95 % intervals, then the paired comparisons."""
+    rows = ["| scenario | setting | alg | runs | complete | incomplete | failed | collisions | "
+            + " | ".join(MEASURES) + " |",
+            "|" + "---|" * (8 + len(MEASURES))]
+    for c, s in cells.items():
+        rows.append(f"| {c.scenario} | {c.setting} | {c.algorithm} | {s.runs} | {s.complete} | "
+                    f"{s.incomplete} | {s.failed} | {s.collisions} | "
+                    + " | ".join(s.estimate(m).text(3 if m == "time_ratio" else 2)
+                                 for m in MEASURES) + " |")
+    rows += ["", "| scenario | setting | measure | pairs | alg 1 − alg 2 (95 % CI) | "
+             "p (Wilcoxon) | p (paired t) |", "|---|---|---|---|---|---|---|"]
+    for (scenario, setting), by_measure in comparisons.items():
+        for m, comp in by_measure.items():
+            rows.append(f"| {scenario} | {setting} | {m} | {comp.pairs} | "
+                        f"{comp.difference.text(3 if m == 'time_ratio' else 2)} | "
+                        f"{_p(comp.p_wilcoxon)} | {_p(comp.p_t)} |")
+    return "\n".join(rows) + "\n"
