@@ -13,7 +13,8 @@ MODE ?= realtime
 PYTEST_ARGS ?=
 
 .PHONY: help venv images vm-assets test test-unit lint down verify scenario scenarios lock clean \
-        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn bench-view faults
+        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn bench-view faults \
+        reproduce
 
 help:
 	@echo "make scenario SCEN=scenario5 [ALGO=1|2] [MODE=realtime|fast]  run a thesis scenario"
@@ -25,6 +26,7 @@ help:
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
 	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost|bench-view"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
+	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
 	@echo "make lock          re-resolve requirements/constraints.txt from PyPI"
 
@@ -76,6 +78,13 @@ bench-view: images
 SEED ?= 1
 faults: images
 	$(PY) tests/bench/bench_faults.py --seed $(SEED)
+
+# Chapter 7 over many seeds: scenarios 3, 4 x planner thesis, project x algorithms 1, 2, fast
+# mode, one run after another (resumes from results/reproduce/runs.jsonl); docs/reproduction.md
+SEEDS ?= 20
+REPRODUCE_ARGS ?=
+reproduce: images
+	$(RUNE) reproduce --seeds $(SEEDS) $(REPRODUCE_ARGS)
 
 bench-channel: $(STAMP)
 	$(PY) tests/bench/bench_channel.py

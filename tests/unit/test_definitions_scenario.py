@@ -80,6 +80,11 @@ def test_missing_unknown_and_cross_field_errors() -> None:
         "s.yaml:2:11: environment.preset: Input should be 'indoor' or 'outdoor'")
     assert problems_of(MINIMAL + "planner: {d_min: 6, D_max: 5}\n") == [
         "s.yaml:8:10: planner: d_min (6.0) must be below D_max (5.0)"]
+    assert problems_of(MINIMAL + "planner:\n  setting: as-written\n") == [
+        "s.yaml:9:12: planner.setting: Input should be 'project' or 'thesis'"]
+    assert parse_scenario(MINIMAL + "planner: {setting: thesis}\n", "s.yaml").planner.setting \
+        == "thesis"
+    assert parse_scenario(MINIMAL, "s.yaml").planner.setting == "project"
     assert problems_of(MINIMAL.replace("preset: indoor", "radio: {adapter: orinoco, "
                                        "standard: g}")) == [
         "s.yaml:2:10: environment.radio: adapter orinoco supports 802.11b only, not 802.11g"]

@@ -24,11 +24,13 @@ from rune_master.reproduction.matrix import (
     run_matrix,
 )
 from rune_master.reproduction.statistics import (
+    MEASURES,
     Cell,
     cell_stats,
     compare,
     comparisons,
     estimate,
+    robot_comparisons,
     run_measures,
 )
 from rune_master.testbed import read_experiment
@@ -69,11 +71,12 @@ def test_paired_test_of_noise_is_not_significant() -> None:
     alg2 = {s: float(v + rng.normal(0, 1)) for s, v in enumerate(base)}
     c = compare(alg1, alg2)
     assert c.p_wilcoxon > 0.05 and c.difference.lo < 0 < c.difference.hi
+    assert 5 < c.alg1_lower < 25  # each algorithm lower in some of the 30 seeds
 
 
 def test_pairs_are_the_seeds_both_algorithms_completed() -> None:
     c = compare({1: 3.0, 2: 4.0, 3: 9.0}, {2: 1.0, 3: 2.0, 4: 0.0})
-    assert c.pairs == 2 and c.difference.mean == pytest.approx(5.0)
+    assert c.pairs == 2 and c.difference.mean == pytest.approx(5.0) and c.alg1_lower == 0
     assert compare({1: 1.0}, {1: 2.0}).pairs == 1 and math.isnan(compare({1: 1.0}, {1: 2.0}).p)
     same = compare({1: 2.0, 2: 5.0}, {1: 2.0, 2: 5.0})
     assert same.p == 1.0 and same.p_t == 1.0  # no difference at all: no evidence of one
@@ -100,7 +103,7 @@ def record(scenario: str, setting: str, algorithm: int, seed: int, robots: list[
 
 def test_measures_of_a_complete_run() -> None:
     m = run_measures(record("s", "thesis", 1, 1, [robot(1, 2.0, 3, 12.0), robot(2, 0.5, 1, 10.0)]))
-    assert m == {"wait_s": 2.5, "turns": 4.0, "time_ratio": pytest.approx(1.1),
+    assert m == {"wait_s": 2.5, "turns": 4.0, "time_ratio": pytest.approx(1.1), "path_ratio": 1.0,
                  "replans": 2.0, "plan_ms": 3.0}
 
 
@@ -156,7 +159,7 @@ folder.mkdir(parents=True)
 (folder / "run.json").write_text(json.dumps({"state": "stopped", "why": "arrived"}))
 robots = [{"id": "rb01", "arrived": True, "time_to_goal_s": 10.0 + seed, "ideal_s": 10.0,
            "waiting_s": float(seed), "turns": seed + int(opt("--algorithm")), "replans": 0,
-           "plan_ms_p50": 1.0}]
+           "plan_ms_p50": 1.0, "path_m": 5.0, "straight_m": 5.0}]
 (folder / "summary.json").write_text(json.dumps({"steps": 9, "collisions": 0, "arrived": 1,
                                                  "robot_count": 1, "robots": robots}))
 '''
@@ -225,7 +228,16 @@ def test_report_lines_and_tables(tmp_path) -> None:
     assert float(fields["p_turns"]) < 0.05 and float(fields["p_wait"]) < 0.05
     table = report.markdown(cells, compared)
     assert "| scen | thesis | 1 | 6 | 6 | 0 | 0 | 0 |" in table
-    assert table.count("\n| scen |") == 4 + 2 * 5
+    assert table.count("\n| scen |") == 4 + 2 * len(MEASURES)
+    by_robot = {pair: robot_comparisons(records, *pair, "time_to_goal_s") for pair in compared}
+    # algorithm 1 under the thesis setting takes 3 s longer for every robot on every seed
+    thesis_robots = by_robot[("scen", "thesis")]
+    assert sorted(thesis_robots) == ["rb01", "rb02", "rb03", "rb04"]
+    assert all(c.pairs == 6 and c.difference.mean == pytest.approx(3.0)
+               for c in thesis_robots.values())
+    table = report.markdown(cells, compared, by_robot)
+    assert "Time to goal robot by robot, scen, planner thesis" in table
+    assert "| rb01 | 6 | 3.00 [3.00, 3.00] | 0.0312 | 0 |" in table  # 2 / 2⁶: exact
 
 
 def test_analyse_writes_statistics_table_and_figures(tmp_path) -> None:

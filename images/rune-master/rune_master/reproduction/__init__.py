@@ -22,7 +22,7 @@ from pathlib import Path
 
 from rune_master.reproduction import figures, report
 from rune_master.reproduction.matrix import RUNS_FILE, RunKey, plan, read_records, run_matrix
-from rune_master.reproduction.statistics import cell_stats, comparisons
+from rune_master.reproduction.statistics import cell_stats, comparisons, robot_comparisons
 
 SCENARIOS = ("scenario3", "scenario4")
 SETTINGS = ("thesis", "project")
@@ -44,10 +44,12 @@ def analyse(records: Sequence[dict], out: Path) -> list[str]:
     """Statistics, table and figures of ``records`` into ``out``; the ``reproduce:`` lines."""
     cells = cell_stats(records)
     compared = comparisons(cells)
+    robots = {pair: robot_comparisons(records, *pair, "time_to_goal_s") for pair in compared}
     out.mkdir(parents=True, exist_ok=True)
     (out / "statistics.json").write_text(
-        json.dumps(_finite(report.as_json(cells, compared)), indent=2) + "\n", encoding="utf-8")
-    (out / "table.md").write_text(report.markdown(cells, compared), encoding="utf-8")
+        json.dumps(_finite(report.as_json(cells, compared, robots)), indent=2) + "\n",
+        encoding="utf-8")
+    (out / "table.md").write_text(report.markdown(cells, compared, robots), encoding="utf-8")
     figures.draw_all(records, cells, out)
     return report.lines(cells, compared)
 

@@ -23,6 +23,11 @@ from rune_master.reproduction.statistics import (
     Estimate,
 )
 
+#: Decimal places of a measure in the tables (2 unless said).
+DIGITS = {"time_ratio": 3, "path_ratio": 3}
+#: Robot-by-robot tables only for scenarios this small (Figure 7.1 is scenario 3's ten robots).
+ROBOT_TABLE_MAX = 12
+
 
 def _num(x: float, digits: int = 2) -> str:
     return "nan" if math.isnan(x) else f"{x:.{digits}f}"
@@ -52,9 +57,15 @@ def _estimate_json(e: Estimate) -> dict:
     return {"n": e.n, "mean": e.mean, "ci95": [e.lo, e.hi], "sd": e.sd}
 
 
+def _comparison_json(c: Comparison) -> dict:
+    return {"pairs": c.pairs, "alg1_minus_alg2": _estimate_json(c.difference),
+            "alg1_lower": c.alg1_lower, "p_wilcoxon": c.p_wilcoxon, "p_t": c.p_t}
+
+
 def as_json(cells: Mapping[Cell, CellStats],
-            comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]]) -> dict:
-    """``statistics.json`` (NaN written as null by the caller's ``json.dumps`` default)."""
+            comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]],
+            robots: Mapping[tuple[str, str], Mapping[str, Comparison]] | None = None) -> dict:
+    """``statistics.json`` (the caller writes NaN as null)."""
     return {
         "cells": [{"scenario": c.scenario, "setting": c.setting, "algorithm": c.algorithm,
                    "runs": s.runs, "complete": s.complete, "incomplete": s.incomplete,
@@ -62,30 +73,42 @@ def as_json(cells: Mapping[Cell, CellStats],
                    "measures": {m: _estimate_json(s.estimate(m)) for m in MEASURES}}
                   for c, s in cells.items()],
         "comparisons": [{"scenario": scenario, "setting": setting,
-                         "measures": {m: {"pairs": c.pairs,
-                                          "alg1_minus_alg2": _estimate_json(c.difference),
-                                          "p_wilcoxon": c.p_wilcoxon, "p_t": c.p_t}
-                                      for m, c in by_measure.items()}}
+                         "measures": {m: _comparison_json(c) for m, c in by_measure.items()}}
                         for (scenario, setting), by_measure in comparisons.items()],
+        "time_to_goal_by_robot": [
+            {"scenario": scenario, "setting": setting,
+             "robots": {i: _comparison_json(c) for i, c in by_robot.items()}}
+            for (scenario, setting), by_robot in (robots or {}).items()],
     }
 
 
 def markdown(cells: Mapping[Cell, CellStats],
-             comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]]) -> str:
-    """Two tables: every cell's means with 95 % intervals, then the paired comparisons."""
+             comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]],
+             robots: Mapping[tuple[str, str], Mapping[str, Comparison]] | None = None) -> str:
+    """Every cell's means with 95 % intervals, the paired comparisons, and for small scenarios
+    the time to goal robot by robot (``robots``: (scenario, setting) → robot → comparison)."""
     rows = ["| scenario | setting | alg | runs | complete | incomplete | failed | collisions | "
             + " | ".join(MEASURES) + " |",
             "|" + "---|" * (8 + len(MEASURES))]
     for c, s in cells.items():
         rows.append(f"| {c.scenario} | {c.setting} | {c.algorithm} | {s.runs} | {s.complete} | "
                     f"{s.incomplete} | {s.failed} | {s.collisions} | "
-                    + " | ".join(s.estimate(m).text(3 if m == "time_ratio" else 2)
-                                 for m in MEASURES) + " |")
+                    + " | ".join(s.estimate(m).text(DIGITS.get(m, 2)) for m in MEASURES)
+                    + " |")
     rows += ["", "| scenario | setting | measure | pairs | alg 1 − alg 2 (95 % CI) | "
              "p (Wilcoxon) | p (paired t) |", "|---|---|---|---|---|---|---|"]
     for (scenario, setting), by_measure in comparisons.items():
         for m, comp in by_measure.items():
             rows.append(f"| {scenario} | {setting} | {m} | {comp.pairs} | "
-                        f"{comp.difference.text(3 if m == 'time_ratio' else 2)} | "
+                        f"{comp.difference.text(DIGITS.get(m, 2))} | "
                         f"{_p(comp.p_wilcoxon)} | {_p(comp.p_t)} |")
+    for (scenario, setting), by_robot in (robots or {}).items():
+        if len(by_robot) > ROBOT_TABLE_MAX:
+            continue
+        rows += ["", f"Time to goal robot by robot, {scenario}, planner {setting} "
+                 "(alg 1 − alg 2, s):", "",
+                 "| robot | pairs | alg 1 − alg 2 (95 % CI) | p (Wilcoxon) | "
+                 "seeds alg 1 faster |", "|---|---|---|---|---|"]
+        rows += [f"| {robot} | {c.pairs} | {c.difference.text()} | {_p(c.p)} | "
+                 f"{c.alg1_lower} |" for robot, c in by_robot.items()]
     return "\n".join(rows) + "\n"

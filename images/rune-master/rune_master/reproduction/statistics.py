@@ -2,11 +2,13 @@
 
 A run's measures (:func:`run_measures`) are the thesis' own, summed or averaged over its robots
 (:mod:`rune_master.results.summary` gives them per robot): total waiting time and total turns
-(Figures 7.2/7.3), time to goal ÷ ideal averaged over the robots (Figure 7.1), re-plans, and
-the median planning time. They are defined for a *complete* run only — it stopped (did not fail)
-and every robot arrived — because waiting and time to goal of a robot that never arrived are cut
-off by the time limit, not measured. Incomplete and failed runs are counted in their cell, never
-silently dropped (:class:`CellStats`).
+(Figures 7.2/7.3), time to goal ÷ ideal averaged over the robots (Figure 7.1), path length ÷
+straight line (section 6.2.2: Algorithm 2's trajectories "tend to go through linear"), re-plans,
+and the median planning time (wall time: the budget is CPU time, and robots share the cores).
+They are defined for a *complete* run only — it stopped (did not fail) and every robot arrived
+— because waiting and time to goal of a robot that never arrived are cut off by the time limit,
+not measured. Incomplete and failed runs are counted in their cell, never silently dropped
+(:class:`CellStats`).
 
 A cell (scenario × planner setting × algorithm) gets, for each measure, the mean over its
 complete runs and a 95 % confidence interval from Student's t (:func:`estimate`). Algorithm 1
@@ -31,10 +33,13 @@ MEASURES: dict[str, str] = {
     "wait_s": "total waiting time (s)",
     "turns": "total turns",
     "time_ratio": "time to goal ÷ ideal (mean over robots)",
+    "path_ratio": "path length ÷ straight line (mean over robots)",
     "replans": "total re-plans",
     "plan_ms": "planning time per plan, median over robots (ms)",
 }
 CONFIDENCE = 0.95
+#: Tables and figures put the thesis' own planner first.
+SETTING_ORDER = ("thesis", "project")
 
 
 def complete(record: Mapping) -> bool:
@@ -54,6 +59,8 @@ def run_measures(record: Mapping) -> dict[str, float] | None:
         "turns": float(sum(r["turns"] for r in robots)),
         "time_ratio": float(np.mean([r["time_to_goal_s"] / r["ideal_s"] for r in robots
                                      if r["ideal_s"] > 0])),
+        "path_ratio": float(np.mean([r["path_m"] / r["straight_m"] for r in robots
+                                     if r["straight_m"] > 0])),
         "replans": float(sum(r["replans"] for r in robots)),
         "plan_ms": float(np.median(plan_ms)) if plan_ms else math.nan,
     }
@@ -98,6 +105,7 @@ class Comparison:
     difference: Estimate  # of (alg 1 − alg 2)
     p_wilcoxon: float
     p_t: float
+    alg1_lower: int = 0  # pairs in which Algorithm 1's value is the lower one
 
     @property
     def p(self) -> float:
@@ -112,17 +120,17 @@ def compare(alg1: Mapping[int, float], alg2: Mapping[int, float], measure: str =
     a = np.array([alg1[s] for s in seeds], dtype=float)
     b = np.array([alg2[s] for s in seeds], dtype=float)
     d = a - b
-    diff = estimate(d)
+    diff, lower = estimate(d), int(np.sum(d < 0))
     if len(seeds) < 2:
-        return Comparison(measure, len(seeds), diff, math.nan, math.nan)
+        return Comparison(measure, len(seeds), diff, math.nan, math.nan, lower)
     if not np.any(d != 0):
-        return Comparison(measure, len(seeds), diff, 1.0, 1.0)
+        return Comparison(measure, len(seeds), diff, 1.0, 1.0, lower)
     p_w = float(stats.wilcoxon(a, b).pvalue)
     p_t = float(stats.ttest_rel(a, b).pvalue) if np.std(d) > 0 else 0.0
-    return Comparison(measure, len(seeds), diff, p_w, p_t)
+    return Comparison(measure, len(seeds), diff, p_w, p_t, lower)
 
 
-@dataclass(frozen=True, order=True)
+@dataclass(frozen=True)
 class Cell:
     """One cell of the matrix: a scenario under one planner setting with one algorithm."""
 
@@ -170,7 +178,11 @@ def cell_stats(records: Sequence[Mapping]) -> dict[Cell, CellStats]:
             c.incomplete += 1
         else:
             c.failed += 1
-    return dict(sorted(cells.items()))
+    def order(cell: Cell) -> tuple:
+        rank = SETTING_ORDER.index(cell.setting) if cell.setting in SETTING_ORDER else 99
+        return cell.scenario, rank, cell.setting, cell.algorithm
+
+    return {c: cells[c] for c in sorted(cells, key=order)}
 
 
 def comparisons(cells: Mapping[Cell, CellStats]) -> dict[tuple[str, str], dict[str, Comparison]]:
@@ -185,6 +197,19 @@ def comparisons(cells: Mapping[Cell, CellStats]) -> dict[tuple[str, str], dict[s
         out[(cell.scenario, cell.setting)] = {
             m: compare(one.values(m), two.values(m), m) for m in MEASURES}
     return out
+
+
+def robot_comparisons(records: Sequence[Mapping], scenario: str, setting: str, key: str
+                      ) -> dict[str, Comparison]:
+    """Robot id → Algorithm 1 against Algorithm 2 on one per-robot field, paired by seed over
+    the runs both completed (Figure 7.1 robot by robot)."""
+    by_alg: dict[int, dict[str, dict[int, float]]] = {1: {}, 2: {}}
+    for r in records:
+        if r["scenario"] == scenario and r["setting"] == setting and complete(r):
+            for robot in r["robots"]:
+                by_alg[int(r["algorithm"])].setdefault(robot["id"], {})[int(r["seed"])] = float(
+                    robot[key])
+    return {i: compare(by_alg[1][i], by_alg[2].get(i, {}), key) for i in by_alg[1]}
 
 
 def per_robot(records: Sequence[Mapping], key: str) -> dict[str, list[float]]:
