@@ -314,3 +314,44 @@ def test_a_run_is_given_its_setting_and_seed() -> None:
     zero = read_experiment(ExperimentCreate(scenario_text=SCENARIO, definition_text=definition,
                                             seed=0))
     assert zero.scenario.seed == 0  # 0 is a seed, not "no seed"
+
+
+SLOW_RUNE = r'''
+import signal, sys, time
+from pathlib import Path
+marker = Path(sys.argv[0]).with_suffix(".torn-down")
+def stop(*_):
+    time.sleep(0.5)  # a teardown takes a while: the driver must wait for it
+    marker.write_text("yes")
+    sys.exit(1)
+signal.signal(signal.SIGINT, stop)
+Path(sys.argv[0]).with_suffix(".started").write_text("yes")
+time.sleep(60)
+'''
+
+DRIVER = '''
+import sys
+from pathlib import Path
+from rune_master.reproduction.matrix import plan, run_matrix
+tmp = Path(sys.argv[1])
+run_matrix(plan(["s"], ["thesis"], [1], [1]), tmp / "out", tmp, [sys.executable, sys.argv[2]])
+'''
+
+
+def test_ctrl_c_lets_the_run_tear_down_and_records_nothing(tmp_path) -> None:
+    import os
+    import signal
+    import subprocess
+    import time
+
+    fake = tmp_path / "slow_rune.py"
+    fake.write_text(SLOW_RUNE)
+    driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path), str(fake)])
+    deadline = time.monotonic() + 30
+    while not fake.with_suffix(".started").exists():
+        assert time.monotonic() < deadline and driver.poll() is None
+        time.sleep(0.05)
+    os.kill(driver.pid, signal.SIGINT)  # to the driver only: it must pass it on and wait
+    assert driver.wait(30) != 0
+    assert fake.with_suffix(".torn-down").read_text() == "yes"
+    assert read_records(tmp_path / "out" / RUNS_FILE) == []

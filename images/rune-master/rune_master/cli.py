@@ -134,8 +134,14 @@ def _reproduce(args: argparse.Namespace) -> int:
                                        + ("" if record.get("state") == "stopped"
                                           else f" — {record.get('why')}"))
 
-            lines = reproduce(out, Path(args.scenarios_dir), args.scenarios, args.settings,
-                              seeds, on_run=on_run)
+            try:
+                lines = reproduce(out, Path(args.scenarios_dir), args.scenarios, args.settings,
+                                  seeds, on_run=on_run)
+            except KeyboardInterrupt:
+                progress.stop()
+                console.print(f"interrupted: {len(ran)} runs recorded in {out}/runs.jsonl this "
+                              "time; the same command resumes from there")
+                return 130
         console.print(f"{len(ran)} runs in {(time.monotonic() - started) / 60:.1f} min "
                       f"({total - len(ran)} kept from {out}/runs.jsonl)")
     print(f"statistics, table and figures in {out}")

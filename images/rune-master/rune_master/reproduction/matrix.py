@@ -6,7 +6,8 @@ Each run is the user's own command, ``rune run <scenario folder> --mode fast --a
 need from its ``run.json`` and ``summary.json``, the per-robot rows included — is appended to
 ``<out>/runs.jsonl`` at once, so an interrupted reproduction resumes where it stopped: a run
 whose record is there is not run again; a run folder without a record (a run cut off) is removed
-and run again. A run that failed, or left no summary, is recorded with its state and why.
+and run again. A run that failed, or left no summary, is recorded with its state and why; a run
+interrupted by Ctrl-C is let tear down and is not recorded.
 
 The order is scenario, then seed, then setting, then algorithm: a matrix cut short holds whole
 seeds (both algorithms under both settings), so what it holds can already be paired.
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -102,7 +104,15 @@ def run_one(key: RunKey, scenarios_dir: Path, runs_dir: Path, rune: Sequence[str
     with (out / "rune-run.log").open("w", encoding="utf-8") as log:
         log.write(" ".join(cmd) + "\n")
         log.flush()
-        code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
+        run = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            code = run.wait()
+        except KeyboardInterrupt:
+            # Ctrl-C: the run tears down what it started (it may have had the signal from the
+            # terminal already; a second one changes nothing), and stays unrecorded
+            run.send_signal(signal.SIGINT)
+            run.wait()
+            raise
     return record_of(key, out, time.monotonic() - t0, code)
 
 
