@@ -41,13 +41,13 @@ def test_reproduce_runs_the_matrix_pairs_the_seeds_and_resumes(tmp_path: Path) -
                                                                     (2, 2)]
     for r in records:
         assert r["state"] == "stopped" and r["arrived"] == 2 and r["collisions"] == 0, r
-        run = json.loads((Path(r["results"]) / "run.json").read_text())
+        run = json.loads((out / r["results"] / "run.json").read_text())
         assert (run["planner_setting"], run["seed"], run["algorithm"]) == (
             "thesis", r["seed"], r["algorithm"])
-        scenario = json.loads((Path(r["results"]) / "scenario.json").read_text())
+        scenario = json.loads((out / r["results"] / "scenario.json").read_text())
         budget_ms = scenario["planner"]["t"] * 1000.0
         for rb in ("rb01", "rb02"):
-            log = next((Path(r["results"]) / "logs").glob(f"*/{rb}/**/*.jsonl"))
+            log = next((out / r["results"] / "logs").glob(f"*/{rb}/**/*.jsonl"))
             plans = [e for e in read_jsonl(log) if e.get("event") == "step" and "plan_ms" in e]
             assert plans, f"{rb} never planned"
             if r["algorithm"] == 1:  # the project's early stops would end these well before

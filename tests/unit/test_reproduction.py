@@ -178,6 +178,7 @@ def test_the_matrix_resumes_from_its_records(tmp_path) -> None:
                          lambda key, rec, reused: seen.append((key.name, reused)))
     assert [r["state"] for r in records] == ["stopped", "stopped", "stopped"]
     assert (out / "runs" / "s-thesis-alg1-seed001" / "rune-run.log").exists()
+    assert records[0]["results"] == "runs/s-thesis-alg1-seed001/s-20261218"  # within out
     calls = fake.with_suffix(".calls").read_text().splitlines()
     assert calls[0].split()[:2] == ["run", str(tmp_path / "scenarios" / "s")]
     assert "--mode fast --algorithm 1 --planner thesis --seed 1" in calls[0]

@@ -77,7 +77,9 @@ def record_of(key: RunKey, out: Path, wall_s: float, exit_code: int) -> dict:
                 "robots": []}
     folder = folders[-1]
     run = json.loads((folder / "run.json").read_text(encoding="utf-8"))
-    record.update(state=run.get("state"), why=run.get("why"), results=str(folder),
+    # the results folder relative to the reproduction's own (OUT/runs/<name>/<folder>)
+    record.update(state=run.get("state"), why=run.get("why"),
+                  results=str(folder.relative_to(out.parent.parent)),
                   leftovers=len(run.get("leftovers") or []))
     summary_path = folder / "summary.json"
     if not summary_path.exists():
