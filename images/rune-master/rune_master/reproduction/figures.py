@@ -138,7 +138,8 @@ def draw_all(records: Sequence[Mapping], cells: Mapping[Cell, CellStats], out: P
             drawn.append(time_to_goal(records, scenario, setting,
                                       out / f"fig7_1-{scenario}-{setting}.png"))
             for algorithm, figure in ((1, "fig7_2"), (2, "fig7_3")):
-                drawn.append(waiting_turns(records, scenario, setting, algorithm,
-                                           out / f"{figure}-{scenario}-{setting}.png"))
+                if Cell(scenario, setting, algorithm) in cells:  # no runs: no figure
+                    drawn.append(waiting_turns(records, scenario, setting, algorithm,
+                                               out / f"{figure}-{scenario}-{setting}.png"))
         drawn.append(totals(cells, scenario, settings, out / f"totals-{scenario}.png"))
     return drawn
