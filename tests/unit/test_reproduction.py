@@ -356,3 +356,18 @@ def test_ctrl_c_lets_the_run_tear_down_and_records_nothing(tmp_path) -> None:
     assert driver.wait(30) != 0
     assert fake.with_suffix(".torn-down").read_text() == "yes"
     assert read_records(tmp_path / "out" / RUNS_FILE) == []
+
+
+def test_the_command_names_what_is_missing(tmp_path, capsys) -> None:
+    from rune_master.cli import main
+
+    assert main(["reproduce", "--analyse-only", "--out", str(tmp_path)]) == 2
+    assert f"{tmp_path}/runs.jsonl: no run records" in capsys.readouterr().err
+    assert main(["reproduce", "--scenarios", "nope", "--scenarios-dir", str(tmp_path),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "no scenario folder nope" in capsys.readouterr().err
+    records = synthetic(3)
+    (tmp_path / RUNS_FILE).write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert main(["reproduce", "--analyse-only", "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith(
+        "reproduce: scenario=scen setting=project seeds=3 ")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from rune_master.defaults import COMPOSE_DIR, CONTROL_PORT, RESULTS_DIR, VIEW_PORT
 
@@ -96,58 +97,69 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    import time
-    from pathlib import Path
-
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from rune_master.reproduction import analyse_only, reproduce
-    from rune_master.reproduction.matrix import RunKey
+    from rune_master.reproduction import analyse_only
 
     out = Path(args.out)
-    if args.analyse_only:
-        lines = analyse_only(out, Path(args.runs) if args.runs else None)
-    else:
-        seeds = range(args.first_seed, args.first_seed + args.seeds)
-        total = len(args.scenarios) * len(args.settings) * 2 * len(seeds)
-        console = Console()
-        started = time.monotonic()
-        ran: list[float] = []
-        with Progress(TextColumn("{task.description}"), BarColumn(),
-                      TextColumn("{task.completed}/{task.total} runs {task.fields[eta]}"),
-                      TimeElapsedColumn(), console=console) as progress:
-            bar = progress.add_task("reproduce", total=total, eta="")
-
-            def on_run(key: RunKey, record: dict, reused: bool) -> None:
-                if not reused:
-                    ran.append(record.get("wall_s") or 0.0)
-                done = progress.tasks[bar].completed + 1
-                left = total - done
-                eta = (f"about {left * sum(ran) / len(ran) / 60:.0f} min left"
-                       if ran and left else "")
-                progress.update(bar, advance=1, eta=eta)
-                arrived = f"{record.get('arrived')}/{record.get('robot_count')} arrived, " \
-                    f"{record.get('collisions')} collisions" if record.get("robots") else ""
-                how = "kept" if reused else f"{record.get('wall_s', 0):.0f} s"
-                progress.console.print(f"{key.name}: {record.get('state')} {arrived} ({how})"
-                                       + ("" if record.get("state") == "stopped"
-                                          else f" — {record.get('why')}"))
-
-            try:
-                lines = reproduce(out, Path(args.scenarios_dir), args.scenarios, args.settings,
-                                  seeds, on_run=on_run)
-            except KeyboardInterrupt:
-                progress.stop()
-                console.print(f"interrupted: {len(ran)} runs recorded in {out}/runs.jsonl this "
-                              "time; the same command resumes from there")
-                return 130
-        console.print(f"{len(ran)} runs in {(time.monotonic() - started) / 60:.1f} min "
-                      f"({total - len(ran)} kept from {out}/runs.jsonl)")
+    try:
+        lines = (analyse_only(out, Path(args.runs) if args.runs else None) if args.analyse_only
+                 else _reproduce_runs(args, out))
+    except FileNotFoundError as e:  # no scenario folder, or no records to analyse
+        print(f"rune reproduce: {e}", file=sys.stderr)
+        return 2
+    if lines is None:
+        return 130
     print(f"statistics, table and figures in {out}")
     for line in lines:
         print(line)
     return 0
+
+
+def _reproduce_runs(args: argparse.Namespace, out: Path) -> list[str] | None:
+    """The runs with a progress bar; the ``reproduce:`` lines, or None after Ctrl-C."""
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from rune_master.reproduction import reproduce
+    from rune_master.reproduction.matrix import RunKey
+
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    total = len(args.scenarios) * len(args.settings) * 2 * len(seeds)
+    console = Console()
+    started = time.monotonic()
+    ran: list[float] = []
+    with Progress(TextColumn("{task.description}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} runs {task.fields[eta]}"),
+                  TimeElapsedColumn(), console=console) as progress:
+        bar = progress.add_task("reproduce", total=total, eta="")
+
+        def on_run(key: RunKey, record: dict, reused: bool) -> None:
+            if not reused:
+                ran.append(record.get("wall_s") or 0.0)
+            done = progress.tasks[bar].completed + 1
+            left = total - done
+            eta = (f"about {left * sum(ran) / len(ran) / 60:.0f} min left"
+                   if ran and left else "")
+            progress.update(bar, advance=1, eta=eta)
+            arrived = f"{record.get('arrived')}/{record.get('robot_count')} arrived, " \
+                f"{record.get('collisions')} collisions" if record.get("robots") else ""
+            how = "kept" if reused else f"{record.get('wall_s', 0):.0f} s"
+            progress.console.print(f"{key.name}: {record.get('state')} {arrived} ({how})"
+                                   + ("" if record.get("state") == "stopped"
+                                      else f" — {record.get('why')}"))
+
+        try:
+            lines = reproduce(out, Path(args.scenarios_dir), args.scenarios, args.settings,
+                              seeds, on_run=on_run)
+        except KeyboardInterrupt:
+            progress.stop()
+            console.print(f"interrupted: {len(ran)} runs recorded in {out}/runs.jsonl this "
+                          "time; the same command resumes from there")
+            return None
+    console.print(f"{len(ran)} runs in {(time.monotonic() - started) / 60:.1f} min "
+                  f"({total - len(ran)} kept from {out}/runs.jsonl)")
+    return lines
 
 
 def _non_negative(text: str) -> int:
