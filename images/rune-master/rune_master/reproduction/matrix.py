@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rune_master.reproduction.statistics import Cell
+from runespace.logs import read_jsonl
 
 #: The per-robot fields of summary.json a record keeps.
 ROBOT_FIELDS = ("id", "arrived", "time_to_goal_s", "ideal_s", "waiting_s", "turns", "replans",
@@ -55,14 +56,7 @@ def read_records(path: Path) -> list[dict]:
     """The records of ``runs.jsonl``, the last one of a run winning (a torn last line skipped)."""
     if not path.exists():
         return []
-    by_name: dict[str, dict] = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(record, dict) and "name" in record:
-            by_name[record["name"]] = record
+    by_name = {r["name"]: r for r in read_jsonl(path) if isinstance(r, dict) and "name" in r}
     return list(by_name.values())
 
 
