@@ -14,7 +14,7 @@ from rune_text import rune_definition
 
 from robot.planner.expansive import PlannerParams
 from rune_master.api_models import ExperimentCreate
-from rune_master.reproduction import analyse, analyse_only, figures, report
+from rune_master.reproduction import analyse, analyse_only, figures, report, reproduce
 from rune_master.reproduction.matrix import (
     RUNS_FILE,
     RunKey,
@@ -195,6 +195,22 @@ def test_the_matrix_resumes_from_its_records(tmp_path) -> None:
     stats = cell_stats(records)
     assert stats[Cell("s", "thesis", 2)].failed == 1
     assert comparisons(stats)[("s", "thesis")]["turns"].pairs == 1
+
+
+def test_one_algorithms_cells_run_alone_and_pair_with_the_others_records(tmp_path) -> None:
+    fake = tmp_path / "fake_rune.py"
+    fake.write_text(FAKE_RUNE)
+    (tmp_path / "scenarios" / "s").mkdir(parents=True)
+    (tmp_path / "scenarios" / "s" / "scenario.yaml").write_text("{}")
+    out = tmp_path / "out"
+    rune = [sys.executable, str(fake)]
+    reproduce(out, tmp_path / "scenarios", ["s"], ["project"], [1, 3], [2], rune)
+    calls = fake.with_suffix(".calls").read_text().splitlines()
+    assert len(calls) == 2 and all("--algorithm 2" in c for c in calls)
+    lines = reproduce(out, tmp_path / "scenarios", ["s"], ["project"], [1, 3], [1], rune)
+    assert len(fake.with_suffix(".calls").read_text().splitlines()) == 4
+    assert lines == ["reproduce: scenario=s setting=project seeds=2 alg1_turns=3.0 "
+                     "alg2_turns=4.0 alg1_wait_s=2.00 alg2_wait_s=2.00 p_turns=0.5 p_wait=1"]
 
 
 # -- report and figures ----------------------------------------------------------------------

@@ -125,7 +125,7 @@ def _reproduce_runs(args: argparse.Namespace, out: Path) -> list[str] | None:
     from rune_master.reproduction.matrix import RunKey
 
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    total = len(args.scenarios) * len(args.settings) * 2 * len(seeds)
+    total = len(args.scenarios) * len(args.settings) * len(args.algorithms) * len(seeds)
     console = Console()
     started = time.monotonic()
     ran: list[float] = []
@@ -151,7 +151,7 @@ def _reproduce_runs(args: argparse.Namespace, out: Path) -> list[str] | None:
 
         try:
             lines = reproduce(out, Path(args.scenarios_dir), args.scenarios, args.settings,
-                              seeds, on_run=on_run)
+                              seeds, args.algorithms, on_run=on_run)
         except KeyboardInterrupt:
             progress.stop()
             console.print(f"interrupted: {len(ran)} runs recorded in {out}/runs.jsonl this "
@@ -283,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", nargs="+", default=["scenario3", "scenario4"])
     p.add_argument("--settings", nargs="+", choices=("thesis", "project"),
                    default=["thesis", "project"])
+    p.add_argument("--algorithms", nargs="+", type=int, choices=(1, 2), default=[1, 2],
+                   help="run only these algorithms' cells (the records of the others are "
+                   "kept and paired with them)")
     p.add_argument("--seeds", type=_non_negative, default=20, help="how many (default 20)")
     p.add_argument("--first-seed", type=_non_negative, default=1)
     p.add_argument("--scenarios-dir", default="scenarios")

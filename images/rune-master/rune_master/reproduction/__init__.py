@@ -56,16 +56,17 @@ def analyse(records: Sequence[dict], out: Path) -> list[str]:
 
 def reproduce(out: Path, scenarios_dir: Path, scenarios: Sequence[str] = SCENARIOS,
               settings: Sequence[str] = SETTINGS, seeds: Sequence[int] = range(1, 21),
-              rune: Sequence[str] | None = None,
+              algorithms: Sequence[int] = ALGORITHMS, rune: Sequence[str] | None = None,
               on_run: Callable[[RunKey, dict, bool], None] = lambda k, r, reused: None
               ) -> list[str]:
     """Run what ``out/runs.jsonl`` lacks of the matrix, then :func:`analyse` every run it
-    records (so matrices run into one folder in parts are analysed as one)."""
+    records (so matrices run into one folder in parts are analysed as one: ``algorithms``
+    narrows a run to one algorithm's cells, the pairs are made up in the analysis)."""
     missing = [s for s in scenarios if not (scenarios_dir / s / "scenario.yaml").exists()]
     if missing:
         raise FileNotFoundError(f"{scenarios_dir}: no scenario folder {', '.join(missing)}")
     rune = rune or [sys.executable, "-m", "rune_master.cli"]
-    keys = plan(scenarios, settings, ALGORITHMS, seeds)
+    keys = plan(scenarios, settings, algorithms, seeds)
     run_matrix(keys, out, scenarios_dir, rune, on_run)
     return analyse(read_records(out / RUNS_FILE), out)
 
