@@ -9,7 +9,8 @@ tests hand in a fake that records what was asked.
 
 :class:`LocalNetns` is the real one: a namespace of this host by its path
 (``/proc/<pid>/ns/net``). Netlink sockets and interface look-ups enter the namespace on the
-calling thread only (``setns(2)``, no fork); the few commands (nft, iptables) fork
+calling thread only (``setns(2)``, no fork); so do nft commands, through libnftables
+(:mod:`channel.nftables`). The one other command (the nfqueue backend's iptables rule) forks
 ``nsenter``, and only at attach and teardown, never per step.
 """
 
@@ -94,13 +95,35 @@ class LocalNetns:
             check: bool = True) -> subprocess.CompletedProcess[str]:
         if not self.in_place():
             raise NetnsError(f"{' '.join(argv)}: the namespace at {self.path} is gone")
+        done = self._nft_in_process(argv, input) if argv[:1] == ["nft"] else None
+        if done is None:
+            done = self._fork(argv, input)
+        if check and done.returncode != 0:
+            raise NetnsError(f"{' '.join(argv)} in {self.path} failed: {done.stderr.strip()}")
+        return done
+
+    def _nft_in_process(self, argv: Sequence[str], input: str | None
+                        ) -> subprocess.CompletedProcess[str] | None:
+        from channel import nftables
+        from channel.shaper.netlink import entered_netns
+
+        lib, commands = nftables.load(), nftables.commands_of(list(argv), input)
+        if lib is None or commands is None:
+            return None
+        try:
+            with entered_netns(self.path):
+                result = lib.run(commands)
+        except OSError as err:
+            raise NetnsError(f"{' '.join(argv)} in {self.path}: {err}") from err
+        return subprocess.CompletedProcess(list(argv), result.returncode, result.stdout,
+                                           result.stderr)
+
+    def _fork(self, argv: Sequence[str], input: str | None) -> subprocess.CompletedProcess[str]:
         try:
             done = subprocess.run(["nsenter", f"--net={self.path}", *argv], input=input,
                                   capture_output=True, text=True, timeout=self.timeout_s)
         except (OSError, subprocess.TimeoutExpired) as err:
             raise NetnsError(f"{' '.join(argv)} in {self.path}: {err}") from err
-        if check and done.returncode != 0:
-            raise NetnsError(f"{' '.join(argv)} in {self.path} failed: {done.stderr.strip()}")
         return done
 
     def rtnl(self) -> RtnlSocket:

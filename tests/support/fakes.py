@@ -12,6 +12,7 @@ from __future__ import annotations
 import socket
 import struct
 import subprocess
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from ipaddress import IPv4Network
@@ -118,9 +119,11 @@ class FakeRuntime:
         self.calls: list[tuple[str, str]] = []
         self.fail_on = fail_on  # (call, name) → raise there
         self.stuck: set[str] = set()  # networks that will not go (the engine's miscount)
+        self.lock = threading.RLock()  # bring-up calls from several threads, as on an engine
 
     def _call(self, call: str, name: str) -> None:
-        self.calls.append((call, name))
+        with self.lock:
+            self.calls.append((call, name))
         if self.fail_on(call, name):
             raise RuntimeError(f"injected: {call} {name} refused")
 
@@ -141,6 +144,10 @@ class FakeRuntime:
 
     def run_space(self, spec: SpaceSpec) -> str:
         self._call("run_space", spec.container_name)
+        with self.lock:
+            return self._make(spec)
+
+    def _make(self, spec: SpaceSpec) -> str:
         addresses, interfaces = {}, {}
         for i, net in enumerate(spec.networks):
             hosts = self.networks[net][2].hosts()

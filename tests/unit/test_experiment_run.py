@@ -67,13 +67,15 @@ class Recorder(RecordingShaper):
         self.attached.append((node_id, netns.path, ifname, dict(peers)))
 
 
-def make_run(tmp_path: Path, runtime: FakeRuntime, shaper=None) -> ExperimentRun:
+def make_run(tmp_path: Path, runtime: FakeRuntime, shaper=None,
+             bringup_concurrency: int = 4) -> ExperimentRun:
     experiment = read_experiment(ExperimentCreate(scenario_text=SCENARIO,
                                                   definition_text=DEFINITION))
     settings = RunSettings(image_tag="t", mode="fast", results_dir=tmp_path / "results",
                            compose_dir=tmp_path / "compose", write_summary=False,
                            barrier_timeout_s=2.0, first_barrier_timeout_s=2.0,
-                           first_barrier_per_space_s=0.0)
+                           first_barrier_per_space_s=0.0,
+                           bringup_concurrency=bringup_concurrency)
     shaper = shaper or Recorder()
     return ExperimentRun("e1", experiment, runtime, lambda name: shaper, settings)
 
@@ -114,8 +116,9 @@ def test_a_run_brings_up_in_order_steps_and_ends_the_one_way(tmp_path):
     assert min(steps) >= 8  # 2 s of 250 ms steps, every space to the end
     kinds = [call for call, _ in runtime.calls]
     assert kinds[:2] == ["create_network", "create_network"]
-    assert [n for c, n in runtime.calls if c == "run_space"] == [
+    assert sorted(n for c, n in runtime.calls if c == "run_space") == [
         "rune-e1-map_manager", "rune-e1-rb01", "rune-e1-rb02", "rune-e1-rb03"]
+    assert list(run.directory) == ["map_manager", "rb01", "rb02", "rb03"]  # plan order
     # containers, then the namespaces (conduits for all four, then the shaper's three)
     assert kinds.index("netns") > max(i for i, k in enumerate(kinds) if k == "run_space")
     assert kinds[-1] == "remove" and kinds.count("archive") == 4
@@ -207,7 +210,7 @@ def test_a_shaper_failing_at_a_step_fails_the_run_there_and_stops_every_space(tm
 
 def test_a_stop_during_bring_up_ends_it_there_and_tears_down(tmp_path):
     runtime = FakeRuntime()
-    run = make_run(tmp_path, runtime)
+    run = make_run(tmp_path, runtime, bringup_concurrency=1)  # one at a time: where is exact
     original = runtime.run_space
 
     def run_space(spec):

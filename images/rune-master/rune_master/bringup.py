@@ -8,7 +8,9 @@ that describes the same containers, so a user can read and reuse what was starte
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from ipaddress import IPv4Network
 from pathlib import Path
@@ -28,6 +30,11 @@ from rune_master.definitions import Experiment
 from rune_master.labels import ROLE_KEY, experiment_labels
 from rune_master.subnets import SubnetInUse, pick_subnets
 from runespace.protocol import SpaceAddress
+
+#: Spaces created and started at once. Docker 20.10 on two cores takes about a second per
+#: container one at a time, much of it waiting on its own locks and the storage driver; a few
+#: requests in flight overlap that wait (docs/performance.md has the measurements).
+BRINGUP_CONCURRENCY = 4
 
 #: Tries at a pair of free blocks: another master may take the same block between our look at
 #: what is in use and the engine's create.
@@ -128,21 +135,43 @@ class BringUp:
                     raise
 
     def spaces(self, specs: list[SpaceSpec], progress: Progress,
-               check: Callable[[], None] = lambda: None) -> dict[str, SpaceAddress]:
-        """Start every space; returns where each can be reached. ``check`` runs before each
-        one and may raise to end bring-up there (a stop asked for meanwhile)."""
-        directory = {}
-        for i, spec in enumerate(specs):
-            check()
-            self.spaces_made.append(spec.space)
-            self.runtime.run_space(spec)
-            self.made.append(f"container {spec.container_name}")
-            ips = self.runtime.addresses(spec.container_name)
-            directory[spec.space] = SpaceAddress(
+               check: Callable[[], None] = lambda: None,
+               concurrency: int = BRINGUP_CONCURRENCY) -> dict[str, SpaceAddress]:
+        """Start every space, ``concurrency`` at a time; returns where each can be reached (in
+        plan order). ``check`` runs before each one and may raise to end bring-up there (a stop
+        asked for meanwhile). The first failure ends it: no space is started after it, those
+        in flight are let finish (``undo`` then removes them with the rest)."""
+        directory: dict[str, SpaceAddress] = {}
+        lock = threading.Lock()
+        errors: list[BaseException] = []  # the first is raised
+
+        def start(spec: SpaceSpec) -> None:
+            if errors:
+                return
+            try:
+                check()
+                with lock:
+                    self.spaces_made.append(spec.space)
+                self.runtime.run_space(spec)
+                with lock:
+                    self.made.append(f"container {spec.container_name}")
+                ips = self.runtime.addresses(spec.container_name)
+            except BaseException as e:
+                with lock:
+                    errors.append(e)
+                return
+            address = SpaceAddress(
                 name=spec.space, kind=spec.kind, management_ip=ips[spec.networks[0]],
                 experiment_ip=ips.get(spec.networks[1]) if len(spec.networks) > 1 else None)
-            progress("containers", i + 1, len(specs))
-        return directory
+            with lock:
+                directory[spec.space] = address
+                progress("containers", len(directory), len(specs))
+
+        with ThreadPoolExecutor(max(1, concurrency), thread_name_prefix="bringup") as pool:
+            list(pool.map(start, specs))
+        if errors:
+            raise errors[0]
+        return {spec.space: directory[spec.space] for spec in specs}
 
     def undo(self, progress: Progress | None = None) -> list[Leftover]:
         """Remove everything labelled with the experiment; returns what could not be."""

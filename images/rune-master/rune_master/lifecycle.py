@@ -35,7 +35,13 @@ import numpy as np
 from channel.deltaq import DeltaQMatrix
 from channel.shaper import Shaper, neighbours
 from rune_master.barrier import StepBarrier
-from rune_master.bringup import BringUp, compose_document, network_names, plan_spaces
+from rune_master.bringup import (
+    BRINGUP_CONCURRENCY,
+    BringUp,
+    compose_document,
+    network_names,
+    plan_spaces,
+)
 from rune_master.clock import StepClock
 from rune_master.containers import Leftover, Runtime, container_name
 from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
@@ -73,6 +79,7 @@ class RunSettings:
     first_barrier_timeout_s: float = 120.0
     first_barrier_per_space_s: float = 1.0
     shaper_backend: str = "auto"
+    bringup_concurrency: int = BRINGUP_CONCURRENCY  # spaces started at once (one engine)
     compose_dir: Path = COMPOSE_DIR
     write_summary: bool = True  # summary.json and the plots, once the run is over
     #: each node's engine socket, for its agent (a swarm template: ``{{.Node.Hostname}}``)
@@ -216,7 +223,8 @@ class ExperimentRun:
         self.compose_file = await asyncio.to_thread(
             self._write_compose, compose_document(specs, nets, self.id))
         self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress,
-                                                 self._check_stop)
+                                                 self._check_stop,
+                                                 self.settings.bringup_concurrency)
         self._check_stop()
         await asyncio.to_thread(self._prepare_namespaces, gateway)
 

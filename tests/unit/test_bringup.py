@@ -1,0 +1,94 @@
+"""Bring-up of the spaces a few at a time (rune_master.bringup.BringUp.spaces), on a fake engine
+that is slow enough for the starts to overlap. The real engine's side is in
+tests/integration/test_run_lifecycle.py (a failure at the 3rd of 10 spaces leaves nothing)."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from ipaddress import IPv4Network
+
+import pytest
+from fakes import FakeRuntime
+
+from rune_master.bringup import BringUp
+from rune_master.containers import SpaceSpec
+
+
+class SlowRuntime(FakeRuntime):
+    """Each start takes 20 ms; counts how many are in flight at once."""
+
+    def __init__(self, fail: str | None = None) -> None:
+        super().__init__(fail_on=lambda call, name: call == "run_space" and name == fail)
+        self.in_flight = 0
+        self.most_in_flight = 0
+        self._count = threading.Lock()
+
+    def run_space(self, spec: SpaceSpec) -> str:
+        with self._count:
+            self.in_flight += 1
+            self.most_in_flight = max(self.most_in_flight, self.in_flight)
+        try:
+            time.sleep(0.02)
+            return super().run_space(spec)
+        finally:
+            with self._count:
+                self.in_flight -= 1
+
+
+def specs(n: int) -> list[SpaceSpec]:
+    return [SpaceSpec("e1", f"rb{i:02d}", "robot", "robot:t", ["mgmt", "exp"])
+            for i in range(1, n + 1)]
+
+
+def runtime_with_networks(runtime: FakeRuntime) -> FakeRuntime:
+    runtime.create_network("e1", "mgmt", "management", IPv4Network("10.1.0.0/16"))
+    runtime.create_network("e1", "exp", "experiment", IPv4Network("10.2.0.0/16"))
+    return runtime
+
+
+def test_spaces_start_a_few_at_a_time_and_come_back_in_plan_order() -> None:
+    runtime = runtime_with_networks(SlowRuntime())
+    seen: list[tuple[int, int]] = []
+    directory = BringUp(runtime, "e1").spaces(
+        specs(12), lambda what, done, total: seen.append((done, total)), concurrency=4)
+    assert runtime.most_in_flight == 4
+    assert list(directory) == [s.space for s in specs(12)]
+    ips = [a.experiment_ip for a in directory.values()]
+    assert len(set(ips)) == 12 and all(ip and ip.startswith("10.2.") for ip in ips)
+    assert seen == [(i, 12) for i in range(1, 13)]
+
+
+def test_one_at_a_time_when_asked() -> None:
+    runtime = runtime_with_networks(SlowRuntime())
+    BringUp(runtime, "e1").spaces(specs(5), lambda *a: None, concurrency=1)
+    assert runtime.most_in_flight == 1
+    assert [n for c, n in runtime.calls if c == "run_space"] == [
+        f"rune-e1-rb{i:02d}" for i in range(1, 6)]
+
+
+def test_the_first_failure_ends_bring_up_and_undo_removes_what_was_started() -> None:
+    runtime = runtime_with_networks(SlowRuntime(fail="rune-e1-rb05"))
+    bringup = BringUp(runtime, "e1")
+    with pytest.raises(RuntimeError, match="injected: run_space rune-e1-rb05 refused"):
+        bringup.spaces(specs(20), lambda *a: None, concurrency=4)
+    started = [n for c, n in runtime.calls if c == "run_space"]
+    # those already in flight when rb05 failed may finish; nothing is started after them
+    assert len(started) <= 5 + 3 and "rune-e1-rb20" not in started
+    assert "rb05" in bringup.spaces_made
+    bringup.undo()
+    assert not runtime.containers and not runtime.networks
+
+
+def test_a_stop_seen_by_check_ends_bring_up_there() -> None:
+    runtime = runtime_with_networks(SlowRuntime())
+    calls = itertools.count(1)  # next() is atomic: check runs on several threads
+
+    def check() -> None:
+        if next(calls) > 6:
+            raise InterruptedError("stopped")
+
+    with pytest.raises(InterruptedError):
+        BringUp(runtime, "e1").spaces(specs(20), lambda *a: None, check, concurrency=4)
+    assert len([c for c, _ in runtime.calls if c == "run_space"]) == 6
