@@ -76,9 +76,11 @@ def pid_netns(pid: int) -> str:
 class LocalNetns:
     """A network namespace of this host, by path; which one it is is fixed when it is made."""
 
-    def __init__(self, path: str, timeout_s: float | None = 120.0) -> None:
+    def __init__(self, path: str, timeout_s: float | None = 120.0,
+                 pid: int | None = None) -> None:
         self.path = path
         self.timeout_s = timeout_s
+        self.pid = pid  # the process it was found by, if it was (its cgroup: rune_master.usage)
         try:
             self._inode = os.stat(path).st_ino
         except OSError as err:
@@ -86,7 +88,7 @@ class LocalNetns:
 
     @classmethod
     def of_pid(cls, pid: int) -> LocalNetns:
-        return cls(pid_netns(pid))
+        return cls(pid_netns(pid), pid=pid)
 
     def __repr__(self) -> str:
         return f"LocalNetns({self.path!r})"

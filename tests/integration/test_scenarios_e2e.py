@@ -74,6 +74,15 @@ def test_scenario2_lower_priority_robot_gives_way(repo_root, tmp_path, monkeypat
     assert robots["rb01"]["replans"] >= 1
     assert {d["robot"] for d in s["neighbour_detections"]} == {"rb01", "rb02"}
     assert (Path(s["folder"]) / "link_rb01_rb02.png").exists()
+    # what the containers used while it stepped (their cgroups), and where a robot's step CPU
+    # went (its step lines): both real, both there
+    usage = s["usage"]
+    assert usage["robots"] == 2 and usage["steps"] == s["steps"]
+    assert 0 < usage["robot_cpu_ms_per_step"] < 250 and 10 < usage["mem_mib_per_robot"] < 256
+    assert usage["others"]["map_manager"]["cpu_s"] > 0
+    parts = s["profile"]["robot_cpu_parts"]["mean_ms"]
+    assert set(parts) == {"barrier", "frame", "hardware", "application", "update", "send",
+                          "report", "log"} and parts["update"] > 0
 
 
 def _crossings(steps: list[dict], y: float) -> list[tuple[float, float]]:

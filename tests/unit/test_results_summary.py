@@ -237,3 +237,17 @@ def test_step_profile_adds_up_the_robots_cpu_per_step_and_spreads_the_masters_ti
     assert p["robots_cpu_ms"]["p50"] == 4.0
     assert p["robots_planning_ms"]["max"] == 4.0 and p["robots_planning_ms"]["p50"] == 0.0
     assert p["map_manager_wait_ms"]["p50"] == 90.0
+
+
+def test_step_profile_says_where_a_robots_step_cpu_went_part_by_part():
+    from rune_master.results.summary import step_profile
+
+    robots = {r: [{"event": "step", "step": k, "cpu_ms": 0.5,
+                   "cpu": {"barrier": None if k == 0 else 0.2 * (1 + (r == "b")),
+                           "frame": 0.1, "update": 0.4 if k % 2 else 0.0}}
+                  for k in range(10)] for r in ("a", "b")}
+    parts = step_profile([], [], robots)["robot_cpu_parts"]
+    assert parts["mean_ms"] == {"barrier": 0.3, "frame": 0.1, "update": 0.2}
+    assert parts["total_mean_ms"] == 0.6
+    assert step_profile([], [], {"a": [{"event": "step", "step": 0, "cpu_ms": 1.0}]})[
+        "robot_cpu_parts"] is None

@@ -16,7 +16,7 @@ import yaml
 
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
-from robot.space import RobotSpace
+from robot.space import CPU_PARTS, RobotSpace
 from rune_master.definitions import parse_scenario
 from runespace.logs import JsonlLog, read_jsonl
 from runespace.protocol import Release, SpaceAddress, SpaceConfig
@@ -137,6 +137,14 @@ def test_two_robots_meet_exchange_and_the_lower_priority_one_gives_way(tmp_path,
     assert {e["robot"] for e in gone} >= {"rb01", "rb02"}
     assert not [e for e in mm if e["event"] == "collision"]
     assert {e["robot"] for e in mm if e["event"] == "arrival"} == {"rb01", "rb02"}
+    # each step line says where the robot's CPU went: the parts add up to the step's own time
+    steps = [e for e in rb01 if e["event"] == "step"]
+    assert list(steps[1]["cpu"]) == list(CPU_PARTS) and steps[0]["cpu"]["barrier"] is None
+    for e in steps[1:]:
+        own = sum(v for part, v in e["cpu"].items() if part != "barrier")
+        assert own == pytest.approx(e["cpu_ms"], abs=0.01) and e["cpu"]["barrier"] >= 0
+    planned = [e for e in steps if e.get("plan_ms")]
+    assert max(e["cpu"]["update"] for e in planned) > max(e["cpu"]["send"] for e in planned)
 
 
 def test_a_robot_sees_an_obstacle_within_its_visual_range_and_goes_round(tmp_path, app_port):

@@ -27,6 +27,8 @@ from runespace.scenario import Scenario
 
 REFRESH_STEPS = 4
 FRAME_TIMEOUT_S = 10.0
+#: The parts of a robot's step CPU, in the order they happen (the module's docstring).
+CPU_PARTS = ("barrier", "frame", "hardware", "application", "update", "send", "report", "log")
 
 
 class RobotSpace:
@@ -48,11 +50,15 @@ class RobotSpace:
                            np.random.default_rng(seed),
                            leave_on_arrival=scenario.on_arrival == "leave")
         self.position = settings.source
+        self._cpu_end: float | None = None  # process time when the last step ended
+        self._log_cpu_ms = 0.0
 
     def step(self, release: Release) -> None:
         k, t = release.step, release.t
-        cpu0 = time.process_time()
+        clock = time.process_time
+        cpu0 = clock()
         frame = self.link.frame(k, FRAME_TIMEOUT_S)
+        c_frame = clock()
         appeared: list[str] = []
         if frame is None:
             self.log.write("frame_missing", step=k)
@@ -64,14 +70,27 @@ class RobotSpace:
                 if "event" in fields:
                     fields["what"] = fields.pop("event")
                 self.log.write("hardware", step=k, t=t, **fields)
+        c_hardware = clock()
         for message in self.app.drain():
             self.agent.application(message)
+        c_application = clock()
         was_arrived = self.agent.arrived
         outcome = self.agent.update(k, t, self.position)
+        c_update = clock()
         self._send(k, outcome, appeared, was_arrived)
+        c_send = clock()
         trajectory = self.agent.trajectory
         self.link.report(k, trajectory.to_list() if outcome.changed and trajectory else None)
-        self._log_step(k, t, release.step_s, outcome, time.process_time() - cpu0)
+        c_report = clock()
+        marks = (cpu0, c_frame, c_hardware, c_application, c_update, c_send, c_report)
+        parts = {name: round((b - a) * 1e3, 3)
+                 for name, a, b in zip(CPU_PARTS[1:-1], marks[:-1], marks[1:], strict=True)}
+        parts = {"barrier": round((cpu0 - self._cpu_end) * 1e3, 3)
+                 if self._cpu_end is not None else None, **parts, "log": self._log_cpu_ms}
+        self._log_step(k, t, release.step_s, outcome, c_report - cpu0 + self._log_cpu_ms / 1e3,
+                       parts)
+        self._cpu_end = clock()
+        self._log_cpu_ms = round((self._cpu_end - c_report) * 1e3, 3)
 
     def _send(self, k: int, outcome: Outcome, appeared: list[str], was_arrived: bool) -> None:
         trajectory = self.agent.trajectory
@@ -104,9 +123,10 @@ class RobotSpace:
         phase = zlib.crc32(f"{self.config.space}>{peer}".encode()) % REFRESH_STEPS
         return k % REFRESH_STEPS == phase
 
-    def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome, cpu_s: float) -> None:
+    def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome, cpu_s: float,
+                  cpu_parts: dict[str, float | None]) -> None:
         traffic = self.app.take_traffic()
-        fields = {"step": k, "t": t, "cpu_ms": round(cpu_s * 1e3, 3),
+        fields = {"step": k, "t": t, "cpu_ms": round(cpu_s * 1e3, 3), "cpu": cpu_parts,
                   "position": list(self.position),
                   "velocity": list(self.agent.velocity(t, step_s)), "state": self.agent.state,
                   "neighbours": len(self.agent.neighbours)}

@@ -28,7 +28,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -52,6 +52,7 @@ from rune_master.faults import JOURNAL, FaultInjector
 from rune_master.memory import MemoryWatch
 from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
+from rune_master.usage import SpacesUsage
 from rune_master.view.live import LiveView
 from runespace.protocol import SpaceAddress, SpaceConfig
 
@@ -144,6 +145,7 @@ class ExperimentRun:
         self.results_error: str | None = None
         self.finish_errors: list[str] = []  # what went wrong while finishing (logs, teardown)
         self._memory: MemoryWatch | None = None
+        self.usage: SpacesUsage | None = None  # the spaces' cgroup counters (one host)
         self._server: asyncio.AbstractServer | None = None
         self._stop_request: str | None = None  # a stop asked for during bring-up
         self._outcome: tuple[str, str] | None = None  # how it ended, once it has
@@ -209,7 +211,7 @@ class ExperimentRun:
             first_barrier_timeout_s=self.settings.first_barrier_timeout_s
             + self.settings.first_barrier_per_space_s * len(self.experiment.definition.spaces),
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish,
-            stop_spaces_at_end=False, hook=self.faults, observe=self.view.observe)
+            stop_spaces_at_end=False, hook=self.faults, observe=self._observe)
 
     async def _bring_up_here(self, serve_spaces: ServeSpaces) -> None:
         """One engine: bridge networks, a container per space, their namespaces from here."""
@@ -297,6 +299,7 @@ class ExperimentRun:
         """Stop the spaces, collect their logs, tear down, write the results: every step is
         tried whatever the one before it did, and what fails is recorded, not raised."""
         self._set("stopping", why)
+        await self._attempt("usage", self._read_usage)  # before any space is stopped
         # what a fault froze is thawed first: a frozen space could not take its Stop
         await self._attempt("faults", lambda: self.faults.close(why))
         # The shaper undoes its state while the spaces' processes still hold their namespaces
@@ -316,6 +319,10 @@ class ExperimentRun:
         if self.settings.write_summary:
             await asyncio.to_thread(self._write_summary)
         self._set(outcome, why)  # "stopped" or "failed": torn down, and everything on disk
+
+    async def _read_usage(self) -> None:
+        if self.usage is not None and self.engine is not None:
+            await asyncio.to_thread(self.usage.stop, self.engine.status.step + 1)
 
     async def _attempt(self, what: str, step: Callable[[], Awaitable[None]]) -> None:
         """One step of finishing; a failure is recorded and the next step still runs."""
@@ -430,9 +437,18 @@ class ExperimentRun:
         self.shaper = self.shaper_factory(self.shaper_backend)
         self.log.publish({"event": "shaper", "backend": self.shaper_backend})
         self.node_work = NodeWork(self.shaper, master_ip)
-        self.node_work.prepare(
-            [self._on_node(s, self.runtime.netns(container_name(self.id, s)))
-             for s in self.directory], self._progress)
+        netns = {s: self.runtime.netns(container_name(self.id, s)) for s in self.directory}
+        self.usage = SpacesUsage({s: pid for s, ns in netns.items()
+                                  if (pid := getattr(ns, "pid", None))})
+        self.node_work.prepare([self._on_node(s, netns[s]) for s in self.directory],
+                               self._progress)
+
+    def _observe(self, k: int, *step: Any) -> None:
+        """Every step, once recorded: the live view; at the release of barrier 0, the spaces'
+        counters (every space has started, so start-up is not counted)."""
+        if k == 0 and self.usage is not None:
+            self.usage.start()
+        self.view.observe(k, *step)
 
     def _on_node(self, space: str, netns) -> SpaceOnNode:
         address = self.directory[space]
@@ -494,6 +510,8 @@ class ExperimentRun:
         }
         if self._memory is not None and self.ended is not None:
             meta["memory"] = self._memory.stop()
+        if self.usage is not None and self.usage.result is not None:
+            meta["usage"] = self.usage.result
         if self.results_error:
             meta["results_error"] = self.results_error
         if self.finish_errors:

@@ -181,11 +181,15 @@ def step_profile(master: list[dict], mm: list[dict], robots: dict[str, list[dict
     mm_steps = [e["ms"] for e in mm if e.get("event") == "step" and "ms" in e]
     robot_cpu: dict[int, float] = {}
     planning: dict[int, float] = {}
+    parts: dict[str, list[float]] = {}
     for log in robots.values():
         for e in log:
             if e.get("event") == "step" and "cpu_ms" in e:
                 robot_cpu[e["step"]] = robot_cpu.get(e["step"], 0.0) + e["cpu_ms"]
                 planning[e["step"]] = planning.get(e["step"], 0.0) + e.get("plan_ms", 0.0)
+                for part, ms in (e.get("cpu") or {}).items():
+                    if ms is not None:
+                        parts.setdefault(part, []).append(ms)
     return {
         "spaces_ms": _spread([e["ms"]["spaces"] for e in steps]),
         "shape_ms": _spread([e["ms"]["shape"] for e in steps]),
@@ -193,6 +197,36 @@ def step_profile(master: list[dict], mm: list[dict], robots: dict[str, list[dict
         "map_manager_wait_ms": _spread([m["wait"] for m in mm_steps if "wait" in m]),
         "robots_cpu_ms": _spread(list(robot_cpu.values())),
         "robots_planning_ms": _spread(list(planning.values())),
+        "robot_cpu_parts": robot_cpu_parts(parts),
+    }
+
+
+def robot_cpu_parts(parts: dict[str, list[float]]) -> dict | None:
+    """One robot's CPU in one step, part by part (the robots' step lines' ``cpu``): the mean
+    in ms over every robot and step, and the mean of the whole (the parts' means added)."""
+    if not parts:
+        return None
+    means = {part: round(sum(v) / len(v), 4) for part, v in parts.items()}
+    return {"mean_ms": means, "total_mean_ms": round(sum(means.values()), 4)}
+
+
+def usage_summary(usage: dict | None, robots: set[str]) -> dict | None:
+    """The containers' own counters over the stepping (run.json ``usage``): per robot, the mean
+    CPU per step and resident memory; the other spaces by name."""
+    if not usage or not usage.get("spaces"):
+        return None
+    spaces = usage["spaces"]
+    mine = [v for s, v in spaces.items() if s in robots]
+    mems = [v["rss_mib"] for v in mine if v.get("rss_mib") is not None]
+    return {
+        "steps": usage.get("steps"), "robots": len(mine),
+        "robot_cpu_ms_per_step": (round(sum(v["cpu_ms_per_step"] for v in mine) / len(mine), 4)
+                                  if mine else None),
+        "robot_cpu_ms_per_step_max": (max(v["cpu_ms_per_step"] for v in mine)
+                                      if mine else None),
+        "mem_mib_per_robot": round(sum(mems) / len(mems), 2) if mems else None,
+        "mem_mib_per_robot_max": max(mems) if mems else None,
+        "others": {s: v for s, v in spaces.items() if s not in robots},
     }
 
 
@@ -295,6 +329,7 @@ def summarize(files: RunFiles) -> dict:
         "profile": {**step_profile(files.master, mm, files.robots),
                     "agent_apply_ms": _spread((run.get("agents") or {}).get("apply_ms") or [])},
         "memory": run.get("memory"),
+        "usage": usage_summary(run.get("usage"), {r["id"] for r in scenario.get("robots", [])}),
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},
