@@ -24,7 +24,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost|bench-view"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost|bench-view|bench-scale"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
@@ -69,6 +69,12 @@ scenario: images
 # Scenarios 1-5 with both algorithms in fast mode, then scenario 5 in real time (about 45 min).
 scenarios: images
 	$(PY) tests/bench/bench_scenarios.py
+
+# How many robots one host keeps in real time: scenario 5, scenario6-150, scenario6-200, one
+# after another (about 35 min); last line `scale: largest_realtime=N` (docs/performance.md).
+.PHONY: bench-scale
+bench-scale: images
+	$(PY) tests/bench/bench_scale.py
 
 # The live view over scenario 5 in real time: bytes per step, drawing time, the README's picture.
 bench-view: images

@@ -22,6 +22,8 @@ EXPECTED = {
     "scenario4-55": (55, 20, "outdoor", 100.0),
     "scenario5": (100, 40, "outdoor", 200.0),
     "scenario5-110": (110, 40, "outdoor", 200.0),
+    "scenario6-150": (150, 60, "outdoor", 245.0),
+    "scenario6-200": (200, 80, "outdoor", 283.0),
     "office": (10, 29, "indoor", None),
 }
 
@@ -36,6 +38,17 @@ OBSTACLES_6_6 = [(10, 10), (10, 20), (20, 10), (20, 20), (40, 10), (40, 20)]
 
 def _experiment(name: str):
     return load_experiment(SCENARIOS / name / "scenario.yaml", SCENARIOS / name / "experiment.rune")
+
+
+def test_the_scaling_scenarios_keep_scenario_5s_density() -> None:
+    def density(name: str) -> tuple[float, float]:
+        robots, obstacles, _, side = EXPECTED[name]
+        assert side is not None
+        return robots / side**2 * 1e3, obstacles / side**2 * 1e3  # per 1,000 m²
+
+    five = density("scenario5")
+    for name in ("scenario6-150", "scenario6-200"):
+        assert density(name) == pytest.approx(five, rel=0.01)
 
 
 def test_every_scenario_directory_is_listed() -> None:
@@ -82,7 +95,8 @@ def test_scenario3_coordinate_by_coordinate(name: str) -> None:
     assert len(_experiment(name).definition.conduits) == 10 * 9 + 2 * 10
 
 
-@pytest.mark.parametrize("name", ["scenario4", "scenario4-55", "scenario5", "scenario5-110"])
+@pytest.mark.parametrize("name", ["scenario4", "scenario4-55", "scenario5", "scenario5-110",
+                                  "scenario6-150", "scenario6-200"])
 def test_large_scenarios_are_random_but_fixed_and_well_spread(name: str) -> None:
     _, _, _, side = EXPECTED[name]
     s = load_scenario(SCENARIOS / name / "scenario.yaml")
