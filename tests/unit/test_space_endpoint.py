@@ -21,7 +21,13 @@ from websockets.uri import parse_uri
 
 from rune_master.barrier import StepBarrier
 from rune_master.space_endpoint import CLOSE_MALFORMED, SpaceEndpoint
-from runespace.barrier_client import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
+from runespace.barrier_client import (
+    BarrierClient,
+    ConfigRefused,
+    ExperimentStopped,
+    SpaceIdentity,
+    fetch_config,
+)
 from runespace.protocol import SpaceConfig, WorldReport
 
 SPACES = ("mm", "rb01", "rb02")
@@ -97,6 +103,8 @@ def test_config_needs_a_space_token_and_waits_for_ready(master: Master) -> None:
         master.loop.call_soon_threadsafe(master.run.ready.set)
         config = pending.result(5)
     assert config.space == "rb01" and config.step_s == 0.25
+    with pytest.raises(ConfigRefused, match="401"):
+        fetch_config(SpaceIdentity(master.url, "rb01", "nope"))
 
 
 def _world(space: str, k: int) -> WorldReport:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import httpx
 import pytest
 
 from runespace.barrier_client import SpaceIdentity
@@ -18,7 +17,7 @@ def test_connection_errors_are_retried_until_the_configuration_comes():
     def fetch(me):
         calls.append(me.space)
         if len(calls) < 3:
-            raise httpx.ConnectError("connection refused")
+            raise ConnectionRefusedError("connection refused")
         return "config"
 
     assert config_with_retries(ME, fetch=fetch, sleep=lambda s: None) == "config"
@@ -27,9 +26,9 @@ def test_connection_errors_are_retried_until_the_configuration_comes():
 
 def test_past_the_deadline_the_error_is_raised():
     def fetch(me):
-        raise httpx.ConnectError("connection refused")
+        raise ConnectionRefusedError("connection refused")
 
-    with pytest.raises(httpx.ConnectError):
+    with pytest.raises(ConnectionRefusedError):
         config_with_retries(ME, deadline_s=0.0, fetch=fetch, sleep=lambda s: None)
 
 

@@ -8,12 +8,13 @@ name) and ``RUNE_SPACE_TOKEN`` (its own token; the master refuses a space withou
 from __future__ import annotations
 
 import contextlib
+import http.client
 import os
 import socket
 from collections import deque
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
-import httpx
 from websockets.client import ClientProtocol
 from websockets.frames import DATA_OPCODES, Frame, Opcode
 from websockets.http11 import Response
@@ -56,11 +57,30 @@ class SpaceIdentity:
         return {"Authorization": f"Bearer {self.token}"}
 
 
+#: What a start-up retries: the master not answering yet, or answering that it is not ready.
+TRANSIENT_ERRORS: tuple[type[Exception], ...] = (OSError, http.client.HTTPException)
+
+
+class ConfigRefused(ConnectionError):
+    """The master answered the configuration request with an error status."""
+
+
 def fetch_config(me: SpaceIdentity, timeout_s: float = 10.0) -> SpaceConfig:
-    """The space's configuration, from the master."""
-    response = httpx.get(f"{me.master_url}/v1/spaces/self", headers=me.headers, timeout=timeout_s)
-    response.raise_for_status()
-    return SpaceConfig.model_validate_json(response.content)
+    """The space's configuration, from the master: one GET, by the standard library's
+    http.client. (httpx did it before; its import brought rich, click, pygments and ssl into
+    every space, 11 MiB of resident memory each, for this one request.)"""
+    url = urlsplit(me.master_url)
+    connection = http.client.HTTPConnection(url.hostname or "", url.port, timeout=timeout_s)
+    try:
+        connection.request("GET", "/v1/spaces/self", headers=me.headers)
+        response = connection.getresponse()
+        body = response.read()
+    finally:
+        connection.close()
+    if response.status != 200:
+        raise ConfigRefused(f"GET {me.master_url}/v1/spaces/self: {response.status} "
+                            f"{body[:200].decode(errors='replace')}")
+    return SpaceConfig.model_validate_json(body)
 
 
 class BarrierClient:

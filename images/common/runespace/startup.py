@@ -13,9 +13,13 @@ import time
 import traceback
 from collections.abc import Callable
 
-import httpx
-
-from runespace.barrier_client import BarrierClient, ExperimentStopped, SpaceIdentity, fetch_config
+from runespace.barrier_client import (
+    TRANSIENT_ERRORS,
+    BarrierClient,
+    ExperimentStopped,
+    SpaceIdentity,
+    fetch_config,
+)
 from runespace.logs import JsonlLog
 from runespace.protocol import Release, Report, SpaceConfig
 
@@ -23,13 +27,13 @@ from runespace.protocol import Release, Report, SpaceConfig
 def config_with_retries(me: SpaceIdentity, deadline_s: float = 600.0,
                         fetch: Callable[[SpaceIdentity], SpaceConfig] | None = None,
                         sleep: Callable[[float], None] = time.sleep) -> SpaceConfig:
-    """The space's configuration; transient HTTP errors are retried until ``deadline_s``."""
+    """The space's configuration; connection and HTTP errors are retried until ``deadline_s``."""
     fetch = fetch or (lambda who: fetch_config(who, timeout_s=300))
     end = time.monotonic() + deadline_s
     while True:
         try:
             return fetch(me)
-        except httpx.HTTPError as e:
+        except TRANSIENT_ERRORS as e:
             if time.monotonic() > end:
                 raise
             print(f"{me.space}: configuration not yet available ({e}); retrying",
