@@ -16,6 +16,7 @@ import asyncio
 import itertools
 import json
 import math
+import pstats
 from pathlib import Path
 
 import pytest
@@ -29,11 +30,12 @@ THESIS_SIGHTING = (-8.0, 8.0)  # section 6.2.1: "after detecting it about the co
 NEAR_M = 1.5
 
 
-def _run(repo_root: Path, tmp_path: Path, monkeypatch, scenario: str) -> dict:
+def _run(repo_root: Path, tmp_path: Path, monkeypatch, scenario: str,
+         profile: list[str] | None = None) -> dict:
     """One fast run of a shipped scenario, as `rune run` does it."""
     monkeypatch.chdir(repo_root)  # compose/generated and the scenario paths are repo-relative
     code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, tmp_path,
-                                    port=0))
+                                    port=0, profile=profile))
     (folder,) = tmp_path.glob(f"{scenario}-*")
     summary = json.loads((folder / "summary.json").read_text())
     assert code == 0, summary["why"]
@@ -67,7 +69,7 @@ def test_scenario1_sees_the_obstacle_where_the_thesis_did(repo_root, tmp_path, m
 def test_scenario2_lower_priority_robot_gives_way(repo_root, tmp_path, monkeypatch,
                                                   docker_client, robot_image,
                                                   root_user) -> None:
-    s = _run(repo_root, tmp_path, monkeypatch, "scenario2")
+    s = _run(repo_root, tmp_path, monkeypatch, "scenario2", profile=["rb01"])
     _every_robot_arrived_unharmed(s)
     robots = {r["id"]: r for r in s["robots"]}
     assert robots["rb01"]["priority"] < robots["rb02"]["priority"]
@@ -83,6 +85,13 @@ def test_scenario2_lower_priority_robot_gives_way(repo_root, tmp_path, monkeypat
     parts = s["profile"]["robot_cpu_parts"]["mean_ms"]
     assert set(parts) == {"barrier", "frame", "hardware", "application", "update", "send",
                           "report", "log"} and parts["update"] > 0
+    # rb01 ran its step loop under cProfile, and its statistics came out with its log
+    (prof,) = Path(s["folder"]).glob("logs/*/rb01/rb01.prof")
+    assert not list(Path(s["folder"]).glob("logs/*/rb02/*.prof"))
+    stats = pstats.Stats(str(prof)).stats  # type: ignore[attr-defined]
+    steps = [v for (file, _, name), v in stats.items()
+             if file.endswith("robot/space.py") and name == "step"]
+    assert steps and steps[0][1] >= s["steps"] - 2  # called once a step (barrier 0 is not)
 
 
 def _crossings(steps: list[dict], y: float) -> list[tuple[float, float]]:

@@ -11,9 +11,14 @@ from ipaddress import IPv4Network
 
 import pytest
 from fakes import FakeRuntime
+from rune_text import rune_definition
 
-from rune_master.bringup import BringUp
+from rune_master.api_models import ExperimentCreate
+from rune_master.bringup import BringUp, network_names, plan_spaces
 from rune_master.containers import SpaceSpec
+from rune_master.definitions import DefinitionError
+from rune_master.testbed import read_experiment
+from runespace.startup import PROFILE_ENV
 
 
 class SlowRuntime(FakeRuntime):
@@ -92,3 +97,27 @@ def test_a_stop_seen_by_check_ends_bring_up_there() -> None:
     with pytest.raises(InterruptedError):
         BringUp(runtime, "e1").spaces(specs(20), lambda *a: None, check, concurrency=4)
     assert len([c for c, _ in runtime.calls if c == "run_space"]) == 6
+
+
+SCENARIO = """
+name: t
+environment: {preset: indoor}
+robots:
+  - {id: rb01, priority: 1, source: [0, 0], destination: [10, 0]}
+  - {id: rb02, priority: 2, source: [0, 5], destination: [10, 5]}
+step_ms: 250
+time_limit_s: 10
+"""
+
+
+def test_the_spaces_asked_for_are_profiled_and_an_unknown_one_is_refused() -> None:
+    body = ExperimentCreate(scenario_text=SCENARIO,
+                            definition_text=rune_definition({"rb[01-02]": "local"}),
+                            profile=["rb02"])
+    exp = read_experiment(body)
+    names = [s.name for s in exp.definition.spaces]
+    specs = plan_spaces(exp, "e1", "t", network_names("e1"), "http://m:1",
+                        {n: "tok" for n in names}, profile=body.profile)
+    assert {s.space for s in specs if PROFILE_ENV in s.environment} == {"rb02"}
+    with pytest.raises(DefinitionError, match="profile: no SPACE named rb09"):
+        read_experiment(body.model_copy(update={"profile": ["rb01", "rb09"]}))

@@ -8,6 +8,8 @@ traceback) before the process exits, because the log is what the master collects
 
 from __future__ import annotations
 
+import cProfile
+import os
 import sys
 import time
 import traceback
@@ -22,6 +24,10 @@ from runespace.barrier_client import (
 )
 from runespace.logs import JsonlLog
 from runespace.protocol import Release, Report, SpaceConfig
+
+#: Set (to anything) in a space's environment, its step loop runs under cProfile and the
+#: statistics go to ``<log dir>/<space>.prof``, collected with its log (``python -m pstats``).
+PROFILE_ENV = "RUNE_PROFILE"
 
 
 def config_with_retries(me: SpaceIdentity, deadline_s: float = 600.0,
@@ -59,9 +65,13 @@ def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
     traceback and raised.
     """
     k = 0
+    profiler = cProfile.Profile() if os.environ.get(PROFILE_ENV) else None
     try:
         with BarrierClient(me) as barrier:
-            report = first
+            report = step(barrier.arrive(k, first))  # barrier 0 ends start-up: not profiled
+            k += 1
+            if profiler is not None:
+                profiler.enable()
             while True:
                 report = step(barrier.arrive(k, report))
                 k += 1
@@ -71,4 +81,8 @@ def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
     except Exception:
         log_crash(log, f"step {k}")
         raise
+    finally:
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(log.path.parent / f"{me.space}.prof")
     return k

@@ -27,6 +27,9 @@ class ExperimentCreate(_Body):
     seed: int | None = Field(None, ge=0, description="overrides the run's root seed "
                              "(shadowing, planner); a random layout keeps its own seed")
     shaper: str = Field("auto", description="shaper backend: auto (probe the kernel) or a name")
+    profile: list[str] = Field(default_factory=list, description="spaces whose step loop runs "
+                               "under Python's cProfile: each leaves <space>.prof (pstats) "
+                               "beside its log in the run's logs")
 
     @model_validator(mode="after")
     def _one_of_each(self) -> ExperimentCreate:

@@ -9,7 +9,7 @@ that describes the same containers, so a user can read and reuse what was starte
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from ipaddress import IPv4Network
@@ -30,6 +30,7 @@ from rune_master.definitions import Experiment
 from rune_master.labels import ROLE_KEY, experiment_labels
 from rune_master.subnets import SubnetInUse, pick_subnets
 from runespace.protocol import SpaceAddress
+from runespace.startup import PROFILE_ENV
 
 #: Spaces created and started at once. Docker 20.10 on two cores takes about a second per
 #: container one at a time, much of it waiting on its own locks and the storage driver; a few
@@ -53,10 +54,12 @@ def network_names(experiment_id: str) -> Networks:
 
 def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
                 master_url: str | Callable[[str], str], tokens: Mapping[str, str],
-                limits: Mapping[str, Limits] | None = None) -> list[SpaceSpec]:
+                limits: Mapping[str, Limits] | None = None,
+                profile: Collection[str] = ()) -> list[SpaceSpec]:
     """One container spec per SPACE: robots join both networks, others management only.
     ``master_url`` is where the spaces reach the barrier (one for all, or per space: its
-    node's agent); ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds."""
+    node's agent); ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds;
+    the spaces named in ``profile`` run their step loop under cProfile (``RUNE_PROFILE``)."""
     url_of = master_url if callable(master_url) else (lambda space: master_url)
     by_kind = {**DEFAULT_LIMITS, **(limits or {})}
     specs = []
@@ -67,6 +70,8 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
         image = space.image if ":" in space.image else f"{space.image}:{tag}"
         env = {"RUNE_MASTER_URL": url_of(space.name), "RUNE_SPACE": space.name,
                "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
+        if space.name in profile:
+            env[PROFILE_ENV] = "1"
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
                                limits=by_kind.get(space.kind, Limits())))

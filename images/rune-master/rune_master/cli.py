@@ -93,7 +93,8 @@ def _run(args: argparse.Namespace) -> int:
     # own loop (make bench-barrier).
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
         return runner.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
-                                       args.port, planner_setting=args.planner, seed=args.seed))
+                                       args.port, planner_setting=args.planner, seed=args.seed,
+                                       profile=args.profile))
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -271,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="planner setting (thesis: section 3.2 as written); default: the scenario's")
     p.add_argument("--seed", type=_non_negative, help="the run's root seed (shadowing, planner); "
                    "default: the scenario's")
+    p.add_argument("--profile", nargs="+", default=[], metavar="SPACE",
+                   help="run these spaces' step loops under cProfile: <space>.prof in the "
+                   "run's logs (python -m pstats)")
     p.add_argument("--results", default=str(RESULTS_DIR),
                    help="results go to RESULTS/<scenario>-<t>/")
     p.add_argument("--port", type=int, default=CONTROL_PORT,

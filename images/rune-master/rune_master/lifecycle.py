@@ -81,6 +81,7 @@ class RunSettings:
     first_barrier_per_space_s: float = 1.0
     shaper_backend: str = "auto"
     bringup_concurrency: int = BRINGUP_CONCURRENCY  # spaces started at once (one engine)
+    profile: tuple[str, ...] = ()  # spaces whose step loop runs under cProfile
     compose_dir: Path = COMPOSE_DIR
     write_summary: bool = True  # summary.json and the plots, once the run is over
     #: each node's engine socket, for its agent (a swarm template: ``{{.Node.Hostname}}``)
@@ -221,7 +222,7 @@ class ExperimentRun:
         self._server = await serve_spaces(gateway, self.settings.space_port)
         url = f"http://{gateway}:{self.settings.space_port}"
         specs = plan_spaces(self.experiment, self.id, self.settings.image_tag, nets, url,
-                            self.tokens)
+                            self.tokens, profile=self.settings.profile)
         self.compose_file = await asyncio.to_thread(
             self._write_compose, compose_document(specs, nets, self.id))
         self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress,
@@ -248,7 +249,7 @@ class ExperimentRun:
         self._check_stop()
         nets = network_names(self.id)
         specs = plan_spaces(self.experiment, self.id, tag, nets, self.cluster.space_url,
-                            self.tokens)
+                            self.tokens, profile=self.settings.profile)
         images = await asyncio.to_thread(
             lambda: {i: swarm.client.images.get(i).id for i in {s.image for s in specs}})
         await self.cluster.welcome(images, self._progress)

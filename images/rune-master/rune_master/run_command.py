@@ -73,11 +73,13 @@ async def _watch(run: ExperimentRun, total_steps: int) -> None:
 
 async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, results: Path,
                        port: int = CONTROL_PORT, testbed: Testbed | None = None,
-                       planner_setting: str | None = None, seed: int | None = None) -> int:
+                       planner_setting: str | None = None, seed: int | None = None,
+                       profile: list[str] | None = None) -> int:
     """Run one scenario folder to its end; 0 when it finished, 1 when it failed."""
     body = ExperimentCreate(scenario=str(folder / "scenario.yaml"),
                             definition=str(folder / "experiment.rune"), mode=mode,
-                            algorithm=algorithm, planner_setting=planner_setting, seed=seed)
+                            algorithm=algorithm, planner_setting=planner_setting, seed=seed,
+                            profile=profile or [])
     listening = bind_control_port(port)  # before anything starts: a taken port fails at once
     port = listening.getsockname()[1]
     testbed = testbed or Testbed(DockerRuntime(docker.from_env()), image_tag(), results)

@@ -19,6 +19,7 @@ from rune_master.api_models import ExperimentCreate
 from rune_master.containers import Runtime
 from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
 from rune_master.definitions import (
+    DefinitionError,
     Experiment,
     load_definition,
     load_scenario_file,
@@ -52,6 +53,10 @@ def read_experiment(body: ExperimentCreate) -> Experiment:
     scenario = dataclasses.replace(
         scenario, mode=body.mode or scenario.mode, planner=planner,
         seed=scenario.seed if body.seed is None else body.seed)
+    unknown = sorted(set(body.profile) - set(experiment.definition.names))
+    if unknown:
+        raise DefinitionError.at(body.definition or "<definition_text>", 1, 1,
+                                 f"profile: no SPACE named {', '.join(unknown)}")
     return dataclasses.replace(experiment, scenario=scenario)
 
 
@@ -82,7 +87,8 @@ class Testbed:
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
                                results_dir=self._folder(experiment.scenario.name, exp_id),
                                shaper_backend=body.shaper, compose_dir=self.compose_dir,
-                               write_summary=self.write_summary)
+                               write_summary=self.write_summary,
+                               profile=tuple(body.profile))
         run = ExperimentRun(exp_id, experiment, self.runtime, self.shaper_factory, settings,
                             placement)
         self.runs[exp_id] = run
