@@ -95,6 +95,10 @@ def write_folder(folder: Path, plans: dict[str, Trajectory], *, plan_ms: dict | 
     master += [{"event": "step", "time": 20.0 + k * wall_per_step, "step": k, "t": k * STEP_S,
                 "overrun": k in overruns, "changed_pairs": 0, "arrived": 0, "live": 2,
                 "wall": 20.0 + k * wall_per_step} for k in range(steps)]
+    end = 20.0 + steps * wall_per_step
+    master += [{"event": "state", "time": end, "state": "stopping", "why": "arrived"},
+               *({"event": "progress", "time": end + 30.0 + i, "what": "removing", "done": i,
+                  "total": 2} for i in (1, 2))]
     (logs / "master.jsonl").write_text("".join(json.dumps(e) + "\n" for e in master))
     (folder / "run.json").write_text(json.dumps(
         {"experiment": exp, "scenario": "synthetic", "mode": "fast", "algorithm": 2,
@@ -196,7 +200,7 @@ def test_stepping_phases_collisions_and_first_sightings(tmp_path: Path) -> None:
     assert s["realtime_factor"] == pytest.approx(STEP_S / 0.05)
     assert s["overrun_steps"] == 2 and s["collisions"] == 2
     assert s["bringup_s"] == pytest.approx(4.5) and s["init_s"] == pytest.approx(5.5)
-    assert s["teardown_s"] == 3.25
+    assert s["teardown_s"] == 3.25 and s["finish_s"] == pytest.approx(32.0)
     assert (s["scenario"], s["algorithm"], s["mode"]) == ("synthetic", 2, "fast")
     first = {d["robot"]: d for d in s["detections"]}
     assert first["rb01"]["obstacle"] == "obs01" and first["rb01"]["step"] == 2

@@ -231,15 +231,21 @@ def usage_summary(usage: dict | None, robots: set[str]) -> dict | None:
 
 
 def phases(master: list[dict], run: dict) -> dict:
-    """Bring-up (starting → running), the spaces' initialisation (running → step 0), teardown."""
+    """Bring-up (starting → running), the spaces' initialisation (running → step 0), and the
+    end: ``finish_s`` from the stop (state ``stopping``) to the last container removed, of
+    which ``teardown_s`` is the removal of containers and networks alone."""
     def at(pred) -> float | None:
         return next((e["time"] for e in master if pred(e)), None)
 
     starting = at(lambda e: e.get("event") == "state" and e.get("state") == "starting")
     running = at(lambda e: e.get("event") == "state" and e.get("state") == "running")
     first = at(lambda e: e.get("event") == "step")
+    stopping = at(lambda e: e.get("event") == "state" and e.get("state") == "stopping")
+    removed = [e["time"] for e in master
+               if e.get("event") == "progress" and e.get("what") == "removing"]
     return {"bringup_s": round(running - starting, 3) if starting and running else None,
             "init_s": round(first - running, 3) if running and first else None,
+            "finish_s": round(removed[-1] - stopping, 3) if stopping and removed else None,
             "teardown_s": run.get("teardown_s")}
 
 
