@@ -9,6 +9,9 @@ shaping), and this script only reads its ``summary.json``. One line per run:
            bringup_s=<s> teardown_s=<s> mem_mib_per_robot=<MiB> arrived=<a>/<n> collisions=<c>
            results=<folder>
 
+``bringup_s`` is the start to every container running with its namespaces prepared;
+``teardown_s`` the stop to the last container removed (the spaces told to stop one at a time,
+their logs copied out, containers and networks removed: summary ``finish_s``).
 ``robot_cpu_ms_per_step`` and ``mem_mib_per_robot`` are the robot containers' own cgroup
 counters over the stepping (summary ``usage``), so the interpreter's wake-ups and the kernel's
 work for them count too. Then ``scale: largest_realtime=<n>``: the most robots that ran with at
@@ -52,7 +55,8 @@ def run_one(robots: int, name: str, results: Path) -> dict:
         "overrun_pct": round(100.0 * s["overrun_steps"] / steps, 2) if steps else None,
         "robot_cpu_ms_per_step": usage.get("robot_cpu_ms_per_step"),
         "spaces_p95_ms": ((s.get("profile") or {}).get("spaces_ms") or {}).get("p95"),
-        "bringup_s": s.get("bringup_s"), "teardown_s": s.get("teardown_s"),
+        "bringup_s": s.get("bringup_s"), "teardown_s": s.get("finish_s"),
+        "removal_s": s.get("teardown_s"), "init_s": s.get("init_s"),
         "mem_mib_per_robot": usage.get("mem_mib_per_robot"),
         "arrived": s["arrived"], "robot_count": s["robot_count"], "collisions": s["collisions"],
         "exit": status, "results": str(found[-1].relative_to(ROOT)
