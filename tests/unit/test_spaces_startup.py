@@ -41,3 +41,16 @@ def test_a_crash_is_written_to_the_log_with_its_traceback(tmp_path):
     (line,) = read_jsonl(tmp_path / "rb01.jsonl")
     assert line["event"] == "crashed" and line["where"] == "step 7"
     assert "ConnectionError" in line["error"] and "Traceback" in line["traceback"]
+
+
+def test_a_space_ends_at_once_with_its_code_and_its_output_flushed():
+    import subprocess
+    import sys
+
+    code = ("import atexit, sys; from runespace.startup import exit_now; "
+            "atexit.register(lambda: print('interpreter teardown')); "
+            "print('last words', end=''); sys.stderr.write('stopped'); exit_now(3)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 3
+    assert done.stdout == "last words" and done.stderr == "stopped"

@@ -14,6 +14,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
+from typing import NoReturn
 
 from runespace.barrier_client import (
     TRANSIENT_ERRORS,
@@ -45,6 +46,16 @@ def config_with_retries(me: SpaceIdentity, deadline_s: float = 600.0,
             print(f"{me.space}: configuration not yet available ({e}); retrying",
                   file=sys.stderr)
             sleep(1.0)
+
+
+def exit_now(code: int) -> NoReturn:
+    """End a space whose log is written and closed, without the interpreter's own teardown
+    (every module and object freed one by one: 50–100 ms for a robot with numpy and fcl
+    loaded). The spaces stop one at a time at the end of a run, so that time was paid once per
+    space, in a row."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def log_crash(log: JsonlLog, where: str) -> None:

@@ -6,15 +6,13 @@ send it its settings (Table 5.4), then arrive at barrier 0 with the robots at th
 
 from __future__ import annotations
 
-import sys
-
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
 from runespace.barrier_client import SpaceIdentity
 from runespace.logs import JsonlLog
 from runespace.messages import MANAGEMENT_PORT
 from runespace.scenario import Scenario
-from runespace.startup import config_with_retries, log_crash, run_steps
+from runespace.startup import config_with_retries, exit_now, log_crash, run_steps
 
 CONNECT_TIMEOUT_S = 120.0
 
@@ -45,4 +43,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())  # a crash still goes the usual way: traceback, exit status 1

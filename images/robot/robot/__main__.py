@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import sys
-
 from robot.space import RobotSpace
 from runespace.barrier_client import SpaceIdentity
 from runespace.logs import JsonlLog
-from runespace.startup import config_with_retries, log_crash, run_steps
+from runespace.startup import config_with_retries, exit_now, log_crash, run_steps
 
 
 def main() -> int:
@@ -28,4 +26,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())  # a crash still goes the usual way: traceback, exit status 1
