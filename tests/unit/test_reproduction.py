@@ -257,6 +257,17 @@ def test_report_lines_and_tables(tmp_path) -> None:
     assert "| rb01 | 6 | 3.00 [3.00, 3.00] | 0.0312 | 0 |" in table  # 2 / 2⁶: exact
 
 
+def test_a_setting_with_one_algorithms_runs_only_still_has_its_line() -> None:
+    records = [r for r in synthetic() if not (r["setting"] == "thesis" and r["algorithm"] == 1)]
+    cells = cell_stats(records)
+    lines = report.lines(cells, comparisons(cells))
+    thesis = next(line for line in lines if "setting=thesis" in line)
+    fields = dict(part.split("=") for part in thesis.removeprefix("reproduce: ").split())
+    assert fields["seeds"] == "0" and fields["alg1_turns"] == "none"
+    assert float(fields["alg2_turns"]) > 0 and fields["p_turns"] == fields["p_wait"] == "none"
+    assert len(lines) == 2
+
+
 def test_analyse_writes_statistics_table_and_figures(tmp_path) -> None:
     records = synthetic()
     records.append(record("scen", "thesis", 2, 7, [], state="failed"))

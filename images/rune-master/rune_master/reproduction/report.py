@@ -7,7 +7,9 @@ One ``reproduce:`` line per scenario and setting (the last lines ``rune reproduc
 
 ``seeds`` is the number of seeds both algorithms completed (the pairs the tests use); the values
 are means over each algorithm's complete runs; ``p_*`` are Wilcoxon signed-rank p-values of
-Algorithm 1 against Algorithm 2 on those pairs (:mod:`.statistics`).
+Algorithm 1 against Algorithm 2 on those pairs (:mod:`.statistics`). A scenario and setting
+with one algorithm's runs only still has its line: the other's fields, and the p-values, are
+``none`` and ``seeds`` is 0.
 """
 
 from __future__ import annotations
@@ -37,19 +39,24 @@ def _p(p: float) -> str:
     return "nan" if math.isnan(p) else f"{p:.3g}"
 
 
+def _mean(cell: CellStats | None, measure: str, digits: int = 2) -> str:
+    return "none" if cell is None else _num(cell.estimate(measure).mean, digits)
+
+
 def lines(cells: Mapping[Cell, CellStats],
           comparisons: Mapping[tuple[str, str], Mapping[str, Comparison]]) -> list[str]:
     out = []
-    for (scenario, setting), by_measure in comparisons.items():
-        one, two = cells[Cell(scenario, setting, 1)], cells[Cell(scenario, setting, 2)]
+    pairs = list(dict.fromkeys((c.scenario, c.setting) for c in cells))  # in the cells' order
+    for scenario, setting in pairs:
+        one, two = cells.get(Cell(scenario, setting, 1)), cells.get(Cell(scenario, setting, 2))
+        compared = comparisons.get((scenario, setting))
+        p = {m: "none" if compared is None else _p(compared[m].p) for m in ("turns", "wait_s")}
         out.append(
             f"reproduce: scenario={scenario} setting={setting} "
-            f"seeds={by_measure['turns'].pairs} "
-            f"alg1_turns={_num(one.estimate('turns').mean, 1)} "
-            f"alg2_turns={_num(two.estimate('turns').mean, 1)} "
-            f"alg1_wait_s={_num(one.estimate('wait_s').mean)} "
-            f"alg2_wait_s={_num(two.estimate('wait_s').mean)} "
-            f"p_turns={_p(by_measure['turns'].p)} p_wait={_p(by_measure['wait_s'].p)}")
+            f"seeds={compared['turns'].pairs if compared else 0} "
+            f"alg1_turns={_mean(one, 'turns', 1)} alg2_turns={_mean(two, 'turns', 1)} "
+            f"alg1_wait_s={_mean(one, 'wait_s')} alg2_wait_s={_mean(two, 'wait_s')} "
+            f"p_turns={p['turns']} p_wait={p['wait_s']}")
     return out
 
 
