@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import os
 import shutil
 import subprocess
@@ -51,6 +52,14 @@ OFFICIAL_BASES = ("debian:bookworm-slim", "debian:bookworm")
 
 def log(msg: str) -> None:
     print(f"[images] {msg}", flush=True)
+
+
+def tar_of(folder: Path, name: str) -> bytes:
+    """``folder`` as an uncompressed tar whose top folder is ``name``."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        tar.add(folder, arcname=name)
+    return buf.getvalue()
 
 
 def digest(parts: Iterable[bytes]) -> str:
@@ -181,21 +190,27 @@ class Builder:
             tmp.rename(house)
         return house, key
 
+    #: How the runtime layer is made; a new recipe is a new key. (2: the wheelhouse is copied
+    #: in, not bound: an image committed from a container with a bind mount declares a VOLUME
+    #: there, and every space container then made an anonymous volume of its own.)
+    RUNTIME_RECIPE = b"runtime-2"
+
     def runtime(self, base: str) -> str:
         house, wheels_key = self.wheelhouse()
-        key = digest([base.encode(), wheels_key.encode()])
+        key = digest([self.RUNTIME_RECIPE, base.encode(), wheels_key.encode()])
         ref = f"rune-runtime:{key}"
         if self.exists(ref):
             log(f"runtime {ref}: cached")
             return ref
         log(f"runtime {ref}: installing the wheelhouse into /opt/rune (no network)")
         script = ("python3 -m venv /opt/rune && /opt/rune/bin/pip install -q --no-index "
-                  "--no-compile --find-links /wheels -r /wheels/requirements.txt")
+                  "--no-compile --find-links /tmp/wheels -r /tmp/wheels/requirements.txt "
+                  "&& rm -rf /tmp/wheels")
         box = self.client.containers.create(
             base, ["/bin/sh", "-c", script], network_disabled=True,
-            volumes={str(house): {"bind": "/wheels", "mode": "ro"}},
             labels={PROJECT_LABEL: PROJECT})
         try:
+            box.put_archive("/tmp", tar_of(house, "wheels"))
             box.start()
             status = box.wait()["StatusCode"]
             if status != 0:
