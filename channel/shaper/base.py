@@ -76,8 +76,10 @@ class Shaper(Protocol):
 
     def detach(self, node_id: str) -> None: ...
 
-    def close(self) -> None:
-        """Undo everything; ShaperError lists what could not be undone."""
+    def close(self, namespaces_going: bool = False) -> None:
+        """Undo everything; ShaperError lists what could not be undone. ``namespaces_going``:
+        every namespace is about to go with its container, and what was made inside it with
+        it, so only this side (sockets, processes) is undone."""
         ...
 
 
@@ -128,9 +130,9 @@ class KernelShaper:
     def _build(self, att: Attachment) -> None:
         att.undo.append(lambda: self._close_socket(att))
         self._run(att, ["nft", "-f", "-"], rules.nft_ruleset(att.node_id, att.ifname, att.layout))
-        att.undo.append(lambda: self._delete_nft(att))
+        att.undo_in_netns.append(lambda: self._delete_nft(att))
         self._transact(att, [Request(htb_qdisc_add(att.ifindex), "add root htb qdisc")])
-        att.undo.append(lambda: self._delete_root(att))
+        att.undo_in_netns.append(lambda: self._delete_root(att))
         classes = [
             Request(
                 htb_class(att.ifindex, p.classid, MIN_RATE_BPS, htb_burst_bytes(MIN_RATE_BPS),
@@ -203,18 +205,18 @@ class KernelShaper:
     def flush(self, timeout_s: float = 1.0) -> None:
         """Every ``apply`` so far is in effect when this returns (kernel backends: already)."""
 
-    def detach(self, node_id: str) -> None:
+    def detach(self, node_id: str, namespace_going: bool = False) -> None:
         att = self._nodes.pop(node_id, None)
         if att is None:
             raise ShaperError(f"node {node_id} is not attached")
         self._generation += 1
-        self._teardown(att)
+        self._teardown(att, namespace_going)
 
-    def close(self) -> None:
+    def close(self, namespaces_going: bool = False) -> None:
         errors = []
         for node_id in list(self._nodes):
             try:
-                self.detach(node_id)
+                self.detach(node_id, namespaces_going)
             except ShaperError as err:
                 errors.append(str(err))
         if errors:
@@ -252,15 +254,18 @@ class KernelShaper:
             except OSError as err:
                 raise ShaperError(f"{att.where()}: {err}") from err
 
-    def _teardown(self, att: Attachment) -> None:
-        """Undo what attach made, newest first; report every failure, not only the first."""
+    def _teardown(self, att: Attachment, namespace_going: bool = False) -> None:
+        """Undo what attach made, newest first, in the namespace (unless it is going) and
+        then on this side; report every failure, not only the first."""
         errors = []
-        for undo in reversed(att.undo):
+        inside = [] if namespace_going else list(reversed(att.undo_in_netns))
+        for undo in [*inside, *reversed(att.undo)]:
             try:
                 undo()
             except (OSError, ShaperError) as err:
                 errors.append(str(err))
         att.undo.clear()
+        att.undo_in_netns.clear()
         if errors:
             raise ShaperError(f"{att.where()}: teardown incomplete: {'; '.join(errors)}")
 

@@ -191,7 +191,8 @@ class NfqueueShaper(KernelShaper):
         had_filter = att.netns.run(["nft", "list", "table", "ip", "filter"], None, False)
         spec = rules.iptables_queue_rule(att.node_id, att.ifname, self._queue_num)
         self._run(att, ["iptables", "-w", "-A", "OUTPUT", *spec])
-        att.undo.append(lambda: self._delete_queue_rule(att, spec, had_filter.returncode == 0))
+        att.undo_in_netns.append(
+            lambda: self._delete_queue_rule(att, spec, had_filter.returncode == 0))
 
     def _delete_queue_rule(self, att: Attachment, spec: Sequence[str], had_filter: bool) -> None:
         if self._undo_in_netns(att, ["iptables", "-w", "-D", "OUTPUT", *spec]) is None:
@@ -242,9 +243,9 @@ class NfqueueShaper(KernelShaper):
         slot = self._slots[self._node(node_id).node_id]
         return self.scheduler.stats().get(str(slot), {})
 
-    def close(self) -> None:
+    def close(self, namespaces_going: bool = False) -> None:
         try:
-            super().close()
+            super().close(namespaces_going)
         finally:
             if self._scheduler is not None:
                 self._scheduler.close()

@@ -42,7 +42,10 @@ class Attachment:
     ifindex: int
     layout: dict[str, Peer]
     rtnl: RtnlSocket
+    #: what attach made, to undo newest first: on this side (sockets, scheduler slots) ...
     undo: list[Callable[[], None]] = field(default_factory=list)
+    #: ... and inside the namespace (tables, qdiscs, rules), which goes with the namespace
+    undo_in_netns: list[Callable[[], None]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         peers = list(self.layout.values())

@@ -23,6 +23,7 @@ class RecordingShaper:
         self.where: dict[str, tuple[str, str]] = {}
         self.applied: dict[str, dict[str, QuantisedDeltaQ]] = {}
         self.log: list[tuple[str, dict[str, QuantisedDeltaQ]]] = []
+        self.closed_with_namespaces_going: bool | None = None  # None: not closed yet
 
     def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
         if node_id in self.layouts:
@@ -75,6 +76,7 @@ class RecordingShaper:
         self.applied.pop(node_id)
         self.where.pop(node_id)
 
-    def close(self) -> None:
+    def close(self, namespaces_going: bool = False) -> None:
+        self.closed_with_namespaces_going = namespaces_going
         for node_id in list(self.layouts):
             self.detach(node_id)

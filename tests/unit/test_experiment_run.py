@@ -147,6 +147,7 @@ def test_a_run_brings_up_in_order_steps_and_ends_the_one_way(tmp_path):
          {p: exp_ip[p] for p in run.experiment.definition.peers(r) if p.startswith("rb")})
         for r in ("rb01", "rb02", "rb03")]
     assert not shaper.layouts, "closed at teardown"
+    assert shaper.closed_with_namespaces_going, "the containers go next, their namespaces too"
     assert {node for node, _ in shaper.log} == {"rb01", "rb02", "rb03"}
     assert {p for node, delta in shaper.log if node == "rb03" for p in delta} == {"rb01"}
     meta = json.loads((run.folder / "run.json").read_text())

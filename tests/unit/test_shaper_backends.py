@@ -193,6 +193,17 @@ def test_teardown_undoes_everything_in_reverse() -> None:
     assert runner.calls[-1][2] == "delete table inet rune_shaper\n"
 
 
+def test_when_the_namespaces_go_with_their_containers_only_this_side_is_undone() -> None:
+    shaper, rtnl, runner, sched = make(NfqueueShaper)
+    attached = len(runner.calls)
+    batches = len(rtnl.batches)
+    shaper.close(namespaces_going=True)
+    assert rtnl.closed and not sched.slots  # the socket and the scheduler's slot: ours
+    assert len(runner.calls) == attached, "no command in the namespace"
+    assert len(rtnl.batches) == batches, "no qdisc deleted"
+    assert shaper.attached() == []
+
+
 def test_unknown_node_and_double_attach_are_errors() -> None:
     shaper, _, _, _ = make(NetemShaper)
     with pytest.raises(ShaperError, match="r9 is not attached"):

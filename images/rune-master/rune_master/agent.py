@@ -228,7 +228,8 @@ class Agent:
                 await self.ws.send(wire.binary("logs", data, space=name))
             await self.ws.send(wire.text("logs_done"))
         elif kind == "close":
-            problems = await asyncio.to_thread(self.work.close) if self.work else []
+            # the run's end: the services and their containers go next, their namespaces too
+            problems = await asyncio.to_thread(self.work.close, True) if self.work else []
             self.work = None
             await self.ws.send(wire.text("closed", problems=problems))
 

@@ -303,8 +303,9 @@ class ExperimentRun:
         await self._attempt("usage", self._read_usage)  # before any space is stopped
         # what a fault froze is thawed first: a frozen space could not take its Stop
         await self._attempt("faults", lambda: self.faults.close(why))
-        # The shaper undoes its state while the spaces' processes still hold their namespaces
-        # (once they exit, the paths are gone), then the spaces go, one at a time.
+        # The shaper lets go of its side (sockets, the scheduler) while the spaces still wait;
+        # what it made inside their namespaces goes with the containers. Then the spaces go,
+        # one at a time.
         await self._attempt("shaper", self._close_shaping)
         await self._attempt("stop", lambda: self._stop_spaces(why))
         self.barrier.stop(why)
@@ -357,7 +358,8 @@ class ExperimentRun:
             problems = await self.cluster.close()
             name = self.shaper_backend or "shaper"
         elif self.node_work is not None:
-            problems = await asyncio.to_thread(self.node_work.close)
+            # the containers are removed next, and each namespace with its container
+            problems = await asyncio.to_thread(self.node_work.close, True)
             name = self.node_work.shaper.name
         else:
             return

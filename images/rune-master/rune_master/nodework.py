@@ -84,10 +84,11 @@ class NodeWork:
             self.attached.discard(robot)
         return self.shaper.apply_matrix(matrix)
 
-    def close(self) -> list[str]:
-        """Undo the shaper's state; what could not be undone, one line each."""
+    def close(self, namespaces_going: bool = False) -> list[str]:
+        """Undo the shaper's state (``namespaces_going``: only this side of it, for the
+        namespaces go with their containers); what could not be undone, one line each."""
         try:
-            self.shaper.close()
+            self.shaper.close(namespaces_going)
         except (ShaperError, OSError) as e:
             return [str(e)]
         finally:
