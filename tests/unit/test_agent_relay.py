@@ -122,7 +122,7 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
     assert not copy.linked[1, 2], "pairs no change named stay without a link"
 
 
-def test_spaces_stop_one_at_a_time_robots_first_and_only_the_waiting_are_waited_for():
+def test_spaces_stop_one_at_a_time_the_map_manager_first_and_only_the_waiting_waited_for():
     from rune_master.nodework import stop_one_at_a_time
 
     told, waited = [], []
@@ -130,5 +130,5 @@ def test_spaces_stop_one_at_a_time_robots_first_and_only_the_waiting_are_waited_
         ["map_manager", "rb02", "rb01"], {"rb01", "rb02"},
         tell=lambda s: told.append(s) or s != "rb01",  # rb01 is not at the barrier
         wait_stopped=lambda s, timeout_s: waited.append(s) or True))
-    assert told == ["rb02", "rb01", "map_manager"]
-    assert waited == ["rb02", "map_manager"]
+    assert told == ["map_manager", "rb02", "rb01"]
+    assert waited == ["map_manager", "rb02"]

@@ -122,9 +122,10 @@ def test_a_run_brings_up_in_order_steps_and_ends_the_one_way(tmp_path):
     # containers, then the namespaces (conduits for all four, then the shaper's three)
     assert kinds.index("netns") > max(i for i, k in enumerate(kinds) if k == "run_space")
     assert kinds[-1] == "remove" and kinds.count("archive") == 4
-    # the spaces were told to stop one at a time, each gone before the next: robots first
+    # the spaces were told to stop one at a time, each gone before the next: the Map Manager
+    # first (robots wait on its frame before they read the barrier)
     assert [n for c, n in runtime.calls if c == "wait_stopped"] == [
-        "rune-e1-rb01", "rune-e1-rb02", "rune-e1-rb03", "rune-e1-map_manager"]
+        "rune-e1-map_manager", "rune-e1-rb01", "rune-e1-rb02", "rune-e1-rb03"]
     management = runtime.removed_networks["rune-e1-management"][2]
     master = str(next(management.hosts()))
     assert endpoint.served == [(master, run.settings.space_port)] and endpoint.closed

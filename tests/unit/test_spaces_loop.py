@@ -80,12 +80,16 @@ class Loop:
         return [(w.ids[a], w.ids[b]) for a, b in zip(*np.nonzero(d < RANGE_M), strict=True)
                 if a != b and w.present[a] and w.present[b]]
 
-    def run(self, steps: int) -> None:
+    def run(self, steps: int, early: bool = False) -> None:
+        """``early``: each robot reads its frame before it is handed the release, as a robot
+        does in its container (RobotSpace.await_frame between arrival and release)."""
         for k in range(steps):
             release = Release(step=k, t=k * STEP_S, step_s=STEP_S, connected=self.connected())
             mm = threading.Thread(target=self.mm.step, args=(release,))
             mm.start()
             for robot in self.robots:
+                if early:
+                    robot.await_frame(k)
                 robot.step(Release(step=k, t=k * STEP_S, step_s=STEP_S))
             mm.join()
             if self.mm.world.arrived.all():
@@ -182,3 +186,40 @@ def test_refreshes_go_only_to_neighbours_that_give_way(tmp_path, app_port):
     down, up = sends(loop.log("rb02"), "rb01"), sends(loop.log("rb01"), "rb02")
     assert len(down) >= 40 // 4 - 1, "the higher-priority robot refreshes every 4 steps"
     assert len(up) <= 3, f"the lower-priority robot sent at steps {up}: not only on change"
+
+
+def test_a_robot_that_reads_its_frame_before_its_release_steps_as_one_that_does_not(
+        tmp_path, app_port):
+    scenario = _scenario([_robot("rb01", 1, (-15, 0), (25, 0)),
+                          _robot("rb02", 2, (15, 0), (-25, 0))])
+    logs = {}
+    for early in (False, True):
+        folder = tmp_path / ("early" if early else "late")
+        folder.mkdir()
+        loop = Loop(scenario, folder, app_port)
+        try:
+            loop.run(400, early=early)
+        finally:
+            loop.close()
+        logs[early] = {s: loop.log(s) for s in ("map_manager", "rb01", "rb02")}
+    for early, log in logs.items():
+        assert {e["robot"] for e in log["map_manager"] if e["event"] == "arrival"} == {
+            "rb01", "rb02"}, early
+        assert not [e for e in log["map_manager"] if e["event"] == "collision"]
+        for rb in ("rb01", "rb02"):
+            assert not [e for e in log[rb] if e["event"] == "frame_missing"]
+    # rb02 ranks higher and never gives way: the same path whichever way it reads
+    steps = {early: [e["position"] for e in log["rb02"] if e["event"] == "step"]
+             for early, log in logs.items()}
+    assert steps[True] == steps[False]
+
+
+def test_a_robot_whose_map_manager_is_gone_leaves_the_frame_to_its_step(tmp_path, app_port):
+    loop = Loop(_scenario([_robot("rb01", 1, (0, 0), (10, 0))]), tmp_path, app_port)
+    try:
+        loop.server.close()  # the Map Manager exits: it is stopped first at a run's end
+        robot = loop.robots[0]
+        robot.await_frame(0)  # no exception: the Stop is read from the barrier next
+        assert robot._early is None
+    finally:
+        loop.close()

@@ -118,9 +118,17 @@ class BarrierClient:
 
     def arrive(self, step: int, report: Report | None = None) -> Release:
         """Block until the master releases barrier ``step``; raise when it stops us instead."""
+        self.send_arrival(step, report)
+        return self.receive_release(step)
+
+    def send_arrival(self, step: int, report: Report | None = None) -> None:
+        """The first half of :meth:`arrive`: say that this space is at barrier ``step``."""
         if self._protocol.state is not State.OPEN:
             raise ConnectionError(f"the barrier channel is {self._protocol.state.name.lower()}")
         self._sock.sendall(text_frame(encode_arrive(step, report), mask=True))
+
+    def receive_release(self, step: int) -> Release:
+        """The second half: the release of barrier ``step`` (raise when it is a Stop)."""
         while not self._messages:
             self._receive()
         reply = decode_to_space(self._messages.popleft())

@@ -68,23 +68,34 @@ def log_crash(log: JsonlLog, where: str) -> None:
 
 def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
               step: Callable[[Release], Report | None],
-              last_words: Callable[[], dict] = dict) -> int:
+              last_words: Callable[[], dict] = dict,
+              meanwhile: Callable[[int], None] | None = None) -> int:
     """Take part in every step until the master stops the run; returns the last barrier.
 
     Arrive at barrier 0 with ``first``, then at barrier k+1 with what ``step`` made of the
-    release of k. The Stop is logged with ``last_words()``; a crash is logged with its
-    traceback and raised.
+    release of k. ``meanwhile(k)``, when given, runs once the arrival at barrier k is sent and
+    before its release is read: what the space would wait for next anyway, which comes only
+    after the release (a robot's frame from the Map Manager), so that the space sleeps and is
+    woken once a step, not twice. The Stop is logged with ``last_words()``; a crash is logged
+    with its traceback and raised.
     """
     k = 0
     profiler = cProfile.Profile() if os.environ.get(PROFILE_ENV) else None
     try:
         with BarrierClient(me) as barrier:
-            report = step(barrier.arrive(k, first))  # barrier 0 ends start-up: not profiled
+
+            def one_step(report: Report | None) -> Report | None:
+                barrier.send_arrival(k, report)
+                if meanwhile is not None:
+                    meanwhile(k)
+                return step(barrier.receive_release(k))
+
+            report = one_step(first)  # barrier 0 ends start-up: not profiled
             k += 1
             if profiler is not None:
                 profiler.enable()
             while True:
-                report = step(barrier.arrive(k, report))
+                report = one_step(report)
                 k += 1
     except ExperimentStopped as stop:
         log.write("stopped", step=k, why=str(stop), **last_words())

@@ -19,7 +19,7 @@ def main() -> int:
             log_crash(log, "start")
             raise
         log.flush()
-        run_steps(me, log, None, space.step)
+        run_steps(me, log, None, space.step, meanwhile=space.await_frame)
     finally:
         log.close()
     return 0

@@ -21,7 +21,12 @@ from robot.agent import Agent, Outcome
 from robot.network import ApplicationSocket, ManagementLink
 from robot.planner import PlannerParams
 from runespace.logs import JsonlLog
-from runespace.messages import APPLICATION_PORT, MANAGEMENT_PORT, RobotApplicationMessage
+from runespace.messages import (
+    APPLICATION_PORT,
+    MANAGEMENT_PORT,
+    HardwareFrame,
+    RobotApplicationMessage,
+)
 from runespace.protocol import Release, SpaceConfig
 from runespace.scenario import Scenario
 
@@ -52,12 +57,30 @@ class RobotSpace:
         self.position = settings.source
         self._cpu_end: float | None = None  # process time when the last step ended
         self._log_cpu_ms = 0.0
+        self._early: HardwareFrame | None = None  # the frame await_frame had before the release
+        self._early_cpu_ms = 0.0
+
+    def await_frame(self, k: int) -> None:
+        """Once the arrival at barrier k is sent and before its release is read (run_steps'
+        ``meanwhile``): the Map Manager sends frame k only after the master released it, so
+        when it is here the release is too, and the robot is woken once a step instead of
+        twice. A timeout (the master paused, or slow to release) or the Map Manager gone (the
+        run stopping: it is stopped first) leaves the frame to :meth:`step`, after the
+        release or the Stop has been read."""
+        c0 = time.process_time()
+        try:
+            self._early = self.link.frame(k, FRAME_TIMEOUT_S)
+        except ConnectionError:
+            self._early = None
+        self._early_cpu_ms = (time.process_time() - c0) * 1e3
 
     def step(self, release: Release) -> None:
         k, t = release.step, release.t
         clock = time.process_time
         cpu0 = clock()
-        frame = self.link.frame(k, FRAME_TIMEOUT_S)
+        frame, self._early = self._early, None
+        if frame is None or frame.step < k:
+            frame = self.link.frame(k, FRAME_TIMEOUT_S)
         c_frame = clock()
         appeared: list[str] = []
         if frame is None:
@@ -85,10 +108,13 @@ class RobotSpace:
         marks = (cpu0, c_frame, c_hardware, c_application, c_update, c_send, c_report)
         parts = {name: round((b - a) * 1e3, 3)
                  for name, a, b in zip(CPU_PARTS[1:-1], marks[:-1], marks[1:], strict=True)}
-        parts = {"barrier": round((cpu0 - self._cpu_end) * 1e3, 3)
+        # the early frame's CPU counts as the frame's, not the barrier's
+        early, self._early_cpu_ms = self._early_cpu_ms, 0.0
+        parts["frame"] = round(parts["frame"] + early, 3)
+        parts = {"barrier": round((cpu0 - self._cpu_end) * 1e3 - early, 3)
                  if self._cpu_end is not None else None, **parts, "log": self._log_cpu_ms}
-        self._log_step(k, t, release.step_s, outcome, c_report - cpu0 + self._log_cpu_ms / 1e3,
-                       parts)
+        self._log_step(k, t, release.step_s, outcome,
+                       c_report - cpu0 + (self._log_cpu_ms + early) / 1e3, parts)
         self._cpu_end = clock()
         self._log_cpu_ms = round((self._cpu_end - c_report) * 1e3, 3)
 

@@ -28,11 +28,14 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
                              wait_stopped: Callable[[str, float], bool],
                              progress: Progress = lambda what, done, total: None) -> None:
     """Each space is told to stop (``tell``: True if it was waiting at the barrier, so on its
-    way out), and has exited (``wait_stopped``) before the next is told; robots first, the Map
-    Manager last. Docker 20.10 miscounts the endpoints of a network when many of its
-    containers exit at once (moby/moby#42119; measured here: 5 of 92 such teardowns of 50
-    containers left a network it would not remove, none of 40 one at a time)."""
-    order = sorted(spaces, key=lambda s: s not in robots)  # stable: robots, then the rest
+    way out), and has exited (``wait_stopped``) before the next is told; the Map Manager
+    first, then the robots. Docker 20.10 miscounts the endpoints of a network when many of
+    its containers exit at once (moby/moby#42119; measured here: 5 of 92 such teardowns of 50
+    containers left a network it would not remove, none of 40 one at a time). The Map Manager
+    goes first because a robot at the barrier waits on its frame before it reads the release
+    (robot.space.RobotSpace.await_frame): the Map Manager's exit closes that connection, and
+    the robot turns to the barrier, where its Stop comes."""
+    order = sorted(spaces, key=lambda s: s in robots)  # stable: the rest, then the robots
     for i, space in enumerate(order):
         if tell(space):
             await asyncio.to_thread(wait_stopped, space, SPACE_EXIT_TIMEOUT_S)
