@@ -177,7 +177,11 @@ class FakeRuntime:
         self._call(op, container)
 
     def in_use(self) -> bool:
-        return bool(self.containers)
+        # Always: a run that ends on an engine not in use puts back the host's ARP thresholds
+        # (lifecycle: the last run out), and a fake engine cannot speak for the host's real
+        # one. (It did: unit tests run beside an experiment shrank the ARP table under it, and
+        # its robots stopped hearing each other.)
+        return True
 
     def archive(self, container: str, path: str) -> bytes | None:
         self._call("archive", container)
