@@ -161,6 +161,7 @@ robots = [{"id": "rb01", "arrived": True, "time_to_goal_s": 10.0 + seed, "ideal_
            "waiting_s": float(seed), "turns": seed + int(opt("--algorithm")), "replans": 0,
            "plan_ms_p50": 1.0, "path_m": 5.0, "straight_m": 5.0}]
 (folder / "summary.json").write_text(json.dumps({"steps": 9, "collisions": 0, "arrived": 1,
+                                                 "application": {"delivery": 0.9},
                                                  "robot_count": 1, "robots": robots}))
 '''
 
@@ -179,6 +180,7 @@ def test_the_matrix_resumes_from_its_records(tmp_path) -> None:
     assert [r["state"] for r in records] == ["stopped", "stopped", "stopped"]
     assert (out / "runs" / "s-thesis-alg1-seed001" / "rune-run.log").exists()
     assert records[0]["results"] == "runs/s-thesis-alg1-seed001/s-20261218"  # within out
+    assert records[0]["delivery"] == 0.9  # what the channel let through, to see a deaf run
     calls = fake.with_suffix(".calls").read_text().splitlines()
     assert calls[0].split()[:2] == ["run", str(tmp_path / "scenarios" / "s")]
     assert "--mode fast --algorithm 1 --planner thesis --seed 1" in calls[0]

@@ -255,3 +255,16 @@ def test_step_profile_says_where_a_robots_step_cpu_went_part_by_part():
     assert parts["total_mean_ms"] == 0.6
     assert step_profile([], [], {"a": [{"event": "step", "step": 0, "cpu_ms": 1.0}]})[
         "robot_cpu_parts"] is None
+
+
+def test_the_robots_datagrams_and_what_the_channel_delivered():
+    from rune_master.results.summary import application_traffic
+
+    robots = {"rb01": [{"event": "step", "step": 0, "sent": {"rb02": 3}},
+                       {"event": "step", "step": 1, "sent": {"rb02": 1}, "received": {"rb02": 2},
+                        "lost": {"rb02": 1}}],
+              "rb02": [{"event": "step", "step": 0, "sent": {"rb01": 4}, "received": {"rb01": 3}},
+                       {"event": "hardware", "step": 0}]}
+    assert application_traffic(robots) == {"sent": 8, "received": 5, "lost": 1,
+                                            "delivery": 0.625}
+    assert application_traffic({"rb01": []})["delivery"] is None

@@ -83,6 +83,7 @@ def record_of(key: RunKey, out: Path, wall_s: float, exit_code: int) -> dict:
     record.update(steps=s.get("steps"), collisions=s.get("collisions"),
                   arrived=s.get("arrived"), robot_count=s.get("robot_count"),
                   emulated_s=s.get("emulated_s"),
+                  delivery=(s.get("application") or {}).get("delivery"),
                   robots=[{f: r.get(f) for f in ROBOT_FIELDS} for r in s.get("robots", [])])
     return record
 

@@ -210,6 +210,21 @@ def robot_cpu_parts(parts: dict[str, list[float]]) -> dict | None:
     return {"mean_ms": means, "total_mean_ms": round(sum(means.values()), 4)}
 
 
+def application_traffic(robots: dict[str, list[dict]]) -> dict:
+    """The robots' datagrams to each other over the whole run (their step lines' ``sent``,
+    ``received`` and ``lost``), and ``delivery``, received ÷ sent: what the emulated WLAN let
+    through. A run whose delivery is far below the model's is one whose robots did not hear
+    each other (a broken host: the ARP table too small for every pair drops datagrams)."""
+    totals = {"sent": 0, "received": 0, "lost": 0}
+    for log in robots.values():
+        for e in log:
+            if e.get("event") == "step":
+                for key in totals:
+                    totals[key] += sum((e.get(key) or {}).values())
+    delivery = round(totals["received"] / totals["sent"], 4) if totals["sent"] else None
+    return {**totals, "delivery": delivery}
+
+
 def usage_summary(usage: dict | None, robots: set[str]) -> dict | None:
     """The containers' own counters over the stepping (run.json ``usage``): per robot, the mean
     CPU per step and resident memory; the other spaces by name."""
@@ -336,6 +351,7 @@ def summarize(files: RunFiles) -> dict:
                     "agent_apply_ms": _spread((run.get("agents") or {}).get("apply_ms") or [])},
         "memory": run.get("memory"),
         "usage": usage_summary(run.get("usage"), {r["id"] for r in scenario.get("robots", [])}),
+        "application": application_traffic(files.robots),
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},
