@@ -15,7 +15,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-LOG_DIR = Path(os.environ.get("RUNE_LOG_DIR", "/var/log/rune"))
+#: Where a space writes its logs in its container (the master copies the folder out).
+SPACE_LOG_DIR = "/var/log/rune"
+LOG_DIR = Path(os.environ.get("RUNE_LOG_DIR", SPACE_LOG_DIR))
 
 
 def _plain(value: Any) -> Any:

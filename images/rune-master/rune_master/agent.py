@@ -40,12 +40,12 @@ from rune_master.containers import CONTROL_OPS, wait_stopped
 from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.space_endpoint import SpaceEndpoint
 from rune_master.swarm import HOST_PROC, NODE_SOCKET
+from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
 
 #: A space that has not arrived this long after the first of its node's spaces is left to
 #: the master's timeout: the others are sent on without it.
 PARTIAL_AFTER_S = 1.0
-LOG_DIR = "/var/log/rune"
 
 
 class RelayBarrier:
@@ -294,7 +294,7 @@ class Agent:
         out = []
         for s in self.run.spaces.values():
             try:
-                stream, _ = self.engine.containers.get(s.container).get_archive(LOG_DIR)
+                stream, _ = self.engine.containers.get(s.container).get_archive(SPACE_LOG_DIR)
             except docker.errors.NotFound:
                 continue
             out.append((s.name, b"".join(stream)))

@@ -27,8 +27,9 @@ from rune_master.containers import (
     space_create_options,
 )
 from rune_master.definitions import Experiment
-from rune_master.labels import ROLE_KEY, experiment_labels
+from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels
 from rune_master.subnets import SubnetInUse, pick_subnets
+from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import SpaceAddress
 from runespace.startup import PROFILE_ENV
 
@@ -86,6 +87,7 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
         env = {k: v for k, v in spec.environment.items() if k != "RUNE_SPACE_TOKEN"}
         services[spec.space] = {
             "image": spec.image, "container_name": spec.container_name,
+            "volumes": [f"{spec.log_volume}:{SPACE_LOG_DIR}"],
             "hostname": spec.space, "environment": env, "labels": opts["labels"],
             "networks": list(spec.networks), "privileged": False, "cap_drop": ["ALL"],
             "security_opt": ["no-new-privileges"], "init": True,
@@ -96,7 +98,9 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
                        "labels": experiment_labels(experiment_id, **{ROLE_KEY: role})}
                 for name, role in ((nets.management, "management"),
                                    (nets.experiment, "experiment"))}
-    return {"version": "2.4", "services": services, "networks": networks}
+    volumes = {spec.log_volume: {"name": spec.log_volume, "labels": experiment_labels(
+        experiment_id, **{SPACE_KEY: spec.space, ROLE_KEY: "logs"})} for spec in specs}
+    return {"version": "2.4", "services": services, "networks": networks, "volumes": volumes}
 
 
 def write_compose(doc: dict, folder: Path, experiment_id: str,

@@ -32,6 +32,7 @@ from channel.netns import LocalNetns, Netns
 from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
 from rune_master.placement import Node
 from rune_master.subnets import SubnetInUse, gateway_of, host_routes
+from runespace.logs import SPACE_LOG_DIR
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,6 +75,14 @@ class SpaceSpec:
     def container_name(self) -> str:
         return container_name(self.experiment, self.space)
 
+    @property
+    def log_volume(self) -> str:
+        """The volume its logs go to (:data:`runespace.logs.SPACE_LOG_DIR`). On the engine's
+        own storage, not the container's: with fuse-overlayfs (these machines) every flush of
+        the container's filesystem is a round trip through the FUSE daemon, which cost a robot
+        0.2 ms of CPU a step, a third of its step."""
+        return f"{self.container_name}-logs"
+
 
 def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
     """Keyword arguments for ``containers.create``: the security envelope of every space."""
@@ -96,6 +105,8 @@ def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
         "pids_limit": spec.limits.pids,
         "init": True,  # a space's children are reaped and SIGTERM reaches it
         "detach": True,
+        "mounts": [docker.types.Mount(target=SPACE_LOG_DIR, source=spec.log_volume,
+                                      type="volume")],
     }
 
 
@@ -217,7 +228,10 @@ class DockerRuntime:
         return str(config[0]["Gateway"])
 
     def run_space(self, spec: SpaceSpec) -> str:
-        """Create, connect and start a space's container; returns its name."""
+        """Create its log volume, create, connect and start a space's container; returns its
+        name."""
+        self.client.volumes.create(spec.log_volume, labels=experiment_labels(
+            spec.experiment, **{SPACE_KEY: spec.space, ROLE_KEY: "logs"}))
         container: Container = self.client.containers.create(**space_create_options(spec))
         for net in spec.networks[1:]:
             self.client.networks.get(net).connect(container)

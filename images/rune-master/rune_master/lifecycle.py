@@ -54,9 +54,8 @@ from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
 from rune_master.usage import SpacesUsage
 from rune_master.view.live import LiveView
+from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import SpaceAddress, SpaceConfig
-
-SPACE_LOG_DIR = "/var/log/rune"  # where every space writes its JSON-lines logs
 
 STATES = ("created", "starting", "running", "paused", "stopping", "stopped", "failed")
 
