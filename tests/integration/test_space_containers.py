@@ -85,9 +85,13 @@ def test_robot_container_is_unprivileged(docker_client, robot_image, experiment_
     assert host["CapDrop"] == ["ALL"] and not host["CapAdd"]
     assert "no-new-privileges" in host["SecurityOpt"]
     assert not any("docker.sock" in (m.get("Source") or "") for m in attrs["Mounts"])
-    # and nothing else either: no volume the engine would make (and have to remove) per space
-    assert attrs["Mounts"] == [] and not docker_client.images.get(robot_image).attrs[
-        "Config"].get("Volumes")
+    # and nothing else but its log volume, labelled as the experiment's (so teardown and
+    # `make down` find it): no anonymous volume of the image's
+    (mount,) = attrs["Mounts"]
+    assert (mount["Type"], mount["Destination"]) == ("volume", "/var/log/rune")
+    volume = docker_client.volumes.get(mount["Name"])
+    assert volume.attrs["Labels"]["rune.experiment"] == experiment_id
+    assert not docker_client.images.get(robot_image).attrs["Config"].get("Volumes")
     assert host["NanoCpus"] > 0 and host["Memory"] > 0 and host["PidsLimit"] > 0
     ips = runtime.addresses(a)
     code, out = runtime.exec(a, ["/opt/rune/bin/python", "-c", PROBE, ips[mgmt]])
