@@ -77,10 +77,12 @@ class SpaceSpec:
 
     @property
     def log_volume(self) -> str:
-        """The volume its logs go to (:data:`runespace.logs.SPACE_LOG_DIR`). On the engine's
-        own storage, not the container's: with fuse-overlayfs (these machines) every flush of
-        the container's filesystem is a round trip through the FUSE daemon, which cost a robot
-        0.2 ms of CPU a step, a third of its step."""
+        """The volume its logs go to (:data:`runespace.logs.SPACE_LOG_DIR`), on one engine. On
+        the engine's own storage, not the container's: with fuse-overlayfs (these machines)
+        every flush of the container's filesystem is a round trip through the FUSE daemon
+        (44 µs of the robot's CPU a step against 15 µs on a volume, and the daemon's own on
+        top). A swarm's services keep their logs in the container: a volume on another node
+        is one the master could not remove."""
         return f"{self.container_name}-logs"
 
 
