@@ -262,13 +262,16 @@ def test_sequence_gaps_count_as_lost_and_late_ones_are_forgiven(sockets):
 
 def test_sending_numbers_each_receiver_separately(sockets):
     tx, rx, _ = sockets
-    msg = app("rb01", 5, [[0.0, 0.0, 0.0]])
+    msg = app("rb01", 5, [[0.0, 0.0, 0.0], [1.5, 2.25, 3.0]]).model_copy(update={"seq": 7})
+    tx.next_seq["rb02"] = 9  # the splice must carry a number of more digits than the 0 it replaces
     for _ in range(3):
-        tx.send("rb02", "127.0.0.1", msg)
-    tx.send("rb03", "127.0.0.1", msg)
-    got = _wait_drain(rx, 4)
-    assert sorted(m.seq for m in got) == [0, 0, 1, 2]
-    assert tx.take_traffic().sent == {"rb02": 3, "rb03": 1}
+        tx.send({"rb02": "127.0.0.1"}, msg)
+    tx.send({"rb03": "127.0.0.1", "rb04": "127.0.0.1"}, msg)
+    got = _wait_drain(rx, 5)
+    assert sorted(m.seq for m in got) == [0, 0, 9, 10, 11]
+    # one encoding for all: every datagram is the message itself, but for its own seq
+    assert all(m.model_copy(update={"seq": 7}) == msg for m in got)
+    assert tx.take_traffic().sent == {"rb02": 3, "rb03": 1, "rb04": 1}
 
 
 def test_garbage_datagrams_are_logged_and_dropped(sockets):

@@ -1,9 +1,10 @@
 """JSON-lines logs of a space: one object per line in ``/var/log/rune/<space>.jsonl``.
 
 The master copies the whole directory out of every container when a run ends, so a space only
-has to append. Lines are buffered and flushed once per step (a hundred robots writing a line per
-step each must not cost a system call per field). Numpy scalars and arrays are written as plain
-numbers and lists, so callers may pass what they compute with.
+has to append. Lines are buffered and flushed by the space every step or every few steps (a
+hundred robots writing lines every step must not cost a system call per line), and on close.
+Numpy scalars and arrays are written as plain numbers and lists, so callers may pass what they
+compute with.
 """
 
 from __future__ import annotations

@@ -150,15 +150,19 @@ class ApplicationSocket:
         self.peers: dict[str, PeerCount] = {}
         self.traffic = StepTraffic()
 
-    def send(self, peer: str, ip: str, message: RobotApplicationMessage) -> None:
-        """``message`` with this peer's next sequence number."""
-        data = encode(message.model_copy(update={"seq": self.next_seq[peer]}))
-        self.next_seq[peer] += 1
-        try:
-            self.sock.sendto(data, (ip, self.port))
-            self.traffic.sent[peer] += 1
-        except OSError as e:
-            self.log("send_failed", peer=peer, ip=ip, why=str(e))
+    def send(self, to: dict[str, str], message: RobotApplicationMessage) -> None:
+        """``message`` to every peer of ``to`` (name → address), each with its next sequence
+        number. Encoded once: only ``seq`` differs between the datagrams, and it is spliced in
+        (ids and numbers hold no ``"``, so ``"seq":`` occurs once in the JSON)."""
+        head, _, tail = encode(message.model_copy(update={"seq": 0})).partition(b'"seq":0')
+        for peer, ip in to.items():
+            data = b'%s"seq":%d%s' % (head, self.next_seq[peer], tail)
+            self.next_seq[peer] += 1
+            try:
+                self.sock.sendto(data, (ip, self.port))
+                self.traffic.sent[peer] += 1
+            except OSError as e:
+                self.log("send_failed", peer=peer, ip=ip, why=str(e))
 
     def drain(self) -> list[RobotApplicationMessage]:
         """Every datagram waiting now, decoded; the malformed are logged and dropped."""

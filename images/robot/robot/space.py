@@ -32,6 +32,9 @@ from runespace.scenario import Scenario
 
 REFRESH_STEPS = 4
 FRAME_TIMEOUT_S = 10.0
+#: The step log is written out every few steps, not every step: a system call less per robot
+#: per step, and a killed robot loses at most the last few lines (a stop or a crash flushes all).
+LOG_FLUSH_STEPS = 4
 #: The parts of a robot's step CPU, in the order they happen (the module's docstring).
 CPU_PARTS = ("barrier", "frame", "hardware", "application", "update", "send", "report", "log")
 
@@ -132,8 +135,7 @@ class RobotSpace:
                                           trajectory=trajectory.to_list(), seq=0, step=k,
                                           leaves=self.agent.leaves_at_end,
                                           waiting=self.agent.retry_at is not None)
-        for peer, ip in to.items():
-            self.app.send(peer, ip, message)
+        self.app.send(to, message)
 
     def _heeds(self, peer: str) -> bool:
         """Does ``peer`` plan round this robot? Only lower priorities give way, so a refresh
@@ -167,4 +169,5 @@ class RobotSpace:
         if traffic.dropped:
             fields["dropped"] = traffic.dropped
         self.log.write("step", **fields)
-        self.log.flush()
+        if k % LOG_FLUSH_STEPS == 0:
+            self.log.flush()

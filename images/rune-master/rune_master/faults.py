@@ -199,6 +199,9 @@ class FaultInjector:
         if record.outcome != "applied":
             return
         record.outcome = "healing"  # once, whoever comes first (the timer or the end)
+        # the step the thaw was made at: the engine's answer may come steps later (the thawed
+        # robot arrives, and a late run catches up, before the daemon replies under load)
+        step = self.step
         problems = []
         for space in record.targets:
             try:
@@ -206,9 +209,9 @@ class FaultInjector:
             except Exception as e:
                 problems.append(f"{space}: {type(e).__name__}: {e}")
         if problems:
-            self._end(record, "failed", self.step, "thaw: " + "; ".join(problems))
+            self._end(record, "failed", step, "thaw: " + "; ".join(problems))
         else:
-            self._end(record, "healed", self.step, why)
+            self._end(record, "healed", step, why)
 
     def _heal_network(self, record: FaultRecord, step: int, why: str | None = None) -> None:
         self.deltaq.clear_fault(record.fault.id)
