@@ -125,10 +125,12 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
 def test_spaces_stop_one_at_a_time_the_map_manager_first_and_only_the_waiting_waited_for():
     from rune_master.nodework import stop_one_at_a_time
 
-    told, waited = [], []
+    told, waited, stopped = [], [], []
     asyncio.run(stop_one_at_a_time(
-        ["map_manager", "rb02", "rb01"], {"rb01", "rb02"},
+        ["map_manager", "rb02", "rb01", "rb03"], {"rb01", "rb02", "rb03"},
         tell=lambda s: told.append(s) or s != "rb01",  # rb01 is not at the barrier
-        wait_stopped=lambda s, timeout_s: waited.append(s) or True))
-    assert told == ["map_manager", "rb02", "rb01"]
-    assert waited == ["map_manager", "rb02"]
+        wait_stopped=lambda s, timeout_s: waited.append(s) or s != "rb03",  # rb03 hangs
+        stopped=stopped.append))
+    assert told == ["map_manager", "rb02", "rb01", "rb03"]
+    assert waited == ["map_manager", "rb02", "rb03"]
+    assert stopped == ["map_manager", "rb02", "rb01"], "only what has exited is said stopped"

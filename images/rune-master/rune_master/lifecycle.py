@@ -49,6 +49,7 @@ from rune_master.definitions import Experiment
 from rune_master.deltaq_table import DeltaQTable, wlan_model
 from rune_master.engine import StepEngine
 from rune_master.faults import JOURNAL, FaultInjector
+from rune_master.logcopy import LogCopy
 from rune_master.memory import MemoryWatch
 from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
@@ -149,6 +150,7 @@ class ExperimentRun:
         self._server: asyncio.AbstractServer | None = None
         self._stop_request: str | None = None  # a stop asked for during bring-up
         self._outcome: tuple[str, str] | None = None  # how it ended, once it has
+        self._log_copy: LogCopy | None = None  # the spaces' logs, copied as they stop
 
     # -- what a space asks ------------------------------------------------------------------
     def space_of_token(self, token: str) -> str | None:
@@ -344,12 +346,14 @@ class ExperimentRun:
             await self.cluster.stop_spaces(why)
             return
         started = self._started()
+        # each space's logs are copied out as soon as it has stopped, while the next stops
+        self._log_copy = LogCopy(self.logs_path, self._archive)
         await stop_one_at_a_time(
             [s for s in self.experiment.definition.names if s in started], self.robots,
             tell=lambda space: self.barrier.stop_space(space, why),
             wait_stopped=lambda space, timeout_s: self.runtime.wait_stopped(
                 container_name(self.id, space), timeout_s),
-            progress=self._progress)
+            stopped=self._log_copy.copy, progress=self._progress)
 
     async def _close_shaping(self) -> None:
         """The shaper's state, here or on every node; what it could not undo is said."""
@@ -543,16 +547,17 @@ class ExperimentRun:
         folder = self.logs_path
         folder.mkdir(parents=True, exist_ok=True)
         names = [n for n in self.experiment.definition.names if n in self._started()]
-        archive = archive_of or (lambda space: self.runtime.archive(
-            container_name(self.id, space), SPACE_LOG_DIR))
-        for i, space in enumerate(names):
-            data = archive(space)
-            if data:  # the archive holds "rune/…": keep what is inside it
-                with tarfile.open(fileobj=io.BytesIO(data)) as tar:
-                    tar.extractall(folder / space, members=_log_files(tar))
-            self._progress("logs", i + 1, len(names))
-        self.write_master_log()
+        copy, self._log_copy = self._log_copy, None
+        if archive_of is not None or copy is None:
+            copy = LogCopy(folder, archive_of or self._archive)
+        try:
+            copy.finish(names, self._progress)
+        finally:
+            self.write_master_log()
         return folder
+
+    def _archive(self, space: str) -> bytes | None:
+        return self.runtime.archive(container_name(self.id, space), SPACE_LOG_DIR)
 
     def _started(self) -> set[str]:
         """Spaces whose container bring-up made (all of them once bring-up is through)."""
@@ -571,23 +576,6 @@ class ExperimentRun:
         with tarfile.open(fileobj=buf, mode="w:gz") as tar:
             tar.add(self.logs_path, arcname=self.id)
         return buf.getvalue()
-
-
-def _log_files(tar: tarfile.TarFile) -> list[tarfile.TarInfo]:
-    """The plain files and folders under the archive's top folder, renamed to lie below it.
-
-    A space's archive is untrusted: nothing but regular files and directories, and no name
-    that climbs out (what ``filter="data"`` does, which the images' Python 3.11.2 lacks).
-    """
-    out = []
-    for m in tar.getmembers():
-        name = m.name.split("/", 1)[1] if "/" in m.name else ""
-        if not name or name.startswith("/") or ".." in name.split("/"):
-            continue
-        if m.isfile() or m.isdir():
-            m.name, m.mode = name, m.mode & 0o755
-            out.append(m)
-    return out
 
 
 def _iso(t: float | None) -> str | None:

@@ -26,6 +26,7 @@ Progress = Callable[[str, int, int], None]
 async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
                              tell: Callable[[str], bool],
                              wait_stopped: Callable[[str, float], bool],
+                             stopped: Callable[[str], None] = lambda space: None,
                              progress: Progress = lambda what, done, total: None) -> None:
     """Each space is told to stop (``tell``: True if it was waiting at the barrier, so on its
     way out), and has exited (``wait_stopped``) before the next is told; the Map Manager
@@ -34,11 +35,13 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
     containers left a network it would not remove, none of 40 one at a time). The Map Manager
     goes first because a robot at the barrier waits on its frame before it reads the release
     (robot.space.RobotSpace.await_frame): the Map Manager's exit closes that connection, and
-    the robot turns to the barrier, where its Stop comes."""
+    the robot turns to the barrier, where its Stop comes. ``stopped(space)`` is called for
+    each space that has exited, or was not waiting at the barrier (its logs may be copied)."""
     order = sorted(spaces, key=lambda s: s in robots)  # stable: the rest, then the robots
     for i, space in enumerate(order):
-        if tell(space):
-            await asyncio.to_thread(wait_stopped, space, SPACE_EXIT_TIMEOUT_S)
+        if not tell(space) or await asyncio.to_thread(wait_stopped, space,
+                                                      SPACE_EXIT_TIMEOUT_S):
+            stopped(space)
         progress("stopping spaces", i + 1, len(order))
 
 
