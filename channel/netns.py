@@ -2,16 +2,16 @@
 
 A space's container holds no capability; what the testbed does to its network is done from
 outside, in its namespace: bring-up asks which interface holds an address, the CONDUIT rules
-are loaded there with nft, and the shaper opens netlink sockets there, runs nft and iptables
-there, and has the NFQUEUE scheduler bind a queue there. All of it goes through a
-:class:`Netns`: the master does it on its own host, a node's agent does it on its node, and
-tests hand in a fake that records what was asked.
+are loaded there with nft, and the shaper opens netlink sockets there, runs nft there, sends
+its queue rule over nfnetlink there, and has the NFQUEUE scheduler bind a queue there. All of
+it goes through a :class:`Netns`: the master does it on its own host, a node's agent does it
+on its node, and tests hand in a fake that records what was asked.
 
 :class:`LocalNetns` is the real one: a namespace of this host by its path
 (``/proc/<pid>/ns/net``). Netlink sockets and interface look-ups enter the namespace on the
 calling thread only (``setns(2)``, no fork); so do nft commands, through libnftables
-(:mod:`channel.nftables`). The one other command (the nfqueue backend's iptables rule) forks
-``nsenter``, and only at attach and teardown, never per step.
+(:mod:`channel.nftables`), and the nfqueue backend's queue rule, which nft cannot write
+(:mod:`channel.shaper.nfnetlink`). Any other command forks ``nsenter`` (none does in a run).
 """
 
 from __future__ import annotations
@@ -48,6 +48,11 @@ class Netns(Protocol):
 
     def rtnl(self) -> RtnlSocket:
         """A NETLINK_ROUTE socket bound to it (it stays bound however long it is kept)."""
+        ...
+
+    def nfnetlink(self, batch: bytes, what: str) -> None:
+        """Send an nf_tables batch (:mod:`channel.shaper.nfnetlink`) inside it and wait for the
+        kernel's answer; NetnsError, naming ``what``, if it refused."""
         ...
 
     def ifindex(self, ifname: str) -> int:
@@ -132,6 +137,18 @@ class LocalNetns:
         from channel.shaper.netlink import RtnlSocket
 
         return RtnlSocket.open(self.path)
+
+    def nfnetlink(self, batch: bytes, what: str) -> None:
+        from channel.shaper import nfnetlink
+        from channel.shaper.netlink import entered_netns
+
+        if not self.in_place():
+            raise NetnsError(f"{what}: the namespace at {self.path} is gone")
+        try:
+            with entered_netns(self.path):
+                nfnetlink.send(batch, what)
+        except OSError as err:
+            raise NetnsError(f"{err} (in {self.path})") from err
 
     def ifindex(self, ifname: str) -> int:
         from channel.shaper.netlink import entered_netns

@@ -3,8 +3,9 @@
 Same ΔQ semantics per destination as the netem backend, split differently:
 
 * rate: the kernel, an HTB class per peer (exactly as under netem, minus the leaf);
-* delay, jitter, loss, cut: the user-space scheduler (``scheduler.py``), fed by one iptables
-  ``NFQUEUE`` rule per sender that queues what the nft table let through.
+* delay, jitter, loss, cut: the user-space scheduler (``scheduler.py``), fed by one
+  ``NFQUEUE`` rule per sender that queues what the nft table let through (a chain of the
+  shaper's table; the rule is xtables' target, written over nfnetlink: ``nfnetlink.py``).
 
 So a step's reprogram is mostly an in-memory table update in the scheduler (one unix-socket
 ``send`` for the whole step, which never blocks: the socket buffer holds many full
@@ -22,11 +23,12 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 
-from channel.shaper import rules
+from channel.netns import NetnsError
+from channel.shaper import nfnetlink, rules
 from channel.shaper.base import KernelShaper, ShaperError
 from channel.shaper.batch import CUT_ROW, many_entries, update_entries
 from channel.shaper.neighbours import NeighbourTable
@@ -188,22 +190,16 @@ class NfqueueShaper(KernelShaper):
         self._add_queue_rule(att)
 
     def _add_queue_rule(self, att: Attachment) -> None:
-        had_filter = att.netns.run(["nft", "list", "table", "ip", "filter"], None, False)
-        spec = rules.iptables_queue_rule(att.node_id, att.ifname, self._queue_num)
-        self._run(att, ["iptables", "-w", "-A", "OUTPUT", *spec])
-        att.undo_in_netns.append(
-            lambda: self._delete_queue_rule(att, spec, had_filter.returncode == 0))
-
-    def _delete_queue_rule(self, att: Attachment, spec: Sequence[str], had_filter: bool) -> None:
-        if self._undo_in_netns(att, ["iptables", "-w", "-D", "OUTPUT", *spec]) is None:
-            return  # the namespace goes, with the rule, when we let go of it
-        if had_filter:
-            return
-        dump = self._undo_in_netns(att, ["iptables-save", "-t", "filter"])
-        rules_left = dump is None or any(x.startswith("-A ") for x in dump.splitlines())
-        if not rules_left:
-            # iptables-nft made the table for our rule; leave the netns as we found it
-            self._undo_in_netns(att, ["nft", "delete", "table", "ip", "filter"])
+        """The queue chain (nft, in-process) and its one rule (nfnetlink): both in the
+        shaper's table, so they go when the table does (``KernelShaper._delete_nft``)."""
+        self._run(att, ["nft", "-f", "-"], rules.nft_queue_chain(att.node_id, att.ifname))
+        try:
+            att.netns.nfnetlink(
+                nfnetlink.queue_rule(rules.NFT_FAMILY, rules.NFT_TABLE, rules.NFT_QUEUE_CHAIN,
+                                     self._queue_num),
+                f"add NFQUEUE {self._queue_num} rule")
+        except NetnsError as err:
+            raise ShaperError(f"node {att.node_id}: {err}") from err
 
     def _release_slot(self, att: Attachment) -> None:
         slot = self._slots.pop(att.node_id, None)

@@ -13,9 +13,10 @@ The per-sender nft table ``inet rune_shaper`` does, on the experiment interface'
   lookup per packet. HTB classifies by skb priority before any filter, so no tc filter list
   is scanned either.
 
-The nfqueue backend adds one iptables rule (this kernel has ``xt_NFQUEUE`` but not nft's own
-``queue`` expression) that queues what the table let through to the user-space scheduler; the
-nft chain runs at priority −10, before iptables' filter chain at 0.
+The nfqueue backend adds a second chain, ``to_scheduler``, at priority +10 (after the egress
+chain at −10 and the CONDUIT table at 0), whose one rule queues what they let through to the
+user-space scheduler. This kernel has ``xt_NFQUEUE`` but not nft's own ``queue`` expression, so
+the rule is xtables' target, which nft cannot write: :mod:`channel.shaper.nfnetlink` sends it.
 
 Everything carries the comment ``rune-shaper node=<id>`` so teardown (and a human) can find it.
 """
@@ -37,6 +38,8 @@ from channel.shaper.spec import (
 NFT_TABLE = "rune_shaper"
 NFT_FAMILY = "inet"
 CHAIN_PRIORITY = -10
+NFT_QUEUE_CHAIN = "to_scheduler"
+QUEUE_CHAIN_PRIORITY = 10
 COMMENT_PREFIX = "rune-shaper"
 
 
@@ -86,18 +89,21 @@ def nft_delete() -> str:
     return f"delete table {NFT_FAMILY} {NFT_TABLE}\n"
 
 
-def iptables_queue_rule(node_id: str, ifname: str, queue_num: int) -> list[str]:
-    """The rule spec (after ``-A``/``-D OUTPUT``) that hands peer traffic to the scheduler.
+def nft_queue_chain(node_id: str, ifname: str) -> str:
+    """The nfqueue backend's chain (its queue rule comes over nfnetlink, appended after these).
 
-    No ``--queue-bypass``: if the scheduler is gone, shaped traffic stops instead of flowing
-    unshaped, which a run notices instead of silently measuring the wrong network.
+    No bypass: if the scheduler is gone, shaped traffic stops instead of flowing unshaped,
+    which a run notices instead of silently measuring the wrong network.
     """
     _check_name(ifname, "interface name")
-    return [
-        "-o", ifname,
-        "-m", "comment", "--comment", comment(node_id),
-        "-j", "NFQUEUE", "--queue-num", str(queue_num),
-    ]  # fmt: skip
+    tag = json.dumps(comment(node_id))
+    return "\n".join([
+        f"add chain {NFT_FAMILY} {NFT_TABLE} {NFT_QUEUE_CHAIN} {{",
+        f"  type filter hook output priority {QUEUE_CHAIN_PRIORITY}; policy accept;",
+        f"  comment {tag}",
+        "}",
+        f'add rule {NFT_FAMILY} {NFT_TABLE} {NFT_QUEUE_CHAIN} oifname != "{ifname}" accept',
+    ]) + "\n"
 
 
 def tc_htb_batch(

@@ -1,6 +1,6 @@
-"""``rune verify`` against the real kernel: a namespace that still carries the shaper's table
-and queue rule is found (and is not once they are gone); a raised ARP threshold is found, and
-put back to what it was."""
+"""``rune verify`` against the real kernel: a namespace that still carries the shaper's table,
+its queue rule in it, is found (and is not once it is gone); a raised ARP threshold is found,
+and put back to what it was."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import uuid
 import pytest
 from netnslab import NetnsLab
 
+from channel.shaper import nfnetlink, rules
 from channel.shaper.neighbours import SYSCTL, NeighbourTable, raised, read_sysctl, restore
-from channel.shaper.rules import iptables_queue_rule, nft_delete
 from rune_master.verify import namespace_traces, namespaces
 
 pytestmark = [pytest.mark.root, pytest.mark.usefixtures("root_user")]
@@ -22,19 +22,19 @@ def test_a_namespace_left_with_the_shapers_table_and_rule_is_found():
     with NetnsLab(f"vf{uuid.uuid4().hex[:5]}", 2) as lab:
         left, _clean = lab.nodes
         left.ns.run(["nft", "-f", "-"], input=TABLE)
-        rule = iptables_queue_rule("rb07", left.ifname, 7307)
-        left.ns.run(["iptables", "-A", "OUTPUT", *rule])
+        left.ns.run(["nft", "-f", "-"], input=rules.nft_queue_chain("rb07", left.ifname))
+        left.ns.nfnetlink(nfnetlink.queue_rule(rules.NFT_FAMILY, rules.NFT_TABLE,
+                                               rules.NFT_QUEUE_CHAIN, 7307), "queue rule")
         lab_paths = {n.netns_path for n in lab.nodes}
 
         def found_in_lab():
             return [t for t in namespace_traces(namespaces().values()) if t.detail in lab_paths]
 
         found = found_in_lab()
-        assert {(t.kind, t.detail) for t in found} == {("nft", left.netns_path),
-                                                       ("iptables", left.netns_path)}
-        assert any("7307" in t.name for t in found)
-        left.ns.run(["nft", "-f", "-"], input=nft_delete())
-        left.ns.run(["iptables", "-D", "OUTPUT", *rule])
+        assert {(t.kind, t.detail) for t in found} == {("nft", left.netns_path)}
+        listed = left.ns.run(["nft", "list", "table", "inet", "rune_shaper"]).stdout
+        assert "queue num 7307" in listed
+        left.ns.run(["nft", "-f", "-"], input=rules.nft_delete())
         assert found_in_lab() == []
 
 

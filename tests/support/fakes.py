@@ -70,6 +70,7 @@ class FakeNetns:
     interfaces: dict[str, str] = field(default_factory=dict)  # IPv4 → interface name
     calls: list[tuple[list[str], str | None]] = field(default_factory=list)
     rtnl_socket: FakeRtnl = field(default_factory=FakeRtnl)
+    nfnetlink_sent: list[tuple[bytes, str]] = field(default_factory=list)  # (batch, what)
     gone: bool = False
     #: what a command answers: (argv) → (returncode, stdout); default: 0, "" (1 for `nft list`)
     answer: Callable[[list[str]], tuple[int, str]] | None = None
@@ -86,6 +87,11 @@ class FakeNetns:
 
     def rtnl(self) -> FakeRtnl:
         return self.rtnl_socket
+
+    def nfnetlink(self, batch: bytes, what: str) -> None:
+        if self.gone:
+            raise NetnsError(f"{what}: the namespace at {self.path} is gone")
+        self.nfnetlink_sent.append((batch, what))
 
     def ifindex(self, ifname: str) -> int:
         return 9

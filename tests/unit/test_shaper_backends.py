@@ -145,7 +145,9 @@ def test_netem_cut_pair_gets_total_loss() -> None:
 
 def test_nfqueue_step_is_a_table_update_unless_the_rate_changes() -> None:
     shaper, rtnl, runner, sched = make(NfqueueShaper)
-    assert any("NFQUEUE" in call[1] for call in runner.calls)
+    (batch, what), = runner.netns.nfnetlink_sent  # the queue rule, no iptables fork
+    assert "NFQUEUE" in what and b"NFQUEUE" in batch
+    assert not any(call[1][0] == "iptables" for call in runner.calls)
     row = {p: dq() for p in PEERS}
     shaper.apply("r1", row)
     slot, rows = sched.updates[-1]
@@ -184,13 +186,11 @@ def test_teardown_undoes_everything_in_reverse() -> None:
     msg = tcmsg(rtnl.batches[-1][0].message)
     msg.decode()
     assert msg["header"]["type"] == RTM_DELQDISC
-    argvs = [c[1] for c in runner.calls]
-    added = argvs.index(next(a for a in argvs if a[:3] == ["iptables", "-w", "-A"]))
-    removed = argvs.index(next(a for a in argvs if a[:3] == ["iptables", "-w", "-D"]))
-    assert argvs[removed][3:] == argvs[added][3:]
-    # the fake says `ip filter` did not exist before; teardown removes what iptables-nft made
-    assert ["nft", "delete", "table", "ip", "filter"] in argvs[removed:]
-    assert runner.calls[-1][2] == "delete table inet rune_shaper\n"
+    inputs = [c[2] or "" for c in runner.calls]
+    # the queue chain (and the rule nfnetlink appended to it) is in the shaper's own table,
+    # so deleting the table, last, undoes it too
+    assert any("add chain inet rune_shaper to_scheduler" in i for i in inputs)
+    assert inputs[-1] == "delete table inet rune_shaper\n"
 
 
 def test_when_the_namespaces_go_with_their_containers_only_this_side_is_undone() -> None:

@@ -124,3 +124,39 @@ def test_tc_batch_baseline_lists_every_class() -> None:
     assert f"rate {quantise_rate(3e6)}bit" in text
     netem = rules.tc_netem_batch("eth1", layout, spec, "change")
     assert "delay 10000us 0us loss 0.0000%" in netem
+
+
+def test_the_queue_rule_is_one_nfqueue_target_appended_to_the_shapers_queue_chain():
+    """The nf_tables batch, decoded with pyroute2's own parser: begin, the rule, end."""
+    import struct
+
+    from pyroute2.netlink.nfnetlink.nftsocket import nft_rule_msg
+
+    from channel.shaper import nfnetlink
+
+    batch = nfnetlink.queue_rule(rules.NFT_FAMILY, rules.NFT_TABLE, rules.NFT_QUEUE_CHAIN, 7301)
+    messages, offset = [], 0
+    while offset < len(batch):
+        (length,) = struct.unpack_from("=I", batch, offset)
+        messages.append(batch[offset : offset + length])
+        offset += length
+    kinds = [struct.unpack_from("=H", m, 4)[0] for m in messages]
+    assert kinds == [nfnetlink.NFNL_MSG_BATCH_BEGIN, 0x0A06, nfnetlink.NFNL_MSG_BATCH_END]
+    rule = nft_rule_msg(messages[1])
+    rule.decode()
+    assert rule["header"]["flags"] & nfnetlink.NLM_F_APPEND
+    assert rule["nfgen_family"] == nfnetlink.NFPROTO["inet"]
+    assert (rule.get_attr("NFTA_RULE_TABLE"), rule.get_attr("NFTA_RULE_CHAIN")) == (
+        "rune_shaper", "to_scheduler")
+    (expression,) = rule.get_attr("NFTA_RULE_EXPRESSIONS")
+    target = expression.get_attr("NFTA_EXPR_DATA")
+    assert expression.get_attr("NFTA_EXPR_NAME") == "target"
+    assert (target.get_attr("NFTA_TARGET_NAME"), target.get_attr("NFTA_TARGET_REV")) == (
+        "NFQUEUE", 3)
+    info = bytes.fromhex(target.get_attr("NFTA_TARGET_INFO").replace(":", ""))
+    assert struct.unpack("=HHH", info[:6]) == (7301, 1, 0)  # queue 7301, one queue, no bypass
+    with pytest.raises(ValueError, match="0-65535"):
+        nfnetlink.queue_rule("inet", "t", "c", 70000)
+    assert 'oifname != "eth1" accept' in rules.nft_queue_chain("r1", "eth1")
+    with pytest.raises(ValueError, match="interface name"):
+        rules.nft_queue_chain("r1", 'eth1"; flush ruleset')

@@ -9,10 +9,6 @@ import os
 from rune_master.verify import Trace, namespace_traces, namespaces, process_traces, report
 
 NFT_TABLES = "table inet rune_conduits\ntable inet rune_shaper\ntable ip filter\n"
-IPTABLES = """-P OUTPUT ACCEPT
--A OUTPUT -o eth1 -m comment --comment "rune-shaper node=rb01" -j NFQUEUE --queue-num 7301
--A OUTPUT -o eth0 -j ACCEPT
-"""
 
 
 def fake_proc(tmp_path, processes: dict[int, str]):
@@ -34,12 +30,10 @@ def test_a_scheduler_left_running_is_found_and_nothing_else(tmp_path):
 
 
 def test_our_tables_and_queue_rule_are_found_in_each_namespace_and_no_others():
-    outputs = {("/ns/a", "nft"): NFT_TABLES, ("/ns/a", "iptables"): IPTABLES,
-               ("/ns/b", "nft"): "table ip filter\n", ("/ns/b", "iptables"): "-P OUTPUT ACCEPT\n"}
+    outputs = {("/ns/a", "nft"): NFT_TABLES, ("/ns/b", "nft"): "table ip filter\n"}
     found = namespace_traces(["/ns/a", "/ns/b"], lambda path, argv: outputs[(path, argv[0])])
     assert [(t.kind, t.name.split()[-1], t.detail) for t in found] == [
-        ("nft", "rune_conduits", "/ns/a"), ("nft", "rune_shaper", "/ns/a"),
-        ("iptables", "7301", "/ns/a")]
+        ("nft", "rune_conduits", "/ns/a"), ("nft", "rune_shaper", "/ns/a")]
 
 
 def test_a_namespace_is_listed_once_however_many_processes_share_it(tmp_path):

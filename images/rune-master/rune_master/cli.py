@@ -255,8 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_down)
 
     p = sub.add_parser("verify", help="list what the testbed left on this machine: labelled "
-                                      "resources, scheduler processes, nft tables and NFQUEUE "
-                                      "rules in live namespaces, raised sysctls (exit 1 if any)")
+                                      "resources, scheduler processes, nft tables in live "
+                                      "namespaces, raised sysctls (exit 1 if any)")
     p.set_defaults(func=_verify)
 
     p = sub.add_parser("validate", help="check RUNE definition and scenario files")

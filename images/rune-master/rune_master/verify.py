@@ -6,8 +6,8 @@ are gone, so a crash of the master (or a bug in teardown) is seen rather than as
 * on the engine: labelled containers, networks, volumes and (on a swarm manager) services;
 * processes: the nfqueue shaper's user-space scheduler (``channel.shaper.scheduler``);
 * in every network namespace still alive on the host: the shaper's and the CONDUITs' nft tables
-  and the shaper's NFQUEUE rule (the spaces' namespaces go with their containers; one that
-  outlives them, or the host's own, must not carry ours);
+  (the shaper's holds its NFQUEUE rule too; the spaces' namespaces go with their containers; one
+  that outlives them, or the host's own, must not carry ours);
 * host sysctls the shaper raised (the ARP-table thresholds, ``channel.shaper.neighbours``),
   which ``rune down`` puts back when it removes everything.
 
@@ -27,7 +27,6 @@ from pathlib import Path
 import docker
 
 from channel.shaper import neighbours
-from channel.shaper.rules import COMMENT_PREFIX
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
 from rune_master.conduits import NFT_TABLE as CONDUIT_TABLE
 from rune_master.labels import selector
@@ -43,7 +42,7 @@ RunIn = Callable[[str | None, Sequence[str]], str]
 class Trace:
     """One thing the testbed left behind."""
 
-    kind: str  # container, network, volume, service, process, nft, iptables, sysctl
+    kind: str  # container, network, volume, service, process, nft, sysctl
     name: str
     detail: str = ""
 
@@ -103,16 +102,13 @@ def run_in(path: str | None, argv: Sequence[str]) -> str:
 
 
 def namespace_traces(paths: Iterable[str | None], run: RunIn = run_in) -> list[Trace]:
-    """Our nft tables and NFQUEUE rules in the namespaces at ``paths``."""
+    """Our nft tables (the shaper's with its NFQUEUE rule) in the namespaces at ``paths``."""
     found = []
     for path in paths:
         where = path or "this namespace"
         for line in run(path, ["nft", "list", "tables"]).splitlines():
             if line.split()[-1:] and line.split()[-1] in OUR_TABLES:
                 found.append(Trace("nft", line.strip(), where))
-        for line in run(path, ["iptables", "-S", "OUTPUT"]).splitlines():
-            if COMMENT_PREFIX in line and "NFQUEUE" in line:
-                found.append(Trace("iptables", line.strip(), where))
     return found
 
 

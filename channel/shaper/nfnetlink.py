@@ -1,0 +1,110 @@
+"""The nfqueue backend's queue rule as one nf_tables message, sent over nfnetlink in-process.
+
+This kernel has ``xt_NFQUEUE`` but not nft's own ``queue`` expression, and the nft tool can
+list an xtables target but not write one; iptables-nft writes it as an nf_tables rule whose one
+expression is ``target NFQUEUE rev 3`` (``nft_compat``). This module writes the same
+expression, into a chain of the shaper's own table, in one batch (begin, new rule, end) on a
+``NETLINK_NETFILTER`` socket opened in the sender's namespace: no fork of iptables per robot,
+and the rule goes with the table when the shaper deletes it. The layouts are those of
+``linux/netfilter/nf_tables.h``, ``nfnetlink.h`` and ``xt_NFQUEUE.h``.
+"""
+
+from __future__ import annotations
+
+import errno
+import socket
+import struct
+
+from channel.shaper.netlink import (
+    _NLMSGHDR,
+    NETLINK_EXT_ACK,
+    NLM_F_ACK,
+    NLM_F_ACK_TLVS,
+    NLM_F_CREATE,
+    NLM_F_REQUEST,
+    NLMSG_ERROR,
+    SOL_NETLINK,
+    NetlinkError,
+    _ext_ack_text,
+    nla,
+)
+
+NETLINK_NETFILTER = 12
+NFNL_SUBSYS_NFTABLES = 10
+NFNL_MSG_BATCH_BEGIN = 0x10
+NFNL_MSG_BATCH_END = 0x11
+NFT_MSG_NEWRULE = 6
+NLM_F_APPEND = 0x800
+NLA_F_NESTED = 0x8000
+NFPROTO = {"inet": 1, "ip": 2}
+NFTA_RULE_TABLE, NFTA_RULE_CHAIN, NFTA_RULE_EXPRESSIONS = 1, 2, 4
+NFTA_LIST_ELEM = 1
+NFTA_EXPR_NAME, NFTA_EXPR_DATA = 1, 2
+NFTA_TARGET_NAME, NFTA_TARGET_REV, NFTA_TARGET_INFO = 1, 2, 3
+#: ``struct xt_NFQ_info_v3`` (queuenum, queues_total, flags), padded to XT_ALIGN (8 bytes)
+_NFQ_INFO_V3 = struct.Struct("=HHHxx")
+_NFGENMSG = struct.Struct("=BBH")  # family, version, res_id (big-endian)
+RULE_SEQ = 2  # begin, rule, end: the rule is the one message acked
+
+
+def _message(kind: int, flags: int, seq: int, family: int, res_id: int, attrs: bytes) -> bytes:
+    body = _NFGENMSG.pack(family, 0, socket.htons(res_id)) + attrs
+    return _NLMSGHDR.pack(_NLMSGHDR.size + len(body), kind, flags, seq, 0) + body
+
+
+def _string(value: str) -> bytes:
+    return value.encode() + b"\0"
+
+
+def queue_rule(family: str, table: str, chain: str, queue_num: int) -> bytes:
+    """The batch that appends ``queue num <queue_num>`` (xtables' NFQUEUE target, revision 3,
+    one queue, no bypass) to ``chain`` of ``family table``."""
+    if not 0 <= queue_num <= 0xFFFF:
+        raise ValueError(f"NFQUEUE queue number must be 0-65535, not {queue_num}")
+    target = (nla(NFTA_TARGET_NAME, _string("NFQUEUE"))
+              + nla(NFTA_TARGET_REV, struct.pack("!I", 3))
+              + nla(NFTA_TARGET_INFO, _NFQ_INFO_V3.pack(queue_num, 1, 0)))
+    expression = nla(NFTA_EXPR_NAME, _string("target")) + nla(NFTA_EXPR_DATA | NLA_F_NESTED,
+                                                              target)
+    rule = (nla(NFTA_RULE_TABLE, _string(table)) + nla(NFTA_RULE_CHAIN, _string(chain))
+            + nla(NFTA_RULE_EXPRESSIONS | NLA_F_NESTED,
+                  nla(NFTA_LIST_ELEM | NLA_F_NESTED, expression)))
+    return b"".join((
+        _message(NFNL_MSG_BATCH_BEGIN, NLM_F_REQUEST, 1, 0, NFNL_SUBSYS_NFTABLES, b""),
+        _message((NFNL_SUBSYS_NFTABLES << 8) | NFT_MSG_NEWRULE,
+                 NLM_F_REQUEST | NLM_F_CREATE | NLM_F_APPEND | NLM_F_ACK, RULE_SEQ,
+                 NFPROTO[family], 0, rule),
+        _message(NFNL_MSG_BATCH_END, NLM_F_REQUEST, 3, 0, NFNL_SUBSYS_NFTABLES, b""),
+    ))
+
+
+def send(batch: bytes, what: str, timeout_s: float = 5.0) -> None:
+    """Send ``batch`` (one acked message, :data:`RULE_SEQ`) on a new NETLINK_NETFILTER socket
+    in the calling thread's namespace; NetlinkError if the kernel refused it."""
+    sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, NETLINK_NETFILTER)
+    try:
+        sock.setsockopt(SOL_NETLINK, NETLINK_EXT_ACK, 1)
+        sock.settimeout(timeout_s)
+        sock.bind((0, 0))
+        sock.sendall(batch)
+        while True:
+            data = sock.recv(1 << 16)
+            offset = 0
+            while offset + _NLMSGHDR.size <= len(data):
+                length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+                if length < _NLMSGHDR.size:
+                    raise NetlinkError(errno.EPROTO, what, "malformed netlink reply")
+                if kind == NLMSG_ERROR:
+                    (code,) = struct.unpack_from("=i", data, offset + 16)
+                    if code:
+                        detail = ""
+                        if flags & NLM_F_ACK_TLVS:
+                            detail = _ext_ack_text(data[offset : offset + length], 36)
+                        raise NetlinkError(-code, what, detail)
+                    if seq == RULE_SEQ:
+                        return
+                offset += (length + 3) & ~3
+    except TimeoutError as err:
+        raise NetlinkError(errno.ETIMEDOUT, what, "no answer from nf_tables") from err
+    finally:
+        sock.close()
