@@ -120,7 +120,7 @@ qomet-check: $(STAMP)
 	@echo "qomet-check: both reference outputs reproduced"
 
 bench-barrier: $(STAMP)
-	$(PY) tests/bench/bench_barrier.py
+	$(PY) tests/bench/bench_barrier.py --against-floor
 
 # Scenario 5 on the host's engine, then across a local three-node swarm (tests/multihost), in
 # real time: the swarm's overhead (last line `multihost: nodes=3 robots=100 ...`).

@@ -12,7 +12,11 @@ Last line: ``barrier: spaces=111 steps=<n> p50_ms=<x> p99_ms=<y>`` (target p99 â
 runs the same round in C on both sides (``barrier_floor.c``, built with ``cc``): what the kernel
 and the scheduler alone cost for this many processes on this machine; ``--native --python``
 keeps the C master and makes each space the least a Python process can be
-(``barrier_floor_space.py``).
+(``barrier_floor_space.py``). ``--against-floor`` runs the project's barrier and that floor in
+turn, twice each, in the same invocation (the same load, the same caches), and ends with
+``barrier-vs-floor: p99_ms=<x> floor_p99_ms=<y> ratio=<x/y>`` (the bar: ratio â‰¤ 1.5) and each
+space's CPU per round, the least a Python space's step can cost here
+(``floor_space_cpu_us=<us>``).
 """
 
 from __future__ import annotations
@@ -146,8 +150,9 @@ async def bench(spaces: int, steps: int, floor: bool) -> list[float]:
     return rounds
 
 
-def native(spaces: int, steps: int, python_spaces: bool) -> int:
-    """Build and run ``barrier_floor.c``; its numbers in the benchmark's last-line format."""
+def native(spaces: int, steps: int, python_spaces: bool) -> dict[str, float]:
+    """Build and run ``barrier_floor.c``; its numbers, also printed in the benchmark's
+    last-line format."""
     here = Path(__file__).resolve().parent
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
@@ -166,7 +171,33 @@ def native(spaces: int, steps: int, python_spaces: bool) -> int:
     name = "barrier-native-python" if python_spaces else "barrier-native"
     print(f"{name}: spaces={spaces} steps={steps} p50_ms={got['p50_ms']} "
           f"p99_ms={got['p99_ms']}")
-    return 0
+    return {k: float(v) for k, v in got.items()}
+
+
+def project_barrier(spaces: int, steps: int, floor: bool = False) -> np.ndarray:
+    """The project's barrier: ``steps`` rounds (ms), after the first, and their line printed."""
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:  # as the master runs
+        rounds = np.array(runner.run(bench(spaces, steps, floor))) * 1e3
+    print(f"# {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; rounds after the first:"
+          f" mean {rounds.mean():.2f} ms, max {rounds.max():.2f} ms")
+    print(f"barrier{'-floor' if floor else ''}: spaces={spaces} steps={len(rounds)} "
+          f"p50_ms={np.percentile(rounds, 50):.2f} p99_ms={np.percentile(rounds, 99):.2f}")
+    return rounds
+
+
+def against_floor(spaces: int, steps: int, turns: int = 2) -> None:
+    """The project's barrier and the Python floor in turn; the worse p99 of each is compared
+    (a turn that met a burst of the host's own work counts against both alike)."""
+    ours, floors, cpu_us = [], [], []
+    for _ in range(turns):
+        ours.append(float(np.percentile(project_barrier(spaces, steps), 99)))
+        got = native(spaces, steps, python_spaces=True)
+        floors.append(got["p99_ms"])
+        cpu_us.append(got["spaces_cpu_ms"] / spaces * 1e3)
+    p99, floor = max(ours), max(floors)
+    print(f"barrier-vs-floor: spaces={spaces} steps={steps} turns={turns} p99_ms={p99:.2f} "
+          f"floor_p99_ms={floor:.2f} ratio={p99 / floor:.2f} "
+          f"floor_space_cpu_us={min(cpu_us):.0f}")
 
 
 def main() -> int:
@@ -177,15 +208,14 @@ def main() -> int:
     ap.add_argument("--native", action="store_true", help=native.__doc__)
     ap.add_argument("--python", action="store_true",
                     help="with --native: the spaces are minimal Python processes")
+    ap.add_argument("--against-floor", action="store_true", help=against_floor.__doc__)
     args = ap.parse_args()
-    if args.native:
-        return native(args.spaces, args.steps, args.python)
-    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:  # as the master runs
-        rounds = np.array(runner.run(bench(args.spaces, args.steps, args.floor))) * 1e3
-    print(f"# {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; rounds after the first:"
-          f" mean {rounds.mean():.2f} ms, max {rounds.max():.2f} ms")
-    print(f"barrier{'-floor' if args.floor else ''}: spaces={args.spaces} steps={len(rounds)} "
-          f"p50_ms={np.percentile(rounds, 50):.2f} p99_ms={np.percentile(rounds, 99):.2f}")
+    if args.against_floor:
+        against_floor(args.spaces, args.steps)
+    elif args.native:
+        native(args.spaces, args.steps, args.python)
+    else:
+        project_barrier(args.spaces, args.steps, args.floor)
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from ipaddress import IPv4Network
+from pathlib import Path
 
 import pytest
 
@@ -49,7 +50,8 @@ print(json.dumps(out))
 """
 
 
-def _start_pair(runtime: DockerRuntime, exp: str, image: str) -> tuple[str, str, str, str]:
+def _start_pair(runtime: DockerRuntime, exp: str, image: str,
+                share_runtime: bool = False) -> tuple[str, str, str, str]:
     blocks = pick_subnets(exp, 2, runtime.used_subnets())
     mgmt = runtime.create_network(exp, f"rune-{exp}-management", "management", blocks[0])
     expn = runtime.create_network(exp, f"rune-{exp}-experiment", "experiment", blocks[1])
@@ -57,7 +59,7 @@ def _start_pair(runtime: DockerRuntime, exp: str, image: str) -> tuple[str, str,
     for space in ("rb01", "rb02"):
         spec = SpaceSpec(experiment=exp, space=space, kind="robot", image=image,
                          networks=[mgmt, expn], entrypoint=["/opt/rune/bin/python", "-c"],
-                         command=[ECHO_SERVER])
+                         command=[ECHO_SERVER], share_runtime=share_runtime)
         names.append(runtime.run_space(spec))
     return names[0], names[1], mgmt, expn
 
@@ -113,3 +115,32 @@ def test_space_networks_are_labelled_and_internal(docker_client, robot_image, ex
         # its own block of the pool, never one of the engine's default pools
         subnet = IPv4Network(net.attrs["IPAM"]["Config"][0]["Subnet"])
         assert subnet.subnet_of(DEFAULT_POOL) and subnet.prefixlen == BLOCK_PREFIX
+
+
+def _mapped(pid: int, path: str) -> set[str]:
+    """The device:inode of the file ``path`` as process ``pid`` maps it."""
+    lines = Path(f"/proc/{pid}/maps").read_text().splitlines()
+    return {line.split()[3] + ":" + line.split()[4] for line in lines if line.endswith(path)}
+
+
+@pytest.mark.root
+def test_the_robots_of_one_image_map_one_copy_of_its_runtime_read_only(
+        docker_client, robot_image, experiment_id):
+    runtime = DockerRuntime(docker_client)
+    a, b, _, _ = _start_pair(runtime, experiment_id, robot_image, share_runtime=True)
+    files = {}
+    for name in (a, b):
+        init = docker_client.containers.get(name).attrs["State"]["Pid"]
+        (python,) = Path(f"/proc/{init}/task/{init}/children").read_text().split()
+        files[name] = _mapped(int(python), "/usr/bin/python3.11")
+        code, out = runtime.exec(name, ["/opt/rune/bin/python", "-c",
+                                        "open('/usr/lib/x', 'w')"])
+        assert code != 0 and "Read-only file system" in out, out
+    # one file of the engine's host, the same pages for both (not a FUSE copy each)
+    assert files[a] and files[a] == files[b], files
+    volumes = {m["Destination"]: m["Name"]
+               for m in docker_client.containers.get(a).attrs["Mounts"]}
+    assert set(volumes) == {"/var/log/rune", "/usr/bin", "/usr/lib", "/opt/rune"}
+    for path in ("/usr/bin", "/usr/lib", "/opt/rune"):
+        labels = docker_client.volumes.get(volumes[path]).attrs["Labels"]
+        assert labels["rune.experiment"] == experiment_id and labels["rune.role"] == "runtime"

@@ -121,3 +121,28 @@ def test_the_spaces_asked_for_are_profiled_and_an_unknown_one_is_refused() -> No
     assert {s.space for s in specs if PROFILE_ENV in s.environment} == {"rb02"}
     with pytest.raises(DefinitionError, match="profile: no SPACE named rb09"):
         read_experiment(body.model_copy(update={"profile": ["rb01", "rb09"]}))
+
+
+def test_the_spaces_of_one_image_share_its_runtime_read_only_and_a_lone_space_does_not() -> None:
+    from rune_master.bringup import compose_document
+    from rune_master.containers import SHARED_RUNTIME_PATHS, space_create_options
+
+    exp = read_experiment(ExperimentCreate(
+        scenario_text=SCENARIO, definition_text=rune_definition({"rb[01-02]": "local"})))
+    names = [s.name for s in exp.definition.spaces]
+    specs = {s.space: s for s in plan_spaces(exp, "e1", "t", network_names("e1"), "http://m:1",
+                                             {n: "tok" for n in names})}
+    assert not specs["map_manager"].share_runtime, "the one Map Manager shares with nobody"
+    rb01, rb02 = specs["rb01"], specs["rb02"]
+    assert rb01.share_runtime and rb01.shared_runtime == rb02.shared_runtime
+    assert set(rb01.shared_runtime) == set(SHARED_RUNTIME_PATHS)
+    assert all(v.startswith("rune-e1-runtime-robot-t-") for v in rb01.shared_runtime.values())
+    mounts = {m["Target"]: m for m in space_create_options(rb01)["mounts"]}
+    for path, volume in rb01.shared_runtime.items():
+        m = mounts[path]
+        assert (m["Source"], m["Type"], m["ReadOnly"]) == (volume, "volume", True)
+        assert m["VolumeOptions"]["NoCopy"], "filled once, never copied into again"
+    assert mounts["/var/log/rune"]["ReadOnly"] is False  # the logs stay the space's own
+    doc = compose_document(list(specs.values()), network_names("e1"), "e1")
+    assert set(rb01.shared_runtime.values()) <= set(doc["volumes"])
+    assert f"{rb01.shared_runtime['/usr/lib']}:/usr/lib:ro" in doc["services"]["rb02"]["volumes"]

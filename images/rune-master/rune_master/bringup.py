@@ -9,6 +9,7 @@ that describes the same containers, so a user can read and reuse what was starte
 from __future__ import annotations
 
 import threading
+from collections import Counter
 from collections.abc import Callable, Collection, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -63,20 +64,27 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
     the spaces named in ``profile`` run their step loop under cProfile (``RUNE_PROFILE``)."""
     url_of = master_url if callable(master_url) else (lambda space: master_url)
     by_kind = {**DEFAULT_LIMITS, **(limits or {})}
+    images = Counter(_image_of(space.image, tag) for space in exp.definition.spaces)
     specs = []
     for space in exp.definition.spaces:
         networks = [nets.management]
         if space.kind == "robot":
             networks.append(nets.experiment)
-        image = space.image if ":" in space.image else f"{space.image}:{tag}"
+        image = _image_of(space.image, tag)
         env = {"RUNE_MASTER_URL": url_of(space.name), "RUNE_SPACE": space.name,
                "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
         if space.name in profile:
             env[PROFILE_ENV] = "1"
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
-                               limits=by_kind.get(space.kind, Limits())))
+                               limits=by_kind.get(space.kind, Limits()),
+                               # one space has nothing to share its runtime with
+                               share_runtime=images[image] > 1))
     return specs
+
+
+def _image_of(image: str, tag: str) -> str:
+    return image if ":" in image else f"{image}:{tag}"
 
 
 def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str) -> dict:
@@ -87,7 +95,8 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
         env = {k: v for k, v in spec.environment.items() if k != "RUNE_SPACE_TOKEN"}
         services[spec.space] = {
             "image": spec.image, "container_name": spec.container_name,
-            "volumes": [f"{spec.log_volume}:{SPACE_LOG_DIR}"],
+            "volumes": [f"{spec.log_volume}:{SPACE_LOG_DIR}",
+                        *(f"{v}:{path}:ro" for path, v in spec.shared_runtime.items())],
             "hostname": spec.space, "environment": env, "labels": opts["labels"],
             "networks": list(spec.networks), "privileged": False, "cap_drop": ["ALL"],
             "security_opt": ["no-new-privileges"], "init": True,
@@ -100,6 +109,9 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
                                    (nets.experiment, "experiment"))}
     volumes = {spec.log_volume: {"name": spec.log_volume, "labels": experiment_labels(
         experiment_id, **{SPACE_KEY: spec.space, ROLE_KEY: "logs"})} for spec in specs}
+    # compose fills each of these from the image of the first container that mounts it
+    volumes |= {v: {"name": v, "labels": experiment_labels(experiment_id, **{ROLE_KEY: "runtime"})}
+                for spec in specs for v in spec.shared_runtime.values()}
     return {"version": "2.4", "services": services, "networks": networks, "volumes": volumes}
 
 

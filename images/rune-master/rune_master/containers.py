@@ -10,11 +10,21 @@ What a space container may do is decided here, once, by :func:`space_create_opti
 ``--privileged``, every capability dropped, ``no-new-privileges``, no Docker socket, bounded CPU,
 memory and pids. Shaping a robot's WLAN happens from outside its namespace (see
 :mod:`channel.shaper`), so a robot needs no capability at all.
+
+The spaces of one image share its runtime (:data:`SHARED_RUNTIME_PATHS`: the interpreter, the
+system libraries, the /opt/rune wheels) read-only from volumes that the image's content is
+copied into once per experiment. Under fuse-overlayfs (these machines) every container reads
+the same file through a FUSE mount of its own, so each held a private copy of every page of
+libpython, numpy and pydantic in memory, and in the CPU caches: measured, 25 MB per robot, and
+a step's code fetched cold from memory in each of 100 robots in turn. Volumes are plain
+directories of the engine's host, so one page-cache copy serves every space.
 """
 
 from __future__ import annotations
 
 import contextlib
+import re
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -70,10 +80,22 @@ class SpaceSpec:
     command: Sequence[str] | None = None
     entrypoint: Sequence[str] | None = None
     limits: Limits = Limits()
+    #: mount the image's runtime from the experiment's shared volumes (``shared_runtime``)
+    share_runtime: bool = False
 
     @property
     def container_name(self) -> str:
         return container_name(self.experiment, self.space)
+
+    @property
+    def shared_runtime(self) -> dict[str, str]:
+        """Path in the container → the experiment's volume holding the image's copy of it
+        (none unless ``share_runtime``)."""
+        if not self.share_runtime:
+            return {}
+        image = re.sub(r"[^A-Za-z0-9_.-]", "-", self.image)
+        return {path: f"rune-{self.experiment}-runtime-{image}{path.replace('/', '-')}"
+                for path in SHARED_RUNTIME_PATHS}
 
     @property
     def log_volume(self) -> str:
@@ -84,6 +106,19 @@ class SpaceSpec:
         top). A swarm's services keep their logs in the container: a volume on another node
         is one the master could not remove."""
         return f"{self.container_name}-logs"
+
+
+#: What the spaces of one image share, read-only (the module's docstring says why). Not /usr
+#: itself: the engine mounts its init at /usr/sbin (/sbin on a merged /usr) and needs that
+#: mount point writable.
+SHARED_RUNTIME_PATHS = ("/usr/bin", "/usr/lib", "/opt/rune")
+
+
+def runtime_mounts(spec: SpaceSpec) -> list[docker.types.Mount]:
+    """The read-only mounts of the image's shared runtime (already copied: no copy again)."""
+    return [docker.types.Mount(target=path, source=volume, type="volume", read_only=True,
+                               no_copy=True)
+            for path, volume in spec.shared_runtime.items()]
 
 
 def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
@@ -108,7 +143,7 @@ def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
         "init": True,  # a space's children are reaped and SIGTERM reaches it
         "detach": True,
         "mounts": [docker.types.Mount(target=SPACE_LOG_DIR, source=spec.log_volume,
-                                      type="volume")],
+                                      type="volume"), *runtime_mounts(spec)],
     }
 
 
@@ -193,6 +228,8 @@ class DockerRuntime:
 
     def __init__(self, client: docker.DockerClient) -> None:
         self.client = client
+        self._runtime_lock = threading.Lock()
+        self._runtimes: set[tuple[str, str]] = set()  # (experiment, image) shared already
 
     def nodes(self) -> tuple[list[Node], str, bool]:
         """The engine's nodes, the master's own, and whether the engine is a swarm manager."""
@@ -234,11 +271,33 @@ class DockerRuntime:
         name."""
         self.client.volumes.create(spec.log_volume, labels=experiment_labels(
             spec.experiment, **{SPACE_KEY: spec.space, ROLE_KEY: "logs"}))
+        if spec.share_runtime:
+            self._share_runtime(spec)
         container: Container = self.client.containers.create(**space_create_options(spec))
         for net in spec.networks[1:]:
             self.client.networks.get(net).connect(container)
         container.start()
         return spec.container_name
+
+    def _share_runtime(self, spec: SpaceSpec) -> None:
+        """The image's runtime volumes of this experiment, made once (whichever of the spaces
+        started at once comes first; the others wait): the engine copies an image's content
+        into an empty volume when a container that mounts it is created, so a container that
+        is created and removed at once, never started, fills them."""
+        with self._runtime_lock:
+            if (spec.experiment, spec.image) in self._runtimes:
+                return
+            labels = experiment_labels(spec.experiment, **{ROLE_KEY: "runtime"})
+            mounts = []
+            for path, volume in spec.shared_runtime.items():
+                self.client.volumes.create(volume, labels=labels)
+                mounts.append(docker.types.Mount(target=path, source=volume, type="volume",
+                                                 read_only=True))
+            filler: Container = self.client.containers.create(
+                spec.image, name=f"{spec.container_name}-runtime", labels=labels,
+                mounts=mounts, network_disabled=True, entrypoint=["true"], command=[])
+            filler.remove(force=True)
+            self._runtimes.add((spec.experiment, spec.image))
 
     def addresses(self, container: str) -> dict[str, str]:
         """The container's IPv4 address on each network it is attached to."""
