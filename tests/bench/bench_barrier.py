@@ -14,9 +14,9 @@ and the scheduler alone cost for this many processes on this machine; ``--native
 keeps the C master and makes each space the least a Python process can be
 (``barrier_floor_space.py``). ``--against-floor`` runs the project's barrier and that floor in
 turn, twice each, in the same invocation (the same load, the same caches), and ends with
-``barrier-vs-floor: p99_ms=<x> floor_p99_ms=<y> ratio=<x/y>`` (the bar: ratio ≤ 1.5) and each
-space's CPU per round, the least a Python space's step can cost here
-(``floor_space_cpu_us=<us>``).
+``barrier-vs-floor: p99_ms=<x> floor_p99_ms=<y> ratio=<x/y>`` (the bar: ratio ≤ 1.5) and a
+floor space's CPU per round, its start-up left out: the least a Python space's barrier round
+(one wake-up, one receive, one send) costs here (``floor_space_cpu_us=<us>``).
 """
 
 from __future__ import annotations
@@ -185,19 +185,21 @@ def project_barrier(spaces: int, steps: int, floor: bool = False) -> np.ndarray:
     return rounds
 
 
-def against_floor(spaces: int, steps: int, turns: int = 2) -> None:
-    """The project's barrier and the Python floor in turn; the worse p99 of each is compared
-    (a turn that met a burst of the host's own work counts against both alike)."""
-    ours, floors, cpu_us = [], [], []
-    for _ in range(turns):
+def against_floor(spaces: int, steps: int) -> None:
+    """The project's barrier and the Python floor in turn, twice; the worse p99 of each is
+    compared (a turn that met a burst of the host's own work counts against both alike). The
+    floor's second turn is twice as long: the spaces' CPU per round without their start-up is
+    then 2·r(2N) − r(N), where r(N) is the total over N rounds divided by N."""
+    ours, floors, per_round = [], [], []
+    for n in (steps, 2 * steps):
         ours.append(float(np.percentile(project_barrier(spaces, steps), 99)))
-        got = native(spaces, steps, python_spaces=True)
+        got = native(spaces, n, python_spaces=True)
         floors.append(got["p99_ms"])
-        cpu_us.append(got["spaces_cpu_ms"] / spaces * 1e3)
+        per_round.append(got["spaces_cpu_ms"])
     p99, floor = max(ours), max(floors)
-    print(f"barrier-vs-floor: spaces={spaces} steps={steps} turns={turns} p99_ms={p99:.2f} "
-          f"floor_p99_ms={floor:.2f} ratio={p99 / floor:.2f} "
-          f"floor_space_cpu_us={min(cpu_us):.0f}")
+    space_us = (2 * per_round[1] - per_round[0]) / spaces * 1e3
+    print(f"barrier-vs-floor: spaces={spaces} steps={steps} p99_ms={p99:.2f} "
+          f"floor_p99_ms={floor:.2f} ratio={p99 / floor:.2f} floor_space_cpu_us={space_us:.0f}")
 
 
 def main() -> int:
