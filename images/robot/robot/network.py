@@ -154,7 +154,7 @@ class ApplicationSocket:
         """``message`` to every peer of ``to`` (name → address), each with its next sequence
         number. Encoded once: only ``seq`` differs between the datagrams, and it is spliced in
         (ids and numbers hold no ``"``, so ``"seq":`` occurs once in the JSON)."""
-        head, _, tail = encode(message.model_copy(update={"seq": 0})).partition(b'"seq":0')
+        head, _, tail = encode(message).partition(b'"seq":%d' % message.seq)
         for peer, ip in to.items():
             data = b'%s"seq":%d%s' % (head, self.next_seq[peer], tail)
             self.next_seq[peer] += 1

@@ -547,8 +547,9 @@ class ExperimentRun:
         folder = self.logs_path
         folder.mkdir(parents=True, exist_ok=True)
         names = [n for n in self.experiment.definition.names if n in self._started()]
+        # the copy the stop started (one host), or a new one from the nodes' archives
         copy, self._log_copy = self._log_copy, None
-        if archive_of is not None or copy is None:
+        if copy is None:
             copy = LogCopy(folder, archive_of or self._archive)
         try:
             copy.finish(names, self._progress)
