@@ -24,7 +24,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-multihost|bench-view|bench-scale"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-scale"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
@@ -127,6 +127,12 @@ bench-barrier: $(STAMP)
 .PHONY: bench-multihost
 bench-multihost: images
 	$(PY) tests/bench/bench_multihost.py
+
+# What one container's exit costs the engine on 0, 1 and 2 networks (the end of a run's floor:
+# the spaces stop one at a time); one `exit: networks=... median_ms=...` line per count.
+.PHONY: bench-exit
+bench-exit: images
+	$(PY) tests/bench/bench_exit.py
 
 # Teardown churn: 30 bring-up/teardown cycles of a 2-robot experiment and 5 of scenario 4,
 # counting the networks the engine left stuck (one `churn: {...}` line per scenario).

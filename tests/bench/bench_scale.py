@@ -10,8 +10,9 @@ shaping), and this script only reads its ``summary.json``. One line per run:
            results=<folder>
 
 ``bringup_s`` is the start to every container running with its namespaces prepared;
-``teardown_s`` the stop to the last container removed (the spaces told to stop one at a time,
-their logs copied out, containers and networks removed: summary ``finish_s``).
+``teardown_s`` the stop to the run's end (the spaces told to stop one at a time, each one's
+logs copied out and its container removed as the next stops, then the networks and volumes:
+summary ``finish_s``).
 ``robot_cpu_ms_per_step`` and ``mem_mib_per_robot`` are the robot containers' own cgroup
 counters over the stepping (summary ``usage``), so the interpreter's wake-ups and the kernel's
 work for them count too. Then ``scale: largest_realtime=<n>``: the most robots that ran with at

@@ -59,7 +59,13 @@ def test_create_start_pause_resume_stop_logs_delete(master, repo_root, docker_cl
     assert logs.status_code == 200 and logs.headers["content-type"] == "application/gzip"
     with tarfile.open(fileobj=io.BytesIO(logs.content)) as tar:
         master_log = tar.extractfile(f"{exp}/master.jsonl").read().decode().splitlines()
+        # every space's log is whole: copied once it had exited, its last words in it
+        # (whether the stop found it at the barrier or mid-step)
+        last_words = {space: [json.loads(x)["event"] for x in tar.extractfile(
+            f"{exp}/{space}/{space}.jsonl").read().decode().splitlines()].count("stopped")
+            for space in ("map_manager", "rb01", "rb02")}
     assert any(json.loads(line)["event"] == "finished" for line in master_log)
+    assert last_words == {"map_manager": 1, "rb01": 1, "rb02": 1}
 
     events = client.get(f"/v1/experiments/{exp}/events")
     lines = [json.loads(x[6:]) for x in events.text.splitlines() if x.startswith("data: ")]

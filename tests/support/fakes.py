@@ -182,6 +182,12 @@ class FakeRuntime:
     def control(self, container: str, op: str) -> None:
         self._call(op, container)
 
+    def remove_stopped(self, container: str) -> None:
+        self._call("remove_stopped", container)
+        with self.lock:
+            if container in self.containers:
+                self.removed[container] = self.containers.pop(container)
+
     def in_use(self) -> bool:
         # Always: a run that ends on an engine not in use puts back the host's ARP thresholds
         # (lifecycle: the last run out), and a fake engine cannot speak for the host's real

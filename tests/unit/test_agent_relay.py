@@ -122,15 +122,18 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
     assert not copy.linked[1, 2], "pairs no change named stay without a link"
 
 
-def test_spaces_stop_one_at_a_time_the_map_manager_first_and_only_the_waiting_waited_for():
+def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_for_last():
     from rune_master.nodework import stop_one_at_a_time
 
-    told, waited, stopped = [], [], []
+    told, waited, stopped, progress = [], [], [], []
     asyncio.run(stop_one_at_a_time(
         ["map_manager", "rb02", "rb01", "rb03"], {"rb01", "rb02", "rb03"},
         tell=lambda s: told.append(s) or s != "rb01",  # rb01 is not at the barrier
         wait_stopped=lambda s, timeout_s: waited.append(s) or s != "rb03",  # rb03 hangs
-        stopped=stopped.append))
+        stopped=stopped.append, progress=lambda what, d, t: progress.append((d, t))))
     assert told == ["map_manager", "rb02", "rb01", "rb03"]
-    assert waited == ["map_manager", "rb02", "rb03"]
+    # rb01 takes its Stop when it arrives: it is waited for once the others are done, and
+    # said stopped (its logs copied) only once it has exited
+    assert waited == ["map_manager", "rb02", "rb03", "rb01"]
     assert stopped == ["map_manager", "rb02", "rb01"], "only what has exited is said stopped"
+    assert progress == [(1, 4), (2, 4), (3, 4), (4, 4)]

@@ -122,6 +122,11 @@ def test_a_run_brings_up_in_order_steps_and_ends_the_one_way(tmp_path):
     # containers, then the namespaces (conduits for all four, then the shaper's three)
     assert kinds.index("netns") > max(i for i, k in enumerate(kinds) if k == "run_space")
     assert kinds[-1] == "remove" and kinds.count("archive") == 4
+    # each container removed as soon as its logs were out, before the experiment's removal
+    for name in run.directory:
+        c = f"rune-e1-{name}"
+        assert runtime.calls.index(("archive", c)) < runtime.calls.index(
+            ("remove_stopped", c)) < len(runtime.calls) - 1
     # the spaces were told to stop one at a time, each gone before the next: the Map Manager
     # first (robots wait on its frame before they read the barrier)
     assert [n for c, n in runtime.calls if c == "wait_stopped"] == [

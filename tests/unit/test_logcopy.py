@@ -1,4 +1,5 @@
-"""The spaces' logs copied out as they stop: each once, a few at a time, untrusted names dropped."""
+"""The spaces' logs copied out as they stop: each once, a few at a time, untrusted names dropped,
+what follows a copy only after it went well."""
 
 from __future__ import annotations
 
@@ -65,7 +66,15 @@ def test_copies_overlap_and_a_failure_is_raised_once_the_others_are_done(tmp_pat
         return _tar({f"rune/{space}.jsonl": b"{}\n"})
 
     spaces = [f"rb{i:02d}" for i in range(1, 9)]
+    then: list[str] = []
+
+    def remove(space: str) -> None:  # what follows a copy: its logs are out by now
+        assert (tmp_path / space / f"{space}.jsonl").exists()
+        then.append(space)
+
     with pytest.raises(OSError, match="the engine said no"):
-        LogCopy(tmp_path, archive).finish(spaces)
+        LogCopy(tmp_path, archive, then=remove).finish(spaces)
     assert peak[0] == LOG_COPY_CONCURRENCY
     assert sorted(p.name for p in tmp_path.iterdir()) == [s for s in spaces if s != "rb03"]
+    # a space whose copy failed keeps its container (the experiment's removal takes it)
+    assert sorted(then) == [s for s in spaces if s != "rb03"]

@@ -36,6 +36,9 @@ def test_position_at_one_time_agrees_with_positions_at(waypoints, times) -> None
     many = traj.positions_at(times)
     for t, expected in zip(times, many, strict=True):
         np.testing.assert_allclose(traj.position_at(t), expected, rtol=0, atol=1e-9)
+        x, y = traj.xy_at(t)  # the plain-float form robots use every step
+        assert type(x) is float and type(y) is float
+        np.testing.assert_allclose((x, y), expected, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize(

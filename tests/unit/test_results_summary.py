@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +103,8 @@ def write_folder(folder: Path, plans: dict[str, Trajectory], *, plan_ms: dict | 
     (logs / "master.jsonl").write_text("".join(json.dumps(e) + "\n" for e in master))
     (folder / "run.json").write_text(json.dumps(
         {"experiment": exp, "scenario": "synthetic", "mode": "fast", "algorithm": 2,
-         "state": "stopped", "why": "every robot arrived", "teardown_s": 3.25}))
+         "state": "stopped", "why": "every robot arrived", "teardown_s": 3.25,
+         "ended": datetime.fromtimestamp(end + 33.5, UTC).isoformat()}))
     (folder / "scenario.json").write_text(json.dumps(
         {"name": "synthetic", "robots": robots, "step_ms": 250, "planner": {"algorithm": 2},
          "obstacles": [{"id": "obs01", "shape": {"radius": 1.0, "kind": "circle"},
@@ -200,7 +202,8 @@ def test_stepping_phases_collisions_and_first_sightings(tmp_path: Path) -> None:
     assert s["realtime_factor"] == pytest.approx(STEP_S / 0.05)
     assert s["overrun_steps"] == 2 and s["collisions"] == 2
     assert s["bringup_s"] == pytest.approx(4.5) and s["init_s"] == pytest.approx(5.5)
-    assert s["teardown_s"] == 3.25 and s["finish_s"] == pytest.approx(32.0)
+    # the end: the stop to the run's end (its last volume removed), not its last container
+    assert s["teardown_s"] == 3.25 and s["finish_s"] == pytest.approx(33.5)
     assert (s["scenario"], s["algorithm"], s["mode"]) == ("synthetic", 2, "fast")
     first = {d["robot"]: d for d in s["detections"]}
     assert first["rb01"]["obstacle"] == "obs01" and first["rb01"]["step"] == 2

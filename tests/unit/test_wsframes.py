@@ -40,6 +40,19 @@ def test_every_data_frame_comes_back_whole_however_the_stream_is_cut(messages, m
     assert got == [(True, m) for m in messages]
 
 
+@given(st.binary(max_size=140), st.booleans(), st.booleans(), st.booleans(),
+       st.sampled_from([Opcode.TEXT, Opcode.BINARY, Opcode.CONT, Opcode.PING]))
+def test_a_frame_read_whole_and_alone_is_cut_as_it_is_in_pieces(payload, masked, mask_it, fin,
+                                                                opcode):
+    if opcode is Opcode.PING:  # a control frame is final and short
+        payload, fin = payload[:125], True
+    frame = Frame(opcode, payload, fin=fin).serialize(mask=mask_it)
+    alone = FrameSplitter(masked=masked, max_size=1 << 20).feed(frame)  # the one-read path
+    assert alone == _feed_in_pieces(FrameSplitter(masked=masked, max_size=1 << 20), frame, [1])
+    taken = fin and opcode in (Opcode.TEXT, Opcode.BINARY) and mask_it == masked
+    assert alone == [(True, payload)] if taken else [(False, frame)]
+
+
 def test_control_frames_fragments_and_wrong_masking_go_to_the_protocol_unchanged():
     ping = Frame(Opcode.PING, b"hi").serialize(mask=True)
     first = Frame(Opcode.TEXT, b"frag", fin=False).serialize(mask=True)

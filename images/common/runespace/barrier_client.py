@@ -114,6 +114,9 @@ class BarrierClient:
         self._frames = FrameSplitter(masked=False, max_size=MAX_MESSAGE)
         self._messages: deque[bytes] = deque()
         self._parts: list[bytes] = []  # a fragmented message, as the protocol passes it on
+        # the protocol's state, kept as it changes (only when it is fed or closes): the hot
+        # path reads a bool, not the protocol's property
+        self._open = True
         self._sock.settimeout(None)  # a step may take as long as the master needs
 
     def arrive(self, step: int, report: Report | None = None) -> Release:
@@ -123,15 +126,13 @@ class BarrierClient:
 
     def send_arrival(self, step: int, report: Report | None = None) -> None:
         """The first half of :meth:`arrive`: say that this space is at barrier ``step``."""
-        if self._protocol.state is not State.OPEN:
+        if not self._open:
             raise ConnectionError(f"the barrier channel is {self._protocol.state.name.lower()}")
         self._sock.sendall(text_frame(encode_arrive(step, report), mask=True))
 
     def receive_release(self, step: int) -> Release:
         """The second half: the release of barrier ``step`` (raise when it is a Stop)."""
-        while not self._messages:
-            self._receive()
-        reply = decode_to_space(self._messages.popleft())
+        reply = decode_to_space(self._messages.popleft() if self._messages else self._receive())
         if isinstance(reply, Stop):
             raise ExperimentStopped(reply.reason)
         if reply.step != step:
@@ -142,6 +143,7 @@ class BarrierClient:
         if self._protocol.state is State.OPEN:
             self._protocol.send_close()
             self._flush()
+        self._open = False
         self._sock.close()
 
     def __enter__(self) -> BarrierClient:
@@ -169,27 +171,30 @@ class BarrierClient:
         else:
             self._protocol.receive_eof()
         self._flush()  # a close frame or a pong the protocol answers by itself
+        self._open = self._protocol.state is State.OPEN
         events = self._protocol.events_received()
         if not events and (not data or self._protocol.state is State.CLOSED):
             raise ConnectionError("the master closed the barrier channel: "
                                   f"{self._protocol.close_exc}")
         return events
 
-    def _receive(self) -> None:
-        """The next bytes from the socket, cut into messages."""
-        data = self._sock.recv(1 << 16)
-        if not data:
-            self._receive_with_protocol(b"")
-            raise ConnectionError("the master closed the barrier channel: "
-                                  f"{self._protocol.close_exc}")
-        for taken, chunk in self._frames.feed(data):
-            if taken:
-                self._messages.append(chunk)
-                continue
-            for frame in self._receive_with_protocol(chunk):
-                if isinstance(frame, Frame) and (frame.opcode in DATA_OPCODES
-                                                 or frame.opcode is Opcode.CONT):
-                    self._parts.append(frame.data)
-                    if frame.fin:
-                        self._messages.append(b"".join(self._parts))
-                        self._parts = []
+    def _receive(self) -> bytes:
+        """The next message from the socket; what came with it waits in ``_messages``."""
+        while not self._messages:
+            data = self._sock.recv(1 << 16)
+            if not data:
+                self._receive_with_protocol(b"")
+                raise ConnectionError("the master closed the barrier channel: "
+                                      f"{self._protocol.close_exc}")
+            for taken, chunk in self._frames.feed(data):
+                if taken:
+                    self._messages.append(chunk)
+                    continue
+                for frame in self._receive_with_protocol(chunk):
+                    if isinstance(frame, Frame) and (frame.opcode in DATA_OPCODES
+                                                     or frame.opcode is Opcode.CONT):
+                        self._parts.append(frame.data)
+                        if frame.fin:
+                            self._messages.append(b"".join(self._parts))
+                            self._parts = []
+        return self._messages.popleft()

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic_core import from_json
 
 Point = tuple[float, float]
 
@@ -70,7 +71,7 @@ def encode_arrive(step: int, report: Report | None = None) -> bytes:
 
 
 # The master's messages to a space are small, trusted and sent every step to every space: plain
-# frozen dataclasses, decoded with the json module. Built as pydantic models they were most of a
+# frozen dataclasses, decoded as plain JSON. Built as pydantic models they were most of a
 # space's barrier cost at 100+ spaces on two cores (make bench-barrier).
 @dataclass(frozen=True, slots=True)
 class Release:
@@ -112,9 +113,11 @@ ToSpace = Release | Stop
 
 
 def decode_to_space(data: bytes | str) -> ToSpace:
-    """A Release or a Stop from its JSON; ``ValueError`` for anything else."""
+    """A Release or a Stop from its JSON; ``ValueError`` for anything else. (pydantic-core's
+    parser: one call into compiled code, where ``json.loads`` of bytes first runs the json
+    module's Python to detect the encoding; a fifth of this, hot, and more cold.)"""
     try:
-        d = json.loads(data)
+        d = from_json(data)
         if d["type"] == "release":
             connected, out = d.get("connected"), d.get("out")  # either missing: None
             return Release(int(d["step"]), float(d["t"]), float(d["step_s"]),

@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 class Trajectory:
     """An immutable array of ``[t, x, y]`` waypoints with non-decreasing times."""
 
-    __slots__ = ("_t", "_w")
+    __slots__ = ("_t", "_w", "_xy")
 
     def __init__(self, waypoints: ArrayLike) -> None:
         w = np.array(waypoints, dtype=float)
@@ -30,6 +30,7 @@ class Trajectory:
         w.setflags(write=False)
         self._w = w
         self._t: list[float] | None = None  # the times as floats, made when first needed
+        self._xy: list[list[float]] = []  # the points as floats, made with _t
 
     @classmethod
     def stationary(cls, t: float, x: float, y: float) -> Trajectory:
@@ -64,18 +65,25 @@ class Trajectory:
         return f"Trajectory({self._w.tolist()!r})"
 
     def position_at(self, t: float) -> NDArray[np.float64]:
-        """Position ``[x, y]`` at time ``t`` (held at the ends); :meth:`positions_at` for one
-        time, without its array set-up (robots ask this every step)."""
+        """Position ``[x, y]`` at time ``t`` (held at the ends); :meth:`positions_at` for
+        many times at once."""
+        return np.array(self.xy_at(t))
+
+    def xy_at(self, t: float) -> tuple[float, float]:
+        """:meth:`position_at` in plain floats, with no array made: robots ask this every step,
+        where numpy's per-call cost on two-element arrays was most of the answer."""
         if self._t is None:
             self._t = self._w[:, 0].tolist()
-        times, w = self._t, self._w
+            self._xy = self._w[:, 1:].tolist()
+        times, xy = self._t, self._xy
         if t >= times[-1]:
-            return w[-1, 1:].copy()
+            return tuple(xy[-1])  # type: ignore[return-value]
         i = bisect.bisect_right(times, t) - 1  # at a repeated time the later segment wins
         if i < 0:
-            return w[0, 1:].copy()
+            return tuple(xy[0])  # type: ignore[return-value]
         f = (t - times[i]) / (times[i + 1] - times[i])  # times[i] <= t < times[i + 1]
-        return w[i, 1:] * (1.0 - f) + w[i + 1, 1:] * f
+        (x0, y0), (x1, y1) = xy[i], xy[i + 1]
+        return (x0 * (1.0 - f) + x1 * f, y0 * (1.0 - f) + y1 * f)
 
     def positions_at(self, ts: ArrayLike) -> NDArray[np.float64]:
         """Positions ``(m, 2)`` at the times ``ts`` (held at the ends)."""

@@ -24,6 +24,7 @@ except ImportError:  # a websockets built without its C extension
 _FIN = 0x80
 _MASKED = 0x80
 _DATA = (int(Opcode.TEXT), int(Opcode.BINARY))
+_FINAL_DATA = frozenset(_FIN | op for op in _DATA)
 
 
 def text_frame(payload: bytes, *, mask: bool) -> bytes:
@@ -60,6 +61,13 @@ class FrameSplitter:
     def feed(self, data: bytes) -> list[tuple[bool, bytes]]:
         if self._passing:
             return [(False, data)]
+        n = len(data) - (6 if self.masked else 2)
+        if not self._buffer and 0 <= n < 126 and data[0] in _FINAL_DATA \
+                and data[1] == (_MASKED | n if self.masked else n):
+            # the barrier's every message: one small final frame, the whole of what was read
+            if self.masked:
+                return [(True, apply_mask(data[6:], data[2:6]))]
+            return [(True, data[2:])]
         self._buffer += data
         out: list[tuple[bool, bytes]] = []
         buffer, at, end = self._buffer, 0, len(self._buffer)

@@ -295,5 +295,5 @@ class Agent:
         """Mean velocity over [t, t + dt] along the current trajectory (m/s)."""
         if self.trajectory is None or self.arrived or dt <= 0:
             return (0.0, 0.0)
-        v = (self.trajectory.position_at(t + dt) - self.trajectory.position_at(t)) / dt
-        return (float(v[0]), float(v[1]))
+        (x1, y1), (x0, y0) = self.trajectory.xy_at(t + dt), self.trajectory.xy_at(t)
+        return ((x1 - x0) / dt, (y1 - y0) / dt)

@@ -206,6 +206,7 @@ class Runtime(Protocol):
     def archive(self, container: str, path: str) -> bytes | None: ...
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def control(self, container: str, op: str) -> None: ...
+    def remove_stopped(self, container: str) -> None: ...
     def in_use(self) -> bool: ...
     def remove(self, experiment: str | None = None,
                progress: Progress | None = None) -> Removed: ...
@@ -328,6 +329,23 @@ class DockerRuntime:
             raise ValueError(f"unknown container operation {op!r}")
         getattr(self.client.containers.get(container), op)()
 
+    def remove_stopped(self, container: str) -> None:
+        """Remove a space's container and its log volume once it has stopped and its logs
+        are out, while the next space stops: off every network first (for a stopped container
+        that only edits its configuration, so the removal touches no network, as in
+        :meth:`remove`). Best effort: whatever is left goes with the rest of the experiment."""
+        api = self.client.api
+        with contextlib.suppress(docker.errors.APIError):
+            state = api.inspect_container(container)
+            if state["State"]["Running"]:
+                return  # not stopped (a wait that timed out): the teardown stops it
+            for network in (state.get("NetworkSettings") or {}).get("Networks") or {}:
+                api.disconnect_container_from_network(state["Id"], network, force=True)
+            api.remove_container(state["Id"], v=True)
+            for mount in state.get("Mounts") or []:
+                if mount.get("Destination") == SPACE_LOG_DIR and mount.get("Name"):
+                    api.remove_volume(mount["Name"])
+
     def in_use(self) -> bool:
         """Whether any experiment (of any master) still has a container on this engine."""
         return bool(self.client.containers.list(all=True, filters=selector()))
@@ -348,7 +366,8 @@ class DockerRuntime:
         endpoints are released as it stops), disconnect every container from every network of
         ours (a stopped container's disconnect only edits its configuration, so the removal
         touches no network), remove the containers a few at a time, then the networks, retried
-        while anything still hangs on them, then the volumes.
+        while anything still hangs on them, and the volumes meanwhile (each is a tree of files
+        to delete: the shared runtime's are hundreds of megabytes).
         """
         filters = selector(experiment)
         done = Removed()
@@ -362,15 +381,19 @@ class DockerRuntime:
         self._each(containers, self._remove_container, done, "container", "removing", report)
         done.containers = [c.name for c in containers
                            if c.name not in {x.name for x in done.left}]
-        for net in networks:
-            left = self._remove_network(net)
-            if left is None:
-                done.networks.append(str(net.name))
-            else:
-                done.left.append(left)
-        for v in self.client.volumes.list(filters=filters):
-            _ignore_gone(lambda v=v: v.remove(force=True))
-            done.volumes.append(str(v.name))
+        volumes = self.client.volumes.list(filters=filters)
+        with ThreadPoolExecutor(TEARDOWN_CONCURRENCY, thread_name_prefix="teardown") as pool:
+            removing = [pool.submit(_ignore_gone, lambda v=v: v.remove(force=True))
+                        for v in volumes]
+            for net in networks:
+                left = self._remove_network(net)
+                if left is None:
+                    done.networks.append(str(net.name))
+                else:
+                    done.left.append(left)
+            for v, removed in zip(volumes, removing, strict=True):
+                removed.result()
+                done.volumes.append(str(v.name))
         return done
 
     def _remove_services(self, filters: dict, done: Removed, progress: Progress) -> None:
@@ -475,9 +498,11 @@ class DockerRuntime:
 
 
 def wait_stopped(client: docker.DockerClient, container: str, timeout_s: float) -> bool:
-    """Until ``container`` (name or id) on ``client``'s engine has stopped; False on timeout."""
+    """Until ``container`` (name or id) on ``client``'s engine has stopped; False on timeout.
+    (The low-level call: no inspect before it, which one space at a time would pay 101 times
+    at the end of scenario 5.)"""
     try:
-        client.containers.get(container).wait(timeout=timeout_s)
+        client.api.wait(container, timeout=timeout_s)
     except docker.errors.NotFound:
         return True
     except OSError:  # the SDK's read timed out (requests' errors are OSErrors): it still runs

@@ -346,8 +346,10 @@ class ExperimentRun:
             await self.cluster.stop_spaces(why)
             return
         started = self._started()
-        # each space's logs are copied out as soon as it has stopped, while the next stops
-        self._log_copy = LogCopy(self.logs_path, self._archive)
+        # each space's logs are copied out as soon as it has stopped, and its container
+        # removed, while the next stops (the engine's removals off the end of the run)
+        self._log_copy = LogCopy(self.logs_path, self._archive, then=lambda space:
+                                 self.runtime.remove_stopped(container_name(self.id, space)))
         await stop_one_at_a_time(
             [s for s in self.experiment.definition.names if s in started], self.robots,
             tell=lambda space: self.barrier.stop_space(space, why),

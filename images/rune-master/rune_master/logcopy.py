@@ -4,7 +4,8 @@ Each space's ``/var/log/rune`` comes out of its container as a tar (the engine's
 running or exited), and what it holds lands in ``<logs>/<space>/``. The copies start as the
 spaces stop: the spaces stop one at a time (``nodework.stop_one_at_a_time``), so the copy of
 one overlaps the stop of the next, and a few copies are in flight at once (the engine spends
-most of one on its own mount and tar). A space's copy is made once, whoever asks first.
+most of one on its own mount and tar). A space's copy is made once, whoever asks first; what
+``then`` does with a space once its copy is done (remove its container) runs in the same worker.
 """
 
 from __future__ import annotations
@@ -21,11 +22,14 @@ LOG_COPY_CONCURRENCY = 4
 
 
 class LogCopy:
-    """Copy spaces' logs into ``folder``; ``archive_of(space)`` gives a space's tar (or None)."""
+    """Copy spaces' logs into ``folder``; ``archive_of(space)`` gives a space's tar (or None),
+    ``then(space)`` is called after a copy that went well."""
 
-    def __init__(self, folder: Path, archive_of: Callable[[str], bytes | None]) -> None:
+    def __init__(self, folder: Path, archive_of: Callable[[str], bytes | None],
+                 then: Callable[[str], None] = lambda space: None) -> None:
         self.folder = folder
         self.archive_of = archive_of
+        self.then = then
         self._pool = ThreadPoolExecutor(LOG_COPY_CONCURRENCY, thread_name_prefix="logs")
         self._copies: dict[str, Future[None]] = {}
 
@@ -55,6 +59,7 @@ class LogCopy:
         if data:  # the archive holds "rune/…": keep what is inside it
             with tarfile.open(fileobj=io.BytesIO(data)) as tar:
                 tar.extractall(self.folder / space, members=log_files(tar))
+        self.then(space)
 
 
 def log_files(tar: tarfile.TarFile) -> list[tarfile.TarInfo]:

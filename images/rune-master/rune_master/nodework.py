@@ -35,14 +35,29 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
     containers left a network it would not remove, none of 40 one at a time). The Map Manager
     goes first because a robot at the barrier waits on its frame before it reads the release
     (robot.space.RobotSpace.await_frame): the Map Manager's exit closes that connection, and
-    the robot turns to the barrier, where its Stop comes. ``stopped(space)`` is called for
-    each space that has exited, or was not waiting at the barrier (its logs may be copied)."""
+    the robot turns to the barrier, where its Stop comes. A space that was not at the barrier
+    (mid-step: in a run stopped between two barriers, often the Map Manager, which waits on
+    the robots' reports) gets its Stop when it arrives: it is waited for after the others, so
+    that its logs are copied once it has written its last line (they were copied while it
+    ran, without it). ``stopped(space)`` is called for each space that has exited."""
     order = sorted(spaces, key=lambda s: s in robots)  # stable: the rest, then the robots
-    for i, space in enumerate(order):
-        if not tell(space) or await asyncio.to_thread(wait_stopped, space,
-                                                      SPACE_EXIT_TIMEOUT_S):
+    later: list[str] = []
+    done = 0
+
+    async def wait_for(space: str) -> None:
+        nonlocal done
+        if await asyncio.to_thread(wait_stopped, space, SPACE_EXIT_TIMEOUT_S):
             stopped(space)
-        progress("stopping spaces", i + 1, len(order))
+        done += 1
+        progress("stopping spaces", done, len(order))
+
+    for space in order:
+        if tell(space):
+            await wait_for(space)
+        else:
+            later.append(space)
+    for space in later:
+        await wait_for(space)
 
 
 @dataclass(frozen=True)

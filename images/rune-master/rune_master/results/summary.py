@@ -26,6 +26,7 @@ or malformed lines are skipped and counted (``unreadable_lines``).
 from __future__ import annotations
 
 import math
+from datetime import datetime
 
 import numpy as np
 
@@ -247,8 +248,10 @@ def usage_summary(usage: dict | None, robots: set[str]) -> dict | None:
 
 def phases(master: list[dict], run: dict) -> dict:
     """Bring-up (starting → running), the spaces' initialisation (running → step 0), and the
-    end: ``finish_s`` from the stop (state ``stopping``) to the last container removed, of
-    which ``teardown_s`` is the removal of containers and networks alone."""
+    end: ``finish_s`` from the stop (state ``stopping``) to the run's end (``ended``: every
+    container, network and volume removed; in a run folder without it, the last container
+    removed), of which ``teardown_s`` is what was left to remove once the spaces had stopped
+    (each space's container goes as soon as its logs are out)."""
     def at(pred) -> float | None:
         return next((e["time"] for e in master if pred(e)), None)
 
@@ -258,9 +261,11 @@ def phases(master: list[dict], run: dict) -> dict:
     stopping = at(lambda e: e.get("event") == "state" and e.get("state") == "stopping")
     removed = [e["time"] for e in master
                if e.get("event") == "progress" and e.get("what") == "removing"]
+    ended = (datetime.fromisoformat(run["ended"]).timestamp() if run.get("ended")
+             else removed[-1] if removed else None)
     return {"bringup_s": round(running - starting, 3) if starting and running else None,
             "init_s": round(first - running, 3) if running and first else None,
-            "finish_s": round(removed[-1] - stopping, 3) if stopping and removed else None,
+            "finish_s": round(ended - stopping, 3) if stopping and ended else None,
             "teardown_s": run.get("teardown_s")}
 
 

@@ -1,0 +1,78 @@
+"""What one container's exit costs the engine, by the networks it is on: ``make bench-exit``.
+
+The end of a run is bounded by it: the spaces stop one at a time (Docker 20.10 miscounts a
+network's endpoints when many of its containers exit at once, moby/moby#42119), and every
+space is on two networks (management, experiment). Here ``--containers`` containers of the
+robot image, each asleep, are on no network, on one, then on two internal bridges like an
+experiment's; each is killed and waited for in turn (kill → ``wait`` returning, the same call
+the master waits with), then removed. Everything made carries the experiment labels of a
+throw-away experiment id, so ``make down`` removes what a crash here leaves.
+
+Last line per count: ``exit: networks=<k> median_ms=<x> max_ms=<y> remove_median_ms=<z>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+import uuid
+
+import docker
+
+from rune_master.containers import DockerRuntime, container_name
+from rune_master.labels import experiment_labels
+
+
+def exits(client: docker.DockerClient, image: str, experiment: str, networks: list[str],
+          count: int) -> tuple[list[float], list[float]]:
+    """Kill→wait and remove times (s) of ``count`` containers on ``networks``."""
+    made = []
+    for i in range(count):
+        c = client.containers.create(
+            image, None, entrypoint=["sleep", "1000"], labels=experiment_labels(experiment),
+            name=container_name(experiment, f"x{len(networks)}-{i:03d}"),
+            network=networks[0] if networks else "none")
+        for net in networks[1:]:
+            client.networks.get(net).connect(c)
+        c.start()
+        made.append(c.id)
+    time.sleep(1.0)  # let the engine settle after the starts
+    api, stop_s, remove_s = client.api, [], []
+    for cid in made:
+        t0 = time.monotonic()
+        api.kill(cid)
+        api.wait(cid)
+        stop_s.append(time.monotonic() - t0)
+    for cid in made:
+        t0 = time.monotonic()
+        api.remove_container(cid)
+        remove_s.append(time.monotonic() - t0)
+    return stop_s, remove_s
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--containers", type=int, default=20)
+    ap.add_argument("--image", default="robot:latest")
+    args = ap.parse_args()
+    client = docker.from_env()
+    experiment = f"exit{uuid.uuid4().hex[:6]}"
+    labels = experiment_labels(experiment)
+    try:
+        nets = [client.networks.create(container_name(experiment, role), driver="bridge",
+                                       internal=True, labels=labels).name
+                for role in ("management", "experiment")]
+        for k in (0, 1, 2):
+            stop_s, remove_s = exits(client, args.image, experiment, nets[:k], args.containers)
+            print(f"exit: networks={k} median_ms={statistics.median(stop_s) * 1e3:.0f} "
+                  f"max_ms={max(stop_s) * 1e3:.0f} "
+                  f"remove_median_ms={statistics.median(remove_s) * 1e3:.0f}", flush=True)
+    finally:
+        DockerRuntime(client).remove(experiment)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
