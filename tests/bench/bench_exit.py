@@ -8,7 +8,11 @@ experiment's; each is killed and waited for in turn (kill → ``wait`` returning
 the master waits with), then removed. Everything made carries the experiment labels of a
 throw-away experiment id, so ``make down`` removes what a crash here leaves.
 
-Last line per count: ``exit: networks=<k> median_ms=<x> max_ms=<y> remove_median_ms=<z>``.
+One line per count: ``exit: networks=<k> median_ms=<x> max_ms=<y> remove_median_ms=<z>``;
+then the way round the engine's serial exits that does not work: every container taken off its
+two networks one at a time while it runs (the endpoints go one at a time, as the miscount needs),
+then all of them killed ``TEARDOWN_CONCURRENCY`` at a time:
+``exit: networks=2 detached_first per_container_ms=<x> detach_median_ms=<y> kills_s=<z>``.
 """
 
 from __future__ import annotations
@@ -18,10 +22,11 @@ import statistics
 import sys
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 
 import docker
 
-from rune_master.containers import DockerRuntime, container_name
+from rune_master.containers import TEARDOWN_CONCURRENCY, DockerRuntime, container_name
 from rune_master.labels import experiment_labels
 
 
@@ -52,6 +57,40 @@ def exits(client: docker.DockerClient, image: str, experiment: str, networks: li
     return stop_s, remove_s
 
 
+def detached_first(client: docker.DockerClient, image: str, experiment: str,
+                   networks: list[str], count: int) -> tuple[float, list[float], float]:
+    """Total time (s), each container's detach (s), and the parallel kills' time (s)."""
+    made = []
+    for i in range(count):
+        c = client.containers.create(
+            image, None, entrypoint=["sleep", "1000"], labels=experiment_labels(experiment),
+            name=container_name(experiment, f"d-{i:03d}"), network=networks[0])
+        for net in networks[1:]:
+            client.networks.get(net).connect(c)
+        c.start()
+        made.append(c.id)
+    time.sleep(1.0)
+    api, detach_s = client.api, []
+    t0 = time.monotonic()
+    for cid in made:
+        t = time.monotonic()
+        for net in networks:
+            api.disconnect_container_from_network(cid, net)
+        detach_s.append(time.monotonic() - t)
+    t1 = time.monotonic()
+
+    def kill(cid: str) -> None:
+        api.kill(cid)
+        api.wait(cid)
+
+    with ThreadPoolExecutor(TEARDOWN_CONCURRENCY) as pool:
+        list(pool.map(kill, made))
+    t2 = time.monotonic()
+    for cid in made:
+        api.remove_container(cid)
+    return t2 - t0, detach_s, t2 - t1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--containers", type=int, default=20)
@@ -69,6 +108,12 @@ def main() -> int:
             print(f"exit: networks={k} median_ms={statistics.median(stop_s) * 1e3:.0f} "
                   f"max_ms={max(stop_s) * 1e3:.0f} "
                   f"remove_median_ms={statistics.median(remove_s) * 1e3:.0f}", flush=True)
+        total_s, detach_s, kills_s = detached_first(client, args.image, experiment, nets,
+                                                    args.containers)
+        print(f"exit: networks=2 detached_first "
+              f"per_container_ms={total_s / args.containers * 1e3:.0f} "
+              f"detach_median_ms={statistics.median(detach_s) * 1e3:.0f} "
+              f"kills_s={kills_s:.2f}", flush=True)
     finally:
         DockerRuntime(client).remove(experiment)
     return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 
 import numpy as np
 
@@ -122,18 +123,33 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
     assert not copy.linked[1, 2], "pairs no change named stay without a link"
 
 
-def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_for_last():
+def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_for_last(
+        monkeypatch):
+    from rune_master import nodework
     from rune_master.nodework import stop_one_at_a_time
 
+    SPACE_EXIT_TIMEOUT_S = 0.3  # the module's, shortened
+    monkeypatch.setattr(nodework, "SPACE_EXIT_TIMEOUT_S", SPACE_EXIT_TIMEOUT_S)
     told, waited, stopped, progress = [], [], [], []
+
+    def wait_stopped(space: str, timeout_s: float) -> bool:
+        waited.append((space, timeout_s))
+        if space == "rb04":  # mid-step and hung: it takes its whole timeout
+            time.sleep(timeout_s)
+            return False
+        return space != "rb03"  # rb03 hangs at the barrier
+
     asyncio.run(stop_one_at_a_time(
-        ["map_manager", "rb02", "rb01", "rb03"], {"rb01", "rb02", "rb03"},
-        tell=lambda s: told.append(s) or s != "rb01",  # rb01 is not at the barrier
-        wait_stopped=lambda s, timeout_s: waited.append(s) or s != "rb03",  # rb03 hangs
+        ["map_manager", "rb02", "rb01", "rb03", "rb04", "rb05"], {"rb01", "rb02", "rb03",
+                                                                  "rb04", "rb05"},
+        tell=lambda s: told.append(s) or s not in ("rb01", "rb04", "rb05"),  # mid-step
+        wait_stopped=wait_stopped,
         stopped=stopped.append, progress=lambda what, d, t: progress.append((d, t))))
-    assert told == ["map_manager", "rb02", "rb01", "rb03"]
-    # rb01 takes its Stop when it arrives: it is waited for once the others are done, and
-    # said stopped (its logs copied) only once it has exited
-    assert waited == ["map_manager", "rb02", "rb03", "rb01"]
-    assert stopped == ["map_manager", "rb02", "rb01"], "only what has exited is said stopped"
-    assert progress == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert told == ["map_manager", "rb02", "rb01", "rb03", "rb04", "rb05"]
+    # those mid-step take their Stop when they arrive: waited for once the others are done,
+    # said stopped (their logs copied) only once they have exited, with one timeout for all
+    assert [s for s, _ in waited] == ["map_manager", "rb02", "rb03", "rb01", "rb04", "rb05"]
+    assert [t for _, t in waited][:3] == [SPACE_EXIT_TIMEOUT_S] * 3
+    assert waited[-1][1] < 0.1, "rb04 spent the timeout of those told mid-step"
+    assert stopped == ["map_manager", "rb02", "rb01", "rb05"], "only what has exited"
+    assert progress == [(i, 6) for i in range(1, 7)]

@@ -385,15 +385,17 @@ class DockerRuntime:
         with ThreadPoolExecutor(TEARDOWN_CONCURRENCY, thread_name_prefix="teardown") as pool:
             removing = [pool.submit(_ignore_gone, lambda v=v: v.remove(force=True))
                         for v in volumes]
-            for net in networks:
+            for i, net in enumerate(networks, start=1):
                 left = self._remove_network(net)
                 if left is None:
                     done.networks.append(str(net.name))
                 else:
                     done.left.append(left)
-            for v, removed in zip(volumes, removing, strict=True):
+                report("removing networks", i, len(networks))
+            for i, (v, removed) in enumerate(zip(volumes, removing, strict=True), start=1):
                 removed.result()
                 done.volumes.append(str(v.name))
+                report("removing volumes", i, len(volumes))
         return done
 
     def _remove_services(self, filters: dict, done: Removed, progress: Progress) -> None:

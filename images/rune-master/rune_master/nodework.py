@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -44,20 +45,23 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
     later: list[str] = []
     done = 0
 
-    async def wait_for(space: str) -> None:
+    async def wait_for(space: str, timeout_s: float) -> None:
         nonlocal done
-        if await asyncio.to_thread(wait_stopped, space, SPACE_EXIT_TIMEOUT_S):
+        if await asyncio.to_thread(wait_stopped, space, timeout_s):
             stopped(space)
         done += 1
         progress("stopping spaces", done, len(order))
 
     for space in order:
         if tell(space):
-            await wait_for(space)
+            await wait_for(space, SPACE_EXIT_TIMEOUT_S)
         else:
             later.append(space)
+    # those told mid-step go on their own time, together: one timeout for all of them (a
+    # space failed for hanging may never arrive)
+    deadline = time.monotonic() + SPACE_EXIT_TIMEOUT_S
     for space in later:
-        await wait_for(space)
+        await wait_for(space, max(0.0, deadline - time.monotonic()))
 
 
 @dataclass(frozen=True)
