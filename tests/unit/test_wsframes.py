@@ -50,7 +50,7 @@ def test_a_frame_read_whole_and_alone_is_cut_as_it_is_in_pieces(payload, masked,
     alone = FrameSplitter(masked=masked, max_size=1 << 20).feed(frame)  # the one-read path
     assert alone == _feed_in_pieces(FrameSplitter(masked=masked, max_size=1 << 20), frame, [1])
     taken = fin and opcode in (Opcode.TEXT, Opcode.BINARY) and mask_it == masked
-    assert alone == [(True, payload)] if taken else [(False, frame)]
+    assert alone == ([(True, payload)] if taken else [(False, frame)])
 
 
 def test_control_frames_fragments_and_wrong_masking_go_to_the_protocol_unchanged():
