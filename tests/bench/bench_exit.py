@@ -30,20 +30,27 @@ from rune_master.containers import TEARDOWN_CONCURRENCY, DockerRuntime, containe
 from rune_master.labels import experiment_labels
 
 
-def exits(client: docker.DockerClient, image: str, experiment: str, networks: list[str],
-          count: int) -> tuple[list[float], list[float]]:
-    """Kill→wait and remove times (s) of ``count`` containers on ``networks``."""
+def asleep(client: docker.DockerClient, image: str, experiment: str, networks: list[str],
+           count: int, prefix: str) -> list[str]:
+    """``count`` running containers of ``image``, each asleep, on ``networks`` (ids)."""
     made = []
     for i in range(count):
         c = client.containers.create(
             image, None, entrypoint=["sleep", "1000"], labels=experiment_labels(experiment),
-            name=container_name(experiment, f"x{len(networks)}-{i:03d}"),
+            name=container_name(experiment, f"{prefix}-{i:03d}"),
             network=networks[0] if networks else "none")
         for net in networks[1:]:
             client.networks.get(net).connect(c)
         c.start()
         made.append(c.id)
     time.sleep(1.0)  # let the engine settle after the starts
+    return made
+
+
+def exits(client: docker.DockerClient, image: str, experiment: str, networks: list[str],
+          count: int) -> tuple[list[float], list[float]]:
+    """Kill→wait and remove times (s) of ``count`` containers on ``networks``."""
+    made = asleep(client, image, experiment, networks, count, f"x{len(networks)}")
     api, stop_s, remove_s = client.api, [], []
     for cid in made:
         t0 = time.monotonic()
@@ -60,16 +67,7 @@ def exits(client: docker.DockerClient, image: str, experiment: str, networks: li
 def detached_first(client: docker.DockerClient, image: str, experiment: str,
                    networks: list[str], count: int) -> tuple[float, list[float], float]:
     """Total time (s), each container's detach (s), and the parallel kills' time (s)."""
-    made = []
-    for i in range(count):
-        c = client.containers.create(
-            image, None, entrypoint=["sleep", "1000"], labels=experiment_labels(experiment),
-            name=container_name(experiment, f"d-{i:03d}"), network=networks[0])
-        for net in networks[1:]:
-            client.networks.get(net).connect(c)
-        c.start()
-        made.append(c.id)
-    time.sleep(1.0)
+    made = asleep(client, image, experiment, networks, count, "d")
     api, detach_s = client.api, []
     t0 = time.monotonic()
     for cid in made:

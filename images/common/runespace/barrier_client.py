@@ -114,9 +114,6 @@ class BarrierClient:
         self._frames = FrameSplitter(masked=False, max_size=MAX_MESSAGE)
         self._messages: deque[bytes] = deque()
         self._parts: list[bytes] = []  # a fragmented message, as the protocol passes it on
-        # the protocol's state, kept as it changes (only when it is fed or closes): the hot
-        # path reads a bool, not the protocol's property
-        self._open = True
         self._sock.settimeout(None)  # a step may take as long as the master needs
 
     def arrive(self, step: int, report: Report | None = None) -> Release:
@@ -126,7 +123,7 @@ class BarrierClient:
 
     def send_arrival(self, step: int, report: Report | None = None) -> None:
         """The first half of :meth:`arrive`: say that this space is at barrier ``step``."""
-        if not self._open:
+        if self._protocol.state is not State.OPEN:
             raise ConnectionError(f"the barrier channel is {self._protocol.state.name.lower()}")
         self._sock.sendall(text_frame(encode_arrive(step, report), mask=True))
 
@@ -143,7 +140,6 @@ class BarrierClient:
         if self._protocol.state is State.OPEN:
             self._protocol.send_close()
             self._flush()
-        self._open = False
         self._sock.close()
 
     def __enter__(self) -> BarrierClient:
@@ -171,7 +167,6 @@ class BarrierClient:
         else:
             self._protocol.receive_eof()
         self._flush()  # a close frame or a pong the protocol answers by itself
-        self._open = self._protocol.state is State.OPEN
         events = self._protocol.events_received()
         if not events and (not data or self._protocol.state is State.CLOSED):
             raise ConnectionError("the master closed the barrier channel: "
