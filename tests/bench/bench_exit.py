@@ -12,7 +12,10 @@ One line per count: ``exit: networks=<k> median_ms=<x> max_ms=<y> remove_median_
 then the way round the engine's serial exits that does not work: every container taken off its
 two networks one at a time while it runs (the endpoints go one at a time, as the miscount needs),
 then all of them killed ``TEARDOWN_CONCURRENCY`` at a time:
-``exit: networks=2 detached_first per_container_ms=<x> detach_median_ms=<y> kills_s=<z>``.
+``exit: networks=2 detached_first per_container_ms=<x> detach_median_ms=<y> kills_s=<z>``;
+then the way the master stops its spaces (``nodework.stop_one_at_a_time``): one at a time, the
+next one taken off the second network while this one exits, so that each network has one
+endpoint going at a time: ``exit: networks=2 pipelined per_container_ms=<x>``.
 """
 
 from __future__ import annotations
@@ -89,6 +92,28 @@ def detached_first(client: docker.DockerClient, image: str, experiment: str,
     return t2 - t0, detach_s, t2 - t1
 
 
+def pipelined(client: docker.DockerClient, image: str, experiment: str,
+              networks: list[str], count: int) -> float:
+    """Time (s) to stop ``count`` containers on two networks one at a time, each next one
+    taken off the second network while the one before it exits."""
+    made = asleep(client, image, experiment, networks, count, "p")
+    api = client.api
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(1) as pool:
+        detaching = pool.submit(api.disconnect_container_from_network, made[0], networks[1])
+        for i, cid in enumerate(made):
+            detaching.result()
+            if i + 1 < len(made):
+                detaching = pool.submit(api.disconnect_container_from_network, made[i + 1],
+                                        networks[1])
+            api.kill(cid)
+            api.wait(cid)
+    total_s = time.monotonic() - t0
+    for cid in made:
+        api.remove_container(cid)
+    return total_s
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--containers", type=int, default=20)
@@ -112,6 +137,9 @@ def main() -> int:
               f"per_container_ms={total_s / args.containers * 1e3:.0f} "
               f"detach_median_ms={statistics.median(detach_s) * 1e3:.0f} "
               f"kills_s={kills_s:.2f}", flush=True)
+        total_s = pipelined(client, args.image, experiment, nets, args.containers)
+        print(f"exit: networks=2 pipelined per_container_ms={total_s / args.containers * 1e3:.0f}",
+              flush=True)
     finally:
         DockerRuntime(client).remove(experiment)
     return 0

@@ -13,6 +13,7 @@ import docker
 
 from rune_master.containers import DockerRuntime, Leftover
 from rune_master.labels import selector
+from rune_master.shared_runtime import is_kept
 
 #: Networks the engine would not let go of this session (shown in the terminal summary).
 ENGINE_MISCOUNTS: list[str] = []
@@ -28,11 +29,13 @@ def remove_and_check(client: docker.DockerClient, experiment: str) -> None:
 
 
 def assert_nothing_left(client: docker.DockerClient, experiment: str | None = None) -> None:
-    """No labelled container, network or volume is left (of one experiment, or of any)."""
+    """No labelled container, network or volume is left (of one experiment, or of any), but
+    the images' kept runtimes, which outlive runs on purpose."""
     left: list[Leftover] = []
     if (client.containers.list(all=True, filters=selector(experiment))
             or client.networks.list(filters=selector(experiment))
-            or client.volumes.list(filters=selector(experiment))):
+            or [v for v in client.volumes.list(filters=selector(experiment))
+                if not is_kept(v.attrs.get("Labels"))]):
         left = DockerRuntime(client).remove(experiment).left
         own = [x.text() for x in left if not x.engine_miscount]
         ENGINE_MISCOUNTS.extend(x.name for x in left if x.engine_miscount)

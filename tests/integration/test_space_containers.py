@@ -7,14 +7,27 @@ has no privilege, no capability and no Docker socket.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from ipaddress import IPv4Network
 from pathlib import Path
 
+import docker.errors
 import pytest
+from leftovers import remove_and_check
 
 from rune_master.containers import DockerRuntime, SpaceSpec
+from rune_master.labels import selector
+from rune_master.shared_runtime import (
+    SHARED_RUNTIME_PATHS,
+    SharedRuntimes,
+    is_kept,
+    labels,
+    volume_names,
+    whole_volume,
+)
 from rune_master.subnets import BLOCK_PREFIX, DEFAULT_POOL, pick_subnets
+from rune_master.verify import engine_traces
 
 pytestmark = pytest.mark.docker
 
@@ -52,6 +65,7 @@ print(json.dumps(out))
 
 def _start_pair(runtime: DockerRuntime, exp: str, image: str,
                 share_runtime: bool = False) -> tuple[str, str, str, str]:
+    runtime_id = runtime.image_id(image) if share_runtime else ""
     blocks = pick_subnets(exp, 2, runtime.used_subnets())
     mgmt = runtime.create_network(exp, f"rune-{exp}-management", "management", blocks[0])
     expn = runtime.create_network(exp, f"rune-{exp}-experiment", "experiment", blocks[1])
@@ -59,7 +73,7 @@ def _start_pair(runtime: DockerRuntime, exp: str, image: str,
     for space in ("rb01", "rb02"):
         spec = SpaceSpec(experiment=exp, space=space, kind="robot", image=image,
                          networks=[mgmt, expn], entrypoint=["/opt/rune/bin/python", "-c"],
-                         command=[ECHO_SERVER], share_runtime=share_runtime)
+                         command=[ECHO_SERVER], runtime_id=runtime_id)
         names.append(runtime.run_space(spec))
     return names[0], names[1], mgmt, expn
 
@@ -124,7 +138,7 @@ def _mapped(pid: int, path: str) -> set[str]:
 
 
 @pytest.mark.root
-def test_the_robots_of_one_image_map_one_copy_of_its_runtime_read_only(
+def test_the_robots_of_one_image_map_one_copy_of_its_runtime_read_only_kept_for_the_next_run(
         docker_client, robot_image, experiment_id):
     runtime = DockerRuntime(docker_client)
     a, b, _, _ = _start_pair(runtime, experiment_id, robot_image, share_runtime=True)
@@ -141,6 +155,50 @@ def test_the_robots_of_one_image_map_one_copy_of_its_runtime_read_only(
     volumes = {m["Destination"]: m["Name"]
                for m in docker_client.containers.get(a).attrs["Mounts"]}
     assert set(volumes) == {"/var/log/rune", "/usr/bin", "/usr/lib", "/opt/rune"}
-    for path in ("/usr/bin", "/usr/lib", "/opt/rune"):
-        labels = docker_client.volumes.get(volumes[path]).attrs["Labels"]
-        assert labels["rune.experiment"] == experiment_id and labels["rune.role"] == "runtime"
+    image_id = docker_client.images.get(robot_image).id
+    created = {}
+    for path in SHARED_RUNTIME_PATHS:
+        attrs = docker_client.volumes.get(volumes[path]).attrs
+        assert attrs["Labels"]["rune.role"] == "runtime" and is_kept(attrs["Labels"])
+        assert attrs["Labels"]["rune.image.id"] == image_id
+        assert "rune.experiment" not in attrs["Labels"], "no experiment's to take away"
+        created[path] = attrs["CreatedAt"]
+    # the experiment's removal leaves the copy; the next experiment mounts it as it is
+    remove_and_check(docker_client, experiment_id)
+    again = f"{experiment_id}b"
+    try:
+        c, _, _, _ = _start_pair(DockerRuntime(docker_client), again, robot_image,
+                                 share_runtime=True)
+        mounts = {m["Destination"]: m["Name"]
+                  for m in docker_client.containers.get(c).attrs["Mounts"]}
+        for path in SHARED_RUNTIME_PATHS:
+            assert mounts[path] == volumes[path]
+            assert docker_client.volumes.get(mounts[path]).attrs["CreatedAt"] == created[path]
+    finally:
+        remove_and_check(docker_client, again)
+    left = {v.name for v in docker_client.volumes.list(filters=selector())}
+    assert set(volumes.values()) - {volumes["/var/log/rune"]} <= left
+    traces = {t.name for t in engine_traces(docker_client)}
+    assert not traces & set(volumes.values()), "a kept copy is a cache, not a leftover"
+
+
+@pytest.mark.root
+def test_a_copy_cut_short_is_filled_again_and_an_earlier_build_s_removed(
+        docker_client, robot_image):
+    image_id = docker_client.images.get(robot_image).id
+    ours, earlier = volume_names(image_id), volume_names("sha256:" + "e" * 64)
+    for name in [*ours.values(), whole_volume(image_id)]:
+        with contextlib.suppress(docker.errors.NotFound):
+            docker_client.api.remove_volume(name)
+    # a crash while the engine copied: the volumes there, part of the files in, no mark
+    half = docker_client.volumes.create(ours["/opt/rune"], labels=labels(robot_image, image_id))
+    Path(half.attrs["Mountpoint"], "half").write_text("cut short")
+    for name in [*earlier.values(), whole_volume("sha256:" + "e" * 64)]:
+        docker_client.volumes.create(name, labels=labels(robot_image, "sha256:" + "e" * 64))
+    SharedRuntimes(docker_client).ensure(robot_image, image_id)
+    opt = Path(docker_client.volumes.get(ours["/opt/rune"]).attrs["Mountpoint"])
+    assert (opt / "bin" / "python").exists() and not (opt / "half").exists()
+    assert docker_client.volumes.get(whole_volume(image_id))
+    names = {v.name for v in docker_client.volumes.list(filters=selector())}
+    assert not names & {*earlier.values(), whole_volume("sha256:" + "e" * 64)}
+    assert not docker_client.containers.list(all=True, filters=selector())

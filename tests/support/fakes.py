@@ -9,6 +9,7 @@ product code.
 
 from __future__ import annotations
 
+import hashlib
 import socket
 import struct
 import subprocess
@@ -145,6 +146,9 @@ class FakeRuntime:
         self.networks[name] = (experiment, role, subnet)
         return name
 
+    def image_id(self, image: str) -> str:
+        return "sha256:" + hashlib.sha256(image.encode()).hexdigest()
+
     def gateway(self, network: str) -> str:
         return str(next(self.networks[network][2].hosts()))
 
@@ -181,6 +185,12 @@ class FakeRuntime:
 
     def control(self, container: str, op: str) -> None:
         self._call(op, container)
+
+    def detach(self, container: str, network: str) -> None:
+        self._call("detach", container)
+        with self.lock:
+            if container in self.containers:
+                self.containers[container].addresses.pop(network, None)
 
     def remove_stopped(self, container: str) -> None:
         self._call("remove_stopped", container)

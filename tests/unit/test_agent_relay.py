@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 import time
 
 import numpy as np
@@ -153,3 +154,43 @@ def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_f
     assert waited[-1][1] < 0.1, "rb04 spent the timeout of those told mid-step"
     assert stopped == ["map_manager", "rb02", "rb01", "rb05"], "only what has exited"
     assert progress == [(i, 6) for i in range(1, 7)]
+
+
+def test_the_next_robot_leaves_the_experiment_network_while_the_space_before_it_exits():
+    from rune_master.nodework import Detach, stop_one_at_a_time
+
+    events: list[tuple[str, str]] = []
+    lock = threading.Lock()
+    taken_off = {s: threading.Event() for s in ("rb01", "rb02", "rb03", "rb04")}
+    # the exit during which the next robot is taken off (rb02 is mid-step, not at the
+    # barrier: it keeps its endpoint, and rb03 is taken off only once rb02 is out of the way)
+    alongside = {"map_manager": "rb01", "rb03": "rb04"}
+    mid_step = {"rb02"}
+
+    def note(what: str, space: str) -> None:
+        with lock:
+            events.append((what, space))
+
+    def off(space: str) -> None:
+        time.sleep(0.02)
+        note("off", space)
+        taken_off[space].set()
+
+    def wait_stopped(space: str, timeout_s: float) -> bool:
+        if space in alongside:
+            assert taken_off[alongside[space]].wait(2.0), f"not taken off during {space}'s exit"
+        note("exited", space)
+        return True
+
+    asyncio.run(stop_one_at_a_time(
+        ["map_manager", "rb01", "rb02", "rb03", "rb04"], {"rb01", "rb02", "rb03", "rb04"},
+        tell=lambda s: note("told", s) or s not in mid_step, wait_stopped=wait_stopped,
+        detach=Detach(waiting=lambda s: s not in mid_step, off=off)))
+    offs = [s for what, s in events if what == "off"]
+    assert offs == ["rb01", "rb03", "rb04"], "every robot at the barrier, none mid-step"
+    for robot in offs:
+        assert events.index(("off", robot)) < events.index(("told", robot)), events
+    for space, robot in alongside.items():
+        assert events.index(("off", robot)) < events.index(("exited", space)), events
+    # rb03 was not taken off ahead, behind rb02 with its endpoint, but at its own turn
+    assert events.index(("off", "rb03")) > events.index(("told", "rb02")), events

@@ -123,20 +123,30 @@ def test_the_spaces_asked_for_are_profiled_and_an_unknown_one_is_refused() -> No
         read_experiment(body.model_copy(update={"profile": ["rb01", "rb09"]}))
 
 
-def test_the_spaces_of_one_image_share_its_runtime_read_only_and_a_lone_space_does_not() -> None:
+def test_the_spaces_of_one_image_share_its_kept_runtime_and_a_lone_space_does_not() -> None:
     from rune_master.bringup import compose_document
-    from rune_master.containers import SHARED_RUNTIME_PATHS, space_create_options
+    from rune_master.containers import space_create_options
+    from rune_master.shared_runtime import SHARED_RUNTIME_PATHS, is_kept
 
     exp = read_experiment(ExperimentCreate(
         scenario_text=SCENARIO, definition_text=rune_definition({"rb[01-02]": "local"})))
     names = [s.name for s in exp.definition.spaces]
+    asked: list[str] = []
+
+    def image_id(image: str) -> str:
+        asked.append(image)
+        return "sha256:0123456789abcdef" + image
+
     specs = {s.space: s for s in plan_spaces(exp, "e1", "t", network_names("e1"), "http://m:1",
-                                             {n: "tok" for n in names})}
-    assert not specs["map_manager"].share_runtime, "the one Map Manager shares with nobody"
+                                             {n: "tok" for n in names}, image_id=image_id)}
+    assert asked == ["robot:t"], "the id of each shared image looked up once, no other's"
+    assert not specs["map_manager"].runtime_id, "the one Map Manager shares with nobody"
     rb01, rb02 = specs["rb01"], specs["rb02"]
-    assert rb01.share_runtime and rb01.shared_runtime == rb02.shared_runtime
+    assert rb01.runtime_id == image_id("robot:t")
+    assert rb01.shared_runtime == rb02.shared_runtime
     assert set(rb01.shared_runtime) == set(SHARED_RUNTIME_PATHS)
-    assert all(v.startswith("rune-e1-runtime-robot-t-") for v in rb01.shared_runtime.values())
+    # named after the image's build, not the experiment: the next run mounts the same copy
+    assert all(v.startswith("rune-runtime-0123456789ab-") for v in rb01.shared_runtime.values())
     mounts = {m["Target"]: m for m in space_create_options(rb01)["mounts"]}
     for path, volume in rb01.shared_runtime.items():
         m = mounts[path]
@@ -145,4 +155,8 @@ def test_the_spaces_of_one_image_share_its_runtime_read_only_and_a_lone_space_do
     assert mounts["/var/log/rune"]["ReadOnly"] is False  # the logs stay the space's own
     doc = compose_document(list(specs.values()), network_names("e1"), "e1")
     assert set(rb01.shared_runtime.values()) <= set(doc["volumes"])
+    assert all(is_kept(doc["volumes"][v]["labels"]) for v in rb01.shared_runtime.values())
     assert f"{rb01.shared_runtime['/usr/lib']}:/usr/lib:ro" in doc["services"]["rb02"]["volumes"]
+    without = plan_spaces(exp, "e1", "t", network_names("e1"), "http://m:1",
+                          {n: "tok" for n in names})
+    assert not any(s.runtime_id or s.shared_runtime for s in without), "no ids: no sharing"

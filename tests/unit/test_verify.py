@@ -52,3 +52,15 @@ def test_the_report_says_nothing_is_left_or_lists_each_thing():
                                                                   "5412, was 1024")])
     assert text.splitlines()[0].startswith("verify: 2 thing(s)")
     assert "rune-e1-experiment" in text and "5412, was 1024" in text
+
+
+def test_a_kept_runtime_is_said_apart_from_what_was_left():
+    from rune_master.shared_runtime import is_kept, labels
+
+    assert is_kept(labels("robot:t", "sha256:ab"))
+    assert not is_kept({**labels("robot:t", "sha256:ab"), "rune.experiment": "e1"})
+    assert not is_kept({"rune.project": "rune-testbed", "rune.role": "logs"}) and not is_kept(None)
+    text = report([], {"robot:t@sha256:ab": ["v1", "v2", "v3", "v4"]})
+    first, kept = text.splitlines()
+    assert first.endswith("nothing of the testbed is left on this machine")
+    assert kept.startswith("kept: the runtime of robot:t@sha256:ab (4 volumes")

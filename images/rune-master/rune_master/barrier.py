@@ -146,6 +146,10 @@ class StepBarrier:
                 return True
         return False
 
+    def waiting(self, space: str) -> bool:
+        """Whether ``space`` waits at a barrier for its release."""
+        return any(space in replies for replies in self._waiting.values())
+
     def stop(self, reason: str) -> None:
         """End the run: every waiting and every future arrival gets a Stop."""
         self._stopped = Frame.of(Stop(reason=reason))

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import yaml
 
+from rune_master import shared_runtime
 from rune_master.containers import (
     DEFAULT_LIMITS,
     Leftover,
@@ -57,14 +58,21 @@ def network_names(experiment_id: str) -> Networks:
 def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
                 master_url: str | Callable[[str], str], tokens: Mapping[str, str],
                 limits: Mapping[str, Limits] | None = None,
-                profile: Collection[str] = ()) -> list[SpaceSpec]:
+                profile: Collection[str] = (),
+                image_id: Callable[[str], str] | None = None) -> list[SpaceSpec]:
     """One container spec per SPACE: robots join both networks, others management only.
     ``master_url`` is where the spaces reach the barrier (one for all, or per space: its
     node's agent); ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds;
-    the spaces named in ``profile`` run their step loop under cProfile (``RUNE_PROFILE``)."""
+    the spaces named in ``profile`` run their step loop under cProfile (``RUNE_PROFILE``);
+    ``image_id`` is the engine's id of an image: the spaces of an image that more than one
+    runs mount its kept runtime (:mod:`rune_master.shared_runtime`; without it, each reads
+    its own image's)."""
     url_of = master_url if callable(master_url) else (lambda space: master_url)
     by_kind = {**DEFAULT_LIMITS, **(limits or {})}
     images = Counter(_image_of(space.image, tag) for space in exp.definition.spaces)
+    # one space has nothing to share its runtime with
+    runtime_ids = {image: image_id(image) for image, n in images.items()
+                   if n > 1 and image_id is not None}
     specs = []
     for space in exp.definition.spaces:
         networks = [nets.management]
@@ -78,8 +86,7 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
                                limits=by_kind.get(space.kind, Limits()),
-                               # one space has nothing to share its runtime with
-                               share_runtime=images[image] > 1))
+                               runtime_id=runtime_ids.get(image, "")))
     return specs
 
 
@@ -109,8 +116,9 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
                                    (nets.experiment, "experiment"))}
     volumes = {spec.log_volume: {"name": spec.log_volume, "labels": experiment_labels(
         experiment_id, **{SPACE_KEY: spec.space, ROLE_KEY: "logs"})} for spec in specs}
-    # compose fills each of these from the image of the first container that mounts it
-    volumes |= {v: {"name": v, "labels": experiment_labels(experiment_id, **{ROLE_KEY: "runtime"})}
+    # compose fills each of these from the image of the first container that mounts it; they
+    # are kept from run to run, as the master keeps them
+    volumes |= {v: {"name": v, "labels": shared_runtime.labels(spec.image, spec.runtime_id)}
                 for spec in specs for v in spec.shared_runtime.values()}
     return {"version": "2.4", "services": services, "networks": networks, "volumes": volumes}
 

@@ -39,11 +39,13 @@ def _down(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace, engines: set[str] | None = None) -> int:
     import docker
 
+    from rune_master.shared_runtime import kept
     from rune_master.verify import report, traces
 
-    found = [t for t in traces(docker.from_env())
+    client = docker.from_env()
+    found = [t for t in traces(client)
              if not (t.kind == "network" and t.name in (engines or set()))]
-    print(report(found))
+    print(report(found, kept(client)))
     return 1 if found else 0
 
 

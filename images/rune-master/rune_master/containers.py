@@ -11,20 +11,13 @@ What a space container may do is decided here, once, by :func:`space_create_opti
 memory and pids. Shaping a robot's WLAN happens from outside its namespace (see
 :mod:`channel.shaper`), so a robot needs no capability at all.
 
-The spaces of one image share its runtime (:data:`SHARED_RUNTIME_PATHS`: the interpreter, the
-system libraries, the /opt/rune wheels) read-only from volumes that the image's content is
-copied into once per experiment. Under fuse-overlayfs (these machines) every container reads
-the same file through a FUSE mount of its own, so each held a private copy of every page of
-libpython, numpy and pydantic in memory, and in the CPU caches: measured, 25 MB per robot, and
-a step's code fetched cold from memory in each of 100 robots in turn. Volumes are plain
-directories of the engine's host, so one page-cache copy serves every space.
+The spaces of one image share one read-only copy of its runtime, kept from run to run
+(:mod:`rune_master.shared_runtime` says why and how).
 """
 
 from __future__ import annotations
 
 import contextlib
-import re
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -39,6 +32,7 @@ from docker.models.containers import Container
 from docker.models.networks import Network
 
 from channel.netns import LocalNetns, Netns
+from rune_master import shared_runtime
 from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
 from rune_master.placement import Node
 from rune_master.subnets import SubnetInUse, gateway_of, host_routes
@@ -80,8 +74,9 @@ class SpaceSpec:
     command: Sequence[str] | None = None
     entrypoint: Sequence[str] | None = None
     limits: Limits = Limits()
-    #: mount the image's runtime from the experiment's shared volumes (``shared_runtime``)
-    share_runtime: bool = False
+    #: the id of the image whose kept runtime it mounts read-only (``shared_runtime``); empty:
+    #: it reads its own image's
+    runtime_id: str = ""
 
     @property
     def container_name(self) -> str:
@@ -89,13 +84,9 @@ class SpaceSpec:
 
     @property
     def shared_runtime(self) -> dict[str, str]:
-        """Path in the container → the experiment's volume holding the image's copy of it
-        (none unless ``share_runtime``)."""
-        if not self.share_runtime:
-            return {}
-        image = re.sub(r"[^A-Za-z0-9_.-]", "-", self.image)
-        return {path: f"rune-{self.experiment}-runtime-{image}{path.replace('/', '-')}"
-                for path in SHARED_RUNTIME_PATHS}
+        """Path in the container → the volume holding its image's copy of it (none unless
+        ``runtime_id``)."""
+        return shared_runtime.volume_names(self.runtime_id) if self.runtime_id else {}
 
     @property
     def log_volume(self) -> str:
@@ -106,19 +97,6 @@ class SpaceSpec:
         top). A swarm's services keep their logs in the container: a volume on another node
         is one the master could not remove."""
         return f"{self.container_name}-logs"
-
-
-#: What the spaces of one image share, read-only (the module's docstring says why). Not /usr
-#: itself: the engine mounts its init at /usr/sbin (/sbin on a merged /usr) and needs that
-#: mount point writable.
-SHARED_RUNTIME_PATHS = ("/usr/bin", "/usr/lib", "/opt/rune")
-
-
-def runtime_mounts(spec: SpaceSpec) -> list[docker.types.Mount]:
-    """The read-only mounts of the image's shared runtime (already copied: no copy again)."""
-    return [docker.types.Mount(target=path, source=volume, type="volume", read_only=True,
-                               no_copy=True)
-            for path, volume in spec.shared_runtime.items()]
 
 
 def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
@@ -143,7 +121,8 @@ def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
         "init": True,  # a space's children are reaped and SIGTERM reaches it
         "detach": True,
         "mounts": [docker.types.Mount(target=SPACE_LOG_DIR, source=spec.log_volume,
-                                      type="volume"), *runtime_mounts(spec)],
+                                      type="volume"),
+                   *(shared_runtime.mounts(spec.runtime_id) if spec.runtime_id else [])],
     }
 
 
@@ -198,6 +177,7 @@ class Runtime(Protocol):
     def used_subnets(self) -> list[IPv4Network]: ...
     def create_network(self, experiment: str, name: str, role: str,
                        subnet: IPv4Network) -> str: ...
+    def image_id(self, image: str) -> str: ...
     def gateway(self, network: str) -> str: ...
     def run_space(self, spec: SpaceSpec) -> str: ...
     def addresses(self, container: str) -> dict[str, str]: ...
@@ -206,6 +186,7 @@ class Runtime(Protocol):
     def archive(self, container: str, path: str) -> bytes | None: ...
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def control(self, container: str, op: str) -> None: ...
+    def detach(self, container: str, network: str) -> None: ...
     def remove_stopped(self, container: str) -> None: ...
     def in_use(self) -> bool: ...
     def remove(self, experiment: str | None = None,
@@ -229,8 +210,7 @@ class DockerRuntime:
 
     def __init__(self, client: docker.DockerClient) -> None:
         self.client = client
-        self._runtime_lock = threading.Lock()
-        self._runtimes: set[tuple[str, str]] = set()  # (experiment, image) shared already
+        self.runtimes = shared_runtime.SharedRuntimes(client)
 
     def nodes(self) -> tuple[list[Node], str, bool]:
         """The engine's nodes, the master's own, and whether the engine is a swarm manager."""
@@ -262,6 +242,10 @@ class DockerRuntime:
             raise
         return str(net.name)
 
+    def image_id(self, image: str) -> str:
+        """The id of the image the engine runs for ``image``."""
+        return self.runtimes.image_id(image)
+
     def gateway(self, network: str) -> str:
         """The host's address on a network: where the master listens for that network's spaces."""
         config = self.client.networks.get(network).attrs["IPAM"]["Config"]
@@ -272,33 +256,13 @@ class DockerRuntime:
         name."""
         self.client.volumes.create(spec.log_volume, labels=experiment_labels(
             spec.experiment, **{SPACE_KEY: spec.space, ROLE_KEY: "logs"}))
-        if spec.share_runtime:
-            self._share_runtime(spec)
+        if spec.runtime_id:
+            self.runtimes.ensure(spec.image, spec.runtime_id)
         container: Container = self.client.containers.create(**space_create_options(spec))
         for net in spec.networks[1:]:
             self.client.networks.get(net).connect(container)
         container.start()
         return spec.container_name
-
-    def _share_runtime(self, spec: SpaceSpec) -> None:
-        """The image's runtime volumes of this experiment, made once (whichever of the spaces
-        started at once comes first; the others wait): the engine copies an image's content
-        into an empty volume when a container that mounts it is created, so a container that
-        is created and removed at once, never started, fills them."""
-        with self._runtime_lock:
-            if (spec.experiment, spec.image) in self._runtimes:
-                return
-            labels = experiment_labels(spec.experiment, **{ROLE_KEY: "runtime"})
-            mounts = []
-            for path, volume in spec.shared_runtime.items():
-                self.client.volumes.create(volume, labels=labels)
-                mounts.append(docker.types.Mount(target=path, source=volume, type="volume",
-                                                 read_only=True))
-            filler: Container = self.client.containers.create(
-                spec.image, name=f"{spec.container_name}-runtime", labels=labels,
-                mounts=mounts, network_disabled=True, entrypoint=["true"], command=[])
-            filler.remove(force=True)
-            self._runtimes.add((spec.experiment, spec.image))
 
     def addresses(self, container: str) -> dict[str, str]:
         """The container's IPv4 address on each network it is attached to."""
@@ -328,6 +292,12 @@ class DockerRuntime:
         if op not in CONTROL_OPS:
             raise ValueError(f"unknown container operation {op!r}")
         getattr(self.client.containers.get(container), op)()
+
+    def detach(self, container: str, network: str) -> None:
+        """Take a running container off a network (its endpoint released now, not at its
+        exit). Best effort: what fails is left to the exit."""
+        with contextlib.suppress(docker.errors.APIError, OSError):
+            self.client.api.disconnect_container_from_network(container, network)
 
     def remove_stopped(self, container: str) -> None:
         """Remove a space's container and its log volume once it has stopped and its logs

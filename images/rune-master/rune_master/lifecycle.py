@@ -51,7 +51,7 @@ from rune_master.engine import StepEngine
 from rune_master.faults import JOURNAL, FaultInjector
 from rune_master.logcopy import LogCopy
 from rune_master.memory import MemoryWatch
-from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
+from rune_master.nodework import Detach, NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
 from rune_master.usage import SpacesUsage
 from rune_master.view.live import LiveView
@@ -222,8 +222,9 @@ class ExperimentRun:
         gateway = await asyncio.to_thread(self.runtime.gateway, nets.management)
         self._server = await serve_spaces(gateway, self.settings.space_port)
         url = f"http://{gateway}:{self.settings.space_port}"
-        specs = plan_spaces(self.experiment, self.id, self.settings.image_tag, nets, url,
-                            self.tokens, profile=self.settings.profile)
+        specs = await asyncio.to_thread(
+            plan_spaces, self.experiment, self.id, self.settings.image_tag, nets, url,
+            self.tokens, profile=self.settings.profile, image_id=self.runtime.image_id)
         self.compose_file = await asyncio.to_thread(
             self._write_compose, compose_document(specs, nets, self.id))
         self.directory = await asyncio.to_thread(self._bringup.spaces, specs, self._progress,
@@ -350,12 +351,15 @@ class ExperimentRun:
         # removed, while the next stops (the engine's removals off the end of the run)
         self._log_copy = LogCopy(self.logs_path, self._archive, then=lambda space:
                                  self.runtime.remove_stopped(container_name(self.id, space)))
+        experiment = network_names(self.id).experiment
         await stop_one_at_a_time(
             [s for s in self.experiment.definition.names if s in started], self.robots,
             tell=lambda space: self.barrier.stop_space(space, why),
             wait_stopped=lambda space, timeout_s: self.runtime.wait_stopped(
                 container_name(self.id, space), timeout_s),
-            stopped=self._log_copy.copy, progress=self._progress)
+            stopped=self._log_copy.copy, progress=self._progress,
+            detach=Detach(self.barrier.waiting, lambda space: self.runtime.detach(
+                container_name(self.id, space), experiment)))
 
     async def _close_shaping(self) -> None:
         """The shaper's state, here or on every node; what it could not undo is said."""

@@ -28,7 +28,8 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
                              tell: Callable[[str], bool],
                              wait_stopped: Callable[[str, float], bool],
                              stopped: Callable[[str], None] = lambda space: None,
-                             progress: Progress = lambda what, done, total: None) -> None:
+                             progress: Progress = lambda what, done, total: None,
+                             detach: Detach | None = None) -> None:
     """Each space is told to stop (``tell``: True if it was waiting at the barrier, so on its
     way out), and has exited (``wait_stopped``) before the next is told; the Map Manager
     first, then the robots. Docker 20.10 miscounts the endpoints of a network when many of
@@ -40,10 +41,19 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
     (mid-step: in a run stopped between two barriers, often the Map Manager, which waits on
     the robots' reports) gets its Stop when it arrives: it is waited for after the others, so
     that its logs are copied once it has written its last line (they were copied while it
-    ran, without it). ``stopped(space)`` is called for each space that has exited."""
+    ran, without it). ``stopped(space)`` is called for each space that has exited.
+
+    With ``detach``, the next robot's experiment endpoint is taken off while the space before
+    it exits, if that robot waits at the barrier (it sends nothing more on that network). An
+    exit releases a robot's two endpoints one after the other, and the engine does the next
+    robot's detach alongside the release of this one's management endpoint (``make
+    bench-exit``, ``pipelined``): each network still has one endpoint going at a time, as the
+    miscount needs. A robot that still has its experiment endpoint (it was mid-step when it
+    was looked at) is let exit alone."""
     order = sorted(spaces, key=lambda s: s in robots)  # stable: the rest, then the robots
     later: list[str] = []
     done = 0
+    detaching: dict[str, asyncio.Future[None]] = {}
 
     async def wait_for(space: str, timeout_s: float) -> None:
         nonlocal done
@@ -52,7 +62,17 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
         done += 1
         progress("stopping spaces", done, len(order))
 
-    for space in order:
+    for i, space in enumerate(order):
+        bare = space not in robots  # no experiment endpoint of its own left when it exits
+        if space in detaching:
+            await detaching.pop(space)
+            bare = True
+        elif detach is not None and not bare and detach.waiting(space):
+            await asyncio.to_thread(detach.off, space)  # mid-step when it was looked at
+            bare = True
+        after = order[i + 1] if i + 1 < len(order) else None
+        if detach is not None and bare and after in robots and detach.waiting(after):
+            detaching[after] = asyncio.ensure_future(asyncio.to_thread(detach.off, after))
         if tell(space):
             await wait_for(space, SPACE_EXIT_TIMEOUT_S)
         else:
@@ -62,6 +82,16 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
     deadline = time.monotonic() + SPACE_EXIT_TIMEOUT_S
     for space in later:
         await wait_for(space, max(0.0, deadline - time.monotonic()))
+
+
+@dataclass(frozen=True)
+class Detach:
+    """How :func:`stop_one_at_a_time` takes a robot off the experiment network before it
+    exits: ``waiting(space)``, whether it waits at the barrier; ``off(space)``, take it off
+    (best effort: a failure leaves the endpoint to the exit)."""
+
+    waiting: Callable[[str], bool]
+    off: Callable[[str], None]
 
 
 @dataclass(frozen=True)

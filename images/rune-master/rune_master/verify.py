@@ -3,7 +3,8 @@
 Teardown removes by label; this looks for everything else a run can leave once its containers
 are gone, so a crash of the master (or a bug in teardown) is seen rather than assumed away:
 
-* on the engine: labelled containers, networks, volumes and (on a swarm manager) services;
+* on the engine: labelled containers, networks, volumes and (on a swarm manager) services,
+  but the images' kept runtimes (:mod:`rune_master.shared_runtime`), a cache as the images are;
 * processes: the nfqueue shaper's user-space scheduler (``channel.shaper.scheduler``);
 * in every network namespace still alive on the host: the shaper's and the CONDUITs' nft tables
   (the shaper's holds its NFQUEUE rule too; the spaces' namespaces go with their containers; one
@@ -28,6 +29,7 @@ import docker
 
 from channel.shaper import neighbours
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
+from rune_master import shared_runtime
 from rune_master.conduits import NFT_TABLE as CONDUIT_TABLE
 from rune_master.labels import selector
 
@@ -56,7 +58,8 @@ def engine_traces(client: docker.DockerClient) -> list[Trace]:
     found = [Trace("container", c.name, c.status)
              for c in client.containers.list(all=True, filters=filters)]
     found += [Trace("network", n.name) for n in client.networks.list(filters=filters)]
-    found += [Trace("volume", v.name) for v in client.volumes.list(filters=filters)]
+    found += [Trace("volume", v.name) for v in client.volumes.list(filters=filters)
+              if not shared_runtime.is_kept(v.attrs.get("Labels"))]  # a cache, as images are
     with contextlib.suppress(docker.errors.APIError):  # not a manager: it has no services
         found += [Trace("service", s.name) for s in client.services.list(filters=filters)]
     return found
@@ -124,8 +127,11 @@ def traces(client: docker.DockerClient, proc: Path = Path("/proc")) -> list[Trac
             *namespace_traces(namespaces(proc).values()), *sysctl_traces()]
 
 
-def report(found: list[Trace]) -> str:
-    if not found:
-        return "verify: nothing of the testbed is left on this machine"
-    return "\n".join([f"verify: {len(found)} thing(s) of the testbed left on this machine:",
-                      *(f"  {t.line()}" for t in found)])
+def report(found: list[Trace], kept: dict[str, list[str]] | None = None) -> str:
+    """What was found, and the caches kept on purpose (``kept``: image → its volumes)."""
+    lines = (["verify: nothing of the testbed is left on this machine"] if not found else
+             [f"verify: {len(found)} thing(s) of the testbed left on this machine:",
+              *(f"  {t.line()}" for t in found)])
+    lines += [f"kept: the runtime of {image} ({len(volumes)} volumes; `make down` removes it)"
+              for image, volumes in (kept or {}).items()]
+    return "\n".join(lines)
