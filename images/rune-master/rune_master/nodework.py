@@ -68,7 +68,8 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
             await detaching.pop(space)
             bare = True
         elif detach is not None and not bare and detach.waiting(space):
-            await asyncio.to_thread(detach.off, space)  # mid-step when it was looked at
+            # not taken off beside the exit before it (that space still had its endpoint)
+            await asyncio.to_thread(detach.off, space)
             bare = True
         after = order[i + 1] if i + 1 < len(order) else None
         if detach is not None and bare and after in robots and detach.waiting(after):
