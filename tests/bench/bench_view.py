@@ -31,6 +31,7 @@ from browser import chromium, sign_in, wait_js  # noqa: E402
 
 from rune_master.api import control_app  # noqa: E402
 from rune_master.containers import DockerRuntime  # noqa: E402
+from rune_master.inputs import InputFolders  # noqa: E402
 from rune_master.server import image_tag  # noqa: E402
 from rune_master.testbed import Testbed  # noqa: E402
 
@@ -45,7 +46,8 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="rune-bench-view-") as tmp:
         testbed = Testbed(DockerRuntime(docker.from_env()), image_tag(), Path(tmp) / "results",
-                          Path(tmp) / "compose", write_summary=False)
+                          Path(tmp) / "compose", write_summary=False,
+                          inputs=InputFolders.of([ROOT / "scenarios"]))
         server = uvicorn.Server(uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1",
                                                port=0, log_level="warning"))
         thread = threading.Thread(target=server.run, daemon=True)

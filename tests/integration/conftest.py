@@ -13,17 +13,20 @@ from leftovers import assert_nothing_left
 
 from rune_master.api import control_app
 from rune_master.containers import DockerRuntime
+from rune_master.inputs import InputFolders
 from rune_master.testbed import Testbed
 
 TOKEN = "test-token-123"
 
 
 @pytest.fixture()
-def master(docker_client, robot_image, image_tag, tmp_path, root_user
+def master(docker_client, robot_image, image_tag, tmp_path, root_user, repo_root
            ) -> Iterator[tuple[httpx.Client, Testbed, object]]:
-    """(client with the token, the testbed, tmp_path); every labelled resource goes after."""
+    """(client with the token, the testbed, tmp_path); every labelled resource goes after.
+    Requests may name files below the shipped scenarios and tmp_path."""
     testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path / "results",
-                      tmp_path / "compose")
+                      tmp_path / "compose",
+                      inputs=InputFolders.of([repo_root / "scenarios", tmp_path]))
     config = uvicorn.Config(control_app(testbed, TOKEN), host="127.0.0.1", port=0,
                             log_level="warning")
     server = uvicorn.Server(config)

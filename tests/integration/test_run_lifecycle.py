@@ -26,6 +26,7 @@ from waiting import wait_for
 from channel.deltaq import DeltaQ
 from channel.shaper import BACKENDS, ShaperError, quantise
 from rune_master.containers import DockerRuntime, SpaceSpec
+from rune_master.inputs import InputFolders
 from rune_master.run_command import run_scenario
 from rune_master.testbed import Testbed
 
@@ -78,7 +79,8 @@ def _run_json(results: Path) -> dict:
 def test_a_shaper_failing_at_step_5_fails_the_run_and_leaves_nothing(
         repo_root, tmp_path, docker_client, image_tag, capsys):
     testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path, tmp_path / "compose",
-                      shaper_factory=lambda name: ShaperFailingAt(name, 5))
+                      shaper_factory=lambda name: ShaperFailingAt(name, 5),
+                      inputs=InputFolders.of([repo_root / "scenarios"]))
     code = _rune_run(repo_root / "scenarios/scenario2", tmp_path, testbed)
     meta = _run_json(tmp_path)
     assert code == 1
@@ -104,7 +106,7 @@ def test_a_runtime_failing_at_the_3rd_of_10_spaces_fails_bringup_and_leaves_noth
     (folder / "experiment.rune").write_text(rune_definition({"rb[01-09]": "local"}))
     results = tmp_path / "results"
     testbed = Testbed(RuntimeFailingAt(docker_client, 3), image_tag, results,
-                      tmp_path / "compose")
+                      tmp_path / "compose", inputs=InputFolders.of([folder]))
     code = _rune_run(folder, results, testbed)
     meta = _run_json(results)
     assert code == 1 and meta["state"] == "failed"

@@ -20,6 +20,7 @@ from leftovers import assert_nothing_left
 
 from rune_master.api_models import ExperimentCreate
 from rune_master.containers import DockerRuntime
+from rune_master.inputs import InputFolders
 from rune_master.testbed import Testbed
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,
@@ -52,7 +53,7 @@ async def churn(testbed: Testbed, scenario: str, cycles: int, steps: int = 1) ->
 def test_repeated_bringup_and_teardown_leaves_no_network_stuck(scenario, cycles, docker_client,
                                                                 image_tag, tmp_path):
     testbed = Testbed(DockerRuntime(docker_client), image_tag, tmp_path, tmp_path / "compose",
-                      write_summary=False)
+                      write_summary=False, inputs=InputFolders.of([REPO / "scenarios"]))
     result = asyncio.run(churn(testbed, scenario, cycles))
     print(f"\nchurn: {json.dumps(result)}")
     assert result["stuck"] == 0, result["left"]

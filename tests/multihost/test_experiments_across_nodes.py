@@ -51,6 +51,7 @@ from channel.deltaq import DeltaQ
 from rune_master.api_models import ExperimentCreate
 from rune_master.containers import DockerRuntime
 from rune_master.definitions import DefinitionError, FaultModel
+from rune_master.inputs import InputFolders
 from rune_master.labels import selector
 from rune_master.testbed import Testbed
 from runespace.logs import read_jsonl
@@ -81,7 +82,8 @@ def swarm(image_tag, robot_image) -> Iterator[dict[str, docker.DockerClient]]:
 @pytest.fixture()
 def testbed(swarm, image_tag, tmp_path) -> Testbed:
     return Testbed(DockerRuntime(docker.DockerClient(base_url=MANAGER)), image_tag,
-                   tmp_path / "results", tmp_path / "compose")
+                   tmp_path / "results", tmp_path / "compose",
+                   inputs=InputFolders.of([REPO / "scenarios", tmp_path]))
 
 
 def nothing_labelled(nodes: dict[str, docker.DockerClient], wait_s: float = 90) -> list[str]:

@@ -225,3 +225,43 @@ def test_run_steps_carries_each_report_to_the_next_barrier_and_logs_the_stop(
     assert seen == [0, 1, 2]  # the first report, then what each step made
     last = json.loads((tmp_path / "rb01.jsonl").read_text().splitlines()[-1])
     assert last["event"] == "stopped" and last["step"] == 3 and last["note"] == "bye"
+
+
+def _raw_request(port: int, authorization: bytes | None) -> tuple[int, list[bytes]]:
+    """One HTTP request written byte for byte (a client library would refuse some of these
+    headers): the status and the header lines of the answer."""
+    head = b"GET /v1/spaces/self HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    if authorization is not None:
+        head += b"Authorization: " + authorization + b"\r\n"
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(head + b"\r\n")
+        answer = b""
+        while b"\r\n\r\n" not in answer:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            answer += chunk
+    status_line, *headers = answer.split(b"\r\n\r\n", 1)[0].split(b"\r\n")
+    return int(status_line.split()[1]), headers
+
+
+@pytest.mark.parametrize("authorization", [
+    "Bearer tök-rb01".encode(), b"Bearer \xff\xfe", b"tok-rb01", b"Basic tok-rb01", b"Bearer",
+    b"Bearer  ", None])
+def test_only_a_bearer_header_of_printable_ascii_carries_a_token(master: Master,
+                                                                  authorization) -> None:
+    status, headers = _raw_request(master.port, authorization)
+    assert status == 401
+    types = [h for h in headers if h.lower().startswith(b"content-type:")]
+    assert types == [b"Content-Type: text/plain; charset=utf-8"], headers
+    # the endpoint is unharmed: the next space still gets its configuration
+    master.loop.call_soon_threadsafe(master.run.ready.set)
+    assert fetch_config(master.me("rb02")).space == "rb02"
+
+
+def test_the_bearer_scheme_is_read_without_regard_to_case(master: Master) -> None:
+    master.loop.call_soon_threadsafe(master.run.ready.set)
+    status, headers = _raw_request(master.port, b"bearer tok-rb01")
+    assert status == 200
+    assert [h for h in headers if h.lower().startswith(b"content-type:")] == [
+        b"Content-Type: application/json"]

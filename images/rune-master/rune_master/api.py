@@ -16,8 +16,11 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
+from starlette.middleware import Middleware
 
+from rune_master.api_limits import MAX_BODY_BYTES, BodyLimit, validation_problem
 from rune_master.api_models import (
     ExperimentCreate,
     ExperimentCreated,
@@ -30,6 +33,7 @@ from rune_master.api_models import (
 )
 from rune_master.definitions import DefinitionError, FaultModel
 from rune_master.faults import FaultRejected
+from rune_master.inputs import InputRefused
 from rune_master.lifecycle import ExperimentRun, InvalidState
 from rune_master.testbed import Testbed, UnknownExperiment
 from rune_master.view.auth import token_checker
@@ -57,6 +61,7 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
         await testbed.close()  # a master that exits leaves nothing running
 
     app = FastAPI(title="rune master", version="0.1.0", lifespan=lifespan,
+                  middleware=[Middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)],
                   dependencies=[Depends(token_checker(token))],  # bearer or cookie
                   responses={400: {"description": "the body is not JSON at all"},
                              401: {"model": Problem, "description": "no or wrong token"},
@@ -78,9 +83,22 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
     async def _definition(_: Request, e: DefinitionError) -> JSONResponse:
         return JSONResponse({"detail": [str(p) for p in e.problems]}, 422)
 
-    @app.post("/v1/experiments", status_code=201, response_model=ExperimentCreated)
+    @app.exception_handler(InputRefused)
+    async def _refused(_: Request, e: InputRefused) -> JSONResponse:
+        return JSONResponse({"detail": [{"loc": ["body", e.field], "msg": e.message,
+                                         "type": "value_error"}]}, 422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, e: RequestValidationError) -> JSONResponse:
+        return JSONResponse({"detail": [validation_problem(err) for err in e.errors()]}, 422)
+
+    @app.post("/v1/experiments", status_code=201, response_model=ExperimentCreated,
+              responses={413: {"description": f"the body is over {MAX_BODY_BYTES:,} bytes"}})
     async def create(body: ExperimentCreate) -> ExperimentCreated:
-        return ExperimentCreated(id=testbed.create(body).id)
+        """Both files as inline text (``scenario_text``, ``definition_text``) or as paths below
+        the folders the master reads experiments from (``rune serve --inputs``); read and
+        parsed off the event loop, one request at a time."""
+        return ExperimentCreated(id=(await testbed.create_in_thread(body)).id)
 
     @app.get("/v1/experiments", response_model=list[ExperimentStatus])
     async def list_all() -> list[ExperimentStatus]:
@@ -133,6 +151,9 @@ def _links_routes(app: FastAPI, testbed: Testbed) -> None:
     @app.put("/v1/experiments/{exp_id}/links/{src}/{dst}", response_model=Link)
     async def override(exp_id: str, src: str, dst: str, body: LinkQuality) -> Link:
         table = testbed.get(exp_id).deltaq
+        if src == dst:  # as a fault's link: says the same
+            raise HTTPException(422, [{"loc": ["path", "dst"], "type": "value_error",
+                                       "msg": f"a link from {src!r} to itself"}])
         try:
             table.set_override(src, dst, body.delta_q())
         except KeyError as e:

@@ -7,27 +7,43 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from channel.deltaq import DeltaQ
+from rune_master.definitions.files import MAX_INPUT_BYTES
 
 
 class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # no NaN or infinity: JSON has neither, and a range check is no check on a NaN
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+#: A path's longest text (Linux's PATH_MAX).
+MAX_PATH = 4096
 
 
 class ExperimentCreate(_Body):
-    """A scenario and a RUNE definition, each as a path (on the master's host) or inline text."""
+    """A scenario and a RUNE definition, each as inline text, or as a path on the master's host
+    below the folders it reads experiments from (``rune serve --inputs DIR``; none by
+    default)."""
 
-    scenario: str | None = Field(None, description="path to a scenario YAML file")
-    scenario_text: str | None = Field(None, description="the scenario YAML itself")
-    definition: str | None = Field(None, description="path to a RUNE definition file")
-    definition_text: str | None = Field(None, description="the RUNE definition itself")
+    scenario: str | None = Field(None, max_length=MAX_PATH,
+                                 description="path to a scenario YAML file, below an input "
+                                 "folder of the master")
+    scenario_text: str | None = Field(None, max_length=MAX_INPUT_BYTES,
+                                      description="the scenario YAML itself")
+    definition: str | None = Field(None, max_length=MAX_PATH,
+                                   description="path to a RUNE definition file, below an "
+                                   "input folder of the master")
+    definition_text: str | None = Field(None, max_length=MAX_INPUT_BYTES,
+                                        description="the RUNE definition itself")
     mode: Literal["realtime", "fast"] | None = Field(None, description="overrides the scenario")
     algorithm: Literal[1, 2] | None = Field(None, description="overrides the planner algorithm")
     planner_setting: Literal["project", "thesis"] | None = Field(
         None, description="overrides the planner setting (thesis: section 3.2 as written)")
-    seed: int | None = Field(None, ge=0, description="overrides the run's root seed "
+    seed: int | None = Field(None, ge=0, le=2**63 - 1, description="overrides the run's root seed "
                              "(shadowing, planner); a random layout keeps its own seed")
-    shaper: str = Field("auto", description="shaper backend: auto (probe the kernel) or a name")
-    profile: list[str] = Field(default_factory=list, description="spaces whose step loop runs "
+    shaper: str = Field("auto", pattern=r"^[a-z0-9_-]{1,32}$",
+                        description="shaper backend: auto (probe the kernel) or a name")
+    profile: list[str] = Field(default_factory=list, max_length=64,
+                               description="spaces whose step loop runs "
                                "under Python's cProfile: each leaves <space>.prof (pstats) "
                                "beside its log in the run's logs")
 

@@ -216,7 +216,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     from rune_master.server import serve
 
-    serve(args.host, args.port, Path(args.compose_dir), Path(args.results))
+    serve(args.host, args.port, Path(args.compose_dir), Path(args.results),
+          [Path(f) for f in args.inputs])
     return 0
 
 
@@ -240,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the compose file of each experiment is written")
     p.add_argument("--results", default=str(RESULTS_DIR),
                    help="each experiment's results folder goes in here")
+    p.add_argument("--inputs", action="append", metavar="DIR",
+                   help="a folder whose files a request may name by path (repeatable; "
+                   "default: ./scenarios if it exists; anything else is sent inline)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("view", help="replay a finished run in the browser: the live view's page "
@@ -331,7 +335,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
-    return func(args)
+    try:
+        return func(args)
+    except BrokenPipeError:  # `rune validate … | head`: the reader has all it wants
+        # Python flushes stdout again at exit; point it at /dev/null so that is quiet too
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from rune_master.barrier import Frame, StepBarrier
 from rune_master.defaults import AGENT_PORT, SPACE_PORT
 from rune_master.placement import Node, Placement
 from rune_master.swarm import VXLAN_OVERHEAD, Swarm, Task, service_name
+from rune_master.tokens import bearer_token, matches
 from runespace.protocol import SpaceAddress, WorldReport
 
 if TYPE_CHECKING:
@@ -178,8 +179,8 @@ class AgentsEndpoint:
                                    ping_timeout=PING_TIMEOUT_S, close_timeout=1)
 
     def _check(self, connection: ServerConnection, request: Request) -> Response | None:
-        given = request.headers.get("Authorization", "").removeprefix("Bearer ").strip()
-        if request.path != wire.AGENTS_PATH or not secrets.compare_digest(given, self.token):
+        given = bearer_token(request.headers.get("Authorization", ""))
+        if request.path != wire.AGENTS_PATH or not matches(given, self.token):
             return Response(401, "Unauthorized", Headers(), b"unknown agent token\n")
         return None
 

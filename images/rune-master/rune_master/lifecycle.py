@@ -53,6 +53,7 @@ from rune_master.logcopy import LogCopy
 from rune_master.memory import MemoryWatch
 from rune_master.nodework import Detach, NodeWork, SpaceOnNode, stop_one_at_a_time
 from rune_master.placement import Placement, place
+from rune_master.tokens import matches
 from rune_master.usage import SpacesUsage
 from rune_master.view.live import LiveView
 from runespace.logs import SPACE_LOG_DIR
@@ -155,7 +156,7 @@ class ExperimentRun:
     # -- what a space asks ------------------------------------------------------------------
     def space_of_token(self, token: str) -> str | None:
         for name, t in self.tokens.items():
-            if secrets.compare_digest(t, token):
+            if matches(token, t):
                 return name
         return None
 

@@ -29,6 +29,7 @@ from rune_master.api_models import ExperimentCreate
 from rune_master.containers import DockerRuntime
 from rune_master.defaults import CONTROL_PORT
 from rune_master.definitions import DefinitionError
+from rune_master.inputs import InputFolders, InputRefused
 from rune_master.lifecycle import ExperimentRun
 from rune_master.results.summary import faults_line
 from rune_master.server import bind_control_port, control_token, image_tag, token_source
@@ -82,10 +83,12 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
                             profile=profile or [])
     listening = bind_control_port(port)  # before anything starts: a taken port fails at once
     port = listening.getsockname()[1]
-    testbed = testbed or Testbed(DockerRuntime(docker.from_env()), image_tag(), results)
+    # the files of the folder the user named, and no others (the control API is up meanwhile)
+    testbed = testbed or Testbed(DockerRuntime(docker.from_env()), image_tag(), results,
+                                 inputs=InputFolders.of([folder]))
     try:
         run = testbed.create(body)
-    except DefinitionError as e:  # a SPACE on a node that is not there: nothing is started
+    except (DefinitionError, InputRefused) as e:  # e.g. a SPACE on a node that is not there
         listening.close()
         console.print(str(e))
         return 1

@@ -17,6 +17,7 @@ import uvicorn
 
 from rune_master.api import control_app
 from rune_master.containers import DockerRuntime
+from rune_master.inputs import InputFolders
 from rune_master.testbed import Testbed
 
 
@@ -53,12 +54,22 @@ def image_tag() -> str:
     return version("rune-testbed")
 
 
+#: The names of this host that no other host reaches.
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
 def bind_control_port(port: int, host: str = "127.0.0.1") -> socket.socket:
     """The control API's listening socket, bound now; a taken port is an error naming it."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+    except socket.gaierror as e:
+        raise SystemExit(f"rune: cannot listen on {host}:{port} for the control API: "
+                         f"{e.strerror}") from None
+    sock = socket.socket(family, kind, proto)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
-        sock.bind((host, port))
+        sock.bind(address)
     except OSError as e:
         sock.close()
         raise SystemExit(f"rune: cannot listen on {host}:{port} for the control API "
@@ -69,16 +80,21 @@ def bind_control_port(port: int, host: str = "127.0.0.1") -> socket.socket:
     return sock
 
 
-def serve(host: str, port: int, compose_dir: Path, results_dir: Path) -> None:
+def serve(host: str, port: int, compose_dir: Path, results_dir: Path,
+          inputs: list[Path] | None = None) -> None:
     token = control_token()
-    if host not in ("127.0.0.1", "localhost", "::1"):
+    if host not in LOCAL_HOSTS:
         print(f"rune serve: the control API listens on {host}, beyond this host; "
               "anyone with the token controls the testbed")
     sock = bind_control_port(port, host)
-    testbed = Testbed(DockerRuntime(docker.from_env()), image_tag(), results_dir, compose_dir)
+    folders = InputFolders.of(inputs if inputs is not None
+                              else [p for p in (Path("scenarios"),) if p.is_dir()])
+    testbed = Testbed(DockerRuntime(docker.from_env()), image_tag(), results_dir, compose_dir,
+                      inputs=folders)
     app = control_app(testbed, token)
-    print(f"rune serve: http://{host}:{port}/docs (token in {token_file()} or RUNE_TOKEN); "
-          f"results in {results_dir}/")
+    shown = f"[{host}]" if ":" in host else host
+    print(f"rune serve: http://{shown}:{port}/docs (token in {token_file()} or RUNE_TOKEN); "
+          f"results in {results_dir}/; experiment files read from {folders.describe()}")
     uvicorn.Server(uvicorn.Config(app, log_level="info")).run(sockets=[sock])
 
 

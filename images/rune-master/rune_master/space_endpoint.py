@@ -30,6 +30,7 @@ from websockets.protocol import State
 from websockets.server import ServerProtocol
 
 from rune_master.barrier import Frame
+from rune_master.tokens import bearer_token
 from runespace.protocol import MAX_MESSAGE, Arrive
 from runespace.wsframes import FrameSplitter, text_frame
 
@@ -114,7 +115,7 @@ class _SpaceConnection(asyncio.Protocol):
 
     def _on_request(self, request: Request) -> None:
         path = request.path.split("?", 1)[0]
-        token = request.headers.get("Authorization", "").removeprefix("Bearer ").strip()
+        token = bearer_token(request.headers.get("Authorization", ""))
         found = self.lookup(token) if token else None
         if path not in (CONFIG_PATH, BARRIER_PATH):
             self._respond(http.HTTPStatus.NOT_FOUND, f"no such path {path}")
@@ -140,6 +141,7 @@ class _SpaceConnection(asyncio.Protocol):
     def _respond(self, status: http.HTTPStatus, body: str,
                  content_type: str = "text/plain; charset=utf-8") -> None:
         response = self.ws.reject(status, body)
+        del response.headers["Content-Type"]  # Headers is a multi-dict: setting adds a second
         response.headers["Content-Type"] = content_type
         self.ws.send_response(response)
 

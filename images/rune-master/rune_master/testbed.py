@@ -14,7 +14,7 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
-from channel.shaper import BACKENDS, Shaper
+from channel.shaper import AUTO, BACKENDS, Shaper
 from rune_master.api_models import ExperimentCreate
 from rune_master.containers import Runtime
 from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
@@ -27,8 +27,9 @@ from rune_master.definitions import (
     read_scenario,
 )
 from rune_master.definitions.experiment import combine
+from rune_master.inputs import NO_INPUTS, InputFolders, InputRefused
 from rune_master.lifecycle import ExperimentRun, InvalidState, RunSettings
-from rune_master.placement import place
+from rune_master.placement import Placement, place
 from rune_master.space_endpoint import SpaceEndpoint
 
 #: How long ``delete`` waits for a run to stop and tear down before cancelling it.
@@ -39,12 +40,15 @@ class UnknownExperiment(KeyError):
     pass
 
 
-def read_experiment(body: ExperimentCreate) -> Experiment:
-    """Both files of an experiment, from paths or inline text; DefinitionError on any problem."""
+def read_experiment(body: ExperimentCreate, inputs: InputFolders = NO_INPUTS) -> Experiment:
+    """Both files of an experiment, from inline text or paths below ``inputs``' folders;
+    DefinitionError on any problem in them, InputRefused for a path outside."""
+    scenario_path = inputs.resolve(body.scenario, "scenario") if body.scenario else None
+    definition_path = inputs.resolve(body.definition, "definition") if body.definition else None
     experiment = combine(
-        lambda: (load_scenario_file(body.scenario) if body.scenario
+        lambda: (load_scenario_file(scenario_path) if scenario_path
                  else read_scenario(body.scenario_text or "", "<scenario_text>")),
-        lambda: (load_definition(body.definition) if body.definition
+        lambda: (load_definition(definition_path) if definition_path
                  else parse_definition(body.definition_text or "", "<definition_text>")))
     scenario = experiment.scenario
     planner = dataclasses.replace(
@@ -66,8 +70,9 @@ class Testbed:
     def __init__(self, runtime: Runtime, image_tag: str, results_dir: Path = RESULTS_DIR,
                  compose_dir: Path = COMPOSE_DIR,
                  shaper_factory: Callable[[str], Shaper] = BACKENDS.create,
-                 write_summary: bool = True) -> None:
+                 write_summary: bool = True, inputs: InputFolders = NO_INPUTS) -> None:
         self.runtime = runtime
+        self.inputs = inputs
         self.image_tag = image_tag
         self.results_dir = Path(results_dir)
         self.compose_dir = Path(compose_dir)
@@ -75,14 +80,34 @@ class Testbed:
         self.write_summary = write_summary
         self.runs: dict[str, ExperimentRun] = {}
         self.tasks: dict[str, asyncio.Task] = {}
+        self._parsing = asyncio.Semaphore(1)
         self._endpoint = SpaceEndpoint(self.space_of_token)
 
     def create(self, body: ExperimentCreate) -> ExperimentRun:
         """A new run, nothing started yet; a problem with either file, or a SPACE whose host
-        names no usable node, is a DefinitionError naming FILE:LINE:COL."""
-        experiment = read_experiment(body)
+        names no usable node, is a DefinitionError naming FILE:LINE:COL; a path outside the
+        input folders is InputRefused."""
+        return self._add(body, *self.prepare(body))
+
+    async def create_in_thread(self, body: ExperimentCreate) -> ExperimentRun:
+        """:meth:`create` with its reading and parsing on a thread (one at a time), so that
+        the event loop (the API, the barriers of running experiments) goes on meanwhile; every
+        input's size is bounded, so the parse is too (docs/design.md, "Untrusted input")."""
+        async with self._parsing:
+            prepared = await asyncio.to_thread(self.prepare, body)
+        return self._add(body, *prepared)
+
+    def prepare(self, body: ExperimentCreate) -> tuple[Experiment, Placement]:
+        """The experiment read and placed on the engine's nodes; touches no run."""
+        if body.shaper != AUTO and body.shaper not in BACKENDS.names():
+            raise InputRefused("shaper", f"unknown shaper backend {body.shaper!r}; known: "
+                                         f"{', '.join(BACKENDS.names())}, or {AUTO!r}")
+        experiment = read_experiment(body, self.inputs)
         nodes, local, _ = self.runtime.nodes()
-        placement = place(experiment.definition, nodes, local)
+        return experiment, place(experiment.definition, nodes, local)
+
+    def _add(self, body: ExperimentCreate, experiment: Experiment,
+             placement: Placement) -> ExperimentRun:
         exp_id = "e" + secrets.token_hex(4)
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
                                results_dir=self._folder(experiment.scenario.name, exp_id),
@@ -95,11 +120,16 @@ class Testbed:
         return run
 
     def _folder(self, scenario: str, exp_id: str) -> Path:
-        """A results folder of its own: ``<scenario>-<UTC time>``, the id added on a clash."""
+        """A results folder of its own: ``<scenario>-<UTC time>``, the id added on a clash;
+        always directly inside the results folder (the scenario's name is checked to be one
+        path component, and this says so again where the folder is made)."""
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         folder = self.results_dir / f"{scenario}-{stamp}"
         taken = folder.exists() or any(r.folder == folder for r in self.runs.values())
-        return folder.with_name(f"{folder.name}-{exp_id}") if taken else folder
+        folder = folder.with_name(f"{folder.name}-{exp_id}") if taken else folder
+        if folder.parent != self.results_dir or folder.name.startswith("."):
+            raise ValueError(f"results folder {folder} is not directly in {self.results_dir}")
+        return folder
 
     def get(self, exp_id: str) -> ExperimentRun:
         try:

@@ -8,7 +8,10 @@ syntax. A conduit is directed, as in RUNE: ``(a, b)`` lets ``a`` send to ``b``.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator, Sequence, Set
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from rune_master.definitions.errors import Position
 
@@ -32,12 +35,69 @@ class Space:
     host_where: Position | None = field(default=None, compare=False, repr=False)
 
 
+class Conduits(Set[tuple[str, str]]):
+    """The directed conduits as a set of ``(from, to)`` pairs, held as a boolean matrix over
+    the spaces in file order: ``CONDUIT(*, *)`` over a thousand spaces is a million pairs, which
+    as Python tuples took seconds to build; as a matrix, milliseconds."""
+
+    __slots__ = ("_count", "_index", "_matrix", "_names")
+
+    def __init__(self, names: Sequence[str], matrix: np.ndarray) -> None:
+        if matrix.shape != (len(names), len(names)) or matrix.diagonal().any():
+            raise ValueError("conduits: an n×n matrix over the spaces, no space to itself")
+        self._names = tuple(names)
+        self._index = {n: i for i, n in enumerate(self._names)}
+        self._matrix = matrix.astype(bool, copy=True)
+        self._matrix.setflags(write=False)
+        self._count = int(self._matrix.sum())
+
+    @classmethod
+    def of_pairs(cls, names: Sequence[str], pairs: Iterable[tuple[str, str]]) -> Conduits:
+        index = {n: i for i, n in enumerate(names)}
+        matrix = np.zeros((len(names), len(names)), dtype=bool)
+        for a, b in pairs:
+            if a not in index or b not in index:
+                raise ValueError(f"conduit ({a}, {b}) names an unknown space")
+            if a == b:
+                raise ValueError(f"conduit ({a}, {b}) connects a space to itself")
+            matrix[index[a], index[b]] = True
+        return cls(names, matrix)
+
+    def __contains__(self, pair: object) -> bool:
+        if not (isinstance(pair, tuple) and len(pair) == 2):
+            return False
+        i, j = self._index.get(pair[0]), self._index.get(pair[1])
+        return i is not None and j is not None and bool(self._matrix[i, j])
+
+    def __iter__(self) -> Iterator[tuple[str, str]]:
+        names = self._names
+        for i, j in zip(*np.nonzero(self._matrix), strict=True):
+            yield names[i], names[j]
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __hash__(self) -> int:
+        return self._hash()
+
+    def __repr__(self) -> str:
+        return f"Conduits({self._count} pairs over {len(self._names)} spaces)"
+
+    def to(self, a: str) -> tuple[str, ...]:
+        """The spaces ``a`` may send to, in file order."""
+        i = self._index.get(a)
+        if i is None:
+            return ()
+        return tuple(self._names[j] for j in np.flatnonzero(self._matrix[i]))
+
+
 @dataclass(frozen=True)
 class ExperimentDefinition:
-    """Spaces in file order, and the expanded directed conduits between them."""
+    """Spaces in file order, and the expanded directed conduits between them (any iterable of
+    pairs is taken, and held as :class:`Conduits`)."""
 
     spaces: tuple[Space, ...]
-    conduits: frozenset[tuple[str, str]]
+    conduits: Conduits
     file: str = field(default="<string>", compare=False)
     _index: dict[str, Space] = field(init=False, repr=False, compare=False)
 
@@ -45,11 +105,8 @@ class ExperimentDefinition:
         index = {s.name: s for s in self.spaces}
         if len(index) != len(self.spaces):
             raise ValueError("space names must be unique")
-        for a, b in self.conduits:
-            if a not in index or b not in index:
-                raise ValueError(f"conduit ({a}, {b}) names an unknown space")
-            if a == b:
-                raise ValueError(f"conduit ({a}, {b}) connects a space to itself")
+        if not isinstance(self.conduits, Conduits) or self.conduits._names != tuple(index):
+            object.__setattr__(self, "conduits", Conduits.of_pairs(tuple(index), self.conduits))
         object.__setattr__(self, "_index", index)
 
     @property
@@ -73,7 +130,7 @@ class ExperimentDefinition:
 
     def peers(self, a: str) -> tuple[str, ...]:
         """The spaces ``a`` may send to, in file order."""
-        return tuple(s.name for s in self.spaces if (a, s.name) in self.conduits)
+        return self.conduits.to(a)
 
     def of_kind(self, kind: str) -> tuple[Space, ...]:
         return tuple(s for s in self.spaces if s.kind == kind)

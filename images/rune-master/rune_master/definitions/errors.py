@@ -27,13 +27,24 @@ class Problem:
         return f"{self.where}: {self.message}"
 
 
+#: Most problems one error lists: past it, one line says how many more there were (a file of
+#: a thousand bad lines is not helped by a million messages).
+MAX_PROBLEMS = 100
+
+
 class DefinitionError(ValueError):
-    """An input file is invalid; ``problems`` lists every problem found (at least one)."""
+    """An input file is invalid; ``problems`` lists the problems found (at least one, at most
+    :data:`MAX_PROBLEMS` and a last one that counts the rest)."""
 
     def __init__(self, problems: Iterable[Problem]) -> None:
-        self.problems: tuple[Problem, ...] = tuple(problems)
-        if not self.problems:
+        found = tuple(problems)
+        if not found:
             raise ValueError("DefinitionError needs at least one problem")
+        if len(found) > MAX_PROBLEMS + 1:
+            rest = len(found) - MAX_PROBLEMS
+            found = (*found[:MAX_PROBLEMS],
+                     Problem(found[MAX_PROBLEMS].where, f"… and {rest:,} more problems"))
+        self.problems: tuple[Problem, ...] = found
         super().__init__("\n".join(str(p) for p in self.problems))
 
     @classmethod

@@ -22,17 +22,28 @@ from __future__ import annotations
 
 import difflib
 import re
-from collections.abc import Sequence
+from collections.abc import Collection
 from fnmatch import fnmatchcase
 from pathlib import Path
 
-from rune_master.definitions.definition import ExperimentDefinition, Space
+import numpy as np
+
+from rune_master.definitions.definition import Conduits, ExperimentDefinition, Space
 from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.files import read_input
 from rune_master.definitions.modules import ModuleRegistry, UnknownModuleError, default_registry
 from rune_master.definitions.rune_syntax import Arg, RawDefinition, Section, Statement, parse_raw
 
 #: The most spaces one file may define (the thesis ran 111).
 MAX_SPACES = 1024
+#: The most names the SPACE statements may expand to, repeats counted (every name costs work
+#: even when it is a duplicate).
+MAX_NAMED = 4 * MAX_SPACES
+#: How many problems get a "did you mean" (each compares a name with every space).
+HINTS = 20
+#: The most different patterns among the CONDUIT endpoints: each is matched against every
+#: space (a name or a range is looked up, so there may be any number of those).
+MAX_PATTERNS = 256
 
 NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]{0,62}")
 HOST = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,252}")
@@ -82,12 +93,7 @@ def load_definition(
     path: str | Path, registry: ModuleRegistry | None = None
 ) -> ExperimentDefinition:
     """Read and parse a RUNE file; an unreadable file is a DefinitionError too."""
-    file = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DefinitionError.at(file, 1, 1, f"cannot read RUNE file: {exc}") from exc
-    return parse_definition(text, file, registry)
+    return parse_definition(read_input(path, "RUNE file"), str(path), registry)
 
 
 def resolve(raw: RawDefinition, registry: ModuleRegistry) -> ExperimentDefinition:
@@ -100,7 +106,7 @@ def resolve(raw: RawDefinition, registry: ModuleRegistry) -> ExperimentDefinitio
     conduits = _conduits(raw.sections["CONDUIT"], spaces, problems)
     if problems:
         raise DefinitionError(problems)
-    return ExperimentDefinition(tuple(spaces.values()), frozenset(conduits), raw.file)
+    return ExperimentDefinition(tuple(spaces.values()), conduits, raw.file)
 
 
 def _register_modules(section: Section, registry: ModuleRegistry, problems: list[Problem]) -> None:
@@ -118,18 +124,37 @@ def _spaces(
     section: Section, registry: ModuleRegistry, problems: list[Problem]
 ) -> dict[str, Space]:
     spaces: dict[str, Space] = {}
+    named = 0  # names the statements expand to, repeats counted: each costs work
     for st in section.statements:
+        named += _range_size(st.args[0].text)
+        if named > MAX_NAMED:
+            problems.append(Problem(st.where, f"the SPACE statements name more than "
+                                              f"{MAX_NAMED:,} spaces, repeats counted"))
+            return spaces
+        repeated: list[Space] = []
         for space in _expand_space(st, registry, problems):
-            first = spaces.get(space.name)
-            if first is not None:
-                problems.append(Problem(st.args[0].where, f"duplicate space {space.name!r} "
-                                                          f"(first defined at {first.where})"))
+            if space.name in spaces:
+                repeated.append(spaces[space.name])
                 continue
             if len(spaces) == MAX_SPACES:
                 problems.append(Problem(st.where, f"more than {MAX_SPACES} spaces"))
                 return spaces
             spaces[space.name] = space
+        if repeated:  # one problem per statement, not one per name of its range
+            first = repeated[0]
+            what = (f"space {first.name!r} (" if len(repeated) == 1 else
+                    f"spaces {first.name!r} … {repeated[-1].name!r} ({len(repeated)} names; ")
+            problems.append(Problem(st.args[0].where, f"duplicate {what}first defined at "
+                                                      f"{first.where})"))
     return spaces
+
+
+def _range_size(text: str) -> int:
+    """How many names ``text`` expands to (1 for a bad range: its error comes later)."""
+    found = _RANGE.search(text)
+    if found is None:
+        return 1
+    return max(1, int(found.group(2)) - int(found.group(1)) + 1)
 
 
 def _expand_space(st: Statement, registry: ModuleRegistry, problems: list[Problem]) -> list[Space]:
@@ -172,11 +197,14 @@ def _expanded(arg: Arg, problems: list[Problem]) -> list[str] | None:
 
 def _conduits(
     section: Section, spaces: dict[str, Space], problems: list[Problem]
-) -> set[tuple[str, str]]:
-    pairs: set[tuple[str, str]] = set()
+) -> Conduits:
+    names = list(spaces)
+    index = {n: i for i, n in enumerate(names)}
+    matrix = np.zeros((len(names), len(names)), dtype=bool)
     literal: dict[tuple[str, str], Position] = {}
+    endpoints = _Endpoints(spaces, problems)
     for st in section.statements:
-        src, dst = (_select(arg, spaces, problems) for arg in st.args)
+        src, dst = (endpoints.select(arg) for arg in st.args)
         if src is None or dst is None:
             continue
         key = (st.args[0].text, st.args[1].text)
@@ -189,25 +217,48 @@ def _conduits(
             if src == dst:
                 problems.append(Problem(st.where, f"conduit from {src[0]!r} to itself"))
                 continue
-        new = {(a, b) for a in src for b in dst if a != b}
-        if not new:
+        rows = np.fromiter((index[a] for a in src), dtype=np.intp, count=len(src))
+        cols = np.fromiter((index[b] for b in dst), dtype=np.intp, count=len(dst))
+        if len(src) * len(dst) == len(set(src) & set(dst)) == 1:
             problems.append(Problem(st.where, "conduit gives no pair of distinct spaces"))
-        pairs |= new
-    return pairs
+        matrix[np.ix_(rows, cols)] = True
+    np.fill_diagonal(matrix, False)  # a pattern on both sides stands for no self conduits
+    return Conduits(names, matrix)
 
 
-def _select(arg: Arg, spaces: dict[str, Space], problems: list[Problem]) -> list[str] | None:
-    """The space names one CONDUIT endpoint stands for, or None after reporting a problem."""
-    try:
-        return select_spaces(arg.text, list(spaces))
-    except ValueError as exc:
-        problems.append(Problem(arg.where, str(exc)))
-        return None
+class _Endpoints:
+    """CONDUIT endpoints resolved to space names, each text once (a file may repeat one
+    thousands of times), with at most :data:`MAX_PATTERNS` different patterns."""
+
+    def __init__(self, spaces: dict[str, Space], problems: list[Problem]) -> None:
+        self.spaces, self.problems = spaces, problems
+        self.selected: dict[str, list[str] | None] = {}
+        self.patterns = 0
+
+    def select(self, arg: Arg) -> list[str] | None:
+        """The names ``arg`` stands for, or None after reporting a problem."""
+        if arg.text in self.selected:
+            return self.selected[arg.text]
+        found: list[str] | None = None
+        if is_pattern(arg.text) and self.patterns == MAX_PATTERNS:
+            self.problems.append(Problem(arg.where, f"more than {MAX_PATTERNS} different "
+                                         "CONDUIT patterns; each is matched against every "
+                                         "space"))
+        else:
+            self.patterns += is_pattern(arg.text)
+            try:  # a close name is looked for among all the spaces: for the first problems only
+                found = select_spaces(arg.text, self.spaces,
+                                      hint=len(self.problems) < HINTS)
+            except ValueError as exc:
+                self.problems.append(Problem(arg.where, str(exc)))
+        self.selected[arg.text] = found
+        return found
 
 
-def select_spaces(text: str, names: Sequence[str]) -> list[str]:
+def select_spaces(text: str, names: Collection[str], hint: bool = True) -> list[str]:
     """The names ``text`` stands for among ``names``: a glob pattern, a ``[lo-hi]`` range or
-    one name (a CONDUIT endpoint, a fault's target); ValueError saying what is wrong."""
+    one name (a CONDUIT endpoint, a fault's target); ValueError saying what is wrong (with a
+    close name as a hint, unless not ``hint``)."""
     if is_pattern(text):
         matched = [n for n in names if fnmatchcase(n, text)]
         if not matched:
@@ -216,11 +267,11 @@ def select_spaces(text: str, names: Sequence[str]) -> list[str]:
     expanded = expand_range(text)
     missing = [n for n in expanded if n not in names]
     if missing:
-        raise ValueError(_unknown(missing, text, names))
+        raise ValueError(_unknown(missing, text, names if hint else ()))
     return expanded
 
 
-def _unknown(missing: list[str], text: str, spaces: Sequence[str]) -> str:
+def _unknown(missing: list[str], text: str, spaces: Collection[str]) -> str:
     if missing[0] != text:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
         return f"unknown space {missing[0]!r}{more} (from range {text!r}); no SPACE defines it"

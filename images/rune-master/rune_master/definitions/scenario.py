@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from channel.presets import PRESETS as CHANNEL_PRESETS
 from rune_master.definitions import yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.faults import FaultModel, Locate
+from rune_master.definitions.files import read_input
 from rune_master.definitions.random_layout import PlacementError, place_random
 from rune_master.definitions.scenario_schema import (
     SHAPES,
@@ -90,12 +92,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def load_scenario_file(path: str | Path) -> ScenarioFile:
     """:func:`load_scenario`, with the file's faults."""
-    file = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DefinitionError.at(file, 1, 1, f"cannot read scenario file: {exc}") from exc
-    return read_scenario(text, file)
+    return read_scenario(read_input(path, "scenario file"), str(path))
 
 
 def parse_scenario(text: str, file: str = "<string>") -> Scenario:
@@ -124,11 +121,14 @@ def read_scenario(text: str, file: str = "<string>") -> ScenarioFile:
 
 
 def _default_name(file: str) -> str:
-    """A scenario without ``name`` is called after its directory (``scenarios/scenario3``)."""
+    """A scenario without ``name`` is called after its directory (``scenarios/scenario3``),
+    spelt as :data:`~.scenario_schema.NAME_PATTERN` allows (it names the results folder)."""
     if file.startswith("<"):
-        return file
+        return "scenario"
     path = Path(file).resolve()
-    return path.parent.name if path.stem == "scenario" else path.stem
+    name = path.parent.name if path.stem == "scenario" else path.stem
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".")[:63]
+    return name or "scenario"
 
 
 class _Locator:

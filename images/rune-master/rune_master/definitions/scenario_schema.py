@@ -35,6 +35,11 @@ Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
 Id = Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,62}$")]
+#: A scenario's name is the first part of its results folder's: no separator, no leading dot.
+NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,62}$"
+#: Most robots and obstacles a file may list (the RUNE file defines at most 1024 spaces).
+MAX_ROBOTS = 1024
+MAX_OBSTACLES = 4096
 
 #: Receiver adapters of QOMET and the 802.11 standards each supports (docs/qomet-model.md §2).
 ADAPTER_STANDARDS: dict[str, tuple[str, ...]] = {
@@ -216,7 +221,8 @@ class PlannerModel(_Section):
     D_max: Positive = 5.0
     l: Positive = Field(  # noqa: E741 - the thesis' name
         10.0, description="Connection1 links milestones within l of the goal")
-    t: Positive = Field(0.2, description="planning budget per call, seconds")
+    t: Positive = Field(0.2, le=5.0, description="planning budget per call, seconds (at most "
+                        "5: a robot plans inside its step, and rune plan tries 20 times)")
     setting: Literal["project", "thesis"] = Field(
         "project", description="project: this project's additions to the planner on "
         "(goal-directed expansion, shortcut, early stops); thesis: section 3.2 as written")
@@ -238,12 +244,14 @@ class SensorsModel(_Section):
 class ScenarioModel(_Section):
     """One scenario file."""
 
-    name: str | None = None
-    description: str | None = None
+    name: str | None = Field(None, pattern=NAME_PATTERN, description="names the results "
+                             "folder: letters, digits, '_', '.', '-' (at most 63; no leading "
+                             "dot); default: the file's folder")
+    description: str | None = Field(None, max_length=4096)
     environment: EnvironmentModel
     robot_defaults: RobotDefaultsModel = RobotDefaultsModel()
-    robots: list[RobotModel] = []
-    obstacles: list[ObstacleModel] = []
+    robots: list[RobotModel] = Field([], max_length=MAX_ROBOTS)
+    obstacles: list[ObstacleModel] = Field([], max_length=MAX_OBSTACLES)
     random: RandomModel | None = None
     planner: PlannerModel = PlannerModel()
     sensors: SensorsModel = SensorsModel()

@@ -15,6 +15,7 @@ from typing import TextIO
 
 from rune_master.definitions.errors import DefinitionError
 from rune_master.definitions.experiment import load_experiment
+from rune_master.definitions.files import read_head
 from rune_master.definitions.rune import load_definition
 from rune_master.definitions.rune_syntax import STATEMENTS
 from rune_master.definitions.scenario import load_scenario
@@ -29,10 +30,8 @@ def looks_like_rune(path: Path) -> bool:
         return True
     if path.suffix in (".yaml", ".yml"):
         return False
-    try:
-        with path.open(encoding="utf-8", errors="replace") as f:
-            head = f.read(4096)
-    except OSError:
+    head = read_head(path, 4096)
+    if head is None:  # not a regular file: read_input says so, whichever kind it is read as
         return False
     for line in head.splitlines():
         words = line.split("#", 1)[0].split("//", 1)[0].split()

@@ -15,14 +15,20 @@ from typing import Any
 import yaml
 
 from rune_master.definitions.errors import DefinitionError, Position, Problem
+from rune_master.definitions.files import MAX_INPUT_BYTES, too_large, utf8_size
 
-#: Deepest nesting accepted; PyYAML's composer recurses per level and would overflow the stack.
+#: Deepest nesting accepted; the composer recurses per level and would overflow the stack.
 MAX_DEPTH = 64
+#: Most values a document may stand for, each alias counted as the values it repeats: the
+#: anchors and aliases of a "billion laughs" text of a few hundred bytes expand to millions.
+MAX_VALUES = 200_000
+#: libyaml's parser and composer when PyYAML has them (4-8× faster than the pure-Python ones).
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
-def _check_depth(text: str, file: str) -> None:
+def _check_depth(text: str, file: str, loader: type = _LOADER) -> None:
     depth = 0
-    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+    for event in yaml.parse(text, Loader=loader):
         if isinstance(event, yaml.CollectionStartEvent):
             depth += 1
             if depth > MAX_DEPTH:
@@ -33,17 +39,72 @@ def _check_depth(text: str, file: str) -> None:
             depth -= 1
 
 
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    return []
+
+
+def _check_aliases(root: yaml.Node, file: str) -> None:
+    """No value contains itself (``&e {x: *e}``), and the tree, aliases expanded, stays within
+    :data:`MAX_VALUES`; linear in the text, since each node is sized once."""
+    size: dict[int, int] = {}
+    open_nodes: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if done:
+            open_nodes.discard(key)
+            size[key] = 1 + sum(size[id(c)] for c in _children(node))
+            if size[key] > MAX_VALUES:
+                where = position(file, node)
+                raise DefinitionError.at(where.file, where.line, where.col,
+                                         f"YAML: aliases expand this to more than "
+                                         f"{MAX_VALUES:,} values")
+            continue
+        if key in size:
+            continue
+        open_nodes.add(key)
+        stack.append((node, True))
+        for child in _children(node):
+            if id(child) in open_nodes:  # an alias is its anchor's node: point there
+                where = position(file, child)
+                raise DefinitionError.at(where.file, where.line, where.col,
+                                         "YAML: recursive alias: this anchored value contains "
+                                         "an alias of itself")
+            if id(child) not in size:
+                stack.append((child, False))
+
+
 def compose(text: str, file: str) -> yaml.Node | None:
-    """The node tree of a one-document YAML text; syntax errors become DefinitionError."""
+    """The node tree of a one-document YAML text; syntax errors, texts over
+    :data:`~.files.MAX_INPUT_BYTES`, nesting over :data:`MAX_DEPTH` and aliases over
+    :data:`MAX_VALUES` become DefinitionError."""
+    if len(text) > MAX_INPUT_BYTES // 4 and (n := utf8_size(text)) > MAX_INPUT_BYTES:
+        raise DefinitionError.at(file, 1, 1, too_large(n, "the text"))
     try:
-        _check_depth(text, file)
-        return yaml.compose(text, Loader=yaml.SafeLoader)
+        try:
+            _check_depth(text, file)
+        except yaml.MarkedYAMLError as exc:
+            if "nesting depth" not in str(exc.problem):
+                raise
+            # libyaml reads a flow collection ahead and stops at its own limit of 1000 levels;
+            # the pure-Python parser goes event by event, so it finds where level 65 opens
+            _check_depth(text, file, yaml.SafeLoader)
+            raise
+        root = yaml.compose(text, Loader=_LOADER)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line, col = (mark.line + 1, mark.column + 1) if mark else (1, 1)
         raise DefinitionError.at(file, line, col, f"YAML: {exc.problem or exc}") from exc
     except yaml.YAMLError as exc:
         raise DefinitionError.at(file, 1, 1, f"YAML: {exc}") from exc
+    if root is not None:
+        _check_aliases(root, file)
+    return root
 
 
 def construct(node: yaml.Node, file: str) -> Any:

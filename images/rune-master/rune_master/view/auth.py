@@ -15,12 +15,13 @@ server never grants, and a plain HTML form cannot add it at all.
 
 from __future__ import annotations
 
-import secrets
 from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from rune_master.tokens import bearer_token, matches
 
 #: The sign-in cookie's name.
 COOKIE = "rune_token"
@@ -30,11 +31,6 @@ _SAFE = frozenset({"GET", "HEAD"})
 
 bearer = HTTPBearer(auto_error=False)
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
-
-
-def matches(given: str | None, token: str) -> bool:
-    """``given`` is the token (constant-time; any string, None is no)."""
-    return given is not None and secrets.compare_digest(given.encode(), token.encode())
 
 
 def cookie_ok(request: Request, token: str) -> bool:
@@ -47,9 +43,7 @@ def cookie_ok(request: Request, token: str) -> bool:
 
 def authorised(request: Request, token: str) -> bool:
     """Bearer header or sign-in cookie: for the routes outside the app-wide dependency."""
-    header = request.headers.get("authorization", "")
-    scheme, _, credentials = header.partition(" ")
-    if scheme.lower() == "bearer" and matches(credentials.strip(), token):
+    if matches(bearer_token(request.headers.get("authorization", "")), token):
         return True
     return cookie_ok(request, token)
 
