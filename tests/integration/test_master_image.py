@@ -43,7 +43,8 @@ def test_the_master_image_serves_rest_and_runs_an_experiment(docker_client, imag
     results = tmp_path / "results"
     results.mkdir()
     master = docker_client.containers.run(
-        f"rune-master:{image_tag}", ["serve", "--port", str(port), "--results", "/results"],
+        f"rune-master:{image_tag}", ["serve", "--port", str(port), "--results", "/results",
+                                     "--inputs", "/scenarios"],
         name=f"rune-{experiment_id}-master", detach=True, **MASTER_CONTAINER,
         environment={"RUNE_TOKEN": TOKEN},
         labels=experiment_labels(experiment_id, **{"rune.role": "master"}),
