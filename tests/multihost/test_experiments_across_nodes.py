@@ -153,7 +153,8 @@ def test_scenario3_across_three_nodes_every_robot_arrives(swarm, testbed, tmp_pa
     assert {(e["node"], e["image"]) for e in sent} == {("node3", f"robot:{image_tag}")}
     assert swarm["node3"].images.get(f"robot:{image_tag}")
     assert (run.settings.compose_dir / run.id / "stack.yml").exists()
-    assert nothing_labelled(swarm) == []
+    # at once: the run is over only once no node holds a task container of it (the agent's)
+    assert nothing_labelled(swarm, wait_s=0) == []
 
 
 FIDELITY = """
@@ -294,6 +295,23 @@ def test_a_space_on_a_node_that_is_not_there_starts_nothing(swarm, testbed):
     assert str(problem).startswith(f"<definition_text>:{line}:13: SPACE rb01: no node 'node9'")
     assert all(f"{n} (10.199.0.1{n[-1]}): ready" in str(problem) for n in NAMES)
     assert not testbed.runs and nothing_labelled(swarm) == []
+
+
+def test_agents_that_reach_another_engine_fail_the_bring_up_naming_node_and_socket(
+        swarm, testbed, monkeypatch):
+    """Run without RUNE_NODE_SOCKET, the agents bind the default socket, which here is the
+    host's own engine and not their node's: they must say so at bring-up, not shape other
+    namespaces and lose every log at the end."""
+    monkeypatch.setenv("RUNE_NODE_SOCKET", "/var/run/docker.sock")
+    run = run_to_the_end(testbed, ExperimentCreate(scenario_text=FIDELITY,
+                                                   definition_text=PAIR_AND_STRANGER,
+                                                   mode="fast"))
+    assert run.state == "failed", run.why
+    assert run.why.startswith("bring-up: RuntimeError: node node"), run.why
+    assert "the engine at /var/run/docker.sock has no container of rb0" in run.why, run.why
+    assert "set RUNE_NODE_SOCKET" in run.why
+    assert not any(e["event"] == "step" for e in run.log.events), "no step may run"
+    assert nothing_labelled(swarm) == []
 
 
 def test_rune_down_after_a_killed_master_leaves_nothing_on_any_node(swarm, tmp_path):

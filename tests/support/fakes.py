@@ -10,9 +10,11 @@ product code.
 from __future__ import annotations
 
 import hashlib
+import io
 import socket
 import struct
 import subprocess
+import tarfile
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -107,6 +109,16 @@ class FakeNetns:
         return not self.gone
 
 
+def space_log_archive(space: str, lines: bytes = b'{"event": "started"}\n') -> bytes:
+    """The tar of a space's /var/log/rune, as the engine's archive API gives it."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        info = tarfile.TarInfo(f"rune/{space}.jsonl")
+        info.size = len(lines)
+        tar.addfile(info, io.BytesIO(lines))
+    return buf.getvalue()
+
+
 @dataclass
 class FakeContainer:
     spec: SpaceSpec
@@ -166,7 +178,8 @@ class FakeRuntime:
                 ip = str(next(hosts))
             addresses[net], interfaces[ip] = ip, f"eth{i}"
         self.containers[spec.container_name] = FakeContainer(
-            spec, addresses, FakeNetns(f"/proc/fake/{spec.space}/ns/net", interfaces))
+            spec, addresses, FakeNetns(f"/proc/fake/{spec.space}/ns/net", interfaces),
+            logs=space_log_archive(spec.space))
         return spec.container_name
 
     def addresses(self, container: str) -> dict[str, str]:

@@ -31,7 +31,7 @@ import json
 import sys
 import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,22 +71,33 @@ def _obstacles(scenario: Scenario) -> tuple[list[Disc], list[MovingDisc], list[s
 
 
 def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
-                  expansions: int | None = None) -> list[RobotPlan]:
-    """Every robot's plan, highest priority first (see the module's docstring).
+                  expansions: int | None = None, time_limit_s: float | None = None,
+                  on_plan: Callable[[RobotPlan], None] = lambda plan: None) -> list[RobotPlan]:
+    """Every robot's plan, highest priority first (see the module's docstring); ``on_plan``
+    is told each as it is made.
 
     With ``expansions`` each attempt stops after that many expansions instead of after the CPU
     budget ``t``, so the result depends on the scenario's seed alone (not on the machine).
+    Past ``time_limit_s`` (wall time, checked between attempts) no attempt starts: the robot
+    being planned and those after it are reported as not planned.
     """
+    deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
     params = (PlannerParams.of(scenario.planner) if expansions is None
               else PlannerParams.of(scenario.planner, t=3600.0, max_expansions=expansions))
     discs, moving, bodies = _obstacles(scenario)
     leaves = scenario.on_arrival == "leave"
     hold = 0.0 if leaves else None
-    out = []
+    out: list[RobotPlan] = []
     for rb in sorted(scenario.robots, key=lambda r: -r.priority):
         rng = np.random.default_rng([scenario.seed, zlib.crc32(rb.id.encode())])
-        spent = 0.0
+        ideal = float(np.hypot(*np.subtract(rb.destination, rb.source))) / rb.max_velocity
+        spent, tried = 0.0, 0
+        result = None
         for attempt in range(1, attempts + 1):
+            if deadline is not None and time.monotonic() > deadline:
+                result = None  # out of time before this attempt: not planned
+                break
+            tried = attempt
             t0 = (attempt - 1) * retry_steps * scenario.step_s
             problem = PlanningProblem(source=rb.source, destination=rb.destination,
                                       radius=rb.radius, vmax=rb.max_velocity, t0=t0,
@@ -97,7 +108,12 @@ def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
             spent += result.plan_ms
             if result.found:
                 break
-        ideal = float(np.hypot(*np.subtract(rb.destination, rb.source))) / rb.max_velocity
+        if result is None:
+            out.append(RobotPlan(rb.id, rb.priority, False, None, ideal, spent, tried,
+                                 f"the time limit of {time_limit_s:g} s ran out"))
+            on_plan(out[-1])
+            moving.append(MovingDisc(rb.radius, Trajectory.stationary(0.0, *rb.source)))
+            continue
         if result.trajectory is not None:  # standing at the source until it found its way
             waited = np.vstack([[0.0, *rb.source], result.trajectory.waypoints])
             trajectory = Trajectory(waited if t0 > 0 else result.trajectory.waypoints)
@@ -106,22 +122,32 @@ def plan_scenario(scenario: Scenario, attempts: int = 20, retry_steps: int = 4,
             trajectory = None
             moving.append(MovingDisc(rb.radius, Trajectory.stationary(0.0, *rb.source)))
         out.append(RobotPlan(rb.id, rb.priority, result.found, result.arrival_time, ideal,
-                             spent, attempt, result.reason, trajectory))
+                             spent, tried, result.reason, trajectory))
+        on_plan(out[-1])
     return out
 
 
-def report(scenario: Scenario, expansions: int | None = None) -> int:
-    """Plan the scenario, print a line per robot and the summary line; 0 if all found a path."""
-    plans = plan_scenario(scenario, expansions=expansions)
-    for r in plans:
-        if r.found and r.arrival_s is not None:
-            tries = f" ({r.attempts} attempts)" if r.attempts > 1 else ""
-            print(f"{r.id} (priority {r.priority}): arrives at {r.arrival_s:.1f} s, ideal "
-                  f"{r.ideal_s:.1f} s (x{r.arrival_s / r.ideal_s:.2f}), planned in "
-                  f"{r.plan_ms:.0f} ms{tries}")
-        else:
-            print(f"{r.id} (priority {r.priority}): no path in {r.attempts} attempts "
-                  f"({r.reason}), {r.plan_ms:.0f} ms")
+#: How long ``rune plan`` plans a scenario at most, by default (wall time).
+TIME_LIMIT_S = 120.0
+
+
+def _line(r: RobotPlan) -> None:
+    if r.found and r.arrival_s is not None:
+        tries = f" ({r.attempts} attempts)" if r.attempts > 1 else ""
+        print(f"{r.id} (priority {r.priority}): arrives at {r.arrival_s:.1f} s, ideal "
+              f"{r.ideal_s:.1f} s (x{r.arrival_s / r.ideal_s:.2f}), planned in "
+              f"{r.plan_ms:.0f} ms{tries}", flush=True)
+    else:
+        print(f"{r.id} (priority {r.priority}): no path in {r.attempts} attempts "
+              f"({r.reason}), {r.plan_ms:.0f} ms", flush=True)
+
+
+def report(scenario: Scenario, expansions: int | None = None,
+           time_limit_s: float = TIME_LIMIT_S) -> int:
+    """Plan the scenario, print a line per robot as it is planned and the summary line; 0 if
+    all found a path."""
+    plans = plan_scenario(scenario, expansions=expansions, time_limit_s=time_limit_s,
+                          on_plan=_line)
     found = [r for r in plans if r.found and r.arrival_s is not None]
     ratio = max((r.arrival_s / r.ideal_s for r in found if r.arrival_s), default=float("nan"))
     print(f"plan: scenario={scenario.name} robots={len(plans)} found={len(found)} "
@@ -135,10 +161,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--expansions", type=int, default=None,
                         help="budget each plan in expansions, not CPU time (repeatable)")
     parser.add_argument("--problem", help="solve this one problem JSON file (-: stdin)")
+    parser.add_argument("--time-limit", type=float, default=TIME_LIMIT_S, metavar="S",
+                        help="plan for at most S seconds of wall time (default %(default)g)")
     args = parser.parse_args(argv)
     if args.problem:
         return run_plan_command(args.problem)
-    return report(Scenario.from_json(json.load(sys.stdin)), args.expansions)
+    return report(Scenario.from_json(json.load(sys.stdin)), args.expansions, args.time_limit)
 
 
 if __name__ == "__main__":

@@ -224,8 +224,11 @@ class Agent:
             await self._stop_spaces(header["reason"])
             await self.ws.send(wire.text("spaces_stopped"))
         elif kind == "collect_logs":
-            for name, data in await asyncio.to_thread(self._archives):
-                await self.ws.send(wire.binary("logs", data, space=name))
+            for name, data, why in await asyncio.to_thread(self._archives):
+                if data is None:
+                    await self.ws.send(wire.text("no_logs", space=name, why=why))
+                else:
+                    await self.ws.send(wire.binary("logs", data, space=name))
             await self.ws.send(wire.text("logs_done"))
         elif kind == "close":
             # the run's end: the services and their containers go next, their namespaces too
@@ -272,6 +275,7 @@ class Agent:
 
     def _prepare(self, header: dict) -> str:
         spaces = header["spaces"]
+        self._check_engine(spaces)
         self.run.spaces = {s["name"]: LocalSpace(s["name"], s["container"], s["token"],
                                                  SpaceConfig.model_validate(s["config"]))
                            for s in spaces}
@@ -290,15 +294,41 @@ class Agent:
         matrix = self.matrix.update(payload)
         return self.work.shape(matrix, set(header["live"]))
 
-    def _archives(self) -> list[tuple[str, bytes]]:
-        out = []
+    def _archives(self) -> list[tuple[str, bytes | None, str]]:
+        """(space, its log archive or None, why none) for each of this node's spaces."""
+        out: list[tuple[str, bytes | None, str]] = []
         for s in self.run.spaces.values():
             try:
                 stream, _ = self.engine.containers.get(s.container).get_archive(SPACE_LOG_DIR)
+                out.append((s.name, b"".join(stream), ""))
             except docker.errors.NotFound:
-                continue
-            out.append((s.name, b"".join(stream)))
+                out.append((s.name, None, f"no container {s.container[:12]} on {self.socket}"))
+            except docker.errors.APIError as e:
+                out.append((s.name, None, f"{self.socket}: {e.explanation or e}"))
         return out
+
+    @property
+    def socket(self) -> str:
+        """The engine this agent works with, as the node knows it (for errors)."""
+        return f"the engine at {os.environ.get('RUNE_NODE_SOCKET', NODE_SOCKET)}"
+
+    def _check_engine(self, spaces: list[dict]) -> None:
+        """Each space is a container of the engine this agent reaches, with the pid the master
+        found: else the agent works on another node's engine (its socket bound from the wrong
+        path), shapes namespaces that are not its spaces', and finds no log at the end."""
+        wrong = []
+        for s in spaces:
+            try:
+                pid = self.engine.containers.get(s["container"]).attrs["State"]["Pid"]
+            except docker.errors.NotFound:
+                pid = None
+            if pid != s["pid"]:
+                wrong.append(s["name"])
+        if wrong:
+            raise RuntimeError(
+                f"{self.socket} has no container of {', '.join(wrong)}, which the swarm runs on "
+                f"node {self.node}: the agent reaches another engine than its node's (set "
+                "RUNE_NODE_SOCKET on the master to the nodes' engine socket)")
 
 
 def underlay_mtu(toward: str) -> int:

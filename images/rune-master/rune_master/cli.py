@@ -74,6 +74,7 @@ def _plan(args: argparse.Namespace) -> int:
         print(e)
         return 1
     budget = [] if args.expansions is None else ["--expansions", str(args.expansions)]
+    budget += ["--time-limit", str(args.time_limit)]
     return subprocess.run([*offline, *budget], input=json.dumps(scenario.to_json()),
                           text=True).returncode
 
@@ -328,6 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "folder or file")
     p.add_argument("--expansions", type=int, default=None,
                    help="scenario: budget each plan in expansions, not CPU time (repeatable)")
+    p.add_argument("--time-limit", type=float, default=120.0, metavar="S",
+                   help="scenario: plan for at most S seconds of wall time (default 120)")
     p.set_defaults(func=_plan)
     return parser
 

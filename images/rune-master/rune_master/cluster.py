@@ -257,7 +257,8 @@ class Cluster:
         master_ip = address_toward(toward)
         await self.endpoint.start(master_ip, AGENT_PORT)
         env = {"RUNE_MASTER_AGENT_URL": f"ws://{master_ip}:{AGENT_PORT}{wire.AGENTS_PATH}",
-               "RUNE_AGENT_TOKEN": self.token, "RUNE_EXPERIMENT": self.id}
+               "RUNE_AGENT_TOKEN": self.token, "RUNE_EXPERIMENT": self.id,
+               "RUNE_NODE_SOCKET": node_socket}  # so that an agent's errors can name it
         await asyncio.to_thread(self.swarm.deploy_agents, self.id, image, env, node_socket)
         self.links = await self.endpoint.wait_for(sorted(self.nodes), AGENTS_TIMEOUT_S)
         for link in self.links.values():
@@ -406,19 +407,27 @@ class Cluster:
             self.barrier.disconnect(space, f"node {node} lost: {why}")
 
     # -- the end -----------------------------------------------------------------------------
-    async def collect_logs(self) -> dict[str, bytes]:
-        """Every space's log archive, from its node's agent."""
+    async def collect_logs(self) -> tuple[dict[str, bytes], dict[str, str]]:
+        """Every space's log archive, from its node's agent; and why each one that could not
+        be had is missing (its node lost, or what its agent said)."""
         out: dict[str, bytes] = {}
+        missing: dict[str, str] = {}
         for node, link in self.links.items():
             if node in self.lost or link.closed.is_set():
+                why = f"node {node} lost: {self.lost[node]}" if node in self.lost else \
+                    f"node {node}: its agent's connection closed"
+                missing.update(dict.fromkeys(self.placement.spaces_on(node), why))
                 continue
             link.send(wire.text("collect_logs"))
             while True:
-                header, payload = await link.expect(("logs", "logs_done"), 300)
+                header, payload = await link.expect(("logs", "no_logs", "logs_done"), 300)
                 if header["type"] == "logs_done":
                     break
-                out[header["space"]] = payload
-        return out
+                if header["type"] == "no_logs":
+                    missing[header["space"]] = f"node {node}: {header['why']}"
+                else:
+                    out[header["space"]] = payload
+        return out, missing
 
     def report(self) -> dict:
         """What the agents cost (for run.json): the slowest node's apply time, each step a

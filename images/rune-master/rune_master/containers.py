@@ -196,6 +196,8 @@ class Runtime(Protocol):
 #: Containers stopped or removed at once. The engine serialises much of this internally; a few
 #: requests in flight hide its latency without piling work on two cores.
 TEARDOWN_CONCURRENCY = 8
+#: How long the nodes may take to end the tasks of an experiment's removed services.
+SERVICE_TASKS_TIMEOUT_S = 30.0
 #: A space that ignores SIGTERM this long is killed (spaces exit at the Stop, before teardown).
 STOP_TIMEOUT_S = 2
 #: What a fault may do to a space's container (``Runtime.control``).
@@ -383,6 +385,24 @@ class DockerRuntime:
                 done.left.append(Leftover("service", str(service.name),
                                           str(e.explanation or e)))
             progress("removing services", i, len(services))
+        self._wait_tasks_gone({s.id for s in services}, progress)
+
+    def _wait_tasks_gone(self, services: set[str], progress: Progress) -> None:
+        """Until the manager lists no task of ``services``: each node removes its tasks'
+        containers on its own, a little later, and a run is not over while a node still holds
+        one (the agent's, on the host network, holds no overlay that would make us wait)."""
+        deadline = time.monotonic() + SERVICE_TASKS_TIMEOUT_S
+        first = None
+        while services and time.monotonic() < deadline:
+            try:  # a removed service can no longer be a filter: every task, then ours
+                left = sum(1 for t in self.client.api.tasks() if t.get("ServiceID") in services)
+            except docker.errors.APIError:
+                return
+            first = left if first is None else first
+            progress("tasks ending", (first or 0) - left, first or 0)
+            if not left:
+                return
+            time.sleep(0.2)
 
     @staticmethod
     def _each(containers: Sequence[Container], action: Callable[[Container], None],

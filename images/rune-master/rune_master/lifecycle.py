@@ -145,6 +145,7 @@ class ExperimentRun:
         self.ended: float | None = None
         self.teardown_s: float | None = None
         self.results_error: str | None = None
+        self.logs_missing: dict[str, str] = {}  # space → why its log could not be had
         self.finish_errors: list[str] = []  # what went wrong while finishing (logs, teardown)
         self._memory: MemoryWatch | None = None
         self.usage: SpacesUsage | None = None  # the spaces' cgroup counters (one host)
@@ -315,6 +316,9 @@ class ExperimentRun:
         if self._server is not None:
             self._server.close()
         await self._attempt("logs", self._collect_logs)
+        lost = next((e for e in self.finish_errors if e.startswith("logs: ")), None)
+        if lost is not None and outcome == "stopped":  # results without logs are no results
+            outcome, why = "failed", f"{lost} (the run: {why})"
         if self.cluster is not None:
             self.cluster.disconnect()
         await self._attempt("teardown", lambda: asyncio.to_thread(self._teardown_sync))
@@ -380,8 +384,8 @@ class ExperimentRun:
         if self.cluster is None:
             await asyncio.to_thread(self.collect_logs)
             return
-        archives = await self.cluster.collect_logs()
-        await asyncio.to_thread(self.collect_logs, archives.get)
+        archives, missing = await self.cluster.collect_logs()
+        await asyncio.to_thread(self.collect_logs, archives.get, missing)
 
     async def _container_fault(self, op: str, space: str) -> None:
         """A fault on one space's container (kill, pause, unpause), here or on its node."""
@@ -529,6 +533,8 @@ class ExperimentRun:
             meta["results_error"] = self.results_error
         if self.finish_errors:
             meta["finish_errors"] = list(self.finish_errors)
+        if self.logs_missing:
+            meta["logs_missing"] = self.logs_missing
         return meta
 
     def _write_run_files(self) -> None:
@@ -548,20 +554,34 @@ class ExperimentRun:
             self.log.publish({"event": "results_failed", "why": self.results_error})
             self._write_run_files()
 
-    def collect_logs(self, archive_of: Callable[[str], bytes | None] | None = None) -> Path:
+    def collect_logs(self, archive_of: Callable[[str], bytes | None] | None = None,
+                     known: dict[str, str] | None = None) -> Path:
         """Copy every space's /var/log/rune out of its container (``archive_of`` gives a
-        space's archive; by default the runtime's), and write the master's log."""
+        space's archive, by default the runtime's; ``known``: why some have none), and write
+        the master's log. A space that took part to the end and left no log fails the run:
+        its results would be read as a robot that did nothing (LogsMissing)."""
         folder = self.logs_path
         folder.mkdir(parents=True, exist_ok=True)
         names = [n for n in self.experiment.definition.names if n in self._started()]
         # the copy the stop started (one host), or a new one from the nodes' archives
         copy, self._log_copy = self._log_copy, None
         if copy is None:
-            copy = LogCopy(folder, archive_of or self._archive)
+            copy = LogCopy(folder, archive_of or self._archive, known=known)
         try:
             copy.finish(names, self._progress)
         finally:
+            self.logs_missing = dict(sorted(copy.missing.items()))
+            if self.logs_missing:
+                self.log.publish({"event": "logs_missing", "spaces": self.logs_missing})
             self.write_master_log()
+        # a bring-up that failed explains what it left without a log; so does a failed space
+        unexplained = [s for s in self.logs_missing if s not in self.barrier.failed] \
+            if self.engine is not None else []
+        if unexplained:
+            shown = ", ".join(f"{s} ({self.logs_missing[s]})" for s in unexplained[:3])
+            more = f" and {len(unexplained) - 3} more" if len(unexplained) > 3 else ""
+            raise LogsMissing(f"{len(unexplained)} of {len(names)} spaces left no log: "
+                              f"{shown}{more}")
         return folder
 
     def _archive(self, space: str) -> bytes | None:
@@ -592,6 +612,10 @@ def _iso(t: float | None) -> str | None:
 
 class InvalidState(RuntimeError):
     """A control call that the experiment's current state does not allow."""
+
+
+class LogsMissing(RuntimeError):
+    """Spaces that took part to the end left no log (run.json's ``logs_missing`` says why)."""
 
 
 class _StopRequested(Exception):

@@ -23,13 +23,18 @@ LOG_COPY_CONCURRENCY = 4
 
 class LogCopy:
     """Copy spaces' logs into ``folder``; ``archive_of(space)`` gives a space's tar (or None),
-    ``then(space)`` is called after a copy that went well."""
+    ``then(space)`` is called after a copy that went well. A space whose archive is missing or
+    holds no file is in :attr:`missing`, with why (``known`` may say it, e.g. its node lost):
+    a run's results say which logs they lack, never read an absent log as an empty one."""
 
     def __init__(self, folder: Path, archive_of: Callable[[str], bytes | None],
-                 then: Callable[[str], None] = lambda space: None) -> None:
+                 then: Callable[[str], None] = lambda space: None,
+                 known: dict[str, str] | None = None) -> None:
         self.folder = folder
         self.archive_of = archive_of
         self.then = then
+        self.known = dict(known or {})
+        self.missing: dict[str, str] = {}
         self._pool = ThreadPoolExecutor(LOG_COPY_CONCURRENCY, thread_name_prefix="logs")
         self._copies: dict[str, Future[None]] = {}
 
@@ -56,9 +61,14 @@ class LogCopy:
 
     def _copy(self, space: str) -> None:
         data = self.archive_of(space)
-        if data:  # the archive holds "rune/…": keep what is inside it
-            with tarfile.open(fileobj=io.BytesIO(data)) as tar:
-                tar.extractall(self.folder / space, members=log_files(tar))
+        if not data:
+            self.missing[space] = self.known.get(space, "no log archive: its container is gone")
+            return
+        with tarfile.open(fileobj=io.BytesIO(data)) as tar:  # it holds "rune/…": keep what is in
+            members = log_files(tar)
+            tar.extractall(self.folder / space, members=members)
+        if not any(m.isfile() for m in members):
+            self.missing[space] = "its log folder held no file"
         self.then(space)
 
 

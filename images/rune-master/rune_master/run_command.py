@@ -121,8 +121,16 @@ def report(run: ExperimentRun) -> None:
     summary = run.folder / "summary.json"
     if summary.exists():
         s = json.loads(summary.read_text())
-        console.print(f"{s['arrived']}/{s['robot_count']} robots arrived, {s['collisions']} "
-                      f"collisions, {s['steps']} steps, realtime factor {s['realtime_factor']}")
+        if s["arrived"] is None:
+            console.print(f"[red]arrivals and collisions unknown: the Map Manager's log is "
+                          f"missing; {s['steps']} steps")
+        else:
+            console.print(f"{s['arrived']}/{s['robot_count']} robots arrived, "
+                          f"{s['collisions']} collisions, {s['steps']} steps, realtime factor "
+                          f"{s['realtime_factor']}")
+        if missing := s.get("logs_missing"):
+            console.print(f"[red]no log of {len(missing)} spaces: "
+                          + "; ".join(f"{k}: {v}" for k, v in list(missing.items())[:5]))
         if line := faults_line(s):
             console.print(line)
     elif run.results_error:

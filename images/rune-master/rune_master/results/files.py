@@ -37,6 +37,8 @@ class RunFiles:
     robots: dict[str, list[dict]] = field(default_factory=dict)  # robot id → its log
     faults: list[dict] = field(default_factory=list)  # faults.jsonl's readable lines, in order
     faults_unreadable: int = 0  # lines of faults.jsonl skipped (not JSON, or not a transition)
+    map_manager_name: str = "map_manager"
+    logs_missing: dict[str, str] = field(default_factory=dict)  # space → why it has no log
 
     def master_events(self, kind: str) -> list[dict]:
         return [e for e in self.master if e.get("event") == kind]
@@ -119,6 +121,13 @@ def load_run(folder: Path) -> RunFiles:
     others = sorted(p.name for p in logs.iterdir() if p.is_dir() and p.name not in ids)
     mm = run.get("map_manager") or (others[0] if others else "map_manager")
     faults, unreadable = read_faults(folder)
+    map_manager = _space_log(logs, mm)
+    # what run.json says could not be collected, and any space whose log is not there
+    missing = {str(k): str(v) for k, v in (run.get("logs_missing") or {}).items()}
+    for space, log in ((mm, map_manager), *robots.items()):
+        if not log:
+            missing.setdefault(space, f"no {space}.jsonl below {logs / space}")
     return RunFiles(folder=folder, run=run, scenario=scenario, master=read_jsonl(master),
-                    map_manager=_space_log(logs, mm), robots=robots, faults=faults,
-                    faults_unreadable=unreadable)
+                    map_manager=map_manager, robots=robots, faults=faults,
+                    faults_unreadable=unreadable, map_manager_name=mm,
+                    logs_missing=dict(sorted(missing.items())))

@@ -342,6 +342,11 @@ def summarize(files: RunFiles) -> dict:
     collisions = [e for e in mm if e.get("event") == "collision"]
     robots = [robot_summary(r, files.robots.get(r["id"], []), arrivals.get(r["id"]))
               for r in scenario.get("robots", [])]
+    for r in robots:
+        r["log"] = r["id"] not in files.logs_missing  # False: its own measures are not known
+    # the Map Manager's log is where arrivals and collisions are: without it they are unknown,
+    # not zero
+    world_known = files.map_manager_name not in files.logs_missing
     step_s = scenario.get("step_ms", 250) / 1000.0
     return {
         "scenario": run.get("scenario", scenario.get("name")), "experiment": run.get("experiment"),
@@ -360,8 +365,10 @@ def summarize(files: RunFiles) -> dict:
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},
-        "collisions": len(collisions),
-        "arrived": sum(r["arrived"] for r in robots), "robot_count": len(robots),
+        "logs_missing": files.logs_missing,
+        "collisions": len(collisions) if world_known else None,
+        "arrived": sum(r["arrived"] for r in robots) if world_known else None,
+        "robot_count": len(robots),
         "robots": robots,
         "detections": first_sightings(mm, "detect_obstacle", "obstacle"),
         "neighbour_detections": first_sightings(mm, "detect_neighbourhood", "neighbour"),
