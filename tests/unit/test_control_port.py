@@ -31,3 +31,21 @@ def test_a_free_port_is_bound_and_listening_on_localhost_only():
             pass  # the kernel accepts into the backlog: it listens
     finally:
         sock.close()
+
+
+@pytest.mark.parametrize("host", ["::1", "localhost", "127.0.0.1"])
+def test_every_local_name_of_the_host_is_bound_in_its_own_family(host):
+    sock = bind_control_port(0, host)
+    try:
+        address = sock.getsockname()
+        assert address[0] in ("127.0.0.1", "::1")
+        assert sock.family == (socket.AF_INET6 if ":" in address[0] else socket.AF_INET)
+        with socket.create_connection(address[:2], timeout=2):
+            pass
+    finally:
+        sock.close()
+
+
+def test_a_name_that_does_not_resolve_is_an_error_naming_it():
+    with pytest.raises(SystemExit, match="cannot listen on no-such-host.invalid:0"):
+        bind_control_port(0, "no-such-host.invalid")
