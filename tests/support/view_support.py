@@ -245,3 +245,58 @@ class Decoded:
     def robot(self, rid: str) -> tuple[tuple[float, float] | None, str]:
         i = self.ids.index(rid)
         return self.xy[i], self.st[i]
+
+
+def write_long_run(folder: Path, steps: int, experiment: str = "elong0001",
+                   chunk: int = 20_000) -> Path:
+    """A results folder of a long run of scenario 2's pair (:data:`PAIR`), written fast: its
+    two robots drive to and fro between their sources and destinations (so they meet, and
+    their link comes and goes, every 900 steps), the master's step lines carry the watched
+    pair's ΔQ, every 1,000th step overran, the Map Manager logs a collision every 10,000
+    steps. About 150 + 2 × 110 + 80 bytes a step."""
+    scenario = scenario_of(PAIR)
+    a = scenario.robots[0]  # rb02 mirrors it through the origin
+    logs = folder / "logs" / experiment
+    for space in ("rb01", "rb02", "map_manager"):
+        (logs / space).mkdir(parents=True, exist_ok=True)
+    files = {"master": (logs / "master.jsonl").open("w"),
+             "rb01": (logs / "rb01" / "rb01.jsonl").open("w"),
+             "rb02": (logs / "rb02" / "rb02.jsonl").open("w"),
+             "mm": (logs / "map_manager" / "map_manager.jsonl").open("w")}
+    files["master"].write('{"event":"state","state":"running","why":null}\n'
+                          '{"event":"link_watch","src":"rb01","dst":"rb02"}\n')
+    (sx, sy), (dx, dy) = a.source, a.destination
+    for start in range(0, steps, chunk):
+        out: dict[str, list[str]] = {name: [] for name in files}
+        for k in range(start, min(start + chunk, steps)):
+            t, wall = k * 0.25, WALL0 + k * 0.25
+            s = abs((k % 900) - 450) / 450  # 1 at the ends, 0 in the middle of the way
+            s = 1.0 - s  # a at its source at k = 0 … its destination at k = 450
+            ax, ay = sx + s * (dx - sx), sy + s * (dy - sy)
+            near = abs(s - 0.5) < 0.15
+            out["master"].append(
+                f'{{"event":"step","time":{wall:.6f},"step":{k},"t":{t:.2f},'
+                f'"overrun":{"true" if k % 1000 == 999 else "false"},"late":0,"arrived":0,'
+                f'"live":3,"wall":{wall:.6f},"link":{{"loss":{0.0 if near else 1.0},'
+                f'"delay_ms":2.5,"jitter_ms":0.5,"bandwidth_bps":5000000,'
+                f'"linked":{"true" if near else "false"}}}}}\n')
+            for name, (x, y) in (("rb01", (ax, ay)), ("rb02", (-ax, -ay))):
+                out[name].append(
+                    f'{{"event":"step","time":{wall:.6f},"step":{k},"t":{t:.2f},'
+                    f'"position":[{x:.4f},{y:.4f}],"velocity":[0.5,0.0],"state":"moving",'
+                    f'"neighbours":{int(near)}}}\n')
+            out["mm"].append(f'{{"event":"step","time":{wall:.6f},"step":{k},"t":{t:.2f},'
+                             f'"present":2,"reports":2,"late":[]}}\n')
+            if k % 10_000 == 5_000:
+                out["mm"].append(f'{{"event":"collision","step":{k},"t":{t:.2f},'
+                                 f'"a":"rb01","b":"rb02"}}\n')
+        for name, f in files.items():
+            f.write("".join(out[name]))
+    files["master"].write('{"event":"state","state":"stopped","why":"time limit"}\n')
+    for f in files.values():
+        f.close()
+    (folder / "scenario.json").write_text(json.dumps(scenario.to_json()))
+    (folder / "run.json").write_text(json.dumps({
+        "experiment": experiment, "scenario": scenario.name, "mode": "fast",
+        "state": "stopped", "why": "time limit", "map_manager": "map_manager", "robots": 2}))
+    return folder

@@ -15,7 +15,7 @@ app-wide dependency (bearer header or cookie; 401 without either):
 ``GET /v1/experiments/{id}/view/scene``                  token      robots, obstacles, the field
 ``GET /v1/experiments/{id}/view/stream``                 token      SSE: a full frame, then deltas
 ``GET /v1/experiments/{id}/view/pair/{a}/{b}``           token      ΔQ of a pair, now and before
-``GET /v1/experiments/{id}/view/frames``                 token      (replay) every step's frame
+``GET /v1/experiments/{id}/view/frames?window=w``        token      (replay) a window of frames
 =======================================================  =========  ===============================
 
 Every page and static file carries ``Content-Security-Policy: default-src 'self'`` (so no
@@ -42,6 +42,7 @@ from fastapi.responses import (
 from rune_master.lifecycle import ExperimentRun
 from rune_master.testbed import Testbed
 from rune_master.view.auth import COOKIE, authorised, local_path, matches, token_checker
+from rune_master.view.folder import FolderError
 from rune_master.view.frames import encode
 from rune_master.view.live import LiveView
 from rune_master.view.replay import Replay
@@ -205,16 +206,22 @@ def view_routes(app: FastAPI, testbed: Testbed, token: str) -> None:
 
 # -- replay -------------------------------------------------------------------------------------
 def replay_app(replay: Replay, token: str) -> FastAPI:
-    """``rune view``'s server: the same pages over one results folder."""
+    """``rune view``'s server: the same pages over one results folder. The frames come a
+    window at a time (``?window=w``; the scene says how many frames a window holds), made in
+    a worker thread, so a window being made holds up no other request; a bad line met only
+    then is a 500 whose JSON names the file and the line."""
     app = FastAPI(title="rune view", version="0.1.0", openapi_url=None, docs_url=None,
                   redoc_url=None, dependencies=[Depends(token_checker(token))])
     app.add_middleware(GZipMiddleware, minimum_size=2048)
     page_routes(app, token, lambda exp_id: exp_id == replay.experiment)
-    frames = replay.frames_json()
 
     def check(exp_id: str) -> None:
         if exp_id != replay.experiment:
             raise HTTPException(404, f"no experiment {exp_id!r}")
+
+    @app.exception_handler(FolderError)
+    async def bad_folder(request: Request, e: FolderError) -> JSONResponse:
+        return JSONResponse(e.as_json(), 500)
 
     @app.get("/v1/experiments")
     async def experiments() -> list[dict]:
@@ -226,9 +233,13 @@ def replay_app(replay: Replay, token: str) -> FastAPI:
         return JSONResponse(replay.scene_json())
 
     @app.get("/v1/experiments/{exp_id}/view/frames")
-    async def all_frames(exp_id: str) -> Response:
+    def frames(exp_id: str, window: int = 0) -> Response:
         check(exp_id)
-        return Response(frames, media_type="application/json")
+        try:
+            body = replay.window_json(window)
+        except IndexError as e:
+            raise HTTPException(404, str(e)) from None
+        return Response(body, media_type="application/json")
 
     @app.get("/v1/experiments/{exp_id}")
     async def status(exp_id: str) -> dict:

@@ -10,6 +10,7 @@
   const TRAIL = 40;       // positions per trail
   const KEYFRAME = 50;    // replay: a saved state every KEYFRAME steps, for seeking
   const HISTORY = 120;    // replay: steps of a pair's loss shown
+  const WINDOWS_KEPT = 6; // replay: windows of frames the page keeps
 
   const $ = (id) => document.getElementById(id);
   const say = (id, v) => { const el = $(id); if (el) el.textContent = v; };
@@ -539,20 +540,52 @@
     }
     window.addEventListener('resize', () => { painter.resize(); schedule(); });
 
-    // -- replay: every frame at once, a slider over them
-    let frames = [], keyframes = [], positions = [], replayWatch = null;
-    function replayPairHistory(a, b) {
+    // -- replay: windows of frames, fetched as the slider reaches them, a few kept
+    // (replay.py: each window starts with a full frame, with the trails and the run's info)
+    const W = scene.window || 1, total = (scene.steps || 0) + 1;
+    const windows = new Map(), asked = new Map();  // window → its frames made ready / the request
+    const replayWatch = scene.watch_pair || null;
+    let wanted = 0;
+    function prepare(body) {  // one pass: keyframes, every frame's positions, the first's trails
+      const scratch = new World(scene);
+      const win = {start: body.start, frames: body.frames, keyframes: [], positions: [], trail: []};
+      for (let q = 0; q < win.frames.length; q++) {
+        scratch.apply(win.frames[q]);
+        const pos = new Float32Array(2 * scratch.n);
+        for (let i = 0; i < scratch.n; i++) { pos[2 * i] = scratch.xs[i]; pos[2 * i + 1] = scratch.ys[i]; }
+        win.positions.push(pos);
+        if (q === 0) win.trail = scratch.trails.map((t) => t.slice());
+        if (q % KEYFRAME === 0) win.keyframes.push(scratch.save());
+      }
+      return win;
+    }
+    function load(w) {
+      if (windows.has(w)) return Promise.resolve(windows.get(w));
+      if (!asked.has(w)) {
+        asked.set(w, request('GET', `${base}/frames?window=${w}`).then((body) => {
+          windows.set(w, prepare(body));
+          const far = [...windows.keys()].sort((x, y) => Math.abs(y - w) - Math.abs(x - w));
+          while (windows.size > WINDOWS_KEPT) windows.delete(far.shift());
+          return windows.get(w);
+        }).finally(() => asked.delete(w)));
+      }
+      return asked.get(w);
+    }
+    function failed(e) { rv.error = String(e); say('view-message', String(e)); }
+    function replayPairHistory(a, b) {  // the pair's level over the last steps the page holds
       const [i, j] = a < b ? [a, b] : [b, a];
-      const key = i * world.n + j, cur = Number($('slider').value);
-      const from = Math.max(0, cur - HISTORY);
-      const kf = keyframes[Math.floor(from / KEYFRAME)];
-      let q = kf.links.get(key);
-      for (let p = Math.floor(from / KEYFRAME) * KEYFRAME + 1; p < from + 1; p++) q = levelAfter(frames[p], key, q);
-      const steps = [], loss = [];
-      for (let p = from; p <= cur; p++) {
-        if (p > from) q = levelAfter(frames[p], key, q);
-        steps.push(p - 1);
-        loss.push(q === undefined ? 1 : q / world.levels);
+      const key = i * world.n + j, cur = rv.frame, steps = [], loss = [];
+      for (let w = Math.floor(Math.max(0, cur - HISTORY) / W); w <= Math.floor(cur / W); w++) {
+        const win = windows.get(w);
+        if (!win) continue;  // a window not held: a gap in the chart
+        const from = Math.max(win.start, cur - HISTORY) - win.start;
+        const to = Math.min(win.start + win.frames.length - 1, cur) - win.start;
+        const kf = Math.floor(from / KEYFRAME) * KEYFRAME;
+        let q = win.keyframes[kf / KEYFRAME].links.get(key);
+        for (let x = kf; x <= to; x++) {
+          if (x > kf) q = levelAfter(win.frames[x], key, q);
+          if (x >= from) { steps.push(win.start + x - 1); loss.push(q === undefined ? 1 : q / world.levels); }
+        }
       }
       return {steps, loss};
     }
@@ -561,50 +594,46 @@
       if ((f.lr || []).includes(key)) return undefined;
       return q;
     }
-    function seek(p) {
-      p = Math.max(0, Math.min(frames.length - 1, p));
-      const k = Math.floor(p / KEYFRAME);
-      world.restore(keyframes[k]);
-      for (let q = k * KEYFRAME + 1; q <= p; q++) world.apply(frames[q]);
-      const n = world.n, from = Math.max(0, p - TRAIL + 1);
-      world.trails = Array.from({length: n}, (_, i) => {
-        const tr = [];
-        for (let q = from; q <= p; q++) {
-          const pos = positions[q];
+    function showFrame(win, p) {
+      const x = p - win.start, k = Math.floor(x / KEYFRAME);
+      world.restore(win.keyframes[k]);
+      for (let q = k * KEYFRAME + 1; q <= x; q++) world.apply(win.frames[q]);
+      world.trails = win.trail.map((first, i) => {  // the first frame's trail, then the positions
+        const tr = first.slice();
+        for (let q = 1; q <= x; q++) {
+          const pos = win.positions[q];
           if (!Number.isNaN(pos[2 * i])) tr.push(pos[2 * i], pos[2 * i + 1]);
         }
-        return tr;
+        return tr.slice(Math.max(0, tr.length - 2 * TRAIL));
       });
       $('slider').value = String(p);
       rv.frame = p;
       status(); pairPanel(); schedule();
     }
+    function seek(p) {  // shown now if its window is here, else once it came (if still wanted)
+      p = Math.max(0, Math.min(total - 1, p));
+      wanted = p;
+      const w = Math.floor(p / W), win = windows.get(w);
+      if (!win) { load(w).then(() => { if (wanted === p) seek(p); }).catch(failed); return; }
+      showFrame(win, p);
+      if (p - win.start >= W / 2 && (w + 1) * W < total) load(w + 1).catch(() => {});  // ahead
+    }
     rv.seek = seek;
 
     if (scene.mode === 'replay') {
-      let body;
-      try { body = await request('GET', `${base}/frames`); } catch (e) { rv.error = String(e); return; }
-      frames = body.frames;
-      replayWatch = frames[0].watch_pair || null;
-      for (let p = 0; p < frames.length; p++) {  // one pass: keyframes and every step's positions
-        world.apply(frames[p]);
-        const pos = new Float32Array(2 * world.n);
-        for (let i = 0; i < world.n; i++) { pos[2 * i] = world.xs[i]; pos[2 * i + 1] = world.ys[i]; }
-        positions.push(pos);
-        if (p % KEYFRAME === 0) keyframes.push(world.save());
-      }
-      rv.frames = frames.length;
+      try { await load(0); } catch (e) { failed(e); return; }
+      rv.frames = total;
       const slider = $('slider');
-      slider.max = String(frames.length - 1);
+      slider.max = String(total - 1);
       slider.addEventListener('input', () => seek(Number(slider.value)));
       let timer = null;
       const play = () => {
         if (timer) { clearInterval(timer); timer = null; say('play', 'Play'); return; }
-        if (Number(slider.value) >= frames.length - 1) seek(0);
+        if (Number(slider.value) >= total - 1) seek(0);
         say('play', 'Pause');
         timer = setInterval(() => {
           const next = Number(slider.value) + 1;
-          if (next >= frames.length) { play(); return; }
+          if (next >= total) { play(); return; }
           seek(next);
         }, 1000 * scene.step_s / Number($('speed').value));
       };
