@@ -38,7 +38,8 @@ shapes meet. Per step the world answers three questions for all robots at once (
 
 ``fcl_queries`` holds the FCL calls of the last collision check and sensing (broad-phase queries
 and narrow-phase calls). On arrival a robot leaves the field (``on_arrival: leave``, as if docked)
-or stays put (``stay``).
+or stays put (``stay``). It leaves at the instant it reaches its destination, within the step, as
+its neighbours plan round it (a ``leaves`` trajectory ends there), not at the step's end.
 
 A robot out of the run (its space failed or was killed: :meth:`World.stop_robots`) *stops*: it
 stays where it is, a body in the field (what runs into it, or what it is in the way of, is a
@@ -330,11 +331,27 @@ class World:
         new = np.where(moving[:, None], old + step * scale[:, None], old)
         self.velocity = (new - old) / dt if dt > 0 else np.zeros_like(old)
         pieces = self._robot_pieces(old, new, moving, cap, t_from, t_to)
+        now = moving & (np.linalg.norm(new - self.destination, axis=1) < ARRIVE_EPS_M)
+        if self.leave_on_arrival:
+            for i in np.flatnonzero(now).tolist():
+                pieces[i] = self._until_arrival(pieces[i], self.destination[i])
         collisions = self._collisions(pieces, in_field, t_from, t_to)
         self.position = new
-        now = moving & (np.linalg.norm(new - self.destination, axis=1) < ARRIVE_EPS_M)
         self.arrived |= now
         return collisions, np.flatnonzero(now).tolist()
+
+    @staticmethod
+    def _until_arrival(pieces: list[_Piece], destination: Array) -> list[_Piece]:
+        """A robot that leaves on arrival is in the field until it reaches its destination,
+        not until the step ends: its neighbours plan round it as gone after its trajectory's
+        last waypoint (``leaves``), and the lower-priority robots pass where it docked soon
+        after (scenario 4's grazes at 1.96-1.997 m, all in the step a robot arrived in)."""
+        at_goal = [bool(np.linalg.norm(p.p0 - destination) < ARRIVE_EPS_M
+                        and np.linalg.norm(p.p1 - destination) < ARRIVE_EPS_M) for p in pieces]
+        keep = len(pieces)
+        while keep > 1 and at_goal[keep - 1]:  # the standing at the destination after arrival
+            keep -= 1
+        return pieces[:keep]
 
     def _robot_pieces(self, old: Array, new: Array, moving: NDArray[np.bool_], cap: Array,
                       t_from: float, t_to: float) -> dict[int, list[_Piece]]:
