@@ -3,7 +3,8 @@
 Writes a synthetic results folder (``view_support.write_long_run``: scenario 2's pair driving
 to and fro, about 640 bytes of logs a step) unless ``--folder`` has one already, then measures
 in this process: the replay's start-up (wall and CPU time, traced peak memory), and the windows
-of frames at the run's end, middle and start (each made afresh). Last line:
+of frames at the run's end, middle and start (wall and CPU time, traced peak). CPU time is the
+figure to compare on a shared machine. Last line:
 
     replay: steps=… logs_mb=… start_s=… start_cpu_s=… start_peak_mb=… window=… window_ms_max=…
             window_cpu_ms_max=… window_peak_mb_max=… rss_mb=…
@@ -27,25 +28,32 @@ from rune_master.view.replay import Replay  # noqa: E402
 
 
 def measure(folder: Path) -> dict[str, float]:
-    tracemalloc.start()
+    """Timed first, then again under tracemalloc (which slows Python several times over)."""
     wall, cpu = time.perf_counter(), time.process_time()
     replay = Replay(folder)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    peak = tracemalloc.get_traced_memory()[1]
-    windows = []
-    for w in (replay.windows - 1, replay.windows // 2, 0):
-        tracemalloc.reset_peak()
+    ends = (replay.windows - 1, replay.windows // 2, 0)
+    times = []
+    for w in ends:
         w_wall, w_cpu = time.perf_counter(), time.process_time()
-        body = replay.window_json(w)
-        windows.append((time.perf_counter() - w_wall, time.process_time() - w_cpu,
-                        tracemalloc.get_traced_memory()[1], len(body)))
-        print(f"window {w}: {windows[-1][0] * 1e3:.0f} ms ({windows[-1][1] * 1e3:.0f} ms CPU), "
-              f"{len(body):,} bytes, peak {windows[-1][2] / 1e6:.2f} MB")
+        size = len(replay.window_json(w))
+        times.append((time.perf_counter() - w_wall, time.process_time() - w_cpu))
+        print(f"window {w}: {times[-1][0] * 1e3:.0f} ms ({times[-1][1] * 1e3:.0f} ms CPU), "
+              f"{size:,} bytes")
+    tracemalloc.start()
+    again = Replay(folder)
+    peak = tracemalloc.get_traced_memory()[1]
+    peaks = []
+    for w in ends:
+        tracemalloc.reset_peak()
+        again.window_json(w)
+        peaks.append(tracemalloc.get_traced_memory()[1])
     tracemalloc.stop()
-    return {"steps": replay.steps, "start_s": wall, "start_cpu_s": cpu, "start_peak_mb": peak / 1e6,
-            "window": replay.window, "window_ms_max": max(w[0] for w in windows) * 1e3,
-            "window_cpu_ms_max": max(w[1] for w in windows) * 1e3,
-            "window_peak_mb_max": max(w[2] for w in windows) / 1e6}
+    return {"steps": replay.steps, "start_s": wall, "start_cpu_s": cpu,
+            "start_peak_mb": peak / 1e6, "window": replay.window,
+            "window_ms_max": max(t[0] for t in times) * 1e3,
+            "window_cpu_ms_max": max(t[1] for t in times) * 1e3,
+            "window_peak_mb_max": max(peaks) / 1e6}
 
 
 def main() -> int:

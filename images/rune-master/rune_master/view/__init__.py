@@ -8,7 +8,9 @@ One encoder, two sources (docs/design.md, "The live view"):
   only what changed (:func:`~.frames.delta_frame`);
 * :mod:`.live` — the source of a running experiment: the step engine hands it each step's
   world and ΔQ (:meth:`~.live.LiveView.observe`); the page's streams read it;
-* :mod:`.replay` — the source of a finished run, from its results folder alone (``rune view``);
+* :mod:`.replay` — the source of a finished run, from its results folder alone (``rune view``),
+  read through :mod:`.folder` (nothing outside the folder, no links, regular files only) and
+  validated by :mod:`.records` (one pydantic model for each thing it reads);
 * :mod:`.routes` — the pages, the sign-in, and the frames over HTTP, for both;
 * :mod:`.auth` — the token as a bearer header or as the sign-in cookie;
 * ``static/`` — one HTML, one JS and one CSS file, hand-written, drawn on a ``<canvas>``: no

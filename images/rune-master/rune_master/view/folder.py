@@ -131,9 +131,14 @@ class Folder:
 
     def dirs(self, *parts: str) -> list[str]:
         """The names of the folders in a folder, sorted (links among them refused when used)."""
-        path = self._check(parts, stat.S_IFDIR)
-        with os.scandir(path) as it:
-            return sorted(e.name for e in it if e.is_dir(follow_symlinks=False))
+        return sorted(e.name for e in self._entries(parts) if e.is_dir(follow_symlinks=False))
+
+    def _entries(self, parts: tuple[str, ...]) -> list[os.DirEntry[str]]:
+        try:
+            with os.scandir(self._check(parts, stat.S_IFDIR)) as it:
+                return sorted(it, key=lambda e: e.name)
+        except OSError as e:
+            raise FolderError(self.name(*parts), f"cannot read ({e.strerror})") from None
 
     def find(self, name: str, *parts: str) -> tuple[str, ...] | None:
         """The first file called ``name`` anywhere below the folder ``parts`` (sorted path
@@ -141,9 +146,7 @@ class Folder:
         found: list[tuple[str, ...]] = []
 
         def walk(at: tuple[str, ...], depth: int) -> None:
-            with os.scandir(self._check(at, stat.S_IFDIR)) as it:
-                entries = sorted(it, key=lambda e: e.name)
-            for e in entries:
+            for e in self._entries(at):
                 if e.is_symlink():
                     raise FolderError(self.name(*at, e.name), "a symbolic link (rune view "
                                       "reads nothing outside the folder, nor through links)")

@@ -20,8 +20,8 @@ A long run is not read whole. Start-up (:class:`Replay`) reads ``run.json`` and
 ``scenario.json``, then the master's log once (every line validated; kept: the byte offset of
 every :data:`BLOCK`-th step, the steps that overran, and its few other events) and the Map
 Manager's once (only its arrival, robot-out and collision lines are parsed), and no robot's
-log. The frames are made a window at a time (:func:`window_size` frames, about 0.3 s of work
-at any robot count) when the page asks for one: the window's master lines are read again from
+log. The frames are made a window at a time (:func:`window_size` frames, 0.2–0.4 s of CPU up to
+135 robots) when the page asks for one: the window's master lines are read again from
 the nearest kept offset, each robot's lines are found by bisecting its log by step (a space
 writes its steps in order), and the WLAN model runs over the window's steps only, from the
 step before it (positions from :data:`TRAIL_STEPS` steps before, for the trails). Each step's
@@ -103,8 +103,9 @@ WORLD_WORDS = re.compile(rb"arrival|robot_out|collision")
 
 
 def window_size(robots: int) -> int:
-    """Frames a window holds: about 0.3 s of work (the WLAN model costs 0.6 ms a step plus
-    0.5 µs a pair on this project's 2-core machine), between 32 and 512."""
+    """Frames a window holds, between 32 and 512: 0.2–0.4 s of CPU on this project's 2-core
+    machine up to 135 robots (the WLAN model and the frame cost about 0.6 ms a step plus 0.5 µs
+    a robot pair), more beyond (0.6 s at 200)."""
     return max(32, min(512, 640_000 // (1200 + robots * robots)))
 
 
