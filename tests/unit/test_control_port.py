@@ -47,5 +47,5 @@ def test_every_local_name_of_the_host_is_bound_in_its_own_family(host):
 
 
 def test_a_name_that_does_not_resolve_is_an_error_naming_it():
-    with pytest.raises(SystemExit, match="cannot listen on no-such-host.invalid:0"):
+    with pytest.raises(SystemExit, match=r"cannot listen on no-such-host\.invalid:0"):
         bind_control_port(0, "no-such-host.invalid")

@@ -104,14 +104,14 @@ def serve_view(folder: Path, host: str, port: int) -> None:
     from rune_master.view.replay import Replay
     from rune_master.view.routes import replay_app
 
-    print(f"rune view: reading {folder} (the links are computed again from the positions: "
-          "about 5 ms a step at 100 robots)")
+    print(f"rune view: reading {folder} (its run's and Map Manager's logs once; each window of "
+          "frames is read and its links computed again when the page asks for it)")
     try:
         replay = Replay(folder)
     except ResultsError as e:
         raise SystemExit(f"rune view: {e}") from None
     token = control_token()
-    if host not in ("127.0.0.1", "localhost", "::1"):
+    if host not in LOCAL_HOSTS:
         print(f"rune view: listening on {host}, beyond this host; anyone with the token sees it")
     sock = bind_control_port(port, host)
     print(f"rune view: {replay.steps} steps of {replay.scene.name} ({folder})")
