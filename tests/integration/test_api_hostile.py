@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 from master_process import rune_serve
-from rune_text import rune_definition
+from rune_text import rune_definition, side_by_side
 
 pytestmark = [pytest.mark.docker, pytest.mark.root]
 
@@ -31,14 +31,7 @@ SECRET = "the-secret-line-7f3a9c"
 ANSWER_S = 2.0
 #: The slowest the experiments' list may answer while hostile requests are parsed.
 POLL_S = 1.0
-SCENARIO = """\
-name: hostile
-environment: {preset: indoor}
-robots:
-  - {id: rb01, priority: 1, source: [0, 0], destination: [10, 0]}
-  - {id: rb02, priority: 2, source: [0, 5], destination: [10, 5]}
-time_limit_s: 10
-"""
+SCENARIO = side_by_side(2, name="hostile")
 DEFINITION = rune_definition({"rb[01-02]": "local"})
 
 

@@ -21,3 +21,13 @@ def rune_definition(robots: Mapping[str, str], conduits: Sequence[tuple[str, str
     links = [("rb*", "map_manager"), ("map_manager", "rb*"), *conduits]
     return "\n".join(["BGNSPACELIST", *spaces, "ENDSPACELIST", "BGNCONDUITLIST",
                       *(f"CONDUIT({a}, {b})" for a, b in links), "ENDCONDUITLIST", ""])
+
+
+def side_by_side(robots: int, name: str = "t", preset: str = "indoor",
+                 time_limit_s: float = 10.0) -> str:
+    """A scenario of ``robots`` robots 5 m apart, each driving 10 m along x: the smallest that
+    a test needs when what it tests is not the motion."""
+    lines = [f"name: {name}", f"environment: {{preset: {preset}}}", "robots:"]
+    lines += [f"  - {{id: rb{i:02d}, priority: {i}, source: [0, {5 * (i - 1)}], "
+              f"destination: [10, {5 * (i - 1)}]}}" for i in range(1, robots + 1)]
+    return "\n".join([*lines, f"time_limit_s: {time_limit_s:g}", ""])

@@ -157,9 +157,7 @@ def test_a_thousand_space_lines_over_one_range_give_one_problem_each_not_a_milli
 
 
 def test_ten_full_meshes_over_1024_spaces_are_one_matrix() -> None:
-    text = ("BGNSPACELIST\nSPACE(rb[0001-1023], local, robot.so.1)\n"
-            "SPACE(mm, local, map_manager.so.1)\nENDSPACELIST\nBGNCONDUITLIST\n"
-            + "CONDUIT(*, *)\n" * 10 + "ENDCONDUITLIST\n")
+    text = over_1024_spaces("CONDUIT(*, *)\n" * 10)
     t0 = time.monotonic()
     d = parse_definition(text, "x.rune")
     assert time.monotonic() - t0 < BOUND_S
@@ -168,21 +166,22 @@ def test_ten_full_meshes_over_1024_spaces_are_one_matrix() -> None:
     assert len(d.peers("rb0500")) == 1023
 
 
-def test_many_distinct_patterns_are_capped() -> None:
-    lines = "".join(f"CONDUIT(rb*{i}, mm)\n" for i in range(5000))
-    text = ("BGNSPACELIST\nSPACE(rb[0001-1023], local, robot.so.1)\n"
-            "SPACE(mm, local, map_manager.so.1)\nENDSPACELIST\nBGNCONDUITLIST\n" + lines
+def over_1024_spaces(conduits: str) -> str:
+    """1,023 robots and a Map Manager, with these CONDUIT lines."""
+    return ("BGNSPACELIST\nSPACE(rb[0001-1023], local, robot.so.1)\n"
+            "SPACE(mm, local, map_manager.so.1)\nENDSPACELIST\nBGNCONDUITLIST\n" + conduits
             + "ENDCONDUITLIST\n")
+
+
+def test_many_distinct_patterns_are_capped() -> None:
+    text = over_1024_spaces("".join(f"CONDUIT(rb*{i}, mm)\n" for i in range(5000)))
     found = problems_within(lambda: parse_definition(text, "x.rune"))
     assert "x.rune:262:9: more than 256 different CONDUIT patterns; each is matched against " \
         "every space" in found, found[:3]
 
 
 def test_unknown_names_by_the_thousand_are_answered_quickly() -> None:
-    lines = "".join(f"CONDUIT(nobody{i}, mm)\n" for i in range(3000))
-    text = ("BGNSPACELIST\nSPACE(rb[0001-1023], local, robot.so.1)\n"
-            "SPACE(mm, local, map_manager.so.1)\nENDSPACELIST\nBGNCONDUITLIST\n" + lines
-            + "ENDCONDUITLIST\n")
+    text = over_1024_spaces("".join(f"CONDUIT(nobody{i}, mm)\n" for i in range(3000)))
     found = problems_within(lambda: parse_definition(text, "x.rune"))
     assert len(found) == MAX_PROBLEMS + 1
     assert found[0] == "x.rune:6:9: unknown space 'nobody0': no SPACE defines it"
