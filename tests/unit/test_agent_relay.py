@@ -13,8 +13,10 @@ import threading
 import time
 
 import numpy as np
+from polling import within
 
 from channel.deltaq import DeltaQMatrix
+from rune_master import agent
 from rune_master import agent_protocol as wire
 from rune_master.agent import RelayBarrier
 from rune_master.barrier import Frame, StepBarrier
@@ -46,12 +48,25 @@ def test_a_nodes_arrivals_go_up_in_one_message_once_all_are_in():
     asyncio.run(scenario())
 
 
-def test_a_late_space_does_not_hold_its_node_back_and_a_gone_one_is_said():
+def test_a_late_space_does_not_hold_its_node_back_and_a_gone_one_is_said(monkeypatch):
+    monkeypatch.setattr(agent, "PARTIAL_AFTER_S", 0.1)  # the module's 1 s, shortened
+
     async def scenario():
         sent: list[dict] = []
-        relay = RelayBarrier({"rb01", "rb02"}, lambda m: sent.append(json.loads(m)))
+        went_up = asyncio.Event()
+
+        def send(message: str) -> None:
+            sent.append(json.loads(message))
+            went_up.set()
+
+        relay = RelayBarrier({"rb01", "rb02"}, send)
+        loop = asyncio.get_running_loop()
+        first = loop.time()
         relay.arrive_nowait("rb01", 0, None, lambda f: None)
-        await asyncio.sleep(1.2)  # PARTIAL_AFTER_S: what is in goes up
+        assert sent == []  # rb02 may still come
+        await within(went_up.wait(), 5, "the partial arrival to go up")
+        # what is in goes up once PARTIAL_AFTER_S has passed since the first arrival
+        assert loop.time() - first >= 0.1 - 1e-6  # (the loop may fire a clock tick early)
         assert [m["spaces"] for m in sent] == [["rb01"]]
         relay.disconnect("rb02", "connection closed")
         assert sent[-1] == {"type": "gone", "space": "rb02", "why": "connection closed"}
@@ -81,9 +96,11 @@ def test_a_stop_ends_every_wait_and_every_later_arrival():
 class FakeConnection:
     def __init__(self) -> None:
         self.sent: list[str | bytes] = []
+        self.sent_one = asyncio.Event()
 
     async def send(self, message: str | bytes) -> None:
         self.sent.append(message)
+        self.sent_one.set()
 
 
 def test_the_master_answers_a_node_with_one_message_for_all_its_spaces():
@@ -99,7 +116,8 @@ def test_the_master_answers_a_node_with_one_message_for_all_its_spaces():
         assert gathered.reports["map_manager"] == world and gathered.reports["rb01"] is None
         special = {"map_manager": Release(step=0, t=0.0, step_s=0.25, connected=[])}
         barrier.release(0, 0.0, 0.25, special)
-        await asyncio.sleep(0.01)  # the flush runs after the release loop
+        assert ws.sent == []  # the flush runs after the release loop, once for all
+        await within(ws.sent_one.wait(), 5, "the release to go down to the node")
         (down,) = ws.sent
         message = json.loads(down)
         assert message["type"] == "release" and sorted(message["spaces"]) == [
@@ -136,7 +154,7 @@ def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_f
     def wait_stopped(space: str, timeout_s: float) -> bool:
         waited.append((space, timeout_s))
         if space == "rb04":  # mid-step and hung: it takes its whole timeout
-            time.sleep(timeout_s)
+            time.sleep(timeout_s)  # the fake engine's wait running out, not a wait of the test
             return False
         return space != "rb03"  # rb03 hangs at the barrier
 
@@ -172,6 +190,8 @@ def test_the_next_robot_leaves_the_experiment_network_while_the_space_before_it_
             events.append((what, space))
 
     def off(space: str) -> None:
+        # the fake engine's disconnect takes a while, as the engine's does: an exit that did
+        # not overlap it, or a Stop sent before it ended, shows in the order of the events
         time.sleep(0.02)
         note("off", space)
         taken_off[space].set()

@@ -22,20 +22,30 @@ from runespace.startup import PROFILE_ENV
 
 
 class SlowRuntime(FakeRuntime):
-    """Each start takes 20 ms; counts how many are in flight at once."""
+    """Each start takes 20 ms; counts how many are in flight at once. With ``together``, each
+    start instead waits until that many are in flight (so a test of the concurrency does not
+    depend on how the threads happen to be scheduled)."""
 
-    def __init__(self, fail: str | None = None) -> None:
-        super().__init__(fail_on=lambda call, name: call == "run_space" and name == fail)
+    def __init__(self, together: int = 0) -> None:
+        super().__init__()
         self.in_flight = 0
         self.most_in_flight = 0
         self._count = threading.Lock()
+        self._together = threading.Barrier(together, timeout=10) if together else None
 
     def run_space(self, spec: SpaceSpec) -> str:
         with self._count:
             self.in_flight += 1
             self.most_in_flight = max(self.most_in_flight, self.in_flight)
         try:
-            time.sleep(0.02)
+            if self._together is not None:
+                try:
+                    self._together.wait()
+                except threading.BrokenBarrierError:
+                    raise AssertionError(f"{spec.space}: {self.in_flight} start(s) in flight "
+                                         f"at once, never {self._together.parties}") from None
+            else:
+                time.sleep(0.02)  # the fake engine's start takes a while: starts overlap
             return super().run_space(spec)
         finally:
             with self._count:
@@ -54,7 +64,7 @@ def runtime_with_networks(runtime: FakeRuntime) -> FakeRuntime:
 
 
 def test_spaces_start_a_few_at_a_time_and_come_back_in_plan_order() -> None:
-    runtime = runtime_with_networks(SlowRuntime())
+    runtime = runtime_with_networks(SlowRuntime(together=4))  # 12 starts: 3 rounds of 4
     seen: list[tuple[int, int]] = []
     directory = BringUp(runtime, "e1").spaces(
         specs(12), lambda what, done, total: seen.append((done, total)), concurrency=4)
@@ -73,14 +83,43 @@ def test_one_at_a_time_when_asked() -> None:
         f"rune-e1-rb{i:02d}" for i in range(1, 6)]
 
 
+class FailsWithOthersInFlight(FakeRuntime):
+    """rb05's start fails once rb06, rb07 and rb08 are in flight beside it; those are held
+    until bring-up has seen the failure (``BringUp.start_failed``), then finish."""
+
+    def __init__(self) -> None:
+        super().__init__(fail_on=lambda call, name: call == "run_space"
+                         and name == "rune-e1-rb05")
+        self.bringup: BringUp | None = None
+        self.in_flight: set[str] = set()
+        self._changed = threading.Condition()
+
+    def run_space(self, spec: SpaceSpec) -> str:
+        later = {"rb06", "rb07", "rb08"}
+        with self._changed:
+            self.in_flight.add(spec.space)
+            self._changed.notify_all()
+            if spec.space == "rb05":
+                assert self._changed.wait_for(lambda: later <= self.in_flight, 10), \
+                    f"in flight beside rb05: {sorted(self.in_flight)}"
+        try:
+            if spec.space > "rb05":
+                assert self.bringup is not None and self.bringup.start_failed.wait(10), \
+                    f"{spec.space}: bring-up never saw rb05 fail"
+            return super().run_space(spec)
+        finally:
+            with self._changed:
+                self.in_flight.discard(spec.space)
+
+
 def test_the_first_failure_ends_bring_up_and_undo_removes_what_was_started() -> None:
-    runtime = runtime_with_networks(SlowRuntime(fail="rune-e1-rb05"))
-    bringup = BringUp(runtime, "e1")
+    runtime = runtime_with_networks(FailsWithOthersInFlight())
+    bringup = runtime.bringup = BringUp(runtime, "e1")
     with pytest.raises(RuntimeError, match="injected: run_space rune-e1-rb05 refused"):
         bringup.spaces(specs(20), lambda *a: None, concurrency=4)
     started = [n for c, n in runtime.calls if c == "run_space"]
-    # those already in flight when rb05 failed may finish; nothing is started after them
-    assert len(started) <= 5 + 3 and "rune-e1-rb20" not in started
+    # those in flight when rb05 failed finish; none is begun after them (rb09 was next)
+    assert sorted(started) == [f"rune-e1-rb{i:02d}" for i in range(1, 9)], started
     assert "rb05" in bringup.spaces_made
     bringup.undo()
     assert not runtime.containers and not runtime.networks

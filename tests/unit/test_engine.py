@@ -11,6 +11,7 @@ import asyncio
 
 import numpy as np
 import pytest
+from polling import eventually, within
 
 from channel import PRESETS, WlanModel
 from channel.deltaq import DeltaQMatrix
@@ -23,7 +24,8 @@ from runespace.protocol import Release, Stop, WorldReport
 ROBOTS = ("rb01", "rb02")
 
 
-def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 0.5):
+def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 0.5,
+                clock: StepClock | None = None):
     indoor = PRESETS["indoor"]
     model = WlanModel([indoor.radio] * 2, indoor.environment.__class__(alpha=5.6, sigma_db=0.0),
                       interference=False)
@@ -38,7 +40,7 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
 
     events: list[dict] = []
     barrier = StepBarrier(["mm", *ROBOTS])
-    engine = StepEngine(barrier=barrier, clock=StepClock(0.25, mode), deltaq=links,
+    engine = StepEngine(barrier=barrier, clock=clock or StepClock(0.25, mode), deltaq=links,
                         shape=shape,
                         map_manager="mm", robots=ROBOTS, barrier_timeout_s=timeout_s,
                         first_barrier_timeout_s=timeout_s,
@@ -122,33 +124,54 @@ def test_pause_holds_the_release_and_resume_continues():
 
     async def scenario():
         run = asyncio.gather(run_all(engine, barrier))
-        while engine.status.step < 3:  # mid-run, far from its end
-            await asyncio.sleep(0)
+        await eventually(lambda: engine.status.step >= 3, 5, "step 3")  # mid-run, far from its end
         engine.pause()
         at_pause = engine.status.step
-        await asyncio.sleep(0.3)  # a fast run would have finished many times over
-        held = engine.status.step
-        assert engine.paused and not run.done()
+        await eventually(lambda: engine.status.held is not None, 5,
+                         lambda: f"the pause to hold a step ({engine.status})")
+        held = engine.status.held
+        released = engine.status.step
+        # held at the gate: every space waits at the held barrier, and nothing moves however
+        # long the loop turns (a fast run would go through its 21 steps in a few dozen)
+        for _ in range(200):
+            await asyncio.sleep(0)
+        assert (engine.status.step, engine.status.held) == (released, held), engine.status
+        assert all(barrier.waiting(s) for s in ("mm", *ROBOTS)) and not run.done()
+        assert engine.paused
         engine.resume()
         await run
-        return at_pause, held
+        return at_pause, released, held
 
-    at_pause, held = asyncio.run(scenario())
+    at_pause, released, held = asyncio.run(scenario())
     assert 3 <= at_pause < 20
-    assert held <= at_pause + 1  # at most the step already past the gate
+    # at most the step already past the gate is released; the next one is held
+    assert released in (at_pause, at_pause + 1) and held == released + 1
+    assert engine.status.held is None
     assert engine.status.step == 20 and "time limit" in engine.status.finished
 
 
 def test_realtime_mode_paces_steps_at_the_step_length():
-    engine, barrier, _, events = make_engine(mode=REALTIME, time_limit_s=1.0)
+    # the clock's time moves only while the engine waits on it, so the spaces' and the
+    # engine's own work take no time: each barrier must go at its instant t0 + k·Δ exactly
+    # (a real clock on a loaded machine releases late by however long the machine took)
+    now = [0.0]
+
+    async def sleep(s: float) -> None:  # the fake clock's: time passes, nothing is waited for
+        now[0] += s
+
+    clock = StepClock(0.25, REALTIME, now=lambda: now[0], sleep=sleep)
+    engine, barrier, _, events = make_engine(mode=REALTIME, time_limit_s=1.0, clock=clock)
+    released: list[float] = []
+
+    def publish(event: dict) -> None:  # a step's event comes right after its release
+        if event["event"] == "step":
+            released.append(now[0])
+        events.append(event)
+
+    engine.publish = publish
     asyncio.run(run_all(engine, barrier))
-    walls = np.array([e["wall"] for e in events if e["event"] == "step"])
-    since = walls - walls[0]
-    assert len(walls) == 5
-    # never released before its instant t0 + k·Δ; a loaded machine may release late (and then
-    # the next one early, to catch up), so only the lower bound is exact
-    assert np.all(since >= 0.25 * np.arange(5) - 0.005), since
-    assert since[-1] < 4 * 0.25 + 0.5, since
+    assert released == [0.0, 0.25, 0.5, 0.75, 1.0], released
+    assert clock.late == 0 and [e["late"] for e in events if e["event"] == "step"] == [0] * 5
 
 
 def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
@@ -180,7 +203,7 @@ def test_link_table_applies_conduits_and_overrides_to_the_shaper_matrices():
 def test_one_long_step_is_one_overrun_and_the_catch_up_is_late_not_overrun():
     now = [0.0]
 
-    async def sleep(s: float) -> None:
+    async def sleep(s: float) -> None:  # the fake clock's: time passes, nothing is waited for
         now[0] += s
 
     clock = StepClock(0.25, REALTIME, now=lambda: now[0], sleep=sleep)
@@ -203,12 +226,15 @@ def test_an_owner_that_stops_the_spaces_itself_finds_them_waiting_and_stops_one_
         tasks = [asyncio.ensure_future(t) for t in
                  (map_manager(barrier, []), robot(barrier, "rb01"), robot(barrier, "rb02"))]
         why = await engine.run()
-        await asyncio.sleep(0.05)
-        assert "time limit" in why and not any(t.done() for t in tasks)  # all at the barrier
+        # all at the last barrier, none told to stop (a Stop takes a space off the waiting)
+        assert "time limit" in why
+        assert [barrier.waiting(s) for s in ("mm", *ROBOTS)] == [True] * 3
+        assert not any(t.done() for t in tasks)
         finished = next(e for e in events if e["event"] == "finished")
         assert finished["master_cpu_s"] >= 0
         assert barrier.stop_space("rb01", why)  # waiting: its Stop now, alone
-        await asyncio.sleep(0.05)
+        await within(tasks[1], 5, "rb01 to take its Stop")
+        assert [barrier.waiting(s) for s in ("mm", *ROBOTS)] == [True, False, True]
         assert [t.done() for t in tasks] == [False, True, False]
         assert not barrier.stop_space("rb01", why)  # gone: nothing waits
         barrier.stop(why)

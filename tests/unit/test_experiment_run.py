@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 from fakes import FakeRuntime
+from polling import within
 from recording_shaper import RecordingShaper
 from rune_text import rune_definition
 
@@ -92,12 +93,19 @@ async def space(barrier: StepBarrier, name: str, world: bool) -> int:
         k += 1
 
 
+async def until_ready_or_over(run: ExperimentRun, started: asyncio.Task) -> None:
+    """Until bring-up is done (the spaces may come) or the run ended without it."""
+    ready = asyncio.create_task(run.ready.wait())
+    try:
+        await within(asyncio.wait({started, ready}, return_when=asyncio.FIRST_COMPLETED), 30,
+                     lambda: f"bring-up to end (state {run.state}, why {run.why})")
+    finally:
+        ready.cancel()
+
+
 async def run_to_the_end(run: ExperimentRun, endpoint: Endpoint) -> list[int]:
     started = asyncio.create_task(run.start(endpoint.serve))
-    while run.state == "created" or (run.state == "starting" and not run.ready.is_set()):
-        if started.done():
-            break
-        await asyncio.sleep(0.01)
+    await until_ready_or_over(run, started)
     spaces = [asyncio.create_task(space(run.barrier, n, n == "map_manager"))
               for n in run.experiment.definition.names] if run.ready.is_set() else []
     await started

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from polling import eventually, within
 
 from channel import PRESETS, WlanModel
 from channel.deltaq import DeltaQ
@@ -56,19 +57,26 @@ def plan(*items: dict) -> list[Fault]:
 
 
 class Containers:
-    """The container engine, recorded; ``fail`` makes one operation raise."""
+    """The container engine, recorded; ``fail`` makes one operation raise. With a ``gate``, an
+    unpause is under way (``unpausing`` set) until the test opens the gate; ``done`` lists the
+    operations that returned."""
 
-    def __init__(self, fail: str | None = None, unpause_takes_s: float = 0.0) -> None:
+    def __init__(self, fail: str | None = None, gate: asyncio.Event | None = None) -> None:
         self.calls: list[tuple[str, str]] = []
+        self.done: list[tuple[str, str]] = []
         self.fail = fail
-        self.unpause_takes_s = unpause_takes_s
+        self.gate = gate
+        self.unpausing = asyncio.Event()
 
     async def __call__(self, op: str, space: str) -> None:
         self.calls.append((op, space))
-        if op == "unpause" and self.unpause_takes_s:
-            await asyncio.sleep(self.unpause_takes_s)
+        if op == "unpause":
+            self.unpausing.set()
+            if self.gate is not None:
+                await self.gate.wait()  # the engine's answer, when the test says
         if op == self.fail:
             raise RuntimeError(f"docker {op} {space}: no such container")
+        self.done.append((op, space))
 
 
 def injector(tmp_path: Path, faults: Sequence[Fault] = (), control: Containers | None = None,
@@ -321,15 +329,17 @@ def test_a_pause_freezes_then_thaws_after_for_s_wall_seconds(tmp_path: Path) -> 
     async def run() -> FaultInjector:
         inj, _, _, control = injector(tmp_path, plan({"at_s": 0, "for_s": 0.05,
                                                       "pause": "rb03"}))
+        loop = asyncio.get_running_loop()
         await inj.at_step(0)
+        paused_at = loop.time()
         assert control.calls == [("pause", "rb03")]
         assert inj.records["1"].outcome == "applied"
         assert transitions(tmp_path) == [("1", "applied", 0)]
-        for _ in range(100):
-            await asyncio.sleep(0.01)
-            if inj.records["1"].outcome == "healed":
-                break
-        assert control.calls == [("pause", "rb03"), ("unpause", "rb03")]
+        await within(control.unpausing.wait(), 5, lambda: f"the thaw ({control.calls})")
+        assert loop.time() - paused_at >= 0.05 - 1e-6, "thawed before for_s"
+        await eventually(lambda: inj.records["1"].outcome == "healed", 5,
+                         lambda: f"the thaw to be journalled ({inj.records['1']})")
+        assert control.calls == control.done == [("pause", "rb03"), ("unpause", "rb03")]
         return inj
 
     inj = asyncio.run(run())
@@ -346,10 +356,12 @@ def test_close_during_a_pause_thaws_at_once_and_skips_what_never_came(tmp_path: 
         inj, _, links, control = injector(tmp_path, faults)
         await inj.at_step(0)
         await inj.at_step(1)
+        timer = inj._thaws["1"]
         await inj.close("stopped by the user")
         assert control.calls == [("pause", "rb03"), ("unpause", "rb03")]  # at once, not in 30 s
-        await asyncio.sleep(0.01)
-        assert not inj._thaws  # the 30 s timer is cancelled, not left running
+        await within(asyncio.gather(timer, return_exceptions=True), 5, "the timer to end")
+        assert timer.cancelled(), "the 30 s timer is cancelled, not left to thaw again"
+        assert not inj._thaws
         return inj, links, control
 
     inj, links, control = asyncio.run(run())
@@ -366,22 +378,31 @@ def test_close_during_a_pause_thaws_at_once_and_skips_what_never_came(tmp_path: 
 
 
 def test_close_while_a_thaw_is_under_way_still_ends_the_pause(tmp_path: Path) -> None:
-    async def run() -> FaultInjector:
+    """The timer's thaw has asked for the unpause when the run ends: close() lets that unpause
+    end (it is not cancelled half-way, nor asked twice) and returns only then, the pause healed
+    by the timer's thaw. The engine's answer succeeds, so the one right outcome is ``healed``."""
+    async def run() -> tuple[FaultInjector, Containers]:
+        gate = asyncio.Event()
         inj, _, _, control = injector(tmp_path, plan({"at_s": 0, "for_s": 0.02,
                                                       "pause": "rb03"}),
-                                      Containers(unpause_takes_s=1.0))
+                                      Containers(gate=gate))
         await inj.at_step(0)
-        for _ in range(200):  # for_s is over: the thaw is waiting for docker unpause
-            await asyncio.sleep(0.01)
-            if ("unpause", "rb03") in control.calls:
-                break
-        await inj.close("stopped by the user")
-        await asyncio.sleep(0.05)
-        return inj
+        await within(control.unpausing.wait(), 5, "for_s to pass and the thaw to ask")
+        assert inj.records["1"].outcome == "healing"
+        closing = asyncio.create_task(inj.close("stopped by the user"))
+        for _ in range(20):  # loop turns, not time: close() cannot end while the unpause waits
+            await asyncio.sleep(0)
+        assert not closing.done(), "close() returned while the unpause was under way"
+        assert control.done == [("pause", "rb03")]
+        gate.set()  # the engine answers
+        await within(closing, 5, "close() once the unpause is done")
+        return inj, control
 
-    inj = asyncio.run(run())
-    assert inj.records["1"].outcome in ("healed", "failed")
-    assert [o for f, o, _ in transitions(tmp_path) if f == "1"][-1] in ("healed", "failed")
+    inj, control = asyncio.run(run())
+    assert control.calls == control.done == [("pause", "rb03"), ("unpause", "rb03")]
+    record = inj.records["1"]
+    assert (record.outcome, record.why, record.healed_step) == ("healed", None, 0), record
+    assert transitions(tmp_path) == [("1", "applied", 0), ("1", "healed", 0)]
 
 
 def test_a_pause_the_container_engine_refuses_is_failed_and_never_thawed(
@@ -391,7 +412,7 @@ def test_a_pause_the_container_engine_refuses_is_failed_and_never_thawed(
                                                       "pause": "rb03"}),
                                       Containers(fail="pause"))
         await inj.at_step(0)
-        await asyncio.sleep(0.1)
+        assert not inj._thaws, "a pause that was not made has no thaw to come"
         await inj.close("end")
         return inj, control
 

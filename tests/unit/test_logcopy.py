@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import tarfile
 import threading
-import time
 
 import pytest
 
@@ -53,12 +52,19 @@ def test_each_space_is_copied_once_and_only_what_lies_below_its_folder(tmp_path)
 
 def test_copies_overlap_and_a_failure_is_raised_once_the_others_are_done(tmp_path):
     running, peak, lock = [0], [0], threading.Lock()
+    # each copy waits until LOG_COPY_CONCURRENCY are in flight (8 copies: two rounds), so
+    # the overlap is what LogCopy does, not how the threads happened to be scheduled
+    together = threading.Barrier(LOG_COPY_CONCURRENCY, timeout=10)
 
     def archive(space: str) -> bytes:
         with lock:
             running[0] += 1
             peak[0] = max(peak[0], running[0])
-        time.sleep(0.05)
+        try:
+            together.wait()
+        except threading.BrokenBarrierError:
+            raise AssertionError(f"{space}: {running[0]} copies in flight at once, never "
+                                 f"{LOG_COPY_CONCURRENCY}") from None
         with lock:
             running[0] -= 1
         if space == "rb03":

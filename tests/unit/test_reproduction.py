@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from polling import wait_for
 from rune_text import rune_definition
 
 from robot.planner.expansive import PlannerParams
@@ -351,12 +352,12 @@ import signal, sys, time
 from pathlib import Path
 marker = Path(sys.argv[0]).with_suffix(".torn-down")
 def stop(*_):
-    time.sleep(0.5)  # a teardown takes a while: the driver must wait for it
+    time.sleep(0.5)  # a teardown takes a while (the fake's, not a wait): the driver must wait
     marker.write_text("yes")
     sys.exit(1)
 signal.signal(signal.SIGINT, stop)
 Path(sys.argv[0]).with_suffix(".started").write_text("yes")
-time.sleep(60)
+time.sleep(60)  # the run, going on until its Ctrl-C comes
 '''
 
 DRIVER = '''
@@ -372,15 +373,13 @@ def test_ctrl_c_lets_the_run_tear_down_and_records_nothing(tmp_path) -> None:
     import os
     import signal
     import subprocess
-    import time
 
     fake = tmp_path / "slow_rune.py"
     fake.write_text(SLOW_RUNE)
     driver = subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path), str(fake)])
-    deadline = time.monotonic() + 30
-    while not fake.with_suffix(".started").exists():
-        assert time.monotonic() < deadline and driver.poll() is None
-        time.sleep(0.05)
+    started = fake.with_suffix(".started")
+    wait_for(lambda: started.exists() or driver.poll() is not None, 30, "the run to start")
+    assert started.exists(), f"the driver ended first (rc {driver.returncode})"
     os.kill(driver.pid, signal.SIGINT)  # to the driver only: it must pass it on and wait
     assert driver.wait(30) != 0
     assert fake.with_suffix(".torn-down").read_text() == "yes"

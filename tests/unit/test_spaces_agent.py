@@ -3,6 +3,7 @@ its loss accounting over a real loopback UDP socket."""
 
 from __future__ import annotations
 
+import select
 import time
 
 import numpy as np
@@ -236,13 +237,16 @@ def sockets():
     rx.close()
 
 
-def _wait_drain(rx: ApplicationSocket, want: int) -> list:
-    got = []
-    for _ in range(200):
+def _wait_drain(rx: ApplicationSocket, want: int, timeout_s: float = 10.0) -> list:
+    """What ``rx`` received, once ``want`` messages came: woken by the socket, not a clock."""
+    got: list = []
+    deadline = time.monotonic() + timeout_s
+    while len(got) < want:
+        readable, _, _ = select.select([rx.sock], [], [], max(0.0, deadline - time.monotonic()))
+        if not readable:
+            raise AssertionError(f"{len(got)} of {want} messages came within {timeout_s:g} s: "
+                                 f"{[m.seq for m in got]}")
         got += rx.drain()
-        if len(got) >= want:
-            break
-        time.sleep(0.005)
     return got
 
 

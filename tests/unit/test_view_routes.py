@@ -15,15 +15,16 @@ import httpx
 import pytest
 from fakes import FakeRuntime
 from fastapi.testclient import TestClient
+from polling import eventually, within
 from rune_text import rune_definition
-from test_experiment_run import Endpoint, make_run, space
+from test_experiment_run import Endpoint, make_run, space, until_ready_or_over
 from view_support import THREE, moving_world
 
 from rune_master.api import control_app
 from rune_master.engine import StepEngine
 from rune_master.testbed import Testbed
 from rune_master.view.auth import COOKIE, local_path
-from rune_master.view.live import LiveView
+from rune_master.view.live import LiveView, Subscription
 from rune_master.view.routes import CSP
 
 TOKEN = "view-token-0123456789"
@@ -159,21 +160,37 @@ def sse(text: str) -> list[dict]:
     return [json.loads(line[6:]) for line in text.splitlines() if line.startswith("data: ")]
 
 
-def test_the_stream_sends_a_full_frame_then_a_delta_per_step_with_the_runs_info(served):
+def test_the_stream_sends_a_full_frame_then_a_delta_per_step_with_the_runs_info(
+        served, monkeypatch):
     _, _, run, app = served
     steps = moving_world(run.experiment.scenario, 5)
+    # each time the stream comes back for a frame with none queued, it has sent all it had
+    # and waits for the next step: counted around the real Subscription.next
+    idle = [0]
+    take = Subscription.next
+
+    async def next_frame(self: Subscription, timeout_s: float) -> bytes | None:
+        if not self.resync and not self.frames:
+            idle[0] += 1
+        return await take(self, timeout_s)
+
+    monkeypatch.setattr(Subscription, "next", next_frame)
 
     async def go() -> httpx.Response:
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://testserver",
                                      cookies={COOKIE: TOKEN}) as client:
             got = asyncio.create_task(client.get(f"/v1/experiments/{run.id}/view/stream"))
-            await asyncio.sleep(0.2)  # subscribed, the full frame sent
+            # subscribed and the full frame sent: a step observed before would be in it
+            await eventually(lambda: idle[0] or got.done(), 10, "the full frame to be sent")
             for k, (world, dq) in enumerate(steps):
-                run.view.observe(k, k * 0.25, world, dq)
-                await asyncio.sleep(0.01)
+                run.view.observe(k, k * 0.25, world, dq)  # queued: a page may be 16 behind
+            sent = idle[0]
+            await eventually(lambda: idle[0] > sent or got.done(), 10,
+                             lambda: f"the 5 deltas to be sent ({len(run.view.subscribers)} "
+                                     "subscribers)")
             run.state = "stopped"  # the stream ends with the run
-            return await asyncio.wait_for(got, 5)
+            return await within(got, 10, "the stream to end with the run")
 
     r = asyncio.run(go())
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
@@ -201,8 +218,7 @@ def test_the_real_engine_feeds_the_view_through_the_one_call_it_will_make(tmp_pa
 
     async def go() -> None:
         started = asyncio.create_task(run.start(Endpoint().serve))
-        while not run.ready.is_set() and not started.done():
-            await asyncio.sleep(0.01)
+        await until_ready_or_over(run, started)
         spaces = [asyncio.create_task(space(run.barrier, n, n == "map_manager"))
                   for n in run.experiment.definition.names]
         await started

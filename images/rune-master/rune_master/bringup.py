@@ -142,6 +142,9 @@ class BringUp:
     experiment_id: str
     made: list[str] = field(default_factory=list)
     spaces_made: list[str] = field(default_factory=list)
+    #: set once a space's start has failed (and no later space will begin): the moment the
+    #: starts in flight are let finish, which a test can wait for
+    start_failed: threading.Event = field(default_factory=threading.Event)
 
     def networks(self, nets: Networks,
                  create: Callable[[str, str, str, IPv4Network], str] | None = None) -> None:
@@ -188,6 +191,7 @@ class BringUp:
             except BaseException as e:
                 with lock:
                     errors.append(e)
+                self.start_failed.set()
                 return
             address = SpaceAddress(
                 name=spec.space, kind=spec.kind, management_ip=ips[spec.networks[0]],

@@ -55,6 +55,9 @@ class EngineStatus:
     changed_pairs: int = 0
     finished: str | None = None  # why the run ended, once it has
     failed: bool = False  # it ended because the world was lost (the Map Manager failed)
+    #: the step a pause holds: gathered and shaped, its release waiting for resume (None
+    #: while not held), so that a pause can be seen to have taken hold
+    held: int | None = None
 
 
 class StepEngine:
@@ -133,7 +136,10 @@ class StepEngine:
             self.deltaq.silence(out)  # a robot out of the run has no radio
             changed, matrix = await self._shape(world)
             shaped_at = time.perf_counter()
-            await self._running.wait()
+            if not self._running.is_set():
+                self.status.held = k
+                await self._running.wait()
+                self.status.held = None
             if self._stop:
                 return self._finish(self._stop)
             overrun = await self.clock.wait_release(k, shaped_at - released_at)
