@@ -8,10 +8,10 @@ experiment network, and to the Map Manager on the management network; only the l
 from __future__ import annotations
 
 import json
-import time
+from collections import Counter
 
 import pytest
-from container_probes import PYTHON, RECEIVE_LABELLED, SEND_LABELLED
+from container_probes import PORT, PYTHON, RECEIVE_LABELLED, SEND_LABELLED, udp_bound
 from rune_text import rune_definition
 from waiting import wait_for
 
@@ -38,22 +38,30 @@ def test_traffic_without_a_conduit_is_dropped_on_both_networks(master, docker_cl
              lambda: client.get(f"/v1/experiments/{exp}").text)
     directory = testbed.get(exp).directory
     name = {s: f"rune-{exp}-{s}" for s in directory}
+    containers = {space: docker_client.containers.get(name[space]) for space in name}
     for space in ("rb02", "map_manager"):
-        docker_client.containers.get(name[space]).exec_run(
-            [PYTHON, "-c", RECEIVE_LABELLED], detach=True)
-    time.sleep(1.0)
+        containers[space].exec_run([PYTHON, "-c", RECEIVE_LABELLED], detach=True)
+    for space in ("rb02", "map_manager"):
+        wait_for(lambda space=space: udp_bound(containers[space], PORT + 100), 30,
+                 f"the receiver in {space} to listen")
     targets = ["rb02-management", directory["rb02"].management_ip,
                "rb02-experiment", directory["rb02"].experiment_ip,
                "mm-management", directory["map_manager"].management_ip]
-    sent = docker_client.containers.get(name["rb01"]).exec_run(
-        [PYTHON, "-c", SEND_LABELLED, *targets])
+    sent = containers["rb01"].exec_run([PYTHON, "-c", SEND_LABELLED, *targets])
     assert sent.exit_code == 0, sent.output
-    time.sleep(1.0)
+    # no conduit to rb02 on either network: rb01's own egress refuses every datagram (the
+    # CONDUIT table on management, the shaper's table on experiment), so none is in flight
+    # that could still arrive at rb02 later
+    refused = Counter(line.split()[0] for line in sent.output.decode().splitlines()
+                      if "Operation not permitted" in line)
+    assert refused == {"rb02-management": 20, "rb02-experiment": 20}, sent.output.decode()
 
     def received(space: str) -> list[str]:
-        out = docker_client.containers.get(name[space]).exec_run(["cat", "/tmp/received"])
+        out = containers[space].exec_run(["cat", "/tmp/received"])
         return out.output.decode().split() if out.exit_code == 0 else []
 
-    assert received("map_manager").count("mm-management") >= 15, "the conduit must carry it"
+    # the conduit carries the Map Manager's (the unshaped management network may drop a few)
+    wait_for(lambda: received("map_manager").count("mm-management") >= 15, 30,
+             lambda: f"the Map Manager to receive rb01's datagrams: {received('map_manager')}")
     assert received("rb02") == [], json.dumps(received("rb02"))
     assert client.get(f"/v1/experiments/{exp}").json()["state"] == "running"

@@ -7,23 +7,27 @@
   sensed as an obstacle and the robot whose path crosses it plans round it.
 * A pause under the barrier timeout (the step waits) and over it (the robot is failed).
 * The Map Manager killed: the run ends ``failed`` with the reason, results written.
-* The master SIGKILLed while a partition and a link fault are in force: ``rune down --verify``
-  leaves nothing.
+* The master SIGKILLed while a partition and a link fault are in force: its scheduler exits and
+  ``rune down`` of the experiment leaves nothing of it.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import time
 from itertools import permutations
 from pathlib import Path
 
 import httpx
 import pytest
-from container_probes import ECHO, PYTHON, REACH
-from leftovers import assert_nothing_left
-from master_process import assert_down_leaves_nothing, rune, rune_serve
+from container_probes import ECHO, PORT, PYTHON, REACH, udp_bound
+from master_process import (
+    assert_down_leaves_nothing_of,
+    assert_schedulers_exit,
+    rune,
+    rune_serve,
+    schedulers_of,
+)
 from rune_text import rune_definition
 from waiting import wait_for
 
@@ -74,11 +78,27 @@ def _inject(client: httpx.Client, exp: str, fault: dict) -> dict:
     posted = client.post(f"/v1/experiments/{exp}/faults", json=fault)
     assert posted.status_code == 201, posted.text
     fid = posted.json()[0]["id"]
-    entry = wait_for(lambda: _entry(client, exp, fid, "applied"), 30, f"fault {fid} applied")
+    entry = wait_for(lambda: _entry(client, exp, fid, "applied"), 30,
+                     lambda: f"fault {fid} applied: {_journal(client, exp)}")
     step = entry["applied_step"]
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 1, 30,
              "the step after the fault")
     return entry
+
+
+def _healed(client: httpx.Client, exp: str, fid: str) -> dict:
+    """Wait for a network fault to heal; return its journal entry once the healing step's ΔQ
+    is shaped (the step after it released, as for :func:`_inject`)."""
+    entry = wait_for(lambda: _entry(client, exp, fid, "healed"), 60,
+                     lambda: f"fault {fid} to heal: {_journal(client, exp)}")
+    step = entry["healed_step"]
+    wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 1, 30,
+             "the step after the heal")
+    return entry
+
+
+def _journal(client: httpx.Client, exp: str) -> list[dict]:
+    return client.get(f"/v1/experiments/{exp}/faults").json()
 
 
 def _entry(client: httpx.Client, exp: str, fid: str, outcome: str) -> dict | None:
@@ -96,7 +116,8 @@ class Matrix:
         self.containers = {r: docker_client.containers.get(f"rune-{exp}-{r}") for r in ROBOTS}
         for c in self.containers.values():
             c.exec_run([PYTHON, "-c", ECHO], detach=True)
-        time.sleep(1.0)
+        for r, c in self.containers.items():
+            wait_for(lambda c=c: udp_bound(c, PORT), 30, f"the echo in {r} to listen")
 
     def blocked(self) -> set[tuple[str, str]]:
         """Pairs (a, b) where none of a's datagrams to b's echo came back."""
@@ -131,15 +152,13 @@ def test_partition_and_isolation_block_exactly_their_pairs_and_heal(master, dock
     # the management network is untouched: the barrier and the Map Manager's round go on
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 8, 30,
              "steps during the partition")
-    wait_for(lambda: _entry(client, exp, partition["id"], "healed"), 60, "the partition to heal")
-    time.sleep(0.5)  # the healing step is shaped
+    _healed(client, exp, partition["id"])
     assert matrix.blocked() == set()
 
     isolation = _inject(client, exp, {"for_s": 15, "isolate": "rb02"})
     assert isolation["targets"] == ["rb02"]
     assert matrix.blocked() == _across(("rb02",), ("rb01", "rb03", "rb04"))
-    wait_for(lambda: _entry(client, exp, isolation["id"], "healed"), 60, "the isolation to heal")
-    time.sleep(0.5)
+    _healed(client, exp, isolation["id"])
     assert matrix.blocked() == set()
     status = client.get(f"/v1/experiments/{exp}").json()
     assert status["state"] == "running"
@@ -208,23 +227,37 @@ def test_a_pause_under_the_barrier_timeout_waits_and_over_it_fails_the_robot(mas
                  .replace("20.0", "200.0"), robots=("rb01", "rb02"), mode="realtime")
     run = testbed.get(exp)
     timeout_s = run.settings.barrier_timeout_s
+
+    def steps() -> dict[int, dict]:
+        return {e["step"]: e for e in run.log.events if e.get("event") == "step"}
+
     short = _inject(client, exp, {"for_s": timeout_s / 3, "pause": "rb02"})
-    healed = wait_for(lambda: _entry(client, exp, short["id"], "healed"), 30, "the thaw")
-    assert healed["healed_step"] - healed["applied_step"] <= 2
-    waited = [e for e in run.log.events if e.get("event") == "step"
-              and e["step"] in (short["applied_step"], short["applied_step"] + 1)]
-    assert max(e["ms"]["spaces"] for e in waited) >= timeout_s / 3 * 1000 * 0.8, waited
-    assert any(e["overrun"] for e in waited)
-    assert "rb02" not in run.barrier.failed
+    k = short["applied_step"]
+    healed = wait_for(lambda: _entry(client, exp, short["id"], "healed"), 30,
+                      lambda: f"the thaw: {_journal(client, exp)}")
+    # rb02 froze waiting at barrier k and cannot arrive at k + 1 until it thaws: the engine
+    # holds at k + 1, so the thaw is made at step k however late the engine's reply to the
+    # unpause comes (the run catches up meanwhile)
+    assert healed["healed_step"] == k, (short, healed)
+    step_k, waited = steps()[k], steps()[k + 1]  # _inject saw k + 1 released
+    # step k + 1 is the one that waited: from release k to its last arrival, at least the
+    # part of the freeze still to come at release k (the step event's wall is after it)
+    frozen_after_release_s = short["applied_wall"] + short["for_s"] - step_k["wall"]
+    assert waited["ms"]["spaces"] >= frozen_after_release_s * 1000 - 5, (short, step_k, waited)
+    assert waited["overrun"], (short, step_k, waited)
+    assert "rb02" not in run.barrier.failed, run.barrier.failed
 
     long = _inject(client, exp, {"for_s": timeout_s + 4, "pause": "rb02"})
-    wait_for(lambda: "rb02" in run.barrier.failed, timeout_s + 5, "rb02 to be failed")
-    assert run.barrier.failed["rb02"].startswith("missed barrier")
+    # _inject saw the step after the freeze released: only the barrier timeout could end it
+    assert run.barrier.failed.get("rb02", "").startswith(
+        f"missed barrier {long['applied_step'] + 1}"), run.barrier.failed
     step = client.get(f"/v1/experiments/{exp}").json()["step"]
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 8, 30,
              "the run to go on without rb02")
-    wait_for(lambda: _entry(client, exp, long["id"], "healed"), 30, "the late thaw")
-    assert client.get(f"/v1/experiments/{exp}").json()["state"] == "running"
+    wait_for(lambda: _entry(client, exp, long["id"], "healed"), 30,
+             lambda: f"the late thaw: {_journal(client, exp)}")
+    status = client.get(f"/v1/experiments/{exp}").json()
+    assert status["state"] == "running", status
 
 
 def test_killing_the_map_manager_fails_the_run_cleanly_with_its_results(master):
@@ -264,16 +297,19 @@ def test_bad_faults_over_rest_are_422_naming_the_field(master):
 
 def test_rune_down_leaves_nothing_after_the_master_dies_during_a_partition_and_a_link_fault(
         repo_root, docker_client, robot_image, root_user, tmp_path):
-    with rune_serve(repo_root, tmp_path, 18471, "faults-crash-token") as (client, env):
+    with rune_serve(repo_root, tmp_path, 18471, "faults-crash-token") as (client, env, master):
         exp = _start(client, NEAR)
         _inject(client, exp, {"for_s": 300, "partition": [["rb01", "rb02"]]})
         _inject(client, exp, {"for_s": 300, "link": {"src": "rb01", "dst": "rb02",
                                                       "delay_ms": 40, "both": True}})
         journal = next((tmp_path / "results").glob("*/faults.jsonl"))
         assert [e["outcome"] for e in read_jsonl(journal)] == ["applied", "applied"]
+        schedulers = schedulers_of(master.pid)  # this master's, not another run's
     # the journal survives its master: both faults applied, neither healed
     assert [(e["kind"], e["outcome"]) for e in read_jsonl(journal)] == [
         ("partition", "applied"), ("link", "applied")]
-    assert rune(repo_root, env, "verify").returncode == 1, "the run's containers are still there"
-    assert_down_leaves_nothing(repo_root, env)
-    assert_nothing_left(docker_client)
+    left = rune(repo_root, env, "verify")
+    assert left.returncode == 1 and f"container rune-{exp}-rb01" in left.stdout, \
+        "the run's containers are still there: " + left.stdout
+    assert_schedulers_exit(schedulers)
+    assert_down_leaves_nothing_of(repo_root, env, docker_client, exp, schedulers)

@@ -22,7 +22,7 @@ pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 
 
 def test_create_start_pause_resume_stop_logs_delete(master, repo_root, docker_client):
-    client, _, tmp_path = master
+    client, testbed, tmp_path = master
     body = {"scenario": str(repo_root / "scenarios/scenario2/scenario.yaml"),
             "definition": str(repo_root / "scenarios/scenario2/experiment.rune"),
             "mode": "realtime"}
@@ -44,10 +44,17 @@ def test_create_start_pause_resume_stop_logs_delete(master, repo_root, docker_cl
     assert {(ln["src"], ln["dst"]) for ln in links} == {("rb01", "rb02"), ("rb02", "rb01")}
 
     assert client.post(f"/v1/experiments/{exp}/pause").json()["state"] == "paused"
-    time.sleep(0.5)
-    held = status()["step"]
-    time.sleep(1.0)
-    assert status()["step"] == held, "steps advanced while paused"
+    engine = testbed.get(exp).engine
+    # the pause has taken hold once the engine holds a gathered step back from its release
+    wait_for(lambda: engine.status.held is not None, 30,
+             lambda: f"the pause to hold a step: {engine.status}")
+    held = engine.status.held
+    assert status()["step"] == held - 1, (held, status())
+    # and it holds: for 4 steps' worth of real time (the behaviour under test, not a wait)
+    # nothing is released, and the same step is still the one held
+    time.sleep(4 * 0.25)
+    assert (status()["step"], engine.status.held) == (held - 1, held), \
+        f"steps advanced while paused: {engine.status}"
     assert client.post(f"/v1/experiments/{exp}/resume").json()["state"] == "running"
     wait_for(lambda: status()["step"] >= held + 3, 30, "steps after resume")
 

@@ -1,17 +1,11 @@
-"""Polling for the integration tier: wait on real state, never on a fixed sleep."""
+"""Polling for the integration tier: wait on real state, never on a fixed sleep.
+
+The one implementation is ``tests/support/polling.py`` (the unit tier's too, with its asyncio
+side); this name stays for the integration tests that import it.
+"""
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
+from polling import wait_for
 
-
-def wait_for(predicate: Callable, timeout_s: float, what: str | Callable[[], str]):
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
+__all__ = ["wait_for"]

@@ -12,6 +12,17 @@ import textwrap
 PYTHON = "/opt/rune/bin/python"  # the robot image's interpreter
 PORT = 9000
 
+
+def udp_bound(container, port: int) -> bool:
+    """Whether a socket in ``container`` (a docker-py Container) is bound to UDP ``port``:
+    a probe started detached has to be listening before anything is sent to it."""
+    run = container.exec_run(["cat", "/proc/net/udp"])
+    if run.exit_code != 0:
+        return False
+    # "  sl  local_address rem_address st ...": local_address is HEXIP:HEXPORT
+    return any(line.split()[1].endswith(f":{port:04X}")
+               for line in run.output.decode().splitlines()[1:] if line.split())
+
 #: Echo every datagram on PORT back to its sender (runs until killed).
 ECHO = textwrap.dedent(f"""
     import socket
