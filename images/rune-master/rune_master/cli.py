@@ -218,7 +218,7 @@ def _serve(args: argparse.Namespace) -> int:
     from rune_master.server import serve
 
     serve(args.host, args.port, Path(args.compose_dir), Path(args.results),
-          [Path(f) for f in args.inputs])
+          [Path(f) for f in args.inputs] if args.inputs else None)
     return 0
 
 
