@@ -6,23 +6,23 @@ places whatever the seed): a higher-priority robot reached its destination insid
 (rb25 at 77.58 s), its neighbours planned round it as gone from then on (its trajectory
 ``leaves``), and a lower-priority robot crossed the spot it docked at before the step ended
 (77.75 s), while the Map Manager still held the docked robot there. Here the same thing with two
-robots, their real Agents and the real World, step by step as the spaces run them.
+robots, their real Agents and the real World, step by step as the spaces run them
+(tests/support/lockstep.py).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from lockstep import Lockstep, by_expansions
 
 from mapmanager.world import Obstacles, World
-from robot.agent import Agent
 from robot.planner import MovingDisc, PlannerParams, trajectory_collides
-from runespace.messages import (
-    HardwareFrame,
-    MapManagerMessage,
-    RobotApplicationMessage,
-    Settings,
-)
+from rune_master.definitions import parse_scenario
+from runespace.messages import Settings
+from runespace.scenario import Scenario
 
 STEP_S = 0.25
 # rb02 (higher priority) goes east and docks at (10.005, 0) at 20.01 s, 0.01 s into a step;
@@ -44,61 +44,32 @@ def _world(robots: list[Settings], leave: bool = True) -> World:
                  leave_on_arrival=leave)
 
 
-def _message(agent: Agent, step: int) -> RobotApplicationMessage:
-    """What the robot's space sends its neighbours (robot.space.RobotSpace._send)."""
-    s = agent.settings
-    assert agent.trajectory is not None
-    return RobotApplicationMessage(id=s.id, priority=s.priority, radius=s.radius,
-                                   trajectory=agent.trajectory.to_list(), seq=step, step=step,
-                                   leaves=agent.leaves_at_end, waiting=agent.retry_at is not None)
+TWO = Scenario.from_json(parse_scenario(f"""
+environment: {{preset: indoor}}
+planner: {{algorithm: 2}}
+on_arrival: leave
+robots:
+  - {{id: rb01, priority: 1, source: {list(RB01.source)}, destination: {list(RB01.destination)}}}
+  - {{id: rb02, priority: 2, source: {list(RB02.source)}, destination: {list(DOCK)}}}
+""").to_json())
 
 
-@pytest.mark.parametrize("params", [PlannerParams(), PlannerParams.thesis()],
-                         ids=["project", "thesis"])
-def test_a_lower_priority_robot_crosses_where_a_robot_docked_in_the_same_step(params):
-    robots = [RB01, RB02]
-    world = _world(robots)
-    agents = {s.id: Agent(s, params, np.random.default_rng(1)) for s in robots}
-    heard: dict[str, list[RobotApplicationMessage]] = {s.id: [] for s in robots}
-    news: dict[str, list[MapManagerMessage]] = {
-        s.id: [MapManagerMessage(type="detect_neighbourhood", node="robot", id=o.id,
-                                 ip="10.0.0.9") for o in robots if o is not s]
-        for s in robots}
-    for k in range(200):
-        t = k * STEP_S
-        sent: dict[str, list[RobotApplicationMessage]] = {s.id: [] for s in robots}
-        for i, s in enumerate(robots):
-            a = agents[s.id]
-            if not world.present[i]:
-                continue
-            a.hardware(HardwareFrame(step=k, t=t, gps=tuple(world.position[i]),
-                                     messages=news[s.id]))
-            for m in heard[s.id]:  # what the neighbour sent last step
-                a.application(m)
-            outcome = a.update(k, t, tuple(world.position[i]))
-            if outcome.changed:
-                world.set_trajectory(i, a.trajectory.waypoints)
-                for o in robots:
-                    if o is not s:
-                        sent[o.id].append(_message(a, k))
-        heard = sent
-        _, arrivals = world.advance(t, t + STEP_S)
-        news = {s.id: [] for s in robots}
-        for i in arrivals:
-            news[world.ids[i]].append(MapManagerMessage(type="management", node="robot",
-                                                        id=world.ids[i], event="arrived"))
-        if world.arrived.all():
-            break
-    low, high = agents["rb01"], agents["rb02"]
+@pytest.mark.parametrize("setting", ["project", "thesis"])
+def test_a_lower_priority_robot_crosses_where_a_robot_docked_in_the_same_step(setting):
+    run = Lockstep(TWO, PlannerParams.of(dataclasses.replace(TWO.planner, setting=setting)),
+                   by_expansions(400))
+    run.run(until_s=ARRIVAL_S - STEP_S)
+    low, high = run.agents["rb01"], run.agents["rb02"]
     assert high.trajectory.end_time == pytest.approx(ARRIVAL_S)
-    # rb01 knew rb02's plan, and its own is clear of it as rb02 said it would be: gone at 20.01
+    # rb01 knows rb02's plan, and its own is clear of it as rb02 said it would be: gone at 20.01
     assert "rb02" in low.robots and low.robots["rb02"].leaves
     assert not trajectory_collides(low.trajectory, [], [MovingDisc(1.0, high.trajectory,
                                                                    leaves_on_arrival=True)], 1.0)
     # ... and it is inside rb02's reach of the dock before that step ends: the case in point
     step_end = np.ceil(ARRIVAL_S / STEP_S) * STEP_S
     assert np.hypot(*(low.trajectory.position_at(step_end) - DOCK)) < 2.0
-    assert world.arrived.all() and world.collisions == 0
+    run.run(until_s=60.0)
+    assert run.world.arrived.all() and run.collisions == []
 
 
 def _two_robots_one_docking(second_from: tuple[float, float], second_to: tuple[float, float],

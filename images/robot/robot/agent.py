@@ -12,6 +12,13 @@ waits: a robot that cannot give way is kept clear of by every robot, whatever it
 plan keeps clear of lower-priority neighbours close by for :data:`REACTION_S`, until they can
 have heard of it.
 
+Two robots that wait can each stand in the other's only way (the office: rb04 waiting in a
+doorway, rb10 waiting in front of it to go through), and if each kept clear of the other for good
+neither would ever move. So priority breaks the tie: a robot that already waits keeps clear of a
+lower-priority robot that waits only for :data:`STAND_CLEAR_S` more (:attr:`Agent.overridden`),
+the time that robot's own retries and evasion need to hear the plan and give way, as lower
+priorities do.
+
 What a robot knows of another robot lives only while that robot is its neighbour: on
 disappear-neighbourhood the robot forgets it (it no longer hears it, so the knowledge is stale).
 Obstacles, once seen, are remembered. The network side (:mod:`robot.network`) and the loop
@@ -114,6 +121,10 @@ class Agent:
     #: or a robot that became a neighbour) and obstacle ids. Only these are checked again.
     news_robots: set[str] = field(default_factory=set)
     news_obstacles: set[str] = field(default_factory=set)
+    #: Lower-priority robots that wait, kept clear of until a time and not for good (see the
+    #: module's docstring): id → (their waiting plan as they sent it, until when). An entry holds
+    #: while that robot says nothing new.
+    overridden: dict[str, tuple[list | None, float]] = field(default_factory=dict)
 
     @property
     def stale(self) -> bool:
@@ -192,9 +203,28 @@ class Agent:
                 moving.append(MovingDisc(o.radius, o.trajectory))
         moving += [MovingDisc(k.radius, k.trajectory, leaves_on_arrival=k.leaves)
                    for rid, k in self.higher_priority() if robots is None or rid in robots]
-        moving += [MovingDisc(k.radius, k.trajectory)  # it stays there until it says otherwise
-                   for rid, k in self.waiting_lower() if robots is None or rid in robots]
+        for rid, k in self.waiting_lower():
+            if robots is not None and rid not in robots:
+                continue
+            until = self._overridden_until(rid, k)
+            if until is None:  # it stays there until it says otherwise
+                moving.append(MovingDisc(k.radius, k.trajectory))
+            else:
+                moving.append(MovingDisc(k.radius, _until(k.trajectory, until),
+                                         leaves_on_arrival=True))
         return static, moving, bodies
+
+    def _overridden_until(self, rid: str, known: Known) -> float | None:
+        entry = self.overridden.get(rid)
+        return entry[1] if entry is not None and entry[0] == known.wire else None
+
+    def _override_waits(self, t: float) -> None:
+        """Already waiting: keep clear of the lower priorities that wait only until
+        t + STAND_CLEAR_S (the ones already overridden keep their time)."""
+        self.overridden = {rid: e for rid, e in self.overridden.items()
+                           if rid in self.robots and self.robots[rid].wire == e[0]}
+        for rid, k in self.waiting_lower():
+            self.overridden.setdefault(rid, (k.wire, t + STAND_CLEAR_S))
 
     @property
     def _hold(self) -> float | None:
@@ -255,6 +285,8 @@ class Agent:
         return out
 
     def _plan(self, step: int, t: float, position: tuple[float, float]) -> Outcome:
+        if self.retry_at is not None:
+            self._override_waits(t)
         static, moving, bodies = self._avoid()
         moving += self._yielding(t, position)
         s = self.settings
@@ -297,3 +329,12 @@ class Agent:
             return (0.0, 0.0)
         (x1, y1), (x0, y0) = self.trajectory.xy_at(t + dt), self.trajectory.xy_at(t)
         return ((x1 - x0) / dt, (y1 - y0) / dt)
+
+
+def _until(trajectory: Trajectory, until: float) -> Trajectory:
+    """``trajectory`` up to ``until``, standing at its end meanwhile if it ends sooner."""
+    if until <= trajectory.start_time:
+        return Trajectory.stationary(until, *trajectory.xy_at(until))
+    if until <= trajectory.end_time:
+        return trajectory.cut(trajectory.start_time, until)
+    return Trajectory([*trajectory.to_list(), [until, *trajectory.xy_at(until)]])
