@@ -31,11 +31,11 @@ NEAR_M = 1.5
 
 
 def _run(repo_root: Path, tmp_path: Path, monkeypatch, scenario: str,
-         profile: list[str] | None = None) -> dict:
-    """One fast run of a shipped scenario, as `rune run` does it."""
+         profile: list[str] | None = None, seed: int | None = None) -> dict:
+    """One fast run of a shipped scenario, as `rune run S --mode fast [--seed N]` does it."""
     monkeypatch.chdir(repo_root)  # compose/generated and the scenario paths are repo-relative
     code = asyncio.run(run_scenario(Path("scenarios") / scenario, "fast", None, tmp_path,
-                                    port=0, profile=profile))
+                                    port=0, profile=profile, seed=seed))
     (folder,) = tmp_path.glob(f"{scenario}-*")
     summary = json.loads((folder / "summary.json").read_text())
     assert code == 0, summary["why"]
@@ -105,11 +105,17 @@ def _crossings(steps: list[dict], y: float) -> list[tuple[float, float]]:
     return out
 
 
+# The office in fast mode, as a new user runs it. Its robots' messages are delayed in wall time
+# (5-70 ms here) while a fast step takes 15-35 ms, so which step hears a plan varies from run to
+# run, and so does the outcome: before the fix of its deadlock, 1 of 2 runs here ended at the
+# time limit with rb04 and rb10 waiting for each other. Two seeds give it two chances; the
+# deadlock itself is reproduced deterministically in tests/unit/test_spaces_waiting.py.
+@pytest.mark.parametrize("seed", [None, 1], ids=["scenario-seed", "seed-1"])
 def test_office_every_robot_crosses_through_the_doorways_without_touching_a_wall(
-        repo_root, tmp_path, monkeypatch, docker_client, robot_image, root_user) -> None:
+        repo_root, tmp_path, monkeypatch, docker_client, robot_image, root_user, seed) -> None:
     from rune_master.results.files import load_run
 
-    s = _run(repo_root, tmp_path, monkeypatch, "office")
+    s = _run(repo_root, tmp_path, monkeypatch, "office", seed=seed)
     _every_robot_arrived_unharmed(s)
     assert (Path(s["folder"]) / "summary.json").exists()
     assert (Path(s["folder"]) / "trajectories.png").stat().st_size > 10_000
