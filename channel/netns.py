@@ -85,7 +85,8 @@ class LocalNetns:
                  pid: int | None = None) -> None:
         self.path = path
         self.timeout_s = timeout_s
-        self.pid = pid  # the process it was found by, if it was (its cgroup: rune_master.usage)
+        # the process it was found by, if it was (its cgroup: rune_master.site.usage)
+        self.pid = pid
         try:
             self._inode = os.stat(path).st_ino
         except OSError as err:

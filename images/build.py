@@ -36,8 +36,8 @@ from pathlib import Path
 import docker
 import docker.errors
 
-from rune_master.labels import PROJECT
-from rune_master.labels import PROJECT_KEY as PROJECT_LABEL
+from rune_master.site.labels import PROJECT
+from rune_master.site.labels import PROJECT_KEY as PROJECT_LABEL
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / ".cache"

@@ -1,7 +1,7 @@
 """Barrier round trip with 111 spaces as real processes: ``make bench-barrier``.
 
 The master side is the project's own: :class:`StepBarrier` behind the space endpoint
-(:mod:`rune_master.space_endpoint`) on 127.0.0.1. Each space is a separate process
+(:mod:`rune_master.step.space_endpoint`) on 127.0.0.1. Each space is a separate process
 running :class:`runespace.barrier_client.BarrierClient`, arriving at every barrier with no work
 in between (as fast as possible mode). One round is the time from the release of barrier k to
 the moment every space has arrived at barrier k+1: what the barrier itself costs per step.
@@ -37,8 +37,8 @@ import uvloop
 from websockets.frames import Frame as WsFrame
 from websockets.frames import Opcode
 
-from rune_master.barrier import StepBarrier
-from rune_master.space_endpoint import SpaceEndpoint
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.space_endpoint import SpaceEndpoint
 from runespace.barrier_client import BarrierClient, ExperimentStopped, SpaceIdentity
 from runespace.protocol import encode_arrive
 

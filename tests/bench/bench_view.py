@@ -29,11 +29,11 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "support"))
 from browser import chromium, sign_in, wait_js  # noqa: E402
 
-from rune_master.api import control_app  # noqa: E402
-from rune_master.containers import DockerRuntime  # noqa: E402
-from rune_master.inputs import InputFolders  # noqa: E402
-from rune_master.server import image_tag  # noqa: E402
-from rune_master.testbed import Testbed  # noqa: E402
+from rune_master.control.api import control_app  # noqa: E402
+from rune_master.control.inputs import InputFolders  # noqa: E402
+from rune_master.control.server import image_tag  # noqa: E402
+from rune_master.control.testbed import Testbed  # noqa: E402
+from rune_master.site.containers import DockerRuntime  # noqa: E402
 
 TOKEN = "bench-view-token"
 

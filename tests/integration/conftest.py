@@ -11,10 +11,10 @@ import pytest
 import uvicorn
 from leftovers import assert_nothing_left
 
-from rune_master.api import control_app
-from rune_master.containers import DockerRuntime
-from rune_master.inputs import InputFolders
-from rune_master.testbed import Testbed
+from rune_master.control.api import control_app
+from rune_master.control.inputs import InputFolders
+from rune_master.control.testbed import Testbed
+from rune_master.site.containers import DockerRuntime
 
 TOKEN = "test-token-123"
 

@@ -2,7 +2,7 @@
 
 Docker Engine 20.10 sometimes refuses to remove a network for endpoints that no container has
 (its stored endpoint count drifted, moby/moby#42119; fixed in Engine 28.1). The testbed's
-teardown tells the two apart (:class:`rune_master.containers.Leftover`); so do the tests: a
+teardown tells the two apart (:class:`rune_master.site.containers.Leftover`); so do the tests: a
 resource that is left for any other reason is a bug of ours and fails the test, a miscounted
 network is recorded and listed at the end of the session, where ``make test`` shows it.
 """
@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import docker
 
-from rune_master.containers import DockerRuntime, Leftover
-from rune_master.labels import selector
-from rune_master.shared_runtime import is_kept
+from rune_master.site.containers import DockerRuntime, Leftover
+from rune_master.site.labels import selector
+from rune_master.site.shared_runtime import is_kept
 
 #: Networks the engine would not let go of this session (shown in the terminal summary).
 ENGINE_MISCOUNTS: list[str] = []

@@ -23,8 +23,8 @@ import httpx
 from leftovers import assert_nothing_left
 from waiting import wait_for
 
-from rune_master import verify
-from rune_master.labels import selector
+from rune_master.ops import verify
+from rune_master.site.labels import selector
 
 RUNE = [sys.executable, "-m", "rune_master.cli"]
 

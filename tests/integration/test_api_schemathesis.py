@@ -16,9 +16,9 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from rune_master.api import control_app
-from rune_master.containers import DockerRuntime
-from rune_master.testbed import Testbed
+from rune_master.control.api import control_app
+from rune_master.control.testbed import Testbed
+from rune_master.site.containers import DockerRuntime
 
 pytestmark = [pytest.mark.docker]
 

@@ -14,7 +14,7 @@ from master_process import (
 )
 from waiting import wait_for
 
-from rune_master.labels import selector
+from rune_master.site.labels import selector
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 

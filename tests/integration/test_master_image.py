@@ -20,7 +20,7 @@ import pytest
 from leftovers import assert_nothing_left
 from waiting import wait_for
 
-from rune_master.labels import experiment_labels
+from rune_master.site.labels import experiment_labels
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,
               pytest.mark.usefixtures("robot_image", "root_user")]

@@ -16,7 +16,7 @@ import httpx
 import pytest
 from waiting import wait_for
 
-from rune_master.labels import selector
+from rune_master.site.labels import selector
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 

@@ -25,10 +25,10 @@ from waiting import wait_for
 
 from channel.deltaq import DeltaQ
 from channel.shaper import BACKENDS, ShaperError, quantise
-from rune_master.containers import DockerRuntime, SpaceSpec
-from rune_master.inputs import InputFolders
+from rune_master.control.inputs import InputFolders
+from rune_master.control.testbed import Testbed
 from rune_master.run_command import run_scenario
-from rune_master.testbed import Testbed
+from rune_master.site.containers import DockerRuntime, SpaceSpec
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,
               pytest.mark.usefixtures("robot_image", "root_user")]

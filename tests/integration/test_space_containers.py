@@ -1,8 +1,8 @@
 """Two robot containers on the two labelled networks: they reach each other, unprivileged.
 
-This is the envelope every space runs in (rune_master.containers.space_create_options), checked on a
-real engine: management and experiment networks both carry traffic between spaces, and a robot
-has no privilege, no capability and no Docker socket.
+This is the envelope every space runs in (rune_master.site.containers.space_create_options),
+checked on a real engine: management and experiment networks both carry traffic between
+spaces, and a robot has no privilege, no capability and no Docker socket.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ import docker.errors
 import pytest
 from leftovers import remove_and_check
 
-from rune_master.containers import DockerRuntime, SpaceSpec
-from rune_master.labels import selector
-from rune_master.shared_runtime import (
+from rune_master.ops.verify import engine_traces
+from rune_master.site.containers import DockerRuntime, SpaceSpec
+from rune_master.site.labels import selector
+from rune_master.site.shared_runtime import (
     SHARED_RUNTIME_PATHS,
     SharedRuntimes,
     is_kept,
@@ -26,8 +27,7 @@ from rune_master.shared_runtime import (
     volume_names,
     whole_volume,
 )
-from rune_master.subnets import BLOCK_PREFIX, DEFAULT_POOL, pick_subnets
-from rune_master.verify import engine_traces
+from rune_master.site.subnets import BLOCK_PREFIX, DEFAULT_POOL, pick_subnets
 
 pytestmark = pytest.mark.docker
 

@@ -18,10 +18,10 @@ from pathlib import Path
 import pytest
 from leftovers import assert_nothing_left
 
-from rune_master.api_models import ExperimentCreate
-from rune_master.containers import DockerRuntime
-from rune_master.inputs import InputFolders
-from rune_master.testbed import Testbed
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.inputs import InputFolders
+from rune_master.control.testbed import Testbed
+from rune_master.site.containers import DockerRuntime
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,
               pytest.mark.usefixtures("robot_image", "root_user")]

@@ -11,7 +11,7 @@ from netnslab import NetnsLab
 
 from channel.shaper import nfnetlink, rules
 from channel.shaper.neighbours import SYSCTL, NeighbourTable, raised, read_sysctl, restore
-from rune_master.verify import namespace_traces, namespaces
+from rune_master.ops.verify import namespace_traces, namespaces
 
 pytestmark = [pytest.mark.root, pytest.mark.usefixtures("root_user")]
 

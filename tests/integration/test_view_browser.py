@@ -36,9 +36,9 @@ from browser import (
 )
 from view_support import PAIR, THREE, grid_scenario, moving_world, write_run
 
-from rune_master.view.auth import COOKIE
+from rune_master.control.auth import COOKIE
+from rune_master.control.view_routes import replay_app
 from rune_master.view.replay import Replay
-from rune_master.view.routes import replay_app
 
 pytestmark = [pytest.mark.browser]
 
@@ -212,8 +212,8 @@ def test_the_live_page_follows_the_stream(chrome, tmp_path):
     from fakes import FakeRuntime
     from rune_text import rune_definition
 
-    from rune_master.api import control_app
-    from rune_master.testbed import Testbed
+    from rune_master.control.api import control_app
+    from rune_master.control.testbed import Testbed
     from rune_master.view.live import LiveView
 
     testbed = Testbed(FakeRuntime(), "0.1.0", tmp_path / "results", tmp_path / "compose",

@@ -25,8 +25,8 @@ from browser import (
 )
 from view_support import PAIR, Decoded, write_run
 
+from rune_master.control.view_routes import replay_app
 from rune_master.view.replay import Replay
-from rune_master.view.routes import replay_app
 
 pytestmark = [pytest.mark.browser]
 

@@ -48,12 +48,12 @@ from measure import binomial_acceptance
 from rune_text import rune_definition
 
 from channel.deltaq import DeltaQ
-from rune_master.api_models import ExperimentCreate
-from rune_master.containers import DockerRuntime
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.inputs import InputFolders
+from rune_master.control.testbed import Testbed
 from rune_master.definitions import DefinitionError, FaultModel
-from rune_master.inputs import InputFolders
-from rune_master.labels import selector
-from rune_master.testbed import Testbed
+from rune_master.site.containers import DockerRuntime
+from rune_master.site.labels import selector
 from runespace.logs import read_jsonl
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow, pytest.mark.multihost]

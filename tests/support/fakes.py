@@ -22,8 +22,8 @@ from ipaddress import IPv4Network
 
 from channel.netns import NetnsError
 from channel.shaper.netlink import NLM_F_ACK, Request
-from rune_master.containers import Leftover, Progress, Removed, SpaceSpec
-from rune_master.placement import Node
+from rune_master.site.containers import Leftover, Progress, Removed, SpaceSpec
+from rune_master.site.placement import Node
 
 
 class FakeRtnl:

@@ -81,7 +81,7 @@ def moving_world(scenario, steps: int):
     the real WLAN model (the outdoor preset's shadowing draws anew each step)."""
     import numpy as np
 
-    from rune_master.deltaq_table import DeltaQTable, wlan_model
+    from rune_master.step.deltaq import DeltaQTable, wlan_model
     from runespace.protocol import WorldReport
 
     ids = list(scenario.robot_ids)

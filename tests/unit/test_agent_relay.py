@@ -16,11 +16,10 @@ import numpy as np
 from polling import within
 
 from channel.deltaq import DeltaQMatrix
-from rune_master import agent
-from rune_master import agent_protocol as wire
-from rune_master.agent import RelayBarrier
-from rune_master.barrier import Frame, StepBarrier
-from rune_master.cluster import AgentLink
+from rune_master.site.swarm import agent, wire
+from rune_master.site.swarm.agent import RelayBarrier
+from rune_master.site.swarm.cluster import AgentLink
+from rune_master.step.barrier import Frame, StepBarrier
 from runespace.protocol import Release, Stop, WorldReport
 
 
@@ -144,8 +143,8 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
 
 def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_for_last(
         monkeypatch):
-    from rune_master import nodework
-    from rune_master.nodework import stop_one_at_a_time
+    from rune_master.site import node as nodework
+    from rune_master.site.node import stop_one_at_a_time
 
     SPACE_EXIT_TIMEOUT_S = 0.3  # the module's, shortened
     monkeypatch.setattr(nodework, "SPACE_EXIT_TIMEOUT_S", SPACE_EXIT_TIMEOUT_S)
@@ -175,7 +174,7 @@ def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_f
 
 
 def test_the_next_robot_leaves_the_experiment_network_while_the_space_before_it_exits():
-    from rune_master.nodework import Detach, stop_one_at_a_time
+    from rune_master.site.node import Detach, stop_one_at_a_time
 
     events: list[tuple[str, str]] = []
     lock = threading.Lock()

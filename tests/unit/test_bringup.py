@@ -1,5 +1,5 @@
-"""Bring-up of the spaces a few at a time (rune_master.bringup.BringUp.spaces), on a fake engine
-that is slow enough for the starts to overlap. The real engine's side is in
+"""Bring-up of the spaces a few at a time (rune_master.site.bringup.BringUp.spaces), on a fake
+engine that is slow enough for the starts to overlap. The real engine's side is in
 tests/integration/test_run_lifecycle.py (a failure at the 3rd of 10 spaces leaves nothing)."""
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ import pytest
 from fakes import FakeRuntime
 from rune_text import rune_definition
 
-from rune_master.api_models import ExperimentCreate
-from rune_master.bringup import BringUp, network_names, plan_spaces
-from rune_master.containers import SpaceSpec
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.testbed import read_experiment
 from rune_master.definitions import DefinitionError
-from rune_master.testbed import read_experiment
+from rune_master.site.bringup import BringUp, network_names, plan_spaces
+from rune_master.site.containers import SpaceSpec
 from runespace.startup import PROFILE_ENV
 
 
@@ -163,9 +163,9 @@ def test_the_spaces_asked_for_are_profiled_and_an_unknown_one_is_refused() -> No
 
 
 def test_the_spaces_of_one_image_share_its_kept_runtime_and_a_lone_space_does_not() -> None:
-    from rune_master.bringup import compose_document
-    from rune_master.containers import space_create_options
-    from rune_master.shared_runtime import SHARED_RUNTIME_PATHS, is_kept
+    from rune_master.site.bringup import compose_document
+    from rune_master.site.containers import space_create_options
+    from rune_master.site.shared_runtime import SHARED_RUNTIME_PATHS, is_kept
 
     exp = read_experiment(ExperimentCreate(
         scenario_text=SCENARIO, definition_text=rune_definition({"rb[01-02]": "local"})))

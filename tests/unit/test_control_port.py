@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from rune_master.server import bind_control_port
+from rune_master.control.server import bind_control_port
 
 
 def test_a_taken_port_is_an_error_naming_it_and_the_option():

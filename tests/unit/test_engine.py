@@ -15,10 +15,10 @@ from polling import eventually, within
 
 from channel import PRESETS, WlanModel
 from channel.deltaq import DeltaQMatrix
-from rune_master.barrier import StepBarrier
-from rune_master.clock import FAST, REALTIME, StepClock
-from rune_master.deltaq_table import DeltaQTable
-from rune_master.engine import StepEngine
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.clock import FAST, REALTIME, StepClock
+from rune_master.step.deltaq import DeltaQTable
+from rune_master.step.engine import StepEngine
 from runespace.protocol import Release, Stop, WorldReport
 
 ROBOTS = ("rb01", "rb02")

@@ -20,10 +20,10 @@ from recording_shaper import RecordingShaper
 from rune_text import rune_definition
 
 from channel.shaper import ShaperError
-from rune_master.api_models import ExperimentCreate
-from rune_master.barrier import StepBarrier
-from rune_master.lifecycle import ExperimentRun, RunSettings
-from rune_master.testbed import read_experiment
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.testbed import read_experiment
+from rune_master.run.lifecycle import ExperimentRun, RunSettings
+from rune_master.step.barrier import StepBarrier
 from runespace.protocol import Stop, WorldReport
 
 SCENARIO = """
@@ -254,7 +254,7 @@ def test_a_network_the_engine_will_not_remove_is_said_and_kept_apart(tmp_path):
 
 
 def test_robots_that_failed_are_detached_before_the_shaper_gets_the_step(tmp_path):
-    from rune_master.nodework import NodeWork, SpaceOnNode
+    from rune_master.site.node import NodeWork, SpaceOnNode
 
     run = make_run(tmp_path, FakeRuntime())
     shaper = RecordingShaper()

@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from rune_master.logcopy import LOG_COPY_CONCURRENCY, LogCopy
+from rune_master.site.logcopy import LOG_COPY_CONCURRENCY, LogCopy
 
 
 def _tar(files: dict[str, bytes], link: str | None = None) -> bytes:

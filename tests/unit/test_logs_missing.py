@@ -22,10 +22,10 @@ from fakes import FakeRuntime
 from test_experiment_run import Endpoint, make_run, run_to_the_end
 from test_results_summary import polyline_plan, write_folder
 
-from rune_master.agent import Agent
-from rune_master.logcopy import LogCopy
 from rune_master.results import summarize
 from rune_master.results.files import load_run
+from rune_master.site.logcopy import LogCopy
+from rune_master.site.swarm.agent import Agent
 
 
 def _tar(names: list[str]) -> bytes:

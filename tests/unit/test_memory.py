@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rune_master.memory import containers_rss_mb, host_used_mb
+from rune_master.run.memory import containers_rss_mb, host_used_mb
 
 
 def test_host_used_is_total_minus_available(tmp_path) -> None:

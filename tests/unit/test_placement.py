@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from rune_master.definitions import DefinitionError, parse_definition
-from rune_master.placement import Node, place
+from rune_master.site.placement import Node, place
 
 NODES = [Node("node1", "10.199.0.11"), Node("node2", "10.199.0.12"), Node("node3", "10.199.0.13")]
 

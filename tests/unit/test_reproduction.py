@@ -14,7 +14,8 @@ from polling import wait_for
 from rune_text import rune_definition
 
 from robot.planner.expansive import PlannerParams
-from rune_master.api_models import ExperimentCreate
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.testbed import read_experiment
 from rune_master.reproduction import analyse, analyse_only, figures, report, reproduce
 from rune_master.reproduction.matrix import (
     RUNS_FILE,
@@ -34,7 +35,6 @@ from rune_master.reproduction.statistics import (
     robot_comparisons,
     run_measures,
 )
-from rune_master.testbed import read_experiment
 from runespace.scenario import Planner
 
 # -- estimates and tests ---------------------------------------------------------------------

@@ -19,8 +19,8 @@ from websockets.client import ClientProtocol
 from websockets.frames import Frame, Opcode
 from websockets.uri import parse_uri
 
-from rune_master.barrier import StepBarrier
-from rune_master.space_endpoint import CLOSE_MALFORMED, SpaceEndpoint
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.space_endpoint import CLOSE_MALFORMED, SpaceEndpoint
 from runespace.barrier_client import (
     BarrierClient,
     ConfigRefused,

@@ -6,7 +6,7 @@ from ipaddress import IPv4Network
 
 import pytest
 
-from rune_master.subnets import (
+from rune_master.site.subnets import (
     BLOCK_PREFIX,
     DEFAULT_POOL,
     NoFreeSubnet,

@@ -1,4 +1,4 @@
-"""The containers' counters (rune_master.usage) read from a cgroup tree laid out as the
+"""The containers' counters (rune_master.site.usage) read from a cgroup tree laid out as the
 kernel's (v1 as on these machines, v2 as on newer hosts); the real ones are read in
 tests/integration/test_scenarios_e2e.py."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from rune_master.results.summary import usage_summary
-from rune_master.usage import SpacesUsage, usage_of
+from rune_master.site.usage import SpacesUsage, usage_of
 
 V1 = "\n".join(f"{i}:{c}:/docker/abc" for i, c in enumerate(
     ("cpu", "cpuacct", "memory", "pids", "name=systemd"), start=1)) + "\n0::/docker/abc\n"

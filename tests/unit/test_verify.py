@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 
-from rune_master.verify import Trace, namespace_traces, namespaces, process_traces, report
+from rune_master.ops.verify import Trace, namespace_traces, namespaces, process_traces, report
 
 NFT_TABLES = "table inet rune_conduits\ntable inet rune_shaper\ntable ip filter\n"
 
@@ -55,7 +55,7 @@ def test_the_report_says_nothing_is_left_or_lists_each_thing():
 
 
 def test_a_kept_runtime_is_said_apart_from_what_was_left():
-    from rune_master.shared_runtime import is_kept, labels
+    from rune_master.site.shared_runtime import is_kept, labels
 
     assert is_kept(labels("robot:t", "sha256:ab"))
     assert not is_kept({**labels("robot:t", "sha256:ab"), "rune.experiment": "e1"})

@@ -6,10 +6,10 @@ import pytest
 from fastapi.testclient import TestClient
 from view_support import PAIR, Decoded, write_run
 
+from rune_master.control.auth import COOKIE
+from rune_master.control.view_routes import CSP, replay_app
 from rune_master.results import ResultsError
-from rune_master.view.auth import COOKIE
 from rune_master.view.replay import Replay
-from rune_master.view.routes import CSP, replay_app
 
 TOKEN = "replay-token-42"
 

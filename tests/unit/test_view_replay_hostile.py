@@ -35,10 +35,10 @@ import pytest
 from fastapi.testclient import TestClient
 from view_support import PAIR, write_run
 
+from rune_master.control.view_routes import replay_app
 from rune_master.results import ResultsError
 from rune_master.view.folder import MAX_JSON_BYTES, MAX_LINE_BYTES
 from rune_master.view.replay import Replay
-from rune_master.view.routes import replay_app
 
 TOKEN = "hostile-token-1"
 EXP = "eview0001"

@@ -19,8 +19,8 @@ import pytest
 from fastapi.testclient import TestClient
 from view_support import write_long_run
 
+from rune_master.control.view_routes import replay_app
 from rune_master.view.replay import Replay
-from rune_master.view.routes import replay_app
 
 STEPS = 100_000
 START_CPU_S_PER_STEP = 25e-6

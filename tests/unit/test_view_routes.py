@@ -20,12 +20,12 @@ from rune_text import rune_definition
 from test_experiment_run import Endpoint, make_run, space, until_ready_or_over
 from view_support import THREE, moving_world
 
-from rune_master.api import control_app
-from rune_master.engine import StepEngine
-from rune_master.testbed import Testbed
-from rune_master.view.auth import COOKIE, local_path
+from rune_master.control.api import control_app
+from rune_master.control.auth import COOKIE, local_path
+from rune_master.control.testbed import Testbed
+from rune_master.control.view_routes import CSP
+from rune_master.step.engine import StepEngine
 from rune_master.view.live import LiveView, Subscription
-from rune_master.view.routes import CSP
 
 TOKEN = "view-token-0123456789"
 DEFINITION = rune_definition({"rb[01-03]": "local"})
@@ -80,7 +80,7 @@ def test_the_script_and_style_are_served_to_anyone_with_the_csp_and_nothing_else
 
 
 def test_the_page_fetches_nothing_from_elsewhere_and_has_no_inline_script_or_style():
-    from rune_master.view.routes import STATIC
+    from rune_master.control.view_routes import STATIC
 
     html = (STATIC / "view.html").read_text()
     js = (STATIC / "view.js").read_text()

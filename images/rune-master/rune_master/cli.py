@@ -16,7 +16,7 @@ from rune_master.defaults import COMPOSE_DIR, CONTROL_PORT, RESULTS_DIR, VIEW_PO
 def _down(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
-    from rune_master.cleanup import down
+    from rune_master.ops.cleanup import down
 
     with Progress(transient=True) as progress:
         bars: dict[str, object] = {}
@@ -39,8 +39,8 @@ def _down(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace, engines: set[str] | None = None) -> int:
     import docker
 
-    from rune_master.shared_runtime import kept
-    from rune_master.verify import report, traces
+    from rune_master.ops.verify import report, traces
+    from rune_master.site.shared_runtime import kept
 
     client = docker.from_env()
     found = [t for t in traces(client)
@@ -176,7 +176,7 @@ def _non_negative(text: str) -> int:
 def _api(args: argparse.Namespace, method: str, path: str):
     import httpx
 
-    from rune_master.server import control_token
+    from rune_master.control.server import control_token
 
     url = f"http://127.0.0.1:{args.port}{path}"
     headers = {"Authorization": f"Bearer {control_token(create=False)}"}
@@ -190,7 +190,7 @@ def _api(args: argparse.Namespace, method: str, path: str):
 
 
 def _agent(args: argparse.Namespace) -> int:
-    from rune_master.agent import main
+    from rune_master.site.swarm.agent import main
 
     return main()
 
@@ -215,7 +215,7 @@ def _logs(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from rune_master.server import serve
+    from rune_master.control.server import serve
 
     serve(args.host, args.port, Path(args.compose_dir), Path(args.results),
           [Path(f) for f in args.inputs] if args.inputs else None)
@@ -225,7 +225,7 @@ def _serve(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from rune_master.server import serve_view
+    from rune_master.control.server import serve_view
 
     serve_view(Path(args.results), args.host, args.port)
     return 0

@@ -24,16 +24,16 @@ import uvicorn
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from rune_master.api import control_app
-from rune_master.api_models import ExperimentCreate
-from rune_master.containers import DockerRuntime
+from rune_master.control.api import control_app
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.inputs import InputFolders, InputRefused
+from rune_master.control.server import bind_control_port, control_token, image_tag, token_source
+from rune_master.control.testbed import Testbed
 from rune_master.defaults import CONTROL_PORT
 from rune_master.definitions import DefinitionError
-from rune_master.inputs import InputFolders, InputRefused
-from rune_master.lifecycle import ExperimentRun
 from rune_master.results.summary import faults_line
-from rune_master.server import bind_control_port, control_token, image_tag, token_source
-from rune_master.testbed import Testbed
+from rune_master.run.lifecycle import ExperimentRun
+from rune_master.site.containers import DockerRuntime
 
 console = Console(stderr=True)
 

@@ -21,7 +21,7 @@ class Space:
     """One space: ``name`` runs ``module`` (an ``image`` of the given ``kind``) on ``host``.
 
     ``host`` is ``local`` (the master's node), ``any`` (the master spreads such spaces over the
-    ready nodes), or a node's host name or address (:mod:`rune_master.placement`). ``where``
+    ready nodes), or a node's host name or address (:mod:`rune_master.site.placement`). ``where``
     and ``host_where`` are the positions of the name and the host in the file, for later
     error messages.
     """

@@ -5,7 +5,7 @@
 ``logs/<experiment id>/`` — the master's ``master.jsonl`` and every space's own JSON-lines log
 under ``<space>/`` (the archive copied out of the container; older runs kept a ``rune/`` level,
 so a space's log is looked for anywhere below its folder), and ``faults.jsonl`` when the run
-had faults (one line per transition of a fault, see :mod:`rune_master.faults`; none, or an
+had faults (one line per transition of a fault, see :mod:`rune_master.step.faults`; none, or an
 empty file: no faults). Everything the summary and the plots show is computed from these files,
 so a folder can be summarised again long after the run.
 """

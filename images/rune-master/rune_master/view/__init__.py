@@ -1,4 +1,5 @@
-"""The live view: a page, served by the master itself, that draws an experiment as it runs.
+"""The live view's frames: what the page draws, computed from a running experiment or from a
+results folder. Nothing here speaks HTTP (that is :mod:`rune_master.control.view_routes`).
 
 One encoder, two sources (docs/design.md, "The live view"):
 
@@ -11,8 +12,8 @@ One encoder, two sources (docs/design.md, "The live view"):
 * :mod:`.replay` — the source of a finished run, from its results folder alone (``rune view``),
   read through :mod:`.folder` (nothing outside the folder, no links, regular files only) and
   validated by :mod:`.records` (one pydantic model for each thing it reads);
-* :mod:`.routes` — the pages, the sign-in, and the frames over HTTP, for both;
-* :mod:`.auth` — the token as a bearer header or as the sign-in cookie;
-* ``static/`` — one HTML, one JS and one CSS file, hand-written, drawn on a ``<canvas>``: no
-  framework, nothing fetched from anywhere but the master.
+
+The page itself (``rune_master/control/static/``: one HTML, one JS and one CSS file, drawn on
+a ``<canvas>``, nothing fetched from anywhere but the master), its routes and its sign-in are
+the control API's (:mod:`rune_master.control.view_routes`, :mod:`rune_master.control.auth`).
 """

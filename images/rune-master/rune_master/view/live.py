@@ -20,7 +20,7 @@ the page draws them (a robot with none yet: the straight way to its destination)
 How a run feeds it: ``ExperimentRun`` holds one (``self.view = LiveView(scenario)``), hands
 ``observe=self.view.observe`` to its ``StepEngine``, and the engine, once a step in ``_record``
 (after the step event), calls ``self.observe(k, t, world, matrix, self.deltaq.silenced)``.
-The routes find it as ``run.view`` (:func:`rune_master.view.routes.live_view`).
+The routes find it as ``run.view`` (:func:`rune_master.control.view_routes.live_view`).
 """
 
 from __future__ import annotations

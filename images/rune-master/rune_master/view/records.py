@@ -35,7 +35,8 @@ MAX_COORD_M = 1e6
 #: Emulated time, seconds (31 years), and wall time (a Unix time before the year 5138).
 MAX_T_S = 1e9
 MAX_WALL_S = 1e11
-#: A robot or obstacle's size, a speed, and the ΔQ fields' ranges (as rune_master.faults has them).
+#: A robot or obstacle's size, a speed, and the ΔQ fields' ranges (as rune_master.step.faults
+#: has them).
 MAX_SIZE_M = 1e4
 MAX_DELAY_MS = 6e4
 MAX_BANDWIDTH_BPS = 1e12
@@ -210,7 +211,7 @@ class FaultLink(_Strict):
 
 
 class FaultEvent(_Strict):
-    """A fault's transition (``rune_master.faults``); the step is -1 before the first."""
+    """A fault's transition (``rune_master.step.faults``); the step is -1 before the first."""
 
     event: Literal["fault"]
     fault: Annotated[str, Field(max_length=200)] | int

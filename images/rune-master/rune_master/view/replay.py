@@ -52,7 +52,7 @@ from typing import TypeVar, overload
 
 import numpy as np
 
-from rune_master.deltaq_table import DeltaQTable, wlan_model
+from rune_master.step.deltaq import DeltaQTable, wlan_model
 from rune_master.view.folder import Folder, FolderError, JsonLines
 from rune_master.view.frames import (
     ARRIVED,
@@ -546,7 +546,7 @@ CUT = {"loss": 1.0, "bandwidth_bps": 0.0}  # what a partition or an isolation se
 
 def fault_pairs(event: FaultEvent, robots: list[str]) -> dict[tuple[str, str], dict[str, float]]:
     """The ordered robot pairs a journal line's fault holds, with the ΔQ fields it forces (as
-    ``rune_master.faults`` lays them on the ΔQ table)."""
+    ``rune_master.step.faults`` lays them on the ΔQ table)."""
     kind, known = event.kind, set(robots)
     if kind == "isolate":
         targets = [t for t in event.targets or [] if t in known]

@@ -34,27 +34,27 @@ import numpy as np
 
 from channel.deltaq import DeltaQMatrix
 from channel.shaper import Shaper, neighbours
-from rune_master.barrier import StepBarrier
-from rune_master.bringup import (
+from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
+from rune_master.definitions import Experiment
+from rune_master.run.memory import MemoryWatch
+from rune_master.site.bringup import (
     BRINGUP_CONCURRENCY,
     BringUp,
     compose_document,
     network_names,
     plan_spaces,
 )
-from rune_master.clock import StepClock
-from rune_master.containers import Leftover, Runtime, container_name
-from rune_master.defaults import COMPOSE_DIR, SPACE_PORT
-from rune_master.definitions import Experiment
-from rune_master.deltaq_table import DeltaQTable, wlan_model
-from rune_master.engine import StepEngine
-from rune_master.faults import JOURNAL, FaultInjector
-from rune_master.logcopy import LogCopy
-from rune_master.memory import MemoryWatch
-from rune_master.nodework import Detach, NodeWork, SpaceOnNode, stop_one_at_a_time
-from rune_master.placement import Placement, place
+from rune_master.site.containers import Leftover, Runtime, container_name
+from rune_master.site.logcopy import LogCopy
+from rune_master.site.node import Detach, NodeWork, SpaceOnNode, stop_one_at_a_time
+from rune_master.site.placement import Placement, place
+from rune_master.site.usage import SpacesUsage
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.clock import StepClock
+from rune_master.step.deltaq import DeltaQTable, wlan_model
+from rune_master.step.engine import StepEngine
+from rune_master.step.faults import JOURNAL, FaultInjector
 from rune_master.tokens import matches
-from rune_master.usage import SpacesUsage
 from rune_master.view.live import LiveView
 from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import SpaceAddress, SpaceConfig
@@ -63,7 +63,7 @@ STATES = ("created", "starting", "running", "paused", "stopping", "stopped", "fa
 
 
 if TYPE_CHECKING:
-    from rune_master.cluster import Cluster
+    from rune_master.site.swarm.cluster import Cluster
 
 #: Serve the space endpoint on (address, port); returns the listening server once it is bound.
 ServeSpaces = Callable[[str, int], Awaitable[asyncio.AbstractServer]]
@@ -237,10 +237,10 @@ class ExperimentRun:
 
     async def _bring_up_across_nodes(self) -> None:
         """A swarm: agents, images, overlays, a service per space, its node's agent prepares
-        its namespaces (:mod:`rune_master.cluster`)."""
+        its namespaces (:mod:`rune_master.site.swarm.cluster`)."""
         assert self.placement is not None
-        from rune_master.cluster import Cluster
-        from rune_master.swarm import Swarm, stack_document
+        from rune_master.site.swarm.cluster import Cluster
+        from rune_master.site.swarm.services import Swarm, stack_document
 
         nodes, _, _ = await asyncio.to_thread(self.runtime.nodes)
         swarm = Swarm(self.runtime.client)  # type: ignore[attr-defined]
@@ -479,7 +479,7 @@ class ExperimentRun:
                    if p in robots and self.directory[p].experiment_ip})
 
     def _write_compose(self, doc: dict, file: str = "docker-compose.yml") -> Path:
-        from rune_master.bringup import write_compose
+        from rune_master.site.bringup import write_compose
 
         return write_compose(doc, self.settings.compose_dir, self.id, file)
 

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import yaml
 
-from rune_master import shared_runtime
-from rune_master.containers import (
+from rune_master.definitions import Experiment
+from rune_master.site import shared_runtime
+from rune_master.site.containers import (
     DEFAULT_LIMITS,
     Leftover,
     Limits,
@@ -28,9 +29,8 @@ from rune_master.containers import (
     SpaceSpec,
     space_create_options,
 )
-from rune_master.definitions import Experiment
-from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels
-from rune_master.subnets import SubnetInUse, pick_subnets
+from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels
+from rune_master.site.subnets import SubnetInUse, pick_subnets
 from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import SpaceAddress
 from runespace.startup import PROFILE_ENV
@@ -65,7 +65,7 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
     node's agent); ``limits`` per space kind replace :data:`DEFAULT_LIMITS` for those kinds;
     the spaces named in ``profile`` run their step loop under cProfile (``RUNE_PROFILE``);
     ``image_id`` is the engine's id of an image: the spaces of an image that more than one
-    runs mount its kept runtime (:mod:`rune_master.shared_runtime`; without it, each reads
+    runs mount its kept runtime (:mod:`rune_master.site.shared_runtime`; without it, each reads
     its own image's)."""
     url_of = master_url if callable(master_url) else (lambda space: master_url)
     by_kind = {**DEFAULT_LIMITS, **(limits or {})}
@@ -148,7 +148,7 @@ class BringUp:
 
     def networks(self, nets: Networks,
                  create: Callable[[str, str, str, IPv4Network], str] | None = None) -> None:
-        """Both networks, each on a block of its own (:mod:`rune_master.subnets`); ``create``
+        """Both networks, each on a block of its own (:mod:`rune_master.site.subnets`); ``create``
         (experiment, name, role, subnet) makes one, by default the runtime's bridge."""
         make = create or self.runtime.create_network
         roles = ((nets.management, "management"), (nets.experiment, "experiment"))

@@ -1,7 +1,7 @@
 """Docker Swarm for an experiment that spans several nodes: overlays, one service per space.
 
 When the engine the master talks to (``DOCKER_HOST``, or the Docker context) is a swarm manager
-and the definition places spaces on other nodes (:mod:`rune_master.placement`), the experiment
+and the definition places spaces on other nodes (:mod:`rune_master.site.placement`), the experiment
 runs as swarm services rather than containers:
 
 * the management and experiment networks are attachable overlays with the experiment's own
@@ -34,10 +34,10 @@ import docker
 import docker.errors
 import docker.types
 
-from rune_master.containers import SpaceSpec
-from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels
-from rune_master.placement import Node
-from rune_master.subnets import SubnetInUse, gateway_of
+from rune_master.site.containers import SpaceSpec
+from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels
+from rune_master.site.placement import Node
+from rune_master.site.subnets import SubnetInUse, gateway_of
 
 #: VXLAN's header, taken from the underlay's MTU for an overlay's.
 VXLAN_OVERHEAD = 50

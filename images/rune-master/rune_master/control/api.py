@@ -4,7 +4,7 @@
   call needs ``Authorization: Bearer <token>`` (``RUNE_TOKEN``, or the token file ``rune serve``
   writes for the CLI), or the cookie the live view's sign-in sets (:mod:`rune_master.view`:
   the pages at ``/`` and ``/v1/experiments/{id}/view``). OpenAPI at ``/docs``.
-* The **space endpoint** (:mod:`rune_master.space_endpoint`): for the spaces only, bound to an
+* The **space endpoint** (:mod:`rune_master.step.space_endpoint`): for the spaces only, bound to an
   experiment's management network; each space presents its own token.
 """
 
@@ -20,8 +20,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.middleware import Middleware
 
-from rune_master.api_limits import MAX_BODY_BYTES, BodyLimit, validation_problem
-from rune_master.api_models import (
+from rune_master.control.api_limits import MAX_BODY_BYTES, BodyLimit, validation_problem
+from rune_master.control.api_models import (
     ExperimentCreate,
     ExperimentCreated,
     ExperimentStatus,
@@ -31,13 +31,13 @@ from rune_master.api_models import (
     Problem,
     SpaceStatus,
 )
+from rune_master.control.auth import token_checker
+from rune_master.control.inputs import InputRefused
+from rune_master.control.testbed import Testbed, UnknownExperiment
+from rune_master.control.view_routes import view_routes
 from rune_master.definitions import DefinitionError, FaultModel
-from rune_master.faults import FaultRejected
-from rune_master.inputs import InputRefused
-from rune_master.lifecycle import ExperimentRun, InvalidState
-from rune_master.testbed import Testbed, UnknownExperiment
-from rune_master.view.auth import token_checker
-from rune_master.view.routes import view_routes
+from rune_master.run.lifecycle import ExperimentRun, InvalidState
+from rune_master.step.faults import FaultRejected
 
 
 def status_of(run: ExperimentRun) -> ExperimentStatus:

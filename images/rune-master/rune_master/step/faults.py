@@ -1,6 +1,6 @@
 """Faults injected into a running experiment, and their journal.
 
-:class:`FaultInjector` is the step engine's hook (:class:`rune_master.engine.StepHook`): at
+:class:`FaultInjector` is the step engine's hook (:class:`rune_master.step.engine.StepHook`): at
 each step, after barrier k is gathered and before its ΔQ, it heals the faults due and applies
 the ones planned for k, in the order they were planned. What each kind does:
 
@@ -34,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rune_master.barrier import StepBarrier
 from rune_master.definitions.errors import Position, Problem
 from rune_master.definitions.faults import (
     Fault,
@@ -43,8 +42,9 @@ from rune_master.definitions.faults import (
     contradictions,
     resolve_faults,
 )
-from rune_master.deltaq_table import DeltaQTable
 from rune_master.results.files import FAULTS_FILE
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.deltaq import DeltaQTable
 
 #: What a link is, cut: as ``channel.deltaq.NO_LINK``, in the table's fields.
 CUT = {"loss": 1.0, "bandwidth_bps": 0.0}

@@ -25,9 +25,9 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from channel.deltaq import DeltaQMatrix
-from rune_master.barrier import StepBarrier
-from rune_master.clock import StepClock
-from rune_master.deltaq_table import DeltaQTable
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.clock import StepClock
+from rune_master.step.deltaq import DeltaQTable
 from runespace.protocol import Release, WorldReport
 
 ShapeStep = Callable[[DeltaQMatrix], Awaitable[int]]  # apply this step's ΔQ: pairs changed

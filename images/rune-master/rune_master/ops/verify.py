@@ -4,7 +4,7 @@ Teardown removes by label; this looks for everything else a run can leave once i
 are gone, so a crash of the master (or a bug in teardown) is seen rather than assumed away:
 
 * on the engine: labelled containers, networks, volumes and (on a swarm manager) services,
-  but the images' kept runtimes (:mod:`rune_master.shared_runtime`), a cache as the images are;
+  but the images' kept runtimes (:mod:`rune_master.site.shared_runtime`), a cache as the images are;
 * processes: the nfqueue shaper's user-space scheduler (``channel.shaper.scheduler``);
 * in every network namespace still alive on the host: the shaper's and the CONDUITs' nft tables
   (the shaper's holds its NFQUEUE rule too; the spaces' namespaces go with their containers; one
@@ -29,9 +29,9 @@ import docker
 
 from channel.shaper import neighbours
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
-from rune_master import shared_runtime
-from rune_master.conduits import NFT_TABLE as CONDUIT_TABLE
-from rune_master.labels import selector
+from rune_master.site import shared_runtime
+from rune_master.site.conduits import NFT_TABLE as CONDUIT_TABLE
+from rune_master.site.labels import selector
 
 SCHEDULER_MODULE = "channel.shaper.scheduler"
 OUR_TABLES = (SHAPER_TABLE, CONDUIT_TABLE)

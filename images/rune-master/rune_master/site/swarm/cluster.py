@@ -37,16 +37,16 @@ from channel.shaper import ShaperError
 from channel.shaper.base import quantise_step
 from channel.shaper.batch import CUT_ROW
 from channel.shaper.neighbours import NeighbourTable
-from rune_master import agent_protocol as wire
-from rune_master.barrier import Frame, StepBarrier
 from rune_master.defaults import AGENT_PORT, SPACE_PORT
-from rune_master.placement import Node, Placement
-from rune_master.swarm import VXLAN_OVERHEAD, Swarm, Task, service_name
+from rune_master.site.placement import Node, Placement
+from rune_master.site.swarm import wire
+from rune_master.site.swarm.services import VXLAN_OVERHEAD, Swarm, Task, service_name
+from rune_master.step.barrier import Frame, StepBarrier
 from rune_master.tokens import bearer_token, matches
 from runespace.protocol import SpaceAddress, WorldReport
 
 if TYPE_CHECKING:
-    from rune_master.containers import SpaceSpec
+    from rune_master.site.containers import SpaceSpec
 
 #: How long the master waits for every node's agent to say hello.
 AGENTS_TIMEOUT_S = 120.0

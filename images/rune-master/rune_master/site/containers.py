@@ -12,7 +12,7 @@ memory and pids. Shaping a robot's WLAN happens from outside its namespace (see
 :mod:`channel.shaper`), so a robot needs no capability at all.
 
 The spaces of one image share one read-only copy of its runtime, kept from run to run
-(:mod:`rune_master.shared_runtime` says why and how).
+(:mod:`rune_master.site.shared_runtime` says why and how).
 """
 
 from __future__ import annotations
@@ -32,10 +32,10 @@ from docker.models.containers import Container
 from docker.models.networks import Network
 
 from channel.netns import LocalNetns, Netns
-from rune_master import shared_runtime
-from rune_master.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
-from rune_master.placement import Node
-from rune_master.subnets import SubnetInUse, gateway_of, host_routes
+from rune_master.site import shared_runtime
+from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
+from rune_master.site.placement import Node
+from rune_master.site.subnets import SubnetInUse, gateway_of, host_routes
 from runespace.logs import SPACE_LOG_DIR
 
 
@@ -216,7 +216,7 @@ class DockerRuntime:
 
     def nodes(self) -> tuple[list[Node], str, bool]:
         """The engine's nodes, the master's own, and whether the engine is a swarm manager."""
-        from rune_master.swarm import engine_nodes
+        from rune_master.site.swarm.services import engine_nodes
 
         return engine_nodes(self.client)
 

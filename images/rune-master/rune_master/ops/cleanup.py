@@ -1,9 +1,10 @@
 """Teardown by label: what ``rune down`` and ``make down`` do.
 
 It needs no state from a master that may have died: everything the testbed made is found by its
-labels (:mod:`rune_master.labels`), and removed in the order :meth:`DockerRuntime.remove` gives.
+labels (:mod:`rune_master.site.labels`), and removed in the order :meth:`DockerRuntime.remove`
+gives.
 Removing everything ends every run, so the host settings the shaper raised for them are put back
-too (``channel.shaper.neighbours``); what is left after that, ``rune_master.verify`` finds.
+too (``channel.shaper.neighbours``); what is left after that, ``rune_master.ops.verify`` finds.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import docker
 
 from channel.shaper import neighbours
-from rune_master.containers import DockerRuntime, Progress, Removed
+from rune_master.site.containers import DockerRuntime, Progress, Removed
 
 
 def down(experiment: str | None = None, client: docker.DockerClient | None = None,

@@ -39,9 +39,9 @@ from fastapi.responses import (
     StreamingResponse,
 )
 
-from rune_master.lifecycle import ExperimentRun
-from rune_master.testbed import Testbed
-from rune_master.view.auth import COOKIE, authorised, local_path, matches, token_checker
+from rune_master.control.auth import COOKIE, authorised, local_path, matches, token_checker
+from rune_master.control.testbed import Testbed
+from rune_master.run.lifecycle import ExperimentRun
 from rune_master.view.folder import FolderError
 from rune_master.view.frames import encode
 from rune_master.view.live import LiveView

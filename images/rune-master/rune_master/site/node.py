@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from channel.deltaq import DeltaQMatrix
 from channel.netns import Netns, NetnsError
 from channel.shaper import Shaper, ShaperError
-from rune_master import conduits
 from rune_master.defaults import SPACE_EXIT_TIMEOUT_S
+from rune_master.site import conduits
 
 Progress = Callable[[str, int, int], None]
 

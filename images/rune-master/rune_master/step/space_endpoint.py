@@ -29,13 +29,13 @@ from websockets.http11 import Request
 from websockets.protocol import State
 from websockets.server import ServerProtocol
 
-from rune_master.barrier import Frame
+from rune_master.step.barrier import Frame
 from rune_master.tokens import bearer_token
 from runespace.protocol import MAX_MESSAGE, Arrive
 from runespace.wsframes import FrameSplitter, text_frame
 
 if TYPE_CHECKING:
-    from rune_master.lifecycle import ExperimentRun
+    from rune_master.run.lifecycle import ExperimentRun
 
 log = logging.getLogger(__name__)
 

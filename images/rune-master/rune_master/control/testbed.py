@@ -15,8 +15,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from channel.shaper import AUTO, BACKENDS, Shaper
-from rune_master.api_models import ExperimentCreate
-from rune_master.containers import Runtime
+from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.inputs import NO_INPUTS, InputFolders, InputRefused
 from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
 from rune_master.definitions import (
     DefinitionError,
@@ -27,10 +27,10 @@ from rune_master.definitions import (
     read_scenario,
 )
 from rune_master.definitions.experiment import combine
-from rune_master.inputs import NO_INPUTS, InputFolders, InputRefused
-from rune_master.lifecycle import ExperimentRun, InvalidState, RunSettings
-from rune_master.placement import Placement, place
-from rune_master.space_endpoint import SpaceEndpoint
+from rune_master.run.lifecycle import ExperimentRun, InvalidState, RunSettings
+from rune_master.site.containers import Runtime
+from rune_master.site.placement import Placement, place
+from rune_master.step.space_endpoint import SpaceEndpoint
 
 #: How long ``delete`` waits for a run to stop and tear down before cancelling it.
 DELETE_TIMEOUT_S = 300.0

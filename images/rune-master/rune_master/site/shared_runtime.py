@@ -28,7 +28,7 @@ import docker
 import docker.errors
 import docker.types
 
-from rune_master.labels import EXPERIMENT_KEY, PROJECT, PROJECT_KEY, ROLE_KEY
+from rune_master.site.labels import EXPERIMENT_KEY, PROJECT, PROJECT_KEY, ROLE_KEY
 
 #: What the spaces of one image share, read-only. Not /usr itself: the engine mounts its init
 #: at /usr/sbin (/sbin on a merged /usr) and needs that mount point writable.

@@ -1,14 +1,15 @@
 """``rune agent``: one node's part of an experiment that spans several nodes.
 
-The master deploys it as a global service (:mod:`rune_master.swarm`), one task per node, on the
-node's host network, with the host's ``/proc`` (the spaces' namespaces) and the node's engine
-socket. It holds one WebSocket to the master (:mod:`rune_master.agent_protocol`) and:
+The master deploys it as a global service (:mod:`rune_master.site.swarm.services`), one task
+per node, on the node's host network, with the host's ``/proc`` (the spaces' namespaces) and
+the node's engine socket. It holds one WebSocket to the master
+(:mod:`rune_master.site.swarm.wire`) and:
 
 * loads the images its node lacks, streamed from the master (no registry needed);
 * serves its node's spaces their configuration and the barrier, on the node's address (the same
-  endpoint as the master's own, :mod:`rune_master.space_endpoint`), relaying: one message to the
-  master when its spaces have all arrived, one from it with every space's release;
-* does what is done inside its spaces' namespaces (:class:`~rune_master.nodework.NodeWork`):
+  endpoint as the master's own, :mod:`rune_master.step.space_endpoint`), relaying: one message to
+  the master when its spaces have all arrived, one from it with every space's release;
+* does what is done inside its spaces' namespaces (:class:`~rune_master.site.node.NodeWork`):
   CONDUIT tables, the shaper (either backend, probed on this node), each step's changed pairs;
 * sends the spaces' logs when the run is over, and undoes the shaper's state.
 
@@ -34,12 +35,12 @@ from websockets.asyncio.client import ClientConnection, connect
 
 from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
-from rune_master import agent_protocol as wire
-from rune_master.barrier import Frame, Reply
-from rune_master.containers import CONTROL_OPS, wait_stopped
-from rune_master.nodework import NodeWork, SpaceOnNode, stop_one_at_a_time
-from rune_master.space_endpoint import SpaceEndpoint
-from rune_master.swarm import HOST_PROC, NODE_SOCKET
+from rune_master.site.containers import CONTROL_OPS, wait_stopped
+from rune_master.site.node import NodeWork, SpaceOnNode, stop_one_at_a_time
+from rune_master.site.swarm import wire
+from rune_master.site.swarm.services import HOST_PROC, NODE_SOCKET
+from rune_master.step.barrier import Frame, Reply
+from rune_master.step.space_endpoint import SpaceEndpoint
 from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
 

@@ -15,10 +15,10 @@ from pathlib import Path
 import docker
 import uvicorn
 
-from rune_master.api import control_app
-from rune_master.containers import DockerRuntime
-from rune_master.inputs import InputFolders
-from rune_master.testbed import Testbed
+from rune_master.control.api import control_app
+from rune_master.control.inputs import InputFolders
+from rune_master.control.testbed import Testbed
+from rune_master.site.containers import DockerRuntime
 
 
 def token_file() -> Path:
@@ -100,9 +100,9 @@ def serve(host: str, port: int, compose_dir: Path, results_dir: Path,
 
 def serve_view(folder: Path, host: str, port: int) -> None:
     """``rune view``: the view's page over one results folder (a replay, with a slider)."""
+    from rune_master.control.view_routes import replay_app
     from rune_master.results import ResultsError
     from rune_master.view.replay import Replay
-    from rune_master.view.routes import replay_app
 
     print(f"rune view: reading {folder} (its run's and Map Manager's logs once; each window of "
           "frames is read and its links computed again when the page asks for it)")
