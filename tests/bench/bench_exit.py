@@ -29,8 +29,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import docker
 
-from rune_master.site.containers import TEARDOWN_CONCURRENCY, DockerRuntime, container_name
+from rune_master.site.containers import TEARDOWN_CONCURRENCY, DockerRuntime
 from rune_master.site.labels import experiment_labels
+from rune_master.site.resources import container_name
 
 
 def asleep(client: docker.DockerClient, image: str, experiment: str, networks: list[str],

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import docker
 
-from rune_master.site.containers import DockerRuntime, Leftover
+from rune_master.site.containers import DockerRuntime
 from rune_master.site.labels import selector
+from rune_master.site.resources import Leftover
 from rune_master.site.shared_runtime import is_kept
 
 #: Networks the engine would not let go of this session (shown in the terminal summary).

@@ -226,7 +226,7 @@ def test_a_pause_under_the_barrier_timeout_waits_and_over_it_fails_the_robot(mas
     exp = _start(client, TWO.replace("time_limit_s: 60", "time_limit_s: 600")
                  .replace("20.0", "200.0"), robots=("rb01", "rb02"), mode="realtime")
     run = testbed.get(exp)
-    timeout_s = run.settings.barrier_timeout_s
+    timeout_s = run.settings.timeouts.barrier_s
 
     def steps() -> dict[int, dict]:
         return {e["step"]: e for e in run.log.events if e.get("event") == "step"}

@@ -11,8 +11,9 @@ import subprocess
 import pytest
 from leftovers import assert_nothing_left
 
-from rune_master.site.containers import DockerRuntime, SpaceSpec
+from rune_master.site.containers import DockerRuntime
 from rune_master.site.labels import experiment_labels, selector
+from rune_master.site.resources import SpaceSpec
 from rune_master.site.subnets import pick_subnets
 
 pytestmark = pytest.mark.docker

@@ -33,7 +33,7 @@ def test_a_killed_space_is_failed_within_the_timeout_and_the_others_go_on(
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 2, 120, "steps")
     killed_at = time.monotonic()
     docker_client.containers.get(f"rune-{exp}-rb02").kill()
-    timeout_s = testbed.get(exp).settings.barrier_timeout_s
+    timeout_s = testbed.get(exp).settings.timeouts.barrier_s
 
     def rb02_failed():
         spaces = client.get(f"/v1/experiments/{exp}").json()["spaces"]

@@ -28,7 +28,8 @@ from channel.shaper import BACKENDS, ShaperError, quantise
 from rune_master.control.inputs import InputFolders
 from rune_master.control.testbed import Testbed
 from rune_master.run_command import run_scenario
-from rune_master.site.containers import DockerRuntime, SpaceSpec
+from rune_master.site.containers import DockerRuntime
+from rune_master.site.resources import SpaceSpec
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow,
               pytest.mark.usefixtures("robot_image", "root_user")]
@@ -130,8 +131,8 @@ def test_the_nfqueue_scheduler_killed_mid_run_fails_the_run_naming_it(master, re
     killed_at = time.monotonic()
     os.kill(scheduler.pid, signal.SIGKILL)
     status = wait_for(lambda: (s := client.get(f"/v1/experiments/{exp}").json())["state"]
-                      == "failed" and s, run.settings.barrier_timeout_s + 60, "the run to fail")
-    assert time.monotonic() - killed_at <= run.settings.barrier_timeout_s
+                      == "failed" and s, run.settings.timeouts.barrier_s + 60, "the run to fail")
+    assert time.monotonic() - killed_at <= run.settings.timeouts.barrier_s
     assert "ShaperError" in status["why"] and "scheduler" in status["why"], status["why"]
     assert f"pid {scheduler.pid}" in status["why"] and "killed by signal 9" in status["why"]
     meta = json.loads((Path(status["results"]) / "run.json").read_text())

@@ -17,8 +17,9 @@ import pytest
 from leftovers import remove_and_check
 
 from rune_master.ops.verify import engine_traces
-from rune_master.site.containers import DockerRuntime, SpaceSpec
+from rune_master.site.containers import DockerRuntime
 from rune_master.site.labels import selector
+from rune_master.site.resources import SpaceSpec
 from rune_master.site.shared_runtime import (
     SHARED_RUNTIME_PATHS,
     SharedRuntimes,

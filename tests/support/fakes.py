@@ -22,8 +22,8 @@ from ipaddress import IPv4Network
 
 from channel.netns import NetnsError
 from channel.shaper.netlink import NLM_F_ACK, Request
-from rune_master.site.containers import Leftover, Progress, Removed, SpaceSpec
 from rune_master.site.placement import Node
+from rune_master.site.resources import Leftover, Progress, Removed, SpaceSpec
 
 
 class FakeRtnl:
@@ -222,6 +222,9 @@ class FakeRuntime:
         self._call("archive", container)
         c = self.containers.get(container)  # none: never made (the engine says NotFound)
         return None if c is None else c.logs
+
+    def swarm(self, timeouts: object = None) -> object:
+        raise RuntimeError("the fake engine manages no swarm")
 
     def remove(self, experiment: str | None = None,
                progress: Progress | None = None) -> Removed:

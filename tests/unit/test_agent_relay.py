@@ -141,13 +141,10 @@ def test_a_steps_changes_land_in_the_agents_copy_of_the_matrix():
     assert not copy.linked[1, 2], "pairs no change named stay without a link"
 
 
-def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_for_last(
-        monkeypatch):
-    from rune_master.site import node as nodework
+def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_for_last():
     from rune_master.site.node import stop_one_at_a_time
 
-    SPACE_EXIT_TIMEOUT_S = 0.3  # the module's, shortened
-    monkeypatch.setattr(nodework, "SPACE_EXIT_TIMEOUT_S", SPACE_EXIT_TIMEOUT_S)
+    SPACE_EXIT_TIMEOUT_S = 0.3  # the run's Timeouts.space_exit_s, shortened
     told, waited, stopped, progress = [], [], [], []
 
     def wait_stopped(space: str, timeout_s: float) -> bool:
@@ -162,7 +159,8 @@ def test_spaces_stop_one_at_a_time_the_map_manager_first_those_mid_step_waited_f
                                                                   "rb04", "rb05"},
         tell=lambda s: told.append(s) or s not in ("rb01", "rb04", "rb05"),  # mid-step
         wait_stopped=wait_stopped,
-        stopped=stopped.append, progress=lambda what, d, t: progress.append((d, t))))
+        stopped=stopped.append, progress=lambda what, d, t: progress.append((d, t)),
+        exit_timeout_s=SPACE_EXIT_TIMEOUT_S))
     assert told == ["map_manager", "rb02", "rb01", "rb03", "rb04", "rb05"]
     # those mid-step take their Stop when they arrive: waited for once the others are done,
     # said stopped (their logs copied) only once they have exited, with one timeout for all

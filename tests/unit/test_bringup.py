@@ -17,7 +17,7 @@ from rune_master.control.api_models import ExperimentCreate
 from rune_master.control.testbed import read_experiment
 from rune_master.definitions import DefinitionError
 from rune_master.site.bringup import BringUp, network_names, plan_spaces
-from rune_master.site.containers import SpaceSpec
+from rune_master.site.resources import SpaceSpec
 from runespace.startup import PROFILE_ENV
 
 
@@ -164,7 +164,7 @@ def test_the_spaces_asked_for_are_profiled_and_an_unknown_one_is_refused() -> No
 
 def test_the_spaces_of_one_image_share_its_kept_runtime_and_a_lone_space_does_not() -> None:
     from rune_master.site.bringup import compose_document
-    from rune_master.site.containers import space_create_options
+    from rune_master.site.resources import space_create_options
     from rune_master.site.shared_runtime import SHARED_RUNTIME_PATHS, is_kept
 
     exp = read_experiment(ExperimentCreate(

@@ -22,7 +22,10 @@ from rune_text import rune_definition
 from channel.shaper import ShaperError
 from rune_master.control.api_models import ExperimentCreate
 from rune_master.control.testbed import read_experiment
-from rune_master.run.lifecycle import ExperimentRun, RunSettings
+from rune_master.defaults import Timeouts
+from rune_master.run.lifecycle import ExperimentRun
+from rune_master.run.settings import RunSettings
+from rune_master.site.engine_site import EngineSite
 from rune_master.step.barrier import StepBarrier
 from runespace.protocol import Stop, WorldReport
 
@@ -74,11 +77,11 @@ def make_run(tmp_path: Path, runtime: FakeRuntime, shaper=None,
                                                   definition_text=DEFINITION))
     settings = RunSettings(image_tag="t", mode="fast", results_dir=tmp_path / "results",
                            compose_dir=tmp_path / "compose", write_summary=False,
-                           barrier_timeout_s=2.0, first_barrier_timeout_s=2.0,
-                           first_barrier_per_space_s=0.0,
+                           timeouts=Timeouts(barrier_s=2.0, first_barrier_s=2.0,
+                                             first_barrier_per_space_s=0.0),
                            bringup_concurrency=bringup_concurrency)
     shaper = shaper or Recorder()
-    return ExperimentRun("e1", experiment, runtime, lambda name: shaper, settings)
+    return ExperimentRun("e1", experiment, EngineSite(runtime, lambda name: shaper), settings)
 
 
 async def space(barrier: StepBarrier, name: str, world: bool) -> int:
@@ -113,7 +116,7 @@ async def run_to_the_end(run: ExperimentRun, endpoint: Endpoint) -> list[int]:
 
 
 def shaper_of(run: ExperimentRun) -> RecordingShaper:
-    return run.shaper_factory("record")  # type: ignore[return-value]
+    return run.site.shaper_factory("record")  # type: ignore[attr-defined]
 
 
 def test_a_run_brings_up_in_order_steps_and_ends_the_one_way(tmp_path):
@@ -258,8 +261,8 @@ def test_robots_that_failed_are_detached_before_the_shaper_gets_the_step(tmp_pat
 
     run = make_run(tmp_path, FakeRuntime())
     shaper = RecordingShaper()
-    run.node_work = NodeWork(shaper, "10.0.0.1")
-    run.node_work.prepare([
+    work = run.site._work = NodeWork(shaper, "10.0.0.1")  # type: ignore[attr-defined]  # as prepared
+    work.prepare([
         SpaceOnNode(robot, runtime_netns(robot), f"10.0.1.{i}", f"10.0.0.{i + 2}", (),
                     {p: f"10.0.0.{j + 2}" for j, p in enumerate(run.robots)
                      if p in run.deltaq.peers[robot]})
@@ -267,7 +270,7 @@ def test_robots_that_failed_are_detached_before_the_shaper_gets_the_step(tmp_pat
     run.barrier.fail("rb02", "missed barrier 4")
     run.deltaq.update({"rb01": (0, 0), "rb02": (0, 5), "rb03": (0, 10)}, {})
     changed = asyncio.run(run._shape_step(run.deltaq.snapshot()))
-    assert set(shaper.layouts) == {"rb01", "rb03"} and run.node_work.attached == {"rb01", "rb03"}
+    assert set(shaper.layouts) == {"rb01", "rb03"} and work.attached == {"rb01", "rb03"}
     assert changed == 2  # rb01 → rb02 and rb03 → rb01 come into range; rb02 sends nothing
 
 

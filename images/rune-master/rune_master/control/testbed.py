@@ -27,13 +27,12 @@ from rune_master.definitions import (
     read_scenario,
 )
 from rune_master.definitions.experiment import combine
-from rune_master.run.lifecycle import ExperimentRun, InvalidState, RunSettings
+from rune_master.run.lifecycle import ExperimentRun, InvalidState
+from rune_master.run.settings import RunSettings
+from rune_master.site.choose import site_for
 from rune_master.site.containers import Runtime
 from rune_master.site.placement import Placement, place
 from rune_master.step.space_endpoint import SpaceEndpoint
-
-#: How long ``delete`` waits for a run to stop and tear down before cancelling it.
-DELETE_TIMEOUT_S = 300.0
 
 
 class UnknownExperiment(KeyError):
@@ -114,7 +113,8 @@ class Testbed:
                                shaper_backend=body.shaper, compose_dir=self.compose_dir,
                                write_summary=self.write_summary,
                                profile=tuple(body.profile))
-        run = ExperimentRun(exp_id, experiment, self.runtime, self.shaper_factory, settings,
+        site = site_for(self.runtime, placement, self.shaper_factory)
+        run = ExperimentRun(exp_id, experiment, site, settings,
                             placement)
         self.runs[exp_id] = run
         return run
@@ -170,7 +170,7 @@ class Testbed:
         task = self.tasks.pop(exp_id, None)
         if task is not None and not task.done():
             try:
-                await asyncio.wait_for(asyncio.shield(task), DELETE_TIMEOUT_S)
+                await asyncio.wait_for(asyncio.shield(task), run.settings.timeouts.delete_s)
             except TimeoutError:  # stuck: cancelling still finishes it (teardown, run.json)
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):

@@ -1,8 +1,8 @@
 """Teardown by label: what ``rune down`` and ``make down`` do.
 
 It needs no state from a master that may have died: everything the testbed made is found by its
-labels (:mod:`rune_master.site.labels`), and removed in the order :meth:`DockerRuntime.remove`
-gives.
+labels (:mod:`rune_master.site.labels`), and removed as every site's teardown removes it
+(:func:`rune_master.site.teardown.remove_by_label`: a swarm's services first).
 Removing everything ends every run, so the host settings the shaper raised for them are put back
 too (``channel.shaper.neighbours``); what is left after that, ``rune_master.ops.verify`` finds.
 """
@@ -12,14 +12,16 @@ from __future__ import annotations
 import docker
 
 from channel.shaper import neighbours
-from rune_master.site.containers import DockerRuntime, Progress, Removed
+from rune_master.site.containers import DockerRuntime
+from rune_master.site.resources import Progress, Removed
+from rune_master.site.teardown import remove_by_label
 
 
 def down(experiment: str | None = None, client: docker.DockerClient | None = None,
          progress: Progress | None = None) -> tuple[Removed, dict[str, int]]:
     """Remove every labelled container, network and volume (of one experiment, or all); with
     all of them gone, the raised host sysctls are put back (returned: path → value)."""
-    removed = DockerRuntime(client or docker.from_env()).remove(experiment, progress)
+    removed = remove_by_label(DockerRuntime(client or docker.from_env()), experiment, progress)
     # a network only the engine's miscount holds runs nothing: the settings may go back
     ended = experiment is None and all(x.engine_miscount for x in removed.left)
     restored = neighbours.restore() if ended else {}

@@ -20,16 +20,16 @@ import yaml
 
 from rune_master.definitions import Experiment
 from rune_master.site import shared_runtime
-from rune_master.site.containers import (
+from rune_master.site.containers import Runtime
+from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels
+from rune_master.site.resources import (
     DEFAULT_LIMITS,
     Leftover,
     Limits,
     Progress,
-    Runtime,
     SpaceSpec,
     space_create_options,
 )
-from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels
 from rune_master.site.subnets import SubnetInUse, pick_subnets
 from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import SpaceAddress

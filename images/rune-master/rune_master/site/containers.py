@@ -6,10 +6,7 @@ make a network, run a space, find its network namespace (:class:`channel.netns.N
 way into a namespace), exec in it, list and remove by label.
 The Docker client is injected (no ``docker.from_env()`` inside constructors), so tests choose.
 
-What a space container may do is decided here, once, by :func:`space_create_options`: no
-``--privileged``, every capability dropped, ``no-new-privileges``, no Docker socket, bounded CPU,
-memory and pids. Shaping a robot's WLAN happens from outside its namespace (see
-:mod:`channel.shaper`), so a robot needs no capability at all.
+What a space container may do is decided once, in :mod:`rune_master.site.resources`.
 
 The spaces of one image share one read-only copy of its runtime, kept from run to run
 (:mod:`rune_master.site.shared_runtime` says why and how).
@@ -19,11 +16,10 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from ipaddress import IPv4Network
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import docker
 import docker.errors
@@ -32,142 +28,42 @@ from docker.models.containers import Container
 from docker.models.networks import Network
 
 from channel.netns import LocalNetns, Netns
+from rune_master.defaults import TIMEOUTS, Timeouts
 from rune_master.site import shared_runtime
 from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
 from rune_master.site.placement import Node
+from rune_master.site.resources import (
+    Leftover,
+    Progress,
+    Removed,
+    SpaceSpec,
+    ignore_gone,
+    space_create_options,
+)
 from rune_master.site.subnets import SubnetInUse, gateway_of, host_routes
 from runespace.logs import SPACE_LOG_DIR
 
-
-@dataclass(frozen=True, slots=True)
-class Limits:
-    """Resource limits of one space container (the thesis ran one space per PC)."""
-
-    cpus: float = 1.0
-    memory_mb: int = 256
-    pids: int = 256
-    cpu_shares: int = 1024  # the weight of its CPU time against the other spaces' (cgroup)
+if TYPE_CHECKING:
+    from rune_master.site.swarm.services import Swarm
 
 
-#: The Map Manager is the critical path of every step: it senses, then sends each robot its
-#: frame, and every frame wakes a robot that starts its own step. At equal weight it was
-#: preempted by the robots it had just woken: sending 100 frames took 70 ms (p50) of wall time
-#: for 13 ms of its own CPU in scenario 5 on 2 cores. A higher weight lets it finish first.
-DEFAULT_LIMITS: dict[str, Limits] = {"map_manager": Limits(cpu_shares=16384)}
-
-
-def container_name(experiment: str, space: str) -> str:
-    """The container of one space (names are per experiment, so runs never collide)."""
-    return f"rune-{experiment}-{space}"
-
-
-@dataclass(frozen=True, slots=True)
-class SpaceSpec:
-    """Everything needed to start one space: plain data, built from the experiment definition."""
-
-    experiment: str
-    space: str
-    kind: str  # module kind: "robot", "mapmanager", or a user-registered one
-    image: str
-    networks: Sequence[str]  # the first one is attached at create time, the rest on connect
-    environment: Mapping[str, str] = field(default_factory=dict)
-    command: Sequence[str] | None = None
-    entrypoint: Sequence[str] | None = None
-    limits: Limits = Limits()
-    #: the id of the image whose kept runtime it mounts read-only (``shared_runtime``); empty:
-    #: it reads its own image's
-    runtime_id: str = ""
-
-    @property
-    def container_name(self) -> str:
-        return container_name(self.experiment, self.space)
-
-    @property
-    def shared_runtime(self) -> dict[str, str]:
-        """Path in the container → the volume holding its image's copy of it (none unless
-        ``runtime_id``)."""
-        return shared_runtime.volume_names(self.runtime_id) if self.runtime_id else {}
-
-    @property
-    def log_volume(self) -> str:
-        """The volume its logs go to (:data:`runespace.logs.SPACE_LOG_DIR`), on one engine. On
-        the engine's own storage, not the container's: with fuse-overlayfs (these machines)
-        every flush of the container's filesystem is a round trip through the FUSE daemon
-        (44 µs of the robot's CPU a step against 15 µs on a volume, and the daemon's own on
-        top). A swarm's services keep their logs in the container: a volume on another node
-        is one the master could not remove."""
-        return f"{self.container_name}-logs"
-
-
-def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
-    """Keyword arguments for ``containers.create``: the security envelope of every space."""
-    return {
-        "image": spec.image,
-        "name": spec.container_name,
-        "hostname": spec.space,
-        "command": list(spec.command) if spec.command is not None else None,
-        "entrypoint": list(spec.entrypoint) if spec.entrypoint is not None else None,
-        "environment": dict(spec.environment),
-        "labels": experiment_labels(spec.experiment, **{SPACE_KEY: spec.space,
-                                                         ROLE_KEY: spec.kind}),
-        "network": spec.networks[0],
-        "privileged": False,
-        "cap_drop": ["ALL"],
-        "security_opt": ["no-new-privileges"],
-        "nano_cpus": int(spec.limits.cpus * 1e9),
-        "cpu_shares": spec.limits.cpu_shares,
-        "mem_limit": f"{spec.limits.memory_mb}m",
-        "pids_limit": spec.limits.pids,
-        "init": True,  # a space's children are reaped and SIGTERM reaches it
-        "detach": True,
-        "mounts": [docker.types.Mount(target=SPACE_LOG_DIR, source=spec.log_volume,
-                                      type="volume"),
-                   *(shared_runtime.mounts(spec.runtime_id) if spec.runtime_id else [])],
-    }
-
-
-@dataclass(frozen=True)
-class Leftover:
-    """A resource teardown could not remove, and whether the engine's own bug is the cause."""
-
-    resource: str  # "container", "network" or "volume"
-    name: str
-    why: str
-    #: the engine refuses to remove a network for endpoints it no longer has (moby/moby#42119,
-    #: #43286; fixed in Engine 28.1 by #49736): only a restart of the daemon recounts them
-    engine_miscount: bool = False
-
-    def text(self) -> str:
-        if self.engine_miscount:
-            return (f"could not remove {self.resource} {self.name}: the Docker daemon counts "
-                    "endpoints on it that no container has (moby/moby#42119); restarting the "
-                    "daemon clears it, then `make down`")
-        return f"could not remove {self.resource} {self.name}: {self.why}"
-
-    def as_json(self) -> dict[str, object]:
-        return {"resource": self.resource, "name": self.name, "why": self.why,
-                "engine_miscount": self.engine_miscount}
-
-
-@dataclass
-class Removed:
-    """What a teardown removed, and what it left behind."""
-
-    containers: list[str] = field(default_factory=list)
-    networks: list[str] = field(default_factory=list)
-    volumes: list[str] = field(default_factory=list)
-    services: list[str] = field(default_factory=list)
-    left: list[Leftover] = field(default_factory=list)
-
-    def summary(self) -> str:
-        text = (f"removed {len(self.containers)} containers, {len(self.networks)} networks, "
-                f"{len(self.volumes)} volumes")
-        if self.services:
-            text += f", {len(self.services)} swarm services"
-        return text + "".join(f"\n{x.text()}" for x in self.left)
-
-
-Progress = Callable[[str, int, int], None]  # (what, done, total)
+def engine_nodes(client: docker.DockerClient) -> tuple[list[Node], str, bool]:
+    """The engine's nodes, the master's own node, and whether the engine is a swarm manager."""
+    info = client.info()
+    swarm = info.get("Swarm") or {}
+    if swarm.get("LocalNodeState") != "active" or not swarm.get("ControlAvailable"):
+        return [Node(str(info.get("Name", "local")))], str(info.get("Name", "local")), False
+    nodes, local = [], ""
+    for n in client.nodes.list():
+        a = n.attrs
+        hostname = a["Description"]["Hostname"]
+        state, availability = a["Status"]["State"], a["Spec"].get("Availability", "active")
+        why = "" if state == "ready" and availability == "active" else (
+            state if state != "ready" else availability)
+        nodes.append(Node(hostname, a["Status"].get("Addr", ""), not why, why))
+        if a["ID"] == swarm.get("NodeID"):
+            local = hostname
+    return nodes, local, True
 
 
 class Runtime(Protocol):
@@ -191,13 +87,12 @@ class Runtime(Protocol):
     def in_use(self) -> bool: ...
     def remove(self, experiment: str | None = None,
                progress: Progress | None = None) -> Removed: ...
+    def swarm(self, timeouts: Timeouts = TIMEOUTS) -> Swarm: ...
 
 
 #: Containers stopped or removed at once. The engine serialises much of this internally; a few
 #: requests in flight hide its latency without piling work on two cores.
 TEARDOWN_CONCURRENCY = 8
-#: How long the nodes may take to end the tasks of an experiment's removed services.
-SERVICE_TASKS_TIMEOUT_S = 30.0
 #: A space that ignores SIGTERM this long is killed (spaces exit at the Stop, before teardown).
 STOP_TIMEOUT_S = 2
 #: What a fault may do to a space's container (``Runtime.control``).
@@ -216,9 +111,13 @@ class DockerRuntime:
 
     def nodes(self) -> tuple[list[Node], str, bool]:
         """The engine's nodes, the master's own, and whether the engine is a swarm manager."""
-        from rune_master.site.swarm.services import engine_nodes
-
         return engine_nodes(self.client)
+
+    def swarm(self, timeouts: Timeouts = TIMEOUTS) -> Swarm:
+        """The swarm this engine manages: its services, overlays and tasks."""
+        from rune_master.site.swarm.services import Swarm
+
+        return Swarm(self.client, timeouts)
 
     def used_subnets(self) -> list[IPv4Network]:
         """Every subnet the engine's networks hold, and the host's routes."""
@@ -344,7 +243,6 @@ class DockerRuntime:
         filters = selector(experiment)
         done = Removed()
         report = progress or (lambda what, i, n: None)
-        self._remove_services(filters, done, report)
         containers = self.client.containers.list(all=True, filters=filters)
         networks = self.client.networks.list(filters=filters)
         self._each(containers, self._stop, done, "container", "stopping", report)
@@ -355,7 +253,7 @@ class DockerRuntime:
                            if c.name not in {x.name for x in done.left}]
         volumes = self.client.volumes.list(filters=filters)
         with ThreadPoolExecutor(TEARDOWN_CONCURRENCY, thread_name_prefix="teardown") as pool:
-            removing = [pool.submit(_ignore_gone, lambda v=v: v.remove(force=True))
+            removing = [pool.submit(ignore_gone, lambda v=v: v.remove(force=True))
                         for v in volumes]
             for i, net in enumerate(networks, start=1):
                 left = self._remove_network(net)
@@ -369,40 +267,6 @@ class DockerRuntime:
                 done.volumes.append(str(v.name))
                 report("removing volumes", i, len(volumes))
         return done
-
-    def _remove_services(self, filters: dict, done: Removed, progress: Progress) -> None:
-        """On a swarm manager: the experiment's services first (their tasks go on every node;
-        the overlays are free once they have)."""
-        try:
-            services = self.client.services.list(filters=filters)
-        except docker.errors.APIError:  # not a swarm manager: there are none
-            return
-        for i, service in enumerate(services, start=1):
-            try:
-                _ignore_gone(service.remove)
-                done.services.append(str(service.name))
-            except docker.errors.APIError as e:
-                done.left.append(Leftover("service", str(service.name),
-                                          str(e.explanation or e)))
-            progress("removing services", i, len(services))
-        self._wait_tasks_gone({s.id for s in services}, progress)
-
-    def _wait_tasks_gone(self, services: set[str], progress: Progress) -> None:
-        """Until the manager lists no task of ``services``: each node removes its tasks'
-        containers on its own, a little later, and a run is not over while a node still holds
-        one (the agent's, on the host network, holds no overlay that would make us wait)."""
-        deadline = time.monotonic() + SERVICE_TASKS_TIMEOUT_S
-        first = None
-        while services and time.monotonic() < deadline:
-            try:  # a removed service can no longer be a filter: every task, then ours
-                left = sum(1 for t in self.client.api.tasks() if t.get("ServiceID") in services)
-            except docker.errors.APIError:
-                return
-            first = left if first is None else first
-            progress("tasks ending", (first or 0) - left, first or 0)
-            if not left:
-                return
-            time.sleep(0.2)
 
     @staticmethod
     def _each(containers: Sequence[Container], action: Callable[[Container], None],
@@ -446,13 +310,13 @@ class DockerRuntime:
     def _remove_container(c: Container) -> None:
         for pause in NETWORK_RETRY_S:
             try:
-                _ignore_gone(lambda: c.remove(force=True, v=True))
+                ignore_gone(lambda: c.remove(force=True, v=True))
                 return
             except docker.errors.APIError as e:
                 if e.status_code != 409:  # 409: another teardown is already removing it
                     raise
                 time.sleep(pause)
-        _ignore_gone(lambda: c.remove(force=True, v=True))
+        ignore_gone(lambda: c.remove(force=True, v=True))
 
     def _remove_network(self, net: Network) -> Leftover | None:
         """Remove a network, retried while something still hangs on it; None when it is gone.
@@ -466,7 +330,7 @@ class DockerRuntime:
         overlay = net.attrs.get("Driver") == "overlay"
         for pause in OVERLAY_RETRY_S if overlay else NETWORK_RETRY_S:
             try:
-                _ignore_gone(net.remove)
+                ignore_gone(net.remove)
                 return None
             except docker.errors.APIError as e:
                 if e.status_code != 403:  # 403: the network still has active endpoints
@@ -475,7 +339,7 @@ class DockerRuntime:
             self._disconnect_all(net, ())
             time.sleep(pause)
         try:
-            _ignore_gone(net.remove)
+            ignore_gone(net.remove)
             return None
         except docker.errors.APIError as e:
             error = e
@@ -502,7 +366,3 @@ def wait_stopped(client: docker.DockerClient, container: str, timeout_s: float) 
     return True
 
 
-def _ignore_gone(action: Any) -> None:
-    """Run a removal; something already gone (another cleanup got there first) is fine."""
-    with contextlib.suppress(docker.errors.NotFound):
-        action()

@@ -1,10 +1,14 @@
-"""What is done inside the namespaces of one node's spaces: CONDUIT tables and the shaper.
+"""One node's spaces on its own engine: their containers, and what is done in their namespaces.
 
-On one host the master does it itself; with several, each node's agent (``rune agent``) does
-it for the spaces on its node, with the same code: a space is described by a
-:class:`SpaceOnNode` (its namespace, addresses, what its CONDUITs allow), and :class:`NodeWork`
-prepares them (nft table on the management side, the shaper on the experiment interface), hands
-the shaper each step's ΔQ, detaches robots that failed, and undoes it all at the end.
+On one engine the master does it itself (:mod:`rune_master.site.engine_site`); across a swarm
+each node's agent (``rune agent``) does it for the spaces on its node, with the same code:
+
+* :class:`NodeWork`, inside the namespaces: a space is described by a :class:`SpaceOnNode` (its
+  namespace, addresses, what its CONDUITs allow); the CONDUIT table on its management side,
+  the shaper on its experiment interface, each step's ΔQ, robots that failed detached, all of
+  it undone at the end;
+* :class:`NodeSpaces`, the containers on the node's engine: a fault's kill, pause or thaw, the
+  stop one at a time (:func:`stop_one_at_a_time`), each space's log archive.
 """
 
 from __future__ import annotations
@@ -14,12 +18,14 @@ import contextlib
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from channel.deltaq import DeltaQMatrix
 from channel.netns import Netns, NetnsError
 from channel.shaper import Shaper, ShaperError
-from rune_master.defaults import SPACE_EXIT_TIMEOUT_S
+from rune_master.defaults import TIMEOUTS, Timeouts
 from rune_master.site import conduits
+from runespace.logs import SPACE_LOG_DIR
 
 Progress = Callable[[str, int, int], None]
 
@@ -29,7 +35,8 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
                              wait_stopped: Callable[[str, float], bool],
                              stopped: Callable[[str], None] = lambda space: None,
                              progress: Progress = lambda what, done, total: None,
-                             detach: Detach | None = None) -> None:
+                             detach: Detach | None = None,
+                             exit_timeout_s: float = Timeouts.space_exit_s) -> None:
     """Each space is told to stop (``tell``: True if it was waiting at the barrier, so on its
     way out), and has exited (``wait_stopped``) before the next is told; the Map Manager
     first, then the robots. Docker 20.10 miscounts the endpoints of a network when many of
@@ -75,12 +82,12 @@ async def stop_one_at_a_time(spaces: Iterable[str], robots: Collection[str],
         if detach is not None and bare and after in robots and detach.waiting(after):
             detaching[after] = asyncio.ensure_future(asyncio.to_thread(detach.off, after))
         if tell(space):
-            await wait_for(space, SPACE_EXIT_TIMEOUT_S)
+            await wait_for(space, exit_timeout_s)
         else:
             later.append(space)
     # those told mid-step go on their own time, together: one timeout for all of them (a
     # space failed for hanging may never arrive)
-    deadline = time.monotonic() + SPACE_EXIT_TIMEOUT_S
+    deadline = time.monotonic() + exit_timeout_s
     for space in later:
         await wait_for(space, max(0.0, deadline - time.monotonic()))
 
@@ -105,6 +112,18 @@ class SpaceOnNode:
     experiment_ip: str | None  # robots only
     may_send_to: tuple[str, ...]  # management addresses of the spaces its CONDUITs name
     peers: Mapping[str, str] = field(default_factory=dict)  # robot peers → experiment address
+
+    def wire(self) -> dict:
+        """As the master tells a node's agent (its namespace is the agent's to find)."""
+        return {"name": self.name, "management_ip": self.management_ip,
+                "experiment_ip": self.experiment_ip, "may_send_to": list(self.may_send_to),
+                "peers": dict(self.peers)}
+
+    @classmethod
+    def from_wire(cls, data: Mapping, netns: Netns) -> SpaceOnNode:
+        return cls(name=data["name"], netns=netns, management_ip=data["management_ip"],
+                   experiment_ip=data["experiment_ip"],
+                   may_send_to=tuple(data["may_send_to"]), peers=dict(data["peers"]))
 
 
 class NodeWork:
@@ -150,3 +169,48 @@ class NodeWork:
         finally:
             self.attached.clear()
         return []
+
+
+class NodeEngine(Protocol):
+    """What one node's spaces need of the engine they run on (``DockerRuntime`` has it)."""
+
+    def control(self, container: str, op: str) -> None: ...
+    def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
+    def archive(self, container: str, path: str) -> bytes | None: ...
+    def detach(self, container: str, network: str) -> None: ...
+
+
+class NodeSpaces:
+    """The spaces of one node, on its own engine: ``containers`` maps each space to its
+    container there; ``robots`` are those among them with an experiment interface."""
+
+    def __init__(self, engine: NodeEngine, containers: Mapping[str, str],
+                 robots: Collection[str], timeouts: Timeouts = TIMEOUTS) -> None:
+        self.engine = engine
+        self.containers = dict(containers)
+        self.robots = frozenset(robots)
+        self.timeouts = timeouts
+
+    def control(self, op: str, space: str) -> None:
+        """A fault on one space's container: ``kill``, ``pause`` or ``unpause``."""
+        self.engine.control(self.containers[space], op)
+
+    async def stop(self, tell: Callable[[str], bool], *,
+                   waiting: Callable[[str], bool] | None = None, network: str | None = None,
+                   stopped: Callable[[str], None] = lambda space: None,
+                   progress: Progress = lambda what, done, total: None) -> None:
+        """Each space told (``tell``) and exited before the next (:func:`stop_one_at_a_time`);
+        with ``waiting`` and ``network``, each robot that waits at the barrier is taken off
+        that network while the space before it exits."""
+        detach = None if waiting is None or network is None else Detach(
+            waiting, lambda space: self.engine.detach(self.containers[space], network))
+        await stop_one_at_a_time(
+            list(self.containers), self.robots, tell=tell,
+            wait_stopped=lambda space, timeout_s: self.engine.wait_stopped(
+                self.containers[space], timeout_s),
+            stopped=stopped, progress=progress, detach=detach,
+            exit_timeout_s=self.timeouts.space_exit_s)
+
+    def archive(self, space: str) -> bytes | None:
+        """A tar of the space's log folder, or None when its container is gone."""
+        return self.engine.archive(self.containers[space], SPACE_LOG_DIR)

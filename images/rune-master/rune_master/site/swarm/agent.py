@@ -35,13 +35,12 @@ from websockets.asyncio.client import ClientConnection, connect
 
 from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
-from rune_master.site.containers import CONTROL_OPS, wait_stopped
-from rune_master.site.node import NodeWork, SpaceOnNode, stop_one_at_a_time
+from rune_master.site.containers import DockerRuntime
+from rune_master.site.node import NodeSpaces, NodeWork, SpaceOnNode
 from rune_master.site.swarm import wire
 from rune_master.site.swarm.services import HOST_PROC, NODE_SOCKET
 from rune_master.step.barrier import Frame, Reply
 from rune_master.step.space_endpoint import SpaceEndpoint
-from runespace.logs import SPACE_LOG_DIR
 from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
 
 #: A space that has not arrived this long after the first of its node's spaces is left to
@@ -160,8 +159,10 @@ class Agent:
         self.node = node
         self.master = master  # the master's address, as this node reaches it
         self.engine = engine
+        self.runtime = DockerRuntime(engine)  # the one engine's own calls, on this node's
         self.run = NodeRun()
         self.work: NodeWork | None = None
+        self.node_spaces: NodeSpaces | None = None
         self.matrix: wire.NodeMatrix | None = None
         self.server: asyncio.AbstractServer | None = None
         self._sends: set[asyncio.Task] = set()
@@ -215,11 +216,8 @@ class Agent:
             assert self.run.barrier is not None
             self.run.barrier.release(header["spaces"], header["everyone"], header["special"])
         elif kind == "control":  # a fault: kill, pause or thaw one of this node's spaces
-            if header["op"] not in CONTROL_OPS:
-                raise ValueError(f"unknown container operation {header['op']!r}")
-            container = self.run.spaces[header["space"]].container
-            await asyncio.to_thread(
-                lambda: getattr(self.engine.containers.get(container), header["op"])())
+            assert self.node_spaces is not None
+            await asyncio.to_thread(self.node_spaces.control, header["op"], header["space"])
             await self.ws.send(wire.text("controlled", space=header["space"], op=header["op"]))
         elif kind == "stop_spaces":
             await self._stop_spaces(header["reason"])
@@ -239,16 +237,11 @@ class Agent:
 
     # -- the node's side of each request -----------------------------------------------------
     async def _stop_spaces(self, reason: str) -> None:
-        """This node's spaces, one at a time, as the master does on one host."""
+        """This node's spaces, one at a time, as the master does on one engine."""
         barrier = self.run.barrier
-        if barrier is None or self.matrix is None:
+        if barrier is None or self.node_spaces is None:
             return
-        containers = {s.name: s.container for s in self.run.spaces.values()}
-        await stop_one_at_a_time(
-            containers, self.matrix.nodes,
-            tell=lambda space: barrier.stop_space(space, reason),
-            wait_stopped=lambda space, timeout_s: wait_stopped(
-                self.engine, containers[space], timeout_s))
+        await self.node_spaces.stop(lambda space: barrier.stop_space(space, reason))
 
     def _has_image(self, tag: str, image_id: str) -> bool:
         try:
@@ -284,10 +277,10 @@ class Agent:
         backend = choose_backend(header["backend"])
         self.work = NodeWork(BACKENDS.create(backend), header["barrier_ip"])
         self.matrix = wire.NodeMatrix(tuple(header["robots"]))
-        self.work.prepare([SpaceOnNode(
-            name=s["name"], netns=LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net"),
-            management_ip=s["management_ip"], experiment_ip=s["experiment_ip"],
-            may_send_to=tuple(s["may_send_to"]), peers=s["peers"]) for s in spaces])
+        self.node_spaces = NodeSpaces(self.runtime, {s["name"]: s["container"] for s in spaces},
+                                      [s["name"] for s in spaces if s["experiment_ip"]])
+        self.work.prepare([SpaceOnNode.from_wire(s, LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net"))
+                           for s in spaces])
         return backend
 
     def _shape(self, header: dict, payload: bytes) -> int:
@@ -300,12 +293,12 @@ class Agent:
         out: list[tuple[str, bytes | None, str]] = []
         for s in self.run.spaces.values():
             try:
-                stream, _ = self.engine.containers.get(s.container).get_archive(SPACE_LOG_DIR)
-                out.append((s.name, b"".join(stream), ""))
-            except docker.errors.NotFound:
-                out.append((s.name, None, f"no container {s.container[:12]} on {self.socket}"))
+                data = self.node_spaces.archive(s.name) if self.node_spaces else None
             except docker.errors.APIError as e:
                 out.append((s.name, None, f"{self.socket}: {e.explanation or e}"))
+                continue
+            out.append((s.name, data, "" if data is not None
+                        else f"no container {s.container[:12]} on {self.socket}"))
         return out
 
     @property

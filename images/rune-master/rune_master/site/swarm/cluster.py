@@ -37,7 +37,7 @@ from channel.shaper import ShaperError
 from channel.shaper.base import quantise_step
 from channel.shaper.batch import CUT_ROW
 from channel.shaper.neighbours import NeighbourTable
-from rune_master.defaults import AGENT_PORT, SPACE_PORT
+from rune_master.defaults import AGENT_PORT, SPACE_PORT, TIMEOUTS, Timeouts
 from rune_master.site.placement import Node, Placement
 from rune_master.site.swarm import wire
 from rune_master.site.swarm.services import VXLAN_OVERHEAD, Swarm, Task, service_name
@@ -46,15 +46,8 @@ from rune_master.tokens import bearer_token, matches
 from runespace.protocol import SpaceAddress, WorldReport
 
 if TYPE_CHECKING:
-    from rune_master.site.containers import SpaceSpec
+    from rune_master.site.resources import SpaceSpec
 
-#: How long the master waits for every node's agent to say hello.
-AGENTS_TIMEOUT_S = 120.0
-#: How long an agent may take to apply one step's ΔQ before its node counts as lost (a full
-#: reprogram of 110 robots takes tens of milliseconds).
-SHAPE_TIMEOUT_S = 5.0
-#: How long an agent may take to kill, pause or thaw one container.
-CONTROL_TIMEOUT_S = 30.0
 
 
 class AgentLink:
@@ -227,8 +220,9 @@ class Cluster:
 
     def __init__(self, swarm: Swarm, experiment_id: str, placement: Placement,
                  nodes: Sequence[Node], robots: Sequence[str], barrier: StepBarrier,
-                 publish: Callable[[dict], None]) -> None:
+                 publish: Callable[[dict], None], timeouts: Timeouts = TIMEOUTS) -> None:
         self.swarm = swarm
+        self.timeouts = timeouts
         self.id = experiment_id
         self.placement = placement
         self.nodes = {n.hostname: n for n in nodes if n.hostname in placement.nodes}
@@ -260,7 +254,8 @@ class Cluster:
                "RUNE_AGENT_TOKEN": self.token, "RUNE_EXPERIMENT": self.id,
                "RUNE_NODE_SOCKET": node_socket}  # so that an agent's errors can name it
         await asyncio.to_thread(self.swarm.deploy_agents, self.id, image, env, node_socket)
-        self.links = await self.endpoint.wait_for(sorted(self.nodes), AGENTS_TIMEOUT_S)
+        self.links = await self.endpoint.wait_for(sorted(self.nodes),
+                                                  self.timeouts.agents_hello_s)
         for link in self.links.values():
             link.barrier = self.barrier
             link.on_gone = self._node_lost
@@ -372,7 +367,7 @@ class Cluster:
         total, slowest = 0, 0.0
         for link in waiting:
             try:
-                header, _ = await link.expect("shaped", SHAPE_TIMEOUT_S)
+                header, _ = await link.expect("shaped", self.timeouts.agent_shape_s)
             except (ConnectionError, TimeoutError) as e:  # the node is gone: not the run
                 self._node_lost(link.node, str(e))
                 continue
@@ -391,7 +386,7 @@ class Cluster:
             raise RuntimeError(f"node {node} is lost: {self.lost[node]}")
         link = self.links[node]
         link.send(wire.text("control", op=op, space=space))
-        await link.expect("controlled", CONTROL_TIMEOUT_S)
+        await link.expect("controlled", self.timeouts.agent_control_s)
 
     def _node_lost(self, node: str, why: str) -> None:
         """A node's agent is gone (its engine, its host): its spaces are failed now."""

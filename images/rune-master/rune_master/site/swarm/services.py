@@ -34,9 +34,9 @@ import docker
 import docker.errors
 import docker.types
 
-from rune_master.site.containers import SpaceSpec
-from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels
-from rune_master.site.placement import Node
+from rune_master.defaults import TIMEOUTS, Timeouts
+from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
+from rune_master.site.resources import Leftover, Progress, Removed, SpaceSpec, ignore_gone
 from rune_master.site.subnets import SubnetInUse, gateway_of
 
 #: VXLAN's header, taken from the underlay's MTU for an overlay's.
@@ -44,27 +44,6 @@ VXLAN_OVERHEAD = 50
 #: Where the agent finds the host's processes (their namespaces), and its node's engine.
 HOST_PROC = "/host/proc"
 NODE_SOCKET = "/var/run/docker.sock"
-#: How long a space's task may take to run (swarm schedules, the node starts it).
-TASK_START_TIMEOUT_S = 300.0
-
-
-def engine_nodes(client: docker.DockerClient) -> tuple[list[Node], str, bool]:
-    """The engine's nodes, the master's own node, and whether the engine is a swarm manager."""
-    info = client.info()
-    swarm = info.get("Swarm") or {}
-    if swarm.get("LocalNodeState") != "active" or not swarm.get("ControlAvailable"):
-        return [Node(str(info.get("Name", "local")))], str(info.get("Name", "local")), False
-    nodes, local = [], ""
-    for n in client.nodes.list():
-        a = n.attrs
-        hostname = a["Description"]["Hostname"]
-        state, availability = a["Status"]["State"], a["Spec"].get("Availability", "active")
-        why = "" if state == "ready" and availability == "active" else (
-            state if state != "ready" else availability)
-        nodes.append(Node(hostname, a["Status"].get("Addr", ""), not why, why))
-        if a["ID"] == swarm.get("NodeID"):
-            local = hostname
-    return nodes, local, True
 
 
 @dataclass(frozen=True)
@@ -131,8 +110,9 @@ def agent_service_options(experiment: str, image: str, environment: Mapping[str,
 class Swarm:
     """The swarm operations of an experiment that spans nodes, on the manager's engine."""
 
-    def __init__(self, client: docker.DockerClient) -> None:
+    def __init__(self, client: docker.DockerClient, timeouts: Timeouts = TIMEOUTS) -> None:
         self.client = client
+        self.timeouts = timeouts
 
     def create_overlay(self, experiment: str, name: str, role: str, subnet: IPv4Network,
                        mtu: int, internal: bool) -> str:
@@ -177,8 +157,9 @@ class Swarm:
         return {name: _task(t) for name, t in newest.items()}
 
     def wait_running(self, services: Sequence[str],
-                     timeout_s: float = TASK_START_TIMEOUT_S) -> dict[str, Task]:
+                     timeout_s: float | None = None) -> dict[str, Task]:
         """Every service's task once it runs; a task that fails or is refused is an error."""
+        timeout_s = self.timeouts.task_start_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         wanted = set(services)
         while True:
@@ -205,6 +186,41 @@ class Swarm:
     def node_hostnames(self) -> dict[str, str]:
         """Node id → host name."""
         return {n.id: n.attrs["Description"]["Hostname"] for n in self.client.nodes.list()}
+
+    def remove_services(self, experiment: str | None, done: Removed,
+                        progress: Progress = lambda what, i, n: None) -> None:
+        """The experiment's services (every one of ours without ``experiment``), and their
+        tasks gone from every node: before the overlays, which are free once they are."""
+        try:
+            services = self.client.services.list(filters=selector(experiment))
+        except docker.errors.APIError:  # not a swarm manager: there are none
+            return
+        for i, service in enumerate(services, start=1):
+            try:
+                ignore_gone(service.remove)
+                done.services.append(str(service.name))
+            except docker.errors.APIError as e:
+                done.left.append(Leftover("service", str(service.name),
+                                          str(e.explanation or e)))
+            progress("removing services", i, len(services))
+        self._wait_tasks_gone({s.id for s in services}, progress)
+
+    def _wait_tasks_gone(self, services: set[str], progress: Progress) -> None:
+        """Until the manager lists no task of ``services``: each node removes its tasks'
+        containers on its own, a little later, and a run is not over while a node still holds
+        one (the agent's, on the host network, holds no overlay that would make us wait)."""
+        deadline = time.monotonic() + self.timeouts.tasks_end_s
+        first = None
+        while services and time.monotonic() < deadline:
+            try:  # a removed service can no longer be a filter: every task, then ours
+                left = sum(1 for t in self.client.api.tasks() if t.get("ServiceID") in services)
+            except docker.errors.APIError:
+                return
+            first = left if first is None else first
+            progress("tasks ending", (first or 0) - left, first or 0)
+            if not left:
+                return
+            time.sleep(0.2)
 
 
 def _task(t: Mapping[str, Any]) -> Task:
