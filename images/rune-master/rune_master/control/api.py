@@ -29,29 +29,14 @@ from rune_master.control.api_models import (
     Link,
     LinkQuality,
     Problem,
-    SpaceStatus,
 )
 from rune_master.control.auth import token_checker
 from rune_master.control.inputs import InputRefused
 from rune_master.control.testbed import Testbed, UnknownExperiment
 from rune_master.control.view_routes import view_routes
 from rune_master.definitions import DefinitionError, FaultModel
-from rune_master.run.lifecycle import ExperimentRun, InvalidState
+from rune_master.run.lifecycle import InvalidState
 from rune_master.step.faults import FaultRejected
-
-
-def status_of(run: ExperimentRun) -> ExperimentStatus:
-    s = run.engine.status if run.engine else None
-    spaces = [SpaceStatus(name=sp.name, kind=sp.kind,
-                          state="failed" if sp.name in run.barrier.failed else "live",
-                          why=run.barrier.failed.get(sp.name))
-              for sp in run.experiment.definition.spaces]
-    return ExperimentStatus(
-        id=run.id, state=run.state, why=run.why, step=s.step if s else -1,
-        emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
-        overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
-        robots_arrived=len(s.arrived) if s else 0, spaces=spaces, results=str(run.folder),
-        leftovers=[x.text() for x in run.leftovers], faults_in_force=run.faults.in_force())
 
 
 def control_app(testbed: Testbed, token: str) -> FastAPI:
@@ -102,31 +87,31 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
 
     @app.get("/v1/experiments", response_model=list[ExperimentStatus])
     async def list_all() -> list[ExperimentStatus]:
-        return [status_of(r) for r in testbed.runs.values()]
+        return testbed.statuses()
 
     @app.get("/v1/experiments/{exp_id}", response_model=ExperimentStatus)
     async def status(exp_id: str) -> ExperimentStatus:
-        return status_of(testbed.get(exp_id))
+        return testbed.status(exp_id)
 
     @app.post("/v1/experiments/{exp_id}/start", response_model=ExperimentStatus)
     async def start(exp_id: str) -> ExperimentStatus:
         testbed.start(exp_id)
-        return status_of(testbed.get(exp_id))
+        return testbed.status(exp_id)
 
     @app.post("/v1/experiments/{exp_id}/pause", response_model=ExperimentStatus)
     async def pause(exp_id: str) -> ExperimentStatus:
-        testbed.get(exp_id).pause()
-        return status_of(testbed.get(exp_id))
+        testbed.pause(exp_id)
+        return testbed.status(exp_id)
 
     @app.post("/v1/experiments/{exp_id}/resume", response_model=ExperimentStatus)
     async def resume(exp_id: str) -> ExperimentStatus:
-        testbed.get(exp_id).resume()
-        return status_of(testbed.get(exp_id))
+        testbed.resume(exp_id)
+        return testbed.status(exp_id)
 
     @app.post("/v1/experiments/{exp_id}/stop", response_model=ExperimentStatus)
     async def stop(exp_id: str) -> ExperimentStatus:
-        testbed.get(exp_id).stop()
-        return status_of(testbed.get(exp_id))
+        testbed.stop(exp_id)
+        return testbed.status(exp_id)
 
     @app.delete("/v1/experiments/{exp_id}", status_code=204)
     async def delete(exp_id: str) -> Response:
@@ -143,31 +128,30 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
 def _links_routes(app: FastAPI, testbed: Testbed) -> None:
     @app.get("/v1/experiments/{exp_id}/links", response_model=list[Link])
     async def links(exp_id: str) -> list[Link]:
-        table = testbed.get(exp_id).deltaq
-        return [Link(src=s, dst=d, quality=LinkQuality.of(table.delta_q(s, d)),
-                     overridden=(s, d) in table.overrides)
-                for s in table.nodes for d in table.peers[s]]
+        return testbed.links(exp_id)
 
     @app.put("/v1/experiments/{exp_id}/links/{src}/{dst}", response_model=Link)
     async def override(exp_id: str, src: str, dst: str, body: LinkQuality) -> Link:
-        table = testbed.get(exp_id).deltaq
-        if src == dst:  # as a fault's link: says the same
-            raise HTTPException(422, [{"loc": ["path", "dst"], "type": "value_error",
-                                       "msg": f"a link from {src!r} to itself"}])
         try:
-            table.set_override(src, dst, body.delta_q())
+            return testbed.set_link(exp_id, src, dst, body)
+        except ValueError as e:  # as a fault's link says it
+            raise HTTPException(422, [{"loc": ["path", "dst"], "type": "value_error",
+                                       "msg": str(e)}]) from None
+        except UnknownExperiment:
+            raise
         except KeyError as e:
             raise HTTPException(404, e.args[0]) from None
-        return Link(src=src, dst=dst, quality=body, overridden=True)
 
     @app.delete("/v1/experiments/{exp_id}/links/{src}/{dst}", status_code=204)
     async def clear(exp_id: str, src: str, dst: str) -> Response:
-        table = testbed.get(exp_id).deltaq
         try:
-            if not table.clear_override(src, dst):
-                raise HTTPException(404, f"no override on {src} → {dst}")
+            cleared = testbed.clear_link(exp_id, src, dst)
+        except UnknownExperiment:
+            raise
         except KeyError as e:
             raise HTTPException(404, e.args[0]) from None
+        if not cleared:
+            raise HTTPException(404, f"no override on {src} → {dst}")
         return Response(status_code=204)
 
 
@@ -175,33 +159,26 @@ def _faults_routes(app: FastAPI, testbed: Testbed) -> None:
     @app.get("/v1/experiments/{exp_id}/faults", response_model=list[FaultStatus])
     async def faults(exp_id: str) -> list[FaultStatus]:
         """The journal: every fault planned, posted, in force or over, with its outcome."""
-        return [FaultStatus(**r) for r in testbed.get(exp_id).faults.journal_json()]
+        return testbed.faults(exp_id)
 
     @app.post("/v1/experiments/{exp_id}/faults", status_code=201,
               response_model=list[FaultStatus])
     async def inject(exp_id: str, body: FaultModel | list[FaultModel]) -> list[FaultStatus]:
         """One fault or a list, as in the scenario's ``faults:``; without ``at_s``: at the next
         step. Checked like the file's, against the faults planned or in force (422)."""
-        run = testbed.get(exp_id)
-        if run.state not in ("running", "paused"):
-            raise InvalidState(f"experiment {exp_id} is {run.state}; faults go into a running "
-                               "one (a scenario's faults: list plans them before)")
-        models = body if isinstance(body, list) else [body]
         try:
-            added = run.faults.post(models)
+            return testbed.post_faults(exp_id, body if isinstance(body, list) else [body])
         except FaultRejected as e:
             raise HTTPException(422, [
                 {"loc": ["body", *loc], "msg": message, "type": "value_error"}
                 for loc, message in e.problems]) from None
-        records = {r["id"]: r for r in run.faults.journal_json()}
-        return [FaultStatus(**records[f.id]) for f in added]
 
 
 def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
     @app.get("/v1/experiments/{exp_id}/events")
     async def events(exp_id: str, since: int = 0) -> StreamingResponse:
         """Server-sent events: everything so far (from ``since``), then live ones."""
-        log = testbed.get(exp_id).log
+        log = testbed.events(exp_id)
         queue: asyncio.Queue = asyncio.Queue()
         backlog = list(log.events[since:])
         log.subscribers.add(queue)
@@ -224,6 +201,6 @@ def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
 
     @app.get("/v1/experiments/{exp_id}/logs")
     async def logs(exp_id: str) -> Response:
-        data = await asyncio.to_thread(testbed.get(exp_id).logs_tarball)
+        data = await asyncio.to_thread(testbed.logs_tarball, exp_id)
         return Response(data, media_type="application/gzip",
                         headers={"Content-Disposition": f'attachment; filename="{exp_id}.tar.gz"'})

@@ -1,7 +1,9 @@
-"""The testbed: every experiment this master runs, and the one place the API calls into.
+"""The testbed: every experiment this master runs, and the one facade the HTTP side calls.
 
-The routers in :mod:`.api` translate HTTP into calls on :class:`Testbed` (a thin
-API layer); the Docker runtime and the shaper factory are injected so tests can swap them.
+The control API (:mod:`.api`) and the live view's routes (:mod:`.view_routes`) translate HTTP
+into calls on :class:`Testbed` and show what it answers (the API's pydantic models, the live
+view's model): neither reaches into a run's engine, barrier, clock or faults. The container
+engine and the shaper factory are injected so tests can swap them.
 """
 
 from __future__ import annotations
@@ -15,24 +17,34 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from channel.shaper import AUTO, BACKENDS, Shaper
-from rune_master.control.api_models import ExperimentCreate
+from rune_master.control.api_models import (
+    ExperimentCreate,
+    ExperimentStatus,
+    FaultStatus,
+    Link,
+    LinkQuality,
+    SpaceStatus,
+)
 from rune_master.control.inputs import NO_INPUTS, InputFolders, InputRefused
 from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
 from rune_master.definitions import (
     DefinitionError,
     Experiment,
+    FaultModel,
     load_definition,
     load_scenario_file,
     parse_definition,
     read_scenario,
 )
 from rune_master.definitions.experiment import combine
+from rune_master.run.events import EventLog
 from rune_master.run.lifecycle import ExperimentRun, InvalidState
 from rune_master.run.settings import RunSettings
 from rune_master.site.choose import site_for
 from rune_master.site.containers import Runtime
 from rune_master.site.placement import Placement, place
 from rune_master.step.space_endpoint import SpaceEndpoint
+from rune_master.view.live import LiveView
 
 
 class UnknownExperiment(KeyError):
@@ -180,3 +192,89 @@ class Testbed:
     async def close(self) -> None:
         for exp_id in list(self.runs):
             await self.delete(exp_id)
+
+    # -- what the HTTP side shows and asks ---------------------------------------------------
+    def status(self, exp_id: str) -> ExperimentStatus:
+        """Where one experiment is: state, step, emulated time, each space, the results."""
+        run = self.get(exp_id)
+        s = run.engine.status if run.engine else None
+        spaces = [SpaceStatus(name=sp.name, kind=sp.kind,
+                              state="failed" if sp.name in run.barrier.failed else "live",
+                              why=run.barrier.failed.get(sp.name))
+                  for sp in run.experiment.definition.spaces]
+        return ExperimentStatus(
+            id=run.id, state=run.state, why=run.why, step=s.step if s else -1,
+            emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
+            overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
+            robots_arrived=len(s.arrived) if s else 0, spaces=spaces, results=str(run.folder),
+            leftovers=[x.text() for x in run.leftovers], faults_in_force=run.faults.in_force())
+
+    def statuses(self) -> list[ExperimentStatus]:
+        return [self.status(exp_id) for exp_id in self.runs]
+
+    def pause(self, exp_id: str) -> None:
+        self.get(exp_id).pause()
+
+    def resume(self, exp_id: str) -> None:
+        self.get(exp_id).resume()
+
+    def stop(self, exp_id: str) -> None:
+        self.get(exp_id).stop()
+
+    def links(self, exp_id: str) -> list[Link]:
+        """ΔQ of every ordered robot pair a CONDUIT joins, now, and which are overridden."""
+        table = self.get(exp_id).deltaq
+        return [Link(src=s, dst=d, quality=LinkQuality.of(table.delta_q(s, d)),
+                     overridden=(s, d) in table.overrides)
+                for s in table.nodes for d in table.peers[s]]
+
+    def set_link(self, exp_id: str, src: str, dst: str, quality: LinkQuality) -> Link:
+        """The user's override of one pair from the next step on; KeyError names an unknown
+        robot, ValueError a robot to itself."""
+        if src == dst:
+            raise ValueError(f"a link from {src!r} to itself")
+        self.get(exp_id).deltaq.set_override(src, dst, quality.delta_q())
+        return Link(src=src, dst=dst, quality=quality, overridden=True)
+
+    def clear_link(self, exp_id: str, src: str, dst: str) -> bool:
+        """The override gone (False: there was none); KeyError names an unknown robot."""
+        return self.get(exp_id).deltaq.clear_override(src, dst)
+
+    def faults(self, exp_id: str) -> list[FaultStatus]:
+        """The journal: every fault planned, posted, in force or over, with its outcome."""
+        return [FaultStatus(**r) for r in self.get(exp_id).faults.journal_json()]
+
+    def post_faults(self, exp_id: str, models: list[FaultModel]) -> list[FaultStatus]:
+        """Faults into a running (or paused) experiment; FaultRejected names what is wrong."""
+        run = self.get(exp_id)
+        if run.state not in ("running", "paused"):
+            raise InvalidState(f"experiment {exp_id} is {run.state}; faults go into a running "
+                               "one (a scenario's faults: list plans them before)")
+        added = run.faults.post(models)
+        records = {r["id"]: r for r in run.faults.journal_json()}
+        return [FaultStatus(**records[f.id]) for f in added]
+
+    def events(self, exp_id: str) -> EventLog:
+        """The experiment's events: those so far, and a subscription to those to come."""
+        return self.get(exp_id).log
+
+    def logs_tarball(self, exp_id: str) -> bytes:
+        return self.get(exp_id).logs_tarball()
+
+    def live_view(self, exp_id: str) -> LiveView | None:
+        """What the live view draws of a running experiment, step by step (None: a run that
+        records none)."""
+        return getattr(self.get(exp_id), "view", None)
+
+    def live_info(self, exp_id: str) -> dict:
+        """What the page shows beside the world: the run's state and the step engine's health."""
+        run = self.get(exp_id)
+        status = run.engine.status if run.engine is not None else None
+        return {"state": run.state, "paused": run.state == "paused", "why": run.why,
+                "overruns": run.clock.overruns, "late": run.clock.late,
+                "live": len(run.barrier.live), "arrived": len(status.arrived) if status else 0,
+                "collisions": status.collisions if status else 0,
+                "faults": run.faults.in_force()}
+
+    def over(self, exp_id: str) -> bool:
+        return self.get(exp_id).over

@@ -41,7 +41,6 @@ from fastapi.responses import (
 
 from rune_master.control.auth import COOKIE, authorised, local_path, matches, token_checker
 from rune_master.control.testbed import Testbed
-from rune_master.run.lifecycle import ExperimentRun
 from rune_master.view.folder import FolderError
 from rune_master.view.frames import encode
 from rune_master.view.live import LiveView
@@ -130,24 +129,14 @@ def page_routes(app: FastAPI, token: str, exists: Callable[[str], bool]) -> None
 
 
 # -- live ---------------------------------------------------------------------------------------
-def live_view(run: ExperimentRun) -> LiveView:
-    view = getattr(run, "view", None)  # ExperimentRun.view, fed by the step engine
+def live_view(testbed: Testbed, exp_id: str) -> LiveView:
+    view = testbed.live_view(exp_id)  # fed by the step engine, step by step
     if not isinstance(view, LiveView):
-        raise HTTPException(409, f"experiment {run.id} records no live view")
+        raise HTTPException(409, f"experiment {exp_id} records no live view")
     return view
 
 
-def live_info(run: ExperimentRun) -> dict:
-    """What the page shows beside the world: the run's state and the step engine's health."""
-    status = run.engine.status if run.engine is not None else None
-    return {"state": run.state, "paused": run.state == "paused", "why": run.why,
-            "overruns": run.clock.overruns, "late": run.clock.late,
-            "live": len(run.barrier.live), "arrived": len(status.arrived) if status else 0,
-            "collisions": status.collisions if status else 0,
-            "faults": run.faults.in_force()}
-
-
-async def live_frames(run: ExperimentRun, view: LiveView,
+async def live_frames(testbed: Testbed, exp_id: str, view: LiveView,
                       tick_s: float = TICK_S) -> AsyncIterator[bytes]:
     """Server-sent events: a full frame, then a delta per step; the run's ``info`` whenever it
     changed (with a frame, or alone); ``{"f": "end"}`` once the run is over."""
@@ -157,7 +146,7 @@ async def live_frames(run: ExperimentRun, view: LiveView,
     try:
         while True:
             frame = await sub.next(tick_s)
-            info = live_info(run)
+            info = testbed.live_info(exp_id)
             extra = encode(info) if info != shown else None
             shown = info
             if frame is not None:
@@ -167,7 +156,7 @@ async def live_frames(run: ExperimentRun, view: LiveView,
                 yield b'data: {"f":"info","info":' + extra + b"}\n\n"
             elif (quiet := quiet + 1) % 30 == 0:
                 yield b": still here\n\n"
-            if run.over:
+            if testbed.over(exp_id):
                 yield b'data: {"f":"end"}\n\n'
                 return
     finally:
@@ -178,22 +167,22 @@ def live_routes(app: FastAPI, testbed: Testbed) -> None:
     @app.get("/v1/experiments/{exp_id}/view/scene")
     async def view_scene(exp_id: str) -> dict:
         """What the live view draws that does not change: robots, obstacles, the field."""
-        run = testbed.get(exp_id)
-        view = live_view(run)
-        return view.scene.to_json("live", experiment=run.id, state=run.state)
+        view = live_view(testbed, exp_id)
+        return view.scene.to_json("live", experiment=exp_id,
+                                  state=testbed.live_info(exp_id)["state"])
 
     @app.get("/v1/experiments/{exp_id}/view/stream")
     async def view_stream(exp_id: str) -> StreamingResponse:
         """Server-sent events of the live view (rune_master.view.frames has the format)."""
-        run = testbed.get(exp_id)
-        return StreamingResponse(live_frames(run, live_view(run)), media_type="text/event-stream",
+        return StreamingResponse(live_frames(testbed, exp_id, live_view(testbed, exp_id)),
+                                 media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store"})
 
     @app.get("/v1/experiments/{exp_id}/view/pair/{a}/{b}")
     async def view_pair(exp_id: str, a: str, b: str) -> dict:
         """ΔQ of a → b and b → a at each of the last steps kept (oldest first)."""
         try:
-            return live_view(testbed.get(exp_id)).pair(a, b)
+            return live_view(testbed, exp_id).pair(a, b)
         except KeyError as e:
             raise HTTPException(404, e.args[0]) from None
 
