@@ -12,22 +12,65 @@ on its node, and tests hand in a fake that records what was asked.
 calling thread only (``setns(2)``, no fork); so do nft commands, through libnftables
 (:mod:`channel.nftables`), and the nfqueue backend's queue rule, which nft cannot write
 (:mod:`channel.shaper.nfnetlink`). Any other command forks ``nsenter`` (none does in a run).
+:func:`entered_netns` is the primitive all of it is built on; the NFQUEUE scheduler binds its
+queues through it, and ``rune verify`` looks into namespaces through :class:`LocalNetns`.
 """
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import os
 import socket
 import struct
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
     from channel.shaper.netlink import RtnlSocket
 
 SIOCGIFADDR = 0x8915
+CLONE_NEWNET = 0x40000000
+
+_libc = ctypes.CDLL(None, use_errno=True)
+
+
+def setns(fd: int, nstype: int = CLONE_NEWNET) -> None:
+    """setns(2) for the calling thread (os.setns arrives only in Python 3.12)."""
+    if _libc.setns(fd, nstype) != 0:
+        code = ctypes.get_errno()
+        raise OSError(code, f"setns: {os.strerror(code)}")
+
+
+def unshare_net() -> None:
+    """unshare(2) a fresh network namespace for the calling thread."""
+    if _libc.unshare(CLONE_NEWNET) != 0:
+        code = ctypes.get_errno()
+        raise OSError(code, f"unshare(CLONE_NEWNET): {os.strerror(code)}")
+
+
+@contextmanager
+def entered_netns(netns_path: str) -> Iterator[None]:
+    """The primitive every way into a namespace is built on: the body runs on this thread
+    inside ``netns_path`` (``setns(2)`` is per thread, so nothing else moves), and the thread
+    always returns to the namespace it was in."""
+    original = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+    try:
+        target = os.open(netns_path, os.O_RDONLY)
+    except OSError:
+        os.close(original)
+        raise
+    try:
+        setns(target)
+        try:
+            yield
+        finally:
+            setns(original)
+    finally:
+        os.close(target)
+        os.close(original)
 
 
 class NetnsError(RuntimeError):
@@ -113,8 +156,6 @@ class LocalNetns:
     def _nft_in_process(self, argv: Sequence[str], input: str | None
                         ) -> subprocess.CompletedProcess[str] | None:
         from channel import nftables
-        from channel.shaper.netlink import entered_netns
-
         lib, commands = nftables.load(), nftables.commands_of(list(argv), input)
         if lib is None or commands is None:
             return None
@@ -141,8 +182,6 @@ class LocalNetns:
 
     def nfnetlink(self, batch: bytes, what: str) -> None:
         from channel.shaper import nfnetlink
-        from channel.shaper.netlink import entered_netns
-
         if not self.in_place():
             raise NetnsError(f"{what}: the namespace at {self.path} is gone")
         try:
@@ -152,8 +191,6 @@ class LocalNetns:
             raise NetnsError(f"{err} (in {self.path})") from err
 
     def ifindex(self, ifname: str) -> int:
-        from channel.shaper.netlink import entered_netns
-
         with entered_netns(self.path):
             try:
                 return socket.if_nametoindex(ifname)
@@ -161,8 +198,6 @@ class LocalNetns:
                 raise NetnsError(f"no interface {ifname!r} in {self.path}") from err
 
     def interface_with(self, ip: str) -> str:
-        from channel.shaper.netlink import entered_netns
-
         with entered_netns(self.path):
             probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:

@@ -5,7 +5,7 @@ whether iptables made a table; as ``nsenter … nft`` each is a fork and exec of
 loads its libraries and reads the ruleset again, about 13 ms on these machines, where the same
 command through the library costs well under one. A context's netlink socket is bound to the
 namespace of the thread that made it, so a context is made for each command after entering the
-namespace (:func:`channel.shaper.netlink.entered_netns`) and freed before leaving it. ctypes
+namespace (:func:`channel.netns.entered_netns`) and freed before leaving it. ctypes
 lets go of the GIL during the call: other threads go on, each in its own namespace.
 
 The library is the one nft itself uses (Debian's ``libnftables1``, a dependency of the

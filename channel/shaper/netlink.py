@@ -8,22 +8,21 @@ acks are read back in bulk. The message layouts are those of ``linux/pkt_sched.h
 tests decode them with pyroute2's own parser to check them.
 
 Namespaces: a netlink socket stays bound to the netns it was created in. ``netns_socket``
-enters the target netns on the calling thread only (``setns(2)`` is per thread), creates the
-socket, and returns to the thread's original netns before anything else can run on it.
+enters the target netns on the calling thread only (:func:`channel.netns.entered_netns`),
+creates the socket, and returns to the thread's original netns before anything else can run on it.
 """
 
 from __future__ import annotations
 
-import ctypes
 import errno
 import os
 import socket
 import struct
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-CLONE_NEWNET = 0x40000000
+from channel.netns import entered_netns
+
 NETLINK_ROUTE = 0
 SOL_NETLINK = 270
 NETLINK_EXT_ACK = 11
@@ -82,43 +81,6 @@ class NetlinkError(OSError):
         text = f"{what}: {os.strerror(code)}" + (f" ({detail})" if detail else "")
         super().__init__(code, text)
         self.what = what
-
-
-_libc = ctypes.CDLL(None, use_errno=True)
-
-
-def setns(fd: int, nstype: int = CLONE_NEWNET) -> None:
-    """setns(2) for the calling thread (os.setns arrives only in Python 3.12)."""
-    if _libc.setns(fd, nstype) != 0:
-        code = ctypes.get_errno()
-        raise OSError(code, f"setns: {os.strerror(code)}")
-
-
-def unshare_net() -> None:
-    """unshare(2) a fresh network namespace for the calling thread."""
-    if _libc.unshare(CLONE_NEWNET) != 0:
-        code = ctypes.get_errno()
-        raise OSError(code, f"unshare(CLONE_NEWNET): {os.strerror(code)}")
-
-
-@contextmanager
-def entered_netns(netns_path: str) -> Iterator[None]:
-    """Run the body on this thread inside ``netns_path``; always return to the original."""
-    original = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
-    try:
-        target = os.open(netns_path, os.O_RDONLY)
-    except OSError:
-        os.close(original)
-        raise
-    try:
-        setns(target)
-        try:
-            yield
-        finally:
-            setns(original)
-    finally:
-        os.close(target)
-        os.close(original)
 
 
 def nla(kind: int, payload: bytes) -> bytes:

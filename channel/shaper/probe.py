@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import threading
 
-from channel.shaper.netlink import NetlinkError, Request, RtnlSocket, netem_qdisc, unshare_net
+from channel.netns import unshare_net
+from channel.shaper.netlink import NetlinkError, Request, RtnlSocket, netem_qdisc
 
 LOOPBACK_IFINDEX = 1
 

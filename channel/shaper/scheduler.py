@@ -177,7 +177,7 @@ class Scheduler:
     def _bind(self, slot: int, queue_num: int, netns_path: str) -> None:
         from netfilterqueue import NetfilterQueue
 
-        from channel.shaper.netlink import entered_netns
+        from channel.netns import entered_netns
 
         if slot in self.queues:
             raise ValueError(f"slot {slot} already attached")

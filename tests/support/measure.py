@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from channel.shaper.netlink import entered_netns
+from channel.netns import entered_netns
 
 #: SO_TIMESTAMPNS (asm-generic/socket.h); Python 3.11 has no name for it.
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)

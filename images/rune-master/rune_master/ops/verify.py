@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import contextlib
 import os
-import subprocess
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import docker
 
+from channel.netns import LocalNetns, NetnsError
 from channel.shaper import neighbours
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
 from rune_master.site import shared_runtime
@@ -96,11 +96,12 @@ def namespaces(proc: Path = Path("/proc"), named: Path = Path("/run/netns")) -> 
 
 
 def run_in(path: str | None, argv: Sequence[str]) -> str:
-    """``argv`` in the namespace at ``path``; what it printed ('' if it could not run)."""
-    cmd = [*argv] if path is None else ["nsenter", f"--net={path}", *argv]
+    """``argv`` in the namespace at ``path`` (this process's without one), as everything the
+    testbed does in a namespace is done (:class:`channel.netns.LocalNetns`: nft through
+    libnftables on a thread that entered it); what it printed ('' if it could not run)."""
     try:
-        return subprocess.run(cmd, capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.TimeoutExpired):
+        return LocalNetns(path or "/proc/self/ns/net", timeout_s=10).run(argv, check=False).stdout
+    except (OSError, NetnsError):
         return ""
 
 

@@ -9,6 +9,10 @@ fault that heals never undoes a user's override. A robot out of the run (failed,
 silenced: its radio is off, every pair to or from it is cut. What it hands on is, per
 sender, the row of ΔQ the shaper applies, and the connected pairs the Map Manager turns into
 detect/disappear-neighbourhood messages (the one definition: :func:`channel.connected`).
+
+A step's ΔQ is :meth:`DeltaQTable.step` (the radio at the step's positions, then
+:func:`layered`): the one sequence, which the step engine runs and the replay
+(:mod:`rune_master.view.replay`) runs again on the logged positions.
 """
 
 from __future__ import annotations
@@ -55,14 +59,25 @@ class DeltaQTable:
         self.silenced: frozenset[str] = frozenset()
         self.quality: PairQuality | None = None
 
+    def step(self, positions: Mapping[str, tuple[float, float]],
+             velocities: Mapping[str, tuple[float, float]], out: Iterable[str] = (),
+             rng: np.random.Generator | None = None) -> DeltaQMatrix:
+        """One step's ΔQ: the robots ``out`` of the run silenced, the radio at these ground-truth
+        positions (one model call; the shadowing drawn from ``rng``, by default the run's
+        stream), every layer over it (:func:`layered`)."""
+        self.silence(out)
+        self.update(positions, velocities, rng)
+        return self.snapshot()
+
     def update(self, positions: Mapping[str, tuple[float, float]],
-               velocities: Mapping[str, tuple[float, float]]) -> None:
+               velocities: Mapping[str, tuple[float, float]],
+               rng: np.random.Generator | None = None) -> None:
         """Recompute ΔQ of every pair at these ground-truth positions (one model call a step)."""
         pos = np.array([positions.get(n, (np.nan, np.nan)) for n in self.nodes], dtype=float)
         # A robot that has left the field (docked) is parked far away: it reaches nobody.
         pos[np.isnan(pos).any(axis=1)] = 1e9
         vel = np.array([velocities.get(n, (0.0, 0.0)) for n in self.nodes], dtype=float)
-        self.quality = self.model.step(pos, vel, self.rng)
+        self.quality = self.model.step(pos, vel, rng if rng is not None else self.rng)
 
     def delta_q(self, src: str, dst: str) -> DeltaQ:
         """The ΔQ the shaper applies from ``src`` to ``dst`` now (what :meth:`snapshot` has)."""
@@ -109,28 +124,9 @@ class DeltaQTable:
         pairs come from the same arrays the shaper applied."""
         if self.quality is None:
             raise RuntimeError("no ΔQ yet: update() first")
-        q = self.quality
-        loss, delay = q.loss.copy(), q.delay_ms.copy()
-        jitter, bandwidth = q.jitter_ms.copy(), q.bandwidth_bps.copy()
-        arrays = {"loss": loss, "delay_ms": delay, "jitter_ms": jitter, "bandwidth_bps": bandwidth}
-        linked = connected(q) & self._conduit
-        for (src, dst), dq in list(self.overrides.items()):
-            i, j = self.index[src], self.index[dst]
-            loss[i, j], delay[i, j], jitter[i, j] = dq.loss, dq.delay_ms, dq.jitter_ms
-            bandwidth[i, j] = dq.bandwidth_bps
-            linked[i, j] = not dq.cut
-        for (i, j), fields in self._forced().items():
-            for name, value in fields.items():
-                arrays[name][i, j] = value
-            # a fault only takes a link away: fields it leaves keep the radio's (out of range
-            # stays cut), and one that cuts (loss 1, no bandwidth) ends the link
-            linked[i, j] &= not DeltaQ(loss[i, j], delay[i, j], jitter[i, j], bandwidth[i, j]).cut
-        for name in self.silenced:
-            i = self.index[name]
-            linked[i, :] = linked[:, i] = False
-            loss[i, :] = loss[:, i] = 1.0
-            bandwidth[i, :] = bandwidth[:, i] = 0.0
-        return DeltaQMatrix(self.nodes, loss, delay, jitter, bandwidth, linked)
+        overrides = {(self.index[s], self.index[d]): dq for (s, d), dq in self.overrides.items()}
+        return layered(self.quality, self.nodes, self._conduit, overrides, self._forced(),
+                       [self.index[n] for n in self.silenced])
 
     def set_override(self, src: str, dst: str, dq: DeltaQ) -> None:
         self._check(src, dst)
@@ -158,3 +154,32 @@ class DeltaQTable:
         for name in (src, dst):
             if name not in self.index:
                 raise KeyError(f"no robot {name!r} in this experiment")
+
+
+def layered(quality: PairQuality, nodes: Sequence[str], conduit: np.ndarray,
+            overrides: Mapping[tuple[int, int], DeltaQ],
+            forced: Mapping[tuple[int, int], Mapping[str, float]],
+            silenced: Iterable[int]) -> DeltaQMatrix:
+    """One step's ΔQ matrix from the radio's ``quality``, in the order the layers stack: the
+    CONDUITs (no conduit, no link, whatever the radio says), the user's overrides (a whole ΔQ),
+    the faults' forced fields (each may only take a link away), the robots out of the run (no
+    radio). Pure: it copies what it is given."""
+    loss, delay = quality.loss.copy(), quality.delay_ms.copy()
+    jitter, bandwidth = quality.jitter_ms.copy(), quality.bandwidth_bps.copy()
+    arrays = {"loss": loss, "delay_ms": delay, "jitter_ms": jitter, "bandwidth_bps": bandwidth}
+    linked = connected(quality) & conduit
+    for (i, j), dq in overrides.items():
+        loss[i, j], delay[i, j], jitter[i, j] = dq.loss, dq.delay_ms, dq.jitter_ms
+        bandwidth[i, j] = dq.bandwidth_bps
+        linked[i, j] = not dq.cut
+    for (i, j), fields in forced.items():
+        for name, value in fields.items():
+            arrays[name][i, j] = value
+        # a fault only takes a link away: fields it leaves keep the radio's (out of range
+        # stays cut), and one that cuts (loss 1, no bandwidth) ends the link
+        linked[i, j] &= not DeltaQ(loss[i, j], delay[i, j], jitter[i, j], bandwidth[i, j]).cut
+    for i in silenced:
+        linked[i, :] = linked[:, i] = False
+        loss[i, :] = loss[:, i] = 1.0
+        bandwidth[i, :] = bandwidth[:, i] = 0.0
+    return DeltaQMatrix(tuple(nodes), loss, delay, jitter, bandwidth, linked)

@@ -133,8 +133,7 @@ class StepEngine:
             if why:
                 return self._finish(why)
             out = sorted(r for r in self.robots if r in self.barrier.failed)
-            self.deltaq.silence(out)  # a robot out of the run has no radio
-            changed, matrix = await self._shape(world)
+            changed, matrix = await self._shape(world, out)
             shaped_at = time.perf_counter()
             if not self._running.is_set():
                 self.status.held = k
@@ -169,11 +168,13 @@ class StepEngine:
             return f"time limit of {self.time_limit_s:g} s reached"
         return None
 
-    async def _shape(self, world: WorldReport | None) -> tuple[int, DeltaQMatrix | None]:
+    async def _shape(self, world: WorldReport | None,
+                     out: Sequence[str]) -> tuple[int, DeltaQMatrix | None]:
+        """The step's ΔQ (robots ``out`` of the run have no radio), into the shaper."""
         if world is None:
+            self.deltaq.silence(out)
             return 0, None
-        self.deltaq.update(world.positions, world.velocities)
-        matrix = self.deltaq.snapshot()
+        matrix = self.deltaq.step(world.positions, world.velocities, out)
         return await self.shape(matrix), matrix
 
     def _record(self, k: int, t: float, changed: int, overrun: bool,

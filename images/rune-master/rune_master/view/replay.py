@@ -315,10 +315,11 @@ class Replay:
                 for fid, event in faults.due(k):  # before the step's ΔQ, as the engine's hook
                     if not self._lay(table, fid, event):
                         table.clear_fault(fid)
-                table.rng = np.random.default_rng([self.scenario.seed, k])
-                table.update(present, {})
-                table.silence(sorted(gone))
-                level = self._links.levels(table.snapshot(), present)
+                # the run's own step, with the step's shadowing drawn from (seed, k): the same
+                # draws whichever window computes it
+                matrix = table.step(present, {}, sorted(gone),
+                                    np.random.default_rng([self.scenario.seed, k]))
+                level = self._links.levels(matrix, present)
             cur = Snapshot(step=k, t=rec.t, xy=xy, state=state, links=level,
                            obstacles=scene.obstacle_xy(rec.t),
                            rtf=_rtf(recs[max(0, j - RTF_STEPS):j + 1]))
