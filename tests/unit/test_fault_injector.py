@@ -19,11 +19,12 @@ from polling import eventually, within
 
 from channel import PRESETS, WlanModel
 from channel.deltaq import DeltaQ
+from rune_master.defaults import FAULTS_FILE as JOURNAL
 from rune_master.definitions.errors import Position, Problem
 from rune_master.definitions.faults import Fault, FaultModel, resolve_faults
 from rune_master.step.barrier import StepBarrier
 from rune_master.step.deltaq import DeltaQTable
-from rune_master.step.faults import JOURNAL, FaultInjector, FaultRejected
+from rune_master.step.faults import FaultInjector, FaultRejected
 
 ROBOTS = ("rb01", "rb02", "rb03", "rb04")
 MM = "map_manager"

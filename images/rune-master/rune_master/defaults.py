@@ -19,6 +19,8 @@ AGENT_PORT = 8472
 VIEW_PORT = 8473
 #: Where each run's results folder is made (``<dir>/<scenario>-<UTC time>/``).
 RESULTS_DIR = Path("results")
+#: A run's fault journal in its results folder: each transition of a fault, one JSON line.
+FAULTS_FILE = "faults.jsonl"
 #: Where the compose file of each experiment is written (``<dir>/<id>/docker-compose.yml``).
 COMPOSE_DIR = Path("compose/generated")
 

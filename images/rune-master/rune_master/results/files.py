@@ -16,10 +16,10 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rune_master.defaults import FAULTS_FILE
 from runespace.logs import read_jsonl
 
-#: The fault journal in a results folder, and the outcomes a line of it may record.
-FAULTS_FILE = "faults.jsonl"
+#: The outcomes a line of the fault journal (``FAULTS_FILE``) may record.
 FAULT_OUTCOMES = ("applied", "healed", "skipped", "failed")
 
 

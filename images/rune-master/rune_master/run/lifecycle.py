@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from channel.deltaq import DeltaQMatrix
+from rune_master.defaults import FAULTS_FILE
 from rune_master.definitions import Experiment
 from rune_master.results.record import logs_tarball, write_master_log, write_run_files
 from rune_master.run.events import EventLog
@@ -40,7 +41,7 @@ from rune_master.step.barrier import StepBarrier
 from rune_master.step.clock import StepClock
 from rune_master.step.deltaq import DeltaQTable, wlan_model
 from rune_master.step.engine import StepEngine
-from rune_master.step.faults import JOURNAL, FaultInjector
+from rune_master.step.faults import FaultInjector
 from rune_master.tokens import matches
 from rune_master.view.live import LiveView
 from runespace.protocol import SpaceAddress, SpaceConfig
@@ -76,7 +77,7 @@ class ExperimentRun:
         self.faults = FaultInjector(
             experiment.faults, self.barrier, self.deltaq, self.site.control,
             self.clock.step_s, spaces=experiment.definition.names, robots=self.robots,
-            map_manager=experiment.map_manager.name, journal=settings.results_dir / JOURNAL,
+            map_manager=experiment.map_manager.name, journal=settings.results_dir / FAULTS_FILE,
             publish=self.log.publish)
         self.view = LiveView(scenario)  # what the pages at …/view draw, step by step
         self.engine: StepEngine | None = None

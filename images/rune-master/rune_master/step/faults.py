@@ -42,13 +42,11 @@ from rune_master.definitions.faults import (
     contradictions,
     resolve_faults,
 )
-from rune_master.results.files import FAULTS_FILE
 from rune_master.step.barrier import StepBarrier
 from rune_master.step.deltaq import DeltaQTable
 
 #: What a link is, cut: as ``channel.deltaq.NO_LINK``, in the table's fields.
 CUT = {"loss": 1.0, "bandwidth_bps": 0.0}
-JOURNAL = FAULTS_FILE  # the results folder's name for it, read by rune_master.results
 
 #: Act on one space's container: ("kill" | "pause" | "unpause", space).
 ContainerControl = Callable[[str, str], Awaitable[None]]

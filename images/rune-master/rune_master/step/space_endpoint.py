@@ -21,7 +21,7 @@ import asyncio
 import http
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from pydantic import ValidationError
 from websockets.frames import Opcode
@@ -29,18 +29,36 @@ from websockets.http11 import Request
 from websockets.protocol import State
 from websockets.server import ServerProtocol
 
-from rune_master.step.barrier import Frame
+from rune_master.step.barrier import Frame, Reply
 from rune_master.tokens import bearer_token
-from runespace.protocol import MAX_MESSAGE, Arrive
+from runespace.protocol import MAX_MESSAGE, Arrive, Report, SpaceConfig
 from runespace.wsframes import FrameSplitter, text_frame
-
-if TYPE_CHECKING:
-    from rune_master.run.lifecycle import ExperimentRun
 
 log = logging.getLogger(__name__)
 
+
+class SpacesBarrier(Protocol):
+    """The barrier as the endpoint hands it each space's arrival (``StepBarrier``, or a node's
+    relay of it)."""
+
+    def arrive_nowait(self, space: str, step: int, report: Report | None,
+                      reply: Reply) -> None: ...
+    def disconnect(self, space: str, why: str = ...) -> None: ...
+
+
+class SpaceRun(Protocol):
+    """What the endpoint needs of the run a space belongs to (``ExperimentRun``, or a node's
+    share of it)."""
+
+    @property
+    def barrier(self) -> SpacesBarrier: ...
+    @property
+    def ready(self) -> asyncio.Event: ...
+    def config_for(self, space: str) -> SpaceConfig: ...
+
+
 #: Find the run and the space a token belongs to (``Testbed.space_of_token``).
-TokenLookup = Callable[[str], "tuple[ExperimentRun, str] | None"]
+TokenLookup = Callable[[str], "tuple[SpaceRun, str] | None"]
 
 CONFIG_PATH = "/v1/spaces/self"
 BARRIER_PATH = "/v1/spaces/barrier"
@@ -70,7 +88,7 @@ class _SpaceConnection(asyncio.Protocol):
         self.wire = wire
         self.ws = ServerProtocol(max_size=MAX_MESSAGE)
         self.transport: asyncio.Transport | None = None
-        self.run: ExperimentRun | None = None
+        self.run: SpaceRun | None = None
         self.space: str | None = None
         self.stopped = False  # the space was sent a Stop: its going away is no failure
         self.config_task: asyncio.Future[None] | None = None
@@ -132,7 +150,7 @@ class _SpaceConnection(asyncio.Protocol):
                 # no part of a frame: from here the splitter reads the stream.
                 self.frames = FrameSplitter(masked=True, max_size=MAX_MESSAGE)
 
-    async def _send_config(self, run: ExperimentRun, space: str) -> None:
+    async def _send_config(self, run: SpaceRun, space: str) -> None:
         await run.ready.wait()  # the directory is complete once every space is up
         self._respond(http.HTTPStatus.OK, run.config_for(space).model_dump_json(),
                       "application/json")
