@@ -127,7 +127,7 @@ def test_the_nfqueue_scheduler_killed_mid_run_fails_the_run_naming_it(master, re
     client.post(f"/v1/experiments/{exp}/start")
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 3, 120, "steps")
     run = testbed.get(exp)
-    scheduler = run.shaper._scheduler.process  # the backend's own user-space process
+    scheduler = run.site.shaper._scheduler.process  # the backend's own user-space process
     killed_at = time.monotonic()
     os.kill(scheduler.pid, signal.SIGKILL)
     status = wait_for(lambda: (s := client.get(f"/v1/experiments/{exp}").json())["state"]

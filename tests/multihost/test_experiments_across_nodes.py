@@ -198,7 +198,7 @@ def test_what_crosses_between_nodes_is_the_pairs_delta_q(swarm, testbed):
         run.stop("measured")
 
     def probe(run) -> dict:
-        c = {s: t.container_id for s, t in run.cluster.tasks.items()}
+        c = {s: t.container_id for s, t in run.site.cluster.tasks.items()}
         ip = {s: a.experiment_ip for s, a in run.directory.items()}
         mgmt = {s: a.management_ip for s, a in run.directory.items()}
         n2, n3 = swarm["node2"], swarm["node3"]
@@ -246,7 +246,7 @@ def test_faults_reach_the_spaces_on_their_nodes(swarm, testbed):
         while run.engine is None or run.engine.status.step < 4:
             assert not run.over, run.why
             await asyncio.sleep(0.2)
-        c = {s: t.container_id for s, t in run.cluster.tasks.items()}
+        c = {s: t.container_id for s, t in run.site.cluster.tasks.items()}
         ip = {s: a.experiment_ip for s, a in run.directory.items()}
         _exec(swarm["node3"], c["rb02"], ECHO, detach=True)
         await asyncio.sleep(0.5)

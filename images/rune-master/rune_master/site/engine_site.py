@@ -90,6 +90,11 @@ class EngineSite:
         self._work.prepare([plan.on_node(directory, s, netns[s]) for s in directory],
                            plan.progress)
 
+    @property
+    def shaper(self) -> Shaper | None:
+        """The shaper of the spaces' namespaces, once prepared (until the shaping closes)."""
+        return self._work.shaper if self._work is not None else None
+
     def started(self) -> set[str]:
         return set(self._bringup.spaces_made) if self._bringup is not None else set()
 
