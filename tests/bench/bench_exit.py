@@ -13,7 +13,7 @@ then the way round the engine's serial exits that does not work: every container
 two networks one at a time while it runs (the endpoints go one at a time, as the miscount needs),
 then all of them killed ``TEARDOWN_CONCURRENCY`` at a time:
 ``exit: networks=2 detached_first per_container_ms=<x> detach_median_ms=<y> kills_s=<z>``;
-then the way the master stops its spaces (``rune_master.site.node.stop_one_at_a_time``): one at a time, the
+then the way the master stops its spaces (``site.node.stop_one_at_a_time``): one at a time, the
 next one taken off the second network while this one exits, so that each network has one
 endpoint going at a time: ``exit: networks=2 pipelined per_container_ms=<x>``.
 """

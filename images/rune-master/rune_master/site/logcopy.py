@@ -2,7 +2,7 @@
 
 Each space's ``/var/log/rune`` comes out of its container as a tar (the engine's archive API,
 running or exited), and what it holds lands in ``<logs>/<space>/``. The copies start as the
-spaces stop: the spaces stop one at a time (``rune_master.site.node.stop_one_at_a_time``), so the copy of
+spaces stop: the spaces stop one at a time (``.node.stop_one_at_a_time``), so the copy of
 one overlaps the stop of the next, and a few copies are in flight at once (the engine spends
 most of one on its own mount and tar). A space's copy is made once, whoever asks first; what
 ``then`` does with a space once its copy is done (remove its container) runs in the same worker.
