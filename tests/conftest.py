@@ -103,3 +103,16 @@ def pytest_terminal_summary(terminalreporter) -> None:
             terminalreporter.write_line(
                 f"network {name}: the daemon counts endpoints no container has; not a test's "
                 "leftover. Restart the daemon, then `make down`.")
+
+
+@pytest.fixture()
+def chrome(tmp_path):
+    """Debian's headless chromium through chromedriver (host/setup.sh installs both)."""
+    from browser import CHROMEDRIVER, CHROMIUM, chromium
+
+    for path in (CHROMIUM, CHROMEDRIVER):
+        if not path.exists():
+            _unavailable(f"no {path}: apt-get install chromium chromium-driver "
+                         "(host/setup.sh does)")
+    with chromium(tmp_path / "chromium-profile") as driver:
+        yield driver

@@ -12,20 +12,12 @@ from collections import Counter
 
 import pytest
 from container_probes import PORT, PYTHON, RECEIVE_LABELLED, SEND_LABELLED, udp_bound
-from rune_text import rune_definition
+from rune_text import rune_definition, side_by_side
 from waiting import wait_for
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 
-SCENARIO = """
-name: conduits
-environment: {preset: indoor}
-mode: realtime
-time_limit_s: 120
-robots:
-  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [30.0, 0.0]}
-  - {id: rb02, priority: 2, source: [0.0, 5.0], destination: [30.0, 5.0]}
-"""
+SCENARIO = side_by_side(2, "conduits", mode="realtime", time_limit_s=120, length_m=30)
 
 DEFINITION = rune_definition({"rb01": "local", "rb02": "local"}, conduits=())
 

@@ -28,7 +28,7 @@ from master_process import (
     rune_serve,
     schedulers_of,
 )
-from rune_text import rune_definition
+from rune_text import rune_definition, side_by_side
 from waiting import wait_for
 
 from runespace.logs import read_jsonl
@@ -37,26 +37,9 @@ pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 
 ROBOTS = ("rb01", "rb02", "rb03", "rb04")
 #: Four robots side by side (every pair in range), driving the same way for minutes.
-NEAR = """
-name: faults-near
-environment: {preset: indoor}
-mode: realtime
-time_limit_s: 600
-robots:
-  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [250.0, 0.0]}
-  - {id: rb02, priority: 2, source: [0.0, 3.0], destination: [250.0, 3.0]}
-  - {id: rb03, priority: 3, source: [0.0, 6.0], destination: [250.0, 6.0]}
-  - {id: rb04, priority: 4, source: [0.0, 9.0], destination: [250.0, 9.0]}
-"""
-TWO = """
-name: faults-two
-environment: {preset: indoor}
-mode: fast
-time_limit_s: 60
-robots:
-  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [20.0, 0.0]}
-  - {id: rb02, priority: 2, source: [0.0, 5.0], destination: [20.0, 5.0]}
-"""
+NEAR = side_by_side(4, "faults-near", mode="realtime", time_limit_s=600, spacing_m=3,
+                    length_m=250)
+TWO = side_by_side(2, "faults-two", mode="fast", time_limit_s=60, length_m=20)
 
 
 def _start(client: httpx.Client, scenario: str, robots=ROBOTS, mode: str | None = None) -> str:
@@ -77,23 +60,23 @@ def _inject(client: httpx.Client, exp: str, fault: dict) -> dict:
     """Post one fault now; return its journal entry once it is applied and shaped."""
     posted = client.post(f"/v1/experiments/{exp}/faults", json=fault)
     assert posted.status_code == 201, posted.text
-    fid = posted.json()[0]["id"]
-    entry = wait_for(lambda: _entry(client, exp, fid, "applied"), 30,
-                     lambda: f"fault {fid} applied: {_journal(client, exp)}")
-    step = entry["applied_step"]
-    wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 1, 30,
-             "the step after the fault")
-    return entry
+    return _shaped(client, exp, posted.json()[0]["id"], "applied", 30)
 
 
 def _healed(client: httpx.Client, exp: str, fid: str) -> dict:
     """Wait for a network fault to heal; return its journal entry once the healing step's ΔQ
     is shaped (the step after it released, as for :func:`_inject`)."""
-    entry = wait_for(lambda: _entry(client, exp, fid, "healed"), 60,
-                     lambda: f"fault {fid} to heal: {_journal(client, exp)}")
-    step = entry["healed_step"]
+    return _shaped(client, exp, fid, "healed", 60)
+
+
+def _shaped(client: httpx.Client, exp: str, fid: str, outcome: str, timeout_s: float) -> dict:
+    """The fault's journal entry once it is ``outcome`` and the step after that has released
+    (so the step's ΔQ is in the shaper)."""
+    entry = wait_for(lambda: _entry(client, exp, fid, outcome), timeout_s,
+                     lambda: f"fault {fid} {outcome}: {_journal(client, exp)}")
+    step = entry[f"{outcome}_step"]
     wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= step + 1, 30,
-             "the step after the heal")
+             f"the step after the fault {outcome}")
     return entry
 
 

@@ -4,14 +4,8 @@ from __future__ import annotations
 
 import time
 
+import master_process as crashed
 import pytest
-from master_process import (
-    assert_down_leaves_nothing_of,
-    assert_schedulers_exit,
-    rune,
-    rune_serve,
-    schedulers_of,
-)
 from waiting import wait_for
 
 from rune_master.site.labels import selector
@@ -53,19 +47,20 @@ def test_a_killed_space_is_failed_within_the_timeout_and_the_others_go_on(
 def test_rune_down_cleans_up_after_a_master_killed_with_sigkill(repo_root, docker_client,
                                                                 robot_image, root_user,
                                                                 tmp_path):
-    with rune_serve(repo_root, tmp_path, 18470, "crash-test-token") as (client, env, master):
+    serving = crashed.rune_serve(repo_root, tmp_path, 18470, "crash-test-token")
+    with serving as (client, env, master):
         exp = client.post("/v1/experiments", json=scenario_body(repo_root)).json()["id"]
         client.post(f"/v1/experiments/{exp}/start")
         wait_for(lambda: client.get(f"/v1/experiments/{exp}").json()["step"] >= 2, 120,
                  "steps")
         assert docker_client.containers.list(all=True, filters=selector(exp))
         # this master's own: another run on the machine has a scheduler of its own
-        schedulers = schedulers_of(master.pid)
+        schedulers = crashed.schedulers_of(master.pid)
         shaper = client.get(f"/v1/experiments/{exp}").json()["shaper_backend"]
         assert len(schedulers) == (shaper == "nfqueue"), (shaper, schedulers)
-    left = rune(repo_root, env, "verify")
+    left = crashed.rune(repo_root, env, "verify")
     assert left.returncode == 1 and f"container rune-{exp}-rb01" in left.stdout, left.stdout
     assert f"network   rune-{exp}-experiment" in left.stdout, left.stdout
     # the scheduler goes with its master: its control socket closed
-    assert_schedulers_exit(schedulers)
-    assert_down_leaves_nothing_of(repo_root, env, docker_client, exp, schedulers)
+    crashed.assert_schedulers_exit(schedulers)
+    crashed.assert_down_leaves_nothing_of(repo_root, env, docker_client, exp, schedulers)

@@ -21,32 +21,39 @@ def _said(what: What) -> str:
     return what() if callable(what) else what
 
 
+class _Deadline:
+    """One poll's end: :meth:`met` says whether a value will do, and fails once time is up."""
+
+    def __init__(self, timeout_s: float, what: What, now: Callable[[], float]) -> None:
+        self.timeout_s, self.what, self.now = timeout_s, what, now
+        self.at = now() + timeout_s
+
+    def met(self, value: object) -> bool:
+        if value:
+            return True
+        if self.now() >= self.at:
+            raise AssertionError(f"timed out after {self.timeout_s:g} s waiting for "
+                                 f"{_said(self.what)}")
+        return False
+
+
 def wait_for(predicate: Callable[[], T], timeout_s: float, what: What,
              interval_s: float = 0.1) -> T:
     """Poll ``predicate`` until it returns something truthy (returned); fail after
     ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() >= deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {_said(what)}")
+    deadline = _Deadline(timeout_s, what, time.monotonic)
+    while not deadline.met(value := predicate()):
         time.sleep(interval_s)
+    return value
 
 
 async def eventually(predicate: Callable[[], T], timeout_s: float, what: What,
                      interval_s: float = 0.005) -> T:
     """:func:`wait_for` on the event loop: the other tasks run while it polls."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if loop.time() >= deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {_said(what)}")
+    deadline = _Deadline(timeout_s, what, asyncio.get_running_loop().time)
+    while not deadline.met(value := predicate()):
         await asyncio.sleep(interval_s)
+    return value
 
 
 async def within(awaitable: Awaitable[T], timeout_s: float, what: What) -> T:

@@ -23,11 +23,15 @@ def rune_definition(robots: Mapping[str, str], conduits: Sequence[tuple[str, str
                       *(f"CONDUIT({a}, {b})" for a, b in links), "ENDCONDUITLIST", ""])
 
 
-def side_by_side(robots: int, name: str = "t", preset: str = "indoor",
-                 time_limit_s: float = 10.0) -> str:
-    """A scenario of ``robots`` robots 5 m apart, each driving 10 m along x: the smallest that
-    a test needs when what it tests is not the motion."""
-    lines = [f"name: {name}", f"environment: {{preset: {preset}}}", "robots:"]
-    lines += [f"  - {{id: rb{i:02d}, priority: {i}, source: [0, {5 * (i - 1)}], "
-              f"destination: [10, {5 * (i - 1)}]}}" for i in range(1, robots + 1)]
-    return "\n".join([*lines, f"time_limit_s: {time_limit_s:g}", ""])
+def side_by_side(robots: int, name: str = "t", *, preset: str = "indoor",
+                 time_limit_s: float = 10.0, mode: str | None = None, spacing_m: float = 5.0,
+                 length_m: float = 10.0, sigma: float | None = None) -> str:
+    """A scenario of ``robots`` robots ``spacing_m`` apart, each driving ``length_m`` along x
+    (rb01 first, priorities 1, 2, …): what a test needs when what it tests is not the motion."""
+    env = f"preset: {preset}" + (f", sigma: {sigma:g}" if sigma is not None else "")
+    lines = [f"name: {name}", f"environment: {{{env}}}", f"time_limit_s: {time_limit_s:g}"]
+    lines += [f"mode: {mode}"] if mode else []
+    lines += ["robots:"] + [
+        f"  - {{id: rb{i:02d}, priority: {i}, source: [0, {spacing_m * (i - 1):g}], "
+        f"destination: [{length_m:g}, {spacing_m * (i - 1):g}]}}" for i in range(1, robots + 1)]
+    return "\n".join([*lines, ""])

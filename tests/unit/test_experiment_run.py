@@ -17,7 +17,7 @@ from pathlib import Path
 from fakes import FakeRuntime
 from polling import within
 from recording_shaper import RecordingShaper
-from rune_text import rune_definition
+from rune_text import rune_definition, side_by_side
 
 from channel.shaper import ShaperError
 from rune_master.control.api_models import ExperimentCreate
@@ -29,16 +29,7 @@ from rune_master.site.engine_site import EngineSite
 from rune_master.step.barrier import StepBarrier
 from runespace.protocol import Stop, WorldReport
 
-SCENARIO = """
-name: pair
-environment: {preset: indoor, sigma: 0.0}
-mode: fast
-time_limit_s: 2.0
-robots:
-  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [30.0, 0.0]}
-  - {id: rb02, priority: 2, source: [0.0, 5.0], destination: [30.0, 5.0]}
-  - {id: rb03, priority: 3, source: [0.0, 10.0], destination: [30.0, 10.0]}
-"""
+SCENARIO = side_by_side(3, "pair", sigma=0.0, mode="fast", time_limit_s=2.0, length_m=30)
 # rb03 may send to rb01 only; rb01 and rb02 to each other; everyone to and from the Map Manager
 DEFINITION = rune_definition({"rb[01-03]": "local"},
                              [("rb01", "rb02"), ("rb02", "rb01"), ("rb03", "rb01")])

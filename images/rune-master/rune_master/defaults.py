@@ -5,7 +5,7 @@ Kept free of the project's imports so that ``rune --help`` and ``rune validate``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 #: The control API's port on 127.0.0.1 (``rune serve``, and ``rune run`` while it runs).
@@ -26,6 +26,23 @@ COMPOSE_DIR = Path("compose/generated")
 
 
 @dataclass(frozen=True)
+class SwarmTimeouts:
+    """The timeouts of a run across the nodes of a swarm (``Timeouts.swarm``)."""
+
+    #: every node's agent says hello within this, once its service is deployed
+    agents_hello_s: float = 120.0
+    #: an agent applies one step's ΔQ within this, or its node counts as lost (a full reprogram
+    #: of 110 robots takes tens of milliseconds)
+    agent_shape_s: float = 5.0
+    #: an agent kills, pauses or thaws one container within this
+    agent_control_s: float = 30.0
+    #: a space's swarm task runs within this (swarm schedules it, its node starts it)
+    task_start_s: float = 300.0
+    #: the nodes end the tasks of an experiment's removed services within this
+    tasks_end_s: float = 30.0
+
+
+@dataclass(frozen=True)
 class Timeouts:
     """Every timeout of a run, each written once: a run holds them in ``RunSettings.timeouts``
     and hands each part the ones it waits by (a test shortens only what it needs)."""
@@ -39,19 +56,9 @@ class Timeouts:
     #: a space told to stop may take this long to exit before the next one is told (spaces stop
     #: one at a time, on one engine and on every node: ``rune_master.site.node``)
     space_exit_s: float = 10.0
-    #: every node's agent says hello within this, once its service is deployed
-    agents_hello_s: float = 120.0
-    #: an agent applies one step's ΔQ within this, or its node counts as lost (a full reprogram
-    #: of 110 robots takes tens of milliseconds)
-    agent_shape_s: float = 5.0
-    #: an agent kills, pauses or thaws one container within this
-    agent_control_s: float = 30.0
-    #: a space's swarm task runs within this (swarm schedules it, its node starts it)
-    task_start_s: float = 300.0
-    #: the nodes end the tasks of an experiment's removed services within this
-    tasks_end_s: float = 30.0
     #: ``DELETE /v1/experiments/{id}`` waits this long for the run's teardown, then cancels it
     delete_s: float = 300.0
+    swarm: SwarmTimeouts = field(default_factory=SwarmTimeouts)
 
     def first_barrier(self, spaces: int) -> float:
         """Barrier 0's timeout for ``spaces`` spaces."""

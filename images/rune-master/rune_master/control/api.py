@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI, HTTPException, Request
@@ -93,25 +93,20 @@ def control_app(testbed: Testbed, token: str) -> FastAPI:
     async def status(exp_id: str) -> ExperimentStatus:
         return testbed.status(exp_id)
 
-    @app.post("/v1/experiments/{exp_id}/start", response_model=ExperimentStatus)
-    async def start(exp_id: str) -> ExperimentStatus:
-        testbed.start(exp_id)
-        return testbed.status(exp_id)
+    def action(name: str, act: Callable[[str], object], what: str) -> None:
+        """``POST /v1/experiments/{id}/<name>``: ``act`` on it, then its status."""
+        async def route(exp_id: str) -> ExperimentStatus:
+            act(exp_id)
+            return testbed.status(exp_id)
 
-    @app.post("/v1/experiments/{exp_id}/pause", response_model=ExperimentStatus)
-    async def pause(exp_id: str) -> ExperimentStatus:
-        testbed.pause(exp_id)
-        return testbed.status(exp_id)
+        app.post(f"/v1/experiments/{{exp_id}}/{name}", response_model=ExperimentStatus,
+                 name=name, summary=what.split(":")[0], description=what)(route)
 
-    @app.post("/v1/experiments/{exp_id}/resume", response_model=ExperimentStatus)
-    async def resume(exp_id: str) -> ExperimentStatus:
-        testbed.resume(exp_id)
-        return testbed.status(exp_id)
-
-    @app.post("/v1/experiments/{exp_id}/stop", response_model=ExperimentStatus)
-    async def stop(exp_id: str) -> ExperimentStatus:
-        testbed.stop(exp_id)
-        return testbed.status(exp_id)
+    action("start", testbed.start, "Start a created experiment: bring-up, then its steps")
+    action("pause", testbed.pause, "Pause a running experiment: the step being made is held")
+    action("resume", testbed.resume, "Resume a paused experiment")
+    action("stop", testbed.stop, "Stop an experiment: its spaces stop, its logs are kept, "
+                                 "everything is torn down")
 
     @app.delete("/v1/experiments/{exp_id}", status_code=204)
     async def delete(exp_id: str) -> Response:

@@ -25,6 +25,7 @@ from channel.netns import Netns
 from rune_master.defaults import COMPOSE_DIR, SPACE_PORT, TIMEOUTS, Timeouts
 from rune_master.definitions import Experiment
 from rune_master.site.bringup import BRINGUP_CONCURRENCY
+from rune_master.site.containers import Runtime
 from rune_master.site.node import SpaceOnNode
 from rune_master.site.resources import Leftover, Progress
 from rune_master.step.barrier import StepBarrier
@@ -142,3 +143,19 @@ class Site(Protocol):
         """What the site adds to ``run.json`` (``placement``, ``nodes_lost``, ``agents``,
         ``usage``)."""
         ...
+
+
+class SiteBase:
+    """What every site keeps: its engine (the swarm's manager, for a swarm), the backend and
+    the compose file it made, and the plan it was brought up with."""
+
+    def __init__(self, runtime: Runtime) -> None:
+        self.runtime = runtime
+        self.backend: str | None = None
+        self.compose_file: Path | None = None
+        self._plan: SitePlan | None = None
+
+    @property
+    def plan(self) -> SitePlan:
+        assert self._plan is not None, "bring_up first"
+        return self._plan

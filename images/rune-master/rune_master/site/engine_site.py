@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 from channel.deltaq import DeltaQMatrix
 from channel.shaper import Shaper, choose_backend, neighbours
-from rune_master.site.base import SitePlan
+from rune_master.site.base import SiteBase, SitePlan
 from rune_master.site.bringup import (
     BringUp,
     compose_document,
@@ -34,26 +33,18 @@ from rune_master.site.usage import SpacesUsage
 from runespace.protocol import SpaceAddress
 
 
-class EngineSite:
+class EngineSite(SiteBase):
     """:class:`~.base.Site` on one engine (``runtime``); ``shaper_factory`` makes the shaper of
     the backend the kernel supports (or the plan names)."""
 
     def __init__(self, runtime: Runtime, shaper_factory: Callable[[str], Shaper]) -> None:
-        self.runtime = runtime
+        super().__init__(runtime)
         self.shaper_factory = shaper_factory
-        self.backend: str | None = None
-        self.compose_file: Path | None = None
-        self._plan: SitePlan | None = None
         self._bringup: BringUp | None = None
         self._work: NodeWork | None = None  # the namespaces' side, once prepared
         self._usage: SpacesUsage | None = None  # the spaces' cgroup counters
         self._log_copy: LogCopy | None = None  # the spaces' logs, copied as they stop
         self._server: Any = None  # the space endpoint's listening server
-
-    @property
-    def plan(self) -> SitePlan:
-        assert self._plan is not None, "bring_up first"
-        return self._plan
 
     def _container(self, space: str) -> str:
         return container_name(self.plan.experiment_id, space)

@@ -140,14 +140,9 @@ class ObstacleDoc(_Strict):
     motion: MotionDoc | None = None
 
 
-class PlannerDoc(_Strict):
-    algorithm: int
-    k: int
-    d_min: Finite
-    d_max: Finite
-    l: Finite  # noqa: E741 - the thesis' name
-    t: Finite
-    setting: Text = "project"
+#: The planner's settings, which the view does not use: whatever they hold is a bounded value.
+PlannerDoc = Annotated[dict[Annotated[str, Field(max_length=32)], Finite | Text],
+                       Field(max_length=32)]
 
 
 class SensorsDoc(_Strict):

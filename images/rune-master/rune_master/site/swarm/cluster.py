@@ -255,7 +255,7 @@ class Cluster:
                "RUNE_NODE_SOCKET": node_socket}  # so that an agent's errors can name it
         await asyncio.to_thread(self.swarm.deploy_agents, self.id, image, env, node_socket)
         self.links = await self.endpoint.wait_for(sorted(self.nodes),
-                                                  self.timeouts.agents_hello_s)
+                                                  self.timeouts.swarm.agents_hello_s)
         for link in self.links.values():
             link.barrier = self.barrier
             link.on_gone = self._node_lost
@@ -367,7 +367,7 @@ class Cluster:
         total, slowest = 0, 0.0
         for link in waiting:
             try:
-                header, _ = await link.expect("shaped", self.timeouts.agent_shape_s)
+                header, _ = await link.expect("shaped", self.timeouts.swarm.agent_shape_s)
             except (ConnectionError, TimeoutError) as e:  # the node is gone: not the run
                 self._node_lost(link.node, str(e))
                 continue
@@ -386,7 +386,7 @@ class Cluster:
             raise RuntimeError(f"node {node} is lost: {self.lost[node]}")
         link = self.links[node]
         link.send(wire.text("control", op=op, space=space))
-        await link.expect("controlled", self.timeouts.agent_control_s)
+        await link.expect("controlled", self.timeouts.swarm.agent_control_s)
 
     def _node_lost(self, node: str, why: str) -> None:
         """A node's agent is gone (its engine, its host): its spaces are failed now."""

@@ -159,7 +159,7 @@ class Swarm:
     def wait_running(self, services: Sequence[str],
                      timeout_s: float | None = None) -> dict[str, Task]:
         """Every service's task once it runs; a task that fails or is refused is an error."""
-        timeout_s = self.timeouts.task_start_s if timeout_s is None else timeout_s
+        timeout_s = self.timeouts.swarm.task_start_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         wanted = set(services)
         while True:
@@ -209,7 +209,7 @@ class Swarm:
         """Until the manager lists no task of ``services``: each node removes its tasks'
         containers on its own, a little later, and a run is not over while a node still holds
         one (the agent's, on the host network, holds no overlay that would make us wait)."""
-        deadline = time.monotonic() + self.timeouts.tasks_end_s
+        deadline = time.monotonic() + self.timeouts.swarm.tasks_end_s
         first = None
         while services and time.monotonic() < deadline:
             try:  # a removed service can no longer be a filter: every task, then ours

@@ -12,11 +12,10 @@ time and sends their logs.
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 from typing import Any
 
 from channel.deltaq import DeltaQMatrix
-from rune_master.site.base import SitePlan
+from rune_master.site.base import SiteBase, SitePlan
 from rune_master.site.bringup import BringUp, network_names, plan_spaces, write_compose
 from rune_master.site.containers import Runtime
 from rune_master.site.logcopy import LogCopy
@@ -28,17 +27,14 @@ from rune_master.site.teardown import remove_by_label
 from runespace.protocol import SpaceAddress
 
 
-class SwarmSite:
+class SwarmSite(SiteBase):
     """:class:`~rune_master.site.base.Site` across the nodes of the swarm ``runtime``
     manages, as ``placement`` spreads the spaces."""
 
     def __init__(self, runtime: Runtime, placement: Placement) -> None:
-        self.runtime = runtime
+        super().__init__(runtime)
         self.placement = placement
-        self.backend: str | None = None
-        self.compose_file: Path | None = None
         self.cluster: Cluster | None = None
-        self._plan: SitePlan | None = None
         self._made: list[str] = []  # the spaces whose services bring-up made
 
     async def bring_up(self, plan: SitePlan) -> dict[str, SpaceAddress]:
