@@ -33,7 +33,7 @@ def assert_nothing_left(client: docker.DockerClient, experiment: str | None = No
     """No labelled container, network or volume is left (of one experiment, or of any), but
     the images' kept runtimes, which outlive runs on purpose."""
     left: list[Leftover] = []
-    if (client.containers.list(all=True, filters=selector(experiment))
+    if (client.containers.list(all=True, filters=selector(experiment), ignore_removed=True)
             or client.networks.list(filters=selector(experiment))
             or [v for v in client.volumes.list(filters=selector(experiment))
                 if not is_kept(v.attrs.get("Labels"))]):

@@ -193,7 +193,7 @@ def test_overrides_put_and_deleted_while_a_fast_run_steps_never_race_the_shaper(
     assert status["state"] == "paused", status
     links = {(x["src"], x["dst"]): x for x in client.get(f"/v1/experiments/{exp}/links").json()}
     assert links[("rb01", "rb02")]["overridden"] and links[("rb01", "rb02")]["quality"] == last
-    applied = testbed.get(exp).shaper.applied("rb01")["rb02"]
+    applied = testbed.get(exp).site.shaper.applied("rb01")["rb02"]
     assert applied == quantise(DeltaQ(0.25, 33.3, 1.2, 3e6)), "the last override wins"
     client.post(f"/v1/experiments/{exp}/stop")
     final = wait_for(lambda: (s := client.get(f"/v1/experiments/{exp}").json())["state"]

@@ -102,7 +102,8 @@ def _labelled(nodes: dict[str, docker.DockerClient]) -> list[str]:
     for name, client in nodes.items():
         try:
             left += [f"{name}: container {c.name}"
-                     for c in client.containers.list(all=True, filters=selector())]
+                     for c in client.containers.list(all=True, filters=selector(),
+                                                     ignore_removed=True)]
             left += [f"{name}: network {n.name}" for n in client.networks.list(filters=selector())]
         except docker.errors.DockerException:  # a crashed node
             continue

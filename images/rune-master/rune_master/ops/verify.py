@@ -56,7 +56,7 @@ def engine_traces(client: docker.DockerClient) -> list[Trace]:
     """The project's labelled resources that are still on the engine."""
     filters = selector()
     found = [Trace("container", c.name, c.status)
-             for c in client.containers.list(all=True, filters=filters)]
+             for c in client.containers.list(all=True, filters=filters, ignore_removed=True)]
     found += [Trace("network", n.name) for n in client.networks.list(filters=filters)]
     found += [Trace("volume", v.name) for v in client.volumes.list(filters=filters)
               if not shared_runtime.is_kept(v.attrs.get("Labels"))]  # a cache, as images are

@@ -219,7 +219,7 @@ class DockerRuntime:
 
     def in_use(self) -> bool:
         """Whether any experiment (of any master) still has a container on this engine."""
-        return bool(self.client.containers.list(all=True, filters=selector()))
+        return bool(self.client.containers.list(all=True, filters=selector(), ignore_removed=True))
 
     def archive(self, container: str, path: str) -> bytes | None:
         """A tar of ``path`` in the container (running or exited); None if it has none."""
@@ -243,7 +243,8 @@ class DockerRuntime:
         filters = selector(experiment)
         done = Removed()
         report = progress or (lambda what, i, n: None)
-        containers = self.client.containers.list(all=True, filters=filters)
+        # ignore_removed: another run may remove its containers while these are listed
+        containers = self.client.containers.list(all=True, filters=filters, ignore_removed=True)
         networks = self.client.networks.list(filters=filters)
         self._each(containers, self._stop, done, "container", "stopping", report)
         for net in networks:
