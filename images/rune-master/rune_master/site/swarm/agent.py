@@ -11,7 +11,10 @@ the node's engine socket. It holds one WebSocket to the master
   the master when its spaces have all arrived, one from it with every space's release;
 * does what is done inside its spaces' namespaces (:class:`~rune_master.site.node.NodeWork`):
   CONDUIT tables, the shaper (either backend, probed on this node), each step's changed pairs;
-* sends the spaces' logs when the run is over, and undoes the shaper's state.
+* does to its spaces' containers what the one engine does to its own, with the same code
+  (:class:`~rune_master.site.node.NodeSpaces` on the node's engine): a fault's kill, pause or
+  thaw, the stop one at a time, the log archives it sends when the run is over; and undoes the
+  shaper's state.
 
 When the master goes away, so does the agent: its spaces cannot step without it.
 """
@@ -41,6 +44,7 @@ from rune_master.site.swarm import wire
 from rune_master.site.swarm.services import HOST_PROC, NODE_SOCKET
 from rune_master.step.barrier import Frame, Reply
 from rune_master.step.space_endpoint import SpaceEndpoint
+from rune_master.tokens import matches
 from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
 
 #: A space that has not arrived this long after the first of its node's spaces is left to
@@ -145,7 +149,7 @@ class NodeRun:
 
     def space_of_token(self, token: str) -> tuple[NodeRun, str] | None:
         for s in self.spaces.values():
-            if s.token == token:
+            if matches(token, s.token):  # constant-time, as the master's own endpoint
                 return self, s.name
         return None
 
