@@ -79,13 +79,19 @@ def _start_pair(runtime: DockerRuntime, exp: str, image: str,
     return names[0], names[1], mgmt, expn
 
 
+def _exec(client, container: str, cmd: list[str]) -> tuple[int, str]:
+    """A probe in a space's container (the testbed itself runs nothing in one)."""
+    result = client.containers.get(container).exec_run(cmd)
+    return int(result.exit_code), result.output.decode(errors="replace")
+
+
 def test_robots_reach_each_other_on_both_networks(docker_client, robot_image, experiment_id):
     runtime = DockerRuntime(docker_client)
     a, b, mgmt, expn = _start_pair(runtime, experiment_id, robot_image)
     for src, dst in ((a, b), (b, a)):
         ips = runtime.addresses(dst)
         assert set(ips) == {mgmt, expn}
-        code, out = runtime.exec(src, ["/opt/rune/bin/python", "-c", PROBE,
+        code, out = _exec(docker_client, src, ["/opt/rune/bin/python", "-c", PROBE,
                                        ips[mgmt], ips[expn]])
         assert code == 0, out
         result = json.loads(out.strip().splitlines()[-1])
@@ -111,7 +117,7 @@ def test_robot_container_is_unprivileged(docker_client, robot_image, experiment_
     assert not docker_client.images.get(robot_image).attrs["Config"].get("Volumes")
     assert host["NanoCpus"] > 0 and host["Memory"] > 0 and host["PidsLimit"] > 0
     ips = runtime.addresses(a)
-    code, out = runtime.exec(a, ["/opt/rune/bin/python", "-c", PROBE, ips[mgmt]])
+    code, out = _exec(docker_client, a, ["/opt/rune/bin/python", "-c", PROBE, ips[mgmt]])
     result = json.loads(out.strip().splitlines()[-1])
     assert code == 0
     assert result["caps"]["CapEff"] == "0000000000000000"
@@ -148,7 +154,7 @@ def test_the_robots_of_one_image_map_one_copy_of_its_runtime_read_only_kept_for_
         init = docker_client.containers.get(name).attrs["State"]["Pid"]
         (python,) = Path(f"/proc/{init}/task/{init}/children").read_text().split()
         files[name] = _mapped(int(python), "/usr/bin/python3.11")
-        code, out = runtime.exec(name, ["/opt/rune/bin/python", "-c",
+        code, out = _exec(docker_client, name, ["/opt/rune/bin/python", "-c",
                                         "open('/usr/lib/x', 'w')"])
         assert code != 0 and "Read-only file system" in out, out
     # one file of the engine's host, the same pages for both (not a FUSE copy each)

@@ -189,9 +189,6 @@ class FakeRuntime:
         self._call("netns", container)
         return self.containers[container].netns
 
-    def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
-        return 0, ""
-
     def wait_stopped(self, container: str, timeout_s: float) -> bool:
         self._call("wait_stopped", container)
         return True

@@ -1,9 +1,11 @@
 """The container runtime behind the testbed: a small interface, Docker behind it today.
 
 containerlab and Kathará put their engine behind an interface and watched it grow to 30+ methods
-that every fake then had to implement; this one stays at what bring-up and teardown need:
-make a network, run a space, find its network namespace (:class:`channel.netns.Netns`, the one
-way into a namespace), exec in it, list and remove by label.
+that every fake then had to implement; this one (:class:`Runtime`, 16 calls) stays at what a
+site needs of an engine: its nodes and subnets; make a network, run a space, find its
+addresses and its network namespace (:class:`channel.netns.Netns`); a fault's kill, pause or
+thaw; the end of a space (wait for it, take it off a network, its logs, its removal); remove
+by label; and the swarm it manages, if it is a manager.
 The Docker client is injected (no ``docker.from_env()`` inside constructors), so tests choose.
 
 What a space container may do is decided once, in :mod:`rune_master.site.resources`.
@@ -78,7 +80,6 @@ class Runtime(Protocol):
     def run_space(self, spec: SpaceSpec) -> str: ...
     def addresses(self, container: str) -> dict[str, str]: ...
     def netns(self, container: str) -> Netns: ...
-    def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]: ...
     def archive(self, container: str, path: str) -> bytes | None: ...
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def control(self, container: str, op: str) -> None: ...
@@ -178,10 +179,6 @@ class DockerRuntime:
         if pid <= 0:
             raise RuntimeError(f"container {container} is not running")
         return LocalNetns.of_pid(pid)
-
-    def exec(self, container: str, cmd: Sequence[str]) -> tuple[int, str]:
-        result = self.client.containers.get(container).exec_run(list(cmd))
-        return int(result.exit_code), result.output.decode(errors="replace")
 
     def wait_stopped(self, container: str, timeout_s: float) -> bool:
         """Until the container has stopped (and the engine released its network, which it
