@@ -23,6 +23,7 @@ import docker
 import docker.errors
 import pytest
 from clusterctl import RUN_DIR, cluster
+from polling import wait_for
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow, pytest.mark.multihost]
 
@@ -306,7 +307,10 @@ def test_overlay_carries_udp_between_nodes(nodes, swarm):
     made: list[tuple[docker.DockerClient, str]] = []
     try:
         assert network.attrs["Internal"] is True
-        assert network.attrs["IPAM"]["Config"][0]["Subnet"] == SUBNET
+        # the manager fills an overlay's IPAM in once it has allocated it, after the create
+        config = wait_for(lambda: network.reload() or network.attrs["IPAM"]["Config"], 30,
+                          lambda: f"the overlay's IPAM config: {network.attrs['IPAM']}")
+        assert config[0]["Subnet"] == SUBNET
         sent_by = {k: _rx_packets(k) for k in (2, 3)}
         server = _start(nodes[2], image, f"echo-server-{tag}", net, server_ip,
                         ["-c", ECHO_SERVER])
