@@ -22,6 +22,7 @@ When the master goes away, so does the agent: its spaces cannot step without it.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import socket
 import sys
@@ -34,14 +35,17 @@ from urllib.parse import urlparse
 
 import docker
 import docker.errors
+from docker.models.containers import Container
 from websockets.asyncio.client import ClientConnection, connect
 
 from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
 from rune_master.site.containers import DockerRuntime
+from rune_master.site.labels import selector
 from rune_master.site.node import NodeSpaces, NodeWork, SpaceOnNode
+from rune_master.site.resources import ignore_gone
 from rune_master.site.swarm import wire
-from rune_master.site.swarm.services import HOST_PROC, NODE_SOCKET
+from rune_master.site.swarm.services import HOST_PROC, NODE_SOCKET, TASK_ENV, TASK_LABEL
 from rune_master.step.barrier import Frame, Reply
 from rune_master.step.space_endpoint import SpaceEndpoint
 from rune_master.tokens import matches
@@ -238,8 +242,33 @@ class Agent:
             problems = await asyncio.to_thread(self.work.close, True) if self.work else []
             self.work = None
             await self.ws.send(wire.text("closed", problems=problems))
+        elif kind == "leave":
+            # the last word: the node's engine removes the run's containers on this node, this
+            # agent's last (and so the agent), and the node reports its task ended only then;
+            # a removed service's task containers would go on their own, seconds after the
+            # run had returned
+            own = await asyncio.to_thread(self._remove_containers)
+            await self.ws.send(wire.text("leaving"))
+            if own is not None:  # the engine goes on once it has killed us
+                with contextlib.suppress(docker.errors.APIError, OSError):
+                    await asyncio.to_thread(own.remove, force=True)
 
     # -- the node's side of each request -----------------------------------------------------
+    def _remove_containers(self) -> Container | None:
+        """The experiment's containers on this node, but the agent's own, which it returns
+        (none when the agent is not a swarm task: a test runs it on its own)."""
+        experiment, task = os.environ.get("RUNE_EXPERIMENT"), os.environ.get(TASK_ENV)
+        if not experiment or not task:
+            return None
+        own = None
+        for container in self.engine.containers.list(all=True, ignore_removed=True,
+                                                     filters=selector(experiment)):
+            if container.labels.get(TASK_LABEL) == task:
+                own = container
+            else:
+                ignore_gone(lambda c=container: c.remove(force=True))
+        return own
+
     async def _stop_spaces(self, reason: str) -> None:
         """This node's spaces, one at a time, as the master does on one engine."""
         barrier = self.run.barrier

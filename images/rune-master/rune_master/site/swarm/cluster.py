@@ -232,6 +232,7 @@ class Cluster:
         self.token = secrets.token_urlsafe(24)
         self.endpoint = AgentsEndpoint(self.token)
         self.links: dict[str, AgentLink] = {}
+        self.agent_service = ""
         self.tasks: dict[str, Task] = {}
         self.lost: dict[str, str] = {}  # node → why it was lost
         self.apply_ms: list[float] = []  # the slowest agent's apply time, per step
@@ -253,7 +254,8 @@ class Cluster:
         env = {"RUNE_MASTER_AGENT_URL": f"ws://{master_ip}:{AGENT_PORT}{wire.AGENTS_PATH}",
                "RUNE_AGENT_TOKEN": self.token, "RUNE_EXPERIMENT": self.id,
                "RUNE_NODE_SOCKET": node_socket}  # so that an agent's errors can name it
-        await asyncio.to_thread(self.swarm.deploy_agents, self.id, image, env, node_socket)
+        self.agent_service = await asyncio.to_thread(self.swarm.deploy_agents, self.id, image,
+                                                     env, node_socket)
         self.links = await self.endpoint.wait_for(sorted(self.nodes),
                                                   self.timeouts.swarm.agents_hello_s)
         for link in self.links.values():
@@ -440,6 +442,24 @@ class Cluster:
             with contextlib.suppress(TimeoutError, ConnectionError, RuntimeError):
                 await link.expect("spaces_stopped", 30 + 10 * len(
                     self.placement.spaces_on(link.node)))
+
+    async def leave(self) -> list[str]:
+        """Every agent removes its own container, and the manager has heard from each node
+        that its task ended: so no node still holds a container of the run once it is over
+        (a removed service's task containers go on their own, seconds after its tasks have
+        left the manager's list). Returns the nodes that did not confirm it."""
+        self._ending = True  # the agents' connections close now: not a loss
+        live = [link for node, link in self.links.items()
+                if node not in self.lost and not link.closed.is_set()]
+        for link in live:
+            link.send(wire.text("leave"))
+        for link in live:
+            with contextlib.suppress(TimeoutError, ConnectionError, RuntimeError):
+                await link.expect("leaving", self.timeouts.swarm.agent_control_s)
+        if not self.agent_service or not live:
+            return []
+        return await asyncio.to_thread(self.swarm.wait_tasks_ended, self.agent_service,
+                                       {link.node for link in live})
 
     def disconnect(self) -> None:
         """The end: every agent's connection closes (and each agent exits); not a loss."""

@@ -44,6 +44,11 @@ VXLAN_OVERHEAD = 50
 #: Where the agent finds the host's processes (their namespaces), and its node's engine.
 HOST_PROC = "/host/proc"
 NODE_SOCKET = "/var/run/docker.sock"
+#: The agent's task id (a swarm template), by which it finds its own container to remove.
+TASK_ENV = "RUNE_TASK"
+TASK_LABEL = "com.docker.swarm.task.id"  # on each task's container, set by the swarm
+#: A task's states once it is over (what its node last reported).
+ENDED = ("failed", "rejected", "shutdown", "complete", "orphaned")
 
 
 @dataclass(frozen=True)
@@ -94,7 +99,8 @@ def agent_service_options(experiment: str, image: str, environment: Mapping[str,
         "image": image,
         "name": f"rune-{experiment}-agent",
         "args": ["agent"],
-        "env": [f"{k}={v}" for k, v in environment.items()] + ["RUNE_NODE={{.Node.Hostname}}"],
+        "env": [f"{k}={v}" for k, v in environment.items()]
+               + ["RUNE_NODE={{.Node.Hostname}}", f"{TASK_ENV}={{{{.Task.ID}}}}"],
         "labels": labels,
         "container_labels": labels,
         "mode": docker.types.ServiceMode("global"),
@@ -165,7 +171,7 @@ class Swarm:
         while True:
             tasks = self.tasks(services)
             for service, task in tasks.items():
-                if task.state in ("failed", "rejected", "shutdown", "complete", "orphaned"):
+                if task.state in ENDED:
                     raise RuntimeError(f"service {service}: task {task.state}: {task.error}")
             running = {s: t for s, t in tasks.items() if t.state == "running" and t.pid > 0}
             if running.keys() == wanted:
@@ -182,6 +188,25 @@ class Swarm:
                     + ", ".join(f"{n} {state}" for state, n in states.most_common())
                     + f"): {', '.join(missing[:5])}{hint}")
             time.sleep(0.5)
+
+    def wait_tasks_ended(self, service: str, nodes: set[str],
+                         timeout_s: float | None = None) -> list[str]:
+        """Until the task of ``service`` on each of ``nodes`` (host names) has ended, as its
+        node reports it: an agent that removed its own container ends so. Returns the nodes
+        whose task had not."""
+        deadline = time.monotonic() + (self.timeouts.swarm.tasks_end_s if timeout_s is None
+                                       else timeout_s)
+        while True:
+            try:
+                names = self.node_hostnames()
+                tasks = self.client.api.tasks(filters={"service": service})
+            except docker.errors.APIError:
+                return []
+            running = sorted({names.get(t.get("NodeID", ""), "") for t in tasks
+                              if t.get("Status", {}).get("State") not in ENDED} & nodes)
+            if not running or time.monotonic() > deadline:
+                return running
+            time.sleep(0.2)
 
     def node_hostnames(self) -> dict[str, str]:
         """Node id → host name."""

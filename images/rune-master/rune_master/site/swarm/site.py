@@ -120,12 +120,16 @@ class SwarmSite(SiteBase):
     async def teardown(self) -> list[Leftover]:
         if self._plan is None:
             return []
+        left: list[Leftover] = []
         if self.cluster is not None:
+            left += [Leftover("container", f"{node}: the agent's",
+                              "its node did not report its task ended")
+                     for node in await self.cluster.leave()]
             self.cluster.disconnect()  # the end: every agent's connection closes, not a loss
         removed = await asyncio.to_thread(remove_by_label, self.runtime,
                                           self._plan.experiment_id, self._plan.progress,
                                           self._plan.timeouts)
-        return removed.left
+        return left + removed.left
 
     def report(self) -> dict[str, Any]:
         return {"nodes_lost": dict(self.cluster.lost) if self.cluster is not None else {},
