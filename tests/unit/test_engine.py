@@ -25,7 +25,7 @@ ROBOTS = ("rb01", "rb02")
 
 
 def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 0.5,
-                clock: StepClock | None = None):
+                clock: StepClock | None = None, on_event=lambda event: None):
     indoor = PRESETS["indoor"]
     model = WlanModel([indoor.radio] * 2, indoor.environment.__class__(alpha=5.6, sigma_db=0.0),
                       interference=False)
@@ -39,12 +39,17 @@ def make_engine(mode: str = FAST, time_limit_s: float = 5.0, timeout_s: float = 
         return sum(len(row) for row in rows.values())
 
     events: list[dict] = []
+
+    def publish(event: dict) -> None:
+        events.append(event)
+        on_event(event)
+
     barrier = StepBarrier(["mm", *ROBOTS])
     engine = StepEngine(barrier=barrier, clock=clock or StepClock(0.25, mode), deltaq=links,
                         shape=shape,
                         map_manager="mm", robots=ROBOTS, barrier_timeout_s=timeout_s,
                         first_barrier_timeout_s=timeout_s,
-                        time_limit_s=time_limit_s, publish=events.append)
+                        time_limit_s=time_limit_s, publish=publish)
     return engine, barrier, applied, events
 
 
@@ -120,13 +125,21 @@ def test_space_that_stops_arriving_is_failed_and_the_run_goes_on():
 
 
 def test_pause_holds_the_release_and_resume_continues():
-    engine, barrier, _, _events = make_engine(time_limit_s=5.0)  # 21 steps, fast mode
+    paused_at: list[int] = []
+
+    def pause_at_step_3(event: dict) -> None:
+        # mid-run, from inside the engine's own step: a fast run goes through its 21 steps
+        # while a poller sleeps, however short its sleep, on a loaded machine
+        if event["event"] == "step" and event["step"] == 3 and not paused_at:
+            engine.pause()
+            paused_at.append(engine.status.step)
+
+    engine, barrier, _, _events = make_engine(time_limit_s=5.0, on_event=pause_at_step_3)
 
     async def scenario():
         run = asyncio.gather(run_all(engine, barrier))
-        await eventually(lambda: engine.status.step >= 3, 5, "step 3")  # mid-run, far from its end
-        engine.pause()
-        at_pause = engine.status.step
+        await eventually(lambda: paused_at, 5, "step 3")
+        at_pause = paused_at[0]
         await eventually(lambda: engine.status.held is not None, 5,
                          lambda: f"the pause to hold a step ({engine.status})")
         held = engine.status.held
