@@ -117,6 +117,24 @@ class _Window:
     encoded: bytes = b""
 
 
+@dataclass(frozen=True)
+class ReplayStep:
+    """One step of the run as read back: its master record, where every robot was (metres, as
+    its log has it), the snapshot the page draws, and the info beside it."""
+
+    frame: int  # the frame it is (step index + 1)
+    index: int  # the step's index in the master's log
+    record: MasterStep
+    position: np.ndarray  # (n, 2) metres: each robot's last logged position (its source first)
+    snapshot: Snapshot
+    info: dict
+    _trail: tuple[np.ndarray, ...] = ()
+    _n: int = 0
+
+    def trails(self) -> list[np.ndarray]:
+        return _trails(list(self._trail), self._n)
+
+
 @dataclass
 class _Master:
     """What start-up keeps of the master's log."""
@@ -253,21 +271,52 @@ class Replay:
 
     # -- one window ---------------------------------------------------------------------------
     def _make(self, w: int) -> _Window:
-        scene, ids = self.scene, list(self.scene.robots)
         a = w * self.window
         b = min(a + self.window, self.steps + 1)  # frames a … b-1; frame p is step index p-1
-        lead = max(1, a - TRAIL_STEPS)  # the first frame made: trails, ARF and RTF before a
-        recs = list(self._master_steps(lead - 1, b - 2))
-        initial = scene.initial()
         frames: list[dict] = []
         head: dict = {}
         if a == 0:
-            head = full_frame(initial)
+            head = full_frame(self.scene.initial())
             if self.master.watch is not None:
                 head["watch_pair"] = [self.master.watch.src, self.master.watch.dst]
             frames.append(head)
+        info_prev: dict = {}
+        prev = self.scene.initial()
+        for s in self._walk(a, b):
+            if s.frame >= a:
+                frame = delta_frame(prev, s.snapshot)
+                changed = {key: v for key, v in s.info.items() if info_prev.get(key) != v}
+                if changed:
+                    frame["info"] = changed
+                if s.record.link is not None:
+                    frame["watch"] = s.record.link.model_dump(exclude_none=True)
+                frames.append(frame)
+                if s.frame == a:
+                    head = full_frame(s.snapshot, [_flat(t) for t in s.trails()])
+                    head["info"] = s.info
+                    if "watch" in frame:
+                        head["watch"] = frame["watch"]
+            prev, info_prev = s.snapshot, s.info
+        return _Window(a, frames, head)
+
+    def each_step(self) -> Iterator[ReplayStep]:
+        """Every step of the run in order, as the frames have it (made a window at a time:
+        the same links, states and positions as ``rune view``'s), for the exporters."""
+        for w in range(self.windows):
+            a = w * self.window
+            for s in self._walk(a, min(a + self.window, self.steps + 1)):
+                if s.frame >= a:
+                    yield s
+
+    def _walk(self, a: int, b: int) -> Iterator[ReplayStep]:
+        """The steps of frames ``a - 1`` … ``b - 1`` (the one before the window is the first
+        delta's reference; frame 0 is before any step and is not one)."""
+        scene, ids = self.scene, list(self.scene.robots)
+        lead = max(1, a - TRAIL_STEPS)  # the first frame made: trails, ARF and RTF before a
+        recs = list(self._master_steps(lead - 1, b - 2))
         if not recs:
-            return _Window(a, frames, head)
+            return
+        initial = scene.initial()
         ks = [r.step for r in recs]
         lines = {r: self._robot_steps(r, ks[0], ks[-1]) for r in ids}
         at = dict.fromkeys(ids, 0)
@@ -287,7 +336,6 @@ class Replay:
         trail: deque[np.ndarray] = deque([initial.xy] if lead == 1 else [], TRAIL_STEPS)
         in_force = _InForce(self.master.fault_marks)
         snap = initial
-        info_prev: dict = {}
         for j, rec in enumerate(recs):
             p, k = lead + j, rec.step
             for r in ids:
@@ -320,25 +368,13 @@ class Replay:
                 matrix = table.step(present, {}, sorted(gone),
                                     np.random.default_rng([self.scenario.seed, k]))
                 level = self._links.levels(matrix, present)
-            cur = Snapshot(step=k, t=rec.t, xy=xy, state=state, links=level,
-                           obstacles=scene.obstacle_xy(rec.t),
-                           rtf=_rtf(recs[max(0, j - RTF_STEPS):j + 1]))
-            info = self._info(lead - 1 + j, rec, in_force.at(lead - 1 + j))
-            if p >= a:
-                frame = delta_frame(snap, cur)
-                changed = {key: v for key, v in info.items() if info_prev.get(key) != v}
-                if changed:
-                    frame["info"] = changed
-                if rec.link is not None:
-                    frame["watch"] = rec.link.model_dump(exclude_none=True)
-                frames.append(frame)
-                if p == a:
-                    head = full_frame(cur, [_flat(t) for t in _trails(trail, scene.n)])
-                    head["info"] = info
-                    if "watch" in frame:
-                        head["watch"] = frame["watch"]
-            snap, info_prev = cur, info
-        return _Window(a, frames, head)
+            snap = Snapshot(step=k, t=rec.t, xy=xy, state=state, links=level,
+                            obstacles=scene.obstacle_xy(rec.t),
+                            rtf=_rtf(recs[max(0, j - RTF_STEPS):j + 1]))
+            yield ReplayStep(frame=p, index=lead - 1 + j, record=rec, position=pos.copy(),
+                             snapshot=snap, info=self._info(lead - 1 + j, rec,
+                                                            in_force.at(lead - 1 + j)),
+                             _trail=tuple(trail), _n=scene.n)
 
     def _take(self, robot: str, line: RobotStep, pos: np.ndarray, logged: np.ndarray) -> None:
         """A robot's step line: where it is, and its state as drawn (waiting when its log
