@@ -35,7 +35,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml requirements/constraints.txt host/setup.sh
 	bash host/setup.sh
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -c requirements/constraints.txt -e '.[dev,analysis]'
+	$(PY) -m pip install -q -c requirements/constraints.txt -e '.[dev,analysis,foxglove]'
 	touch $@
 
 images: $(STAMP)
@@ -147,7 +147,7 @@ bench-world: $(STAMP)
 # Resolve the dependencies of pyproject.toml afresh and pin them (review the diff, then commit).
 lock:
 	rm -rf .cache/lock-venv && $(PYTHON) -m venv .cache/lock-venv
-	.cache/lock-venv/bin/pip install -q '.[dev,analysis]'
+	.cache/lock-venv/bin/pip install -q '.[dev,analysis,foxglove]'
 	{ echo "# Exact versions of every Python dependency (runtime and dev), for the host venv and the image wheelhouse."; \
 	  echo "# Regenerate with 'make lock' (resolves pyproject.toml afresh from PyPI)."; \
 	  .cache/lock-venv/bin/pip freeze --exclude rune-testbed | grep -v -i '^cython=='; } > requirements/constraints.txt

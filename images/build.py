@@ -45,6 +45,9 @@ INPUTS_LABEL = "rune.inputs"
 IMAGES = {"robot": "images/robot", "mapmanager": "images/mapmanager",
           "rune-master": "images/rune-master"}
 SOURCE_DIRS = ("channel", "images")
+#: The optional extras (pyproject's [project.optional-dependencies]) an image adds to the shared
+#: runtime: the master exports and serves runs to Foxglove (docs/foxglove.md); no space does.
+IMAGE_EXTRAS: dict[str, tuple[str, ...]] = {"rune-master": ("foxglove",)}
 SUITE = "bookworm"
 MIRROR = os.environ.get("DEBIAN_MIRROR", "http://deb.debian.org/debian")
 OFFICIAL_BASES = ("debian:bookworm-slim", "debian:bookworm")
@@ -172,11 +175,16 @@ class Builder:
             log(f"base: bootstrapped in {time.monotonic() - t0:.0f} s")
 
     # -- runtime --------------------------------------------------------------------------
-    def wheelhouse(self) -> tuple[Path, str]:
+    def wheelhouse(self, extras: tuple[str, ...] = ()) -> tuple[Path, str]:
+        """The pinned wheels of the project's dependencies, or with ``extras`` of those
+        extras' only (an image's own layer on the shared runtime)."""
         constraints = (ROOT / "requirements/constraints.txt").read_bytes()
-        deps = project_meta()["dependencies"]
+        meta = project_meta()
+        deps = [d for e in extras for d in meta["optional-dependencies"][e]] if extras \
+            else meta["dependencies"]
         key = digest([constraints, "\n".join(deps).encode()])
-        house = CACHE / "wheelhouse" / f"deps-{key}"
+        house = CACHE / "wheelhouse" / (f"extra-{'-'.join(extras)}-{key}" if extras
+                                        else f"deps-{key}")
         if not (house / "requirements.txt").exists():
             log(f"wheelhouse: building {len(deps)} pinned requirements into {house.name}")
             tmp = house.with_name(house.name + ".partial")
@@ -240,13 +248,18 @@ class Builder:
         return next(out.glob("*.whl"))
 
     def build_context(self, folder: Path, ref: str, inputs: str, dockerfile: str,
-                      buildargs: dict[str, str], extra: Path | None = None) -> None:
+                      buildargs: dict[str, str], extra: Path | None = None,
+                      wheels: Path | None = None) -> None:
         with tempfile.TemporaryDirectory(dir=CACHE) as ctx:
             for p in folder.iterdir():
                 if p.is_file():
                     shutil.copy(p, ctx)
             if extra:
                 shutil.copy(extra, ctx)
+            # an image's extras, installed by its Dockerfile from wheels/ (no network)
+            (Path(ctx) / "wheels").mkdir()
+            if wheels:
+                shutil.copytree(wheels, Path(ctx) / "wheels", dirs_exist_ok=True)
             try:
                 self.client.images.build(path=ctx, dockerfile=dockerfile, tag=ref, rm=True,
                                          forcerm=True, buildargs=buildargs,
@@ -272,10 +285,15 @@ class Builder:
         app, key = self.app(runtime)
         for name in only:
             ref = f"{name}:{self.version}"
-            if self.exists(ref, key):
+            wheels, inputs = None, key
+            if IMAGE_EXTRAS.get(name):
+                wheels, extras_key = self.wheelhouse(IMAGE_EXTRAS[name])
+                inputs = digest([key.encode(), extras_key.encode()])
+            if self.exists(ref, inputs):
                 log(f"{ref}: up to date")
                 continue
-            self.build_context(ROOT / IMAGES[name], ref, key, "Dockerfile", {"APP_IMAGE": app})
+            self.build_context(ROOT / IMAGES[name], ref, inputs, "Dockerfile",
+                               {"APP_IMAGE": app}, wheels=wheels)
             self.client.images.get(ref).tag(name, "latest")
             log(f"{ref}: built")
         # Superseded builds of ours are dangling now; keep the engine tidy.

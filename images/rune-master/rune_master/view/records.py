@@ -13,7 +13,8 @@ whatever they hold.
 * the master's ``master.jsonl``: :data:`MASTER_STEP` (one a step), :data:`MASTER_EVENT` (the
   run's state, its faults, a space out, the watched pair);
 * the Map Manager's log: :data:`WORLD_EVENT` (arrivals, robots out, collisions);
-* a robot's log: :data:`ROBOT_STEP` (its position and state at a step).
+* a robot's log: :data:`ROBOT_STEP` (its position and state at a step);
+* the master's ``plans.jsonl``: :data:`PLAN_LINE` (the planned trajectories that changed).
 
 Names that become paths (the experiment, the Map Manager, the robots) follow the RUNE
 definition's rule for a space's name (:data:`rune_master.definitions.rune.NAME`): never a ``/``,
@@ -258,6 +259,20 @@ class RobotStep(_Strict):
     state: Annotated[str, Field(max_length=32)] | None = None
 
 
+# -- the master's plans.jsonl -----------------------------------------------------------------
+Waypoint = Annotated[list[Finite], Field(min_length=3, max_length=3)]  # [t, x, y]
+
+
+class PlanLine(_Strict):
+    """The planned trajectories that changed at a step (robot → its ``[t, x, y]`` waypoints;
+    none: it has no plan now), as the Map Manager reported them."""
+
+    step: Step
+    t: Annotated[float, Field(ge=0, le=MAX_T_S)]
+    plans: Annotated[dict[SpaceName, Annotated[list[Waypoint], Field(max_length=100_000)]],
+                     Field(max_length=MAX_SPACES)]
+
+
 #: One line of each kind; a line of another kind is not read (see :mod:`.folder`).
 MASTER_STEP = TypeAdapter(MasterStep)
 MASTER_EVENT: TypeAdapter[StateEvent | FaultEvent | SpaceFailed | LinkWatch] = TypeAdapter(
@@ -265,5 +280,6 @@ MASTER_EVENT: TypeAdapter[StateEvent | FaultEvent | SpaceFailed | LinkWatch] = T
 WORLD_EVENT: TypeAdapter[Arrival | RobotOut | Collision] = TypeAdapter(
     Annotated[Arrival | RobotOut | Collision, Field(discriminator="event")])
 ROBOT_STEP = TypeAdapter(RobotStep)
+PLAN_LINE = TypeAdapter(PlanLine)
 RUN_FILE = TypeAdapter(RunFile)
 SCENARIO_FILE = TypeAdapter(ScenarioFile)
