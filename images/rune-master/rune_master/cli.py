@@ -97,7 +97,32 @@ def _run(args: argparse.Namespace) -> int:
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
         return runner.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
                                        args.port, planner_setting=args.planner, seed=args.seed,
-                                       profile=args.profile))
+                                       profile=args.profile, mcap=args.mcap,
+                                       foxglove_port=args.foxglove))
+
+
+def _export(args: argparse.Namespace) -> int:
+    from rune_master.view.foxglove.export import ExportError, default_out, export_mcap
+
+    out = Path(args.mcap) if args.mcap else default_out(Path(args.results))
+    try:
+        done = export_mcap(Path(args.results), out,
+                           warn=lambda text: print(f"rune export: warning: {text}",
+                                                   file=sys.stderr))
+    except ExportError as e:
+        print(f"rune export: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {done.path}: {done.steps} steps, {done.robots} robots, {done.messages} "
+          f"messages, {done.bytes:,} bytes" + (f" ({len(done.warnings)} warnings)"
+                                                if done.warnings else ""))
+    return 0
+
+
+def _port(text: str) -> int:
+    value = int(text)
+    if not 1024 <= value <= 65_535:
+        raise argparse.ArgumentTypeError(f"{value} is not a port from 1024 to 65535")
+    return value
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -286,7 +311,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results go to RESULTS/<scenario>-<t>/")
     p.add_argument("--port", type=int, default=CONTROL_PORT,
                    help="control API port while it runs")
+    p.add_argument("--mcap", action="store_true",
+                   help="write the run as MCAP (run.mcap) into its results folder at the end")
+    p.add_argument("--foxglove", nargs="?", type=_port, const=8765, metavar="PORT",
+                   help="serve the run live over Foxglove's WebSocket protocol on "
+                   "127.0.0.1:PORT (default 8765; no token: localhost and read-only)")
     p.set_defaults(func=_run)
+
+    p = sub.add_parser("export", help="a results folder as a file Foxglove and Lichtblick open "
+                                      "(docs/foxglove.md)")
+    p.add_argument("results", help="a run's results folder (run.json, scenario.json, logs/)")
+    p.add_argument("--mcap", nargs="?", const="", required=True, metavar="OUT",
+                   help="write MCAP (Foxglove's JSON schemas), to OUT (default: "
+                   "RESULTS/run.mcap)")
+    p.set_defaults(func=_export)
 
     p = sub.add_parser("reproduce", help="chapter 7 over many seeds: scenarios x planner "
                        "settings x algorithms 1, 2 x seeds in fast mode, then statistics and "

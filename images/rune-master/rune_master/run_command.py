@@ -75,12 +75,13 @@ async def _watch(run: ExperimentRun, total_steps: int) -> None:
 async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, results: Path,
                        port: int = CONTROL_PORT, testbed: Testbed | None = None,
                        planner_setting: str | None = None, seed: int | None = None,
-                       profile: list[str] | None = None) -> int:
+                       profile: list[str] | None = None, mcap: bool = False,
+                       foxglove_port: int | None = None) -> int:
     """Run one scenario folder to its end; 0 when it finished, 1 when it failed."""
     body = ExperimentCreate(scenario=str(folder / "scenario.yaml"),
                             definition=str(folder / "experiment.rune"), mode=mode,
                             algorithm=algorithm, planner_setting=planner_setting, seed=seed,
-                            profile=profile or [])
+                            profile=profile or [], mcap=mcap, foxglove_port=foxglove_port)
     listening = bind_control_port(port)  # before anything starts: a taken port fails at once
     port = listening.getsockname()[1]
     # the files of the folder the user named, and no others (the control API is up meanwhile)
@@ -101,6 +102,9 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
                   f"control API on http://127.0.0.1:{port}/docs; live view on "
                   f"http://127.0.0.1:{port}/v1/experiments/{run.id}/view (sign in with the "
                   f"token in {token_source()})")
+    if foxglove_port is not None:
+        console.print(f"Foxglove: open ws://127.0.0.1:{foxglove_port} in Foxglove or Lichtblick "
+                      "(no token: localhost and read-only)")
     watcher = asyncio.create_task(_watch(run, total))
     try:
         testbed.start(run.id)

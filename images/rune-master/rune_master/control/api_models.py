@@ -46,6 +46,11 @@ class ExperimentCreate(_Body):
                                description="spaces whose step loop runs "
                                "under Python's cProfile: each leaves <space>.prof (pstats) "
                                "beside its log in the run's logs")
+    mcap: bool = Field(False, description="write the run as MCAP (run.mcap, Foxglove's "
+                       "schemas) into its results folder once it is over (docs/foxglove.md)")
+    foxglove_port: int | None = Field(
+        None, ge=1024, le=65_535, description="serve the running experiment over Foxglove's "
+        "WebSocket protocol on 127.0.0.1:PORT (no token: localhost and read-only)")
 
     @model_validator(mode="after")
     def _one_of_each(self) -> ExperimentCreate:
@@ -79,6 +84,8 @@ class ExperimentStatus(BaseModel):
     robots_arrived: int
     spaces: list[SpaceStatus]
     results: str = Field(description="the run's results folder (run.json, logs, summary)")
+    foxglove_port: int | None = Field(None, description="the live Foxglove server's port on "
+                                      "127.0.0.1, while the run has one")
     leftovers: list[str] = Field(default_factory=list,
                                  description="what teardown could not remove, one line each")
     faults_in_force: list[str] = Field(default_factory=list,

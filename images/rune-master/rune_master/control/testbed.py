@@ -124,7 +124,8 @@ class Testbed:
                                results_dir=self._folder(experiment.scenario.name, exp_id),
                                shaper_backend=body.shaper, compose_dir=self.compose_dir,
                                write_summary=self.write_summary,
-                               profile=tuple(body.profile))
+                               profile=tuple(body.profile), mcap=body.mcap,
+                               foxglove_port=body.foxglove_port)
         site = site_for(self.runtime, placement, self.shaper_factory)
         run = ExperimentRun(exp_id, experiment, site, settings,
                             placement)
@@ -207,6 +208,7 @@ class Testbed:
             emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
             overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
             robots_arrived=len(s.arrived) if s else 0, spaces=spaces, results=str(run.folder),
+            foxglove_port=run.foxglove.port if run.foxglove is not None else None,
             leftovers=[x.text() for x in run.leftovers], faults_in_force=run.faults.in_force())
 
     def statuses(self) -> list[ExperimentStatus]:

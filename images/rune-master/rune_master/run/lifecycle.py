@@ -30,6 +30,7 @@ import numpy as np
 from channel.deltaq import DeltaQMatrix
 from rune_master.defaults import FAULTS_FILE
 from rune_master.definitions import Experiment
+from rune_master.results.plans import PLANS_FILE, PlanLog
 from rune_master.results.record import logs_tarball, write_master_log, write_run_files
 from rune_master.run.events import EventLog
 from rune_master.run.memory import MemoryWatch
@@ -80,6 +81,9 @@ class ExperimentRun:
             map_manager=experiment.map_manager.name, journal=settings.results_dir / FAULTS_FILE,
             publish=self.log.publish)
         self.view = LiveView(scenario)  # what the pages at …/view draw, step by step
+        self.plans = PlanLog(settings.results_dir / PLANS_FILE)  # the plans, as they change
+        self.foxglove: Any = None  # the live Foxglove server (settings.foxglove_port)
+        self.mcap_error: str | None = None
         self.engine: StepEngine | None = None
         self.started: float | None = None
         self.ended: float | None = None
@@ -129,6 +133,7 @@ class ExperimentRun:
         try:
             self._set("starting")
             self._write_run_files()
+            self._start_foxglove()
             await self._bring_up(serve_spaces)
             self._set("running")
             assert self.engine is not None
@@ -207,10 +212,14 @@ class ExperimentRun:
         await self._attempt("teardown", self._teardown)
         self.ended = time.time()
         self._outcome = (outcome, why)  # what run.json records; the state follows once written
+        self.plans.close()
         await asyncio.to_thread(self._write_run_files)
         if self.settings.write_summary:
             await asyncio.to_thread(self._write_summary)
+        if self.settings.mcap:
+            await asyncio.to_thread(self._write_mcap)
         self._set(outcome, why)  # "stopped" or "failed": torn down, and everything on disk
+        self._stop_foxglove()
 
     async def _attempt(self, what: str, step: Callable[[], Awaitable[None]]) -> None:
         """One step of finishing; a failure is recorded and the next step still runs."""
@@ -295,6 +304,58 @@ class ExperimentRun:
         if k == 0:
             self.site.begin()
         self.view.observe(k, *step)
+        world = step[1]
+        if world is not None:
+            self.plans.write(k, step[0], world.plans)
+        if self.foxglove is not None:
+            self._to_foxglove(lambda: self.foxglove.step(self.view.current, world))
+
+    # -- Foxglove (docs/foxglove.md) -----------------------------------------------------------
+    def _start_foxglove(self) -> None:
+        """The live server, if asked for: a port it cannot have fails the run here, before
+        anything is brought up."""
+        port = self.settings.foxglove_port
+        if port is None:
+            return
+        from rune_master.view.foxglove.live import FoxgloveLive  # the foxglove extra
+
+        self.foxglove = FoxgloveLive(self.view.scene, port, name=f"rune {self.id}")
+        self.log.listeners.append(self._foxglove_event)
+        self.log.publish({"event": "foxglove", "host": "127.0.0.1", "port": self.foxglove.port})
+
+    def _foxglove_event(self, event: dict) -> None:
+        if self.foxglove is not None:
+            self._to_foxglove(lambda: self.foxglove.event(event))
+
+    def _to_foxglove(self, call: Callable[[], None]) -> None:
+        """A call on the live server; one that fails ends the server, never the run."""
+        try:
+            call()
+        except Exception as e:
+            self._stop_foxglove()
+            self.log.publish({"event": "error", "why": f"foxglove: {type(e).__name__}: {e} "
+                              "(the live server is stopped; the run goes on)"})
+
+    def _stop_foxglove(self) -> None:
+        server, self.foxglove = self.foxglove, None
+        if server is not None:
+            if self._foxglove_event in self.log.listeners:
+                self.log.listeners.remove(self._foxglove_event)
+            server.close()
+
+    def _write_mcap(self) -> None:
+        """``run.mcap`` in the results folder; a failure is recorded in run.json, as the
+        summary's is."""
+        from rune_master.view.foxglove.export import ExportError, export_mcap
+
+        try:
+            done = export_mcap(self.folder)
+            self.log.publish({"event": "mcap", "path": str(done.path), "bytes": done.bytes,
+                              "steps": done.steps, "warnings": done.warnings})
+        except (ExportError, OSError) as e:
+            self.mcap_error = f"{type(e).__name__}: {e}"
+            self.log.publish({"event": "mcap_failed", "why": self.mcap_error})
+            self._write_run_files()
 
     def _progress(self, what: str, done: int, total: int) -> None:
         self.log.publish({"event": "progress", "what": what, "done": done, "total": total})
@@ -342,6 +403,8 @@ class ExperimentRun:
             meta["memory"] = self._memory.stop()
         if self.results_error:
             meta["results_error"] = self.results_error
+        if self.mcap_error:
+            meta["mcap_error"] = self.mcap_error
         if self.finish_errors:
             meta["finish_errors"] = list(self.finish_errors)
         if self.logs_missing:

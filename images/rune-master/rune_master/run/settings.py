@@ -22,6 +22,8 @@ class RunSettings:
     profile: tuple[str, ...] = ()  # spaces whose step loop runs under cProfile
     compose_dir: Path = COMPOSE_DIR
     write_summary: bool = True  # summary.json and the plots, once the run is over
+    mcap: bool = False  # run.mcap in the results folder, once the run is over (docs/foxglove.md)
+    foxglove_port: int | None = None  # serve Foxglove's WebSocket protocol on 127.0.0.1:PORT
     #: each node's engine socket, for its agent (a swarm template: ``{{.Node.Hostname}}``)
     node_socket: str = field(default_factory=lambda: os.environ.get(
         "RUNE_NODE_SOCKET", "/var/run/docker.sock"))
