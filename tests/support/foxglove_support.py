@@ -1,5 +1,7 @@
 """Foxglove test support: an MCAP file read back whole, and a small client of Foxglove's
-WebSocket protocol (``foxglove.websocket.v1``: JSON control messages, binary message data).
+WebSocket protocol (JSON control messages, binary message data). foxglove-sdk names it
+``foxglove.sdk.v1``, the same protocol as ``foxglove.websocket.v1`` under a new name (Foxglove
+and Lichtblick offer both); the client offers both and the server picks its own.
 Test support, not product code."""
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from view_support import THREE, write_run
 
 from rune_master.results.plans import PLANS_FILE, PlanLog
 
-SUBPROTOCOL = "foxglove.websocket.v1"
+SUBPROTOCOL = "foxglove.sdk.v1"
+OLD_SUBPROTOCOL = "foxglove.websocket.v1"
 STEPS = 12
 MESSAGE_DATA, TIME = 0x01, 0x02
 
@@ -59,8 +62,8 @@ class FoxgloveClient:
 
     @classmethod
     async def connect(cls, port: int) -> FoxgloveClient:
-        ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],
-                                      max_size=None)
+        ws = await websockets.connect(f"ws://127.0.0.1:{port}",
+                                      subprotocols=[SUBPROTOCOL, OLD_SUBPROTOCOL], max_size=None)
         assert ws.subprotocol == SUBPROTOCOL
         return cls(ws)
 

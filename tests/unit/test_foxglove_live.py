@@ -1,0 +1,131 @@
+"""The live Foxglove server: a client speaking Foxglove's WebSocket protocol sees the file's
+channels, gets a SceneUpdate for every step it is subscribed for, and a client that goes away,
+or never reads, does not hold a step up."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+
+import jsonschema
+import pytest
+from foxglove_support import FoxgloveClient
+from view_support import THREE, moving_world, scenario_of
+
+from rune_master.view.foxglove import messages as fm
+from rune_master.view.foxglove.live import FoxgloveLive
+from rune_master.view.live import LiveView
+
+STEPS = 40
+
+
+@pytest.fixture()
+def live():
+    scenario = scenario_of(THREE)
+    view = LiveView(scenario)
+    server = FoxgloveLive(view.scene, 0, name="test")
+    yield view, server
+    server.close()
+
+
+def _outward_address() -> str:
+    """An address of this machine that is not loopback (the one its default route uses)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.connect(("192.0.2.1", 9))  # a UDP connect sends nothing; it picks the source
+        address = s.getsockname()[0]
+    assert not address.startswith("127."), address
+    return address
+
+
+def _step(view: LiveView, server: FoxgloveLive, k: int, world, matrix) -> float:
+    """One step as the run feeds it (its step event, then the observe); how long it took."""
+    t = k * view.scene.step_s
+    started = time.perf_counter()
+    server.event({"event": "step", "step": k, "t": t, "overrun": k == 2, "late": 0,
+                  "live": 4, "arrived": 0, "link": {"loss": 0.1, "delay_ms": 2.0,
+                                                    "jitter_ms": 0.5, "bandwidth_bps": 5e6,
+                                                    "linked": True}})
+    view.observe(k, t, world, matrix)
+    server.step(view.current, world)
+    return time.perf_counter() - started
+
+
+def test_a_client_gets_every_step_on_the_files_channels(live) -> None:
+    asyncio.run(_gets_every_step(*live))
+
+
+async def _gets_every_step(view: LiveView, server: FoxgloveLive) -> None:
+    assert server.port > 0
+    with pytest.raises(OSError):  # 127.0.0.1 only: not on the machine's other addresses
+        socket.create_connection((_outward_address(), server.port), timeout=1).close()
+    client = await FoxgloveClient.connect(server.port)
+    await client.advertised(set(fm.CHANNELS))
+    assert {t: c["schemaName"] for t, c in client.channels.items()} == fm.CHANNELS
+    assert all(c["encoding"] == "json" for c in client.channels.values())
+    server.event({"event": "link_watch", "src": "rb01", "dst": "rb02"})
+    await client.subscribe("/scene", "/timing", "/deltaq", "/faults")
+    await asyncio.sleep(0.3)  # the subscription reaches the server's thread (no hook to await)
+    world = list(moving_world(scenario_of(THREE), STEPS))
+    for k, (report, matrix) in enumerate(world):
+        if k == 5:
+            report = report.model_copy(
+                update={"plans": {"rb02": [(1.25, 0.0, 5.0), (60.0, 30.0, 5.0)]}})
+        _step(view, server, k, report, matrix)
+        if k == 6:
+            server.event({"event": "fault", "fault": "f1", "outcome": "applied",
+                          "description": "isolate rb02", "step": 6})
+        await asyncio.sleep(0)
+    await client.until("/scene", STEPS, 10.0)
+    await client.until("/faults", 1, 10.0)
+    scenes = client.received["/scene"]
+    assert [t for t, _ in scenes] == [fm.ns(k * view.scene.step_s) for k in range(STEPS)]
+    validate = jsonschema.Draft202012Validator(fm.schema("foxglove.SceneUpdate")).validate
+    for k, (_, msg) in enumerate(scenes):
+        validate(msg)
+        (rb01,) = [e for e in msg["entities"] if e["id"] == "robot/rb01"]
+        x = rb01["cylinders"][0]["pose"]["position"]["x"]
+        # in whole cm, as the live view draws it
+        assert x == pytest.approx(world[k][0].positions["rb01"][0], abs=0.0051)
+    await client.until("/timing", STEPS, 10.0)
+    assert [m["overruns"] for _, m in client.received["/timing"]][:4] == [0, 0, 1, 1]
+    assert client.received["/deltaq"][0][1]["src"] == "rb01"
+    assert client.received["/faults"][0][1]["message"].startswith("fault f1 applied")
+    # a plan's channel is advertised when its robot first has one
+    await client.advertised({"/plans/rb02"})
+    assert client.channels["/plans/rb02"]["schemaName"] == "foxglove.PosesInFrame"
+    await client.close()
+
+
+def test_a_client_that_vanishes_or_never_reads_holds_no_step_up(live) -> None:
+    asyncio.run(_holds_no_step_up(*live))
+
+
+async def _holds_no_step_up(view: LiveView, server: FoxgloveLive) -> None:
+    world = list(moving_world(scenario_of(THREE), 4 * STEPS))
+    reader = await FoxgloveClient.connect(server.port)
+    stuck = await FoxgloveClient.connect(server.port)  # subscribes, then never reads again
+    gone = await FoxgloveClient.connect(server.port)
+    for c in (reader, stuck, gone):
+        await c.advertised({"/scene"})
+        await c.subscribe("/scene")
+    await asyncio.sleep(0.3)
+    took = []
+    for k, (report, matrix) in enumerate(world):
+        if k == STEPS:
+            gone.ws.transport.abort()  # the client goes away without a close handshake
+        took.append(_step(view, server, k, report, matrix))
+        await asyncio.sleep(0)
+    await reader.until("/scene", len(world), 15.0)
+    assert len(reader.received["/scene"]) == len(world)
+    assert max(took) < 0.25, max(took)  # handed to the SDK's threads, never waited for
+    assert server.steps == len(world)
+    await reader.close()
+
+
+def test_no_client_costs_no_scene(live) -> None:
+    view, server = live
+    for k, (report, matrix) in enumerate(moving_world(scenario_of(THREE), 5)):
+        _step(view, server, k, report, matrix)
+    assert server.steps == 5
+    assert server.sent == 5 * 1  # the timing only (no watch yet, nobody on /scene)
