@@ -129,3 +129,26 @@ def test_no_client_costs_no_scene(live) -> None:
         _step(view, server, k, report, matrix)
     assert server.steps == 5
     assert server.sent == 5 * 1  # the timing only (no watch yet, nobody on /scene)
+
+
+def test_the_api_takes_mcap_and_a_foxglove_port_in_range() -> None:
+    from pydantic import ValidationError
+
+    from rune_master.control.api_models import ExperimentCreate
+
+    body = {"scenario_text": "x", "definition_text": "y"}
+    made = ExperimentCreate(**body)
+    assert made.mcap is False and made.foxglove_port is None
+    made = ExperimentCreate(**body, mcap=True, foxglove_port=8765)
+    assert made.mcap is True and made.foxglove_port == 8765
+    for port in (80, 0, 65_536, "8765x"):
+        with pytest.raises(ValidationError, match="foxglove_port"):
+            ExperimentCreate(**body, foxglove_port=port)
+    doc = ExperimentCreate.model_json_schema()["properties"]["foxglove_port"]
+    assert "127.0.0.1" in doc["description"]
+
+
+def test_a_port_in_use_is_an_error_at_start(live) -> None:
+    _, server = live
+    with pytest.raises(Exception, match=r"(?i)address|in use|bind"):
+        FoxgloveLive(server.scene, server.port)

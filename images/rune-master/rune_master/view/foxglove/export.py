@@ -79,6 +79,13 @@ def export_mcap(folder: Path, out: Path | None = None,
     except FolderError as e:
         raise ExportError(f"{e} (nothing to export)") from None
     done.robots = len(replay.scene.robots)
+    state, why = replay.run.state, replay.run.why
+    if state == "failed":
+        warning(f"{replay.dir.name('run.json')}: the run failed ({why}): the file ends where it "
+                "did")
+    elif state != "stopped":
+        warning(f"{replay.dir.name('run.json')}: the run did not finish (state {state!r}): the "
+                "file ends where its logs do")
     if replay.steps == 0:
         warning(f"{replay.dir.name(*replay.master_parts)}: no step (the run ended before its "
                 "first step): the file has the scene's start only")
