@@ -13,7 +13,7 @@ MODE ?= realtime
 PYTEST_ARGS ?=
 
 .PHONY: help venv images vm-assets test test-unit lint down verify scenario scenarios lock clean \
-        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn bench-view faults \
+        qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn bench-view bench-export faults \
         reproduce
 
 help:
@@ -24,7 +24,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-scale"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
@@ -79,6 +79,14 @@ bench-scale: images
 # The live view over scenario 5 in real time: bytes per step, drawing time, the README's picture.
 bench-view: images
 	$(PY) tests/bench/bench_view.py
+
+# Scenario 5's results as MCAP (run in fast mode first unless EXPORT_RESULTS=DIR is given): last
+# line `export: robots=100 steps=... mcap_bytes=... export_s=...`; the bar: under a tenth of the
+# run's emulated time (docs/foxglove.md).
+EXPORT_RESULTS ?=
+.PHONY: bench-export
+bench-export: images
+	$(PY) tests/bench/bench_export.py $(if $(EXPORT_RESULTS),--results $(EXPORT_RESULTS))
 
 # A seeded fault campaign: scenarios 3 and 4 in fast mode, every kind of fault (about 10 min).
 SEED ?= 1
