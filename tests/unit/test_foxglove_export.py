@@ -175,3 +175,11 @@ def test_a_symbolic_link_in_the_folder_is_refused_not_followed(tmp_path) -> None
     log.symlink_to(secret)
     with pytest.raises(ExportError, match="symbolic link"):
         export_mcap(folder)
+
+
+def test_a_packet_capture_in_the_folder_is_attached(tmp_path) -> None:
+    folder = write_foxglove_run(tmp_path)
+    (folder / "wlan.pcapng").write_bytes(b"\x0a\x0d\x0d\x0a" + bytes(28))
+    (folder / "logs" / "eview0001" / "rb01" / "rb01.pcapng").write_bytes(b"\x0a\x0d\x0d\x0a")
+    rec = read_mcap(export_mcap(folder).path)
+    assert sorted(rec.attachments) == ["logs/eview0001/rb01/rb01.pcapng", "wlan.pcapng"]
