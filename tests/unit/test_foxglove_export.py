@@ -14,7 +14,7 @@ from foxglove_support import STEPS, read_mcap, write_foxglove_run
 from view_support import THREE, scenario_of
 
 from rune_master.cli import main
-from rune_master.results.plans import PLANS_FILE
+from rune_master.results.plans import PLANS_FILE, PlanLog
 from rune_master.view.foxglove import messages as fm
 from rune_master.view.foxglove.export import MCAP_FILE, ExportError, export_mcap
 from runespace.motion import ObstacleMotion
@@ -183,3 +183,18 @@ def test_a_packet_capture_in_the_folder_is_attached(tmp_path) -> None:
     (folder / "logs" / "eview0001" / "rb01" / "rb01.pcapng").write_bytes(b"\x0a\x0d\x0d\x0a")
     rec = read_mcap(export_mcap(folder).path)
     assert sorted(rec.attachments) == ["logs/eview0001/rb01/rb01.pcapng", "wlan.pcapng"]
+
+
+def test_the_plan_log_never_raises_into_the_step(tmp_path) -> None:
+    log = PlanLog(tmp_path / "file-not-folder" / PLANS_FILE)
+    (tmp_path / "file-not-folder").write_text("")  # its folder cannot be made
+    log.write(1, 0.25, {"rb01": [[0.0, 1.0, 2.0]]})
+    assert log.error is not None and "file-not-folder" in log.error
+    ok = PlanLog(tmp_path / PLANS_FILE)
+    ok.write(1, 0.25, {"rb01": [[0.0, float("nan"), 2.0]]})  # not a plan to draw
+    ok.write(2, 0.5, {})
+    ok.write(3, 0.75, {"rb01": [[0.75, 1.0, 2.0]]})
+    ok.close()
+    assert ok.skipped == 1 and ok.error is None
+    assert [json.loads(line)["step"] for line in (tmp_path / PLANS_FILE).read_text().splitlines()
+            ] == [3]

@@ -21,11 +21,21 @@ class PlanLog:
         self.path = path
         self._file: IO[str] | None = None
         self.skipped = 0  # steps whose plans held a number that is not finite
+        self.error: str | None = None  # why nothing more is written
 
     def write(self, step: int, t: float,
               plans: Mapping[str, Sequence[Sequence[float]]] | None) -> None:
-        if not plans:
+        """Called by the run once a step: never raises (a disk that fails loses the plans,
+        said in :attr:`error`, not the step)."""
+        if not plans or self.error is not None:
             return
+        try:
+            self._write(step, t, plans)
+        except OSError as e:
+            self.error = f"{self.path}: {e.strerror or e}"
+
+    def _write(self, step: int, t: float,
+               plans: Mapping[str, Sequence[Sequence[float]]]) -> None:
         if self._file is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = self.path.open("a", encoding="utf-8", buffering=1 << 16)
@@ -40,5 +50,8 @@ class PlanLog:
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError as e:
+                self.error = self.error or f"{self.path}: {e.strerror or e}"
             self._file = None

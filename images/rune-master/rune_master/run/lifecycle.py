@@ -405,6 +405,8 @@ class ExperimentRun:
             meta["results_error"] = self.results_error
         if self.mcap_error:
             meta["mcap_error"] = self.mcap_error
+        if self.plans.error:
+            meta["plans_error"] = self.plans.error
         if self.finish_errors:
             meta["finish_errors"] = list(self.finish_errors)
         if self.logs_missing:
