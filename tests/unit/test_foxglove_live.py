@@ -152,3 +152,20 @@ def test_a_port_in_use_is_an_error_at_start(live) -> None:
     _, server = live
     with pytest.raises(Exception, match=r"(?i)address|in use|bind"):
         FoxgloveLive(server.scene, server.port)
+
+
+def test_a_call_that_fails_stops_the_server_once_and_the_later_calls_do_nothing() -> None:
+    view = LiveView(scenario_of(THREE))
+    failures: list[str] = []
+    server = FoxgloveLive(view.scene, 0, name="test", on_failure=failures.append)
+    port = server.port
+    try:
+        server.event({"event": "step", "t": "not a time", "step": 1})  # float() raises
+        assert server.closed and len(failures) == 1 and "ValueError" in failures[0]
+        server.event({"event": "step", "t": "not a time", "step": 2})
+        server.event({"event": "fault", "what": "kill"})
+        assert failures == failures[:1]  # said once; the port is free again
+        with socket.create_server(("127.0.0.1", port)):
+            pass
+    finally:
+        server.close()

@@ -208,7 +208,7 @@ class Testbed:
             emulated_s=s.emulated_s if s else 0.0, mode=run.settings.mode,
             overruns=s.overruns if s else 0, shaper_backend=run.shaper_backend,
             robots_arrived=len(s.arrived) if s else 0, spaces=spaces, results=str(run.folder),
-            foxglove_port=run.foxglove.port if run.foxglove is not None else None,
+            foxglove_port=run.foxglove_port,
             leftovers=[x.text() for x in run.leftovers], faults_in_force=run.faults.in_force())
 
     def statuses(self) -> list[ExperimentStatus]:

@@ -23,7 +23,7 @@ import traceback
 from collections.abc import Awaitable, Callable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +46,9 @@ from rune_master.step.faults import FaultInjector
 from rune_master.tokens import matches
 from rune_master.view.live import LiveView
 from runespace.protocol import SpaceAddress, SpaceConfig
+
+if TYPE_CHECKING:  # the foxglove extra, imported only when a run asks for it
+    from rune_master.view.foxglove.live import FoxgloveLive
 
 STATES = ("created", "starting", "running", "paused", "stopping", "stopped", "failed")
 
@@ -82,7 +85,7 @@ class ExperimentRun:
             publish=self.log.publish)
         self.view = LiveView(scenario)  # what the pages at …/view draw, step by step
         self.plans = PlanLog(settings.results_dir / PLANS_FILE)  # the plans, as they change
-        self.foxglove: Any = None  # the live Foxglove server (settings.foxglove_port)
+        self.foxglove: FoxgloveLive | None = None  # settings.foxglove_port's live server
         self.mcap_error: str | None = None
         self.engine: StepEngine | None = None
         self.started: float | None = None
@@ -308,40 +311,36 @@ class ExperimentRun:
         if world is not None:
             self.plans.write(k, step[0], world.plans)
         if self.foxglove is not None:
-            self._to_foxglove(lambda: self.foxglove.step(self.view.current, world))
+            self.foxglove.step(self.view.current, world)
 
     # -- Foxglove (docs/foxglove.md) -----------------------------------------------------------
     def _start_foxglove(self) -> None:
         """The live server, if asked for: a port it cannot have fails the run here, before
-        anything is brought up."""
-        port = self.settings.foxglove_port
-        if port is None:
+        anything is brought up; a failure later stops the server, never the run."""
+        if self.settings.foxglove_port is None:
             return
         from rune_master.view.foxglove.live import FoxgloveLive  # the foxglove extra
 
-        self.foxglove = FoxgloveLive(self.view.scene, port, name=f"rune {self.id}")
-        self.log.listeners.append(self._foxglove_event)
+        def failed(why: str) -> None:
+            self.log.publish({"event": "error", "why": f"foxglove: {why} (the live server is "
+                              "stopped; the run goes on)"})
+
+        self.foxglove = FoxgloveLive(self.view.scene, self.settings.foxglove_port,
+                                     name=f"rune {self.id}", on_failure=failed)
+        self.log.listeners.append(self.foxglove.event)
         self.log.publish({"event": "foxglove", "host": "127.0.0.1", "port": self.foxglove.port})
 
-    def _foxglove_event(self, event: dict) -> None:
-        if self.foxglove is not None:
-            self._to_foxglove(lambda: self.foxglove.event(event))
-
-    def _to_foxglove(self, call: Callable[[], None]) -> None:
-        """A call on the live server; one that fails ends the server, never the run."""
-        try:
-            call()
-        except Exception as e:
-            self._stop_foxglove()
-            self.log.publish({"event": "error", "why": f"foxglove: {type(e).__name__}: {e} "
-                              "(the live server is stopped; the run goes on)"})
+    @property
+    def foxglove_port(self) -> int | None:
+        """The live Foxglove server's port on 127.0.0.1, while it serves."""
+        live = self.foxglove
+        return live.port if live is not None and not live.closed else None
 
     def _stop_foxglove(self) -> None:
-        server, self.foxglove = self.foxglove, None
-        if server is not None:
-            if self._foxglove_event in self.log.listeners:
-                self.log.listeners.remove(self._foxglove_event)
-            server.close()
+        live, self.foxglove = self.foxglove, None
+        if live is not None:
+            live.close()
+            self.log.listeners.remove(live.event)
 
     def _write_mcap(self) -> None:
         """``run.mcap`` in the results folder; a failure is recorded in run.json, as the

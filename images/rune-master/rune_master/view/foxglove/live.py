@@ -1,23 +1,26 @@
 """``rune run --foxglove [PORT]``: a running experiment over Foxglove's WebSocket protocol.
 
-:class:`FoxgloveLive` is a ``foxglove-sdk`` WebSocket server (``foxglove.websocket.v1``) on
-127.0.0.1 only, with the MCAP file's channels (:mod:`.messages`), fed by the run through two
-small calls: :meth:`FoxgloveLive.step` once a step with the live view's snapshot of it and the
-Map Manager's report (``/scene``, ``/plans/<robot>``), and :meth:`FoxgloveLive.event` with
-every event the run publishes (``/timing`` and ``/deltaq`` from its step events, ``/faults``,
-the master's other events on ``/log``). The spaces' own log lines are in their containers until
-the run ends, so only the file has them.
+:class:`FoxgloveLive` is a ``foxglove-sdk`` WebSocket server on 127.0.0.1 only (Foxglove's
+protocol, subprotocol ``foxglove.sdk.v1``, the SDK's name for ``foxglove.websocket.v1``), with
+the MCAP file's channels (:mod:`.messages`), fed by the run through two small calls:
+:meth:`FoxgloveLive.step` once a step with the live view's snapshot of it and the Map Manager's
+report (``/scene``, ``/plans/<robot>``), and :meth:`FoxgloveLive.event` with every event the run
+publishes (``/timing`` and ``/deltaq`` from its step events, ``/faults``, the master's other
+events on ``/log``). The spaces' own log lines are in their containers until the run ends, so
+only the file has them.
 
-It never holds a step up: with no client subscribed nothing is built; a message is handed to the
-SDK, whose own threads send it and keep at most ``message_backlog_size`` messages for each client
-(the oldest dropped), so a slow client loses messages and a vanished one is forgotten, the run
-goes on. It has no token: it binds to 127.0.0.1 and is read-only (no client publishing, no
-services, no parameters), like the results it shows (docs/foxglove.md).
+It never holds a step up nor fails a run: a call that raises stops the server (``on_failure``
+says why, once) and makes the later calls no-ops. With no client subscribed nothing is built; a
+message is handed to the SDK, whose own threads send it and keep at most
+``message_backlog_size`` messages for each client (the oldest dropped), so a slow client loses
+messages and a vanished one is forgotten, the run goes on. It has no token: it binds to
+127.0.0.1 and is read-only (no client publishing, no services, no parameters), like the results
+it shows (docs/foxglove.md).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import foxglove
 from foxglove.websocket import Capability
@@ -36,8 +39,11 @@ DEFAULT_PORT = 8765
 class FoxgloveLive:
     """One experiment's live Foxglove server (its own SDK context: its channels only)."""
 
-    def __init__(self, scene: Scene, port: int, name: str = "rune") -> None:
+    def __init__(self, scene: Scene, port: int, name: str = "rune",
+                 on_failure: Callable[[str], None] = lambda why: None) -> None:
         self.scene = scene
+        self.on_failure = on_failure
+        self.closed = False
         self.context = foxglove.Context()
         self.server = foxglove.start_server(
             name=name, host=HOST, port=port, context=self.context,
@@ -66,6 +72,27 @@ class FoxgloveLive:
     # -- what the run calls -------------------------------------------------------------------
     def step(self, snap: Snapshot, world: WorldReport | None) -> None:
         """Step ``snap.step`` as the live view has it, and the plans its report changed."""
+        self._guarded(self._step, snap, world)
+
+    def event(self, event: Mapping) -> None:
+        """One event the run published."""
+        self._guarded(self._event, event)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.server.stop()
+
+    def _guarded(self, call: Callable[..., None], *args: object) -> None:
+        if self.closed:
+            return
+        try:
+            call(*args)
+        except Exception as e:  # the SDK's or ours: the server goes, the run goes on
+            self.close()
+            self.on_failure(f"{type(e).__name__}: {e}")
+
+    def _step(self, snap: Snapshot, world: WorldReport | None) -> None:
         self.steps += 1
         self._t = snap.t
         self.server.broadcast_time(fm.ns(snap.t))
@@ -79,8 +106,7 @@ class FoxgloveLive:
                 if robot in self.scene.index:
                     self._log(fm.PLANS + robot, fm.plan(snap.t, waypoints), snap.t)
 
-    def event(self, event: Mapping) -> None:
-        """One event the run published."""
+    def _event(self, event: Mapping) -> None:
         kind = event.get("event")
         if kind == "step":
             t, k = float(event.get("t", self._t)), int(event.get("step", 0))
@@ -99,5 +125,3 @@ class FoxgloveLive:
         elif kind != "progress":
             self._log("/log", fm.log(self._t, "master", event), self._t)
 
-    def close(self) -> None:
-        self.server.stop()
