@@ -118,6 +118,10 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _results_folder_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results", help="a run's results folder (run.json, scenario.json, logs/)")
+
+
 def _port(text: str) -> int:
     value = int(text)
     if not 1024 <= value <= 65_535:
@@ -274,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("view", help="replay a finished run in the browser: the live view's page "
                                     "over its results folder, with a time slider")
-    p.add_argument("results", help="a run's results folder (run.json, scenario.json, logs/)")
+    _results_folder_argument(p)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=VIEW_PORT)
     p.set_defaults(func=_view)
@@ -320,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="a results folder as a file Foxglove and Lichtblick open "
                                       "(docs/foxglove.md)")
-    p.add_argument("results", help="a run's results folder (run.json, scenario.json, logs/)")
+    _results_folder_argument(p)
     p.add_argument("--mcap", nargs="?", const="", required=True, metavar="OUT",
                    help="write MCAP (Foxglove's JSON schemas), to OUT (default: "
                    "RESULTS/run.mcap)")
