@@ -31,6 +31,8 @@ SECRET = "the-secret-line-7f3a9c"
 ANSWER_S = 2.0
 #: The slowest the experiments' list may answer while hostile requests are parsed.
 POLL_S = 1.0
+#: A hostile request that takes longer than this had the poller answered during it.
+OVERLAP_S = 0.5
 SCENARIO = side_by_side(2, name="hostile")
 DEFINITION = rune_definition({"rb[01-02]": "local"})
 
@@ -49,8 +51,12 @@ class Poller(threading.Thread):
         self.client = client
         self.slowest = 0.0
         self.failures: list[str] = []
-        self.answers = 0
+        self.answered_at: list[float] = []  # monotonic time of each answer
         self.done = threading.Event()
+
+    @property
+    def answers(self) -> int:
+        return len(self.answered_at)
 
     def run(self) -> None:
         while not self.done.is_set():
@@ -62,7 +68,7 @@ class Poller(threading.Thread):
             except httpx.HTTPError as e:
                 self.failures.append(repr(e))
             self.slowest = max(self.slowest, time.monotonic() - t0)
-            self.answers += 1
+            self.answered_at.append(time.monotonic())
             self.done.wait(0.05)  # the poller's own pace, not a wait for anything
 
 
@@ -160,10 +166,16 @@ def test_inputs_that_froze_the_master_are_answered_while_it_answers_the_rest(hos
                                + "ENDSPACELIST\nBGNCONDUITLIST\nCONDUIT(*, *)\nENDCONDUITLIST\n"},
     }
     for what, body in cases.items():
+        t0 = time.monotonic()
         r = _answered(client, "POST", "/v1/experiments", json=body)
+        t1 = time.monotonic()
         assert r.status_code == 422, (what, r.text[:300])
         assert len(r.json()["detail"]) <= 101, what
-    assert poller.answers > 5
+        # the rest was answered meanwhile (a request this quick froze nothing long enough to see)
+        if t1 - t0 > OVERLAP_S:
+            assert any(t0 < t < t1 for t in poller.answered_at), \
+                f"{what}: nothing else was answered in its {t1 - t0:.2f} s"
+    assert poller.answers > 0
     assert poller.slowest < POLL_S and not poller.failures, (poller.slowest, poller.failures)
 
 
