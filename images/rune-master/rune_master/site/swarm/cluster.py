@@ -444,8 +444,9 @@ class Cluster:
                     self.placement.spaces_on(link.node)))
 
     async def leave(self) -> list[str]:
-        """Every agent removes its own container, and the manager has heard from each node
-        that its task ended: so no node still holds a container of the run once it is over
+        """Every agent has its node's engine remove the run's containers there, its own last,
+        and the manager has heard from each node that the agent's task ended: so no node still
+        holds a container of the run once it is over
         (a removed service's task containers go on their own, seconds after its tasks have
         left the manager's list). Returns the nodes that did not confirm it."""
         self._ending = True  # the agents' connections close now: not a loss

@@ -23,8 +23,8 @@ a JSON header with a ``type``, then the payload.
     agent  → master   logs (binary: header {space}) … logs_done {}
     master → agent    close {}                                 undo the shaper's state
     agent  → master   closed {problems}
-    master → agent    leave {}                                 remove your own container
-    agent  → master   leaving {}                               (then its container goes)
+    master → agent    leave {}                                 remove the run's containers here
+    agent  → master   leaving {}                               (then the agent's own goes)
 
 Per step, so, one message each way per node for the barrier and one each way for the shaper,
 whatever the number of robots on the node: the master's work grows with the nodes.
