@@ -196,9 +196,12 @@ class Swarm:
         whose task had not."""
         deadline = time.monotonic() + (self.timeouts.swarm.tasks_end_s if timeout_s is None
                                        else timeout_s)
+        try:
+            names = self.node_hostnames()  # the nodes stay what they were while the run ends
+        except docker.errors.APIError:
+            return []
         while True:
             try:
-                names = self.node_hostnames()
                 tasks = self.client.api.tasks(filters={"service": service})
             except docker.errors.APIError:
                 return []
