@@ -198,3 +198,18 @@ def test_the_plan_log_never_raises_into_the_step(tmp_path) -> None:
     assert ok.skipped == 1 and ok.error is None
     assert [json.loads(line)["step"] for line in (tmp_path / PLANS_FILE).read_text().splitlines()
             ] == [3]
+
+
+def test_a_write_that_fails_leaves_no_file_behind(tmp_path, monkeypatch) -> None:
+    folder = write_foxglove_run(tmp_path)
+    export_mcap(folder)  # an earlier export stays as it was
+    before = (folder / MCAP_FILE).read_bytes()
+
+    def disk_full(self) -> None:  # the disk is the edge: it fills up at the end
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("mcap.writer.Writer.finish", disk_full)
+    with pytest.raises(OSError, match="No space"):
+        export_mcap(folder)
+    assert (folder / MCAP_FILE).read_bytes() == before
+    assert not [p.name for p in folder.iterdir() if p.name.endswith(".part")]

@@ -91,18 +91,22 @@ def export_mcap(folder: Path, out: Path | None = None,
                 "first step): the file has the scene's start only")
     _missing(replay, warning)
     tmp = out.with_name(f".{out.name}.part")
-    with tmp.open("wb") as f:
-        writer = _Channels(Writer(f, compression=CompressionType.ZSTD))
-        writer.start()
-        writer.metadata(replay)
-        streams = [_steps(replay, done, warning), _master_events(replay, warning),
-                   _plans(replay, warning), *_space_logs(replay, warning)]
-        for log_time, _, topic, msg in heapq.merge(*streams, key=lambda m: (m[0], m[1])):
-            writer.add(topic, log_time, msg)
-        done.messages = writer.count
-        _attachments(replay, writer, warning)
-        writer.finish()
-    os.replace(tmp, out)
+    try:
+        with tmp.open("wb") as f:
+            writer = _Channels(Writer(f, compression=CompressionType.ZSTD))
+            writer.start()
+            writer.metadata(replay)
+            streams = [_steps(replay, done, warning), _master_events(replay, warning),
+                       _plans(replay, warning), *_space_logs(replay, warning)]
+            for log_time, _, topic, msg in heapq.merge(*streams, key=lambda m: (m[0], m[1])):
+                writer.add(topic, log_time, msg)
+            done.messages = writer.count
+            _attachments(replay, writer, warning)
+            writer.finish()
+        os.replace(tmp, out)
+    except BaseException:  # a half-written file is no export: nothing of it stays
+        tmp.unlink(missing_ok=True)
+        raise
     done.bytes = out.stat().st_size
     return done
 
