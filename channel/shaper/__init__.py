@@ -2,7 +2,8 @@
 
 Start at ``base.py`` (the interface and the kernel plumbing), then ``spec.py`` (the pure ΔQ →
 spec step and its quantisation), ``rules.py`` (nft/iptables text, broadcast policy),
-``netem.py`` and ``nfqueue.py`` (the two kernel backends), ``scheduler.py`` (the user-space
+``netem.py`` and ``nfqueue.py`` (the two sender-side kernel backends), ``medium.py`` (per
+receiver and per hop, on the bridge: broadcast, multicast, relays), ``scheduler.py`` (the user-space
 delay line for kernels without sch_netem), ``batch.py``/``step.py`` (the vectorised per-step
 path), ``netlink.py`` (sockets per netns, messages packed by hand) and ``neighbours.py``
 (room in the host-wide ARP table for n·(n−1) pairs). The namespaces it works in are
@@ -27,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from channel.shaper.base import Shaper, ShaperError
+from channel.shaper.medium import MediumShaper
 from channel.shaper.netem import NetemShaper
 from channel.shaper.nfqueue import NfqueueShaper
 from channel.shaper.probe import probe_backend
@@ -62,6 +64,8 @@ class BackendRegistry:
 BACKENDS = BackendRegistry()
 BACKENDS.register("netem", NetemShaper)
 BACKENDS.register("nfqueue", NfqueueShaper)
+#: per receiver and per hop, on the bridge (broadcast, multicast, relays); chosen, never auto
+BACKENDS.register("medium", MediumShaper)
 
 
 def choose_backend(
@@ -82,6 +86,7 @@ __all__ = [
     "AUTO",
     "BACKENDS",
     "BackendRegistry",
+    "MediumShaper",
     "NetemShaper",
     "NfqueueShaper",
     "QuantisedDeltaQ",

@@ -31,6 +31,9 @@ SO_SNDBUFFORCE = 32
 SO_RCVBUFFORCE = 33
 SOCKET_BUFFER = 8 << 20
 
+RTM_NEWLINK = 16
+RTM_GETLINK = 18
+RTM_SETLINK = 19
 RTM_NEWQDISC = 36
 RTM_DELQDISC = 37
 RTM_NEWTCLASS = 40
@@ -62,6 +65,11 @@ BATCH_SEQ_BASE = 0x80000000
 _NLMSGHDR = struct.Struct("=IHHII")
 _TCMSG = struct.Struct("=BxxxiIII")
 _NLA = struct.Struct("=HH")
+_IFINFOMSG = struct.Struct("=BxHiII")
+AF_BRIDGE = 7
+NLA_F_NESTED = 0x8000
+IFLA_IFNAME, IFLA_LINK, IFLA_MASTER, IFLA_PROTINFO = 3, 5, 10, 12
+IFLA_BRPORT_UNICAST_FLOOD = 9
 _RATESPEC = struct.Struct("=BBHhHI")
 _HTB_GLOB = struct.Struct("=IIIII")
 _NETEM_QOPT = struct.Struct("=IIIIII")
@@ -93,6 +101,26 @@ def tcmsg(msg_type: int, flags: int, ifindex: int, handle: int, parent: int, att
     """A tc request without header length/seq filled in (``RtnlSocket`` numbers them)."""
     body = _TCMSG.pack(0, ifindex, handle, parent, 0) + attrs
     return _NLMSGHDR.pack(_NLMSGHDR.size + len(body), msg_type, flags, 0, 0) + body
+
+
+def bridge_port_flood(ifindex: int, flood: bool) -> bytes:
+    """Turn a bridge port's flooding of unknown unicast on or off (``bridge link set dev X
+    flood off``): off, a unicast frame reaches its layer-2 next hop or nobody."""
+    body = _IFINFOMSG.pack(AF_BRIDGE, 0, ifindex, 0, 0) + nla(
+        IFLA_PROTINFO | NLA_F_NESTED, nla(IFLA_BRPORT_UNICAST_FLOOD, bytes([int(flood)])))
+    return _NLMSGHDR.pack(_NLMSGHDR.size + len(body), RTM_SETLINK,
+                          NLM_F_REQUEST | NLM_F_ACK, 0, 0) + body
+
+
+@dataclass(frozen=True)
+class Link:
+    """What ``RtnlSocket.link`` reads of one interface: its name, the ifindex of its other end
+    (a veth's peer, in the peer's namespace; 0 if none) and of its bridge (0 if none)."""
+
+    ifindex: int
+    name: str
+    peer: int
+    master: int
 
 
 def _ratespec(rate_bytes: int) -> bytes:
@@ -234,6 +262,26 @@ class RtnlSocket:
         self._sock.sendall(self._numbered(requests, first))
         self._collect(first, requests, ignore)
 
+    def link(self, ifindex: int) -> Link:
+        """One interface of this socket's namespace (RTM_GETLINK)."""
+        self._seq += 1
+        body = _IFINFOMSG.pack(socket.AF_UNSPEC, 0, ifindex, 0, 0)
+        self._sock.sendall(_NLMSGHDR.pack(_NLMSGHDR.size + len(body), RTM_GETLINK,
+                                          NLM_F_REQUEST, self._seq, 0) + body)
+        while True:
+            data = self._sock.recv(1 << 16)
+            offset = 0
+            while offset + _NLMSGHDR.size <= len(data):
+                length, kind, _, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+                if length < _NLMSGHDR.size:
+                    raise NetlinkError(errno.EPROTO, "get link", "malformed netlink reply")
+                if seq == self._seq and kind == NLMSG_ERROR:
+                    (code,) = struct.unpack_from("=i", data, offset + 16)
+                    raise NetlinkError(-code, f"get link {ifindex}")
+                if seq == self._seq and kind == RTM_NEWLINK:
+                    return _parse_link(ifindex, data[offset + 32 : offset + length])
+                offset += (length + 3) & ~3
+
     def send_batch(self, payload: bytes) -> None:
         """Send a prebuilt batch (numbered by the caller, no ACKs asked) in one ``sendmsg``.
 
@@ -309,6 +357,20 @@ class RtnlSocket:
             failure = failure or error
         if failure is not None:
             raise failure
+
+
+def _parse_link(ifindex: int, attrs: bytes) -> Link:
+    found: dict[int, bytes] = {}
+    offset = 0
+    while offset + _NLA.size <= len(attrs):
+        length, kind = _NLA.unpack_from(attrs, offset)
+        if length < _NLA.size:
+            break
+        found[kind & ~NLA_F_NESTED] = attrs[offset + _NLA.size : offset + length]
+        offset += (length + 3) & ~3
+    u32 = lambda kind: struct.unpack("=I", found[kind][:4])[0] if kind in found else 0  # noqa: E731
+    name = found.get(IFLA_IFNAME, b"").split(b"\0", 1)[0].decode()
+    return Link(ifindex, name, u32(IFLA_LINK), u32(IFLA_MASTER))
 
 
 def _new_socket() -> socket.socket:

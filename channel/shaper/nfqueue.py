@@ -109,6 +109,14 @@ class SchedulerClient:
     def detach(self, slot: int) -> None:
         self._call(b"D", slot)
 
+    def bind_medium(self, queue_num: int, netns: str) -> None:
+        """The per-receiver medium's one queue, in the bridge's namespace (``medium.py``)."""
+        self._call(b"B", queue_num, netns.encode())
+
+    def add_port(self, slot: int, ifindex: int) -> None:
+        """A medium sender: frames in from bridge port ``ifindex`` are ``slot``'s."""
+        self._call(b"P", slot, struct.pack("!I", ifindex))
+
     def update(self, slot: int, entries: bytes, count: int) -> None:
         """Hand the scheduler ``count`` packed table rows (``wire.ENTRY``); never waits."""
         self._seq += 1

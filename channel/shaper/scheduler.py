@@ -12,6 +12,10 @@ never looks like a perfect network.
 
 One process serves every namespace: for each robot it ``setns()``s into the robot's netns,
 opens an NFQUEUE netlink socket there (the socket stays bound to that netns), and returns.
+The per-receiver medium (``medium.py``) binds one queue instead, in the bridge's namespace:
+there a frame's pair is its bridge ports (the sender's port → a slot; the receiver's port's
+ifindex, four bytes, where a robot's queue has the destination address), so the same
+``DelayLine`` serves both.
 All queues, the control socket and a timer heap are multiplexed with ``select`` (microsecond
 timeouts; epoll's are milliseconds).
 
@@ -49,6 +53,8 @@ PPM = 1_000_000
 QUEUE_MAXLEN = 16_384
 #: Bytes of each packet copied to user space: the IPv4 header is all the scheduler reads.
 COPY_RANGE = 20
+#: The medium's queue among the robots' (slots are u16, so this is never one of theirs).
+MEDIUM = -1
 
 
 @dataclass(slots=True)
@@ -173,6 +179,51 @@ class Scheduler:
         self.held = Held()
         self.queues: dict[int, Any] = {}
         self.fds: dict[int, int] = {}
+        #: the medium's sender ports: bridge port ifindex → slot
+        self.ports: dict[int, int] = {}
+
+    def _bind_medium(self, queue_num: int, netns_path: str) -> None:
+        """The medium's one queue, in the bridge's namespace: every frame a robot port sends
+        to another port, each flooded copy on its own (``medium.py``)."""
+        from netfilterqueue import NetfilterQueue
+
+        from channel.netns import entered_netns
+
+        if MEDIUM in self.queues:
+            raise ValueError("the medium's queue is already bound")
+        ports, line, held, clock = self.ports, self.line, self.held, self.clock
+
+        def on_frame(packet: Any) -> None:
+            slot = ports.get(packet.physindev)
+            if slot is None:  # not from a robot's port (or no longer)
+                packet.drop()
+                return
+            now = clock()
+            release = line.admit(slot, packet.physoutdev.to_bytes(4, "big"), now)
+            if release is None:
+                packet.drop()
+            elif release <= now:
+                packet.accept()
+            else:
+                held.push(release, slot, packet)
+
+        with entered_netns(netns_path):
+            queue = NetfilterQueue()
+            queue.bind(queue_num, on_frame, max_len=QUEUE_MAXLEN, range=COPY_RANGE)
+        self.queues[MEDIUM] = queue
+        self.fds[queue.get_fd()] = MEDIUM
+
+    def _add_port(self, slot: int, ifindex: int) -> None:
+        if slot in self.line.pairs:
+            raise ValueError(f"slot {slot} already attached")
+        self.line.add_slot(slot)
+        self.ports[ifindex] = slot
+
+    def _remove_port(self, slot: int) -> None:
+        self.ports = {i: s for i, s in self.ports.items() if s != slot}
+        self.held.heap = [h for h in self.held.heap if h[2] != slot]
+        heapq.heapify(self.held.heap)
+        self.line.remove_slot(slot)
 
     def _bind(self, slot: int, queue_num: int, netns_path: str) -> None:
         from netfilterqueue import NetfilterQueue
@@ -202,12 +253,17 @@ class Scheduler:
         return on_packet
 
     def _unbind(self, slot: int) -> None:
+        if slot not in self.queues:  # a medium port: its frames come through the one queue
+            self._remove_port(slot)
+            return
         queue = self.queues.pop(slot)
         self.fds = {fd: s for fd, s in self.fds.items() if s != slot}
-        self.held.heap = [h for h in self.held.heap if h[2] != slot]
-        heapq.heapify(self.held.heap)
+        if slot == MEDIUM:
+            for port_slot in set(self.ports.values()):
+                self._remove_port(port_slot)
+        else:
+            self._remove_port(slot)
         queue.unbind()
-        self.line.remove_slot(slot)
 
     def _reply(self, kind: bytes, slot: int, error: str) -> None:
         self.control.send(kind + struct.pack("!H", slot) + error.encode())
@@ -226,6 +282,13 @@ class Scheduler:
         elif op == b"A":
             slot, queue_num = struct.unpack_from("!HH", message, 1)
             self._guarded(b"a", slot, lambda: self._bind(slot, queue_num, message[5:].decode()))
+        elif op == b"B":
+            (queue_num,) = struct.unpack_from("!H", message, 1)
+            self._guarded(b"b", 0xFFFF, lambda: self._bind_medium(queue_num,
+                                                                  message[3:].decode()))
+        elif op == b"P":
+            slot, ifindex = struct.unpack_from("!HI", message, 1)
+            self._guarded(b"p", slot, lambda: self._add_port(slot, ifindex))
         elif op == b"D":
             (slot,) = struct.unpack_from("!H", message, 1)
             self._guarded(b"d", slot, lambda: self._unbind(slot))

@@ -6,7 +6,11 @@ SOCK_SEQPACKET, one message per datagram, big-endian:
 ``M count:u32`` + count × ``slot:u16 ip:4s loss_ppm:u32 delay_us:u32 jitter_us:u32`` (a
 whole step, every sender); ``S seq:u32`` → ``s seq:u32`` (a fence: sent after everything
 before it was applied);
-``T`` → ``t json`` (counters). EOF on the control socket ends the process.
+``T`` → ``t json`` (counters);
+``B queue:u16 path`` → ``b 0xffff:u16 error`` (the medium's one queue, in the bridge's
+namespace); ``P slot:u16 ifindex:u32`` → ``p slot:u16 error`` (a medium sender's bridge port:
+its rows' ``ip`` is the receiving port's ifindex, four bytes big-endian).
+EOF on the control socket ends the process.
 """
 
 from __future__ import annotations

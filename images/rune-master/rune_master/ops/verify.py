@@ -27,7 +27,7 @@ from pathlib import Path
 import docker
 
 from channel.netns import LocalNetns, NetnsError
-from channel.shaper import neighbours
+from channel.shaper import medium, neighbours
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
 from rune_master.site import shared_runtime
 from rune_master.site.conduits import NFT_TABLE as CONDUIT_TABLE
@@ -111,7 +111,8 @@ def namespace_traces(paths: Iterable[str | None], run: RunIn = run_in) -> list[T
     for path in paths:
         where = path or "this namespace"
         for line in run(path, ["nft", "list", "tables"]).splitlines():
-            if line.split()[-1:] and line.split()[-1] in OUR_TABLES:
+            last = line.split()[-1:]
+            if last and (last[0] in OUR_TABLES or last[0].startswith(medium.TABLE_PREFIX)):
                 found.append(Trace("nft", line.strip(), where))
     return found
 
