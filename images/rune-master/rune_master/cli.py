@@ -98,7 +98,7 @@ def _run(args: argparse.Namespace) -> int:
         return runner.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
                                        args.port, planner_setting=args.planner, seed=args.seed,
                                        profile=args.profile, mcap=args.mcap,
-                                       foxglove_port=args.foxglove))
+                                       foxglove_port=args.foxglove, shaper=args.shaper))
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -317,6 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control API port while it runs")
     p.add_argument("--mcap", action="store_true",
                    help="write the run as MCAP (run.mcap) into its results folder at the end")
+    p.add_argument("--shaper", default="auto", metavar="BACKEND",
+                   help="where and how the experiment network is shaped (default auto: the "
+                   "sender-side backend this kernel has, netem or nfqueue; medium: per "
+                   "receiver and per hop, on the bridge, broadcast and multicast too; one "
+                   "engine only)")
     p.add_argument("--foxglove", nargs="?", type=_port, const=8765, metavar="PORT",
                    help="serve the run live over Foxglove's WebSocket protocol on "
                    "127.0.0.1:PORT (default 8765; no token: localhost and read-only)")
