@@ -35,6 +35,7 @@ from channel.shaper.probe import probe_backend
 from channel.shaper.spec import QuantisedDeltaQ, quantise, shaping_spec
 
 AUTO = "auto"
+MEDIUM = "medium"
 
 
 class BackendRegistry:
@@ -65,7 +66,7 @@ BACKENDS = BackendRegistry()
 BACKENDS.register("netem", NetemShaper)
 BACKENDS.register("nfqueue", NfqueueShaper)
 #: per receiver and per hop, on the bridge (broadcast, multicast, relays); chosen, never auto
-BACKENDS.register("medium", MediumShaper)
+BACKENDS.register(MEDIUM, MediumShaper)
 
 
 def choose_backend(
@@ -85,6 +86,7 @@ def choose_backend(
 __all__ = [
     "AUTO",
     "BACKENDS",
+    "MEDIUM",
     "BackendRegistry",
     "MediumShaper",
     "NetemShaper",

@@ -183,6 +183,42 @@ class Sensors:
 
 
 @dataclass(frozen=True)
+class Flow:
+    """A watched application flow: ``source`` probes ``destination`` once a step over the
+    experiment network (relayed when routing runs), so the results can show its hops,
+    delivery and delay over emulated time."""
+
+    source: str
+    destination: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.source}>{self.destination}"
+
+
+#: The sender-side shaper (the thesis' dummynet pipes): unicast only, per end pair.
+PER_SENDER = "per_sender"
+#: The per-receiver medium: every frame per receiver and per hop (``channel.shaper.medium``).
+PER_RECEIVER = "per_receiver"
+
+
+@dataclass(frozen=True)
+class Network:
+    """How the experiment network behaves: which medium, which robots forward (IP forwarding
+    and ``CAP_NET_ADMIN`` in their own namespace), which routing daemon they run, which flows
+    are watched."""
+
+    medium: str = PER_SENDER
+    forwarding: tuple[str, ...] = ()
+    routing: str = "none"
+    flows: tuple[Flow, ...] = ()
+
+    @property
+    def per_receiver(self) -> bool:
+        return self.medium == PER_RECEIVER
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One resolved scenario; robots and obstacles in file order, generated ones after."""
 
@@ -198,6 +234,7 @@ class Scenario:
     on_arrival: str
     seed: int
     description: str = ""
+    network: Network = Network()
     file: str = field(default="<string>", compare=False)
 
     @property
@@ -238,7 +275,8 @@ class Scenario:
             planner=Planner(**{f.name: d["planner"][f.name] for f in dataclasses.fields(Planner)}),
             sensors=Sensors(**{f.name: d["sensors"][f.name] for f in dataclasses.fields(Sensors)}),
             step_ms=d["step_ms"], time_limit_s=d["time_limit_s"], mode=d["mode"],
-            on_arrival=d["on_arrival"], seed=d["seed"], description=d["description"])
+            on_arrival=d["on_arrival"], seed=d["seed"], description=d["description"],
+            network=_network(d.get("network")))
 
 
 _NOT_ON_THE_WIRE = ("where", "file")
@@ -251,6 +289,13 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
     return value
+
+
+def _network(d: dict[str, Any] | None) -> Network:
+    if d is None:  # a results folder written before the network section
+        return Network()
+    return Network(medium=d["medium"], forwarding=tuple(d["forwarding"]), routing=d["routing"],
+                   flows=tuple(Flow(f["source"], f["destination"]) for f in d["flows"]))
 
 
 def _point(xy: Any) -> Point:

@@ -19,7 +19,10 @@ def main() -> int:
             log_crash(log, "start")
             raise
         log.flush()
-        run_steps(me, log, None, space.step, meanwhile=space.await_frame)
+        try:
+            run_steps(me, log, None, space.step, meanwhile=space.await_frame)
+        finally:
+            space.close()
     finally:
         log.close()
     return 0

@@ -8,6 +8,8 @@ neighbour that just appeared, and every ``REFRESH_STEPS`` steps to each neighbou
 to it (lower priority, or not yet heard), each pair at its own phase (so that a lost datagram is
 repaired within a second of emulated time, without a message per neighbour per step and without
 every robot refreshing in the same step) — report to the Map Manager, and log the step.
+With ``network.flows`` it also probes its watched flows (``flows.py``); a forwarding robot with
+``network.routing: babel`` runs babeld from start-up to the Stop (``routing.py``).
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ import zlib
 import numpy as np
 
 from robot.agent import Agent, Outcome
+from robot.flows import FlowProbes
 from robot.network import ApplicationSocket, ManagementLink
 from robot.planner import PlannerParams
+from robot.routing import Babel
 from runespace.logs import JsonlLog
 from runespace.messages import (
     APPLICATION_PORT,
@@ -53,6 +57,15 @@ class RobotSpace:
         self.app = ApplicationSocket(me.experiment_ip or me.management_ip, application_port,
                                      log.write)
         scenario = Scenario.from_json(config.scenario)
+        network = scenario.network
+        my_ip = me.experiment_ip or me.management_ip
+        self.babel: Babel | None = None
+        if network.routing == "babel" and config.space in network.forwarding:
+            self.babel = Babel(my_ip, log.path.parent)
+            log.write("routing", daemon="babel", interface=self.babel.start())
+        addresses = {a.name: a.experiment_ip for a in config.directory if a.experiment_ip}
+        self.flows = (FlowProbes(config.space, my_ip, network.flows, addresses, log.write)
+                      if network.flows else None)
         seed = [scenario.seed, zlib.crc32(config.space.encode())]
         self.agent = Agent(settings, PlannerParams.of(scenario.planner),
                            np.random.default_rng(seed),
@@ -104,6 +117,7 @@ class RobotSpace:
         outcome = self.agent.update(k, t, self.position)
         c_update = clock()
         self._send(k, outcome, appeared, was_arrived)
+        flows = self._flows(k)
         c_send = clock()
         trajectory = self.agent.trajectory
         self.link.report(k, trajectory.to_list() if outcome.changed and trajectory else None)
@@ -117,7 +131,7 @@ class RobotSpace:
         parts = {"barrier": round((cpu0 - self._cpu_end) * 1e3 - early, 3)
                  if self._cpu_end is not None else None, **parts, "log": self._log_cpu_ms}
         self._log_step(k, t, release.step_s, outcome,
-                       c_report - cpu0 + (self._log_cpu_ms + early) / 1e3, parts)
+                       c_report - cpu0 + (self._log_cpu_ms + early) / 1e3, parts, flows)
         self._cpu_end = clock()
         self._log_cpu_ms = round((self._cpu_end - c_report) * 1e3, 3)
 
@@ -137,6 +151,23 @@ class RobotSpace:
                                           waiting=self.agent.retry_at is not None)
         self.app.send(to, message)
 
+    def _flows(self, k: int) -> dict[str, list]:
+        """The watched flows' probes of this step, and those that arrived (for the log)."""
+        if self.flows is None:
+            return {}
+        fields: dict[str, list] = {}
+        if sent := self.flows.send(k):
+            fields["flow_sent"] = sent
+        if got := self.flows.drain():
+            fields["flow_received"] = got
+        return fields
+
+    def close(self) -> None:
+        """At the Stop: the routing daemon ends with the robot."""
+        if self.babel is not None:
+            self.babel.stop()
+            self.log.write("routing_stopped", daemon="babel", exit_code=self.babel.exit_code())
+
     def _heeds(self, peer: str) -> bool:
         """Does ``peer`` plan round this robot? Only lower priorities give way, so a refresh
         to a neighbour known to rank higher would repair nothing it uses (a changed plan still
@@ -152,7 +183,7 @@ class RobotSpace:
         return k % REFRESH_STEPS == phase
 
     def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome, cpu_s: float,
-                  cpu_parts: dict[str, float | None]) -> None:
+                  cpu_parts: dict[str, float | None], flows: dict[str, list]) -> None:
         traffic = self.app.take_traffic()
         fields = {"step": k, "t": t, "cpu_ms": round(cpu_s * 1e3, 3), "cpu": cpu_parts,
                   "position": list(self.position),
@@ -168,6 +199,7 @@ class RobotSpace:
                 fields[name] = counts
         if traffic.dropped:
             fields["dropped"] = traffic.dropped
+        fields.update(flows)
         self.log.write("step", **fields)
         if k % LOG_FLUSH_STEPS == 0:
             self.log.flush()

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
-from channel.shaper import AUTO, BACKENDS, Shaper
+from channel.shaper import AUTO, BACKENDS, MEDIUM, Shaper
 from rune_master.control.api_models import (
     ExperimentCreate,
     ExperimentStatus,
@@ -120,9 +120,19 @@ class Testbed:
     def _add(self, body: ExperimentCreate, experiment: Experiment,
              placement: Placement) -> ExperimentRun:
         exp_id = "e" + secrets.token_hex(4)
+        shaper = body.shaper
+        if experiment.scenario.network.per_receiver:
+            if shaper not in (AUTO, MEDIUM):
+                raise InputRefused("shaper", f"the scenario asks for the per-receiver medium "
+                                             f"(network.medium: per_receiver); the sender-side "
+                                             f"backend {shaper!r} cannot give it")
+            shaper = MEDIUM
+        if shaper == MEDIUM and placement is not None and placement.spans_nodes:
+            raise InputRefused("shaper", "the per-receiver medium runs on one engine for now; "
+                                         "this definition places spaces on other nodes")
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
                                results_dir=self._folder(experiment.scenario.name, exp_id),
-                               shaper_backend=body.shaper, compose_dir=self.compose_dir,
+                               shaper_backend=shaper, compose_dir=self.compose_dir,
                                write_summary=self.write_summary,
                                profile=tuple(body.profile), mcap=body.mcap,
                                foxglove_port=body.foxglove_port)

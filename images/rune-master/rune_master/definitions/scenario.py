@@ -23,6 +23,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ from rune_master.definitions.scenario_schema import (
     SHAPES,
     BoxObstacleModel,
     EnvironmentModel,
+    NetworkModel,
     ObstacleModel,
     PolygonObstacleModel,
     ScenarioModel,
@@ -49,7 +51,9 @@ from runespace.scenario import (
     Box,
     Circle,
     Environment,
+    Flow,
     Motion,
+    Network,
     Obstacle,
     Planner,
     Polygon,
@@ -214,6 +218,8 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
         robots += tuple(dataclasses.replace(r, where=at) for r in more_robots)
         obstacles += tuple(dataclasses.replace(o, where=at) for o in more_obstacles)
     problems = _cross_check(robots, obstacles, len(model.robots), len(model.obstacles), where)
+    network, network_problems = _network(model.network, model.mode, robots, where)
+    problems += network_problems
     if problems:
         raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
     p = model.planner
@@ -224,8 +230,47 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
         sensors=Sensors(model.sensors.visual_range, model.sensors.neighbour_timeout_s),
         step_ms=model.step_ms,
         time_limit_s=model.time_limit_s, mode=model.mode, on_arrival=model.on_arrival,
-        seed=model.seed, description=model.description or "", file=where.file,
+        seed=model.seed, description=model.description or "", network=network,
+        file=where.file,
     )
+
+
+def _network(model: NetworkModel, mode: str, robots: tuple[Robot, ...], where: _Locator,
+             ) -> tuple[Network, list[Problem]]:
+    """The ``network:`` section resolved: forwarding globs to robot ids, flows checked."""
+    ids = [r.id for r in robots]
+    problems: list[Problem] = []
+    forwarding: list[str] = []
+    for i, pattern in enumerate(model.forwarding):
+        matched = [r for r in ids if fnmatchcase(r, pattern)]
+        if not matched:
+            problems.append(where.problem(("network", "forwarding", i),
+                                          f"{pattern!r} names no robot"))
+        forwarding += [r for r in matched if r not in forwarding]
+    flows = []
+    for i, f in enumerate(model.flows):
+        for key, robot in (("from", f.source), ("to", f.destination)):
+            if robot not in ids:
+                problems.append(where.problem(("network", "flows", i, key),
+                                              f"no robot {robot!r}"))
+        if f.source == f.destination:
+            problems.append(where.problem(("network", "flows", i), "a flow needs two robots"))
+        flows.append(Flow(f.source, f.destination))
+    if (forwarding or model.routing != "none") and model.medium != "per_receiver":
+        # on the sender's own egress, a robot with CAP_NET_ADMIN could undo its shaping
+        problems.append(where.problem(("network",), "forwarding robots and routing need "
+                                      "medium: per_receiver (shaped on the bridge, out of "
+                                      "their reach)"))
+    if model.routing != "none":
+        if not forwarding:
+            problems.append(where.problem(("network", "routing"),
+                                          f"{model.routing} runs on forwarding robots; "
+                                          "network.forwarding names none"))
+        if mode != "realtime":
+            problems.append(where.problem(("network", "routing"),
+                                          f"{model.routing} keeps real time (its hellos and "
+                                          "timeouts): mode must be realtime"))
+    return Network(model.medium, tuple(forwarding), model.routing, tuple(flows)), problems
 
 
 def _cross_check(

@@ -241,6 +241,31 @@ class SensorsModel(_Section):
         "(a WLAN card's inactivity timeout; 0: the first step it is down)")
 
 
+class FlowModel(_Section):
+    """A watched flow: ``source`` probes ``destination`` once a step (docs/manet.md)."""
+
+    source: Id = Field(alias="from")
+    destination: Id = Field(alias="to")
+
+
+class NetworkModel(_Section):
+    """How the experiment network behaves (docs/manet.md)."""
+
+    medium: Literal["per_sender", "per_receiver"] = Field(
+        "per_sender", description="per_sender: the sender-side shaper, unicast only, a "
+        "relayed packet shaped by its end pair (the thesis' dummynet); per_receiver: every "
+        "frame (broadcast, multicast, IPv6 too) reaches each receiver with its own ΔQ, hop by "
+        "hop, shaped on the bridge out of the robots' reach")
+    forwarding: list[str] = Field([], max_length=MAX_ROBOTS, description="robots (ids or "
+                                  "globs) that forward: IP forwarding and CAP_NET_ADMIN in "
+                                  "their own namespace; needs medium: per_receiver")
+    routing: Literal["none", "babel"] = Field("none", description="babel: every forwarding "
+                                              "robot runs babeld on its experiment interface "
+                                              "(real time only)")
+    flows: list[FlowModel] = Field([], max_length=64, description="watched flows: a probe a "
+                                   "step, its hops, delivery and delay in the results")
+
+
 class ScenarioModel(_Section):
     """One scenario file."""
 
@@ -261,6 +286,7 @@ class ScenarioModel(_Section):
     on_arrival: Literal["leave", "stay"] = "leave"
     seed: int = Field(0, ge=0, description="root seed of the run (shadowing, planner)")
     faults: list[FaultModel] = Field([], description="what breaks, and when (docs/faults.md)")
+    network: NetworkModel = NetworkModel()
 
     @model_validator(mode="after")
     def _has_robots(self) -> ScenarioModel:

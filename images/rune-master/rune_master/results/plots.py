@@ -36,6 +36,7 @@ from matplotlib.patches import Circle, Patch
 from matplotlib.patches import Polygon as MplPolygon
 
 from rune_master.results.files import RunFiles
+from rune_master.results.summary import flow_series
 from runespace import shapes
 from runespace.shapes import shape_from_json
 
@@ -319,6 +320,45 @@ def progress(files: RunFiles, summary: dict, path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
+#: Emulated seconds over which a flow's delivery is counted, for its plot.
+DELIVERY_WINDOW_S = 5.0
+
+
+def flows(files: RunFiles, summary: dict, path: Path) -> Path | None:
+    """Each watched flow over emulated time: the hops its probes took (top), the share of
+    probes delivered in each window (middle), their one-way delay (bottom). None: no flows."""
+    series = flow_series(files.scenario, files.robots)
+    if not series:
+        return None
+    step_s = summary.get("step_s", 0.25)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for (name, s), colour in zip(series.items(), _colours(len(series)), strict=True):
+        got = s["received"]
+        t = np.array(list(got), dtype=float) * step_s
+        axes[0].step(t, [h if h is not None else np.nan for _, h in got.values()],
+                     where="post", color=colour, label=name)
+        axes[2].plot(t, [d for d, _ in got.values()], ".", ms=2, color=colour)
+        if s["sent"]:
+            sent = np.array(s["sent"], dtype=float) * step_s
+            edges = np.arange(0.0, sent[-1] + DELIVERY_WINDOW_S, DELIVERY_WINDOW_S)
+            n_sent, _ = np.histogram(sent, edges)
+            n_got, _ = np.histogram(t, edges)
+            share = np.where(n_sent > 0, n_got / np.maximum(n_sent, 1), np.nan)
+            axes[1].step(edges[:-1], share, where="post", color=colour)
+    axes[0].set_ylabel("hops")
+    axes[0].yaxis.get_major_locator().set_params(integer=True)
+    axes[1].set_ylabel(f"delivered ({DELIVERY_WINDOW_S:g} s)")
+    axes[1].set_ylim(0, 1.05)
+    axes[2].set_ylabel("one-way delay (ms)")
+    axes[2].set_xlabel("emulated time (s)")
+    for ax in axes:
+        ax.grid(True, lw=0.3)
+    axes[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axes[0].set_title(f"{summary['scenario']}: watched flows over emulated time", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def draw_all(files: RunFiles, summary: dict) -> list[Path]:
     out = files.folder
     paths = [trajectories(files, summary, out / "trajectories.png"),
@@ -330,4 +370,5 @@ def draw_all(files: RunFiles, summary: dict) -> list[Path]:
                         _intervals(summary), summary.get("step_s", 0.25))
     faulty = (summary.get("faults") or {}).get("injected")
     more = progress(files, summary, out / "progress.png") if faulty else None
-    return paths + [p for p in (link, more) if p]
+    watched = flows(files, summary, out / "flows.png")
+    return paths + [p for p in (link, more, watched) if p]

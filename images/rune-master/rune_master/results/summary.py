@@ -26,6 +26,7 @@ or malformed lines are skipped and counted (``unreadable_lines``).
 from __future__ import annotations
 
 import math
+from collections import Counter
 from datetime import datetime
 
 import numpy as np
@@ -226,6 +227,42 @@ def application_traffic(robots: dict[str, list[dict]]) -> dict:
     return {**totals, "delivery": delivery}
 
 
+def flow_series(scenario: dict, robots: dict[str, list[dict]]) -> dict[str, dict]:
+    """Each watched flow (``network.flows``) step by step: the steps its source sent a probe
+    at, and per probe that arrived the step it was sent at, its delay and its hops (the
+    destination's step lines: ``flow_sent``, ``flow_received``)."""
+    series: dict[str, dict] = {}
+    for f in (scenario.get("network") or {}).get("flows", []):
+        name = f"{f['source']}>{f['destination']}"
+        sent = sorted(e["step"] for e in robots.get(f["source"], [])
+                      if e.get("event") == "step" and name in (e.get("flow_sent") or []))
+        got: dict[int, tuple[float, int | None]] = {}
+        for e in robots.get(f["destination"], []):
+            if e.get("event") == "step":
+                for flow, step, delay, hops in e.get("flow_received") or []:
+                    if flow == name:
+                        got.setdefault(int(step), (float(delay), hops))
+        series[name] = {"sent": sent, "received": dict(sorted(got.items()))}
+    return series
+
+
+def flow_summary(series: dict[str, dict]) -> dict[str, dict]:
+    """Per watched flow: probes sent and received, delivery, one-way delay, and hops (how many
+    probes took each count of hops: more than one is a relayed route)."""
+    out = {}
+    for name, s in series.items():
+        got = s["received"].values()
+        delays = [d for d, _ in got]
+        hops = Counter(h for _, h in got if h is not None)
+        sent = len(s["sent"])
+        out[name] = {"sent": sent, "received": len(s["received"]),
+                     "delivery": round(len(s["received"]) / sent, 4) if sent else None,
+                     "delay_ms": _spread(delays),
+                     "hops": {str(h): n for h, n in sorted(hops.items())},
+                     "relayed": sum(n for h, n in hops.items() if h > 1)}
+    return out
+
+
 def usage_summary(usage: dict | None, robots: set[str]) -> dict | None:
     """The containers' own counters over the stepping (run.json ``usage``): per robot, the mean
     CPU per step and resident memory; the other spaces by name."""
@@ -362,6 +399,7 @@ def summarize(files: RunFiles) -> dict:
         "memory": run.get("memory"),
         "usage": usage_summary(run.get("usage"), {r["id"] for r in scenario.get("robots", [])}),
         "application": application_traffic(files.robots),
+        "flows": flow_summary(flow_series(scenario, files.robots)),
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},

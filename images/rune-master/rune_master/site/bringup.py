@@ -74,6 +74,7 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
     runtime_ids = {image: image_id(image) for image, n in images.items()
                    if n > 1 and image_id is not None}
     specs = []
+    network = exp.scenario.network
     for space in exp.definition.spaces:
         networks = [nets.management]
         if space.kind == "robot":
@@ -86,6 +87,8 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
                                limits=by_kind.get(space.kind, Limits()),
+                               forwarding=space.name in network.forwarding,
+                               ipv6=space.kind == "robot" and network.per_receiver,
                                runtime_id=runtime_ids.get(image, "")))
     return specs
 
@@ -107,6 +110,8 @@ def compose_document(specs: list[SpaceSpec], nets: Networks, experiment_id: str)
             "hostname": spec.space, "environment": env, "labels": opts["labels"],
             "networks": list(spec.networks), "privileged": False, "cap_drop": ["ALL"],
             "security_opt": ["no-new-privileges"], "init": True,
+            **({"cap_add": opts["cap_add"]} if "cap_add" in opts else {}),
+            **({"sysctls": opts["sysctls"]} if "sysctls" in opts else {}),
             "cpus": spec.limits.cpus, "cpu_shares": spec.limits.cpu_shares,
             "mem_limit": f"{spec.limits.memory_mb}m", "pids_limit": spec.limits.pids,
         }

@@ -58,6 +58,13 @@ class SpaceSpec:
     command: Sequence[str] | None = None
     entrypoint: Sequence[str] | None = None
     limits: Limits = Limits()
+    #: a robot that routes (``network.forwarding``): IP forwarding and CAP_NET_ADMIN in its own
+    #: namespace, and nothing more; only with the per-receiver medium, whose shaping is on the
+    #: bridge, out of its reach
+    forwarding: bool = False
+    #: IPv6 on its interfaces (the engine turns it off on networks without IPv6): the
+    #: per-receiver medium carries link-local IPv6 (neighbour discovery, routing daemons)
+    ipv6: bool = False
     #: the id of the image whose kept runtime it mounts read-only (``shared_runtime``); empty:
     #: it reads its own image's
     runtime_id: str = ""
@@ -83,9 +90,42 @@ class SpaceSpec:
         return f"{self.container_name}-logs"
 
 
+def network_sysctls(spec: SpaceSpec) -> dict[str, str]:
+    """The namespace's own settings a space starts with (``--sysctl``; net.* is per namespace)."""
+    sysctls = {}
+    if spec.ipv6 or spec.forwarding:
+        sysctls |= {"net.ipv6.conf.all.disable_ipv6": "0",
+                    "net.ipv6.conf.default.disable_ipv6": "0"}
+    if spec.forwarding:
+        # no ICMP redirects: on one shared subnet a relay would send its senders straight to
+        # a robot out of their range. And what a routing daemon sets at start (babeld's
+        # kernel_setup: forwarding on, redirects and reverse-path filtering off), set here:
+        # a container's /proc/sys is read-only, and a daemon that cannot write it stops
+        sysctls |= {"net.ipv4.ip_forward": "1", "net.ipv6.conf.all.forwarding": "1",
+                    "net.ipv4.conf.all.send_redirects": "0",
+                    "net.ipv4.conf.default.send_redirects": "0",
+                    "net.ipv4.conf.all.accept_redirects": "0",
+                    "net.ipv4.conf.default.accept_redirects": "0",
+                    "net.ipv6.conf.all.accept_redirects": "0",
+                    "net.ipv4.conf.all.rp_filter": "0", "net.ipv4.conf.default.rp_filter": "0"}
+    return sysctls
+
+
+def space_capabilities(spec: SpaceSpec) -> list[str]:
+    """What a space keeps of root's capabilities (after dropping them all): a forwarding
+    robot's NET_ADMIN, in its own namespace; nothing for any other."""
+    return ["NET_ADMIN"] if spec.forwarding else []
+
+
 def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
     """Keyword arguments for ``containers.create``: the security envelope of every space."""
+    extra: dict[str, Any] = {}
+    if caps := space_capabilities(spec):
+        extra["cap_add"] = caps
+    if sysctls := network_sysctls(spec):
+        extra["sysctls"] = sysctls
     return {
+        **extra,
         "image": spec.image,
         "name": spec.container_name,
         "hostname": spec.space,
