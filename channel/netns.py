@@ -29,7 +29,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
-    from channel.shaper.netlink import RtnlSocket
+    from channel.shaper.netlink import Link, RtnlSocket
 
 SIOCGIFADDR = 0x8915
 CLONE_NEWNET = 0x40000000
@@ -213,6 +213,26 @@ class LocalNetns:
             return os.stat(self.path).st_ino == self._inode
         except OSError:
             return False
+
+
+def bridge_port(inside: Netns, ifname: str, bridge_side: Netns) -> Link:
+    """The other end of the veth ``ifname`` of ``inside``, as ``bridge_side`` (where the bridge
+    is) sees it: its name, ifindex and bridge (``Link.master``: 0 if on none). Read from the
+    inside end's IFLA_LINK: the host-side names and indexes say nothing about which container
+    they lead to."""
+    try:
+        rtnl = inside.rtnl()
+        try:
+            peer = rtnl.link(inside.ifindex(ifname)).peer
+        finally:
+            rtnl.close()
+        outside = bridge_side.rtnl()
+        try:
+            return outside.link(peer)
+        finally:
+            outside.close()
+    except OSError as err:
+        raise NetnsError(f"the other end of {ifname} in {inside.path}: {err}") from err
 
 
 def interface_ipv4(sock: socket.socket, ifname: str) -> str | None:

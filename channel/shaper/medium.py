@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from channel.deltaq import DeltaQ, DeltaQMatrix
-from channel.netns import LocalNetns, Netns, NetnsError
+from channel.netns import LocalNetns, Netns, NetnsError, bridge_port
 from channel.shaper import nfnetlink
 from channel.shaper.base import ShaperError, quantise_step
 from channel.shaper.batch import CUT_ROW, as_row, htb_class_batch
@@ -186,16 +186,11 @@ class MediumShaper:
         self._generation += 1
 
     def _port_of(self, node_id: str, netns: Netns, ifname: str) -> Link:
-        """The host end of the robot's veth, read from the robot's side (its IFLA_LINK)."""
+        """The host end of the robot's veth (``channel.netns.bridge_port``)."""
         try:
-            inside = netns.rtnl()
-            try:
-                peer = inside.link(netns.ifindex(ifname)).peer
-            finally:
-                inside.close()
-            link = self.rtnl.link(peer)
-        except (OSError, NetnsError) as err:
-            raise ShaperError(f"node {node_id}: the bridge port of {ifname}: {err}") from err
+            link = bridge_port(netns, ifname, self._host)
+        except NetnsError as err:
+            raise ShaperError(f"node {node_id}: {err}") from err
         if not link.master:
             raise ShaperError(f"node {node_id}: {ifname}'s other end {link.name} is on no "
                               f"bridge in {self._host.path}")

@@ -15,6 +15,7 @@ import docker
 
 from channel.netns import LocalNetns, NetnsError
 from channel.shaper import medium, neighbours
+from rune_master.site import conduits
 from rune_master.site.containers import DockerRuntime
 from rune_master.site.resources import Progress, Removed
 from rune_master.site.teardown import remove_by_label
@@ -25,11 +26,13 @@ def down(experiment: str | None = None, client: docker.DockerClient | None = Non
     """Remove every labelled container, network and volume (of one experiment, or all); with
     all of them gone, the raised host sysctls are put back (returned: path → value)."""
     removed = remove_by_label(DockerRuntime(client or docker.from_env()), experiment, progress)
-    # the per-receiver medium's tables are on the host, not in a container: those of the
-    # bridges that went with the networks (all of them, when everything is removed)
+    # the per-receiver medium's tables and the forwarding robots' guards are on the host, not
+    # in a container: those whose bridge or port went with the networks and containers (all
+    # of them, when everything is removed)
     with contextlib.suppress(OSError, NetnsError):  # verify reports what is left
-        medium.remove_orphan_tables(LocalNetns("/proc/self/ns/net", timeout_s=10),
-                                    every=experiment is None)
+        host = LocalNetns("/proc/self/ns/net", timeout_s=10)
+        medium.remove_orphan_tables(host, every=experiment is None)
+        conduits.remove_orphan_guards(host, every=experiment is None)
     # a network only the engine's miscount holds runs nothing: the settings may go back
     ended = experiment is None and all(x.engine_miscount for x in removed.left)
     restored = neighbours.restore() if ended else {}

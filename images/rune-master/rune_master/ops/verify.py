@@ -30,6 +30,7 @@ from channel.netns import LocalNetns, NetnsError
 from channel.shaper import medium, neighbours
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
 from rune_master.site import shared_runtime
+from rune_master.site.conduits import GUARD_PREFIX
 from rune_master.site.conduits import NFT_TABLE as CONDUIT_TABLE
 from rune_master.site.labels import selector
 
@@ -112,7 +113,8 @@ def namespace_traces(paths: Iterable[str | None], run: RunIn = run_in) -> list[T
         where = path or "this namespace"
         for line in run(path, ["nft", "list", "tables"]).splitlines():
             last = line.split()[-1:]
-            if last and (last[0] in OUR_TABLES or last[0].startswith(medium.TABLE_PREFIX)):
+            if last and (last[0] in OUR_TABLES
+                         or last[0].startswith((medium.TABLE_PREFIX, GUARD_PREFIX))):
                 found.append(Trace("nft", line.strip(), where))
     return found
 

@@ -85,7 +85,8 @@ class SitePlan:
             may_send_to=tuple(directory[p].management_ip
                               for p in self.experiment.definition.peers(space)),
             peers={p: ip for p in self.peers.get(space, ())
-                   if p in robots and (ip := directory[p].experiment_ip)})
+                   if p in robots and (ip := directory[p].experiment_ip)},
+            forwarding=space in self.experiment.scenario.network.forwarding)
 
 
 class Site(Protocol):

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
 from channel.deltaq import DeltaQMatrix
-from channel.netns import Netns, NetnsError
+from channel.netns import LocalNetns, Netns, NetnsError, bridge_port
 from channel.shaper import Shaper, ShaperError
 from rune_master.defaults import TIMEOUTS, Timeouts
 from rune_master.site import conduits
@@ -112,27 +113,37 @@ class SpaceOnNode:
     experiment_ip: str | None  # robots only
     may_send_to: tuple[str, ...]  # management addresses of the spaces its CONDUITs name
     peers: Mapping[str, str] = field(default_factory=dict)  # robot peers → experiment address
+    forwarding: bool = False  # holds CAP_NET_ADMIN: its CONDUITs are kept on the bridge too
 
     def wire(self) -> dict:
         """As the master tells a node's agent (its namespace is the agent's to find)."""
         return {"name": self.name, "management_ip": self.management_ip,
                 "experiment_ip": self.experiment_ip, "may_send_to": list(self.may_send_to),
-                "peers": dict(self.peers)}
+                "peers": dict(self.peers), "forwarding": self.forwarding}
 
     @classmethod
     def from_wire(cls, data: Mapping, netns: Netns) -> SpaceOnNode:
         return cls(name=data["name"], netns=netns, management_ip=data["management_ip"],
                    experiment_ip=data["experiment_ip"],
-                   may_send_to=tuple(data["may_send_to"]), peers=dict(data["peers"]))
+                   may_send_to=tuple(data["may_send_to"]), peers=dict(data["peers"]),
+                   forwarding=bool(data.get("forwarding", False)))
 
 
 class NodeWork:
     """The spaces of one node: CONDUIT rules at bring-up, the shaper every step."""
 
-    def __init__(self, shaper: Shaper, barrier_ip: str) -> None:
+    def __init__(self, shaper: Shaper, barrier_ip: str, host: Netns | None = None) -> None:
         self.shaper = shaper
         self.barrier_ip = barrier_ip  # where the spaces reach the barrier endpoint
         self.attached: set[str] = set()
+        self._host = host  # where the bridges are (default: this process's namespace)
+        self.guards: list[str] = []  # the forwarding robots' management ports guarded
+
+    @property
+    def host(self) -> Netns:
+        if self._host is None:
+            self._host = LocalNetns(f"/proc/{os.getpid()}/ns/net")
+        return self._host
 
     def prepare(self, spaces: Sequence[SpaceOnNode],
                 progress: Progress = lambda what, done, total: None) -> None:
@@ -142,6 +153,8 @@ class NodeWork:
             exp_ifname = s.netns.interface_with(s.experiment_ip) if s.experiment_ip else None
             conduits.enforce(s.netns, conduits.management_ruleset(
                 s.name, ifname, self.barrier_ip, s.may_send_to, exp_ifname))
+            if s.forwarding:
+                self._guard(s, ifname)
             progress("conduits", i + 1, len(spaces))
         robots = [s for s in spaces if s.experiment_ip]
         for i, s in enumerate(robots):
@@ -150,6 +163,15 @@ class NodeWork:
                                s.peers)
             self.attached.add(s.name)
             progress("shaper", i + 1, len(robots))
+
+    def _guard(self, s: SpaceOnNode, ifname: str) -> None:
+        """A forwarding robot's CONDUITs on the management bridge, out of its reach."""
+        try:
+            port = bridge_port(s.netns, ifname, self.host)
+        except NetnsError as err:
+            raise RuntimeError(f"{s.name}: conduit guard: {err}") from err
+        conduits.enforce(self.host, conduits.bridge_guard(s.name, port.name, s.may_send_to))
+        self.guards.append(port.name)
 
     def shape(self, matrix: DeltaQMatrix, live: set[str]) -> int:
         """One step's ΔQ; robots that are no longer live are detached first."""
@@ -162,13 +184,20 @@ class NodeWork:
     def close(self, namespaces_going: bool = False) -> list[str]:
         """Undo the shaper's state (``namespaces_going``: only this side of it, for the
         namespaces go with their containers); what could not be undone, one line each."""
+        problems = []
+        for port in self.guards:  # on the host: they never go with a container
+            try:
+                conduits.remove_guard(self.host, port)
+            except (NetnsError, OSError) as e:
+                problems.append(str(e))
+        self.guards.clear()
         try:
             self.shaper.close(namespaces_going)
         except (ShaperError, OSError) as e:
-            return [str(e)]
+            problems.append(str(e))
         finally:
             self.attached.clear()
-        return []
+        return problems
 
 
 class NodeEngine(Protocol):
