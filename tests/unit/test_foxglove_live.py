@@ -51,6 +51,14 @@ def _step(view: LiveView, server: FoxgloveLive, k: int, world, matrix) -> float:
     return time.perf_counter() - started
 
 
+async def _subscribed(server: FoxgloveLive, *topics: str, timeout_s: float = 10.0) -> None:
+    """Until the server's thread has the subscriptions (each channel has a sink): a loaded
+    machine once took longer than a fixed 0.3 s, and the first steps went to nobody."""
+    async with asyncio.timeout(timeout_s):
+        while not all(server._channel(t).has_sinks() for t in topics):
+            await asyncio.sleep(0.01)
+
+
 def test_a_client_gets_every_step_on_the_files_channels(live) -> None:
     asyncio.run(_gets_every_step(*live))
 
@@ -65,7 +73,7 @@ async def _gets_every_step(view: LiveView, server: FoxgloveLive) -> None:
     assert all(c["encoding"] == "json" for c in client.channels.values())
     server.event({"event": "link_watch", "src": "rb01", "dst": "rb02"})
     await client.subscribe("/scene", "/timing", "/deltaq", "/faults")
-    await asyncio.sleep(0.3)  # the subscription reaches the server's thread (no hook to await)
+    await _subscribed(server, "/scene", "/timing", "/deltaq", "/faults")
     world = list(moving_world(scenario_of(THREE), STEPS))
     for k, (report, matrix) in enumerate(world):
         if k == 5:
