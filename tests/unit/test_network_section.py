@@ -18,7 +18,7 @@ from rune_master.control.inputs import InputRefused
 from rune_master.control.testbed import Testbed, read_experiment
 from rune_master.definitions import DefinitionError
 from rune_master.definitions.scenario import parse_scenario
-from rune_master.results.summary import flow_series, flow_summary
+from rune_master.results.summary import flow_series, flow_summary, hello_summary
 from rune_master.site.bringup import network_names, plan_spaces
 from rune_master.site.resources import space_create_options
 from runespace.scenario import Flow, Scenario
@@ -153,3 +153,25 @@ def test_the_results_count_each_flows_delivery_delay_and_hops() -> None:
     assert summary["sent"] == 4 and summary["received"] == 2 and summary["delivery"] == 0.5
     assert summary["hops"] == {"1": 1, "3": 1} and summary["relayed"] == 1
     assert summary["delay_ms"]["max"] == 4.0
+
+
+def test_hellos_need_the_per_receiver_medium() -> None:
+    with pytest.raises(DefinitionError, match="broadcast reaches its receivers only"):
+        parse_scenario(BASE + "network:\n  hello_hz: 1\n", "s.yaml")
+    assert parse_scenario(BASE + "network:\n  medium: per_receiver\n  hello_hz: 1\n",
+                          "s.yaml").network.hello_hz == 1.0
+
+
+def test_the_watched_pairs_hellos_are_set_against_the_models_loss() -> None:
+    master = [{"event": "link_watch", "src": "rb01", "dst": "gs"},
+              *({"event": "step", "step": k,
+                 "link": {"loss": 0.5 if k < 2 else 0.0, "linked": k != 3}} for k in range(4))]
+    robots = {"rb01": [{"event": "step", "step": k, "hello_sent": 1} for k in range(4)],
+              "gs": [{"event": "step", "step": 2, "hello_heard": {"rb01": 1, "rb02": 1}},
+                     {"event": "step", "step": 3, "hello_heard": {"rb01": 1}}]}
+    summary = hello_summary(master, robots)
+    assert summary["sent"] == 4 and summary["heard"] == 3
+    # steps 0 and 1 at loss 0.5, step 2 at 0, step 3 cut: 0.5 + 0.5 + 1 expected
+    assert summary["watched"] == {"src": "rb01", "dst": "gs", "sent": 4, "expected": 2.0,
+                                  "heard": 2, "err_pct": 0.0}
+    assert hello_summary(master, {"gs": []}) is None

@@ -51,9 +51,24 @@ def test_the_scaling_scenarios_keep_scenario_5s_density() -> None:
         assert density(name) == pytest.approx(five, rel=0.01)
 
 
+#: Beyond the thesis (its Table 6.3 robots, its defaults): name → (robots, medium, routing).
+BEYOND = {"manet-babel": (5, "per_receiver", "babel")}
+
+
 def test_every_scenario_directory_is_listed() -> None:
     shipped = {p.name for p in SCENARIOS.iterdir() if (p / "scenario.yaml").exists()}
-    assert shipped == set(EXPECTED)
+    assert shipped == set(EXPECTED) | set(BEYOND)
+
+
+@pytest.mark.parametrize("name", sorted(BEYOND))
+def test_the_network_scenarios_validate_with_their_network(name: str) -> None:
+    robots, medium, routing = BEYOND[name]
+    exp = _experiment(name)
+    network = exp.scenario.network
+    assert len(exp.scenario.robots) == robots
+    assert (network.medium, network.routing) == (medium, routing)
+    assert set(network.forwarding) == set(exp.scenario.robot_ids)
+    assert network.flows and exp.scenario.mode == "realtime"
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))

@@ -55,6 +55,7 @@ from runespace.shapes import polygon_problem
 MANAGEMENT_PORT = 7100  # TCP, Map Manager listens on its management address
 APPLICATION_PORT = 7200  # UDP, every robot listens on its experiment address
 FLOW_PORT = 7300  # UDP, a watched flow's probes (network.flows), on the experiment address
+HELLO_PORT = 7301  # UDP broadcast, the robots' hellos (network.hello_hz)
 MAX_MESSAGE_BYTES = 60_000  # a UDP datagram; a management line longer than this is dropped
 MAX_WAYPOINTS = 1000
 

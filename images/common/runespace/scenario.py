@@ -212,6 +212,9 @@ class Network:
     forwarding: tuple[str, ...] = ()
     routing: str = "none"
     flows: tuple[Flow, ...] = ()
+    #: every robot broadcasts a hello this often (per second of emulated time; 0: never), as
+    #: a routing daemon or a discovery protocol would: the per-receiver medium's load test
+    hello_hz: float = 0.0
 
     @property
     def per_receiver(self) -> bool:
@@ -295,7 +298,8 @@ def _network(d: dict[str, Any] | None) -> Network:
     if d is None:  # a results folder written before the network section
         return Network()
     return Network(medium=d["medium"], forwarding=tuple(d["forwarding"]), routing=d["routing"],
-                   flows=tuple(Flow(f["source"], f["destination"]) for f in d["flows"]))
+                   flows=tuple(Flow(f["source"], f["destination"]) for f in d["flows"]),
+                   hello_hz=float(d.get("hello_hz", 0.0)))
 
 
 def _point(xy: Any) -> Point:

@@ -21,9 +21,10 @@ import numpy as np
 
 from robot.agent import Agent, Outcome
 from robot.flows import FlowProbes
+from robot.hello import Hellos
 from robot.network import ApplicationSocket, ManagementLink
 from robot.planner import PlannerParams
-from robot.routing import Babel
+from robot.routing import Babel, interface_with
 from runespace.logs import JsonlLog
 from runespace.messages import (
     APPLICATION_PORT,
@@ -41,6 +42,11 @@ FRAME_TIMEOUT_S = 10.0
 LOG_FLUSH_STEPS = 4
 #: The parts of a robot's step CPU, in the order they happen (the module's docstring).
 CPU_PARTS = ("barrier", "frame", "hardware", "application", "update", "send", "report", "log")
+
+
+def _prefix_of(ip: str) -> int:
+    """The prefix length of the interface holding ``ip`` (its subnet's broadcast address)."""
+    return interface_with(ip)[1].network.prefixlen
 
 
 class RobotSpace:
@@ -66,6 +72,8 @@ class RobotSpace:
         addresses = {a.name: a.experiment_ip for a in config.directory if a.experiment_ip}
         self.flows = (FlowProbes(config.space, my_ip, network.flows, addresses, log.write)
                       if network.flows else None)
+        self.hellos = (Hellos(config.space, my_ip, _prefix_of(my_ip), network.hello_hz,
+                              scenario.step_s, addresses) if network.hello_hz else None)
         seed = [scenario.seed, zlib.crc32(config.space.encode())]
         self.agent = Agent(settings, PlannerParams.of(scenario.planner),
                            np.random.default_rng(seed),
@@ -151,11 +159,11 @@ class RobotSpace:
                                           waiting=self.agent.retry_at is not None)
         self.app.send(to, message)
 
-    def _flows(self, k: int) -> dict[str, list]:
-        """The watched flows' probes of this step, and those that arrived (for the log)."""
+    def _flows(self, k: int) -> dict[str, object]:
+        """The watched flows' probes and the hellos of this step, and those that arrived."""
+        fields: dict[str, object] = self.hellos.step(k) if self.hellos is not None else {}
         if self.flows is None:
-            return {}
-        fields: dict[str, list] = {}
+            return fields
         if sent := self.flows.send(k):
             fields["flow_sent"] = sent
         if got := self.flows.drain():
@@ -183,7 +191,7 @@ class RobotSpace:
         return k % REFRESH_STEPS == phase
 
     def _log_step(self, k: int, t: float, step_s: float, outcome: Outcome, cpu_s: float,
-                  cpu_parts: dict[str, float | None], flows: dict[str, list]) -> None:
+                  cpu_parts: dict[str, float | None], flows: dict[str, object]) -> None:
         traffic = self.app.take_traffic()
         fields = {"step": k, "t": t, "cpu_ms": round(cpu_s * 1e3, 3), "cpu": cpu_parts,
                   "position": list(self.position),

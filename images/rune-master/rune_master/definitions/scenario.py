@@ -256,6 +256,9 @@ def _network(model: NetworkModel, mode: str, robots: tuple[Robot, ...], where: _
         if f.source == f.destination:
             problems.append(where.problem(("network", "flows", i), "a flow needs two robots"))
         flows.append(Flow(f.source, f.destination))
+    if model.hello_hz and model.medium != "per_receiver":
+        problems.append(where.problem(("network", "hello_hz"), "a broadcast reaches its "
+                                      "receivers only with medium: per_receiver"))
     if (forwarding or model.routing != "none") and model.medium != "per_receiver":
         # on the sender's own egress, a robot with CAP_NET_ADMIN could undo its shaping
         problems.append(where.problem(("network",), "forwarding robots and routing need "
@@ -270,7 +273,8 @@ def _network(model: NetworkModel, mode: str, robots: tuple[Robot, ...], where: _
             problems.append(where.problem(("network", "routing"),
                                           f"{model.routing} keeps real time (its hellos and "
                                           "timeouts): mode must be realtime"))
-    return Network(model.medium, tuple(forwarding), model.routing, tuple(flows)), problems
+    return Network(model.medium, tuple(forwarding), model.routing, tuple(flows),
+                   model.hello_hz), problems
 
 
 def _cross_check(

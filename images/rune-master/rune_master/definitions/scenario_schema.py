@@ -264,6 +264,9 @@ class NetworkModel(_Section):
                                               "(real time only)")
     flows: list[FlowModel] = Field([], max_length=64, description="watched flows: a probe a "
                                    "step, its hops, delivery and delay in the results")
+    hello_hz: NonNegative = Field(0.0, le=50.0, description="every robot broadcasts a "
+                                  "100-byte hello this often (per emulated second; 0: never); "
+                                  "needs medium: per_receiver")
 
 
 class ScenarioModel(_Section):

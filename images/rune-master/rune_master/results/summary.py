@@ -263,6 +263,34 @@ def flow_summary(series: dict[str, dict]) -> dict[str, dict]:
     return out
 
 
+def hello_summary(master: list[dict], robots: dict[str, list[dict]]) -> dict | None:
+    """The robots' broadcast hellos (``network.hello_hz``): sent, heard (one hello counts once
+    per robot that heard it), and on the watched pair the hellos its receiver heard against
+    what the model's loss at each step gave it to expect (the per-receiver medium's fidelity on
+    broadcast). None: no robot sent one."""
+    sent = {r: {e["step"] for e in log if e.get("event") == "step" and e.get("hello_sent")}
+            for r, log in robots.items()}
+    if not any(sent.values()):
+        return None
+    heard = sum(sum((e.get("hello_heard") or {}).values()) for log in robots.values()
+                for e in log if e.get("event") == "step")
+    out: dict = {"sent": sum(map(len, sent.values())), "heard": heard, "watched": None}
+    watch = next(((e["src"], e["dst"]) for e in master if e.get("event") == "link_watch"),
+                 None)
+    if watch is not None:
+        src, dst = watch
+        link = {e["step"]: e["link"] for e in master if e.get("event") == "step" and "link" in e}
+        expected = sum(1.0 - link[k]["loss"] for k in sent.get(src, ())
+                       if k in link and link[k]["linked"])
+        got = sum((e.get("hello_heard") or {}).get(src, 0) for e in robots.get(dst, [])
+                  if e.get("event") == "step")
+        out["watched"] = {"src": src, "dst": dst, "sent": len(sent.get(src, ())),
+                          "expected": round(expected, 2), "heard": got,
+                          "err_pct": round(100.0 * abs(got - expected) / expected, 2)
+                          if expected else None}
+    return out
+
+
 def usage_summary(usage: dict | None, robots: set[str]) -> dict | None:
     """The containers' own counters over the stepping (run.json ``usage``): per robot, the mean
     CPU per step and resident memory; the other spaces by name."""
@@ -400,6 +428,7 @@ def summarize(files: RunFiles) -> dict:
         "usage": usage_summary(run.get("usage"), {r["id"] for r in scenario.get("robots", [])}),
         "application": application_traffic(files.robots),
         "flows": flow_summary(flow_series(scenario, files.robots)),
+        "hellos": hello_summary(files.master, files.robots),
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},
