@@ -24,7 +24,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale|bench-manet"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
@@ -72,6 +72,11 @@ scenarios: images
 
 # How many robots one host keeps in real time: scenario 5, scenario6-150, scenario6-200, one
 # after another (about 35 min); last line `scale: largest_realtime=N` (docs/performance.md).
+# The per-receiver medium: 100 robots' hellos and scenario 5's traffic in real time (docs/manet.md).
+.PHONY: bench-manet
+bench-manet: images
+	$(PY) tests/bench/bench_manet.py
+
 .PHONY: bench-scale
 bench-scale: images
 	$(PY) tests/bench/bench_scale.py
