@@ -220,7 +220,8 @@ class Scheduler:
         self.ports[ifindex] = slot
 
     def _remove_port(self, slot: int) -> None:
-        self.ports = {i: s for i, s in self.ports.items() if s != slot}
+        for ifindex in [i for i, s in self.ports.items() if s == slot]:
+            del self.ports[ifindex]  # in place: the medium's callback holds this dict
         self.held.heap = [h for h in self.held.heap if h[2] != slot]
         heapq.heapify(self.held.heap)
         self.line.remove_slot(slot)

@@ -327,3 +327,20 @@ def test_close_removes_the_bridges_tables_and_rune_down_the_orphans(lab: NetnsLa
     assert sorted(remove_orphan_tables(bridge_ns)) == ["bridge rune_medium_br0",
                                                        "inet rune_medium_br0"]
     assert medium_tables(bridge_ns) == []
+
+
+def test_a_detached_robot_hears_nothing_and_the_rest_go_on(lab: NetnsLab,
+                                                          medium: MediumShaper) -> None:
+    pairs = {("n0", r): (0.0, 2.0) for r in ("n1", "n2")}
+    medium.apply_matrix(matrix(lab, pairs))
+    medium.detach("n1")  # a robot out of the run (failed, killed)
+    medium.apply_matrix(matrix(lab, pairs))  # the step after: its pairs stay cut
+    medium.flush()
+    receivers = {n.name: Receiver(n, socket.AF_INET) for n in lab.nodes[1:3]}
+    try:
+        send_from(lab.nodes[0], "subnet-broadcast", lab)
+        time.sleep(0.2)
+    finally:
+        got = {name: r.close() for name, r in receivers.items()}
+    assert got == {"n1": 0, "n2": COUNT}
+    assert medium.attached() == ["n0", "n2", "n3", "n4", "n5"]

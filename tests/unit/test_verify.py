@@ -64,3 +64,11 @@ def test_a_kept_runtime_is_said_apart_from_what_was_left():
     first, kept = text.splitlines()
     assert first.endswith("nothing of the testbed is left on this machine")
     assert kept.startswith("kept: the runtime of robot:t@sha256:ab (4 volumes")
+
+
+def test_the_mediums_tables_and_guards_on_the_host_are_found():
+    host = ("table bridge rune_medium_br_1a2b\ntable inet rune_medium_br_1a2b\n"
+            "table bridge rune_guard_veth1234\ntable bridge docker_something\n")
+    found = namespace_traces([None], lambda path, argv: host)
+    assert [t.name.split()[-1] for t in found] == [
+        "rune_medium_br_1a2b", "rune_medium_br_1a2b", "rune_guard_veth1234"]
