@@ -93,9 +93,9 @@ class Netns(Protocol):
         """A NETLINK_ROUTE socket bound to it (it stays bound however long it is kept)."""
         ...
 
-    def nfnetlink(self, batch: bytes, what: str) -> None:
+    def nfnetlink(self, batch: bytes, what: str, last: int = 2) -> None:
         """Send an nf_tables batch (:mod:`channel.shaper.nfnetlink`) inside it and wait for the
-        kernel's answer; NetnsError, naming ``what``, if it refused."""
+        kernel's answer to its message ``last``; NetnsError, naming ``what``, if it refused."""
         ...
 
     def ifindex(self, ifname: str) -> int:
@@ -180,13 +180,13 @@ class LocalNetns:
 
         return RtnlSocket.open(self.path)
 
-    def nfnetlink(self, batch: bytes, what: str) -> None:
+    def nfnetlink(self, batch: bytes, what: str, last: int = 2) -> None:
         from channel.shaper import nfnetlink
         if not self.in_place():
             raise NetnsError(f"{what}: the namespace at {self.path} is gone")
         try:
             with entered_netns(self.path):
-                nfnetlink.send(batch, what)
+                nfnetlink.send(batch, what, last=last)
         except OSError as err:
             raise NetnsError(f"{err} (in {self.path})") from err
 

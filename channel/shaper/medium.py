@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from channel.deltaq import DeltaQ, DeltaQMatrix
-from channel.netns import LocalNetns, Netns, NetnsError, bridge_port
+from channel.netns import LocalNetns, Netns, NetnsError, bridge_port, entered_netns
 from channel.shaper import nfnetlink
 from channel.shaper.base import ShaperError, quantise_step
 from channel.shaper.batch import CUT_ROW, as_row, htb_class_batch
@@ -113,11 +113,6 @@ def delete_ruleset(bridge: str) -> str:
     return f"delete table bridge {table}\ndelete table inet {table}\n"
 
 
-def _pairs(ports: list[str], senders: np.ndarray, receivers: np.ndarray) -> str:
-    return ", ".join(f'"{ports[s]}" . "{ports[r]}"' for s, r in zip(senders, receivers,
-                                                                     strict=True))
-
-
 @dataclass
 class Port:
     """One robot on the medium: its bridge port (in the bridge's namespace) and its slot."""
@@ -154,6 +149,7 @@ class MediumShaper:
         self._new_scheduler = scheduler
         self._scheduler: SchedulerClient | None = None
         self._rtnl: RtnlSocket | None = None
+        self._nfnl: nfnetlink.NfnlSocket | None = None  # the live set's updates, every step
         self.bridge: str | None = None
         self._bridge_index = 0
         self.ports: list[Port] = []
@@ -241,8 +237,6 @@ class MediumShaper:
 
     def _bridge_sysctls(self, bridge: str) -> None:
         """Bridged IP frames through the inet hooks (br_netfilter); the engine sets them so."""
-        from channel.netns import entered_netns
-
         with entered_netns(self._host.path):
             for name in BRIDGE_SYSCTLS:
                 path = f"/proc/sys/net/bridge/{name}"
@@ -358,16 +352,28 @@ class MediumShaper:
             self._send_htb(si[moved], ri[moved], rows[moved, 1])
             self._rate[si[moved], ri[moved]] = rows[moved, 1]
         names = [p.name for p in self.ports]
-        table, script = table_name(self._bridge), ""
         if (up := live & ~was_live).any():
-            script += f"add element bridge {table} live {{ {_pairs(names, si[up], ri[up])} }}\n"
+            self._live_set(names, si[up], ri[up], add=True)
         if (down := ~live & was_live).any():
-            script += (f"delete element bridge {table} live "
-                       f"{{ {_pairs(names, si[down], ri[down])} }}\n")
-        if script:
-            self._nft(script, f"medium on {self.bridge}: connect and cut pairs")
+            self._live_set(names, si[down], ri[down], add=False)
         self._applied[si, ri] = rows
         return len(si)
+
+    def _live_set(self, names: list[str], senders: np.ndarray, receivers: np.ndarray,
+                  add: bool) -> None:
+        """Connect (or cut) pairs in the bridge table's ``live`` set: one nf_tables batch."""
+        keys = [nfnetlink.ifname_key(names[s], names[r]) for s, r in zip(senders, receivers,
+                                                                           strict=True)]
+        what = f"medium on {self.bridge}: {'connect' if add else 'cut'} {len(keys)} pairs"
+        batch, last = nfnetlink.set_elements("bridge", table_name(self._bridge), "live", keys,
+                                             add)
+        try:
+            if self._nfnl is None:
+                with entered_netns(self._host.path):
+                    self._nfnl = nfnetlink.NfnlSocket.open()
+            self._nfnl.send(batch, what, last)
+        except OSError as err:
+            raise ShaperError(f"{what}: {err}") from err
 
     def _send_htb(self, senders: np.ndarray, receivers: np.ndarray, rates: np.ndarray) -> None:
         ifindex = np.array([p.ifindex for p in self.ports], dtype=np.int64)
@@ -444,9 +450,10 @@ class MediumShaper:
         if self._scheduler is not None:
             self._scheduler.close()
             self._scheduler = None
-        if self._rtnl is not None:
-            self._rtnl.close()
-            self._rtnl = None
+        for sock in (self._rtnl, self._nfnl):
+            if sock is not None:
+                sock.close()
+        self._rtnl = self._nfnl = None
         self.ports, self._by_id = [], {}
         if errors:
             raise ShaperError(f"medium: teardown incomplete: {'; '.join(errors)}")

@@ -34,9 +34,15 @@ NFNL_SUBSYS_NFTABLES = 10
 NFNL_MSG_BATCH_BEGIN = 0x10
 NFNL_MSG_BATCH_END = 0x11
 NFT_MSG_NEWRULE = 6
+NFT_MSG_NEWSETELEM = 12
+NFT_MSG_DELSETELEM = 14
 NLM_F_APPEND = 0x800
 NLA_F_NESTED = 0x8000
-NFPROTO = {"inet": 1, "ip": 2}
+NFPROTO = {"inet": 1, "ip": 2, "bridge": 7}
+NFTA_SET_ELEM_LIST_TABLE, NFTA_SET_ELEM_LIST_SET, NFTA_SET_ELEM_LIST_ELEMENTS = 1, 2, 3
+NFTA_SET_ELEM_KEY = 1
+NFTA_DATA_VALUE = 1
+IFNAMSIZ = 16
 NFTA_RULE_TABLE, NFTA_RULE_CHAIN, NFTA_RULE_EXPRESSIONS = 1, 2, 4
 NFTA_LIST_ELEM = 1
 NFTA_EXPR_NAME, NFTA_EXPR_DATA = 1, 2
@@ -78,33 +84,103 @@ def queue_rule(family: str, table: str, chain: str, queue_num: int) -> bytes:
     ))
 
 
-def send(batch: bytes, what: str, timeout_s: float = 5.0) -> None:
-    """Send ``batch`` (one acked message, :data:`RULE_SEQ`) on a new NETLINK_NETFILTER socket
-    in the calling thread's namespace; NetlinkError if the kernel refused it."""
-    sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, NETLINK_NETFILTER)
+def ifname_key(*names: str) -> bytes:
+    """A set key of type ``ifname . ifname …``: each name in its IFNAMSIZ bytes, zero-padded."""
+    out = b""
+    for name in names:
+        raw = name.encode()
+        if not 0 < len(raw) < IFNAMSIZ:
+            raise ValueError(f"not an interface name: {name!r}")
+        out += raw.ljust(IFNAMSIZ, b"\0")
+    return out
+
+
+#: Elements per message: a netlink attribute holds at most 64 KiB (44 bytes an element here).
+ELEMENTS_PER_MESSAGE = 1024
+
+
+def set_elements(family: str, table: str, set_name: str, keys: list[bytes],
+                 add: bool) -> tuple[bytes, int]:
+    """The batch that adds (or deletes) ``keys`` to (from) ``set_name`` of ``family table``,
+    and the sequence number of its last message (``send``'s ``last``): what ``nft add
+    element`` does, without parsing a script (the per-receiver medium's connected pairs change
+    every step; through libnftables that was 12 ms a step at 100 robots)."""
+    kind = NFT_MSG_NEWSETELEM if add else NFT_MSG_DELSETELEM
+    flags = NLM_F_REQUEST | NLM_F_ACK | (NLM_F_CREATE if add else 0)
+    messages = []
+    seq = RULE_SEQ - 1
+    for start in range(0, len(keys), ELEMENTS_PER_MESSAGE):
+        elements = b"".join(
+            nla(NFTA_LIST_ELEM | NLA_F_NESTED,
+                nla(NFTA_SET_ELEM_KEY | NLA_F_NESTED, nla(NFTA_DATA_VALUE, key)))
+            for key in keys[start : start + ELEMENTS_PER_MESSAGE])
+        attrs = (nla(NFTA_SET_ELEM_LIST_TABLE, _string(table))
+                 + nla(NFTA_SET_ELEM_LIST_SET, _string(set_name))
+                 + nla(NFTA_SET_ELEM_LIST_ELEMENTS | NLA_F_NESTED, elements))
+        seq += 1
+        messages.append(_message((NFNL_SUBSYS_NFTABLES << 8) | kind, flags, seq,
+                                 NFPROTO[family], 0, attrs))
+    return b"".join((
+        _message(NFNL_MSG_BATCH_BEGIN, NLM_F_REQUEST, 1, 0, NFNL_SUBSYS_NFTABLES, b""),
+        *messages,
+        _message(NFNL_MSG_BATCH_END, NLM_F_REQUEST, seq + 1, 0, NFNL_SUBSYS_NFTABLES, b""),
+    )), seq
+
+
+def send(batch: bytes, what: str, timeout_s: float = 5.0, last: int = RULE_SEQ) -> None:
+    """Send ``batch`` (acked messages numbered from :data:`RULE_SEQ` to ``last``: a rule, or a
+    set's elements) on a new NETLINK_NETFILTER socket in the calling thread's namespace;
+    NetlinkError if the kernel refused it."""
+    sock = NfnlSocket.open(timeout_s)
     try:
-        sock.setsockopt(SOL_NETLINK, NETLINK_EXT_ACK, 1)
-        sock.settimeout(timeout_s)
-        sock.bind((0, 0))
-        sock.sendall(batch)
-        while True:
-            data = sock.recv(1 << 16)
-            offset = 0
-            while offset + _NLMSGHDR.size <= len(data):
-                length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
-                if length < _NLMSGHDR.size:
-                    raise NetlinkError(errno.EPROTO, what, "malformed netlink reply")
-                if kind == NLMSG_ERROR:
-                    (code,) = struct.unpack_from("=i", data, offset + 16)
-                    if code:
-                        detail = ""
-                        if flags & NLM_F_ACK_TLVS:
-                            detail = _ext_ack_text(data[offset : offset + length], 36)
-                        raise NetlinkError(-code, what, detail)
-                    if seq == RULE_SEQ:
-                        return
-                offset += (length + 3) & ~3
-    except TimeoutError as err:
-        raise NetlinkError(errno.ETIMEDOUT, what, "no answer from nf_tables") from err
+        sock.send(batch, what, last)
     finally:
         sock.close()
+
+
+class NfnlSocket:
+    """A NETLINK_NETFILTER socket (in the namespace it was made in), kept for a per-step
+    caller: closing one costs the kernel an RCU grace period, about 6 ms here."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+
+    @classmethod
+    def open(cls, timeout_s: float = 5.0) -> NfnlSocket:
+        sock = socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, NETLINK_NETFILTER)
+        try:
+            sock.setsockopt(SOL_NETLINK, NETLINK_EXT_ACK, 1)
+            sock.settimeout(timeout_s)
+            sock.bind((0, 0))
+        except OSError:
+            sock.close()
+            raise
+        return cls(sock)
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def send(self, batch: bytes, what: str, last: int = RULE_SEQ) -> None:
+        """Send ``batch`` and wait for the ack of its message ``last``; NetlinkError if the
+        kernel refused any of it."""
+        try:
+            self._sock.sendall(batch)
+            while True:
+                data = self._sock.recv(1 << 16)
+                offset = 0
+                while offset + _NLMSGHDR.size <= len(data):
+                    length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+                    if length < _NLMSGHDR.size:
+                        raise NetlinkError(errno.EPROTO, what, "malformed netlink reply")
+                    if kind == NLMSG_ERROR:
+                        (code,) = struct.unpack_from("=i", data, offset + 16)
+                        if code:
+                            detail = ""
+                            if flags & NLM_F_ACK_TLVS:
+                                detail = _ext_ack_text(data[offset : offset + length], 36)
+                            raise NetlinkError(-code, what, detail)
+                        if seq == last:
+                            return
+                    offset += (length + 3) & ~3
+        except TimeoutError as err:
+            raise NetlinkError(errno.ETIMEDOUT, what, "no answer from nf_tables") from err

@@ -91,7 +91,7 @@ class FakeNetns:
     def rtnl(self) -> FakeRtnl:
         return self.rtnl_socket
 
-    def nfnetlink(self, batch: bytes, what: str) -> None:
+    def nfnetlink(self, batch: bytes, what: str, last: int = 2) -> None:
         if self.gone:
             raise NetnsError(f"{what}: the namespace at {self.path} is gone")
         self.nfnetlink_sent.append((batch, what))

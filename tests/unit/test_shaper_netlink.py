@@ -95,3 +95,25 @@ def test_transact_numbers_messages_and_reports_the_failing_one() -> None:
     assert seqs == [1, 2, 3]
     sock.codes = [2, 0, 0]
     rtnl.transact(reqs, ignore=frozenset({2}))  # ENOENT tolerated
+
+
+def test_a_large_set_update_is_split_into_messages_the_kernel_can_take() -> None:
+    import struct
+
+    from channel.shaper import nfnetlink
+
+    keys = [nfnetlink.ifname_key(f"veth{i:04d}", "veth9999") for i in range(2500)]
+    batch, last = nfnetlink.set_elements("bridge", "rune_medium_br0", "live", keys, add=True)
+    offset, seqs = 0, []
+    while offset < len(batch):
+        length, kind, _, seq, _ = struct.unpack_from("=IHHII", batch, offset)
+        assert length < 1 << 16
+        seqs.append((kind, seq))
+        offset += length
+    new = (nfnetlink.NFNL_SUBSYS_NFTABLES << 8) | nfnetlink.NFT_MSG_NEWSETELEM
+    assert [k for k, _ in seqs] == [nfnetlink.NFNL_MSG_BATCH_BEGIN, new, new, new,
+                                     nfnetlink.NFNL_MSG_BATCH_END]
+    assert last == seqs[-2][1] == nfnetlink.RULE_SEQ + 2  # 1024 + 1024 + 452 elements
+    assert len(keys[0]) == 32  # ifname . ifname: two IFNAMSIZ fields
+    with pytest.raises(ValueError):
+        nfnetlink.ifname_key("a-name-far-too-long")
