@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from channel.deltaq import NO_LINK, DeltaQ
-from channel.pairs import build_pair_tables
+from channel.pairs import PairTables, build_pair_tables
 from channel.radio import (
     ARF_DOWN,
     ARF_KEEP,
@@ -57,6 +57,7 @@ from channel.radio import (
     Radio,
     build_rate_tables,
 )
+from channel.reach import pairs_in_reach, receiver_floor
 
 #: A pair is connected while its loss rate at the lowest rate of its standard stays below this.
 CONNECTED_MAX_LOSS = 0.01
@@ -121,6 +122,93 @@ class PairQuality:
         }
 
 
+@dataclass(frozen=True)
+class ReachQuality:
+    """:class:`PairQuality` of the pairs in reach only (:mod:`channel.reach`).
+
+    ``pairs`` are flat pair indices (sender·n + receiver, ascending) with their ``sender`` and
+    ``receiver``; every field is one value per pair, as PairQuality's entry for it. Every
+    ordered pair not listed is out of reach: not connected (the shaper cuts it).
+    """
+
+    n: int
+    pairs: np.ndarray
+    sender: np.ndarray
+    receiver: np.ndarray
+    distance: np.ndarray
+    pr: np.ndarray
+    snr: np.ndarray
+    fer: np.ndarray
+    num_retr: np.ndarray
+    op_rate: np.ndarray
+    loss: np.ndarray
+    delay_ms: np.ndarray
+    jitter_ms: np.ndarray
+    bandwidth_bps: np.ndarray
+    loss_lowest_rate: np.ndarray
+    concurrent: np.ndarray
+
+    def find(self, sender: int, receiver: int) -> int | None:
+        """Where the pair sits in the arrays, or None when it is out of reach."""
+        flat = sender * self.n + receiver
+        k = int(np.searchsorted(self.pairs, flat))
+        return k if k < self.pairs.size and self.pairs[k] == flat else None
+
+    def delta_q(self, sender: int, receiver: int) -> DeltaQ:
+        """The ΔQ record of one ordered pair; :data:`NO_LINK` when it is not :func:`connected`."""
+        k = self.find(sender, receiver)
+        if k is None or not self.loss_lowest_rate[k] < CONNECTED_MAX_LOSS:
+            return NO_LINK
+        return DeltaQ(loss=float(self.loss[k]), delay_ms=float(self.delay_ms[k]),
+                      jitter_ms=float(self.jitter_ms[k]),
+                      bandwidth_bps=float(self.bandwidth_bps[k]))
+
+
+@dataclass(frozen=True)
+class _PairSet:
+    """The static per-pair tables of the pairs one step computes: all (``pairs`` None, the
+    tables themselves, no copy) or the pairs in reach (gathered)."""
+
+    pairs: np.ndarray | None
+    size: int
+    sender: np.ndarray
+    receiver: np.ndarray
+    pair_off: np.ndarray
+    top: np.ndarray
+    profile: np.ndarray
+    is_g: np.ndarray
+    std_code: np.ndarray
+    internal_ms: np.ndarray
+    doppler_x: np.ndarray
+    group: np.ndarray
+
+    @classmethod
+    def of(cls, p: PairTables, pairs: np.ndarray | None) -> _PairSet:
+        names = ("sender", "receiver", "pair_off", "top", "profile", "is_g", "std_code",
+                 "internal_ms", "doppler_x", "group_pair")
+        values = [getattr(p, name) for name in names]
+        if pairs is not None:
+            values = [v[pairs] for v in values]
+        return cls(pairs, p.n * p.n if pairs is None else pairs.size, *values)
+
+    def take(self, full: np.ndarray) -> np.ndarray:
+        """A per-pair array over all n² pairs, restricted to this set."""
+        return full if self.pairs is None else full[self.pairs]
+
+
+@dataclass(frozen=True)
+class _Group:
+    """One interference threshold group of a step: flat [interferer, receiver] arrays and the
+    per-receiver sums over every interferer."""
+
+    above: np.ndarray  # n² bool: heard above θ (a concurrent station)
+    below_mw: np.ndarray  # n²: power (mW) of the interferers below θ (noise), 0 above
+    below_sum: np.ndarray  # (n,) Σ over interferers of below_mw at each receiver
+    count: np.ndarray  # (n,) interferers above θ at each receiver
+    b_count: np.ndarray | None  # (n,) of those, the 11b stations (11g compatibility mode)
+    below_dense: np.ndarray  # below_mw as (n, n)
+
+
 def connected(quality: PairQuality, max_loss: float = CONNECTED_MAX_LOSS) -> np.ndarray:
     """Boolean n×n matrix: True where the sender reaches the receiver.
 
@@ -182,6 +270,8 @@ class WlanModel:
         with np.errstate(divide="ignore", invalid="ignore"):
             self._capped = self._mac(np.full(codes.shape, MAX_ERROR_RATE), codes)
         self._rate: np.ndarray | None = None
+        #: the pairs of the last step_in_reach (None: unknown, any pair may have a rate > 0)
+        self._reach: np.ndarray | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -192,6 +282,7 @@ class WlanModel:
     @rates.setter
     def rates(self, value: np.ndarray | None) -> None:
         """Set the ARF state (n×n rate indices into each pair's ladder), e.g. to restore it."""
+        self._reach = None
         if value is None:
             self._rate = None
             return
@@ -205,7 +296,7 @@ class WlanModel:
 
     def reset(self) -> None:
         """Forget the rate state: the next step starts every pair as a new connection."""
-        self._rate = None
+        self._rate, self._reach = None, None
 
     # ------------------------------------------------------------------ per step
     def step(
@@ -218,28 +309,83 @@ class WlanModel:
 
         ``velocities`` (m/s, same shape) feed the OFDM Doppler term; ``rng`` draws shadowing
         and is required when σ > 0. The rates chosen by ARF at this step apply to the next.
+        This is the full computation; :meth:`step_in_reach` gives the same ΔQ for every pair
+        that can be connected, at a cost that grows with those pairs.
         """
+        arrays, _ = self._step(positions, velocities, rng, reach=False)
+        return self._cut_invalid(arrays)
+
+    def step_in_reach(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> ReachQuality:
+        """:meth:`step` computed only for the pairs in reach (:mod:`channel.reach`).
+
+        Every other ordered pair has its FER at the cap at every rate: it is not connected,
+        and ARF puts it at its lowest rate, as the full computation does. The shadowing draw
+        is the same (one per ordered pair), so both methods can be mixed on one model.
+        """
+        arrays, pairs = self._step(positions, velocities, rng, reach=True)
+        return ReachQuality(n=self.n, pairs=pairs, sender=self._p.sender[pairs],
+                            receiver=self._p.receiver[pairs], **arrays)
+
+    def _step(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray | None,
+        rng: np.random.Generator | None,
+        reach: bool,
+    ) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """The one pipeline: over every pair, or (``reach``) over the pairs in reach."""
         pos = self._check_xyz(positions, "positions")
+        vel = None if velocities is None else self._check_xyz(velocities, "velocities")
         distance = self._distance(pos)
         pr = self._received_power(distance, rng)
-        snr, concurrent, compat_g = self._snr(pr)
-        doppler = self._doppler(pos, velocities, distance, snr)
+        field = self._interference_field(pr)
+        pairs = self._in_reach(pr, field) if reach else None
+        ps = _PairSet.of(self._p, pairs)
+        distance, pr = ps.take(distance), ps.take(pr)
+        snr, concurrent, compat_g = self._snr(ps, pr, field)
+        doppler = self._doppler(ps, pos, vel, distance, snr)
         if self._p.compat_possible:
-            profile = np.where(self._p.is_g & compat_g, int(Profile.G_COMPAT), self._p.profile)
+            profile = np.where(ps.is_g & compat_g, int(Profile.G_COMPAT), ps.profile)
         else:
-            profile = self._p.profile
-        if self._rate is None:
-            self._rate = self._converge(np.zeros(self.n * self.n, dtype=np.int64), snr, doppler)
-        rate = self._rate
-        fer = self._fer(rate, snr, doppler)
-        self._rate = self._adapt(rate, fer, snr, doppler)
-        return self._quality(distance, pr, snr, fer, rate, profile, concurrent, doppler)
+            profile = ps.profile
+        rate = self._current_rates(ps, snr, doppler)
+        fer = self._fer(ps, rate, snr, doppler)
+        self._store_rates(pairs, self._adapt(ps, rate, fer, snr, doppler))
+        return self._quality(ps, distance, pr, snr, fer, rate, profile, concurrent,
+                             doppler), pairs
 
     def _check_xyz(self, array: np.ndarray, name: str) -> np.ndarray:
         a = np.asarray(array, dtype=float)
         if a.ndim != 2 or a.shape[0] != self.n or a.shape[1] not in (2, 3):
             raise ValueError(f"{name} must have shape ({self.n}, 2|3), got {a.shape}")
         return a
+
+    def _current_rates(
+        self, ps: _PairSet, snr: np.ndarray, doppler: np.ndarray | None
+    ) -> np.ndarray:
+        """The ARF rate each pair of ``ps`` uses at this step (new connections converge)."""
+        if self._rate is None:
+            return self._converge(ps, np.zeros(ps.size, dtype=np.int64), snr, doppler)
+        return ps.take(self._rate)
+
+    def _store_rates(self, pairs: np.ndarray | None, new: np.ndarray) -> None:
+        """Keep the rates ARF chose for the next step. Pairs out of reach go to rate 0, what
+        ARF does with a capped FER at every rate; only those that were in reach are touched."""
+        if pairs is None:
+            self._rate, self._reach = new, None
+            return
+        if self._rate is None:
+            self._rate = np.zeros(self.n * self.n, dtype=np.int64)
+        else:
+            before = self._reach if self._reach is not None else np.flatnonzero(self._rate)
+            self._rate[before] = 0
+        self._rate[pairs] = new
+        self._reach = pairs
 
     def _distance(self, pos: np.ndarray) -> np.ndarray:
         sq = np.zeros((self.n, self.n))
@@ -261,68 +407,92 @@ class WlanModel:
             pr += env.sigma_db * rng.standard_normal(pr.shape[0])
         return pr
 
-    def _snr(self, pr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """SNR per pair, concurrent-station count and 'an 11b station is concurrent' flag."""
-        n_pairs = self.n * self.n
+    def _interference_field(self, pr: np.ndarray) -> list[_Group] | None:
+        """Per receiver and threshold group (§7): power below θ (noise) and count above θ.
+
+        Every station interferes at every receiver, so this is the part that stays over all
+        n² pairs; None when interference is off (or fewer than three nodes)."""
         if not self.interference or self.n < 3:
-            n_eff = max(self.environment.noise_dbm, STANDARD_NOISE_DBM)
-            zeros = np.zeros(n_pairs, dtype=np.int64)
-            return pr - n_eff, zeros, zeros.astype(bool)
+            return None
         n = self.n
         p_int = pr.reshape(n, n) + self._p.att  # [interferer, receiver]
         p_mw = np.exp(p_int * (math.log(10.0) / 10.0))
-        noise_int = np.empty((n, n))
-        concurrent = np.empty((n, n), dtype=np.int64)
-        b_concurrent = np.zeros((n, n), dtype=np.int64) if self._p.compat_possible else None
-        for g, theta in enumerate(self._p.groups):
+        field = []
+        for theta in self._p.groups:
             above = p_int >= theta  # counts as a concurrent station, else as noise
             below_mw = np.where(above, 0.0, p_mw)
-            below_sum = below_mw.sum(axis=0)
-            count = np.count_nonzero(above, axis=0)
-            # pair (t, r): everything at r minus t's own term
-            if len(self._p.groups) == 1:
-                np.subtract(below_sum, below_mw, out=noise_int)
-                np.subtract(count, above, out=concurrent)
-            else:
-                sel = self._p.group_pair.reshape(n, n) == g
-                noise_int[sel] = (below_sum[None, :] - below_mw)[sel]
-                concurrent[sel] = (count[None, :] - above)[sel]
+            b_count = (np.count_nonzero(above & self._p.is_b_node[:, None], axis=0)
+                       if self._p.compat_possible else None)
+            field.append(_Group(above.ravel(), below_mw.ravel(), below_mw.sum(axis=0),
+                                np.count_nonzero(above, axis=0), b_count, below_mw))
+        return field
+
+    def _in_reach(self, pr: np.ndarray, field: list[_Group] | None) -> np.ndarray:
+        """The pairs whose FER may be under the cap at some rate (:mod:`channel.reach`)."""
+        if field is None:
+            floor = np.full(self.n, max(self.environment.noise_dbm, STANDARD_NOISE_DBM))
+        else:
+            floor = np.min([receiver_floor(self._p.noise_mw, g.below_sum,
+                                           g.below_dense.max(axis=0), STANDARD_NOISE_DBM)
+                            for g in field], axis=0)
+        return pairs_in_reach(pr, floor, self._p.cap_snr, self._p.valid)
+
+    def _snr(
+        self, ps: _PairSet, pr: np.ndarray, field: list[_Group] | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """SNR per pair, concurrent-station count and 'an 11b station is concurrent' flag.
+
+        Pair (t, r) hears everything at r minus t's own term."""
+        if field is None:
+            n_eff = max(self.environment.noise_dbm, STANDARD_NOISE_DBM)
+            zeros = np.zeros(ps.size, dtype=np.int64)
+            return pr - n_eff, zeros, zeros.astype(bool)
+        noise_int = np.empty(ps.size)
+        concurrent = np.empty(ps.size, dtype=np.int64)
+        b_concurrent = np.zeros(ps.size, dtype=np.int64) if self._p.compat_possible else None
+        for g, group in enumerate(field):
+            sel = None if len(field) == 1 else np.flatnonzero(ps.group == g)
+            rx = ps.receiver if sel is None else ps.receiver[sel]
+            flat = ps.pairs if sel is None else (sel if ps.pairs is None else ps.pairs[sel])
+            above = group.above if flat is None else group.above[flat]
+            below = group.below_mw if flat is None else group.below_mw[flat]
+            part = slice(None) if sel is None else sel
+            noise_int[part] = group.below_sum[rx] - below
+            concurrent[part] = group.count[rx] - above
             if b_concurrent is not None:
-                above_b = above & self._p.is_b_node[:, None]
-                b_g = np.count_nonzero(above_b, axis=0)[None, :] - above_b
-                sel = True if len(self._p.groups) == 1 else self._p.group_pair.reshape(n, n) == g
-                b_concurrent = np.where(sel, b_g, b_concurrent)
-        noise_int = noise_int.ravel()
-        concurrent = concurrent.ravel()
-        compat_g = (b_concurrent.ravel() > 0 if b_concurrent is not None
-                    else np.zeros(n * n, dtype=bool))
+                tx = ps.sender if sel is None else ps.sender[sel]
+                b_concurrent[part] = group.b_count[rx] - (above & self._p.is_b_node[tx])
+        compat_g = (b_concurrent > 0 if b_concurrent is not None
+                    else np.zeros(ps.size, dtype=bool))
         total = self._p.noise_mw + np.maximum(noise_int, 0.0)
         n_eff = np.maximum(10.0 * np.log10(total), STANDARD_NOISE_DBM)
         return pr - n_eff, concurrent, compat_g
 
     def _doppler(
-        self, pos: np.ndarray, velocities: np.ndarray | None, distance: np.ndarray, snr: np.ndarray
+        self, ps: _PairSet, pos: np.ndarray, vel: np.ndarray | None, distance: np.ndarray,
+        snr: np.ndarray,
     ) -> np.ndarray | None:
         """SNR loss (dB) on OFDM rates from the radial relative speed, or None if not needed."""
-        if velocities is None or not self._p.any_ofdm:
+        if vel is None or not self._p.any_ofdm:
             return None
-        vel = self._check_xyz(velocities, "velocities")
-        radial = np.zeros((self.n, self.n))
+        tx, rx = ps.sender, ps.receiver
+        radial = np.zeros(ps.size)
         for c in range(min(pos.shape[1], vel.shape[1])):
-            radial += (pos[None, :, c] - pos[:, None, c]) * (vel[None, :, c] - vel[:, None, c])
-        speed = np.abs(radial.ravel()) / distance
-        x = speed * self._p.doppler_x
+            radial += (pos[rx, c] - pos[tx, c]) * (vel[rx, c] - vel[tx, c])
+        speed = np.abs(radial) / distance
+        x = speed * ps.doppler_x
         return np.where(snr > 0, _DOPPLER_K * x * x * snr, 0.0)
 
     def _fer(
         self,
+        ps: _PairSet,
         rate: np.ndarray,
         snr: np.ndarray,
         doppler: np.ndarray | None,
         idx: np.ndarray | None = None,
     ) -> np.ndarray:
-        """FER of the pairs ``idx`` (all when None) at rate indices ``rate`` (same length)."""
-        index = (self._p.pair_off if idx is None else self._p.pair_off[idx]) + rate
+        """FER of the pairs ``idx`` of ``ps`` (all when None) at rate indices ``rate``."""
+        index = (ps.pair_off if idx is None else ps.pair_off[idx]) + rate
         s = snr if idx is None else snr[idx]
         if doppler is not None:
             d = doppler if idx is None else doppler[idx]
@@ -347,21 +517,23 @@ class WlanModel:
         return np.minimum(f, MAX_ERROR_RATE, out=f)
 
     def _adapt(
-        self, rate: np.ndarray, fer: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
+        self, ps: _PairSet, rate: np.ndarray, fer: np.ndarray, snr: np.ndarray,
+        doppler: np.ndarray | None,
     ) -> np.ndarray:
         """ARF (§5): the rate index every pair uses at the next step."""
         new = rate.copy()
         # F² > 0.5 ⇔ F > √0.5 and (1 − F)^10 > 0.5 ⇔ F < 1 − 0.5^(1/10): compare F directly
         # (rates of pairs that cannot talk are never used: their ΔQ is cut)
         down = np.flatnonzero((fer > _DOWN_FER) & (rate > 0))
-        up = np.flatnonzero((fer < _UP_FER) & (rate < self._p.top))
+        up = np.flatnonzero((fer < _UP_FER) & (rate < ps.top))
         if up.size:
-            f_next = self._fer(rate[up] + 1, snr, doppler, up)
+            f_next = self._fer(ps, rate[up] + 1, snr, doppler, up)
             new[up[f_next < ARF_KEEP]] += 1
         if down.size:  # step down to the highest lower rate with F² < 0.5, else the lowest
             width = self._p.ladder
             ladder = np.arange(width)
-            f_low = self._fer(np.tile(ladder, down.size), snr, doppler, np.repeat(down, width))
+            f_low = self._fer(ps, np.tile(ladder, down.size), snr, doppler,
+                              np.repeat(down, width))
             f_low = f_low.reshape(down.size, width)
             ok = (f_low * f_low < ARF_DOWN) & (ladder[None, :] < rate[down][:, None])
             highest = width - 1 - np.argmax(ok[:, ::-1], axis=1)
@@ -369,11 +541,11 @@ class WlanModel:
         return new
 
     def _converge(
-        self, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
+        self, ps: _PairSet, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
     ) -> np.ndarray:
         """A new connection starts at the lowest rate and adapts in place until stable."""
         for _ in range(INITIAL_RATE_ITERATIONS):
-            new = self._adapt(rate, self._fer(rate, snr, doppler), snr, doppler)
+            new = self._adapt(ps, rate, self._fer(ps, rate, snr, doppler), snr, doppler)
             if np.array_equal(new, rate):
                 break
             rate = new
@@ -381,6 +553,7 @@ class WlanModel:
 
     def _quality(
         self,
+        ps: _PairSet,
         distance: np.ndarray,
         pr: np.ndarray,
         snr: np.ndarray,
@@ -389,7 +562,7 @@ class WlanModel:
         profile: np.ndarray,
         concurrent: np.ndarray,
         doppler: np.ndarray | None,
-    ) -> PairQuality:
+    ) -> dict[str, np.ndarray]:
         """MAC-level ΔQ (§4, §6) at the current rates, plus the lowest-rate loss."""
         t = self.tables
         num_retr, loss, d_avg, j_avg = self._mac_all(fer, profile * MAX_RATES + rate)
@@ -398,21 +571,20 @@ class WlanModel:
             variable_ms, jitter_ms = d_avg * scale, j_avg * scale
         else:
             variable_ms, jitter_ms = d_avg / 1000.0, j_avg / 1000.0
-        arrays = {
+        return {
             "distance": distance,
             "pr": pr,
             "snr": snr,
             "fer": fer,
             "num_retr": num_retr,
-            "op_rate": t.rates.ravel().take(self._p.std_code + rate),
+            "op_rate": t.rates.ravel().take(ps.std_code + rate),
             "loss": loss,
-            "delay_ms": self._p.internal_ms + variable_ms,
+            "delay_ms": ps.internal_ms + variable_ms,
             "jitter_ms": jitter_ms,
             "bandwidth_bps": (self.packet_size * 8e3) / variable_ms,
-            "loss_lowest_rate": self._lowest_rate_loss(loss, rate, snr, doppler),
+            "loss_lowest_rate": self._lowest_rate_loss(ps, loss, rate, snr, doppler),
             "concurrent": concurrent,
         }
-        return self._cut_invalid(arrays)
 
     def _mac_all(self, fer: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:
         """:meth:`_mac` for every pair, from tables for pairs at the FER cap when most are."""
@@ -427,14 +599,16 @@ class WlanModel:
         return outputs
 
     def _lowest_rate_loss(
-        self, loss: np.ndarray, rate: np.ndarray, snr: np.ndarray, doppler: np.ndarray | None
+        self, ps: _PairSet, loss: np.ndarray, rate: np.ndarray, snr: np.ndarray,
+        doppler: np.ndarray | None,
     ) -> np.ndarray:
         """Loss rate every pair would have at its lowest rate (what :func:`connected` tests)."""
         lowest = loss.copy()
         above = np.flatnonzero(rate)
         if above.size:
             zeros = np.zeros(above.size, dtype=rate.dtype)
-            lowest[above] = _power(self._fer(zeros, snr, doppler, above), self.tables.transmissions)
+            lowest[above] = _power(self._fer(ps, zeros, snr, doppler, above),
+                                   self.tables.transmissions)
         return lowest
 
     def _mac(self, fer: np.ndarray, code: np.ndarray) -> tuple[np.ndarray, ...]:

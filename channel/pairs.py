@@ -35,6 +35,7 @@ from channel.radio import (
     Standard,
     free_space_loss_db,
 )
+from channel.reach import cap_snr
 
 ADAPTER_NAMES = tuple(sorted(ADAPTERS))
 _B, _G, _A = (STANDARD_ORDER.index(s) for s in (Standard.B, Standard.G, Standard.A))
@@ -71,6 +72,10 @@ class PairTables:
     group_pair: np.ndarray
     noise_mw: float
     scale_table: np.ndarray | None  # sqrt(c·log2 c) for c = concurrent + 1 (1 at 0)
+    cap_snr: np.ndarray | float  # SNR at or below which the FER is capped at every rate
+    #: sender and receiver of every flat pair (the full computation's pair set)
+    sender: np.ndarray
+    receiver: np.ndarray
 
 
 def channel_attenuation_db(delta: np.ndarray, ofdm: np.ndarray) -> np.ndarray:
@@ -199,4 +204,9 @@ def build_pair_tables(
               **_interference(links, fer["lowest_th"], environment, interference)}
     for scratch in ("std", "band_a", "chan"):
         del fields[scratch]
-    return PairTables(n=len(radios), invalid_idx=np.flatnonzero(~links["valid"]), **fields)
+    cap = cap_snr(fer["pair_off"], fer["top"], fer["fer_table"], fer["size_table"], compat)
+    n = len(radios)
+    return PairTables(n=n, invalid_idx=np.flatnonzero(~links["valid"]),
+                      cap_snr=float(cap[0]) if np.all(cap == cap[0]) else cap,
+                      sender=np.repeat(np.arange(n), n), receiver=np.tile(np.arange(n), n),
+                      **fields)
