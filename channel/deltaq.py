@@ -49,6 +49,9 @@ class DeltaQMatrix:
     jitter_ms: np.ndarray
     bandwidth_bps: np.ndarray
     linked: np.ndarray  # bool
+    #: the flat indices (i·n + j, ascending) of the linked pairs, when the maker knows them
+    #: (the master's :func:`layered` does): what follows reads them instead of n² flags
+    links: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.nodes)
@@ -66,5 +69,11 @@ class DeltaQMatrix:
 
     def connected_pairs(self) -> list[tuple[str, str]]:
         """Ordered pairs that have a link, by name."""
-        return [(self.nodes[i], self.nodes[j])
-                for i, j in zip(*np.nonzero(self.linked), strict=True)]
+        n = len(self.nodes)
+        i, j = np.nonzero(self.linked) if self.links is None else divmod(self.links, n)
+        return [(self.nodes[a], self.nodes[b]) for a, b in zip(i.tolist(), j.tolist(),
+                                                                strict=True)]
+
+    def link_flats(self) -> np.ndarray:
+        """The linked pairs' flat indices (i·n + j, ascending)."""
+        return self.links if self.links is not None else np.flatnonzero(self.linked)

@@ -13,6 +13,10 @@ detect/disappear-neighbourhood messages (the one definition: :func:`channel.conn
 A step's ΔQ is :meth:`DeltaQTable.step` (the radio at the step's positions, then
 :func:`layered`): the one sequence, which the step engine runs and the replay
 (:mod:`rune_master.view.replay`) runs again on the logged positions.
+
+The radio is computed for the pairs in reach only (:meth:`channel.WlanModel.step_in_reach`,
+:mod:`channel.reach`), and the layers work on those pairs plus the few the user or a fault
+names: every other pair has no link, so a step costs what its links cost, not n².
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 
 from channel import WlanModel, connected
 from channel.deltaq import NO_LINK, DeltaQ, DeltaQMatrix
-from channel.model import PairQuality
+from channel.model import ReachQuality
 from channel.radio import Environment, Radio, Standard
 from rune_master.definitions import Scenario
 
@@ -57,7 +61,7 @@ class DeltaQTable:
         #: fault id → pair → the ΔQ fields it forces (the later fault wins a field)
         self.fault_overrides: dict[str, dict[tuple[int, int], dict[str, float]]] = {}
         self.silenced: frozenset[str] = frozenset()
-        self.quality: PairQuality | None = None
+        self.quality: ReachQuality | None = None
 
     def step(self, positions: Mapping[str, tuple[float, float]],
              velocities: Mapping[str, tuple[float, float]], out: Iterable[str] = (),
@@ -77,7 +81,7 @@ class DeltaQTable:
         # A robot that has left the field (docked) is parked far away: it reaches nobody.
         pos[np.isnan(pos).any(axis=1)] = 1e9
         vel = np.array([velocities.get(n, (0.0, 0.0)) for n in self.nodes], dtype=float)
-        self.quality = self.model.step(pos, vel, rng if rng is not None else self.rng)
+        self.quality = self.model.step_in_reach(pos, vel, rng if rng is not None else self.rng)
 
     def delta_q(self, src: str, dst: str) -> DeltaQ:
         """The ΔQ the shaper applies from ``src`` to ``dst`` now (what :meth:`snapshot` has)."""
@@ -113,8 +117,7 @@ class DeltaQTable:
 
     def connected_pairs(self) -> list[tuple[str, str]]:
         """Ordered pairs that are connected now, by name (for the Map Manager)."""
-        linked = self.linked()
-        return [(self.nodes[i], self.nodes[j]) for i, j in zip(*np.nonzero(linked), strict=True)]
+        return self.snapshot().connected_pairs() if self.quality is not None else []
 
     def snapshot(self) -> DeltaQMatrix:
         """This step's ΔQ as arrays, overrides in (the shaper's fast path: no per-pair Python
@@ -156,30 +159,66 @@ class DeltaQTable:
                 raise KeyError(f"no robot {name!r} in this experiment")
 
 
-def layered(quality: PairQuality, nodes: Sequence[str], conduit: np.ndarray,
+def layered(quality: ReachQuality, nodes: Sequence[str], conduit: np.ndarray,
             overrides: Mapping[tuple[int, int], DeltaQ],
             forced: Mapping[tuple[int, int], Mapping[str, float]],
             silenced: Iterable[int]) -> DeltaQMatrix:
     """One step's ΔQ matrix from the radio's ``quality``, in the order the layers stack: the
     CONDUITs (no conduit, no link, whatever the radio says), the user's overrides (a whole ΔQ),
     the faults' forced fields (each may only take a link away), the robots out of the run (no
-    radio). Pure: it copies what it is given."""
-    loss, delay = quality.loss.copy(), quality.delay_ms.copy()
-    jitter, bandwidth = quality.jitter_ms.copy(), quality.bandwidth_bps.copy()
-    arrays = {"loss": loss, "delay_ms": delay, "jitter_ms": jitter, "bandwidth_bps": bandwidth}
-    linked = connected(quality) & conduit
+    radio). Pure: it copies what it is given.
+
+    The layers work on the pairs in reach and the pairs an override names (every other pair
+    has no link: loss 1, nothing else); the matrix's dense arrays are filled from those, and
+    its ``links`` are the linked pairs, so what comes after needs no pass over n² pairs."""
+    n = len(nodes)
+    extra = sorted({i * n + j for i, j in overrides} - set(quality.pairs.tolist())) \
+        if overrides else []
+    pairs = np.concatenate([quality.pairs, np.array(extra, dtype=np.int64)])
+    order = np.argsort(pairs, kind="stable") if extra else None
+
+    def column(values: np.ndarray, fill: float) -> np.ndarray:
+        out = np.concatenate([values, np.full(len(extra), fill)])
+        return out if order is None else out[order]
+
+    loss, delay = column(quality.loss, 1.0), column(quality.delay_ms, 0.0)
+    jitter, bandwidth = column(quality.jitter_ms, 0.0), column(quality.bandwidth_bps, 0.0)
+    fields = {"loss": loss, "delay_ms": delay, "jitter_ms": jitter, "bandwidth_bps": bandwidth}
+    linked = np.concatenate([connected(quality), np.zeros(len(extra), dtype=bool)])
+    if order is not None:
+        pairs, linked = pairs[order], linked[order]
+    linked &= conduit.ravel()[pairs]
+
+    def at(i: int, j: int) -> int | None:
+        k = int(np.searchsorted(pairs, i * n + j))
+        return k if k < pairs.size and pairs[k] == i * n + j else None
+
     for (i, j), dq in overrides.items():
-        loss[i, j], delay[i, j], jitter[i, j] = dq.loss, dq.delay_ms, dq.jitter_ms
-        bandwidth[i, j] = dq.bandwidth_bps
-        linked[i, j] = not dq.cut
-    for (i, j), fields in forced.items():
-        for name, value in fields.items():
-            arrays[name][i, j] = value
+        k = at(i, j)
+        assert k is not None  # every override's pair was added above
+        loss[k], delay[k], jitter[k], bandwidth[k] = (dq.loss, dq.delay_ms, dq.jitter_ms,
+                                                      dq.bandwidth_bps)
+        linked[k] = not dq.cut
+    for (i, j), forced_fields in forced.items():
+        k = at(i, j)
+        if k is None:  # out of reach and not overridden: no link for a fault to take away
+            continue
+        for name, value in forced_fields.items():
+            fields[name][k] = value
         # a fault only takes a link away: fields it leaves keep the radio's (out of range
         # stays cut), and one that cuts (loss 1, no bandwidth) ends the link
-        linked[i, j] &= not DeltaQ(loss[i, j], delay[i, j], jitter[i, j], bandwidth[i, j]).cut
-    for i in silenced:
-        linked[i, :] = linked[:, i] = False
-        loss[i, :] = loss[:, i] = 1.0
-        bandwidth[i, :] = bandwidth[:, i] = 0.0
-    return DeltaQMatrix(tuple(nodes), loss, delay, jitter, bandwidth, linked)
+        linked[k] &= not DeltaQ(loss[k], delay[k], jitter[k], bandwidth[k]).cut
+    gone = np.zeros(n, dtype=bool)
+    gone[list(silenced)] = True
+    if gone.any():
+        off = gone[pairs // n] | gone[pairs % n]
+        linked[off], loss[off], bandwidth[off] = False, 1.0, 0.0
+    dense = {"loss": np.ones(n * n)}
+    for name in ("delay_ms", "jitter_ms", "bandwidth_bps"):
+        dense[name] = np.zeros(n * n)
+    for name, values in fields.items():
+        dense[name][pairs] = values
+    linked_dense = np.zeros(n * n, dtype=bool)
+    linked_dense[pairs] = linked
+    return DeltaQMatrix(tuple(nodes), *(dense[name].reshape(n, n) for name in fields),
+                        linked_dense.reshape(n, n), links=pairs[linked])

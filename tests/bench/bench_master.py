@@ -1,0 +1,207 @@
+"""The master's step and the Map Manager's at 1,000 and 2,000 robots, no containers.
+
+Scenario 5's density (2.5 robots and one obstacle per 1,000 m², outdoor preset, 250 ms steps):
+the field is a square of √(n/0.0025) m, placed from a seed as scenario 5 is. The robots drive
+straight to their destinations in the Map Manager's own world (``mapmanager.world.World``);
+each step then runs what the master does between gathering barrier k and releasing it:
+
+* ΔQ: :meth:`DeltaQTable.step` (QOMET over the pairs in reach, then the CONDUIT, override,
+  fault and out-of-the-run layers: one user override and one link fault are set);
+* shaper plan: the quantised changes of the step (:class:`channel.shaper.changes.LinkChanges`,
+  quantisation and change detection over the links);
+* release: the connected pairs for the Map Manager and :meth:`StepBarrier.release` to every
+  space (fake spaces: a callback each, as the space endpoint's replies are);
+
+and then the Map Manager's step on its world at the released t_k: the visual sensor
+(obstacles and stopped robots), the neighbourhood news from the connected pairs, the motion
+and collision check, and the report's positions and velocities.
+
+Times are wall-clock per step (p95 over the measured steps, after two warm-up steps, the first
+of which starts every pair's ARF); CPU per step goes on the comment lines, as other processes on
+a shared machine inflate wall-clock figures. One process, one thread (numpy does not thread
+these operations). The last lines are machine-readable:
+
+    master: robots=1000 deltaq_ms_p95=<x> step_ms_p95=<y> pairs_computed=<p> map_manager_ms_p95=<z>
+
+``pairs_computed`` is the median number of pairs in reach a step (those the model runs FER,
+ARF and the MAC ΔQ for); ``--full`` also times the full computation over every pair and the
+shaper's whole-matrix quantisation (``quantise_step``), for comparison.
+
+    .venv/bin/python tests/bench/bench_master.py [--robots 1000 2000] [--steps 30] [--full]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from channel.deltaq import DeltaQ
+from channel.shaper.base import quantise_step
+from channel.shaper.changes import LinkChanges
+from mapmanager.world import World
+from rune_master.definitions import load_scenario
+from rune_master.step.barrier import StepBarrier
+from rune_master.step.deltaq import DeltaQTable, wlan_model
+from runespace.protocol import Release
+
+DENSITY_ROBOTS = 100 / 200.0**2  # scenario 5: per m²
+DENSITY_OBSTACLES = 40 / 200.0**2
+
+SCENARIO = """\
+name: bench-master-{n}
+description: {n} robots at scenario 5's density
+environment:
+  preset: outdoor
+robot_defaults:
+  radius: 1.0
+  max_velocity: 0.5
+sensors:
+  visual_range: 10.0
+random:
+  robots: {n}
+  obstacles: {obstacles}
+  range: {side:.1f}
+  obstacle_radius: [1.0, 2.0]
+  seed: 5
+  margin: 0.5
+  min_travel: 60.0
+step_ms: 250
+time_limit_s: 1500
+mode: fast
+on_arrival: leave
+"""
+
+
+def scenario_of(n: int):
+    side = math.sqrt(n / DENSITY_ROBOTS)
+    text = SCENARIO.format(n=n, obstacles=round(DENSITY_OBSTACLES * side * side), side=side)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scenario.yaml"
+        path.write_text(text)
+        return load_scenario(path), side
+
+
+def p95(values: list[float]) -> float:
+    return float(np.percentile(values, 95))
+
+
+class Clocks:
+    """Wall and CPU milliseconds of named parts, per step."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, list[float]] = {}
+        self.cpu: dict[str, list[float]] = {}
+
+    def time(self, name: str, fn, *args):
+        w0, c0 = time.perf_counter(), time.thread_time()
+        out = fn(*args)
+        self.wall.setdefault(name, []).append((time.perf_counter() - w0) * 1e3)
+        self.cpu.setdefault(name, []).append((time.thread_time() - c0) * 1e3)
+        return out
+
+
+def measure(n: int, steps: int, full: bool) -> dict[str, float]:
+    scenario, side = scenario_of(n)
+    world = World.from_scenario(scenario)
+    for i in range(len(world.ids)):
+        p, d = world.position[i], world.destination[i]
+        duration = float(np.linalg.norm(d - p) / world.vmax[i])
+        world.set_trajectory(i, np.array([[0.0, *p], [duration, *d]]))
+    robots = list(scenario.robot_ids)
+    everyone = {r: robots for r in robots}
+    table = DeltaQTable(wlan_model(scenario, robots), robots, everyone,
+                        np.random.default_rng(scenario.seed))
+    table.set_override(robots[0], robots[1], DeltaQ(0.05, 10.0, 1.0, 1e6))
+    table.set_fault("bench-link", {(robots[2], robots[3]): {"loss": 0.2}})
+    changes = LinkChanges()
+    spaces = ["map_manager", *robots]
+    barrier = StepBarrier(spaces)
+    released = [0]
+
+    def reply(frame) -> None:
+        released[0] += 1
+
+    clocks, in_reach, linked = Clocks(), [], []
+    step_s = scenario.step_ms / 1000.0
+    for k in range(steps + 2):
+        t = k * step_s
+        positions, velocities = world.present_positions(), world.present_velocities()
+        for s in spaces:
+            barrier.arrive_nowait(s, k, None, reply)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        matrix = clocks.time("deltaq", table.step, positions, velocities, ())
+        clocks.time("shaper", changes.step, matrix)
+        connected = clocks.time("connected", matrix.connected_pairs)
+        special = {"map_manager": Release(step=k, t=t, step_s=step_s, connected=connected,
+                                          out=[])}
+        clocks.time("release", barrier.release, k, t, step_s, special)
+        clocks.wall.setdefault("step", []).append((time.perf_counter() - w0) * 1e3)
+        clocks.cpu.setdefault("step", []).append((time.thread_time() - c0) * 1e3)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        clocks.time("sense", world.sense_obstacles, t)
+        clocks.time("sense_stopped", world.sense_stopped, t)
+        clocks.time("neighbourhood", world.neighbourhood, connected)
+        clocks.time("advance", world.advance, t, t + step_s)
+        clocks.wall.setdefault("map_manager", []).append((time.perf_counter() - w0) * 1e3)
+        clocks.cpu.setdefault("map_manager", []).append((time.thread_time() - c0) * 1e3)
+        assert table.quality is not None
+        in_reach.append(table.quality.pairs.size)
+        linked.append(len(connected))
+        if full and k < 6:
+            clocks.time("full_model", table.model.step,
+                        *_arrays(robots, positions, velocities), table.rng)
+            clocks.time("full_quantise", quantise_step, matrix)
+    assert released[0] == (steps + 2) * len(spaces)
+    out = {f"{name}_p95": p95(v[2:]) for name, v in clocks.wall.items()
+           if not name.startswith("full")}
+    out |= {f"{name}_cpu_p95": p95(v[2:]) for name, v in clocks.cpu.items()
+            if not name.startswith("full")}
+    out |= {f"{name}_median": float(np.median(v[1:])) for name, v in clocks.wall.items()
+            if name.startswith("full")}
+    out.update(side=side, pairs=float(np.median(in_reach)), linked=float(np.median(linked)),
+               obstacles=len(world.obstacles.ids))
+    return out
+
+
+def _arrays(robots, positions, velocities):
+    pos = np.array([positions.get(r, (1e9, 1e9)) for r in robots], dtype=float)
+    vel = np.array([velocities.get(r, (0.0, 0.0)) for r in robots], dtype=float)
+    return pos, vel
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--robots", type=int, nargs="+", default=[1000, 2000])
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--full", action="store_true",
+                        help="also time the full computation over every pair, for comparison")
+    args = parser.parse_args()
+    asyncio.set_event_loop(asyncio.new_event_loop())  # the barrier's event, as in the master
+    results = {n: measure(n, args.steps, args.full) for n in args.robots}
+    for n, r in results.items():
+        print(f"# robots={n} field={r['side']:.0f} m obstacles={r['obstacles']} "
+              f"pairs_in_reach={r['pairs']:.0f} of {n * (n - 1)} linked={r['linked']:.0f}")
+        parts = ("deltaq", "shaper", "connected", "release", "step", "sense", "sense_stopped",
+                 "neighbourhood", "advance", "map_manager")
+        print("#   wall p95 ms: " + " ".join(f"{p}={r[p + '_p95']:.2f}" for p in parts))
+        print("#   cpu p95 ms:  " + " ".join(f"{p}={r[p + '_cpu_p95']:.2f}" for p in parts))
+        if "full_model_median" in r:
+            print(f"#   for comparison, median ms: full model over every pair "
+                  f"{r['full_model_median']:.1f}, whole-matrix quantise_step "
+                  f"{r['full_quantise_median']:.1f}")
+    for n, r in results.items():
+        print(f"master: robots={n} deltaq_ms_p95={r['deltaq_p95']:.1f} "
+              f"step_ms_p95={r['step_p95']:.1f} pairs_computed={r['pairs']:.0f} "
+              f"map_manager_ms_p95={r['map_manager_p95']:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
