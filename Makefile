@@ -24,7 +24,7 @@ help:
 	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale|bench-master"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
@@ -151,6 +151,13 @@ bench-churn: images
 .PHONY: bench-world
 bench-world: $(STAMP)
 	$(PY) tests/bench/bench_world.py
+
+# The master's step (ΔQ over the pairs in reach, the shaper's changes, the barrier's release to
+# fake spaces) and the Map Manager's world, no containers, at 1,000 and 2,000 robots at
+# scenario 5's density (last lines `master: robots=... deltaq_ms_p95=... step_ms_p95=...`).
+.PHONY: bench-master
+bench-master: $(STAMP)
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(PY) tests/bench/bench_master.py --full
 
 # Resolve the dependencies of pyproject.toml afresh and pin them (review the diff, then commit).
 lock:

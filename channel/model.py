@@ -7,6 +7,12 @@ loss rate, delay, jitter and bandwidth, row = sender, column = receiver. The ste
 from the rate state it carries over (as QOMET does) and the shadowing drawn from the caller's
 ``numpy.random.Generator``; there is no I/O and no Python loop over pairs.
 
+:meth:`WlanModel.step_in_reach` is the same pipeline, the same draws, with FER, ARF, the MAC
+ΔQ and the lowest-rate loss computed only for the pairs in reach (:mod:`channel.reach`, which
+alone decides them; the rest are capped at every rate, so not connected): a
+:class:`ReachQuality`, what the master uses. Received power, the shadowing draw and the
+interference sums stay over every pair (QOMET defines them so; ``docs/qomet-model.md`` §11).
+
 How the pieces map onto ``docs/qomet-model.md``:
 
 * §1-2 received power, noise and SNR: one n×n expression; shadowing N(0, σ) per ordered pair.
@@ -457,8 +463,13 @@ class WlanModel:
             above = group.above if flat is None else group.above[flat]
             below = group.below_mw if flat is None else group.below_mw[flat]
             part = slice(None) if sel is None else sel
-            noise_int[part] = group.below_sum[rx] - below
-            concurrent[part] = group.count[rx] - above
+            if flat is None:  # every pair: the receiver's sums broadcast over its column
+                n = self.n
+                np.subtract(group.below_sum, below.reshape(n, n), out=noise_int.reshape(n, n))
+                np.subtract(group.count, above.reshape(n, n), out=concurrent.reshape(n, n))
+            else:
+                noise_int[part] = group.below_sum[rx] - below
+                concurrent[part] = group.count[rx] - above
             if b_concurrent is not None:
                 tx = ps.sender if sel is None else ps.sender[sel]
                 b_concurrent[part] = group.b_count[rx] - (above & self._p.is_b_node[tx])

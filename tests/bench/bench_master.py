@@ -11,6 +11,7 @@ each step then runs what the master does between gathering barrier k and releasi
   quantisation and change detection over the links);
 * release: the connected pairs for the Map Manager and :meth:`StepBarrier.release` to every
   space (fake spaces: a callback each, as the space endpoint's replies are);
+* the live view's frame (:meth:`LiveView.observe`, no page subscribed);
 
 and then the Map Manager's step on its world at the released t_k: the visual sensor
 (obstacles and stopped robots), the neighbourhood news from the connected pairs, the motion
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import math
 import sys
 import tempfile
@@ -47,9 +49,12 @@ from channel.shaper.base import quantise_step
 from channel.shaper.changes import LinkChanges
 from mapmanager.world import World
 from rune_master.definitions import load_scenario
+from rune_master.definitions.random_layout import place_random
+from rune_master.definitions.scenario_schema import RandomModel
 from rune_master.step.barrier import StepBarrier
 from rune_master.step.deltaq import DeltaQTable, wlan_model
-from runespace.protocol import Release
+from rune_master.view.live import LiveView
+from runespace.protocol import Release, WorldReport
 
 DENSITY_ROBOTS = 100 / 200.0**2  # scenario 5: per m²
 DENSITY_OBSTACLES = 40 / 200.0**2
@@ -64,14 +69,6 @@ robot_defaults:
   max_velocity: 0.5
 sensors:
   visual_range: 10.0
-random:
-  robots: {n}
-  obstacles: {obstacles}
-  range: {side:.1f}
-  obstacle_radius: [1.0, 2.0]
-  seed: 5
-  margin: 0.5
-  min_travel: 60.0
 step_ms: 250
 time_limit_s: 1500
 mode: fast
@@ -80,12 +77,20 @@ on_arrival: leave
 
 
 def scenario_of(n: int):
+    """The scenario file's settings with scenario 5's random placement for ``n`` robots,
+    placed here: an experiment has at most 1,024 spaces, and this goes beyond."""
     side = math.sqrt(n / DENSITY_ROBOTS)
-    text = SCENARIO.format(n=n, obstacles=round(DENSITY_OBSTACLES * side * side), side=side)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scenario.yaml"
-        path.write_text(text)
-        return load_scenario(path), side
+        path.write_text(SCENARIO.format(n=n) + "robots:\n  - {id: rb0, priority: 1, "
+                        "source: [0, 0], destination: [1, 1]}\n")
+        base = load_scenario(path)
+    spec = RandomModel.model_construct(robots=n, obstacles=round(DENSITY_OBSTACLES * side**2),
+                                       range=side, obstacle_radius=(1.0, 2.0), seed=5,
+                                       margin=0.5, min_travel=60.0)
+    robots, obstacles = place_random(spec, np.random.default_rng(spec.seed), robot_radius=1.0,
+                                     max_velocity=0.5)
+    return dataclasses.replace(base, robots=robots, obstacles=obstacles), side
 
 
 def p95(values: list[float]) -> float:
@@ -109,6 +114,7 @@ class Clocks:
 
 def measure(n: int, steps: int, full: bool) -> dict[str, float]:
     scenario, side = scenario_of(n)
+    view = LiveView(scenario)
     world = World.from_scenario(scenario)
     for i in range(len(world.ids)):
         p, d = world.position[i], world.destination[i]
@@ -142,6 +148,8 @@ def measure(n: int, steps: int, full: bool) -> dict[str, float]:
         special = {"map_manager": Release(step=k, t=t, step_s=step_s, connected=connected,
                                           out=[])}
         clocks.time("release", barrier.release, k, t, step_s, special)
+        report = WorldReport(positions=positions, velocities=velocities)
+        clocks.time("view", view.observe, k, t, report, matrix, ())
         clocks.wall.setdefault("step", []).append((time.perf_counter() - w0) * 1e3)
         clocks.cpu.setdefault("step", []).append((time.thread_time() - c0) * 1e3)
         w0, c0 = time.perf_counter(), time.thread_time()
@@ -188,8 +196,8 @@ def main() -> int:
     for n, r in results.items():
         print(f"# robots={n} field={r['side']:.0f} m obstacles={r['obstacles']} "
               f"pairs_in_reach={r['pairs']:.0f} of {n * (n - 1)} linked={r['linked']:.0f}")
-        parts = ("deltaq", "shaper", "connected", "release", "step", "sense", "sense_stopped",
-                 "neighbourhood", "advance", "map_manager")
+        parts = ("deltaq", "shaper", "connected", "release", "view", "step", "sense",
+                 "sense_stopped", "neighbourhood", "advance", "map_manager")
         print("#   wall p95 ms: " + " ".join(f"{p}={r[p + '_p95']:.2f}" for p in parts))
         print("#   cpu p95 ms:  " + " ".join(f"{p}={r[p + '_cpu_p95']:.2f}" for p in parts))
         if "full_model_median" in r:

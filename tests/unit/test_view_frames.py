@@ -228,3 +228,41 @@ def test_planned_trajectories_are_drawn_once_the_report_carries_the_changed_ones
     # a report without the field (today's WorldReport) leaves them as they are
     view.observe(3, 0.75, WorldReport(positions=here), None)
     assert view.current.plans == {1: (50, 0, 500, 900, 300, 500)}
+
+
+def _dense_levels(scene: Scene, m: DeltaQMatrix, present) -> np.ndarray:
+    """The levels as the view drew them from the n² arrays before it read the links only."""
+    from rune_master.view.frames import loss_levels
+
+    n = scene.n
+    at = {name: i for i, name in enumerate(m.nodes)}
+    take = np.array([at.get(r, -1) for r in scene.robots])
+    ok = take >= 0
+    linked, loss = np.zeros((n, n), dtype=bool), np.ones((n, n))
+    sub = np.ix_(np.nonzero(ok)[0], np.nonzero(ok)[0])
+    linked[sub] = m.linked[np.ix_(take[ok], take[ok])]
+    loss[sub] = m.loss[np.ix_(take[ok], take[ok])]
+    one_way = np.where(linked, loss, 1.0)
+    out = loss_levels(np.maximum(one_way, one_way.T))
+    out[~((linked | linked.T) & np.triu(np.ones((n, n), dtype=bool), 1))] = -1
+    if present is not None and len(present) < n:
+        gone = np.array([r not in present for r in scene.robots])
+        out[gone, :] = -1
+        out[:, gone] = -1
+    return out
+
+
+def test_levels_from_the_links_are_those_of_the_whole_matrix():
+    scene = Scene.of(scenario_of(THREE))
+    rng = np.random.default_rng(7)
+    robots = list(scene.robots)
+    for trial in range(60):
+        nodes = list(rng.permutation([*robots, "stranger"]))[: len(robots) + trial % 2]
+        n = len(nodes)
+        linked = rng.random((n, n)) < 0.5
+        np.fill_diagonal(linked, False)
+        loss = rng.random((n, n))
+        m = matrix(nodes, loss, linked)
+        present = set(robots[1:]) if trial % 3 == 0 else None
+        got = LinkOrder(scene).levels(m, present)
+        assert np.array_equal(got, _dense_levels(scene, m, present)), trial

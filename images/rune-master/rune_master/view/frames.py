@@ -196,13 +196,15 @@ def plans_of(scene: Scene, plans: Mapping[str, Sequence[Sequence[float]]] | None
 
 
 class LinkOrder:
-    """Reads a ΔQ matrix's links in the scene's robot order (the matrix's may differ)."""
+    """Reads a ΔQ matrix's links in the scene's robot order (the matrix's may differ).
+
+    It reads the matrix's linked pairs (``DeltaQMatrix.link_flats``), not its n² flags: a
+    step costs what its links do, plus one fill of the (n, n) levels."""
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
         self._nodes: tuple[str, ...] | None = None
-        self._take: np.ndarray | None = None  # scene index → matrix index (-1: not there)
-        self._upper = np.triu(np.ones((scene.n, scene.n), dtype=bool), 1)
+        self._scene_of: np.ndarray | None = None  # matrix index → scene index (-1: not there)
 
     def levels(self, matrix: DeltaQMatrix, present: Collection[str] | None = None) -> np.ndarray:
         """(n, n) link levels of the scene's robots (upper triangle; -1 no link); with
@@ -210,28 +212,29 @@ class LinkOrder:
         model parks every such robot at one far point, where they "reach" each other)."""
         n = self.scene.n
         if matrix.nodes != self._nodes:
-            at = {name: i for i, name in enumerate(matrix.nodes)}
-            self._take = np.array([at.get(r, -1) for r in self.scene.robots], dtype=np.int64)
+            at = self.scene.index
+            self._scene_of = np.array([at.get(r, -1) for r in matrix.nodes], dtype=np.int64)
             self._nodes = matrix.nodes
-        take = self._take
-        assert take is not None
-        if len(matrix.nodes) == n and np.array_equal(take, np.arange(n)):
-            linked, loss = matrix.linked, matrix.loss
-        else:
-            ok = take >= 0
-            linked = np.zeros((n, n), dtype=bool)
-            loss = np.ones((n, n))
-            sub = np.ix_(np.nonzero(ok)[0], np.nonzero(ok)[0])
-            linked[sub] = matrix.linked[np.ix_(take[ok], take[ok])]
-            loss[sub] = matrix.loss[np.ix_(take[ok], take[ok])]
-        one_way = np.where(linked, loss, 1.0)
-        worst = np.maximum(one_way, one_way.T)
-        out = loss_levels(worst)
-        out[~((linked | linked.T) & self._upper)] = -1
+        scene_of = self._scene_of
+        assert scene_of is not None
+        flats = matrix.link_flats()
+        m = len(matrix.nodes)
+        i, j = scene_of[flats // m], scene_of[flats % m]
+        loss = matrix.loss.reshape(-1)[flats]
+        keep = (i >= 0) & (j >= 0) & (i != j)
         if present is not None and len(present) < n:
-            gone = np.array([r not in present for r in self.scene.robots])
-            out[gone, :] = -1
-            out[:, gone] = -1
+            here = np.array([r in present for r in self.scene.robots])
+            keep &= here[np.maximum(i, 0)] & here[np.maximum(j, 0)]
+        i, j, loss = i[keep], j[keep], loss[keep]
+        # an unordered pair is linked when either direction is, at the worse one's loss (a
+        # direction without a link counts as loss 1)
+        pair = np.minimum(i, j) * n + np.maximum(i, j)
+        pairs, which, count = np.unique(pair, return_inverse=True, return_counts=True)
+        worst = np.full(pairs.size, -np.inf)
+        np.maximum.at(worst, which, loss)
+        worst[count < 2] = 1.0
+        out = no_links(n)
+        out.reshape(-1)[pairs] = loss_levels(worst)
         return out
 
 

@@ -7,8 +7,9 @@ both to :meth:`LiveView.observe` once a step (on the event loop, after the relea
 * turns them into this step's :class:`~.frames.Snapshot` (cheap numpy; no JSON unless a page
   is watching),
 * keeps each robot's trail (its last :data:`TRAIL_STEPS` positions) for pages that connect
-  later, and the ΔQ of every ordered pair over the last :data:`HISTORY_STEPS` steps (``float32``:
-  17 bytes a pair a step, 13.6 MB at 100 robots) for the pair a user picks,
+  later, and the ΔQ of every linked pair over the last :data:`HISTORY_STEPS` steps (``float32``:
+  24 bytes a link a step, 6 MB at 1,000 robots and their ~3,000 links) for the pair a user
+  picks (a pair that was not linked at a step had no link there: loss 1, nothing else),
 * encodes one delta frame for all watching pages and queues it to each. A page that falls more
   than :data:`QUEUE_FRAMES` behind is not queued more: its next frame is a full one (now), so a
   slow page skips steps instead of lagging ever further behind.
@@ -53,6 +54,9 @@ from runespace.scenario import Scenario
 TRAIL_STEPS = 40
 #: Steps of every pair's ΔQ kept for the pair panel (20 s at 250 ms).
 HISTORY_STEPS = 80
+_DQ_FIELDS = ("loss", "delay_ms", "jitter_ms", "bandwidth_bps")
+_NO_LINK_ROW = np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_NO_LINKS = (np.zeros(0, dtype=np.int64), np.zeros((0, len(_DQ_FIELDS)), dtype=np.float32))
 #: Frames a page may be behind before it is sent a full frame instead.
 QUEUE_FRAMES = 16
 #: Steps the real-time factor is measured over.
@@ -109,7 +113,10 @@ class LiveView:
         self._trail_at = 0  # the ring's next slot
         self._times: deque[tuple[float, float]] = deque(maxlen=RTF_STEPS + 1)
         self._history_steps = history_steps
-        self._dq: dict[str, np.ndarray] | None = None  # allocated at the first ΔQ
+        #: per slot, the linked pairs' flat indices (ascending) and their ΔQ (float32)
+        self._dq: list[tuple[np.ndarray, np.ndarray]] = [_NO_LINKS] * history_steps
+        self._dq_nodes_of: tuple[str, ...] | None = None
+        self._dq_nodes: dict[str, int] = {}
         self._dq_steps = np.full(history_steps, -1, dtype=np.int64)
         self._dq_at = 0
         #: how long observe took, last and most (ms): its cost in the step
@@ -159,18 +166,17 @@ class LiveView:
         self.observe_ms_max = max(self.observe_ms_max, self.observe_ms)
 
     def _keep_dq(self, step: int, matrix: DeltaQMatrix) -> None:
-        n = len(matrix.nodes)
-        if self._dq is None or self._dq["loss"].shape[1] != n:
-            h = self._history_steps
-            # float32: float16 would halve it, but its conversion costs 20× more a step
-            self._dq = {name: np.zeros((h, n, n), np.float32)
-                        for name in ("loss", "delay_ms", "jitter_ms", "bandwidth_bps")}
-            self._dq["linked"] = np.zeros((h, n, n), bool)
-            self._dq_steps[:] = -1
+        """Keep the step's linked pairs and their ΔQ (float32) in the ring: what a pair that
+        is not linked has is no link (loss 1, nothing else), what the shaper applies to it."""
+        if matrix.nodes != self._dq_nodes_of:
+            self._dq_nodes_of = matrix.nodes
             self._dq_nodes = {name: i for i, name in enumerate(matrix.nodes)}
+            self._dq_steps[:] = -1
+        flats = matrix.link_flats()
+        values = np.column_stack([getattr(matrix, name).reshape(-1)[flats]
+                                  for name in _DQ_FIELDS]).astype(np.float32)
         at = self._dq_at
-        for name, arr in self._dq.items():
-            arr[at] = getattr(matrix, name)
+        self._dq[at] = (flats, values)
         self._dq_steps[at] = step
         self._dq_at = (at + 1) % self._history_steps
 
@@ -202,15 +208,23 @@ class LiveView:
             if r not in self.scene.index:
                 raise KeyError(f"no robot {r!r} in this experiment")
         out: dict = {"a": a, "b": b, "steps": [], "ab": None, "ba": None}
-        if self._dq is None or a not in self._dq_nodes or b not in self._dq_nodes:
+        if self._dq_nodes_of is None or a not in self._dq_nodes or b not in self._dq_nodes:
             return out
         order = [(self._dq_at + i) % self._history_steps for i in range(self._history_steps)]
         order = [i for i in order if self._dq_steps[i] >= 0]
         out["steps"] = self._dq_steps[order].tolist()
+        n = len(self._dq_nodes)
         for key, (s, d) in (("ab", (a, b)), ("ba", (b, a))):
-            i, j = self._dq_nodes[s], self._dq_nodes[d]
-            series = {name: np.round(arr[order, i, j].astype(float), 4).tolist()
-                      for name, arr in self._dq.items() if name != "linked"}
-            series["linked"] = self._dq["linked"][order, i, j].tolist()
+            flat = self._dq_nodes[s] * n + self._dq_nodes[d]
+            rows = np.tile(_NO_LINK_ROW, (len(order), 1))
+            linked = np.zeros(len(order), dtype=bool)
+            for row, slot in enumerate(order):
+                flats, values = self._dq[slot]
+                k = int(np.searchsorted(flats, flat))
+                if k < flats.size and flats[k] == flat:
+                    rows[row], linked[row] = values[k], True
+            series = {name: np.round(rows[:, c].astype(float), 4).tolist()
+                      for c, name in enumerate(_DQ_FIELDS)}
+            series["linked"] = linked.tolist()
             out[key] = series
         return out
