@@ -6,7 +6,8 @@ straight to their destinations in the Map Manager's own world (``mapmanager.worl
 each step then runs what the master does between gathering barrier k and releasing it:
 
 * ΔQ: :meth:`DeltaQTable.step` (QOMET over the pairs in reach, then the CONDUIT, override,
-  fault and out-of-the-run layers: one user override and one link fault are set);
+  fault and out-of-the-run layers: one user override, one link fault, and a partition that
+  cuts a tenth of the robots from the rest, n²/5 pairs, are set);
 * shaper plan: the quantised changes of the step (:class:`channel.shaper.changes.LinkChanges`,
   quantisation and change detection over the links);
 * release: the connected pairs for the Map Manager and :meth:`StepBarrier.release` to every
@@ -126,6 +127,11 @@ def measure(n: int, steps: int, full: bool) -> dict[str, float]:
                         np.random.default_rng(scenario.seed))
     table.set_override(robots[0], robots[1], DeltaQ(0.05, 10.0, 1.0, 1e6))
     table.set_fault("bench-link", {(robots[2], robots[3]): {"loss": 0.2}})
+    # a partition: a tenth of the robots cut from the rest (n²/5 pairs held by one fault)
+    cut, rest = robots[: n // 10], robots[n // 10:]
+    table.set_fault("bench-partition", {pair: {"loss": 1.0, "bandwidth_bps": 0.0}
+                                        for a in cut for b in rest
+                                        for pair in ((a, b), (b, a))})
     changes = LinkChanges()
     spaces = ["map_manager", *robots]
     barrier = StepBarrier(spaces)

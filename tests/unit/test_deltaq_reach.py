@@ -75,3 +75,54 @@ def test_quantised_delta_q_in_reach_is_the_full_computations_at_every_step(name:
     assert steps > 10
     if len(robots) > 1:
         assert linked_seen > 0, "the replay must have links to compare"
+
+
+def test_faults_stack_field_by_field_the_later_one_winning() -> None:
+    """Overlapping faults, merged as arrays, give each held pair what merging them one pair at
+    a time in the order they were set gives; a fault never brings a pair out of reach in."""
+    from channel import Environment, Radio, WlanModel
+
+    rng = np.random.default_rng(11)
+    names = [f"rb{i}" for i in range(7)]
+    model = WlanModel([Radio(pt_dbm=15.0)] * 7, Environment(alpha=3.0))
+    table = DeltaQTable(model, names, {r: names for r in names}, rng)
+    positions = {r: (float(x), 0.0) for r, x in zip(names, [0, 5, 10, 15, 20, 400, 800],
+                                                     strict=True)}
+    table.update(positions, {})
+    plain = table.snapshot()
+    faults = []
+    for fid in range(5):
+        pairs = {}
+        for _ in range(12):
+            a, b = rng.choice(7, 2, replace=False)
+            chosen = rng.choice(["loss", "delay_ms", "jitter_ms", "bandwidth_bps"],
+                                int(rng.integers(1, 3)), replace=False)
+            pairs[(names[a], names[b])] = {f: float(rng.choice([0.0, 0.3, 1.0, 7.5]))
+                                           for f in chosen}
+        table.set_fault(str(fid), pairs)
+        faults.append(pairs)
+    matrix = table.snapshot()
+    checked = 0
+    for a in names:
+        for b in names:
+            if a == b:
+                continue
+            held: dict[str, float] = {}
+            for pairs in faults:  # one pair at a time, in order: what the faults mean
+                held |= pairs.get((a, b), {})
+            i, j = names.index(a), names.index(b)
+            if not plain.linked[i, j]:
+                assert not matrix.linked[i, j]
+                continue
+            want = {f: float(getattr(plain, f)[i, j]) for f in
+                    ("loss", "delay_ms", "jitter_ms", "bandwidth_bps")} | held
+            got = {f: float(getattr(matrix, f)[i, j]) for f in want}
+            assert got == want, (a, b)
+            assert matrix.linked[i, j] == (want["loss"] < 1.0 and want["bandwidth_bps"] > 0.0)
+            dq = table.delta_q(a, b)  # the per-pair path agrees with the matrix
+            assert dq.cut == (not matrix.linked[i, j])
+            if matrix.linked[i, j]:
+                assert (dq.loss, dq.delay_ms, dq.jitter_ms, dq.bandwidth_bps) == tuple(
+                    want[f] for f in ("loss", "delay_ms", "jitter_ms", "bandwidth_bps"))
+            checked += bool(held)
+    assert checked > 10

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -61,6 +62,7 @@ class DeltaQTable:
         #: fault id → pair → the ΔQ fields it forces (the later fault wins a field)
         self.fault_overrides: dict[str, dict[tuple[int, int], dict[str, float]]] = {}
         self.silenced: frozenset[str] = frozenset()
+        self._forced_cache: tuple[tuple, Forced] | None = None
         self.quality: ReachQuality | None = None
 
     def step(self, positions: Mapping[str, tuple[float, float]],
@@ -93,7 +95,7 @@ class DeltaQTable:
             dq = NO_LINK
         else:
             dq = self.quality.delta_q(self.index[src], self.index[dst])
-        forced = self._forced().get((self.index[src], self.index[dst]))
+        forced = self._forced().fields_of(self.index[src] * len(self.nodes) + self.index[dst])
         if forced:
             return DeltaQ(**{**dataclasses.asdict(dq), **forced})
         return dq
@@ -107,13 +109,16 @@ class DeltaQTable:
         return self.snapshot().linked if self.quality is not None \
             else np.zeros_like(self._conduit)
 
-    def _forced(self) -> dict[tuple[int, int], dict[str, float]]:
-        """Every pair a fault holds, with its fields (faults in the order they were set)."""
-        forced: dict[tuple[int, int], dict[str, float]] = {}
-        for pairs in self.fault_overrides.values():
-            for pair, fields in pairs.items():
-                forced[pair] = {**forced.get(pair, {}), **fields}
-        return forced
+    def _forced(self) -> Forced:
+        """Every pair a fault holds, with its fields (faults in the order they were set; the
+        later fault wins a field), as arrays: a partition of 1,000 robots holds 250,000 pairs,
+        merged once when the faults change, not every step."""
+        key = tuple((fid, id(pairs)) for fid, pairs in self.fault_overrides.items())
+        if self._forced_cache is None or self._forced_cache[0] != key:
+            n = len(self.nodes)
+            parts = [_fault_arrays(pairs, n) for pairs in self.fault_overrides.values()]
+            self._forced_cache = (key, Forced.merge(parts))
+        return self._forced_cache[1]
 
     def connected_pairs(self) -> list[tuple[str, str]]:
         """Ordered pairs that are connected now, by name (for the Map Manager)."""
@@ -161,7 +166,7 @@ class DeltaQTable:
 
 def layered(quality: ReachQuality, nodes: Sequence[str], conduit: np.ndarray,
             overrides: Mapping[tuple[int, int], DeltaQ],
-            forced: Mapping[tuple[int, int], Mapping[str, float]],
+            forced: Forced,
             silenced: Iterable[int]) -> DeltaQMatrix:
     """One step's ΔQ matrix from the radio's ``quality``, in the order the layers stack: the
     CONDUITs (no conduit, no link, whatever the radio says), the user's overrides (a whole ΔQ),
@@ -199,15 +204,18 @@ def layered(quality: ReachQuality, nodes: Sequence[str], conduit: np.ndarray,
         loss[k], delay[k], jitter[k], bandwidth[k] = (dq.loss, dq.delay_ms, dq.jitter_ms,
                                                       dq.bandwidth_bps)
         linked[k] = not dq.cut
-    for (i, j), forced_fields in forced.items():
-        k = at(i, j)
-        if k is None:  # out of reach and not overridden: no link for a fault to take away
-            continue
-        for name, value in forced_fields.items():
-            fields[name][k] = value
+    if forced.flats.size and pairs.size:
+        # looked up from the step's pairs (a few a robot), however many pairs the faults hold:
+        # a pair out of reach and not overridden has no link for a fault to take away
+        at_fault = np.minimum(np.searchsorted(forced.flats, pairs), forced.flats.size - 1)
+        k = np.flatnonzero(forced.flats[at_fault] == pairs)
+        values = forced.values[at_fault[k]]
+        for c, name in enumerate(FIELDS):
+            sets = ~np.isnan(values[:, c])
+            fields[name][k[sets]] = values[sets, c]
         # a fault only takes a link away: fields it leaves keep the radio's (out of range
-        # stays cut), and one that cuts (loss 1, no bandwidth) ends the link
-        linked[k] &= not DeltaQ(loss[k], delay[k], jitter[k], bandwidth[k]).cut
+        # stays cut), and one that cuts (loss 1, no bandwidth) ends the link (DeltaQ.cut)
+        linked[k] &= ~((loss[k] >= 1.0) | (bandwidth[k] <= 0.0))
     gone = np.zeros(n, dtype=bool)
     gone[list(silenced)] = True
     if gone.any():
@@ -222,3 +230,49 @@ def layered(quality: ReachQuality, nodes: Sequence[str], conduit: np.ndarray,
     linked_dense[pairs] = linked
     return DeltaQMatrix(tuple(nodes), *(dense[name].reshape(n, n) for name in fields),
                         linked_dense.reshape(n, n), links=pairs[linked])
+
+
+FIELDS = ("loss", "delay_ms", "jitter_ms", "bandwidth_bps")
+
+
+@dataclass(frozen=True)
+class Forced:
+    """The faults' fields over the pairs they hold: flat pair indices (ascending) and one row
+    of :data:`FIELDS` each, NaN where no fault forces that field."""
+
+    flats: np.ndarray
+    values: np.ndarray
+
+    @classmethod
+    def merge(cls, parts: Sequence[Forced]) -> Forced:
+        """Several faults' fields, in the order they were set: the later one wins a field."""
+        if not parts:
+            return cls(np.zeros(0, dtype=np.int64), np.zeros((0, len(FIELDS))))
+        flats = np.concatenate([p.flats for p in parts])
+        values = np.concatenate([p.values for p in parts])
+        merged = np.unique(flats)
+        out = np.full((merged.size, len(FIELDS)), np.nan)
+        for c in range(len(FIELDS)):
+            sets = np.flatnonzero(~np.isnan(values[:, c]))[::-1]  # the last set first
+            which, first = np.unique(flats[sets], return_index=True)
+            out[np.searchsorted(merged, which), c] = values[sets[first], c]
+        return cls(merged, out)
+
+    def fields_of(self, flat: int) -> dict[str, float]:
+        """The fields forced on one pair (none: an empty dict)."""
+        k = int(np.searchsorted(self.flats, flat))
+        if k == self.flats.size or self.flats[k] != flat:
+            return {}
+        return {name: float(v) for name, v in zip(FIELDS, self.values[k], strict=True)
+                if not np.isnan(v)}
+
+
+def _fault_arrays(pairs: Mapping[tuple[int, int], Mapping[str, float]], n: int) -> Forced:
+    """One fault's pairs and fields as arrays."""
+    flats = np.fromiter((i * n + j for i, j in pairs), dtype=np.int64, count=len(pairs))
+    values = np.full((len(pairs), len(FIELDS)), np.nan)
+    for c, name in enumerate(FIELDS):
+        column = [f.get(name, np.nan) for f in pairs.values()]
+        values[:, c] = column
+    order = np.argsort(flats, kind="stable")
+    return Forced(flats[order], values[order])
