@@ -190,12 +190,16 @@ class _PairSet:
 
     @classmethod
     def of(cls, p: PairTables, pairs: np.ndarray | None) -> _PairSet:
-        names = ("sender", "receiver", "pair_off", "top", "profile", "is_g", "std_code",
-                 "internal_ms", "doppler_x", "group_pair")
+        names = ("pair_off", "top", "profile", "is_g", "std_code", "internal_ms", "doppler_x",
+                 "group_pair")
         values = [getattr(p, name) for name in names]
-        if pairs is not None:
+        if pairs is None:
+            everyone = np.arange(p.n)
+            ends = [np.repeat(everyone, p.n), np.tile(everyone, p.n)]
+        else:
+            ends = [pairs // p.n, pairs % p.n]
             values = [v[pairs] for v in values]
-        return cls(pairs, p.n * p.n if pairs is None else pairs.size, *values)
+        return cls(pairs, p.n * p.n if pairs is None else pairs.size, *ends, *values)
 
     def take(self, full: np.ndarray) -> np.ndarray:
         """A per-pair array over all n² pairs, restricted to this set."""
@@ -334,8 +338,8 @@ class WlanModel:
         is the same (one per ordered pair), so both methods can be mixed on one model.
         """
         arrays, pairs = self._step(positions, velocities, rng, reach=True)
-        return ReachQuality(n=self.n, pairs=pairs, sender=self._p.sender[pairs],
-                            receiver=self._p.receiver[pairs], **arrays)
+        return ReachQuality(n=self.n, pairs=pairs, sender=pairs // self.n,
+                            receiver=pairs % self.n, **arrays)
 
     def _step(
         self,

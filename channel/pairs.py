@@ -73,9 +73,6 @@ class PairTables:
     noise_mw: float
     scale_table: np.ndarray | None  # sqrt(c·log2 c) for c = concurrent + 1 (1 at 0)
     cap_snr: np.ndarray | float  # SNR at or below which the FER is capped at every rate
-    #: sender and receiver of every flat pair (the full computation's pair set)
-    sender: np.ndarray
-    receiver: np.ndarray
 
 
 def channel_attenuation_db(delta: np.ndarray, ofdm: np.ndarray) -> np.ndarray:
@@ -205,8 +202,20 @@ def build_pair_tables(
     for scratch in ("std", "band_a", "chan"):
         del fields[scratch]
     cap = cap_snr(fer["pair_off"], fer["top"], fer["fer_table"], fer["size_table"], compat)
-    n = len(radios)
-    return PairTables(n=n, invalid_idx=np.flatnonzero(~links["valid"]),
-                      cap_snr=float(cap[0]) if np.all(cap == cap[0]) else cap,
-                      sender=np.repeat(np.arange(n), n), receiver=np.tile(np.arange(n), n),
-                      **fields)
+    for name in _PER_PAIR:
+        fields[name] = _uniform(fields[name])
+    return PairTables(n=len(radios), invalid_idx=np.flatnonzero(~links["valid"]),
+                      cap_snr=float(cap[0]) if np.all(cap == cap[0]) else cap, **fields)
+
+
+#: The per-pair tables that are one value for every pair when all radios are alike.
+_PER_PAIR = ("pair_std", "std_code", "base_pr", "internal_ms", "doppler_x", "pair_off", "top",
+             "lowest_th", "profile", "is_g", "group_pair")
+
+
+def _uniform(values: np.ndarray) -> np.ndarray:
+    """``values``, or one value seen n² times (a read-only view, no memory) when all agree:
+    ~12 arrays of n² entries are 400 MB at 2,000 robots of one radio."""
+    if values.size and np.all(values == values.flat[0]):
+        return np.broadcast_to(values.flat[0:1], values.shape)
+    return values
