@@ -286,7 +286,9 @@ class WlanModel:
     # ------------------------------------------------------------------ state
     @property
     def rates(self) -> np.ndarray | None:
-        """Current ARF rate index per pair (n×n) or None before the first step."""
+        """Current ARF rate index per pair (n×n) or None before the first step. After
+        :meth:`step_in_reach`, pairs that cannot talk (the diagonal, other channels) hold 0,
+        where :meth:`step` leaves whatever ARF made of them; neither is ever used."""
         return None if self._rate is None else self._rate.reshape(self.n, self.n).copy()
 
     @rates.setter
