@@ -369,7 +369,7 @@ class WlanModel:
         fer = self._fer(ps, rate, snr, doppler)
         self._store_rates(pairs, self._adapt(ps, rate, fer, snr, doppler))
         return self._quality(ps, distance, pr, snr, fer, rate, profile, concurrent,
-                             doppler), pairs
+                             self._any_concurrent(field), doppler), pairs
 
     def _check_xyz(self, array: np.ndarray, name: str) -> np.ndarray:
         a = np.asarray(array, dtype=float)
@@ -438,6 +438,20 @@ class WlanModel:
             field.append(_Group(above.ravel(), below_mw.ravel(), below_mw.sum(axis=0),
                                 np.count_nonzero(above, axis=0), b_count, below_mw))
         return field
+
+    def _any_concurrent(self, field: list[_Group] | None) -> bool:
+        """Whether any ordered pair, the diagonal included, has a concurrent station: what
+        picks the delay formula of every pair (Gupta's scale or none, §7), so both
+        computations must answer it over all pairs. The diagonal never hears itself (A = −inf),
+        so with one threshold group that is "some receiver hears a station above θ"."""
+        if field is None:
+            return False
+        if len(field) == 1:
+            return bool((field[0].count > 0).any())
+        n = self.n
+        group = self._p.group_pair.reshape(n, n)
+        return any(bool(((g.count[None, :] - g.above.reshape(n, n) > 0) & (group == k)).any())
+                   for k, g in enumerate(field))
 
     def _in_reach(self, pr: np.ndarray, field: list[_Group] | None) -> np.ndarray:
         """The pairs whose FER may be under the cap at some rate (:mod:`channel.reach`)."""
@@ -578,12 +592,13 @@ class WlanModel:
         rate: np.ndarray,
         profile: np.ndarray,
         concurrent: np.ndarray,
+        any_concurrent: bool,
         doppler: np.ndarray | None,
     ) -> dict[str, np.ndarray]:
         """MAC-level ΔQ (§4, §6) at the current rates, plus the lowest-rate loss."""
         t = self.tables
         num_retr, loss, d_avg, j_avg = self._mac_all(fer, profile * MAX_RATES + rate)
-        if self._p.scale_table is not None and concurrent.any():
+        if self._p.scale_table is not None and any_concurrent:
             scale = self._p.scale_table.take(concurrent) / 1000.0
             variable_ms, jitter_ms = d_avg * scale, j_avg * scale
         else:
