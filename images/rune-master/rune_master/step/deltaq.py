@@ -60,7 +60,10 @@ class DeltaQTable:
         self.rng = rng
         self.overrides: dict[tuple[str, str], DeltaQ] = {}
         #: fault id → pair → the ΔQ fields it forces (the later fault wins a field)
-        self.fault_overrides: dict[str, dict[tuple[int, int], dict[str, float]]] = {}
+        #: fault id → the pairs it holds and the fields it forces on them (arrays: a partition
+        #: of 1,000 robots holds 250,000 pairs, which as Python objects the collector would
+        #: walk through at every full collection)
+        self.fault_overrides: dict[str, Forced] = {}
         self.silenced: frozenset[str] = frozenset()
         self._forced_cache: tuple[tuple, Forced] | None = None
         self.quality: ReachQuality | None = None
@@ -115,9 +118,7 @@ class DeltaQTable:
         merged once when the faults change, not every step."""
         key = tuple((fid, id(pairs)) for fid, pairs in self.fault_overrides.items())
         if self._forced_cache is None or self._forced_cache[0] != key:
-            n = len(self.nodes)
-            parts = [_fault_arrays(pairs, n) for pairs in self.fault_overrides.values()]
-            self._forced_cache = (key, Forced.merge(parts))
+            self._forced_cache = (key, Forced.merge(list(self.fault_overrides.values())))
         return self._forced_cache[1]
 
     def connected_pairs(self) -> list[tuple[str, str]]:
@@ -148,8 +149,7 @@ class DeltaQTable:
         """A fault's fields on these ordered pairs, until :meth:`clear_fault`."""
         for pair in pairs:
             self._check(*pair)
-        self.fault_overrides[fault] = {(self.index[a], self.index[b]): dict(f)
-                                       for (a, b), f in pairs.items()}
+        self.fault_overrides[fault] = Forced.of(pairs, self.index)
 
     def clear_fault(self, fault: str) -> bool:
         return self.fault_overrides.pop(fault, None) is not None
@@ -258,6 +258,19 @@ class Forced:
             out[np.searchsorted(merged, which), c] = values[sets[first], c]
         return cls(merged, out)
 
+    @classmethod
+    def of(cls, pairs: Mapping[tuple[str, str], Mapping[str, float]],
+           index: Mapping[str, int]) -> Forced:
+        """One fault's fields on its pairs (by robot name; ``index``: name → matrix index)."""
+        n = len(index)
+        flats = np.fromiter((index[a] * n + index[b] for a, b in pairs), dtype=np.int64,
+                            count=len(pairs))
+        values = np.full((len(pairs), len(FIELDS)), np.nan)
+        for c, name in enumerate(FIELDS):
+            values[:, c] = [f.get(name, np.nan) for f in pairs.values()]
+        order = np.argsort(flats, kind="stable")
+        return cls(flats[order], values[order])
+
     def fields_of(self, flat: int) -> dict[str, float]:
         """The fields forced on one pair (none: an empty dict)."""
         k = int(np.searchsorted(self.flats, flat))
@@ -265,14 +278,3 @@ class Forced:
             return {}
         return {name: float(v) for name, v in zip(FIELDS, self.values[k], strict=True)
                 if not np.isnan(v)}
-
-
-def _fault_arrays(pairs: Mapping[tuple[int, int], Mapping[str, float]], n: int) -> Forced:
-    """One fault's pairs and fields as arrays."""
-    flats = np.fromiter((i * n + j for i, j in pairs), dtype=np.int64, count=len(pairs))
-    values = np.full((len(pairs), len(FIELDS)), np.nan)
-    for c, name in enumerate(FIELDS):
-        column = [f.get(name, np.nan) for f in pairs.values()]
-        values[:, c] = column
-    order = np.argsort(flats, kind="stable")
-    return Forced(flats[order], values[order])
