@@ -400,23 +400,30 @@ class WlanModel:
         self._reach = pairs
 
     def _distance(self, pos: np.ndarray) -> np.ndarray:
-        sq = np.zeros((self.n, self.n))
+        sq = np.empty((self.n, self.n))
         diff = np.empty((self.n, self.n))
         for c in range(pos.shape[1]):
             column = np.ascontiguousarray(pos[:, c])
-            np.subtract.outer(column, column, out=diff)
-            np.multiply(diff, diff, out=diff)
-            sq += diff
+            into = sq if c == 0 else diff  # the first square is the sum so far (0 + x is x)
+            np.subtract.outer(column, column, out=into)
+            np.multiply(into, into, out=into)
+            if c:
+                sq += diff
         np.sqrt(sq, out=sq)
         return np.maximum(sq, MIN_DISTANCE_M, out=sq).ravel()
 
     def _received_power(self, distance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         env = self.environment
-        pr = self._p.base_pr - (10.0 * env.alpha) * np.log10(distance)
+        if env.sigma_db > 0 and rng is None:
+            raise ValueError("sigma > 0: pass a numpy Generator for the shadowing")
+        pr = np.log10(distance)
+        pr *= 10.0 * env.alpha
+        np.subtract(self._p.base_pr, pr, out=pr)
         if env.sigma_db > 0:
-            if rng is None:
-                raise ValueError("sigma > 0: pass a numpy Generator for the shadowing")
-            pr += env.sigma_db * rng.standard_normal(pr.shape[0])
+            assert rng is not None
+            shadow = rng.standard_normal(pr.shape[0])
+            shadow *= env.sigma_db
+            pr += shadow
         return pr
 
     def _interference_field(self, pr: np.ndarray) -> list[_Group] | None:
