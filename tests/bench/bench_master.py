@@ -14,9 +14,11 @@ each step then runs what the master does between gathering barrier k and releasi
   space (fake spaces: a callback each, as the space endpoint's replies are);
 * the live view's frame (:meth:`LiveView.observe`, no page subscribed);
 
-and then the Map Manager's step on its world at the released t_k: the visual sensor
-(obstacles and stopped robots), the neighbourhood news from the connected pairs, the motion
-and collision check, and the report's positions and velocities.
+and then the Map Manager's own step at the released t_k (``MapManagerSpace.step``, its log
+written to a temporary file): the visual sensor (obstacles and stopped robots), the
+neighbourhood news from the connected pairs, every robot's frame encoded and handed to a fake
+management server (robots that report nothing; their straight trajectories are set in its
+world), the motion and collision check, and its report to the master.
 
 Times are wall-clock per step (p95 over the measured steps, after two warm-up steps, the first
 of which starts every pair's ARF); CPU per step goes on the comment lines, as other processes on
@@ -48,14 +50,15 @@ import numpy as np
 from channel.deltaq import DeltaQ
 from channel.shaper.base import quantise_step
 from channel.shaper.changes import LinkChanges
-from mapmanager.world import World
+from mapmanager.space import MapManagerSpace
 from rune_master.definitions import load_scenario
 from rune_master.definitions.random_layout import place_random
 from rune_master.definitions.scenario_schema import RandomModel
 from rune_master.step.barrier import StepBarrier
 from rune_master.step.deltaq import DeltaQTable, wlan_model
 from rune_master.view.live import LiveView
-from runespace.protocol import Release, WorldReport
+from runespace.logs import JsonlLog
+from runespace.protocol import Release, SpaceConfig
 
 DENSITY_ROBOTS = 100 / 200.0**2  # scenario 5: per m²
 DENSITY_OBSTACLES = 40 / 200.0**2
@@ -113,15 +116,39 @@ class Clocks:
         return out
 
 
+class FakeRobots:
+    """The Map Manager's management server with robots that take their frames and report
+    nothing (their trajectories are set in the world): what its step costs without them."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+
+    def send(self, robot: str, line: bytes) -> bool:
+        self.frames += 1
+        return True
+
+    def collect(self, step: int, timeout_s: float) -> tuple[list, list[str]]:
+        return [], []
+
+    def forget(self, robot: str) -> None:
+        pass
+
+
 def measure(n: int, steps: int, full: bool) -> dict[str, float]:
     scenario, side = scenario_of(n)
+    robots = list(scenario.robot_ids)
     view = LiveView(scenario)
-    world = World.from_scenario(scenario)
+    config = SpaceConfig(experiment="bench", space="map_manager", kind="map_manager",
+                         step_s=scenario.step_ms / 1000.0, directory=[], scenario={})
+    fake = FakeRobots()
+    logs = tempfile.TemporaryDirectory()
+    map_manager = MapManagerSpace(config, scenario, fake,  # type: ignore[arg-type]
+                                  JsonlLog(Path(logs.name) / "map_manager.jsonl"))
+    world = map_manager.world
     for i in range(len(world.ids)):
         p, d = world.position[i], world.destination[i]
         duration = float(np.linalg.norm(d - p) / world.vmax[i])
         world.set_trajectory(i, np.array([[0.0, *p], [duration, *d]]))
-    robots = list(scenario.robot_ids)
     everyone = {r: robots for r in robots}
     table = DeltaQTable(wlan_model(scenario, robots), robots, everyone,
                         np.random.default_rng(scenario.seed))
@@ -142,37 +169,31 @@ def measure(n: int, steps: int, full: bool) -> dict[str, float]:
 
     clocks, in_reach, linked = Clocks(), [], []
     step_s = scenario.step_ms / 1000.0
+    report = map_manager.report()
     for k in range(steps + 2):
         t = k * step_s
-        positions, velocities = world.present_positions(), world.present_velocities()
         for s in spaces:
             barrier.arrive_nowait(s, k, None, reply)
         w0, c0 = time.perf_counter(), time.thread_time()
-        matrix = clocks.time("deltaq", table.step, positions, velocities, ())
+        matrix = clocks.time("deltaq", table.step, report.positions, report.velocities, ())
         clocks.time("shaper", changes.step, matrix)
         connected = clocks.time("connected", matrix.connected_pairs)
-        special = {"map_manager": Release(step=k, t=t, step_s=step_s, connected=connected,
-                                          out=[])}
-        clocks.time("release", barrier.release, k, t, step_s, special)
-        report = WorldReport(positions=positions, velocities=velocities)
+        release = Release(step=k, t=t, step_s=step_s, connected=connected, out=[])
+        clocks.time("release", barrier.release, k, t, step_s, {"map_manager": release})
         clocks.time("view", view.observe, k, t, report, matrix, ())
         clocks.wall.setdefault("step", []).append((time.perf_counter() - w0) * 1e3)
         clocks.cpu.setdefault("step", []).append((time.thread_time() - c0) * 1e3)
-        w0, c0 = time.perf_counter(), time.thread_time()
-        clocks.time("sense", world.sense_obstacles, t)
-        clocks.time("sense_stopped", world.sense_stopped, t)
-        clocks.time("neighbourhood", world.neighbourhood, connected)
-        clocks.time("advance", world.advance, t, t + step_s)
-        clocks.wall.setdefault("map_manager", []).append((time.perf_counter() - w0) * 1e3)
-        clocks.cpu.setdefault("map_manager", []).append((time.thread_time() - c0) * 1e3)
+        report = clocks.time("map_manager", map_manager.step, release)
         assert table.quality is not None
         in_reach.append(table.quality.pairs.size)
         linked.append(len(connected))
         if full and k < 6:
             clocks.time("full_model", table.model.step,
-                        *_arrays(robots, positions, velocities), table.rng)
+                        *_arrays(robots, report.positions, report.velocities), table.rng)
             clocks.time("full_quantise", quantise_step, matrix)
+    logs.cleanup()
     assert released[0] == (steps + 2) * len(spaces)
+    assert fake.frames >= (steps + 2) * (n // 2)  # the Map Manager wrote the robots' frames
     out = {f"{name}_p95": p95(v[2:]) for name, v in clocks.wall.items()
            if not name.startswith("full")}
     out |= {f"{name}_cpu_p95": p95(v[2:]) for name, v in clocks.cpu.items()
@@ -202,8 +223,7 @@ def main() -> int:
     for n, r in results.items():
         print(f"# robots={n} field={r['side']:.0f} m obstacles={r['obstacles']} "
               f"pairs_in_reach={r['pairs']:.0f} of {n * (n - 1)} linked={r['linked']:.0f}")
-        parts = ("deltaq", "shaper", "connected", "release", "view", "step", "sense",
-                 "sense_stopped", "neighbourhood", "advance", "map_manager")
+        parts = ("deltaq", "shaper", "connected", "release", "view", "step", "map_manager")
         print("#   wall p95 ms: " + " ".join(f"{p}={r[p + '_p95']:.2f}" for p in parts))
         print("#   cpu p95 ms:  " + " ".join(f"{p}={r[p + '_cpu_p95']:.2f}" for p in parts))
         if "full_model_median" in r:
