@@ -126,3 +126,26 @@ def test_faults_stack_field_by_field_the_later_one_winning() -> None:
                     want[f] for f in ("loss", "delay_ms", "jitter_ms", "bandwidth_bps"))
             checked += bool(held)
     assert checked > 10
+
+
+def test_an_override_links_a_pair_out_of_reach_until_its_robot_is_out_of_the_run() -> None:
+    from channel import Environment, Radio, WlanModel
+    from channel.deltaq import DeltaQ
+
+    names = ["a", "b", "c"]
+    model = WlanModel([Radio(pt_dbm=15.0)] * 3, Environment(alpha=3.0))
+    table = DeltaQTable(model, names, {r: names for r in names}, np.random.default_rng(1))
+    far = {"a": (0.0, 0.0), "b": (5.0, 0.0), "c": (5000.0, 0.0)}
+    table.update(far, {})
+    assert table.quality is not None and table.quality.find(0, 2) is None  # out of reach
+    table.set_override("a", "c", DeltaQ(0.1, 20.0, 2.0, 5e5))
+    matrix = table.snapshot()
+    assert matrix.linked[0, 2] and 2 in matrix.links.tolist()
+    assert (matrix.loss[0, 2], matrix.delay_ms[0, 2], matrix.bandwidth_bps[0, 2]) == \
+        (0.1, 20.0, 5e5)
+    assert ("a", "c") in matrix.connected_pairs() and ("c", "a") not in matrix.connected_pairs()
+    assert np.array_equal(matrix.links, np.flatnonzero(matrix.linked))
+    table.silence(["c"])
+    cut = table.snapshot()
+    assert not cut.linked[0, 2] and cut.loss[0, 2] == 1.0 and cut.linked[0, 1]
+    assert np.array_equal(cut.links, np.flatnonzero(cut.linked))

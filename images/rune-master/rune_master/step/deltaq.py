@@ -59,10 +59,9 @@ class DeltaQTable:
             self._conduit[self.index[src], [self.index[d] for d in dsts]] = True
         self.rng = rng
         self.overrides: dict[tuple[str, str], DeltaQ] = {}
-        #: fault id → pair → the ΔQ fields it forces (the later fault wins a field)
-        #: fault id → the pairs it holds and the fields it forces on them (arrays: a partition
-        #: of 1,000 robots holds 250,000 pairs, which as Python objects the collector would
-        #: walk through at every full collection)
+        #: fault id → the pairs it holds and the ΔQ fields it forces on them (the later fault
+        #: wins a field). Arrays: a partition of 1,000 robots holds up to 500,000 ordered pairs,
+        #: which as Python objects the collector would walk through at every full collection.
         self.fault_overrides: dict[str, Forced] = {}
         self.silenced: frozenset[str] = frozenset()
         self._forced_cache: tuple[tuple, Forced] | None = None
@@ -114,8 +113,7 @@ class DeltaQTable:
 
     def _forced(self) -> Forced:
         """Every pair a fault holds, with its fields (faults in the order they were set; the
-        later fault wins a field), as arrays: a partition of 1,000 robots holds 250,000 pairs,
-        merged once when the faults change, not every step."""
+        later fault wins a field), merged once when the faults change, not every step."""
         key = tuple((fid, id(pairs)) for fid, pairs in self.fault_overrides.items())
         if self._forced_cache is None or self._forced_cache[0] != key:
             self._forced_cache = (key, Forced.merge(list(self.fault_overrides.values())))
@@ -177,10 +175,10 @@ def layered(quality: ReachQuality, nodes: Sequence[str], conduit: np.ndarray,
     has no link: loss 1, nothing else); the matrix's dense arrays are filled from those, and
     its ``links`` are the linked pairs, so what comes after needs no pass over n² pairs."""
     n = len(nodes)
-    extra = sorted({i * n + j for i, j in overrides} - set(quality.pairs.tolist())) \
-        if overrides else []
-    pairs = np.concatenate([quality.pairs, np.array(extra, dtype=np.int64)])
-    order = np.argsort(pairs, kind="stable") if extra else None
+    named = np.array([i * n + j for i, j in overrides], dtype=np.int64)
+    extra = np.setdiff1d(named, quality.pairs)  # overridden pairs out of reach
+    pairs = np.concatenate([quality.pairs, extra])
+    order = np.argsort(pairs, kind="stable") if extra.size else None
 
     def column(values: np.ndarray, fill: float) -> np.ndarray:
         out = np.concatenate([values, np.full(len(extra), fill)])
