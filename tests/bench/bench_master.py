@@ -28,8 +28,10 @@ these operations). The last lines are machine-readable:
     master: robots=1000 deltaq_ms_p95=<x> step_ms_p95=<y> pairs_computed=<p> map_manager_ms_p95=<z>
 
 ``pairs_computed`` is the median number of pairs in reach a step (those the model runs FER,
-ARF and the MAC ΔQ for); ``--full`` also times the full computation over every pair and the
-shaper's whole-matrix quantisation (``quantise_step``), for comparison.
+ARF and the MAC ΔQ for); ``--full`` also times the full computation over every pair (a model
+and a stream of its own, in step) and the shaper's whole-matrix quantisation
+(``quantise_step``) over the first steps, and checks that their quantised ΔQ is the table's on
+every pair the override and the faults leave alone.
 
     .venv/bin/python tests/bench/bench_master.py [--robots 1000 2000] [--steps 30] [--full]
 """
@@ -47,8 +49,10 @@ from pathlib import Path
 
 import numpy as np
 
+from channel import connected as connected_of
 from channel.deltaq import DeltaQ
 from channel.shaper.base import quantise_step
+from channel.shaper.batch import quantise_arrays
 from channel.shaper.changes import LinkChanges
 from mapmanager.space import MapManagerSpace
 from rune_master.definitions import load_scenario
@@ -61,6 +65,7 @@ from runespace.logs import JsonlLog
 from runespace.protocol import Release, SpaceConfig
 
 DENSITY_ROBOTS = 100 / 200.0**2  # scenario 5: per m²
+FULL_STEPS = 6  # with --full, the first steps are computed over every pair too, and compared
 DENSITY_OBSTACLES = 40 / 200.0**2
 
 SCENARIO = """\
@@ -170,6 +175,8 @@ def measure(n: int, steps: int, full: bool) -> dict[str, float]:
     clocks, in_reach, linked = Clocks(), [], []
     step_s = scenario.step_ms / 1000.0
     report = map_manager.report()
+    # the full computation, on a model and a stream of its own, in step with the table's
+    full_model, full_rng = wlan_model(scenario, robots), np.random.default_rng(scenario.seed)
     for k in range(steps + 2):
         t = k * step_s
         for s in spaces:
@@ -183,14 +190,21 @@ def measure(n: int, steps: int, full: bool) -> dict[str, float]:
         clocks.time("view", view.observe, k, t, report, matrix, ())
         clocks.wall.setdefault("step", []).append((time.perf_counter() - w0) * 1e3)
         clocks.cpu.setdefault("step", []).append((time.thread_time() - c0) * 1e3)
+        if full and k < FULL_STEPS:
+            q = clocks.time("full_model", full_model.step,
+                            *_arrays(robots, report.positions, report.velocities), full_rng)
+            q_full = quantise_arrays(q.loss, q.delay_ms, q.jitter_ms, q.bandwidth_bps,
+                                     connected_of(q))
+            q_step = clocks.time("full_quantise", quantise_step, matrix)
+            # the override and the faults are the table's own layers: compare the rest
+            held = np.zeros((n, n), dtype=bool)
+            held[0, 1] = held[2, 3] = True
+            held[: n // 10, n // 10:] = held[n // 10:, : n // 10] = True
+            assert np.array_equal(q_step[~held], q_full[~held]), f"step {k}: ΔQ differs"
         report = clocks.time("map_manager", map_manager.step, release)
         assert table.quality is not None
         in_reach.append(table.quality.pairs.size)
         linked.append(len(connected))
-        if full and k < 6:
-            clocks.time("full_model", table.model.step,
-                        *_arrays(robots, report.positions, report.velocities), table.rng)
-            clocks.time("full_quantise", quantise_step, matrix)
     logs.cleanup()
     assert released[0] == (steps + 2) * len(spaces)
     assert fake.frames >= (steps + 2) * (n // 2)  # the Map Manager wrote the robots' frames
