@@ -52,6 +52,10 @@ def test_quantised_delta_q_in_reach_is_the_full_computations_at_every_step(name:
     conduits = {r: exp.definition.peers(r) for r in robots}
     table = DeltaQTable(wlan_model(scenario, robots), robots, conduits,
                         np.random.default_rng(scenario.seed))
+    index = {r: i for i, r in enumerate(robots)}
+    conduit = np.zeros((len(robots), len(robots)), dtype=bool)
+    for src, dsts in conduits.items():
+        conduit[index[src], [index[d] for d in dsts if d in index]] = True
     full = wlan_model(scenario, robots)
     full_rng = np.random.default_rng(scenario.seed)
     steps = linked_seen = 0
@@ -62,7 +66,7 @@ def test_quantised_delta_q_in_reach_is_the_full_computations_at_every_step(name:
         pos[np.isnan(pos).any(axis=1)] = 1e9
         vel = np.array([velocities.get(r, (0.0, 0.0)) for r in robots], dtype=float)
         q = full.step(pos, vel, full_rng)
-        linked = connected(q) & table._conduit
+        linked = connected(q) & conduit
         want = quantise_arrays(q.loss, q.delay_ms, q.jitter_ms, q.bandwidth_bps, linked)
         got = quantise_step(matrix)
         assert np.array_equal(got, want), f"{name}: quantised ΔQ differs at step {steps}"
