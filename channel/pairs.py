@@ -35,6 +35,7 @@ from channel.radio import (
     Standard,
     free_space_loss_db,
 )
+from channel.reach import cap_snr
 
 ADAPTER_NAMES = tuple(sorted(ADAPTERS))
 _B, _G, _A = (STANDARD_ORDER.index(s) for s in (Standard.B, Standard.G, Standard.A))
@@ -71,6 +72,7 @@ class PairTables:
     group_pair: np.ndarray
     noise_mw: float
     scale_table: np.ndarray | None  # sqrt(c·log2 c) for c = concurrent + 1 (1 at 0)
+    cap_snr: np.ndarray | float  # SNR at or below which the FER is capped at every rate
 
 
 def channel_attenuation_db(delta: np.ndarray, ofdm: np.ndarray) -> np.ndarray:
@@ -199,4 +201,21 @@ def build_pair_tables(
               **_interference(links, fer["lowest_th"], environment, interference)}
     for scratch in ("std", "band_a", "chan"):
         del fields[scratch]
-    return PairTables(n=len(radios), invalid_idx=np.flatnonzero(~links["valid"]), **fields)
+    cap = cap_snr(fer["pair_off"], fer["top"], fer["fer_table"], fer["size_table"], compat)
+    for name in _PER_PAIR:
+        fields[name] = _uniform(fields[name])
+    return PairTables(n=len(radios), invalid_idx=np.flatnonzero(~links["valid"]),
+                      cap_snr=float(cap[0]) if np.all(cap == cap[0]) else cap, **fields)
+
+
+#: The per-pair tables that are one value for every pair when all radios are alike.
+_PER_PAIR = ("pair_std", "std_code", "base_pr", "internal_ms", "doppler_x", "pair_off", "top",
+             "lowest_th", "profile", "is_g", "group_pair")
+
+
+def _uniform(values: np.ndarray) -> np.ndarray:
+    """``values``, or one value seen n² times (a read-only view, no memory) when all agree:
+    ~12 arrays of n² entries are 400 MB at 2,000 robots of one radio."""
+    if values.size and np.all(values == values.flat[0]):
+        return np.broadcast_to(values.flat[0:1], values.shape)
+    return values
