@@ -21,6 +21,7 @@ from websockets.uri import parse_uri
 
 from rune_master.step.barrier import StepBarrier
 from rune_master.step.space_endpoint import CLOSE_MALFORMED, SpaceEndpoint
+from runespace import barrier_client
 from runespace.barrier_client import (
     BarrierClient,
     ConfigRefused,
@@ -28,7 +29,13 @@ from runespace.barrier_client import (
     SpaceIdentity,
     fetch_config,
 )
-from runespace.protocol import SpaceConfig, WorldReport
+from runespace.protocol import (
+    PROTOCOL_HEADER,
+    PROTOCOL_VERSION,
+    ProtocolMismatch,
+    SpaceConfig,
+    WorldReport,
+)
 
 SPACES = ("mm", "rb01", "rb02")
 
@@ -230,7 +237,7 @@ def test_run_steps_carries_each_report_to_the_next_barrier_and_logs_the_stop(
 def _raw_request(port: int, authorization: bytes | None) -> tuple[int, list[bytes]]:
     """One HTTP request written byte for byte (a client library would refuse some of these
     headers): the status and the header lines of the answer."""
-    head = b"GET /v1/spaces/self HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+    head = b"GET /v1/spaces/self HTTP/1.1\r\nHost: 127.0.0.1\r\nRune-Protocol: 1\r\n"
     if authorization is not None:
         head += b"Authorization: " + authorization + b"\r\n"
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
@@ -265,3 +272,96 @@ def test_the_bearer_scheme_is_read_without_regard_to_case(master: Master) -> Non
     assert status == 200
     assert [h for h in headers if h.lower().startswith(b"content-type:")] == [
         b"Content-Type: application/json"]
+
+
+# -- the protocol version (docs/spaces.md) -------------------------------------------------------
+def test_both_sides_state_the_protocol_version(master: Master) -> None:
+    master.loop.call_soon_threadsafe(master.run.ready.set)
+    answer = httpx.get(f"{master.url}/v1/spaces/self", headers=master.me("rb01").headers)
+    assert master.me("rb01").headers[PROTOCOL_HEADER] == str(PROTOCOL_VERSION)
+    assert answer.status_code == 200 and answer.headers[PROTOCOL_HEADER] == str(PROTOCOL_VERSION)
+    assert answer.json()["protocol"] == PROTOCOL_VERSION
+    refused = httpx.get(f"{master.url}/v1/spaces/self", headers={"Authorization": "Bearer x"})
+    assert refused.headers[PROTOCOL_HEADER] == str(PROTOCOL_VERSION)  # on every answer
+
+
+def test_a_space_of_another_version_is_refused_at_its_config_once_ready_and_failed(
+        master: Master, monkeypatch) -> None:
+    monkeypatch.setattr(barrier_client, "PROTOCOL_VERSION", 2)  # this space speaks version 2
+    with ThreadPoolExecutor(1) as pool:
+        pending = pool.submit(fetch_config, master.me("rb01"))
+        with pytest.raises(TimeoutError):
+            pending.result(0.3)  # refused once the run is ready, not during bring-up
+        assert not master.run.barrier.failed
+        master.loop.call_soon_threadsafe(master.run.ready.set)
+        with pytest.raises(ProtocolMismatch) as mismatch:
+            pending.result(5)
+    assert (mismatch.value.space, mismatch.value.master) == (2, 1)
+    assert "the space speaks space protocol 2, the master 1" in str(mismatch.value)
+    assert master.run.barrier.failed == {
+        "rb01": "speaks space protocol 2; the master speaks 1 (header Rune-Protocol)"}
+    assert "rb01" not in master.run.barrier.live  # the run goes on without it
+
+
+@pytest.mark.parametrize(("header", "said"), [(None, "(none stated)"), ("1.0", "'1.0'"),
+                                              ("0", "0")])
+def test_a_barrier_handshake_of_another_version_is_refused_with_400(master: Master, header,
+                                                                    said) -> None:
+    protocol = ClientProtocol(parse_uri(f"ws://127.0.0.1:{master.port}/v1/spaces/barrier"))
+    request = protocol.connect()
+    request.headers["Authorization"] = "Bearer tok-rb02"
+    if header is not None:
+        request.headers[PROTOCOL_HEADER] = header
+    protocol.send_request(request)
+    with socket.create_connection(("127.0.0.1", master.port), timeout=5) as sock:
+        sock.sendall(b"".join(protocol.data_to_send()))
+        while not (events := protocol.events_received()):
+            protocol.receive_data(sock.recv(4096))
+    (response,) = events
+    assert response.status_code == 400
+    assert response.headers[PROTOCOL_HEADER] == "1"
+    why = f"speaks space protocol {said}; the master speaks 1 (header Rune-Protocol)"
+    assert response.body.decode() == f"space rb02 {why}: it is out of the run"
+    assert master.run.barrier.failed == {"rb02": why}
+
+
+def test_a_master_of_another_version_ends_the_barrier_client(master: Master, monkeypatch
+                                                             ) -> None:
+    monkeypatch.setattr(barrier_client, "PROTOCOL_VERSION", 3)
+    with pytest.raises(ProtocolMismatch, match=r"space protocol 3, the master 1: 400 .*"
+                       r"speaks space protocol 3; the master speaks 1"):
+        BarrierClient(master.me("mm"))
+    assert "mm" in master.run.barrier.failed
+
+
+def test_a_refused_space_is_announced_once_at_the_next_gather(master: Master) -> None:
+    """Failed between two gathers (as a refusal at the configuration is, before barrier 0):
+    announced in the next gather's failed_now, once."""
+    barrier = master.run.barrier
+    master.loop.call_soon_threadsafe(barrier.disconnect, "rb02", "speaks space protocol 2")
+    barrier.fail("rb01", "killed by fault f1", announced=True)  # its fault says so itself
+    with BarrierClient(master.me("mm")) as mm, ThreadPoolExecutor(1) as pool:
+        arrival = pool.submit(mm.arrive, 0)
+        first = master.call(lambda: _step(master.run, 0, 0.0))
+        arrival.result(5)
+        arrival = pool.submit(mm.arrive, 1)
+        second = master.call(lambda: _step(master.run, 1, 0.25))
+        arrival.result(5)
+    assert first.failed_now == {"rb02": "speaks space protocol 2"} and second.failed_now == {}
+
+
+def test_a_space_refused_at_start_logs_both_versions_and_exits_1(tmp_path) -> None:
+    from runespace.logs import read_jsonl
+    from runespace.startup import PROTOCOL_MISMATCH_EXIT, start
+
+    def fetch(me: SpaceIdentity) -> SpaceConfig:
+        raise ProtocolMismatch(1, 2, "400 space rb01 speaks space protocol 1; the master "
+                               "speaks 2")
+
+    with pytest.raises(SystemExit) as ended:
+        start(SpaceIdentity("http://127.0.0.1:1", "rb01", "t"), fetch=fetch, log_dir=tmp_path)
+    assert ended.value.code == PROTOCOL_MISMATCH_EXIT == 1
+    (line,) = read_jsonl(tmp_path / "rb01.jsonl")
+    assert line["event"] == "protocol_mismatch"
+    assert (line["space_protocol"], line["master_protocol"]) == (1, 2)
+    assert "the space speaks space protocol 1, the master 2" in line["why"]

@@ -11,7 +11,6 @@ import pytest
 
 from robot import agent as agent_module
 from robot.agent import Agent
-from robot.network import ApplicationSocket
 from robot.planner import PlannerParams, PlanResult
 from robot.planner.evasion import STAND_CLEAR_S
 from runespace.messages import (
@@ -21,6 +20,7 @@ from runespace.messages import (
     Settings,
     encode,
 )
+from runespace.network import ApplicationSocket
 from runespace.trajectory import Trajectory
 
 SETTINGS = Settings(id="rb01", radius=1.0, priority=5, source=(0, 0), destination=(20, 0),

@@ -24,6 +24,10 @@ def server():
     srv.close()
 
 
+def _hello(robot: str, **fields) -> bytes:
+    return json.dumps({"kind": "hello", "id": robot, "protocol": 1, **fields}).encode() + b"\n"
+
+
 def _connect(port: int, hello: bytes) -> tuple[socket.socket, object]:
     sock = socket.create_connection(("127.0.0.1", port), timeout=5)
     sock.sendall(hello)
@@ -36,7 +40,7 @@ def test_robots_get_their_settings_and_reports_close_the_step(server):
     accept = threading.Thread(target=srv.accept_all, args=(5.0,))
     accept.start()
     for rid in SETTINGS:
-        clients[rid] = _connect(port, json.dumps({"kind": "hello", "id": rid}).encode() + b"\n")
+        clients[rid] = _connect(port, _hello(rid))
     accept.join()
     assert sorted(srv.robots) == ["rb01", "rb02"]
     for rid, (_, reader) in clients.items():
@@ -58,8 +62,8 @@ def test_unknown_robot_is_refused_and_a_silent_one_is_reported_late(server):
     srv, port, logs = server
     accept = threading.Thread(target=srv.accept_all, args=(1.0,))
     accept.start()
-    _intruder, reader = _connect(port, b'{"kind":"hello","id":"rb99"}\n')
-    good, good_reader = _connect(port, b'{"kind":"hello","id":"rb01"}\n')
+    _intruder, reader = _connect(port, _hello("rb99"))
+    good, good_reader = _connect(port, _hello("rb01"))
     accept.join()
     assert reader.readline() == b"", "the intruder's connection is closed"
     assert list(srv.robots) == ["rb01"]
@@ -70,3 +74,19 @@ def test_unknown_robot_is_refused_and_a_silent_one_is_reported_late(server):
     good.close()  # the makefile holds the socket open until it is closed too
     reports, late = srv.collect(4, 1.0)
     assert late == [] and "rb01" not in srv.robots, "a closed connection is not waited for"
+
+
+@pytest.mark.parametrize(("hello", "said"), [
+    (_hello("rb01", protocol=2), "2"), (b'{"kind":"hello","id":"rb01"}\n', "(none stated)")])
+def test_a_robot_of_another_protocol_version_is_refused_with_both_versions(server, hello, said):
+    srv, port, logs = server
+    sock, reader = _connect(port, hello)
+    good, good_reader = _connect(port, _hello("rb02"))
+    assert srv.accept_all(1.0) == ["rb01"]  # refused: never connected
+    assert reader.readline() == b""  # closed, no settings
+    settings = json.loads(good_reader.readline())
+    assert settings["id"] == "rb02" and settings["protocol"] == 1
+    (refused,) = [k for e, k in logs if e == "refused"]
+    assert refused["reason"] == f"speaks space protocol {said}; the Map Manager speaks 1"
+    sock.close()
+    good.close()

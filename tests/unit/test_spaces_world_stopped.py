@@ -161,7 +161,7 @@ def test_a_forgotten_robot_is_not_waited_for_and_may_not_come_back():
         accept.start()
         for rid in SETTINGS:
             sock = socket.create_connection(("127.0.0.1", port), timeout=5)
-            sock.sendall(json.dumps({"kind": "hello", "id": rid}).encode() + b"\n")
+            sock.sendall(json.dumps({"kind": "hello", "id": rid, "protocol": 1}).encode() + b"\n")
             clients[rid] = (sock, sock.makefile("rb"))
         accept.join()
         for _, reader in clients.values():
@@ -177,7 +177,7 @@ def test_a_forgotten_robot_is_not_waited_for_and_may_not_come_back():
         reports, late = srv.collect(0, 5.0)
         assert [r.id for r in reports] == ["rb01"] and late == []
         again = socket.create_connection(("127.0.0.1", port), timeout=5)
-        again.sendall(b'{"kind":"hello","id":"rb02"}\n')
+        again.sendall(b'{"kind":"hello","id":"rb02","protocol":1}\n')
         srv.collect(1, 0.3)  # serves the new connection: the hello is refused
         assert again.makefile("rb").readline() == b""
         assert sorted(srv.robots) == ["rb01"]

@@ -2,7 +2,10 @@
 
 A space is given three things in its environment when the master starts it:
 ``RUNE_MASTER_URL`` (the master's space endpoint on the management network), ``RUNE_SPACE`` (its
-name) and ``RUNE_SPACE_TOKEN`` (its own token; the master refuses a space without it).
+name) and ``RUNE_SPACE_TOKEN`` (its own token; the master refuses a space without it). It
+states the protocol version it speaks on both of its requests (``Rune-Protocol``); an answer
+from a master of another version is :class:`~runespace.protocol.ProtocolMismatch`, never
+retried.
 """
 
 from __future__ import annotations
@@ -23,12 +26,16 @@ from websockets.uri import parse_uri
 
 from runespace.protocol import (
     MAX_MESSAGE,
+    PROTOCOL_HEADER,
+    PROTOCOL_VERSION,
+    ProtocolMismatch,
     Release,
     Report,
     SpaceConfig,
     Stop,
     decode_to_space,
     encode_arrive,
+    stated_version,
 )
 from runespace.wsframes import FrameSplitter, text_frame
 
@@ -54,7 +61,8 @@ class SpaceIdentity:
 
     @property
     def headers(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.token}"}
+        """What every request of a space carries: its token and its protocol version."""
+        return {"Authorization": f"Bearer {self.token}", PROTOCOL_HEADER: str(PROTOCOL_VERSION)}
 
 
 #: What a start-up retries: the master not answering yet, or answering that it is not ready.
@@ -77,10 +85,24 @@ def fetch_config(me: SpaceIdentity, timeout_s: float = 10.0) -> SpaceConfig:
         body = response.read()
     finally:
         connection.close()
+    text = body[:300].decode(errors="replace")
+    check_master_version(response.getheader(PROTOCOL_HEADER), response.status, text)
     if response.status != 200:
-        raise ConfigRefused(f"GET {me.master_url}/v1/spaces/self: {response.status} "
-                            f"{body[:200].decode(errors='replace')}")
-    return SpaceConfig.model_validate_json(body)
+        raise ConfigRefused(f"GET {me.master_url}/v1/spaces/self: {response.status} {text}")
+    config = SpaceConfig.model_validate_json(body)
+    if config.protocol != PROTOCOL_VERSION:
+        raise ProtocolMismatch(PROTOCOL_VERSION, config.protocol, "in its configuration")
+    return config
+
+
+def check_master_version(header: str | None, status: int, body: str) -> None:
+    """Raise :class:`ProtocolMismatch` when the master's answer states another version than
+    ours, or none while refusing us (a master that speaks no version at all)."""
+    master = stated_version(header)
+    if master == PROTOCOL_VERSION or (master is None and status < 400):
+        return
+    if master is not None or "protocol" in body:
+        raise ProtocolMismatch(PROTOCOL_VERSION, master, f"{status} {body}")
 
 
 class BarrierClient:
@@ -103,10 +125,19 @@ class BarrierClient:
         request.headers.update(me.headers)
         self._protocol.send_request(request)
         self._flush()
-        while not any(isinstance(e, Response) for e in self._receive_with_protocol()):
-            pass
+        response: Response | None = None
+        while response is None:
+            response = next((e for e in self._receive_with_protocol()
+                             if isinstance(e, Response)), None)
         if self._protocol.handshake_exc is not None:
             self._sock.close()
+        try:
+            check_master_version(response.headers.get(PROTOCOL_HEADER), response.status_code,
+                                 (response.body or b"").decode(errors="replace")[:300])
+        except ProtocolMismatch:
+            self._sock.close()
+            raise
+        if self._protocol.handshake_exc is not None:
             raise ConnectionError(f"the master refused the barrier channel of {me.space}: "
                                   f"{self._protocol.handshake_exc}")
         # The master sends nothing after its 101 until it answers the first arrival, so the

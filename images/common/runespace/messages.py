@@ -30,6 +30,11 @@ robot cannot avoid a disc it does not know the size of), and an obstacle that is
 its sender ``leaves`` at the end of its trajectory (it arrives and docks) or stays there (a robot
 waiting for a path stands at its one waypoint for as long as it waits).
 
+Both ends state the protocol version (:data:`runespace.protocol.PROTOCOL_VERSION`) when a robot
+connects: the robot in its :class:`Hello`, the Map Manager in the :class:`Settings` it answers
+with. The Map Manager answers a hello of another version (or none) by closing the connection,
+the versions named in its log.
+
 Every decoder returns ``(message, None)`` or ``(None, reason)``: a malformed or unexpected
 message is the caller's to log and drop, never an exception that could stop a space.
 """
@@ -50,6 +55,7 @@ from pydantic import (
     model_validator,
 )
 
+from runespace.protocol import PROTOCOL_VERSION
 from runespace.shapes import polygon_problem
 
 MANAGEMENT_PORT = 7100  # TCP, Map Manager listens on its management address
@@ -88,6 +94,8 @@ class Settings(_Message):
     """Table 5.4: what a robot is, sent by the Map Manager when the robot connects."""
 
     kind: Literal["settings"] = "settings"
+    protocol: int = Field(PROTOCOL_VERSION, description="the space protocol the Map Manager "
+                          "speaks")
     id: SpaceId
     radius: float = Field(gt=0)
     priority: int
@@ -156,8 +164,12 @@ class HardwareFrame(_Message):
 
 # -- robot → Map Manager (management network) -------------------------------------------------
 class Hello(_Message):
+    """A robot's first line: who it is, and the space protocol it speaks."""
+
     kind: Literal["hello"] = "hello"
     id: SpaceId
+    protocol: int | None = Field(None, description="the space protocol the robot speaks "
+                                 "(missing: none stated, which the Map Manager refuses)")
 
 
 class RobotManagementMessage(_Message):

@@ -11,6 +11,12 @@ milliseconds: docs/design.md, "The barrier"). One JSON object per message, defin
 
 Step k covers emulated time [t_k, t_k + Δ). Barrier 0 is the first arrival after a space has
 initialised. The Map Manager's report is the ground truth the master turns into ΔQ.
+
+Both sides state the protocol's version (:data:`PROTOCOL_VERSION`) when a space first connects:
+the space in a ``Rune-Protocol`` header on its configuration request and on its WebSocket
+handshake, the master in the same header on every answer and in :class:`SpaceConfig`. A space
+that states another version (or none) is refused with both versions named and is out of the run
+(docs/spaces.md, the public contract).
 """
 
 from __future__ import annotations
@@ -23,6 +29,48 @@ from pydantic import BaseModel, ConfigDict, Field
 from pydantic_core import from_json
 
 Point = tuple[float, float]
+
+
+#: The version of the space protocol (docs/spaces.md) this side speaks. A change a space of the
+#: previous version could misread is a new version; the master speaks exactly one.
+PROTOCOL_VERSION = 1
+#: The HTTP header in which each side states its version when a space connects.
+PROTOCOL_HEADER = "Rune-Protocol"
+
+
+class ProtocolMismatch(Exception):
+    """The other side speaks another version of the space protocol (or states none)."""
+
+    def __init__(self, space: int | None, master: int | None, detail: str = "") -> None:
+        self.space, self.master = space, master
+        said = (f"the space speaks space protocol {_named(space)}, the master "
+                f"{_named(master)}")
+        super().__init__(f"{said}: {detail}" if detail else said)
+
+
+def _named(version: int | None) -> str:
+    return "(none stated)" if version is None else str(version)
+
+
+def stated_version(header: str | None) -> int | None:
+    """The version a ``Rune-Protocol`` header states; None for none, or one that is no
+    non-negative decimal integer (as good as none: it cannot match)."""
+    if header is None:
+        return None
+    text = header.strip()
+    return int(text) if text.isascii() and text.isdigit() and len(text) <= 9 else None
+
+
+def version_problem(header: str | None) -> str | None:
+    """Why a space whose ``Rune-Protocol`` header is ``header`` cannot take part (the master's
+    side of the check); None when it speaks :data:`PROTOCOL_VERSION`."""
+    stated = stated_version(header)
+    if stated == PROTOCOL_VERSION:
+        return None
+    what = f"{header.strip()[:16]!r}" if header is not None and stated is None else \
+        _named(stated)
+    return (f"speaks space protocol {what}; the master speaks {PROTOCOL_VERSION} "
+            f"(header {PROTOCOL_HEADER})")
 
 
 #: The largest barrier message either side accepts (a Map Manager's report at 100+ robots is
@@ -142,6 +190,7 @@ class SpaceAddress(_Message):
 class SpaceConfig(_Message):
     """What the master tells a space at start (``GET /v1/spaces/self``)."""
 
+    protocol: int = Field(PROTOCOL_VERSION, description="the space protocol the master speaks")
     experiment: str
     space: str
     kind: str

@@ -3,7 +3,10 @@
 A space starts as soon as its container does, often before the master's space endpoint answers
 on a hundred-container bring-up; so fetching the configuration is retried on connection errors
 until a deadline. Whatever ends a space unexpectedly is written to its JSON-lines log (with the
-traceback) before the process exits, because the log is what the master collects.
+traceback) before the process exits, because the log is what the master collects. So is a
+master that speaks another version of the space protocol: both versions go to the log, the
+process exits with status 1 (:data:`PROTOCOL_MISMATCH_EXIT`), and the master has failed this
+space on its side already.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
+from pathlib import Path
 from typing import NoReturn
 
 from runespace.barrier_client import (
@@ -23,8 +27,8 @@ from runespace.barrier_client import (
     SpaceIdentity,
     fetch_config,
 )
-from runespace.logs import JsonlLog
-from runespace.protocol import Release, Report, SpaceConfig
+from runespace.logs import LOG_DIR, JsonlLog
+from runespace.protocol import ProtocolMismatch, Release, Report, SpaceConfig
 
 #: Set (to anything) in a space's environment, its step loop runs under cProfile and the
 #: statistics go to ``<log dir>/<space>.prof``, collected with its log (``python -m pstats``).
@@ -46,6 +50,32 @@ def config_with_retries(me: SpaceIdentity, deadline_s: float = 600.0,
             print(f"{me.space}: configuration not yet available ({e}); retrying",
                   file=sys.stderr)
             sleep(1.0)
+
+
+#: The exit status of a space whose master speaks another protocol version.
+PROTOCOL_MISMATCH_EXIT = 1
+
+
+def start(me: SpaceIdentity, deadline_s: float = 600.0,
+          fetch: Callable[[SpaceIdentity], SpaceConfig] | None = None,
+          log_dir: Path = LOG_DIR) -> tuple[SpaceConfig, JsonlLog]:
+    """A space's configuration and its open log; a master of another protocol version ends
+    the space here (:func:`refused`)."""
+    log = JsonlLog.for_space(me.space, log_dir)
+    try:
+        return config_with_retries(me, deadline_s, fetch), log
+    except ProtocolMismatch as e:
+        refused(log, me.space, e)
+
+
+def refused(log: JsonlLog, space: str, mismatch: ProtocolMismatch) -> NoReturn:
+    """Both versions in the log and on stderr, then exit: the master has put this space out
+    of the run already (it refused it), so there is nothing to wait for."""
+    log.write("protocol_mismatch", space_protocol=mismatch.space,
+              master_protocol=mismatch.master, why=str(mismatch))
+    log.close()
+    print(f"{space}: {mismatch}", file=sys.stderr)
+    raise SystemExit(PROTOCOL_MISMATCH_EXIT)
 
 
 def exit_now(code: int) -> NoReturn:
@@ -100,6 +130,8 @@ def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
     except ExperimentStopped as stop:
         log.write("stopped", step=k, why=str(stop), **last_words())
         print(f"{me.space}: stopped at barrier {k}: {stop}", file=sys.stderr)
+    except ProtocolMismatch as mismatch:  # the barrier's handshake: a master of another version
+        refused(log, me.space, mismatch)
     except Exception:
         log_crash(log, f"step {k}")
         raise

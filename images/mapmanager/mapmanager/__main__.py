@@ -9,18 +9,16 @@ from __future__ import annotations
 from mapmanager.management import ManagementServer
 from mapmanager.space import MapManagerSpace, robot_settings
 from runespace.barrier_client import SpaceIdentity
-from runespace.logs import JsonlLog
 from runespace.messages import MANAGEMENT_PORT
 from runespace.scenario import Scenario
-from runespace.startup import config_with_retries, exit_now, log_crash, run_steps
+from runespace.startup import exit_now, log_crash, run_steps, start
 
 CONNECT_TIMEOUT_S = 120.0
 
 
 def main() -> int:
     me = SpaceIdentity.from_env()
-    config = config_with_retries(me)
-    log = JsonlLog.for_space(me.space)
+    config, log = start(me)
     scenario = Scenario.from_json(config.scenario)  # once: every space reads the same model
     own = next(a for a in config.directory if a.name == config.space)
     server = ManagementServer(own.management_ip, MANAGEMENT_PORT, robot_settings(scenario),

@@ -26,6 +26,7 @@ from runespace.messages import (
     encode,
     to_map_manager,
 )
+from runespace.protocol import PROTOCOL_VERSION
 
 Log = Callable[..., None]  # JsonlLog.write
 
@@ -74,6 +75,14 @@ class ManagementServer:
         self.selector.register(sock, selectors.EVENT_READ, _Peer(sock))
 
     def _hello(self, peer: _Peer, hello: Hello) -> None:
+        if hello.protocol != PROTOCOL_VERSION:
+            said = "(none stated)" if hello.protocol is None else hello.protocol
+            self.log("refused", source="management", robot=hello.id,
+                     reason=f"speaks space protocol {said}; the Map Manager speaks "
+                     f"{PROTOCOL_VERSION}", robot_protocol=hello.protocol,
+                     protocol=PROTOCOL_VERSION)
+            self._close(peer)
+            return
         if (hello.id not in self.settings or hello.id in self.robots
                 or hello.id in self.forgotten):
             self.log("dropped", source="management", reason=f"unexpected hello from {hello.id!r}")

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 from robot.space import RobotSpace
 from runespace.barrier_client import SpaceIdentity
-from runespace.logs import JsonlLog
-from runespace.startup import config_with_retries, exit_now, log_crash, run_steps
+from runespace.startup import exit_now, log_crash, run_steps, start
 
 
 def main() -> int:
     me = SpaceIdentity.from_env()
-    config = config_with_retries(me)
-    log = JsonlLog.for_space(me.space)
+    config, log = start(me)
     try:
         try:
             space = RobotSpace(config, log)

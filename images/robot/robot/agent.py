@@ -21,7 +21,7 @@ priorities do.
 
 What a robot knows of another robot lives only while that robot is its neighbour: on
 disappear-neighbourhood the robot forgets it (it no longer hears it, so the knowledge is stale).
-Obstacles, once seen, are remembered. The network side (:mod:`robot.network`) and the loop
+Obstacles, once seen, are remembered. The network side (:mod:`runespace.network`) and the loop
 (:mod:`robot.__main__`) are kept out, so this is tested as a pure object.
 """
 

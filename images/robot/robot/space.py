@@ -18,7 +18,6 @@ import zlib
 import numpy as np
 
 from robot.agent import Agent, Outcome
-from robot.network import ApplicationSocket, ManagementLink
 from robot.planner import PlannerParams
 from runespace.logs import JsonlLog
 from runespace.messages import (
@@ -27,6 +26,7 @@ from runespace.messages import (
     HardwareFrame,
     RobotApplicationMessage,
 )
+from runespace.network import ApplicationSocket, ManagementLink
 from runespace.protocol import Release, SpaceConfig
 from runespace.scenario import Scenario
 

@@ -410,6 +410,8 @@ class ExperimentRun:
             meta["finish_errors"] = list(self.finish_errors)
         if self.logs_missing:
             meta["logs_missing"] = self.logs_missing
+        if self.barrier.failed:  # out of the run, and why (missed a barrier, another protocol)
+            meta["spaces_failed"] = dict(self.barrier.failed)
         return meta
 
     def _write_run_files(self) -> None:

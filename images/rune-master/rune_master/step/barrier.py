@@ -10,7 +10,10 @@ the step engine drives it):
 * the engine calls :meth:`release` for k with the emulated time t_k: every waiting space gets
   its reply at once, encoded once for all of them.
 
-A space that disconnects is failed at once; one that arrives after being failed is told to stop.
+A space that disconnects (or is refused, speaking another protocol version) is failed at once;
+one that arrives after being failed is told to stop. Every failure is announced once, in the
+next gather's ``failed_now``, whenever it happened (a failure between two gathers too), unless
+whoever failed it announces it itself (a fault's kill).
 Replies are callbacks rather than a future per space because a round with 100+ spaces must cost
 the master well under a millisecond of bookkeeping (``make bench-barrier``).
 """
@@ -48,13 +51,14 @@ Reply = Callable[[Frame], None]
 class Gathered:
     step: int
     reports: dict[str, Report | None]
-    failed_now: dict[str, str]  # spaces declared failed while gathering this step, with why
+    failed_now: dict[str, str]  # spaces failed since the last gather returned, with why
 
 
 class StepBarrier:
     def __init__(self, spaces: Iterable[str]) -> None:
         self.live: set[str] = set(spaces)
         self.failed: dict[str, str] = {}
+        self._unannounced: dict[str, str] = {}  # failed, not yet in a gather's failed_now
         self._arrivals: dict[int, dict[str, Report | None]] = {}
         self._waiting: dict[int, dict[str, Reply]] = {}
         self._changed = asyncio.Event()
@@ -96,7 +100,6 @@ class StepBarrier:
         """Wait until every live space arrived at ``step``; fail those missing at the timeout."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        failed_before = set(self.failed)
         self._gathering = step
         while not self.live <= self._arrivals.get(step, {}).keys():
             if self._interrupted:  # the run is ending: nobody is failed for being late
@@ -114,7 +117,7 @@ class StepBarrier:
         self._gathering = None
         arrived = self._arrivals.pop(step, {})
         reports = {s: r for s, r in arrived.items() if s in self.live}
-        failed_now = {s: w for s, w in self.failed.items() if s not in failed_before}
+        failed_now, self._unannounced = self._unannounced, {}
         return Gathered(step, reports, failed_now)
 
     def release(self, step: int, t: float, step_s: float,
@@ -130,9 +133,12 @@ class StepBarrier:
         self._interrupted = True
         self._changed.set()
 
-    def fail(self, space: str, why: str) -> None:
+    def fail(self, space: str, why: str, *, announced: bool = False) -> None:
+        """``space`` is out of the run; ``announced``: the caller has published it."""
         self.live.discard(space)
         self.failed[space] = why
+        if not announced:
+            self._unannounced[space] = why
         self._changed.set()
 
     def stop_space(self, space: str, reason: str) -> bool:

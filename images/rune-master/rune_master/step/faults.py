@@ -137,7 +137,7 @@ class FaultInjector:
         try:
             if f.kind == "kill":
                 for space in record.targets:
-                    self.barrier.fail(space, f"killed by fault {f.id}")
+                    self.barrier.fail(space, f"killed by fault {f.id}", announced=True)
                     await self.control("kill", space)
                 self._applied(record, step)  # a kill never heals
             elif f.kind == "pause":

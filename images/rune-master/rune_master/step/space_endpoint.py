@@ -3,7 +3,12 @@
 * ``GET /v1/spaces/self`` → the space's :class:`~runespace.protocol.SpaceConfig` (once, at start);
 * ``/v1/spaces/barrier``  → one WebSocket per space for the whole run (:mod:`runespace.protocol`).
 
-Both need the space's own token (``Authorization: Bearer``).
+Both need the space's own token (``Authorization: Bearer``) and the space's statement of the
+protocol version it speaks (``Rune-Protocol``, :data:`~runespace.protocol.PROTOCOL_VERSION`);
+every answer states the master's. A space of another version (or none) is refused with a 400
+naming both and is failed in the barrier at once, so the run goes on without it (on the
+configuration request once the run is ready: a container that exits during bring-up would take
+its namespace with it before the master has finished with it).
 
 Why not the control API's FastAPI/uvicorn stack: a barrier round is one small message each way
 for every space, and with 100+ spaces on two cores the per-message cost of the ASGI layers (and
@@ -31,7 +36,15 @@ from websockets.server import ServerProtocol
 
 from rune_master.step.barrier import Frame, Reply
 from rune_master.tokens import bearer_token
-from runespace.protocol import MAX_MESSAGE, Arrive, Report, SpaceConfig
+from runespace.protocol import (
+    MAX_MESSAGE,
+    PROTOCOL_HEADER,
+    PROTOCOL_VERSION,
+    Arrive,
+    Report,
+    SpaceConfig,
+    version_problem,
+)
 from runespace.wsframes import FrameSplitter, text_frame
 
 log = logging.getLogger(__name__)
@@ -140,9 +153,13 @@ class _SpaceConnection(asyncio.Protocol):
         elif found is None:
             self._respond(http.HTTPStatus.UNAUTHORIZED, "unknown space token")
         elif path == CONFIG_PATH:
-            self.config_task = asyncio.ensure_future(self._send_config(*found))
+            problem = version_problem(request.headers.get(PROTOCOL_HEADER))
+            self.config_task = asyncio.ensure_future(self._send_config(*found, problem))
+        elif problem := version_problem(request.headers.get(PROTOCOL_HEADER)):
+            self._refuse(*found, problem)
         else:
             response = self.ws.accept(request)
+            response.headers[PROTOCOL_HEADER] = str(PROTOCOL_VERSION)
             self.ws.send_response(response)
             if response.status_code == 101:
                 self.run, self.space = found
@@ -150,17 +167,28 @@ class _SpaceConnection(asyncio.Protocol):
                 # no part of a frame: from here the splitter reads the stream.
                 self.frames = FrameSplitter(masked=True, max_size=MAX_MESSAGE)
 
-    async def _send_config(self, run: SpaceRun, space: str) -> None:
+    async def _send_config(self, run: SpaceRun, space: str, problem: str | None) -> None:
         await run.ready.wait()  # the directory is complete once every space is up
-        self._respond(http.HTTPStatus.OK, run.config_for(space).model_dump_json(),
-                      "application/json")
+        if problem:
+            self._refuse(run, space, problem)
+        else:
+            self._respond(http.HTTPStatus.OK, run.config_for(space).model_dump_json(),
+                          "application/json")
         self._flush()
+
+    def _refuse(self, run: SpaceRun, space: str, problem: str) -> None:
+        """A space of another protocol version: out of the run now, told why."""
+        log.warning("space %s refused: %s", space, problem)
+        run.barrier.disconnect(space, problem)
+        self._respond(http.HTTPStatus.BAD_REQUEST, f"space {space} {problem}: it is out of "
+                      "the run")
 
     def _respond(self, status: http.HTTPStatus, body: str,
                  content_type: str = "text/plain; charset=utf-8") -> None:
         response = self.ws.reject(status, body)
         del response.headers["Content-Type"]  # Headers is a multi-dict: setting adds a second
         response.headers["Content-Type"] = content_type
+        response.headers[PROTOCOL_HEADER] = str(PROTOCOL_VERSION)
         self.ws.send_response(response)
 
     def _on_arrival(self, data: bytes) -> None:

@@ -1,5 +1,8 @@
 """A robot's two sockets: TCP to the Map Manager (management), UDP to its neighbours (experiment).
 
+In ``runespace`` (not the robot's package) because every robot needs them, the project's own and
+one written against the SDK (:mod:`runespace.sdk`).
+
 Management: one TCP connection, lines of JSON (:mod:`runespace.messages` explains why). After
 release k the robot blocks until the Map Manager's frame of step k arrives; that frame is the
 robot's view of its hardware at t_k.
@@ -32,6 +35,7 @@ from runespace.messages import (
     encode,
     to_robot,
 )
+from runespace.protocol import PROTOCOL_VERSION
 
 Log = Callable[..., None]
 
@@ -60,7 +64,7 @@ class ManagementLink:
                 time.sleep(0.2)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         link = cls(sock, robot, log)
-        link.send(encode(Hello(id=robot)))
+        link.send(encode(Hello(id=robot, protocol=PROTOCOL_VERSION)))
         return link
 
     def send(self, line: bytes) -> None:
