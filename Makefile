@@ -12,7 +12,7 @@ ALGO ?= 2
 MODE ?= realtime
 PYTEST_ARGS ?=
 
-.PHONY: help venv images vm-assets test test-unit lint down verify scenario scenarios lock clean \
+.PHONY: help venv images sdk vm-assets test test-unit lint down verify scenario scenarios lock clean \
         qomet-check bench-channel bench-shaper bench-planner bench-barrier bench-churn bench-view bench-export faults \
         reproduce
 
@@ -21,7 +21,8 @@ help:
 	@echo "make scenarios     scenarios 1-5 x algorithms 1, 2 (fast), scenario 5 real time"
 	@echo "make test          lint + every test tier (unit, kernel, containers), as CI runs it"
 	@echo "make test-unit     the pure tests only (no Docker, no root)"
-	@echo "make images        build rune-master, mapmanager and robot (offline, cached)"
+	@echo "make images        build rune-master, mapmanager, robot and the SDK's example robot (offline, cached)"
+	@echo "make sdk           the SDK's wheel, dist/rune_space-VERSION-py3-none-any.whl (docs/sdk.md)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
 	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale"
@@ -40,6 +41,10 @@ $(STAMP): pyproject.toml requirements/constraints.txt host/setup.sh
 
 images: $(STAMP)
 	$(PY) images/build.py
+
+# runespace alone, to write a space against (docs/sdk.md); no Docker
+sdk: $(STAMP)
+	$(PY) images/build.py sdk
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -13,6 +13,13 @@ what the host can fetch, and each is cached under a hash of its inputs:
   rune-app:<key>        runtime + the project's one wheel, the layer the three images share
   robot, mapmanager, rune-master:<version>
                         rune-app + the image's entry point (metadata only)
+  straight-robot:<version>
+                        rune-runtime + the SDK's wheel alone (no project wheel: a robot made
+                        from the SDK, as a user's would be) + the example's file
+
+The SDK (docs/sdk.md) is ``runespace`` as a wheel of its own, ``dist/rune_space-<version>-…whl``
+(``make sdk``, or ``images/build.py sdk``): the package folder as it is, with a pyproject made
+here that names only the third-party packages it imports.
 
 A second run with nothing changed only hashes the sources and asks the engine for three labels.
 """
@@ -22,7 +29,9 @@ from __future__ import annotations
 import argparse
 import hashlib
 import io
+import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -45,6 +54,14 @@ INPUTS_LABEL = "rune.inputs"
 IMAGES = {"robot": "images/robot", "mapmanager": "images/mapmanager",
           "rune-master": "images/rune-master"}
 SOURCE_DIRS = ("channel", "images")
+#: Module images made from the SDK's wheel alone, on the shared runtime (docs/sdk.md).
+EXAMPLES = {"straight-robot": "examples/straight-robot"}
+#: The SDK: its distribution name, its package's folder, and the project dependencies (by name;
+#: their versions are the project's) that the package imports.
+SDK_NAME = "rune-space"
+SDK_PACKAGE = "images/common/runespace"
+SDK_REQUIRES = ("numpy", "pydantic", "websockets", "python-fcl")
+DIST = ROOT / "dist"
 #: The optional extras (pyproject's [project.optional-dependencies]) an image adds to the shared
 #: runtime: the master exports and serves runs to Foxglove (docs/foxglove.md); no space does.
 IMAGE_EXTRAS: dict[str, tuple[str, ...]] = {"rune-master": ("foxglove",)}
@@ -89,6 +106,54 @@ def source_files() -> list[Path]:
 def sources_key() -> str:
     return digest(str(p.relative_to(ROOT)).encode() + b"\0" + p.read_bytes()
                   for p in source_files())
+
+
+def _requirement_name(spec: str) -> str:
+    return re.split(r"[<>=!~\[; ]", spec, maxsplit=1)[0].lower()
+
+
+def sdk_pyproject(version: str) -> str:
+    """The SDK's own pyproject: runespace and the dependencies it imports, nothing else."""
+    deps = [d for d in project_meta()["dependencies"] if _requirement_name(d) in SDK_REQUIRES]
+    missing = set(SDK_REQUIRES) - {_requirement_name(d) for d in deps}
+    if missing:
+        raise SystemExit(f"images: the SDK needs {sorted(missing)}, which pyproject.toml's "
+                         "dependencies do not name")
+    return "\n".join([
+        "[build-system]", 'requires = ["setuptools>=68", "wheel"]',
+        'build-backend = "setuptools.build_meta"',
+        "", "[project]", f'name = "{SDK_NAME}"', f'version = "{version}"',
+        'description = "The space protocol of the RUNE testbed: messages, barrier client, and '
+        'the SDK to write a robot with (docs/spaces.md, docs/sdk.md)."',
+        'requires-python = ">=3.11"', 'license = { text = "BSD-3-Clause" }',
+        f"dependencies = {json.dumps(deps)}", "",
+        "[tool.setuptools.packages.find]", 'include = ["runespace*"]', "",
+        "[tool.setuptools.package-data]", '"*" = ["*.yaml", "*.json", "*.txt"]', ""])
+
+
+def sdk_key(version: str) -> str:
+    package = ROOT / SDK_PACKAGE
+    return digest([sdk_pyproject(version).encode(), *(
+        str(p.relative_to(package)).encode() + b"\0" + p.read_bytes()
+        for p in sorted(package.rglob("*.py")) if "__pycache__" not in p.parts)])
+
+
+def build_sdk(python: str, version: str, out: Path = DIST) -> Path:
+    """``out/rune_space-<version>-py3-none-any.whl``, made from the package folder as it is
+    (its build backend fetched as the project wheel's is: on the host, never in an image)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        stage = Path(tmp) / "sdk"
+        shutil.copytree(ROOT / SDK_PACKAGE, stage / "runespace",
+                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        (stage / "pyproject.toml").write_text(sdk_pyproject(version))
+        built = Path(tmp) / "dist"
+        subprocess.run([python, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(built),
+                        str(stage)], check=True)
+        (wheel,) = built.glob("*.whl")
+        out.mkdir(parents=True, exist_ok=True)
+        target = out / wheel.name
+        shutil.copy(wheel, target)
+    return target
 
 
 class Builder:
@@ -283,7 +348,7 @@ class Builder:
 
     def images(self, runtime: str, only: list[str]) -> None:
         app, key = self.app(runtime)
-        for name in only:
+        for name in (n for n in only if n in IMAGES):
             ref = f"{name}:{self.version}"
             wheels, inputs = None, key
             if IMAGE_EXTRAS.get(name):
@@ -296,22 +361,55 @@ class Builder:
                                {"APP_IMAGE": app}, wheels=wheels)
             self.client.images.get(ref).tag(name, "latest")
             log(f"{ref}: built")
+        for name in (n for n in only if n in EXAMPLES):
+            self.example(runtime, name)
         # Superseded builds of ours are dangling now; keep the engine tidy.
         self.client.images.prune(filters={"dangling": True, "label": f"{PROJECT_LABEL}={PROJECT}"})
+
+    def sdk(self) -> Path:
+        """The SDK's wheel of these sources, built once (cached under its sources' key)."""
+        out = CACHE / "wheelhouse" / f"sdk-{sdk_key(self.version)}"
+        wheels = list(out.glob("*.whl"))
+        if wheels:
+            return wheels[0]
+        for old in out.parent.glob("sdk-*"):
+            shutil.rmtree(old)
+        return build_sdk(self.python, self.version, out)
+
+    def example(self, runtime: str, name: str) -> None:
+        """A module image of the SDK's wheel alone, on the runtime: no project wheel in it."""
+        folder = ROOT / EXAMPLES[name]
+        inputs = digest([runtime.encode(), sdk_key(self.version).encode(), *(
+            p.name.encode() + b"\0" + p.read_bytes() for p in sorted(folder.iterdir())
+            if p.is_file())])
+        ref = f"{name}:{self.version}"
+        if self.exists(ref, inputs):
+            log(f"{ref}: up to date")
+            return
+        self.build_context(folder, ref, inputs, "Dockerfile", {"RUNTIME_IMAGE": runtime},
+                           extra=self.sdk())
+        log(f"{ref}: built (from the SDK's wheel)")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("names", nargs="*", help=f"some of {', '.join(IMAGES)} (default: all)")
+    known = [*IMAGES, *EXAMPLES]
+    ap.add_argument("names", nargs="*", help=f"some of {', '.join(known)} (default: all), or "
+                    "sdk: the SDK's wheel into dist/ (no Docker)")
     ap.add_argument("--python", default=sys.executable, help="interpreter that builds wheels")
     args = ap.parse_args(argv)
-    unknown = set(args.names) - set(IMAGES)
-    if unknown:
-        ap.error(f"unknown image(s) {', '.join(sorted(unknown))}; known: {', '.join(IMAGES)}")
-    CACHE.mkdir(exist_ok=True)
     t0 = time.monotonic()
+    if args.names == ["sdk"]:
+        wheel = build_sdk(args.python, project_meta()["version"])
+        log(f"sdk: {wheel.relative_to(ROOT)} in {time.monotonic() - t0:.1f} s")
+        return 0
+    unknown = set(args.names) - set(known)
+    if unknown:
+        ap.error(f"unknown image(s) {', '.join(sorted(unknown))}; known: {', '.join(known)}, "
+                 "or sdk alone")
+    CACHE.mkdir(exist_ok=True)
     builder = Builder(docker.from_env(timeout=600), args.python)
-    builder.images(builder.runtime(builder.base()), args.names or list(IMAGES))
+    builder.images(builder.runtime(builder.base()), args.names or known)
     log(f"done in {time.monotonic() - t0:.1f} s")
     return 0
 

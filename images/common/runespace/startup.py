@@ -99,7 +99,8 @@ def log_crash(log: JsonlLog, where: str) -> None:
 def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
               step: Callable[[Release], Report | None],
               last_words: Callable[[], dict] = dict,
-              meanwhile: Callable[[int], None] | None = None) -> int:
+              meanwhile: Callable[[int], None] | None = None,
+              on_stop: Callable[[str], None] | None = None) -> int:
     """Take part in every step until the master stops the run; returns the last barrier.
 
     Arrive at barrier 0 with ``first``, then at barrier k+1 with what ``step`` made of the
@@ -107,7 +108,7 @@ def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
     before its release is read: what the space would wait for next anyway, which comes only
     after the release (a robot's frame from the Map Manager), so that the space sleeps and is
     woken once a step, not twice. The Stop is logged with ``last_words()``; a crash is logged
-    with its traceback and raised.
+    with its traceback and raised. ``on_stop`` is handed the master's reason for the Stop.
     """
     k = 0
     profiler = cProfile.Profile() if os.environ.get(PROFILE_ENV) else None
@@ -130,6 +131,8 @@ def run_steps(me: SpaceIdentity, log: JsonlLog, first: Report | None,
     except ExperimentStopped as stop:
         log.write("stopped", step=k, why=str(stop), **last_words())
         print(f"{me.space}: stopped at barrier {k}: {stop}", file=sys.stderr)
+        if on_stop is not None:
+            on_stop(str(stop))
     except ProtocolMismatch as mismatch:  # the barrier's handshake: a master of another version
         refused(log, me.space, mismatch)
     except Exception:
