@@ -311,3 +311,36 @@ def test_every_live_robot_arrived_ends_the_run_without_the_dead_one():
     why, seen = asyncio.run(go())
     assert why == "every live robot arrived (1 out of the run)" and not engine.status.failed
     assert seen == [0, 1, 2, 3]
+
+
+def test_a_robot_the_map_manager_names_faulty_is_out_of_the_run_at_that_step():
+    """WorldReport.faulty (a robot breaking the protocol with the Map Manager): failed at the
+    step it is reported, announced once with the Map Manager's reason, named to the Map Manager
+    as out in that step's release; the run goes on."""
+    engine, barrier, _, events = make_engine(time_limit_s=1.0)
+    why_faulty = "step 2: sent '{\"kind\":\"report\"}': id: Field required; expected a report"
+    releases: list = []
+
+    async def map_manager_finding_rb02_faulty():
+        k = 0
+        while True:
+            faulty = {"rb02": why_faulty} if k == 3 else {}
+            world = WorldReport(positions={"rb01": (0.0, 0.0), "rb02": (5.0, 0.0)},
+                                faulty=faulty)
+            reply = await barrier.arrive("mm", k, world)
+            if isinstance(reply, Stop):
+                return
+            releases.append(reply)
+            k += 1
+
+    async def scenario():
+        return await asyncio.gather(engine.run(), map_manager_finding_rb02_faulty(),
+                                    robot(barrier, "rb01"), robot(barrier, "rb02"))
+
+    why, _, _, rb02 = asyncio.run(scenario())
+    assert "time limit" in why
+    failed = [(e["space"], e["step"], e["why"]) for e in events if e["event"] == "space_failed"]
+    assert failed == [("rb02", 3, why_faulty)]
+    assert barrier.failed == {"rb02": why_faulty}
+    assert [r.out for r in releases[2:5]] == [[], ["rb02"], ["rb02"]]
+    assert len(rb02) == 3  # released 0-2, then told to stop at barrier 3

@@ -90,3 +90,41 @@ def test_a_robot_of_another_protocol_version_is_refused_with_both_versions(serve
     assert refused["reason"] == f"speaks space protocol {said}; the Map Manager speaks 1"
     sock.close()
     good.close()
+
+
+def test_a_malformed_report_makes_its_robot_faulty_with_what_it_sent_and_the_step(server):
+    srv, port, logs = server
+    clients = {rid: _connect(port, _hello(rid)) for rid in SETTINGS}
+    assert srv.accept_all(5.0) == []
+    for _sock, reader in clients.values():
+        reader.readline()
+    clients["rb01"][0].sendall(b'{"kind":"report","id":"rb01","step":2,"trajectory":[[1,0,0],'
+                               b'[0,1,1]]}\n')
+    clients["rb02"][0].sendall(b'{"kind":"report","id":"rb01","step":2}\n')
+    srv.collect(2, 0.3)
+    faulty = srv.take_faulty()
+    assert faulty["rb01"].startswith("step 2: sent '{\"kind\":\"report\",\"id\":\"rb01\"")
+    assert "trajectory: Value error, trajectory waypoint times must not decrease" in \
+        faulty["rb01"] and faulty["rb01"].endswith("expected a report (Table 5.2)")
+    assert faulty["rb02"] == "step 2: sent a report for 'rb01'; expected its own ('rb02')"
+    assert srv.take_faulty() == {}  # taken once
+    assert [k["step"] for e, k in logs if e == "faulty"] == [2, 2]
+    for sock, reader in clients.values():
+        reader.close()
+        sock.close()
+
+
+def test_a_robot_silent_for_three_steps_in_a_row_is_faulty(server):
+    srv, port, _ = server
+    clients = {rid: _connect(port, _hello(rid)) for rid in SETTINGS}
+    assert srv.accept_all(5.0) == []
+    for step in range(4):
+        if step != 1:  # rb01 misses one step; rb02 never reports
+            clients["rb01"][0].sendall(b'{"kind":"report","id":"rb01","step":%d}\n' % step)
+        srv.collect(step, 0.2)
+        faulty = srv.take_faulty()
+        assert faulty == ({"rb02": "step 2: no report for 3 steps in a row (steps 0-2); "
+                                   "expected one report per step"} if step == 2 else {})
+    for sock, reader in clients.values():
+        reader.close()
+        sock.close()

@@ -212,6 +212,9 @@ class FakeServer:
         if robot not in self.forgotten:
             self.forgotten.append(robot)
 
+    def take_faulty(self) -> dict[str, str]:
+        return {}
+
 
 class FakeLog:
     def __init__(self) -> None:

@@ -93,6 +93,10 @@ class WorldReport(_Message):
     plans: dict[str, list[tuple[float, float, float]]] = Field(
         default_factory=dict, description="[t, x, y] waypoints of each robot whose trajectory "
         "changed in the step (what the master's live view draws)")
+    faulty: dict[str, str] = Field(
+        default_factory=dict, description="robots found breaking the protocol in the step, "
+        "with what they sent, what was expected and at which step: the master puts them out "
+        "of the run")
 
 
 #: What a space hands the master at a barrier: the Map Manager its world; a robot nothing (its
@@ -195,5 +199,9 @@ class SpaceConfig(_Message):
     space: str
     kind: str
     step_s: float = Field(gt=0)
+    barrier_s: float | None = Field(None, gt=0, description="a space that has not arrived "
+                                    "this long after a release is failed")
+    first_barrier_s: float | None = Field(None, gt=0, description="the same for barrier 0, "
+                                          "counted from the start of the run")
     directory: list[SpaceAddress]
     scenario: dict = Field(description="the resolved scenario, as the master loaded it")

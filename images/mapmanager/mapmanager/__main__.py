@@ -13,6 +13,9 @@ from runespace.messages import MANAGEMENT_PORT
 from runespace.scenario import Scenario
 from runespace.startup import exit_now, log_crash, run_steps, start
 
+#: How long the Map Manager waits for every robot's hello: at most this, and at most half of
+#: barrier 0's timeout (it must still arrive there itself; a robot that never connects, the
+#: master fails at barrier 0 anyway).
 CONNECT_TIMEOUT_S = 120.0
 
 
@@ -25,7 +28,9 @@ def main() -> int:
                               log.write)
     try:
         try:
-            missing = server.accept_all(CONNECT_TIMEOUT_S)
+            wait = CONNECT_TIMEOUT_S if config.first_barrier_s is None else \
+                min(CONNECT_TIMEOUT_S, config.first_barrier_s / 2)
+            missing = server.accept_all(wait)
             log.write("initialised", robots=sorted(server.robots), missing=missing)
             log.flush()
             space = MapManagerSpace(config, scenario, server, log)

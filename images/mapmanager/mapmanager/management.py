@@ -7,6 +7,12 @@ report of step k tells the Map Manager that the robot is done with it. Lines of 
 stream, so one corrupted line is logged and dropped and the next line is read as usual. A
 single-threaded selector serves every connection; a hundred small frames per step cost well
 under a millisecond to write.
+
+A robot that breaks the protocol once it has its settings (a line that does not decode, a
+report in another robot's name, a second hello) or that has not reported for
+:data:`SILENT_STEPS` steps in a row is *faulty*: :meth:`ManagementServer.take_faulty` names it
+with what it sent, what was expected and at which step, and the Map Manager hands that to the
+master in its report, which puts the robot out of the run (docs/spaces.md).
 """
 
 from __future__ import annotations
@@ -29,6 +35,11 @@ from runespace.messages import (
 from runespace.protocol import PROTOCOL_VERSION
 
 Log = Callable[..., None]  # JsonlLog.write
+
+#: A robot that has not reported for this many steps in a row (each waited for up to the Map
+#: Manager's report timeout) is faulty. More than the master's barrier timeout: a robot that is
+#: merely slow misses its barrier first, and a silent one holds every step up by the timeout.
+SILENT_STEPS = 3
 
 
 @dataclass
@@ -53,6 +64,10 @@ class ManagementServer:
         self.robots: dict[str, _Peer] = {}  # by robot id, once it said hello
         self.forgotten: set[str] = set()  # robots out of the run: never waited for again
         self._pending: list[RobotManagementMessage] = []
+        self.step: int | None = None  # the step whose reports are being collected
+        self._silent: dict[str, int] = {}  # robot → steps in a row it has not reported
+        self._faulty: dict[str, str] = {}  # robot → how it broke the protocol, not yet taken
+        self._found_faulty: set[str] = set()
 
     # -- connections ------------------------------------------------------------------------
     def accept_all(self, timeout_s: float) -> list[str]:
@@ -81,6 +96,9 @@ class ManagementServer:
                      reason=f"speaks space protocol {said}; the Map Manager speaks "
                      f"{PROTOCOL_VERSION}", robot_protocol=hello.protocol,
                      protocol=PROTOCOL_VERSION)
+            if hello.id in self.settings:
+                self._fault(hello.id, f"at start: said hello in space protocol {said}; the "
+                            f"Map Manager speaks {PROTOCOL_VERSION}")
             self._close(peer)
             return
         if (hello.id not in self.settings or hello.id in self.robots
@@ -131,6 +149,7 @@ class ManagementServer:
                 ) -> tuple[list[RobotManagementMessage], list[str]]:
         """Reports until every connected robot closed ``step``; (reports, robots that did not)."""
         done: set[str] = set()
+        self.step = step
         deadline = self.clock() + timeout_s
         reports: list[RobotManagementMessage] = []
         while True:
@@ -141,8 +160,31 @@ class ManagementServer:
             self._pending.clear()
             waiting = set(self.robots) - done
             if not waiting or self.clock() >= deadline:
+                self._count_silence(step, done, waiting)
                 return reports, sorted(waiting)
             self._poll(max(0.0, deadline - self.clock()))
+
+    def _count_silence(self, step: int, done: set[str], waiting: set[str]) -> None:
+        for robot in done:
+            self._silent.pop(robot, None)
+        for robot in waiting:
+            n = self._silent[robot] = self._silent.get(robot, 0) + 1
+            if n >= SILENT_STEPS:
+                self._fault(robot, f"step {step}: no report for {n} steps in a row (steps "
+                            f"{step - n + 1}-{step}); expected one report per step")
+
+    def _fault(self, robot: str | None, why: str) -> None:
+        """``robot`` broke the protocol: for the master (first reason only) and the log."""
+        if robot is None or robot in self.forgotten or robot in self._found_faulty:
+            return  # once: the master puts it out at the next barrier
+        self._found_faulty.add(robot)
+        self._faulty[robot] = why
+        self.log("faulty", robot=robot, step=self.step, reason=why)
+
+    def take_faulty(self) -> dict[str, str]:
+        """The robots found breaking the protocol since the last call, with why."""
+        faulty, self._faulty = self._faulty, {}
+        return faulty
 
     def _poll(self, timeout_s: float) -> None:
         for key, _ in self.selector.select(timeout_s):
@@ -167,24 +209,39 @@ class ManagementServer:
         message, why = decode(to_map_manager, line)
         if message is None:
             self.log("dropped", source="management", robot=peer.robot, reason=why,
-                     bytes=len(line))
+                     bytes=len(line), step=self.step)
+            self._fault(peer.robot, f"{self._at()}sent {_quote(line)}: {why}; expected a "
+                        "report (Table 5.2)")
         elif isinstance(message, Hello):
             if peer.robot is None:
                 self._hello(peer, message)
             else:
                 self.log("dropped", source="management", robot=peer.robot,
-                         reason="second hello")
+                         reason="second hello", step=self.step)
+                self._fault(peer.robot, f"{self._at()}sent a second hello; expected a report")
         elif message.id != peer.robot:
             self.log("dropped", source="management", robot=peer.robot,
-                     reason=f"report for {message.id!r} on {peer.robot!r}'s connection")
+                     reason=f"report for {message.id!r} on {peer.robot!r}'s connection",
+                     step=self.step)
+            self._fault(peer.robot, f"{self._at()}sent a report for {message.id!r}; expected "
+                        f"its own ({peer.robot!r})")
         else:
             self._pending.append(message)
+
+    def _at(self) -> str:
+        return "at start: " if self.step is None else f"step {self.step}: "
 
     def close(self) -> None:
         for peer in list(self.robots.values()):
             self._close(peer)
         self.selector.close()
         self.listener.close()
+
+
+def _quote(line: bytes, limit: int = 80) -> str:
+    """What a robot sent, short enough to log and to put in a reason."""
+    text = line[:limit].decode(errors="replace")
+    return repr(text + ("…" if len(line) > limit else ""))
 
 
 def _lines(peer: _Peer) -> Iterable[bytes]:

@@ -62,7 +62,8 @@ class MapManagerSpace:
     def report(self, plans: dict[str, list] | None = None) -> WorldReport:
         w = self.world
         return WorldReport(positions=w.present_positions(), velocities=w.present_velocities(),
-                           arrived=w.arrived_ids(), collisions=w.collisions, plans=plans or {})
+                           arrived=w.arrived_ids(), collisions=w.collisions, plans=plans or {},
+                           faulty=self.server.take_faulty())
 
     def step(self, release: Release) -> WorldReport:
         k, t = release.step, release.t

@@ -101,6 +101,16 @@ def _run(args: argparse.Namespace) -> int:
                                        foxglove_port=args.foxglove))
 
 
+def _check_space(args: argparse.Namespace) -> int:
+    from rune_master.check_space import check_space, image_problem
+
+    problem = image_problem(args.image)
+    if problem:
+        print(f"rune check-space: {problem}", file=sys.stderr)
+        return 2
+    return check_space(args.image, Path(args.results))
+
+
 def _export(args: argparse.Namespace) -> int:
     from rune_master.view.foxglove.export import ExportError, default_out, export_mcap
 
@@ -321,6 +331,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve the run live over Foxglove's WebSocket protocol on "
                    "127.0.0.1:PORT (default 8765; no token: localhost and read-only)")
     p.set_defaults(func=_run)
+
+    p = sub.add_parser("check-space", help="run a robot image in a small real experiment "
+                       "beside the Map Manager and a reference robot, and report step by step "
+                       "what it did wrong against the space protocol (docs/spaces.md); exit 1 "
+                       "if anything")
+    p.add_argument("image", help="the robot's image (without a tag: the master's version)")
+    p.add_argument("--results", default=str(RESULTS_DIR),
+                   help="the check's run goes to RESULTS/check-space-<t>/")
+    p.set_defaults(func=_check_space)
 
     p = sub.add_parser("export", help="a results folder as a file Foxglove and Lichtblick open "
                                       "(docs/foxglove.md)")

@@ -26,7 +26,7 @@ from rune_master.control.api_models import (
     SpaceStatus,
 )
 from rune_master.control.inputs import NO_INPUTS, InputFolders, InputRefused
-from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR
+from rune_master.defaults import COMPOSE_DIR, RESULTS_DIR, TIMEOUTS, Timeouts
 from rune_master.definitions import (
     DefinitionError,
     Experiment,
@@ -81,8 +81,10 @@ class Testbed:
     def __init__(self, runtime: Runtime, image_tag: str, results_dir: Path = RESULTS_DIR,
                  compose_dir: Path = COMPOSE_DIR,
                  shaper_factory: Callable[[str], Shaper] = BACKENDS.create,
-                 write_summary: bool = True, inputs: InputFolders = NO_INPUTS) -> None:
+                 write_summary: bool = True, inputs: InputFolders = NO_INPUTS,
+                 timeouts: Timeouts = TIMEOUTS) -> None:
         self.runtime = runtime
+        self.timeouts = timeouts  # every run's (``rune check-space`` shortens barrier 0's)
         self.inputs = inputs
         self.image_tag = image_tag
         self.results_dir = Path(results_dir)
@@ -125,7 +127,7 @@ class Testbed:
                                shaper_backend=body.shaper, compose_dir=self.compose_dir,
                                write_summary=self.write_summary,
                                profile=tuple(body.profile), mcap=body.mcap,
-                               foxglove_port=body.foxglove_port)
+                               foxglove_port=body.foxglove_port, timeouts=self.timeouts)
         site = site_for(self.runtime, placement, self.shaper_factory)
         run = ExperimentRun(exp_id, experiment, site, settings,
                             placement)

@@ -110,8 +110,12 @@ class ExperimentRun:
 
     def _config(self, space: str, directory: Mapping[str, SpaceAddress]) -> SpaceConfig:
         kind = self.experiment.definition.space(space).kind
+        timeouts = self.settings.timeouts
         return SpaceConfig(experiment=self.id, space=space, kind=kind,
-                           step_s=self.clock.step_s, directory=list(directory.values()),
+                           step_s=self.clock.step_s, barrier_s=timeouts.barrier_s,
+                           first_barrier_s=timeouts.first_barrier(
+                               len(self.experiment.definition.spaces)),
+                           directory=list(directory.values()),
                            scenario=self.experiment.scenario.to_json())
 
     @property

@@ -3,7 +3,8 @@
 One step k, in this order (docs/design.md, "One step"):
 
 1. gather barrier k: every live space has arrived; the Map Manager's report holds the
-   ground-truth positions at t_k (a space that misses the timeout is failed, the run goes on);
+   ground-truth positions at t_k (a space that misses the timeout is failed, the run goes on;
+   so is a robot the Map Manager names as breaking the protocol, ``WorldReport.faulty``);
    then the hook (the faults due at k), and the robots out of the run are silenced;
 2. ΔQ: the link table runs the QOMET model once for all ordered pairs;
 3. shape: every robot's row goes to the shaper, which touches only the pairs that changed;
@@ -124,11 +125,19 @@ class StepEngine:
                 if self.watch:
                     self.publish({"event": "link_watch", "src": self.watch[0],
                                   "dst": self.watch[1]})
-            for space, why in gathered.failed_now.items():
+            world = gathered.reports.get(self.map_manager)
+            failed_now = dict(gathered.failed_now)
+            if world is not None:
+                for robot, why in world.faulty.items():  # what the Map Manager found
+                    if robot in self.robots and robot in self.barrier.live:
+                        self.barrier.fail(robot, why, announced=True)
+                        # told now, so that its own log says why it is out
+                        self.barrier.stop_space(robot, f"out of the run: {why}")
+                        failed_now[robot] = why
+            for space, why in failed_now.items():
                 self.publish({"event": "space_failed", "space": space, "why": why, "step": k})
             if self.hook is not None:
                 await self.hook.at_step(k)
-            world = gathered.reports.get(self.map_manager)
             why = self._finished(k, world)
             if why:
                 return self._finish(why)
