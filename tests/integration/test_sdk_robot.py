@@ -7,7 +7,8 @@ Real containers, master, shaper and Map Manager, fast mode, as ``rune run`` runs
   priority) goes round it, both arrive, nothing collides;
 * a robot that speaks protocol version 2 as rb02: refused at once with both versions named, in
   its own log, the master's log and ``run.json``; the run goes on without it and rb01 arrives.
-  (Slow: the Map Manager waits its connect timeout, 120 s, for a robot that never connects.)
+  (Slow: the Map Manager waits for the robot that never connects, half of barrier 0's
+  timeout, 61 s.)
 """
 
 from __future__ import annotations
