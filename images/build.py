@@ -16,6 +16,10 @@ what the host can fetch, and each is cached under a hash of its inputs:
   straight-robot:<version>
                         rune-runtime + the SDK's wheel alone (no project wheel: a robot made
                         from the SDK, as a user's would be) + the example's file
+  rune-cbuild:<key>     Debian bookworm + images/cbuild/packages.txt (gcc, libc6-dev), made as
+                        the base is; only a build stage uses it
+  c-robot:<version>     examples/c-robot/robot.c compiled static on rune-cbuild, alone in an
+                        image FROM scratch
 
 The SDK (docs/sdk.md) is ``runespace`` as a wheel of its own, ``dist/rune_space-<version>-…whl``
 (``make sdk``, or ``images/build.py sdk``): the package folder as it is, with a pyproject made
@@ -54,8 +58,11 @@ INPUTS_LABEL = "rune.inputs"
 IMAGES = {"robot": "images/robot", "mapmanager": "images/mapmanager",
           "rune-master": "images/rune-master"}
 SOURCE_DIRS = ("channel", "images")
-#: Module images made from the SDK's wheel alone, on the shared runtime (docs/sdk.md).
-EXAMPLES = {"straight-robot": "examples/straight-robot"}
+#: Robot module images of examples/: "sdk", the SDK's wheel alone on the shared runtime
+#: (docs/sdk.md); "c", a static binary compiled in a stage on the images/cbuild Debian image.
+EXAMPLES = {"straight-robot": ("examples/straight-robot", "sdk"),
+            "c-robot": ("examples/c-robot", "c")}
+CBUILD = "images/cbuild"
 #: The SDK: its distribution name, its package's folder, and the project dependencies (by name;
 #: their versions are the project's) that the package imports.
 SDK_NAME = "rune-space"
@@ -175,19 +182,25 @@ class Builder:
 
     # -- base -----------------------------------------------------------------------------
     def base(self) -> str:
-        packages = (ROOT / "images/base/packages.txt").read_bytes()
+        return self.debian("rune-base", ROOT / "images/base")
+
+    def debian(self, name: str, folder: Path) -> str:
+        """Debian bookworm + ``folder``'s packages.txt, as ``name:<key>``: from an official
+        Debian image (apt-get in the build), else bootstrapped on the host."""
+        packages = (folder / "packages.txt").read_bytes()
         key = digest([packages, SUITE.encode()])
-        ref = f"rune-base:{key}"
+        ref = f"{name}:{key}"
         if self.exists(ref):
-            log(f"base {ref}: cached")
+            log(f"{name} {ref}: cached")
             return ref
         official = self.official_base()
         if official:
-            log(f"base {ref}: from {official} (apt-get inside the build)")
-            self.build_context(ROOT / "images/base", ref, key, "Dockerfile.debian",
-                               {"DEBIAN_IMAGE": official})
+            log(f"{name} {ref}: from {official} (apt-get inside the build)")
+            self.build_context(folder, ref, key, "Dockerfile.debian", {"DEBIAN_IMAGE": official},
+                               extra=None if (folder / "Dockerfile.debian").exists()
+                               else ROOT / "images/base/Dockerfile.debian")
         else:
-            self.import_bootstrapped(ref, key)
+            self.import_bootstrapped(ref, key, name, folder)
         return ref
 
     def official_base(self) -> str | None:
@@ -203,11 +216,11 @@ class Builder:
                     log(f"no official base ({ref}: {str(e).splitlines()[0][:80]}); bootstrapping")
         return None
 
-    def import_bootstrapped(self, ref: str, key: str) -> None:
-        tarball = CACHE / "base" / f"rune-base-{key}.tar"
+    def import_bootstrapped(self, ref: str, key: str, name: str, folder: Path) -> None:
+        tarball = CACHE / "base" / f"{name}-{key}.tar"
         if not tarball.exists():
-            self.debootstrap(tarball)
-        log(f"base {ref}: importing {tarball.name}")
+            self.debootstrap(tarball, folder / "packages.txt")
+        log(f"{name} {ref}: importing {tarball.name}")
         changes = [f"LABEL {k}={v}" for k, v in self.labels(key).items()]
         changes += ["ENV LANG=C.UTF-8", "CMD [\"/bin/bash\"]"]
         cmd = ["docker", "import"]
@@ -216,16 +229,17 @@ class Builder:
         cmd += [str(tarball), ref]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
 
-    def debootstrap(self, tarball: Path) -> None:
+    def debootstrap(self, tarball: Path, package_list: Path) -> None:
         if not shutil.which("debootstrap"):
             sys.exit("images: no base image and no debootstrap; install it (apt-get install "
                      "debootstrap) or give the engine debian:bookworm-slim")
-        packages = [line.strip() for line in (ROOT / "images/base/packages.txt").read_text()
+        packages = [line.strip() for line in package_list.read_text()
                     .splitlines() if line.strip() and not line.startswith("#")]
         tarball.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=tarball.parent) as tmp:
             rootfs = Path(tmp) / "rootfs"
-            log(f"base: debootstrap {SUITE} with {len(packages)} packages (about a minute)")
+            log(f"{tarball.stem}: debootstrap {SUITE} with {len(packages)} packages (a minute "
+                "or two)")
             t0 = time.monotonic()
             subprocess.run(["debootstrap", "--variant=minbase", f"--include={','.join(packages)}",
                             SUITE, str(rootfs), MIRROR], check=True, stdout=subprocess.DEVNULL)
@@ -237,7 +251,7 @@ class Builder:
             with tarfile.open(partial, "w") as tar:
                 tar.add(rootfs, arcname=".")
             partial.rename(tarball)
-            log(f"base: bootstrapped in {time.monotonic() - t0:.0f} s")
+            log(f"{tarball.stem}: bootstrapped in {time.monotonic() - t0:.0f} s")
 
     # -- runtime --------------------------------------------------------------------------
     def wheelhouse(self, extras: tuple[str, ...] = ()) -> tuple[Path, str]:
@@ -377,18 +391,26 @@ class Builder:
         return build_sdk(self.python, self.version, out)
 
     def example(self, runtime: str, name: str) -> None:
-        """A module image of the SDK's wheel alone, on the runtime: no project wheel in it."""
-        folder = ROOT / EXAMPLES[name]
-        inputs = digest([runtime.encode(), sdk_key(self.version).encode(), *(
+        """A robot module image of examples/: the SDK's wheel alone on the runtime (no project
+        wheel in it), or a C robot's static binary alone."""
+        where, kind = EXAMPLES[name]
+        folder = ROOT / where
+        if kind == "sdk":
+            args, made_of = {"RUNTIME_IMAGE": runtime}, sdk_key(self.version)
+        else:
+            cbuild = self.debian("rune-cbuild", ROOT / CBUILD)
+            args, made_of = {"BUILD_IMAGE": cbuild}, cbuild
+        inputs = digest([made_of.encode(), *(
             p.name.encode() + b"\0" + p.read_bytes() for p in sorted(folder.iterdir())
             if p.is_file())])
         ref = f"{name}:{self.version}"
         if self.exists(ref, inputs):
             log(f"{ref}: up to date")
             return
-        self.build_context(folder, ref, inputs, "Dockerfile", {"RUNTIME_IMAGE": runtime},
-                           extra=self.sdk())
-        log(f"{ref}: built (from the SDK's wheel)")
+        self.build_context(folder, ref, inputs, "Dockerfile", args,
+                           extra=self.sdk() if kind == "sdk" else None)
+        made = "from the SDK's wheel" if kind == "sdk" else "in C"
+        log(f"{ref}: built ({made})")
 
 
 def main(argv: list[str] | None = None) -> int:

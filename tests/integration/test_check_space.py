@@ -1,6 +1,7 @@
 """``rune check-space IMAGE`` on real images, in real experiments (fast mode).
 
-The SDK's example robot passes. Robot images broken on purpose, each a layer of a few lines on
+The SDK's example robot, the C robot and the project's own robot pass. Robot images broken on
+purpose, each a layer of a few lines on
 an image that passes, fail with the right message at the right step and exit status 1:
 
 * ``wrong version``: the project's robot stating protocol version 2;
@@ -89,11 +90,13 @@ def _check(image: str, tmp_path, monkeypatch, repo_root, capsys) -> tuple[int, s
     return code, capsys.readouterr().out
 
 
-def test_the_sdk_example_passes(tmp_path, monkeypatch, repo_root, capsys, docker_client,
-                                robot_image, image_tag, root_user) -> None:
-    code, out = _check("straight-robot", tmp_path, monkeypatch, repo_root, capsys)
+@pytest.mark.parametrize("image", ["straight-robot", "c-robot", "robot"])
+def test_the_example_robots_and_the_projects_pass(image, tmp_path, monkeypatch, repo_root,
+                                                  capsys, docker_client, robot_image,
+                                                  image_tag, root_user) -> None:
+    code, out = _check(image, tmp_path, monkeypatch, repo_root, capsys)
     assert code == 0, out
-    assert out.startswith("check-space straight-robot: pass: rb02 arrived in ")
+    assert out.startswith(f"check-space {image}: pass: rb02 arrived in ")
     assert "0 collisions" in out
 
 

@@ -2,9 +2,10 @@
 
 Real containers, master, shaper and Map Manager, fast mode, as ``rune run`` runs them:
 
-* the SDK's example robot (``straight-robot``, an image of the SDK's wheel alone) as rb02 of
-  scenario 2's layout: it drives straight, tells rb01 its plan, rb01 (the project's robot, lower
-  priority) goes round it, both arrive, nothing collides;
+* the SDK's example robot (``straight-robot``, an image of the SDK's wheel alone) and the C
+  robot (``c-robot``, a static binary alone) as rb02 of scenario 2's layout: it drives
+  straight, tells rb01 its plan, rb01 (the project's robot, lower priority) goes round it, both
+  arrive, nothing collides;
 * a robot that speaks protocol version 2 as rb02: refused at once with both versions named, in
   its own log, the master's log and ``run.json``; the run goes on without it and rb01 arrives.
   (Slow: the Map Manager waits for the robot that never connects, half of barrier 0's
@@ -51,11 +52,15 @@ def _image(docker_client, ref: str) -> None:
         pytest.fail(f"image {ref} is missing: run `make images`")
 
 
-def test_the_sdk_example_robot_runs_scenario2s_layout_to_its_goals(
-        repo_root, tmp_path, monkeypatch, docker_client, robot_image, image_tag,
-        root_user) -> None:
-    _image(docker_client, f"straight-robot:{image_tag}")
-    code, out = _run(repo_root / EXAMPLE, tmp_path, monkeypatch, repo_root)
+@pytest.mark.parametrize(("example", "last_words"), [("straight-robot", "finalized"),
+                                                    ("c-robot", "stopped")])
+def test_an_example_robot_runs_scenario2s_layout_to_its_goals(
+        example, last_words, repo_root, tmp_path, monkeypatch, docker_client, robot_image,
+        image_tag, root_user) -> None:
+    """The SDK's example and the C robot (examples/c-robot: a static binary alone in its
+    image), each rb02 of scenario 2's layout."""
+    _image(docker_client, f"{example}:{image_tag}")
+    code, out = _run(repo_root / "examples" / example, tmp_path, monkeypatch, repo_root)
     summary = json.loads((out / "summary.json").read_text())
     assert code == 0, summary["why"]
     assert summary["why"] == "every robot arrived" and summary["collisions"] == 0
@@ -63,9 +68,9 @@ def test_the_sdk_example_robot_runs_scenario2s_layout_to_its_goals(
     assert robots["rb01"]["arrived"] and robots["rb02"]["arrived"]
     assert robots["rb01"]["replans"] >= 1  # it gave way to the example robot
     assert robots["rb02"]["path_m"] == pytest.approx(robots["rb02"]["straight_m"], abs=0.5)
-    # the example robot's own log: its steps, as the SDK writes them, and its finalize
+    # the example robot's own log: its settings, its steps, and its last words
     lines = _log(out, "rb02/rb02.jsonl")
-    assert {"settings", "step", "stopped", "finalized"} <= {line["event"] for line in lines}
+    assert {"settings", "step", "stopped", last_words} <= {line["event"] for line in lines}
     assert any(line["event"] == "step" and line["state"] == "arrived" for line in lines)
 
 

@@ -184,6 +184,20 @@ def test_a_robot_that_never_arrives(tmp_path: Path) -> None:
     assert r["ideal_s"] == pytest.approx(2.0 / VMAX)
 
 
+@pytest.mark.parametrize("settings", [{"id": "rb01"}, None])
+def test_a_robot_that_logs_part_of_its_settings_or_none_is_summarised_from_the_scenario(
+        tmp_path: Path, settings) -> None:
+    """A robot not of this project (docs/spaces.md, "Logs") may log fewer settings fields."""
+    plans = {"rb01": polyline_plan((0.0, 0.0), [0], [2.0])}
+    write_folder(tmp_path, plans)
+    log = tmp_path / "logs" / "e0test" / "rb01" / "rb01.jsonl"
+    lines = log.read_text().splitlines()
+    first = [] if settings is None else [json.dumps({"event": "settings", **settings})]
+    log.write_text("\n".join(first + lines[1:]) + "\n")
+    (r,) = summarize(load_run(tmp_path))["robots"]
+    assert r["arrived"] and r["ideal_s"] == pytest.approx(2.0 / VMAX) and r["priority"] == 1
+
+
 # -- the run --------------------------------------------------------------------------------
 def test_stepping_phases_collisions_and_first_sightings(tmp_path: Path) -> None:
     plans = {"rb01": polyline_plan((0.0, 0.0), [0], [6.0]),

@@ -106,7 +106,9 @@ def _traffic(log: list[dict], name: str) -> int:
 
 def robot_summary(robot: dict, log: list[dict], arrival: dict | None) -> dict:
     """One robot's row: ``robot`` is its scenario entry (source, destination, max velocity)."""
-    settings = next((e for e in log if e.get("event") == "settings"), robot)
+    # what the robot logged it was told, over its scenario entry: a robot not of this project
+    # may log fewer of the fields, or no settings line at all (docs/spaces.md, "Logs")
+    settings = {**robot, **next((e for e in log if e.get("event") == "settings"), {})}
     src, dst = settings["source"], settings["destination"]
     vmax = float(settings["max_velocity"])
     steps = [e for e in log if e.get("event") == "step"]
