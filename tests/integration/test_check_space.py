@@ -8,7 +8,8 @@ an image that passes, fail with the right message at the right step and exit sta
 * ``malformed``: the example robot sending one report whose trajectory goes back in time;
 * ``silent``: a container that never connects to anything;
 * ``mute``: the example robot that takes part in every barrier but never reports to the Map
-  Manager.
+  Manager;
+* ``late``: the example robot taking 15 s over step 5, past the master's barrier timeout.
 """
 
 from __future__ import annotations
@@ -57,8 +58,21 @@ ManagementLink.report = lambda self, step, trajectory: None
 runpy.run_path("/opt/straight-robot/robot.py", run_name="__main__")
 '''
 
+LATE = '''
+import runpy, time
+from runespace.network import ManagementLink
+real = ManagementLink.report
+def report(self, step, trajectory):
+    if step == 5:
+        time.sleep(15)  # past the master's barrier timeout (10 s)
+    return real(self, step, trajectory)
+ManagementLink.report = report
+runpy.run_path("/opt/straight-robot/robot.py", run_name="__main__")
+'''
+
 BROKEN = {"wrong-version": ("robot", WRONG_VERSION), "malformed": ("straight-robot", MALFORMED),
-          "silent": ("straight-robot", SILENT), "mute": ("straight-robot", MUTE)}
+          "silent": ("straight-robot", SILENT), "mute": ("straight-robot", MUTE),
+          "late": ("straight-robot", LATE)}
 
 
 def _build(docker_client, ref: str, base: str, script: str) -> None:
@@ -112,6 +126,7 @@ def test_the_example_robots_and_the_projects_pass(image, tmp_path, monkeypatch, 
                 "the management network, docs/spaces.md)"]),
     ("mute", ["step 2: never reported: no report for 3 steps in a row (steps 0-2); expected "
               "one report per step"]),
+    ("late", ["step 6: late: missed barrier 6 (timeout 10 s)"]),
 ], indirect=["broken_image"])
 def test_a_broken_robot_fails_with_the_right_message(broken_image, expected, tmp_path,
                                                      monkeypatch, repo_root, capsys,
