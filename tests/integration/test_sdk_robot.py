@@ -133,5 +133,6 @@ def test_a_robot_of_another_protocol_version_is_out_at_once_and_the_run_goes_on(
     assert "the space speaks space protocol 2, the master 1" in mismatch["why"]
     assert [e for e in own if e["event"] == "step"] == []  # it never took part
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["spaces_failed"] == {"rb02": why}
     robots = {r["id"]: r for r in summary["robots"]}
     assert robots["rb01"]["arrived"]

@@ -368,6 +368,8 @@ def summarize(files: RunFiles) -> dict:
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},
         "logs_missing": files.logs_missing,
+        # out of the run, and why (a missed barrier, another protocol version: docs/spaces.md)
+        "spaces_failed": {str(k): str(v) for k, v in (run.get("spaces_failed") or {}).items()},
         "collisions": len(collisions) if world_known else None,
         "arrived": sum(r["arrived"] for r in robots) if world_known else None,
         "robot_count": len(robots),
