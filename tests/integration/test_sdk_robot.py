@@ -8,8 +8,8 @@ Real containers, master, shaper and Map Manager, fast mode, as ``rune run`` runs
   arrive, nothing collides;
 * a robot that speaks protocol version 2 as rb02: refused at once with both versions named, in
   its own log, the master's log and ``run.json``; the run goes on without it and rb01 arrives.
-  (Slow: the Map Manager waits for the robot that never connects, half of barrier 0's
-  timeout, 61 s.)
+  (Barrier 0's timeout is shortened to 23 s: the Map Manager waits half of it for the hello
+  that never comes.)
 """
 
 from __future__ import annotations
@@ -20,9 +20,15 @@ import json
 import tarfile
 from pathlib import Path
 
+import docker
 import pytest
 
+from rune_master.control.inputs import InputFolders
+from rune_master.control.server import image_tag
+from rune_master.control.testbed import Testbed
+from rune_master.defaults import Timeouts
 from rune_master.run_command import run_scenario
+from rune_master.site.containers import DockerRuntime
 from rune_master.site.labels import PROJECT, PROJECT_KEY
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
@@ -30,9 +36,13 @@ pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow]
 EXAMPLE = "examples/straight-robot"
 
 
-def _run(folder: Path, results: Path, monkeypatch, repo_root: Path) -> tuple[int, Path]:
+def _run(folder: Path, results: Path, monkeypatch, repo_root: Path,
+         timeouts: Timeouts | None = None) -> tuple[int, Path]:
     monkeypatch.chdir(repo_root)  # compose/generated is repo-relative
-    code = asyncio.run(run_scenario(folder, "fast", None, results, port=0))
+    testbed = None if timeouts is None else Testbed(
+        DockerRuntime(docker.from_env()), image_tag(), results,
+        inputs=InputFolders.of([folder]), timeouts=timeouts)
+    code = asyncio.run(run_scenario(folder, "fast", None, results, port=0, testbed=testbed))
     (out,) = results.glob("*-*")
     return code, out
 
@@ -118,7 +128,10 @@ def test_a_robot_of_another_protocol_version_is_out_at_once_and_the_run_goes_on(
     image = robot_of_version_2.split(":")[0]
     (folder / "experiment.rune").write_text(
         rune.replace("straight-robot)", f"{image})"))
-    code, out = _run(folder, tmp_path / "results", monkeypatch, repo_root)
+    # barrier 0 in 20 s (+ 1 s a space), not 2 minutes: the Map Manager waits half of it for
+    # the hello that never comes
+    code, out = _run(folder, tmp_path / "results", monkeypatch, repo_root,
+                     Timeouts(first_barrier_s=20.0))
     run = json.loads((out / "run.json").read_text())
     why = "speaks space protocol 2; the master speaks 1 (header Rune-Protocol)"
     assert code == 0, run["why"]
