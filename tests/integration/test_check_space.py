@@ -9,7 +9,8 @@ an image that passes, fail with the right message at the right step and exit sta
 * ``silent``: a container that never connects to anything;
 * ``mute``: the example robot that takes part in every barrier but never reports to the Map
   Manager;
-* ``late``: the example robot taking 15 s over step 5, past the master's barrier timeout.
+* ``late``: the example robot taking 15 s over step 5, past the master's barrier timeout;
+* ``bad-arrival``: the example robot whose arrival at barrier 2 is not an arrival.
 """
 
 from __future__ import annotations
@@ -70,7 +71,25 @@ ManagementLink.report = report
 runpy.run_path("/opt/straight-robot/robot.py", run_name="__main__")
 '''
 
-BROKEN = {"wrong-version": ("robot", WRONG_VERSION), "malformed": ("straight-robot", MALFORMED),
+BAD_ARRIVAL = '''
+import runpy
+from runespace.barrier_client import BarrierClient
+from runespace.wsframes import text_frame
+real = BarrierClient.send_arrival
+def send_arrival(self, step, report=None):
+    if step != 2:
+        return real(self, step, report)
+    self._sock.sendall(text_frame(b'{"type":"arrive","step":"two"}', mask=True))
+BarrierClient.send_arrival = send_arrival
+runpy.run_path("/opt/straight-robot/robot.py", run_name="__main__")
+'''
+
+#: the first 120 bytes of the master's reason, as its close frame carries them
+CLOSE_REASON = ("sent a malformed arrival '{\"type\":\"arrive\",\"step\":\"two\"}': step: "
+                "Input should be a valid integer, unable to parse string")
+
+BROKEN = {"bad-arrival": ("straight-robot", BAD_ARRIVAL),
+          "wrong-version": ("robot", WRONG_VERSION), "malformed": ("straight-robot", MALFORMED),
           "silent": ("straight-robot", SILENT), "mute": ("straight-robot", MUTE),
           "late": ("straight-robot", LATE)}
 
@@ -127,6 +146,14 @@ def test_the_example_robots_and_the_projects_pass(image, tmp_path, monkeypatch, 
     ("mute", ["step 2: never reported: no report for 3 steps in a row (steps 0-2); expected "
               "one report per step"]),
     ("late", ["step 6: late: missed barrier 6 (timeout 10 s)"]),
+    ("bad-arrival", [
+        # the master closed its channel with code 4400 and the reason (120 bytes of it)
+        f"step 2: crashed: ConnectionError: the master closed the barrier channel: received 4400 "
+        f"(private use) {CLOSE_REASON}; then sent 4400 (private use) {CLOSE_REASON} (in step 2)",
+        "step 2: malformed: sent a malformed arrival '{\"type\":\"arrive\","
+                     "\"step\":\"two\"}': step: Input should be a valid integer, unable to "
+                     "parse string as an integer; expected {\"type\": \"arrive\", \"step\": "
+                     "k, \"report\": null}"]),
 ], indirect=["broken_image"])
 def test_a_broken_robot_fails_with_the_right_message(broken_image, expected, tmp_path,
                                                      monkeypatch, repo_root, capsys,

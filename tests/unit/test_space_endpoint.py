@@ -204,7 +204,11 @@ def test_a_malformed_arrival_closes_with_4400_and_fails_the_space(master: Master
             protocol.receive_data(data)
             received += [e for e in protocol.events_received() if isinstance(e, Frame)]
     assert protocol.close_rcvd is not None and protocol.close_rcvd.code == CLOSE_MALFORMED
-    assert master.run.barrier.failed["rb01"] == "sent a malformed arrival"
+    why = ("sent a malformed arrival '{\"type\": \"arrive\", \"step\": -1}': step: Input "
+           "should be greater than or equal to 0; expected {\"type\": \"arrive\", \"step\": k, "
+           "\"report\": null}")
+    assert master.run.barrier.failed["rb01"] == why
+    assert protocol.close_rcvd.reason == why.encode()[:120].decode(errors="ignore")
 
 
 def test_run_steps_carries_each_report_to_the_next_barrier_and_logs_the_stop(

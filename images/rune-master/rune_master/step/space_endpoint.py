@@ -79,6 +79,15 @@ BARRIER_PATH = "/v1/spaces/barrier"
 CLOSE_MALFORMED = 4400
 
 
+def malformed_arrival(data: bytes, error: ValidationError) -> str:
+    """Why an arrival is refused: what the space sent, what was wrong, what was expected."""
+    first = error.errors()[0]
+    where = ".".join(str(p) for p in first.get("loc", ())) or "message"
+    sent = data[:80].decode(errors="replace") + ("…" if len(data) > 80 else "")
+    return (f"sent a malformed arrival {sent!r}: {where}: {first.get('msg', 'invalid')}; "
+            'expected {"type": "arrive", "step": k, "report": null}')
+
+
 class _Wire:
     """The WebSocket bytes of the last frame sent: a release goes to every space, encoded once."""
 
@@ -197,9 +206,11 @@ class _SpaceConnection(asyncio.Protocol):
         try:
             arrive = Arrive.model_validate_json(data)
         except ValidationError as e:
-            self.run.barrier.disconnect(self.space, "sent a malformed arrival")
+            why = malformed_arrival(data, e)
+            self.run.barrier.disconnect(self.space, why)
             self.stopped = True
-            self.ws.send_close(CLOSE_MALFORMED, str(e)[:120])
+            # a close frame's reason is at most 123 bytes of UTF-8
+            self.ws.send_close(CLOSE_MALFORMED, why.encode()[:120].decode(errors="ignore"))
             self._flush()
             return
         self.run.barrier.arrive_nowait(self.space, arrive.step, arrive.report, self._reply)
