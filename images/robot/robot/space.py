@@ -22,7 +22,6 @@ import numpy as np
 from robot.agent import Agent, Outcome
 from robot.flows import FlowProbes
 from robot.hello import Hellos
-from robot.network import ApplicationSocket, ManagementLink
 from robot.planner import PlannerParams
 from robot.routing import Babel, interface_with
 from runespace.logs import JsonlLog
@@ -32,6 +31,7 @@ from runespace.messages import (
     HardwareFrame,
     RobotApplicationMessage,
 )
+from runespace.network import ApplicationSocket, ManagementLink
 from runespace.protocol import Release, SpaceConfig
 from runespace.scenario import Scenario
 

@@ -107,7 +107,9 @@ def _traffic(log: list[dict], name: str) -> int:
 
 def robot_summary(robot: dict, log: list[dict], arrival: dict | None) -> dict:
     """One robot's row: ``robot`` is its scenario entry (source, destination, max velocity)."""
-    settings = next((e for e in log if e.get("event") == "settings"), robot)
+    # what the robot logged it was told, over its scenario entry: a robot not of this project
+    # may log fewer of the fields, or no settings line at all (docs/spaces.md, "Logs")
+    settings = {**robot, **next((e for e in log if e.get("event") == "settings"), {})}
     src, dst = settings["source"], settings["destination"]
     vmax = float(settings["max_velocity"])
     steps = [e for e in log if e.get("event") == "step"]
@@ -433,6 +435,8 @@ def summarize(files: RunFiles) -> dict:
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},
         "logs_missing": files.logs_missing,
+        # out of the run, and why (a missed barrier, another protocol version: docs/spaces.md)
+        "spaces_failed": {str(k): str(v) for k, v in (run.get("spaces_failed") or {}).items()},
         "collisions": len(collisions) if world_known else None,
         "arrived": sum(r["arrived"] for r in robots) if world_known else None,
         "robot_count": len(robots),
