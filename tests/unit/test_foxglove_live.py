@@ -11,6 +11,7 @@ import time
 import jsonschema
 import pytest
 from foxglove_support import FoxgloveClient
+from polling import wait_for
 from view_support import THREE, moving_world, scenario_of
 
 from rune_master.view.foxglove import messages as fm
@@ -162,6 +163,14 @@ def test_a_port_in_use_is_an_error_at_start(live) -> None:
         FoxgloveLive(server.scene, server.port)
 
 
+def _bindable(port: int) -> bool:
+    try:
+        with socket.create_server(("127.0.0.1", port)):
+            return True
+    except OSError:
+        return False
+
+
 def test_a_call_that_fails_stops_the_server_once_and_the_later_calls_do_nothing() -> None:
     view = LiveView(scenario_of(THREE))
     failures: list[str] = []
@@ -172,8 +181,8 @@ def test_a_call_that_fails_stops_the_server_once_and_the_later_calls_do_nothing(
         assert server.closed and len(failures) == 1 and "ValueError" in failures[0]
         server.event({"event": "step", "t": "not a time", "step": 2})
         server.event({"event": "fault", "what": "kill"})
-        assert failures == failures[:1]  # said once; the port is free again
-        with socket.create_server(("127.0.0.1", port)):
-            pass
+        assert failures == failures[:1]  # said once; the port is free again (the SDK's stop
+        # lets its listener go on its own thread, a moment later)
+        wait_for(lambda: _bindable(port), 5.0, f"port {port} free after the server stopped")
     finally:
         server.close()
