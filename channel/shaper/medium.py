@@ -48,6 +48,7 @@ from channel.netns import LocalNetns, Netns, NetnsError, bridge_port, entered_ne
 from channel.shaper import nfnetlink
 from channel.shaper.base import ShaperError, quantise_step
 from channel.shaper.batch import CUT_ROW, as_row, htb_class_batch
+from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.netlink import (
     BATCH_SEQ_BASE,
     Link,
@@ -144,8 +145,10 @@ class MediumShaper:
     name = "medium"
 
     def __init__(self, bridge_netns: Netns | None = None,
-                 scheduler: Callable[[], SchedulerClient] = SchedulerClient) -> None:
+                 scheduler: Callable[[], SchedulerClient] = SchedulerClient,
+                 neighbours: NeighbourTable | None = None) -> None:
         self._host = bridge_netns or LocalNetns(f"/proc/{os.getpid()}/ns/net")
+        self._neighbours = NeighbourTable() if neighbours is None else neighbours
         self._new_scheduler = scheduler
         self._scheduler: SchedulerClient | None = None
         self._rtnl: RtnlSocket | None = None
@@ -164,6 +167,13 @@ class MediumShaper:
         """Find ``ifname``'s bridge port and put the robot on the medium, every pair cut."""
         if node_id in self._by_id:
             raise ShaperError(f"node {node_id} is already attached")
+        n = len(self.ports) + 1
+        try:
+            # each robot's ARP entry for each other: the table all namespaces share
+            # (neighbours.py); without room, 43 % of pairs never resolved at 50 robots
+            self._neighbours.ensure(n * (n - 1))
+        except (OSError, ValueError) as err:
+            raise ShaperError(f"node {node_id}: {err}") from err
         port_link = self._port_of(node_id, netns, ifname)
         if self.bridge is None:
             self._open(node_id, port_link.master)
