@@ -2,8 +2,9 @@
 
 Namespaces on a bridge (``NetnsLab``), the medium on that bridge in its own namespace, as the
 master puts it on the experiment network's bridge on the host. What is measured is what
-arrived: each receiver's count against the binomial 99 % interval of its own pair's loss,
-one-way delays from kernel receive stamps, RTTs over a relay. The tolerances are the
+arrived: each receiver's count against the binomial interval of its own pair's loss (99 %
+over a test's receivers together), one-way delays from kernel receive stamps, RTTs over a
+relay. The tolerances are the
 sender-side shaper tests' (``test_shaper_kernel.py``: 10 % + 1 ms on a median).
 
 Reproduce the numbers: ``.venv/bin/pytest -s tests/integration/test_medium.py``.
@@ -192,7 +193,8 @@ def test_one_frame_reaches_each_receiver_with_its_own_pairs_deltaq(
         lo, hi = m.binomial_acceptance(COUNT, 1 - loss, LEVEL)
         delays = sorted(receivers[name].delays_ms)
         p50 = delays[len(delays) // 2]
-        print(f"  {name}: {got[name]} (99 % interval {lo}..{hi}), delay p50 {p50:.2f} ms "
+        print(f"  {name}: {got[name]} (interval {lo}..{hi}, 99 % over the three), delay p50 "
+              f"{p50:.2f} ms "
               f"(want {delay}±{tolerance_ms(delay):.1f})")
         assert lo <= got[name] <= hi, name
         assert abs(p50 - delay) <= tolerance_ms(delay), name
