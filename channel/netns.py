@@ -139,6 +139,12 @@ class LocalNetns:
     def of_pid(cls, pid: int) -> LocalNetns:
         return cls(pid_netns(pid), pid=pid)
 
+    @classmethod
+    def own(cls, timeout_s: float | None = 120.0) -> LocalNetns:
+        """This process's namespace (the host's, for a master or an agent on the host
+        network): where the bridges of its networks are."""
+        return cls(pid_netns(os.getpid()), timeout_s=timeout_s)
+
     def __repr__(self) -> str:
         return f"LocalNetns({self.path!r})"
 

@@ -36,7 +36,6 @@ pairs drop it, and it gets no loss or delay. Everything carries the comment ``ru
 from __future__ import annotations
 
 import json
-import os
 import select
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -147,7 +146,7 @@ class MediumShaper:
     def __init__(self, bridge_netns: Netns | None = None,
                  scheduler: Callable[[], SchedulerClient] = SchedulerClient,
                  neighbours: NeighbourTable | None = None) -> None:
-        self._host = bridge_netns or LocalNetns(f"/proc/{os.getpid()}/ns/net")
+        self._host = bridge_netns or LocalNetns.own()
         self._neighbours = NeighbourTable() if neighbours is None else neighbours
         self._new_scheduler = scheduler
         self._scheduler: SchedulerClient | None = None

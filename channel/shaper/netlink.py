@@ -18,7 +18,7 @@ import errno
 import os
 import socket
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 from channel.netns import entered_netns
@@ -229,6 +229,37 @@ def _ext_ack_text(payload: bytes, offset: int) -> str:
     return ""
 
 
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """One message of a buffer the kernel sent back (``replies``)."""
+
+    kind: int
+    flags: int
+    seq: int
+    message: bytes  # the whole message, header included
+
+    @property
+    def code(self) -> int:
+        """An NLMSG_ERROR's errno (0 for an ack, or for any other message)."""
+        return -struct.unpack_from("=i", self.message, 16)[0] if self.kind == NLMSG_ERROR else 0
+
+    def error(self, what: What) -> NetlinkError:
+        """This reply's failure, with the kernel's extended-ack text when it gave one."""
+        detail = _ext_ack_text(self.message, 36) if self.flags & NLM_F_ACK_TLVS else ""
+        return NetlinkError(self.code, what, detail)
+
+
+def replies(data: bytes) -> Iterator[Reply]:
+    """Every netlink message in one buffer of replies, in order (rtnetlink's and nf_tables')."""
+    offset = 0
+    while offset + _NLMSGHDR.size <= len(data):
+        length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
+        if length < _NLMSGHDR.size:
+            raise NetlinkError(errno.EPROTO, "netlink reply", "malformed")
+        yield Reply(kind, flags, seq, data[offset : offset + length])
+        offset += (length + 3) & ~3
+
+
 class RtnlSocket:
     """A NETLINK_ROUTE socket (in whatever netns it was made in) that sends in batches."""
 
@@ -269,18 +300,11 @@ class RtnlSocket:
         self._sock.sendall(_NLMSGHDR.pack(_NLMSGHDR.size + len(body), RTM_GETLINK,
                                           NLM_F_REQUEST, self._seq, 0) + body)
         while True:
-            data = self._sock.recv(1 << 16)
-            offset = 0
-            while offset + _NLMSGHDR.size <= len(data):
-                length, kind, _, seq, _ = _NLMSGHDR.unpack_from(data, offset)
-                if length < _NLMSGHDR.size:
-                    raise NetlinkError(errno.EPROTO, "get link", "malformed netlink reply")
-                if seq == self._seq and kind == NLMSG_ERROR:
-                    (code,) = struct.unpack_from("=i", data, offset + 16)
-                    raise NetlinkError(-code, f"get link {ifindex}")
-                if seq == self._seq and kind == RTM_NEWLINK:
-                    return _parse_link(ifindex, data[offset + 32 : offset + length])
-                offset += (length + 3) & ~3
+            for reply in replies(self._sock.recv(1 << 16)):
+                if reply.seq == self._seq and reply.kind == NLMSG_ERROR:
+                    raise reply.error(f"get link {ifindex}")
+                if reply.seq == self._seq and reply.kind == RTM_NEWLINK:
+                    return _parse_link(ifindex, reply.message[32:])
 
     def send_batch(self, payload: bytes) -> None:
         """Send a prebuilt batch (numbered by the caller, no ACKs asked) in one ``sendmsg``.
@@ -306,18 +330,9 @@ class RtnlSocket:
 
     @staticmethod
     def _batch_error(data: bytes, describe: Callable[[int], What]) -> NetlinkError | None:
-        offset = 0
-        while offset + _NLMSGHDR.size <= len(data):
-            length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
-            if length < _NLMSGHDR.size:
-                raise NetlinkError(errno.EPROTO, "malformed netlink reply")
-            (code,) = struct.unpack_from("=i", data, offset + 16) if kind == NLMSG_ERROR else (0,)
-            if code:
-                detail = ""
-                if flags & NLM_F_ACK_TLVS:
-                    detail = _ext_ack_text(data[offset : offset + length], 36)
-                return NetlinkError(-code, describe(seq), detail)
-            offset += (length + 3) & ~3
+        for reply in replies(data):
+            if reply.code:
+                return reply.error(describe(reply.seq))
         return None
 
     @staticmethod
@@ -332,20 +347,12 @@ class RtnlSocket:
         data: bytes, first: int, requests: Sequence[Request], ignore: frozenset[int]
     ) -> tuple[int, NetlinkError | None]:
         """(acks seen, first error) in one buffer of replies."""
-        acks, failure, offset = 0, None, 0
-        while offset + _NLMSGHDR.size <= len(data):
-            length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
-            if length < _NLMSGHDR.size:
-                raise NetlinkError(errno.EPROTO, "malformed netlink reply")
-            if kind == NLMSG_ERROR and first <= seq < first + len(requests):
+        acks, failure = 0, None
+        for reply in replies(data):
+            if reply.kind == NLMSG_ERROR and first <= reply.seq < first + len(requests):
                 acks += 1
-                (code,) = struct.unpack_from("=i", data, offset + 16)
-                if code and failure is None and -code not in ignore:
-                    detail = ""
-                    if flags & NLM_F_ACK_TLVS:
-                        detail = _ext_ack_text(data[offset : offset + length], 36)
-                    failure = NetlinkError(-code, requests[seq - first].what, detail)
-            offset += (length + 3) & ~3
+                if reply.code and failure is None and reply.code not in ignore:
+                    failure = reply.error(requests[reply.seq - first].what)
         return acks, failure
 
     def _collect(self, first: int, requests: Sequence[Request], ignore: frozenset[int]) -> None:

@@ -19,14 +19,13 @@ from channel.shaper.netlink import (
     _NLMSGHDR,
     NETLINK_EXT_ACK,
     NLM_F_ACK,
-    NLM_F_ACK_TLVS,
     NLM_F_CREATE,
     NLM_F_REQUEST,
     NLMSG_ERROR,
     SOL_NETLINK,
     NetlinkError,
-    _ext_ack_text,
     nla,
+    replies,
 )
 
 NETLINK_NETFILTER = 12
@@ -166,21 +165,10 @@ class NfnlSocket:
         try:
             self._sock.sendall(batch)
             while True:
-                data = self._sock.recv(1 << 16)
-                offset = 0
-                while offset + _NLMSGHDR.size <= len(data):
-                    length, kind, flags, seq, _ = _NLMSGHDR.unpack_from(data, offset)
-                    if length < _NLMSGHDR.size:
-                        raise NetlinkError(errno.EPROTO, what, "malformed netlink reply")
-                    if kind == NLMSG_ERROR:
-                        (code,) = struct.unpack_from("=i", data, offset + 16)
-                        if code:
-                            detail = ""
-                            if flags & NLM_F_ACK_TLVS:
-                                detail = _ext_ack_text(data[offset : offset + length], 36)
-                            raise NetlinkError(-code, what, detail)
-                        if seq == last:
-                            return
-                    offset += (length + 3) & ~3
+                for reply in replies(self._sock.recv(1 << 16)):
+                    if reply.code:
+                        raise reply.error(what)
+                    if reply.kind == NLMSG_ERROR and reply.seq == last:
+                        return
         except TimeoutError as err:
             raise NetlinkError(errno.ETIMEDOUT, what, "no answer from nf_tables") from err

@@ -30,7 +30,7 @@ def down(experiment: str | None = None, client: docker.DockerClient | None = Non
     # in a container: those whose bridge or port went with the networks and containers (all
     # of them, when everything is removed)
     with contextlib.suppress(OSError, NetnsError):  # verify reports what is left
-        host = LocalNetns("/proc/self/ns/net", timeout_s=10)
+        host = LocalNetns.own(timeout_s=10)
         medium.remove_orphan_tables(host, every=experiment is None)
         conduits.remove_orphan_guards(host, every=experiment is None)
     # a network only the engine's miscount holds runs nothing: the settings may go back

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import os
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -142,7 +141,7 @@ class NodeWork:
     @property
     def host(self) -> Netns:
         if self._host is None:
-            self._host = LocalNetns(f"/proc/{os.getpid()}/ns/net")
+            self._host = LocalNetns.own()
         return self._host
 
     def prepare(self, spaces: Sequence[SpaceOnNode],
