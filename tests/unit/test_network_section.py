@@ -175,3 +175,13 @@ def test_the_watched_pairs_hellos_are_set_against_the_models_loss() -> None:
     assert summary["watched"] == {"src": "rb01", "dst": "gs", "sent": 4, "expected": 2.0,
                                   "heard": 2, "err_pct": 0.0}
     assert hello_summary(master, {"gs": []}) is None
+
+
+def test_the_forwarding_patterns_are_bounded() -> None:
+    many = ", ".join(f"rb{i}*" for i in range(257))
+    with pytest.raises(DefinitionError, match=r"network\.forwarding"):
+        parse_scenario(BASE + f"network:\n  medium: per_receiver\n  forwarding: [{many}]\n",
+                       "s.yaml")
+    with pytest.raises(DefinitionError, match=r"s\.yaml:10:\d+"):
+        parse_scenario(BASE + "network:\n  medium: per_receiver\n  forwarding: ['"
+                       + "*" * 65 + "']\n", "s.yaml")

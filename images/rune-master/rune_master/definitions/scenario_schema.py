@@ -256,9 +256,10 @@ class NetworkModel(_Section):
         "relayed packet shaped by its end pair (the thesis' dummynet); per_receiver: every "
         "frame (broadcast, multicast, IPv6 too) reaches each receiver with its own ΔQ, hop by "
         "hop, shaped on the bridge out of the robots' reach")
-    forwarding: list[str] = Field([], max_length=MAX_ROBOTS, description="robots (ids or "
-                                  "globs) that forward: IP forwarding and CAP_NET_ADMIN in "
-                                  "their own namespace; needs medium: per_receiver")
+    # bounded as CONDUIT patterns are: each is matched against every robot's id
+    forwarding: list[Annotated[str, Field(min_length=1, max_length=64)]] = Field(
+        [], max_length=256, description="robots (ids or globs, at most 256) that forward: IP "
+        "forwarding and CAP_NET_ADMIN in their own namespace; needs medium: per_receiver")
     routing: Literal["none", "babel"] = Field("none", description="babel: every forwarding "
                                               "robot runs babeld on its experiment interface "
                                               "(real time only)")
