@@ -211,3 +211,59 @@ def test_the_next_robot_leaves_the_experiment_network_while_the_space_before_it_
         assert events.index(("off", robot)) < events.index(("exited", space)), events
     # rb03 was not taken off ahead, behind rb02 with its endpoint, but at its own turn
     assert events.index(("off", "rb03")) > events.index(("told", "rb02")), events
+
+
+class _RecordingLink:
+    """An agent's link that applies what it is sent to its own copy of the matrix."""
+
+    def __init__(self, node: str, robots: tuple[str, ...]) -> None:
+        self.node = node
+        self.copy = wire.NodeMatrix(robots)
+        self.closed = asyncio.Event()
+        self.sent = 0
+
+    def send(self, message: bytes) -> None:
+        header, payload = wire.decode(message)
+        assert header["type"] == "shape"
+        self.copy.update(payload)
+        self.sent += 1
+
+    async def expect(self, kind, timeout):
+        return {"changed": 0, "ms": 0.1}, b""
+
+
+def test_every_agents_copy_quantises_as_the_masters_matrix_for_its_own_senders():
+    """Cluster.shape sends each node only its senders' changed pairs, found over the links
+    (LinkChanges): after every step, each agent's copy of the matrix quantises, row for row of
+    its robots, to what the whole step's quantisation gives; unchanged steps send nothing."""
+    from channel.shaper.base import quantise_step
+    from rune_master.site.placement import Node, Placement
+    from rune_master.site.swarm.cluster import Cluster
+
+    robots = tuple(f"rb{k:02d}" for k in range(1, 13))
+    placement = Placement(of={r: ("n1", "n2", "n3")[k % 3] for k, r in enumerate(robots)},
+                          local="n1")
+    nodes = [Node(h) for h in ("n1", "n2", "n3")]
+    cluster = Cluster(None, "e1", placement, nodes, robots, None, lambda event: None)
+    cluster.links = {h: _RecordingLink(h, robots) for h in ("n1", "n2", "n3")}
+    rng = np.random.default_rng(3)
+    n = len(robots)
+    linked = rng.random((n, n)) > 0.5
+    loss, delay = rng.random((n, n)) * 0.2, rng.random((n, n)) * 40
+    for step in range(12):
+        moved = rng.random((n, n)) < 0.2  # a fifth of the pairs change a step
+        linked = np.where(moved, rng.random((n, n)) > 0.5, linked)
+        loss = np.where(moved, rng.random((n, n)) * 0.2, loss)
+        delay = np.where(moved, rng.random((n, n)) * 40, delay)
+        np.fill_diagonal(linked, False)
+        matrix = DeltaQMatrix(robots, loss, delay, delay / 10, np.full((n, n), 5e6), linked)
+        asyncio.run(cluster.shape(matrix, set(robots)))
+        want = quantise_step(matrix)
+        for h, link in cluster.links.items():
+            rows = [k for k, r in enumerate(robots) if placement.of[r] == h]
+            assert (quantise_step(link.copy)[rows] == want[rows]).all(), (step, h)
+            others = [k for k in range(n) if k not in rows]
+            assert not link.copy.linked[others].any(), "a node is sent only its senders' pairs"
+    sent = {h: link.sent for h, link in cluster.links.items()}
+    asyncio.run(cluster.shape(matrix, set(robots)))  # the same step again: nothing to send
+    assert {h: link.sent for h, link in cluster.links.items()} == sent

@@ -34,8 +34,7 @@ from websockets.http11 import Request, Response
 
 from channel.deltaq import DeltaQMatrix
 from channel.shaper import ShaperError
-from channel.shaper.base import quantise_step
-from channel.shaper.batch import CUT_ROW
+from channel.shaper.changes import LinkChanges
 from channel.shaper.neighbours import NeighbourTable
 from rune_master.defaults import AGENT_PORT, SPACE_PORT, TIMEOUTS, Timeouts
 from rune_master.site.placement import Node, Placement
@@ -237,10 +236,12 @@ class Cluster:
         self.lost: dict[str, str] = {}  # node → why it was lost
         self.apply_ms: list[float] = []  # the slowest agent's apply time, per step
         index = {r: i for i, r in enumerate(self.robots)}
-        self._rows = {node: np.array([index[s] for s in placement.spaces_on(node) if s in index],
-                                     dtype=np.int64) for node in self.nodes}
-        n = len(self.robots)
-        self._sent = np.broadcast_to(CUT_ROW, (n, n, len(CUT_ROW))).copy()
+        # each robot's node, by its index in the step's matrix (-1: none of the nodes')
+        self._node_of = np.full(len(self.robots), -1, dtype=np.int64)
+        self._number = {node: k for k, node in enumerate(self.nodes)}
+        for node, k in self._number.items():
+            self._node_of[[index[s] for s in placement.spaces_on(node) if s in index]] = k
+        self._changes = LinkChanges()  # what every agent was last sent, over the links
         self._live: dict[str, list[str]] = {}  # the live robots each agent was last told of
         self._step = 0
         self._ending = False
@@ -353,17 +354,21 @@ class Cluster:
         its senders (quantised), or which of its robots are live.
         """
         self._step += 1
-        q = quantise_step(matrix)
-        changed = (q != self._sent).any(axis=2)
+        try:  # the pairs whose quantised ΔQ changed: over the links, not over n² (changes.py)
+            flats, _ = self._changes.step(matrix)
+        except ValueError as err:
+            raise ShaperError(f"ΔQ matrix over {len(matrix.nodes)} nodes: {err}") from err
+        senders, receivers = np.divmod(flats, len(matrix.nodes))
+        owner = self._node_of[senders]
         waiting = []
         for node, link in self.links.items():
-            rows = self._rows[node]
-            i, j = np.nonzero(changed[rows])
+            mine = owner == self._number[node]
+            i, j = senders[mine], receivers[mine]
             live_here = [r for r in self.placement.spaces_on(node) if r in live]
             if node in self.lost or (len(i) == 0 and live_here == self._live.get(node)):
                 continue
             self._live[node] = live_here
-            link.send(wire.binary("shape", wire.pack_changes(matrix, rows[i], j),
+            link.send(wire.binary("shape", wire.pack_changes(matrix, i, j),
                                   step=self._step, live=live_here))
             waiting.append(link)
         total, slowest = 0, 0.0
@@ -377,7 +382,6 @@ class Cluster:
                 raise ShaperError(str(e)) from e
             total += int(header["changed"])
             slowest = max(slowest, float(header["ms"]))
-        self._sent = q
         self.apply_ms.append(slowest)
         return total
 
