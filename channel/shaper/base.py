@@ -29,6 +29,7 @@ from channel.deltaq import DeltaQ, DeltaQMatrix
 from channel.netns import Netns, NetnsError
 from channel.shaper import rules
 from channel.shaper.batch import as_row, from_row, quantise_arrays
+from channel.shaper.changes import LinkChanges
 from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.netlink import (
     NetlinkError,
@@ -102,6 +103,10 @@ class KernelShaper:
         self._nodes: dict[str, Attachment] = {}
         self._generation = 0
         self._plan: MatrixPlan | None = None
+        # What each step changes, over the links only (changes.py); it is the truth about the
+        # applied ΔQ only after a whole step went through apply_matrix under ``_primed``.
+        self._changes = LinkChanges()
+        self._primed: MatrixPlan | None = None
 
     def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
         if node_id in self._nodes:
@@ -167,6 +172,7 @@ class KernelShaper:
         q = np.array([as_row(v) for v in wanted.values()], dtype=np.int64).reshape(-1, 5)
         mask = (q != att.applied[idx]).any(axis=1)
         changes = Changes([att], np.zeros(int(mask.sum()), dtype=np.int64), idx[mask], q[mask])
+        self._primed = None  # the next step compares every pair again
         return self._put(changes)
 
     def apply_matrix(self, matrix: DeltaQMatrix) -> int:
@@ -179,17 +185,33 @@ class KernelShaper:
         """
         self._check_alive()
         key = matrix.nodes
-        q_all = quantise_step(matrix)
         plan = self._plan
         if plan is None or plan.nodes != key or plan.generation != self._generation:
             try:
                 plan = self._plan = plan_matrix(key, self._nodes, self._generation)
             except KeyError as err:
                 raise ShaperError(str(err.args[0])) from err
-        new = q_all[plan.rows, plan.cols]
-        old = np.concatenate([a.applied for a in plan.atts]) if plan.atts else new
-        changed = np.flatnonzero((new != old).any(axis=1))
-        return self._put(Changes(plan.atts, plan.owner[changed], plan.peer[changed], new[changed]))
+        primed, self._primed = self._primed is plan, None
+        if primed:  # the step after a whole one: only the links can have changed
+            try:
+                flats, rows = self._changes.step(matrix)
+            except ValueError as err:
+                raise ShaperError(f"ΔQ matrix over {len(key)} nodes: {err}") from err
+            pos = plan.positions(flats)
+            pos, rows = pos[pos >= 0], rows[pos >= 0]
+            order = np.argsort(pos, kind="stable")  # Changes wants its senders ascending
+            pos, rows = pos[order], rows[order]
+            changes = Changes(plan.atts, plan.owner[pos], plan.peer[pos], rows)
+        else:  # after an attach, a detach or a one-row apply: every pair against what is applied
+            new = quantise_step(matrix)[plan.rows, plan.cols]
+            old = np.concatenate([a.applied for a in plan.atts]) if plan.atts else new
+            changed = np.flatnonzero((new != old).any(axis=1))
+            changes = Changes(plan.atts, plan.owner[changed], plan.peer[changed], new[changed])
+            self._changes = LinkChanges()
+            self._changes.step(matrix)
+        count = self._put(changes)
+        self._primed = plan  # not reached if the kernel refused: the next step starts afresh
+        return count
 
     def _put(self, changes: Changes) -> int:
         if len(changes):

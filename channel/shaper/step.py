@@ -73,6 +73,19 @@ class MatrixPlan:
     owner: np.ndarray  # flat pair → index into atts
     peer: np.ndarray  # flat pair → peer index within its sender
 
+    def __post_init__(self) -> None:
+        keys = self.rows * len(self.nodes) + self.cols
+        self._order = np.argsort(keys, kind="stable")
+        self._keys = keys[self._order]
+
+    def positions(self, flats: np.ndarray) -> np.ndarray:
+        """Each matrix pair's place in the plan (flat index i·n + j), -1 where no attached
+        sender has it; in time that grows with ``flats``, not with the plan."""
+        if not len(self._keys):
+            return np.full(len(flats), -1, dtype=np.int64)
+        at = np.minimum(np.searchsorted(self._keys, flats), len(self._keys) - 1)
+        return np.where(self._keys[at] == flats, self._order[at], -1)
+
 
 def plan_matrix(
     nodes: tuple[str, ...], attached: dict[str, Attachment], generation: int

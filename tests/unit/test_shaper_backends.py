@@ -291,3 +291,45 @@ def test_recording_shaper_matrix_path_matches_the_kernel_backends() -> None:
     assert rec.apply_matrix(matrix(nodes, *arrays)) == kernel.apply_matrix(
         matrix(nodes, *arrays)) == 4
     assert rec.applied["r1"] == kernel.applied("r1")
+
+
+def test_steps_over_the_links_apply_what_a_whole_step_would() -> None:
+    """After the first whole step, apply_matrix finds each step's changes over the links only
+    (LinkChanges); step after step, with pairs linking and unlinking, a one-row apply and a
+    sender attached on the way, what is applied is the whole matrix's quantisation and the
+    count is the pairs that changed."""
+    from channel.shaper.base import quantise_step
+    from channel.shaper.batch import from_row
+
+    shaper, _, _, _ = make(NetemShaper)
+    nodes = ["r1", *PEERS]
+    n = len(nodes)
+    rng = np.random.default_rng(11)
+    loss, delay, jitter, bw = (rng.random((n, n)) * 0.2, rng.random((n, n)) * 50,
+                               rng.random((n, n)), rng.random((n, n)) * 5e7)
+    linked = rng.random((n, n)) > 0.4
+    before = {"r1": shaper.applied("r1")}  # every pair CUT
+    for step in range(30):
+        if step == 10:  # a second sender: the next step compares every pair again
+            shaper.attach("r2", FakeNetns("/run/netns/r2"), "eth1",
+                          {p: f"10.0.1.{k}" for k, p in enumerate(nodes) if p != "r2"})
+            before["r2"] = shaper.applied("r2")
+        if step == 20:  # a one-row apply between steps
+            shaper.apply("r1", {"r3": dq(delay=77.0)})
+            before["r1"]["r3"] = shaper.applied("r1")["r3"]
+        moved = rng.random((n, n)) < 0.3
+        linked = np.where(moved, rng.random((n, n)) > 0.4, linked)
+        delay = np.where(moved, rng.random((n, n)) * 50, delay)
+        loss = np.where(moved, rng.random((n, n)) * 0.2, loss)
+        step_matrix = matrix(nodes, loss, delay, jitter, bw, linked)
+        count = shaper.apply_matrix(step_matrix)
+        q = quantise_step(step_matrix)
+        changed = 0
+        for sender, peers in before.items():
+            applied = shaper.applied(sender)
+            i = nodes.index(sender)
+            for p in peers:
+                assert applied[p] == from_row(q[i, nodes.index(p)]), (step, sender, p)
+                changed += applied[p] != peers[p]
+                peers[p] = applied[p]
+        assert count == changed, step
