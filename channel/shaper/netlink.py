@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import os
+import select
 import socket
 import struct
 from collections.abc import Callable, Iterator, Sequence
@@ -258,6 +259,16 @@ def replies(data: bytes) -> Iterator[Reply]:
             raise NetlinkError(errno.EPROTO, "netlink reply", "malformed")
         yield Reply(kind, flags, seq, data[offset : offset + length])
         offset += (length + 3) & ~3
+
+
+def ready_now(fds: Sequence[int]) -> list[int]:
+    """Those of ``fds`` with something to read now (no wait). poll, not select: an experiment
+    of a few hundred robots has a socket per robot, and select cannot take a descriptor past
+    FD_SETSIZE (1,024; glibc aborts the process)."""
+    poller = select.poll()
+    for fd in fds:
+        poller.register(fd, select.POLLIN)
+    return [fd for fd, _ in poller.poll(0)]
 
 
 class RtnlSocket:

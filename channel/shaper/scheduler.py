@@ -179,6 +179,10 @@ class Scheduler:
         self.held = Held()
         self.queues: dict[int, Any] = {}
         self.fds: dict[int, int] = {}
+        # The queues' sockets (one per robot namespace: past FD_SETSIZE at a few hundred
+        # robots) sit in one epoll, whose own descriptor select waits on beside the control
+        # socket: select's timeout is in µs, epoll's and poll's in ms.
+        self._epoll = select.epoll()
         #: the medium's sender ports: bridge port ifindex → slot
         self.ports: dict[int, int] = {}
 
@@ -211,7 +215,7 @@ class Scheduler:
             queue = NetfilterQueue()
             queue.bind(queue_num, on_frame, max_len=QUEUE_MAXLEN, range=COPY_RANGE)
         self.queues[MEDIUM] = queue
-        self.fds[queue.get_fd()] = MEDIUM
+        self._watch(queue.get_fd(), MEDIUM)
 
     def _add_port(self, slot: int, ifindex: int) -> None:
         if slot in self.line.pairs:
@@ -238,7 +242,11 @@ class Scheduler:
             queue.bind(queue_num, self._callback(slot), max_len=QUEUE_MAXLEN, range=COPY_RANGE)
         self.line.add_slot(slot)
         self.queues[slot] = queue
-        self.fds[queue.get_fd()] = slot
+        self._watch(queue.get_fd(), slot)
+
+    def _watch(self, fd: int, slot: int) -> None:
+        self.fds[fd] = slot
+        self._epoll.register(fd, select.EPOLLIN)
 
     def _callback(self, slot: int) -> Callable[[Any], None]:
         def on_packet(packet: Any) -> None:
@@ -258,7 +266,9 @@ class Scheduler:
             self._remove_port(slot)
             return
         queue = self.queues.pop(slot)
-        self.fds = {fd: s for fd, s in self.fds.items() if s != slot}
+        for fd in [fd for fd, s in self.fds.items() if s == slot]:
+            del self.fds[fd]
+            self._epoll.unregister(fd)
         if slot == MEDIUM:
             for port_slot in set(self.ports.values()):
                 self._remove_port(port_slot)
@@ -331,13 +341,13 @@ class Scheduler:
     def _step(self) -> bool:
         due = self.held.next_time()
         timeout = None if due is None else max(0.0, due - self.clock())
-        readable, _, _ = select.select([self.control, *self.fds], [], [], timeout)
-        for fd in readable:
-            if fd is self.control:
-                if not self._drain_control():
-                    return False
-            elif fd in self.fds:
-                self.queues[self.fds[fd]].run(block=False)
+        readable, _, _ = select.select([self.control, self._epoll], [], [], timeout)
+        if self.control in readable and not self._drain_control():
+            return False
+        if self._epoll in readable:
+            for fd, _ in self._epoll.poll(0):
+                if fd in self.fds:
+                    self.queues[self.fds[fd]].run(block=False)
         self.release_due()
         return True
 

@@ -112,3 +112,43 @@ def test_scheduler_holds_packets_until_release_and_answers_fences() -> None:
     assert not sched.handle_control(b"")  # EOF ends the loop
     ours.close()
     theirs.close()
+
+
+def test_a_queue_past_fd_setsize_is_served_and_a_step_waits_in_microseconds() -> None:
+    """Hundreds of robots mean a queue socket per robot, past select's FD_SETSIZE (1,024:
+    glibc aborts the process); the scheduler's queues sit in one epoll, and ready_now polls.
+    The wait for a held packet stays select's (µs), beside the epoll's descriptor."""
+    import os
+    import resource
+    import time
+
+    from channel.shaper.netlink import ready_now
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < 1600:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(1600, hard), hard))
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    tx, rx = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    high = os.dup2(rx.fileno(), 1500)
+    try:
+        served = []
+
+        class Queue:
+            def run(self, block: bool) -> None:
+                served.append(os.read(high, 100))
+
+        sched = Scheduler(theirs, DelayLine(np.random.default_rng(1)))
+        sched.queues[3] = Queue()
+        sched._watch(high, 3)
+        assert ready_now([high]) == []
+        tx.send(b"frame")
+        assert ready_now([high]) == [high]
+        assert sched._step() and served == [b"frame"]
+        sched.line.add_slot(3)
+        packet = _Packet(B)
+        sched.held.push(time.monotonic() + 0.0003, 3, packet)  # due in 0.3 ms
+        assert sched._step() and packet.verdict == "accept", "the step waits until it is due"
+    finally:
+        os.close(high)
+        for s in (ours, theirs, tx, rx):
+            s.close()
