@@ -19,7 +19,6 @@ and teardown (nft, iptables). Tests hand in a fake one.
 
 from __future__ import annotations
 
-import select
 from collections.abc import Mapping, Sequence
 from typing import Protocol, runtime_checkable
 
@@ -36,6 +35,7 @@ from channel.shaper.netlink import (
     Request,
     htb_class,
     htb_qdisc_add,
+    ready_now,
     root_qdisc_delete,
 )
 from channel.shaper.spec import (
@@ -103,10 +103,11 @@ class KernelShaper:
         self._nodes: dict[str, Attachment] = {}
         self._generation = 0
         self._plan: MatrixPlan | None = None
-        # What each step changes, over the links only (changes.py); it is the truth about the
-        # applied ΔQ only after a whole step went through apply_matrix under ``_primed``.
+        # What each step changes, over the links only (changes.py). ``_primed``: what it kept
+        # of the last step is what is applied to every attached pair (a detach keeps that true;
+        # an attach, a one-row apply or a refused step do not).
         self._changes = LinkChanges()
-        self._primed: MatrixPlan | None = None
+        self._primed = False
 
     def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
         if node_id in self._nodes:
@@ -131,6 +132,7 @@ class KernelShaper:
             raise
         self._nodes[node_id] = att
         self._generation += 1
+        self._primed = False  # its pairs start CUT, whatever the last step gave them
 
     def _build(self, att: Attachment) -> None:
         att.undo.append(lambda: self._close_socket(att))
@@ -172,14 +174,16 @@ class KernelShaper:
         q = np.array([as_row(v) for v in wanted.values()], dtype=np.int64).reshape(-1, 5)
         mask = (q != att.applied[idx]).any(axis=1)
         changes = Changes([att], np.zeros(int(mask.sum()), dtype=np.int64), idx[mask], q[mask])
-        self._primed = None  # the next step compares every pair again
+        self._primed = False  # the next step compares every pair again
         return self._put(changes)
 
     def apply_matrix(self, matrix: DeltaQMatrix) -> int:
         """Apply a whole step, every attached sender's row of ``matrix`` at once.
 
-        The master's fast path (the ΔQ model's own arrays, no DeltaQ objects): one vectorised
-        quantisation and comparison for all pairs, then one batch per sender with changes.
+        The master's fast path (the ΔQ model's own arrays, no DeltaQ objects): the step's
+        quantised changes, found over its links (``changes.LinkChanges``; a whole comparison of
+        every pair on the first step and after an attach or a one-row apply), then one batch
+        per sender with changes.
         Rows of nodes that are not attached are ignored; an attached sender's peer missing from
         ``matrix.nodes`` is an error.
         """
@@ -191,8 +195,9 @@ class KernelShaper:
                 plan = self._plan = plan_matrix(key, self._nodes, self._generation)
             except KeyError as err:
                 raise ShaperError(str(err.args[0])) from err
-        primed, self._primed = self._primed is plan, None
-        if primed:  # the step after a whole one: only the links can have changed
+        primed = self._primed and self._changes.nodes == key
+        self._primed = False
+        if primed:  # only the pairs linked now or at the last step can have changed
             try:
                 flats, rows = self._changes.step(matrix)
             except ValueError as err:
@@ -202,7 +207,7 @@ class KernelShaper:
             order = np.argsort(pos, kind="stable")  # Changes wants its senders ascending
             pos, rows = pos[order], rows[order]
             changes = Changes(plan.atts, plan.owner[pos], plan.peer[pos], rows)
-        else:  # after an attach, a detach or a one-row apply: every pair against what is applied
+        else:  # the first step, or after an attach or a one-row apply: every pair, as applied
             new = quantise_step(matrix)[plan.rows, plan.cols]
             old = np.concatenate([a.applied for a in plan.atts]) if plan.atts else new
             changed = np.flatnonzero((new != old).any(axis=1))
@@ -210,7 +215,7 @@ class KernelShaper:
             self._changes = LinkChanges()
             self._changes.step(matrix)
         count = self._put(changes)
-        self._primed = plan  # not reached if the kernel refused: the next step starts afresh
+        self._primed = True  # not reached if the kernel refused: the next step starts afresh
         return count
 
     def _put(self, changes: Changes) -> int:
@@ -268,8 +273,7 @@ class KernelShaper:
             except OSError as err:
                 raise ShaperError(f"{att.where()}: {err}") from err
         by_fd = {att.rtnl.fileno(): (att, describe) for att, _, describe in batches}
-        readable, _, _ = select.select(list(by_fd), [], [], 0)
-        for fd in readable:
+        for fd in ready_now(list(by_fd)):
             att, describe = by_fd[fd]
             try:
                 att.rtnl.drain_errors(describe)

@@ -36,7 +36,6 @@ pairs drop it, and it gets no loss or delay. Everything carries the comment ``ru
 from __future__ import annotations
 
 import json
-import select
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -47,6 +46,7 @@ from channel.netns import LocalNetns, Netns, NetnsError, bridge_port, entered_ne
 from channel.shaper import nfnetlink
 from channel.shaper.base import ShaperError, quantise_step
 from channel.shaper.batch import CUT_ROW, as_row, htb_class_batch
+from channel.shaper.changes import LinkChanges
 from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.netlink import (
     BATCH_SEQ_BASE,
@@ -57,6 +57,7 @@ from channel.shaper.netlink import (
     bridge_port_flood,
     htb_class,
     htb_qdisc_add,
+    ready_now,
     root_qdisc_delete,
 )
 from channel.shaper.nfqueue import SchedulerClient
@@ -158,8 +159,10 @@ class MediumShaper:
         self._by_id: dict[str, int] = {}
         self._applied = np.zeros((0, 0, len(CUT_ROW)), dtype=np.int64)
         self._rate = np.zeros((0, 0), dtype=np.int64)
-        self._plan: tuple[tuple[str, ...], int, np.ndarray] | None = None
+        self._plan: tuple[tuple[str, ...], int, np.ndarray, np.ndarray] | None = None
         self._generation = 0
+        self._changes = LinkChanges()  # each step's changes over its links (changes.py)
+        self._primed = False  # what it kept of the last step is what every pair has
 
     # -- attach ------------------------------------------------------------------------------
     def attach(self, node_id: str, netns: Netns, ifname: str, peers: Mapping[str, str]) -> None:
@@ -189,6 +192,7 @@ class MediumShaper:
         rate[: n - 1, : n - 1] = self._rate
         self._applied, self._rate = applied, rate
         self._generation += 1
+        self._primed = False  # its pairs start CUT, whatever the last step gave them
 
     def _port_of(self, node_id: str, netns: Netns, ifname: str) -> Link:
         """The host end of the robot's veth (``channel.netns.bridge_port``)."""
@@ -299,28 +303,50 @@ class MediumShaper:
 
     # -- every step --------------------------------------------------------------------------
     def apply_matrix(self, matrix: DeltaQMatrix) -> int:
-        """A whole step: each ordered pair of attached robots gets its quantised ΔQ."""
+        """A whole step: each ordered pair of attached robots gets its quantised ΔQ.
+
+        After the first step, the step's changes are found over its links only
+        (``changes.LinkChanges``): what it kept of the last step is what is applied to every
+        attached pair, until an attach or a one-row apply (the next step compares every pair).
+        """
         self._check_alive()
         if not self.ports:
             return 0
-        q_all = quantise_step(matrix)
-        idx = self._index_in(matrix.nodes)
-        new = q_all[np.ix_(idx, idx)]
-        return self._put(new, np.ones(len(self.ports), dtype=bool))
+        idx, port_of = self._index_in(matrix.nodes)
+        primed = self._primed and self._changes.nodes == matrix.nodes
+        self._primed = False
+        if primed:
+            try:
+                flats, rows = self._changes.step(matrix)
+            except ValueError as err:
+                raise ShaperError(f"ΔQ matrix over {len(matrix.nodes)} nodes: {err}") from err
+            si, ri = np.divmod(flats, len(matrix.nodes))
+            si, ri = port_of[si], port_of[ri]
+            ours = (si >= 0) & (ri >= 0)
+            count = self._put(si[ours], ri[ours], rows[ours])
+        else:
+            new = quantise_step(matrix)[np.ix_(idx, idx)]
+            si, ri = np.nonzero((new != self._applied).any(axis=2))
+            count = self._put(si, ri, new[si, ri])
+            self._changes = LinkChanges()
+            self._changes.step(matrix)
+        self._primed = True  # not reached if the kernel refused: the next step starts afresh
+        return count
 
     def apply(self, node_id: str, row: Mapping[str, DeltaQ]) -> int:
         """One sender's row (peers not named keep theirs)."""
         self._check_alive()
         i = self._index(node_id)
-        new = self._applied.copy()
+        receivers, rows = [], []
         for peer, dq in row.items():
             try:
-                new[i, self._index(peer)] = as_row(quantise(dq))
+                rows.append(as_row(quantise(dq)))
             except ValueError as err:
                 raise ShaperError(f"node {node_id} → {peer}: {err}") from err
-        senders = np.zeros(len(self.ports), dtype=bool)
-        senders[i] = True
-        return self._put(new, senders)
+            receivers.append(self._index(peer))
+        self._primed = False  # the next step compares every pair again
+        ri = np.array(receivers, dtype=np.int64)
+        return self._put(np.full(len(ri), i), ri, np.array(rows, dtype=np.int64).reshape(-1, 5))
 
     def _index(self, node_id: str) -> int:
         try:
@@ -328,7 +354,9 @@ class MediumShaper:
         except KeyError:
             raise ShaperError(f"node {node_id} is not attached") from None
 
-    def _index_in(self, nodes: tuple[str, ...]) -> np.ndarray:
+    def _index_in(self, nodes: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Each port's place in a matrix over ``nodes``, and each place's attached port
+        (-1: none)."""
         plan = self._plan
         if plan is None or plan[0] != nodes or plan[1] != self._generation:
             position = {n: j for j, n in enumerate(nodes)}
@@ -337,19 +365,22 @@ class MediumShaper:
                 raise ShaperError(f"medium on {self.bridge}: robots missing from the ΔQ "
                                   f"matrix: {missing[:5]}")
             idx = np.array([position.get(p.node_id, 0) for p in self.ports], dtype=np.int64)
-            plan = self._plan = (nodes, self._generation, idx)
-        return plan[2]
+            port_of = np.full(len(nodes), -1, dtype=np.int64)
+            for k, p in enumerate(self.ports):
+                if p.attached:
+                    port_of[idx[k]] = k
+            plan = self._plan = (nodes, self._generation, idx, port_of)
+        return plan[2], plan[3]
 
-    def _put(self, new: np.ndarray, senders: np.ndarray) -> int:
-        """Program the pairs of ``senders`` whose quantised row changed; returns how many."""
+    def _put(self, si: np.ndarray, ri: np.ndarray, rows: np.ndarray) -> int:
+        """Program the pairs (sender port ``si``, receiver port ``ri``) of attached robots
+        whose quantised row is not ``rows`` already; returns how many."""
         attached = np.array([p.attached for p in self.ports])
-        mask = (new != self._applied).any(axis=2)
-        mask &= (senders & attached)[:, None] & attached[None, :]
-        np.fill_diagonal(mask, False)
-        si, ri = np.nonzero(mask)
+        keep = attached[si] & attached[ri] & (si != ri)
+        keep &= (rows != self._applied[si, ri]).any(axis=1)
+        si, ri, rows = si[keep], ri[keep], rows[keep]
         if not len(si):
             return 0
-        rows = new[si, ri]
         live = rows[:, 0] == 0
         was_live = self._applied[si, ri, 0] == 0
         slots = np.array([p.slot for p in self.ports], dtype=np.int64)
@@ -391,8 +422,7 @@ class MediumShaper:
         rtnl = self.rtnl
         try:
             rtnl.send_batch(payload)
-            readable, _, _ = select.select([rtnl.fileno()], [], [], 0)
-            if readable:
+            if ready_now([rtnl.fileno()]):
                 rtnl.drain_errors(lambda seq: self._describe(seq, senders, receivers))
         except OSError as err:
             raise ShaperError(f"medium on {self.bridge}: {err}") from err
@@ -425,10 +455,10 @@ class MediumShaper:
         """Every pair to and from it cut, its slot gone; its port goes with its container."""
         i = self._index(node_id)
         port = self.ports[i]
-        cut = self._applied.copy()
-        cut[i, :] = CUT_ROW
-        cut[:, i] = CUT_ROW
-        self._put(cut, np.ones(len(self.ports), dtype=bool))
+        others = np.arange(len(self.ports))
+        cut = np.tile(CUT_ROW, (2 * len(others), 1))
+        self._put(np.r_[np.full(len(others), i), others], np.r_[others, np.full(len(others), i)],
+                  cut)  # every pair to and from it; what is linked stays as LinkChanges kept it
         port.attached = False
         del self._by_id[node_id]
         self._generation += 1

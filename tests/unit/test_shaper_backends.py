@@ -296,7 +296,7 @@ def test_recording_shaper_matrix_path_matches_the_kernel_backends() -> None:
 def test_steps_over_the_links_apply_what_a_whole_step_would() -> None:
     """After the first whole step, apply_matrix finds each step's changes over the links only
     (LinkChanges); step after step, with pairs linking and unlinking, a one-row apply and a
-    sender attached on the way, what is applied is the whole matrix's quantisation and the
+    sender attached and then detached on the way, what is applied is the whole matrix's quantisation and the
     count is the pairs that changed."""
     from channel.shaper.base import quantise_step
     from channel.shaper.batch import from_row
@@ -314,6 +314,9 @@ def test_steps_over_the_links_apply_what_a_whole_step_would() -> None:
             shaper.attach("r2", FakeNetns("/run/netns/r2"), "eth1",
                           {p: f"10.0.1.{k}" for k, p in enumerate(nodes) if p != "r2"})
             before["r2"] = shaper.applied("r2")
+        if step == 15:  # a sender leaves: the others keep stepping over the links
+            shaper.detach("r2")
+            del before["r2"]
         if step == 20:  # a one-row apply between steps
             shaper.apply("r1", {"r3": dq(delay=77.0)})
             before["r1"]["r3"] = shaper.applied("r1")["r3"]
