@@ -6,9 +6,10 @@
 #   iptables nftables iproute2  the shaper and the conduits
 #   gcc make               the wheelhouse and the entry points
 #   chromium chromium-driver  the live view's browser tests (headless, through selenium)
+#   tshark                 reads the captures' pcapng in the tests, as Wireshark would
 set -euo pipefail
 packages=(debootstrap libnetfilter-queue-dev iptables nftables iproute2 make gcc
-          chromium chromium-driver)
+          chromium chromium-driver tshark)
 
 missing=()
 for p in "${packages[@]}"; do

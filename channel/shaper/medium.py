@@ -450,6 +450,14 @@ class MediumShaper:
     def attached(self) -> list[str]:
         return [p.node_id for p in self.ports if p.attached]
 
+    def port(self, node_id: str) -> Port:
+        """A robot's port on the bridge (its host end of the veth: ``channel.capture``)."""
+        return self.ports[self._index(node_id)]
+
+    @property
+    def bridge_netns(self) -> Netns:
+        return self._host
+
     # -- the end -----------------------------------------------------------------------------
     def detach(self, node_id: str, namespace_going: bool = False) -> None:
         """Every pair to and from it cut, its slot gone; its port goes with its container."""
