@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 from channel.netns import Netns, entered_netns
-from channel.shaper.netlink import nla
+from channel.shaper.netlink import kept_high, nla
 
 ETH_P_ALL = 0x0003
 PACKET_OUTGOING = 4
@@ -104,7 +104,7 @@ class PacketTap:
         except OSError:
             sock.close()
             raise
-        self.sock = sock
+        self.sock = kept_high(sock)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -182,7 +182,7 @@ class NflogTap:
         except Exception:
             sock.close()
             raise
-        self.sock = sock
+        self.sock = kept_high(sock)
 
     def fileno(self) -> int:
         return self.sock.fileno()

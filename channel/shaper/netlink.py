@@ -15,6 +15,7 @@ creates the socket, and returns to the thread's original netns before anything e
 from __future__ import annotations
 
 import errno
+import fcntl
 import os
 import select
 import socket
@@ -261,6 +262,25 @@ def replies(data: bytes) -> Iterator[Reply]:
         offset += (length + 3) & ~3
 
 
+#: Long-lived sockets move up to here, and leave the descriptors below FD_SETSIZE (1,024) to
+#: code that still calls select() on what it opens: libnftables in this process does, and glibc
+#: aborts past 1,024. A socket per robot would take them all at a few hundred robots.
+HIGH_FD = 1024
+
+
+def kept_high(sock: socket.socket) -> socket.socket:
+    """``sock`` moved to a descriptor at or above ``HIGH_FD`` (as it is, if the process may
+    not have that many)."""
+    try:
+        fd = fcntl.fcntl(sock.fileno(), fcntl.F_DUPFD_CLOEXEC, HIGH_FD)
+    except OSError:
+        return sock
+    high = socket.socket(fileno=fd)
+    high.settimeout(sock.gettimeout())
+    sock.close()
+    return high
+
+
 def ready_now(fds: Sequence[int]) -> list[int]:
     """Those of ``fds`` with something to read now (no wait). poll, not select: an experiment
     of a few hundred robots has a socket per robot, and select cannot take a descriptor past
@@ -402,4 +422,4 @@ def _new_socket() -> socket.socket:
     except OSError:
         sock.close()
         raise
-    return sock
+    return kept_high(sock)

@@ -24,6 +24,7 @@ from channel.shaper.netlink import (
     NLMSG_ERROR,
     SOL_NETLINK,
     NetlinkError,
+    kept_high,
     nla,
     replies,
 )
@@ -154,7 +155,7 @@ class NfnlSocket:
         except OSError:
             sock.close()
             raise
-        return cls(sock)
+        return cls(kept_high(sock))
 
     def close(self) -> None:
         self._sock.close()

@@ -73,3 +73,30 @@ def test_threads_each_load_into_their_own_namespace():
             listed = tables_in(node.netns_path)
             assert f"table inet t{i}" in listed
             assert all(f"t{j}" not in listed for j in range(6) if j != i)
+
+
+def test_nft_in_process_still_runs_with_a_socket_per_robot_for_1100_robots():
+    """libnftables calls select() on the socket it opens, and glibc aborts past FD_SETSIZE
+    (1,024): the shaper's long-lived sockets (a netlink socket per robot) are kept at or above
+    1,024 (netlink.kept_high), so the descriptors below stay free for it. Here 1,100 kept
+    sockets are open while a table goes into a namespace, in process."""
+    import resource
+    import socket
+
+    from channel.shaper.netlink import HIGH_FD, kept_high
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, min(4096, hard)), hard))
+    held = []
+    try:
+        for _ in range(1100):
+            held.append(kept_high(socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, 0)))
+        assert min(s.fileno() for s in held) >= HIGH_FD
+        with NetnsLab(f"nf{uuid.uuid4().hex[:5]}", 1) as lab:
+            (node,) = lab.nodes
+            node.ns.run(["nft", "-f", "-"], table("rune_many_fds"))
+            assert "rune_many_fds" in tables_in(node.netns_path)
+    finally:
+        for s in held:
+            s.close()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
