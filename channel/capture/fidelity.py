@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import ipaddress
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,15 +111,27 @@ class PairCount:
         return out
 
 
+def udp_destination_port(ip: bytes) -> int | None:
+    """A UDP datagram's destination port (IPv4 or IPv6 without extension headers)."""
+    if ip and ip[0] >> 4 == 4 and len(ip) >= 20 and ip[9] == 17:
+        start = (ip[0] & 0x0F) * 4
+    elif ip and ip[0] >> 4 == 6 and len(ip) >= 40 and ip[6] == 17:
+        start = 40
+    else:
+        return None
+    return int.from_bytes(ip[start + 2 : start + 4], "big") if len(ip) >= start + 4 else None
+
+
 def pair_counts(packets: Iterable[Packet], addresses: Mapping[str, str],
                 pairs: Sequence[tuple[str, str]] | None = None,
-                broadcasts: Iterable[str] = ()) -> dict[tuple[str, str], PairCount]:
+                broadcasts: Iterable[str] = (),
+                only: Callable[[bytes], bool] | None = None) -> dict[tuple[str, str], PairCount]:
     """Match each captured sender's sent packets with each captured receiver's delivered ones.
 
     ``addresses``: every captured space's experiment-network address. A packet counts for the
     pair (A, B) when A sent it to B's address, to a multicast group, to 255.255.255.255 or to
     one of ``broadcasts`` (the subnet's); delivered, when B's delivered tap has the same IP
-    packet (module docstring)."""
+    packet (module docstring). ``only``: the sent packets (their IP bytes) that count."""
     to_all = frozenset(broadcasts) | {"255.255.255.255"}
     sent: dict[str, list[tuple[bytes, int, str | None, int | None]]] = {}
     delivered: dict[str, dict[bytes, tuple[int, int | None]]] = {}
@@ -127,7 +139,7 @@ def pair_counts(packets: Iterable[Packet], addresses: Mapping[str, str],
         space, _, kind = p.interface.rpartition(":")
         if kind == SENT:
             ip = p.data if p.data[:1] and p.data[0] >> 4 in (4, 6) else ip_of_frame(p.data)
-            if ip is not None:
+            if ip is not None and (only is None or only(ip)):
                 sent.setdefault(space, []).append((ip_key(ip), p.timestamp_ns,
                                                    ip_destination(ip), step_of(p.comment)))
         elif kind == DELIVERED:

@@ -296,8 +296,8 @@ def test_recording_shaper_matrix_path_matches_the_kernel_backends() -> None:
 def test_steps_over_the_links_apply_what_a_whole_step_would() -> None:
     """After the first whole step, apply_matrix finds each step's changes over the links only
     (LinkChanges); step after step, with pairs linking and unlinking, a one-row apply and a
-    sender attached and then detached on the way, what is applied is the whole matrix's quantisation and the
-    count is the pairs that changed."""
+    sender attached and then detached on the way, what is applied is the whole matrix's
+    quantisation and the count is the pairs that changed."""
     from channel.shaper.base import quantise_step
     from channel.shaper.batch import from_row
 

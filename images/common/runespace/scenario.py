@@ -221,6 +221,20 @@ class Network:
         return self.medium == PER_RECEIVER
 
 
+#: A capture's taps: what a robot sent, before any shaping; what was delivered to it, after.
+CAPTURE_TAPS = {"both": ("sent", "delivered"), "sent": ("sent",), "delivered": ("delivered",)}
+
+
+@dataclass(frozen=True)
+class Capture:
+    """Which robots' packets on the experiment network are kept (docs/capture.md): their
+    taps, and how many bytes of each packet."""
+
+    spaces: tuple[str, ...]
+    taps: tuple[str, ...] = CAPTURE_TAPS["both"]
+    snaplen: int = 256
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One resolved scenario; robots and obstacles in file order, generated ones after."""
@@ -238,6 +252,7 @@ class Scenario:
     seed: int
     description: str = ""
     network: Network = Network()
+    capture: Capture | None = None  # none: nothing is captured, and that costs nothing
     file: str = field(default="<string>", compare=False)
 
     @property

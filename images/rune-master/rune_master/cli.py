@@ -98,7 +98,8 @@ def _run(args: argparse.Namespace) -> int:
         return runner.run(run_scenario(folder, args.mode, args.algorithm, Path(args.results),
                                        args.port, planner_setting=args.planner, seed=args.seed,
                                        profile=args.profile, mcap=args.mcap,
-                                       foxglove_port=args.foxglove, shaper=args.shaper))
+                                       foxglove_port=args.foxglove, shaper=args.shaper,
+                                       capture=args.capture))
 
 
 def _check_space(args: argparse.Namespace) -> int:
@@ -335,6 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--foxglove", nargs="?", type=_port, const=8765, metavar="PORT",
                    help="serve the run live over Foxglove's WebSocket protocol on "
                    "127.0.0.1:PORT (default 8765; no token: localhost and read-only)")
+    p.add_argument("--capture", action="append", metavar="PATTERN",
+                   help="capture these robots (an id, a [lo-hi] range or a glob, as in "
+                   "CONDUITs; may be repeated) on both taps into the results' capture.pcapng "
+                   "(docs/capture.md)")
     p.set_defaults(func=_run)
 
     p = sub.add_parser("check-space", help="run a robot image in a small real experiment "

@@ -76,13 +76,14 @@ async def run_scenario(folder: Path, mode: str | None, algorithm: int | None, re
                        port: int = CONTROL_PORT, testbed: Testbed | None = None,
                        planner_setting: str | None = None, seed: int | None = None,
                        profile: list[str] | None = None, mcap: bool = False,
-                       foxglove_port: int | None = None, shaper: str = "auto") -> int:
+                       foxglove_port: int | None = None, shaper: str = "auto",
+                       capture: list[str] | None = None) -> int:
     """Run one scenario folder to its end; 0 when it finished, 1 when it failed."""
     body = ExperimentCreate(scenario=str(folder / "scenario.yaml"),
                             definition=str(folder / "experiment.rune"), mode=mode,
                             algorithm=algorithm, planner_setting=planner_setting, seed=seed,
                             profile=profile or [], mcap=mcap, foxglove_port=foxglove_port,
-                            shaper=shaper)
+                            shaper=shaper, capture=capture)
     listening = bind_control_port(port)  # before anything starts: a taken port fails at once
     port = listening.getsockname()[1]
     # the files of the folder the user named, and no others (the control API is up meanwhile)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -51,6 +51,10 @@ class ExperimentCreate(_Body):
     foxglove_port: int | None = Field(
         None, ge=1024, le=65_535, description="serve the running experiment over Foxglove's "
         "WebSocket protocol on 127.0.0.1:PORT (no token: localhost and read-only)")
+    capture: list[Annotated[str, Field(min_length=1, max_length=64)]] | None = Field(
+        None, max_length=256, description="capture these robots (ids, [lo-hi] ranges or "
+        "globs, as in CONDUITs) on both taps into capture.pcapng; overrides the scenario's "
+        "capture: section (docs/capture.md)")
 
     @model_validator(mode="after")
     def _one_of_each(self) -> ExperimentCreate:

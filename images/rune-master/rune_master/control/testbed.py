@@ -37,6 +37,7 @@ from rune_master.definitions import (
     read_scenario,
 )
 from rune_master.definitions.experiment import combine
+from rune_master.definitions.rune import select_spaces
 from rune_master.run.events import EventLog
 from rune_master.run.lifecycle import ExperimentRun, InvalidState
 from rune_master.run.settings import RunSettings
@@ -45,6 +46,7 @@ from rune_master.site.containers import Runtime
 from rune_master.site.placement import Placement, place
 from rune_master.step.space_endpoint import SpaceEndpoint
 from rune_master.view.live import LiveView
+from runespace.scenario import Capture
 
 
 class UnknownExperiment(KeyError):
@@ -132,12 +134,23 @@ class Testbed:
         if shaper == MEDIUM and placement is not None and placement.spans_nodes:
             raise InputRefused("shaper", "the per-receiver medium runs on one engine for now; "
                                          "this definition places spaces on other nodes")
+        capture = experiment.scenario.capture
+        if body.capture is not None:  # --capture: these robots, both taps
+            robots = [r.name for r in experiment.definition.robots]
+            chosen: list[str] = []
+            for pattern in body.capture:
+                try:
+                    chosen += [r for r in select_spaces(pattern, robots) if r not in chosen]
+                except ValueError as err:
+                    raise InputRefused("capture", f"{pattern!r}: {err}") from err
+            capture = Capture(tuple(chosen), snaplen=capture.snaplen if capture else 256)
         settings = RunSettings(image_tag=self.image_tag, mode=experiment.scenario.mode,
                                results_dir=self._folder(experiment.scenario.name, exp_id),
                                shaper_backend=shaper, compose_dir=self.compose_dir,
                                write_summary=self.write_summary,
                                profile=tuple(body.profile), mcap=body.mcap,
-                               foxglove_port=body.foxglove_port, timeouts=self.timeouts)
+                               foxglove_port=body.foxglove_port, timeouts=self.timeouts,
+                               capture=capture)
         site = site_for(self.runtime, placement, self.shaper_factory)
         run = ExperimentRun(exp_id, experiment, site, settings,
                             placement)

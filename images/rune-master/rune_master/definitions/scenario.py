@@ -37,9 +37,11 @@ from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.faults import FaultModel, Locate
 from rune_master.definitions.files import read_input
 from rune_master.definitions.random_layout import PlacementError, place_random
+from rune_master.definitions.rune import is_pattern, select_spaces
 from rune_master.definitions.scenario_schema import (
     SHAPES,
     BoxObstacleModel,
+    CaptureModel,
     EnvironmentModel,
     NetworkModel,
     ObstacleModel,
@@ -48,7 +50,9 @@ from rune_master.definitions.scenario_schema import (
 )
 from runespace import shapes
 from runespace.scenario import (
+    CAPTURE_TAPS,
     Box,
+    Capture,
     Circle,
     Environment,
     Flow,
@@ -220,6 +224,8 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
     problems = _cross_check(robots, obstacles, len(model.robots), len(model.obstacles), where)
     network, network_problems = _network(model.network, model.mode, robots, where)
     problems += network_problems
+    capture, capture_problems = _capture(model.capture, robots, where)
+    problems += capture_problems
     if problems:
         raise DefinitionError(sorted(problems, key=lambda p: (p.where.line, p.where.col)))
     p = model.planner
@@ -231,7 +237,7 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
         step_ms=model.step_ms,
         time_limit_s=model.time_limit_s, mode=model.mode, on_arrival=model.on_arrival,
         seed=model.seed, description=model.description or "", network=network,
-        file=where.file,
+        capture=capture, file=where.file,
     )
 
 
@@ -275,6 +281,28 @@ def _network(model: NetworkModel, mode: str, robots: tuple[Robot, ...], where: _
                                           "timeouts): mode must be realtime"))
     return Network(model.medium, tuple(forwarding), model.routing, tuple(flows),
                    model.hello_hz), problems
+
+
+def _capture(model: CaptureModel | None, robots: tuple[Robot, ...], where: _Locator,
+             ) -> tuple[Capture | None, list[Problem]]:
+    """The ``capture:`` section resolved: its patterns to robot ids, as CONDUITs name spaces."""
+    if model is None:
+        return None, []
+    ids = [r.id for r in robots]
+    problems: list[Problem] = []
+    spaces: list[str] = []
+    for i, pattern in enumerate(model.spaces):
+        try:
+            matched = select_spaces(pattern, ids, hint=False)
+        except ValueError:
+            problems.append(where.problem(("capture", "spaces", i),
+                                          f"{pattern!r} names no robot of this scenario"
+                                          if is_pattern(pattern) else
+                                          f"{pattern!r}: not every robot it names is in this "
+                                          f"scenario"))
+            continue
+        spaces += [r for r in matched if r not in spaces]
+    return Capture(tuple(spaces), CAPTURE_TAPS[model.taps], model.snaplen), problems
 
 
 def _cross_check(

@@ -270,6 +270,19 @@ class NetworkModel(_Section):
                                   "needs medium: per_receiver")
 
 
+class CaptureModel(_Section):
+    """Which robots' packets are captured (docs/capture.md)."""
+
+    # bounded as CONDUIT patterns are: each is matched against every robot's id
+    spaces: list[Annotated[str, Field(min_length=1, max_length=64)]] = Field(
+        min_length=1, max_length=256, description="robots by id, [lo-hi] range or glob, as "
+        "in CONDUITs")
+    taps: Literal["both", "sent", "delivered"] = Field(
+        "both", description="sent: what each robot sent, before any shaping; delivered: "
+        "what was delivered to it, after")
+    snaplen: int = Field(256, ge=64, le=65535, description="bytes kept of each packet")
+
+
 class ScenarioModel(_Section):
     """One scenario file."""
 
@@ -291,6 +304,8 @@ class ScenarioModel(_Section):
     seed: int = Field(0, ge=0, description="root seed of the run (shadowing, planner)")
     faults: list[FaultModel] = Field([], description="what breaks, and when (docs/faults.md)")
     network: NetworkModel = NetworkModel()
+    capture: CaptureModel | None = Field(None, description="packets kept as pcapng in the "
+                                         "results (off by default)")
 
     @model_validator(mode="after")
     def _has_robots(self) -> ScenarioModel:

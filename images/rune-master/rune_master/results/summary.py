@@ -31,9 +31,10 @@ from datetime import datetime
 
 import numpy as np
 
+from rune_master.results.capture import capture_summary
+from rune_master.results.files import FAULT_OUTCOMES, RunFiles
 from runespace.metrics import STATIONARY_EPS_M, path_length, turn_count, waiting_time
 from runespace.trajectory import Trajectory
-from rune_master.results.files import FAULT_OUTCOMES, RunFiles
 
 #: A heading change below this (radians) is straight motion (float noise of the interpolation).
 BEND_EPS_RAD = 1e-4
@@ -431,6 +432,7 @@ def summarize(files: RunFiles) -> dict:
         "application": application_traffic(files.robots),
         "flows": flow_summary(flow_series(scenario, files.robots)),
         "hellos": hello_summary(files.master, files.robots),
+        "capture": capture_summary(files.folder, files.robots),
         "placement": run.get("placement"),
         "nodes_lost": {node: {"why": why, "spaces": (run.get("placement") or {}).get(node, [])}
                        for node, why in (run.get("nodes_lost") or {}).items()},

@@ -32,6 +32,7 @@ from rune_master.defaults import FAULTS_FILE
 from rune_master.definitions import Experiment
 from rune_master.results.plans import PLANS_FILE, PlanLog
 from rune_master.results.record import logs_tarball, write_master_log, write_run_files
+from rune_master.run.capture import RunCapture
 from rune_master.run.events import EventLog
 from rune_master.run.memory import MemoryWatch
 from rune_master.run.settings import RunSettings
@@ -86,6 +87,7 @@ class ExperimentRun:
         self.view = LiveView(scenario)  # what the pages at …/view draw, step by step
         self.plans = PlanLog(settings.results_dir / PLANS_FILE)  # the plans, as they change
         self.foxglove: FoxgloveLive | None = None  # settings.foxglove_port's live server
+        self.capture: RunCapture | None = None  # settings.capture's, from bring-up on
         self.mcap_error: str | None = None
         self.engine: StepEngine | None = None
         self.started: float | None = None
@@ -167,9 +169,13 @@ class ExperimentRun:
             shaper_backend=s.shaper_backend, profile=s.profile,
             bringup_concurrency=s.bringup_concurrency, compose_dir=s.compose_dir,
             node_socket=s.node_socket, space_port=s.space_port, timeouts=s.timeouts,
-            progress=self._progress, publish=self.log.publish, check_stop=self._check_stop)
+            progress=self._progress, publish=self.log.publish, check_stop=self._check_stop,
+            capture=self.capture.sink if self.capture is not None else None,
+            capture_spec=s.capture)
 
     async def _bring_up(self, serve_spaces: ServeSpaces) -> None:
+        if self.settings.capture is not None and self.settings.capture.spaces:
+            self.capture = RunCapture(self.settings.capture, self.settings.results_dir)
         self.directory = await self.site.bring_up(self.plan(serve_spaces))
         self.log.publish({"event": "shaper", "backend": self.site.backend})
         self._check_stop()
@@ -206,6 +212,8 @@ class ExperimentRun:
         await self._attempt("usage", lambda: self.site.end(steps))  # before any space stops
         # what a fault froze is thawed first: a frozen space could not take its Stop
         await self._attempt("faults", lambda: self.faults.close(why))
+        # the taps go before the shaper and the namespaces they read (capture.json with them)
+        await self._attempt("capture", self._close_capture)
         # The shaper lets go of its side (sockets, the scheduler) while the spaces still wait;
         # what it made inside their namespaces goes with the containers. Then the spaces go,
         # one at a time.
@@ -239,6 +247,15 @@ class ExperimentRun:
                 self.leftovers.append(Leftover(what, self.id, problem))
             self.log.publish({"event": "error", "why": problem,
                               "traceback": traceback.format_exc()})
+
+    async def _close_capture(self) -> None:
+        capture, self.capture = self.capture, None
+        if capture is not None:
+            addresses = {name: a.experiment_ip for name, a in self.directory.items()
+                         if a.experiment_ip}
+            stats = await asyncio.to_thread(capture.close, addresses)
+            self.log.publish({"event": "capture", "packets": stats["packets"],
+                              "bytes": stats["bytes"], "cpu_s": stats["cpu_s"]})
 
     async def _close_shaping(self) -> None:
         self.leftovers += await self.site.close_shaping()
@@ -310,6 +327,8 @@ class ExperimentRun:
         (every space has started, so start-up is not counted in what the spaces used)."""
         if k == 0:
             self.site.begin()
+        if self.capture is not None:  # the packets from now on carry step k
+            self.capture.step(k, step[0], step[2])
         self.view.observe(k, *step)
         world = step[1]
         if world is not None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from rune_master.defaults import COMPOSE_DIR, SPACE_PORT, TIMEOUTS, Timeouts
 from rune_master.site.bringup import BRINGUP_CONCURRENCY
+from runespace.scenario import Capture
 
 
 @dataclass
@@ -24,6 +25,7 @@ class RunSettings:
     write_summary: bool = True  # summary.json and the plots, once the run is over
     mcap: bool = False  # run.mcap in the results folder, once the run is over (docs/foxglove.md)
     foxglove_port: int | None = None  # serve Foxglove's WebSocket protocol on 127.0.0.1:PORT
+    capture: Capture | None = None  # which robots' packets go to capture.pcapng (none: off)
     #: each node's engine socket, for its agent (a swarm template: ``{{.Node.Hostname}}``)
     node_socket: str = field(default_factory=lambda: os.environ.get(
         "RUNE_NODE_SOCKET", "/var/run/docker.sock"))

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from channel.capture.capture import Capture
 from channel.deltaq import DeltaQMatrix
 from channel.netns import Netns
 from rune_master.defaults import COMPOSE_DIR, SPACE_PORT, TIMEOUTS, Timeouts
@@ -30,6 +31,7 @@ from rune_master.site.node import SpaceOnNode
 from rune_master.site.resources import Leftover, Progress
 from rune_master.step.barrier import StepBarrier
 from runespace.protocol import SpaceAddress, SpaceConfig
+from runespace.scenario import Capture as CaptureSpec
 
 #: Serve the space endpoint on (address, port); returns the listening server once it is bound.
 ServeSpaces = Callable[[str, int], Awaitable[Any]]
@@ -67,6 +69,9 @@ class SitePlan:
     publish: Publish = _nothing
     #: called between the steps of bring-up (from its threads too): raises to end it there
     check_stop: Callable[[], None] = _nothing
+    #: where the captured robots' taps go, and which robots and taps (none: no capture)
+    capture: Capture | None = None
+    capture_spec: CaptureSpec | None = None
     robots: tuple[str, ...] = field(init=False)
 
     def __post_init__(self) -> None:

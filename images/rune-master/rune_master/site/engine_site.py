@@ -80,6 +80,11 @@ class EngineSite(SiteBase):
                                    if (pid := getattr(ns, "pid", None))})
         self._work.prepare([plan.on_node(directory, s, netns[s]) for s in directory],
                            plan.progress)
+        if plan.capture is not None and plan.capture_spec is not None:
+            self._work.open_taps(plan.capture, plan.capture_spec,
+                                 [plan.on_node(directory, s, netns[s])
+                                  for s in plan.capture_spec.spaces if s in directory],
+                                 plan.progress)
 
     @property
     def shaper(self) -> Shaper | None:

@@ -20,12 +20,15 @@ from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from channel.capture.capture import Capture
+from channel.capture.taps import open_taps
 from channel.deltaq import DeltaQMatrix
 from channel.netns import LocalNetns, Netns, NetnsError, bridge_port
 from channel.shaper import Shaper, ShaperError
 from rune_master.defaults import TIMEOUTS, Timeouts
 from rune_master.site import conduits
 from runespace.logs import SPACE_LOG_DIR
+from runespace.scenario import Capture as CaptureSpec
 
 Progress = Callable[[str, int, int], None]
 
@@ -162,6 +165,18 @@ class NodeWork:
                                s.peers)
             self.attached.add(s.name)
             progress("shaper", i + 1, len(robots))
+
+    def open_taps(self, capture: Capture, spec: CaptureSpec, robots: Sequence[SpaceOnNode],
+                  progress: Progress = lambda what, done, total: None) -> None:
+        """The captured robots' taps (``spec.taps``), where this node's shaper leaves their
+        packets unshaped and shaped (``channel.capture.taps``), into ``capture``."""
+        for i, s in enumerate(robots):
+            assert s.experiment_ip is not None
+            ifname = s.netns.interface_with(s.experiment_ip)
+            for kind, tap, link_type in open_taps(self.shaper, s.name, s.netns, ifname,
+                                                  spec.taps, spec.snaplen):
+                capture.add(s.name, kind, tap, link_type)
+            progress("capture", i + 1, len(robots))
 
     def _guard(self, s: SpaceOnNode, ifname: str) -> None:
         """A forwarding robot's CONDUITs on the management bridge, out of its reach."""
