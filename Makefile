@@ -164,10 +164,11 @@ bench-world: $(STAMP)
 
 # The master's step (ΔQ over the pairs in reach, the shaper's changes, the barrier's release to
 # fake spaces) and the Map Manager's world, no containers, at 1,000 and 2,000 robots at
-# scenario 5's density (last lines `master: robots=... deltaq_ms_p95=... step_ms_p95=...`).
+# scenario 5's density (lines `master: robots=... deltaq_ms_p95=... step_ms_p95=...`); then
+# scenario7-500 on this host in fast mode (last line `master: scale500 fast steps_per_s=...`).
 .PHONY: bench-master
-bench-master: $(STAMP)
-	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(PY) tests/bench/bench_master.py --full
+bench-master: images
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(PY) tests/bench/bench_master.py --full --scale500
 
 # Resolve the dependencies of pyproject.toml afresh and pin them (review the diff, then commit).
 lock:

@@ -33,7 +33,19 @@ and a stream of its own, in step) and the shaper's whole-matrix quantisation
 (``quantise_step``) over the first steps, and checks that their quantised ΔQ is the table's on
 every pair the override and the faults leave alone.
 
+With ``--scale500`` (``make bench-master`` gives it), then the whole testbed at 500 robots on
+this host: ``rune run scenarios/scenario7-500`` (scenario 5's density, fast mode: real
+containers, real shaping), read from its ``summary.json``:
+
+    master: scale500 fast steps_per_s=<s> bringup_s=<b> mem_mib_per_robot=<m> arrived=<a>/<n>
+            collisions=<c> master_cpu_ms_per_step=<x> teardown_s=<t> results=<folder>
+
+``steps_per_s`` is the steps over the stepping's wall time; ``bringup_s`` the start to every
+container running with its namespaces prepared; ``mem_mib_per_robot`` the robot containers'
+own cgroup memory (summary ``usage``).
+
     .venv/bin/python tests/bench/bench_master.py [--robots 1000 2000] [--steps 30] [--full]
+                                                 [--scale500 [--results DIR]]
 """
 
 from __future__ import annotations
@@ -41,7 +53,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import json
 import math
+import subprocess
 import sys
 import tempfile
 import time
@@ -64,6 +78,8 @@ from rune_master.view.live import LiveView
 from runespace.logs import JsonlLog
 from runespace.protocol import Release, SpaceConfig
 
+ROOT = Path(__file__).resolve().parents[2]
+SCALE500 = "scenario7-500"  # --scale500: 500 robots, scenario 5's density, fast mode
 DENSITY_ROBOTS = 100 / 200.0**2  # scenario 5: per m²
 FULL_STEPS = 6  # with --full, the first steps are computed over every pair too, and compared
 DENSITY_OBSTACLES = 40 / 200.0**2
@@ -231,6 +247,10 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--full", action="store_true",
                         help="also time the full computation over every pair, for comparison")
+    parser.add_argument("--scale500", action="store_true",
+                        help="then run scenarios/scenario7-500 (500 robots, fast mode) here")
+    parser.add_argument("--results", default=str(ROOT / "results" / "bench-master"),
+                        help="where --scale500's run leaves its results folder")
     args = parser.parse_args()
     asyncio.set_event_loop(asyncio.new_event_loop())  # the barrier's event, as in the master
     results = {n: measure(n, args.steps, args.full) for n in args.robots}
@@ -248,7 +268,43 @@ def main() -> int:
         print(f"master: robots={n} deltaq_ms_p95={r['deltaq_p95']:.1f} "
               f"step_ms_p95={r['step_p95']:.1f} pairs_computed={r['pairs']:.0f} "
               f"map_manager_ms_p95={r['map_manager_p95']:.1f}")
+    if args.scale500:
+        run = scale500(Path(args.results))
+        print(scale500_line(run), flush=True)
+        return 0 if "failed" not in run else 1
     return 0
+
+
+def scale500(results: Path) -> dict:
+    """``rune run scenarios/scenario7-500`` as a user runs it; its summary's figures."""
+    results.mkdir(parents=True, exist_ok=True)
+    before = set(results.glob(f"{SCALE500}-*"))
+    cmd = [str(ROOT / ".venv" / "bin" / "rune"), "run", f"scenarios/{SCALE500}",
+           "--results", str(results)]
+    print(f"# {' '.join(cmd)}", flush=True)
+    status = subprocess.run(cmd, cwd=ROOT).returncode
+    found = sorted(set(results.glob(f"{SCALE500}-*")) - before)
+    if not found or not (found[-1] / "summary.json").exists():
+        return {"failed": f"exit {status}, no summary"}
+    s = json.loads((found[-1] / "summary.json").read_text())
+    usage = s.get("usage") or {}
+    wall = s.get("wall_s") or 0.0
+    return {"steps_per_s": round(s["steps"] / wall, 2) if wall else None,
+            "bringup_s": s.get("bringup_s"), "mem_mib_per_robot": usage.get("mem_mib_per_robot"),
+            "arrived": s["arrived"], "robot_count": s["robot_count"],
+            "collisions": s["collisions"],
+            "master_cpu_ms_per_step": s.get("master_cpu_ms_per_step"),
+            "teardown_s": s.get("finish_s"), "exit": status, "results": str(found[-1])}
+
+
+def scale500_line(r: dict) -> str:
+    if "failed" in r:
+        return f"master: scale500 fast failed ({r['failed']})"
+    return (f"master: scale500 fast steps_per_s={r['steps_per_s']} bringup_s={r['bringup_s']} "
+            f"mem_mib_per_robot={r['mem_mib_per_robot']} "
+            f"arrived={r['arrived']}/{r['robot_count']} collisions={r['collisions']} "
+            f"master_cpu_ms_per_step={r['master_cpu_ms_per_step']} "
+            f"teardown_s={r['teardown_s']} results={r['results']}")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ EXPECTED = {
     "scenario5-110": (110, 40, "outdoor", 200.0),
     "scenario6-150": (150, 60, "outdoor", 245.0),
     "scenario6-200": (200, 80, "outdoor", 283.0),
+    "scenario7-500": (500, 200, "outdoor", 447.2),
     "office": (10, 29, "indoor", None),
 }
 
@@ -47,8 +48,9 @@ def test_the_scaling_scenarios_keep_scenario_5s_density() -> None:
         return robots / side**2 * 1e3, obstacles / side**2 * 1e3  # per 1,000 m²
 
     five = density("scenario5")
-    for name in ("scenario6-150", "scenario6-200"):
+    for name in ("scenario6-150", "scenario6-200", "scenario7-500"):
         assert density(name) == pytest.approx(five, rel=0.01)
+    assert load_scenario(SCENARIOS / "scenario7-500" / "scenario.yaml").mode == "fast"
 
 
 #: Beyond the thesis (its Table 6.3 robots, its defaults): name → (robots, medium, routing).
@@ -111,7 +113,7 @@ def test_scenario3_coordinate_by_coordinate(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", ["scenario4", "scenario4-55", "scenario5", "scenario5-110",
-                                  "scenario6-150", "scenario6-200"])
+                                  "scenario6-150", "scenario6-200", "scenario7-500"])
 def test_large_scenarios_are_random_but_fixed_and_well_spread(name: str) -> None:
     _, _, _, side = EXPECTED[name]
     s = load_scenario(SCENARIOS / name / "scenario.yaml")
