@@ -47,10 +47,27 @@ class Interface:
 
 
 @dataclass
-class _Reader:
+class Reader:
+    """A live copy of a capture (:meth:`Capture.subscribe`)."""
+
     spaces: frozenset[str] | None
     blocks: queue.Queue[bytes | None] = field(default_factory=lambda: queue.Queue(LIVE_BACKLOG))
-    gone: bool = False
+    gone: bool = False  # fell behind by LIVE_BACKLOG blocks: let go
+
+    def take(self) -> bytes | None:
+        """Every block queued so far, joined (b"" when none); None once the capture ended,
+        or once this reader was let go and has read what it had."""
+        out = []
+        while True:
+            try:
+                block = self.blocks.get_nowait()
+            except queue.Empty:
+                if self.gone and not out:  # let go, and all it had is read
+                    return None
+                return b"".join(out)
+            if block is None:
+                return b"".join(out) or None
+            out.append(block)
 
 
 class Capture:
@@ -64,7 +81,7 @@ class Capture:
         self.interfaces: list[Interface] = []
         self._by_fd: dict[int, Interface] = {}
         self._lock = threading.Lock()  # interfaces, readers and the file, against the thread
-        self._readers: list[_Reader] = []
+        self._readers: list[Reader] = []
         self._stamp = "step=-1 t=0.000"
         self._poll = select.poll()
         self._wake_r, self._wake_w = _pipe()
@@ -97,10 +114,10 @@ class Capture:
         self._stamp = f"step={step} t={t:.3f}"
 
     # -- live readers --------------------------------------------------------------------------
-    def subscribe(self, spaces: Iterable[str] | None = None) -> _Reader:
+    def subscribe(self, spaces: Iterable[str] | None = None) -> Reader:
         """A live copy of the capture of ``spaces`` (all when None): its section header and
         interface blocks first, then each packet as it is written; None ends it."""
-        reader = _Reader(None if spaces is None else frozenset(spaces))
+        reader = Reader(None if spaces is None else frozenset(spaces))
         with self._lock:
             self._offer(reader, self._header)
             # the interfaces the reader sees are renumbered from 0, in the order it gets them
@@ -111,12 +128,12 @@ class Capture:
             self._readers.append(reader)
         return reader
 
-    def unsubscribe(self, reader: _Reader) -> None:
+    def unsubscribe(self, reader: Reader) -> None:
         with self._lock:
             if reader in self._readers:
                 self._readers.remove(reader)
 
-    def _offer(self, reader: _Reader, block: bytes) -> None:
+    def _offer(self, reader: Reader, block: bytes) -> None:
         try:
             reader.blocks.put_nowait(block)
         except queue.Full:  # fallen behind: this reader goes, the capture goes on
@@ -153,7 +170,7 @@ class Capture:
                     self._offer(reader, pcapng.packet(number, ts, data, length, comment))
             self._readers = [r for r in self._readers if not r.gone]
 
-    def _number_for(self, reader: _Reader, iface: Interface) -> int:
+    def _number_for(self, reader: Reader, iface: Interface) -> int:
         if reader.spaces is None:
             return iface.number
         return sum(1 for i in self.interfaces[: iface.number] if i.space in reader.spaces)

@@ -154,6 +154,9 @@ class FakeRobots:
     def forget(self, robot: str) -> None:
         pass
 
+    def take_faulty(self) -> dict[str, str]:
+        return {}  # no robot breaks the protocol here
+
 
 def measure(n: int, steps: int, full: bool) -> dict[str, float]:
     scenario, side = scenario_of(n)

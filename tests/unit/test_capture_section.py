@@ -58,3 +58,13 @@ def test_the_api_field_overrides_the_section_and_refuses_what_names_no_robot(tmp
     with pytest.raises(InputRefused, match="capture"):
         testbed.create(ExperimentCreate(scenario_text=BASE, definition_text=definition,
                                         capture=["robot9"]))
+
+
+def test_a_live_stream_of_a_run_that_captures_nothing_is_refused(tmp_path) -> None:
+    from rune_master.run.lifecycle import InvalidState
+
+    testbed = Testbed(FakeRuntime(), "t", tmp_path)
+    definition = rune_definition({"rb[01-02]": "local", "gs": "local"})
+    run = testbed.create(ExperimentCreate(scenario_text=BASE, definition_text=definition))
+    with pytest.raises(InvalidState, match="captures nothing"):
+        testbed.capture_reader(run.id, None)

@@ -38,6 +38,10 @@ from rune_master.definitions import DefinitionError, FaultModel
 from rune_master.run.lifecycle import InvalidState
 from rune_master.step.faults import FaultRejected
 
+PCAPNG = "application/x-pcapng"
+MAX_CAPTURE_SPACES = 256
+CAPTURE_POLL_S = 0.05  # a live capture reader's wait when nothing is queued for it
+
 
 def control_app(testbed: Testbed, token: str) -> FastAPI:
     @asynccontextmanager
@@ -193,6 +197,34 @@ def _stream_routes(app: FastAPI, testbed: Testbed) -> None:
                 log.subscribers.discard(queue)
 
         return StreamingResponse(stream(), media_type="text/event-stream")
+
+    @app.get("/v1/experiments/{exp_id}/capture",
+             responses={200: {"content": {PCAPNG: {}},
+                              "description": "pcapng, as the packets come"}})
+    async def capture(exp_id: str, spaces: str | None = None) -> StreamingResponse:
+        """The running experiment's capture, live: pcapng (a section header, the interface
+        blocks of ``spaces``, comma-separated, or of every captured robot, then each packet
+        as it is taken), so that ``curl … | wireshark -k -i -`` works. A reader that falls
+        behind is let go (its stream ends); the capture and the run go on (docs/capture.md)."""
+        names = [s for s in spaces.split(",") if s] if spaces else None
+        if names is not None and len(names) > MAX_CAPTURE_SPACES:
+            raise InputRefused("spaces", f"at most {MAX_CAPTURE_SPACES} robots a stream")
+        sink, reader = testbed.capture_reader(exp_id, names)
+
+        async def stream() -> AsyncIterator[bytes]:
+            try:
+                while True:
+                    blocks = reader.take()
+                    if blocks is None:
+                        return
+                    if blocks:
+                        yield blocks
+                    else:
+                        await asyncio.sleep(CAPTURE_POLL_S)
+            finally:
+                sink.unsubscribe(reader)
+
+        return StreamingResponse(stream(), media_type=PCAPNG)
 
     @app.get("/v1/experiments/{exp_id}/logs")
     async def logs(exp_id: str) -> Response:

@@ -16,6 +16,8 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
+from channel.capture.capture import Capture as CaptureSink
+from channel.capture.capture import Reader
 from channel.shaper import AUTO, BACKENDS, MEDIUM, Shaper
 from rune_master.control.api_models import (
     ExperimentCreate,
@@ -284,6 +286,20 @@ class Testbed:
     def events(self, exp_id: str) -> EventLog:
         """The experiment's events: those so far, and a subscription to those to come."""
         return self.get(exp_id).log
+
+    def capture_reader(self, exp_id: str, spaces: list[str] | None) -> tuple[CaptureSink, Reader]:
+        """A live copy of a running experiment's capture (of ``spaces``, all when None)."""
+        run = self.get(exp_id)
+        capture = run.capture
+        if capture is None:
+            raise InvalidState(f"experiment {exp_id} captures nothing now: start it with a "
+                               "capture: section or --capture (docs/capture.md)")
+        if spaces is not None:
+            unknown = [s for s in spaces if s not in capture.spec.spaces]
+            if unknown:
+                raise InputRefused("spaces", f"not captured by this run: {unknown[:5]}; it "
+                                             f"captures {list(capture.spec.spaces)[:20]}")
+        return capture.sink, capture.sink.subscribe(spaces)
 
     def logs_tarball(self, exp_id: str) -> bytes:
         return self.get(exp_id).logs_tarball()
