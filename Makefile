@@ -25,7 +25,7 @@ help:
 	@echo "make sdk           the SDK's wheel, dist/rune_space-VERSION-py3-none-any.whl (docs/sdk.md)"
 	@echo "make down          remove every container, network and volume the testbed made"
 	@echo "make verify        list what the testbed left on this machine (exit 1 if anything)"
-	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale|bench-master|bench-manet"
+	@echo "make bench-channel|bench-shaper|bench-planner|bench-barrier|bench-churn|bench-exit|bench-multihost|bench-view|bench-export|bench-scale|bench-master|bench-manet|bench-capture"
 	@echo "make faults [SEED=1]  a seeded fault campaign over scenarios 3 and 4 (fast)"
 	@echo "make reproduce [SEEDS=20] [REPRODUCE_ARGS=...]  chapter 7 over many seeds (docs/reproduction.md)"
 	@echo "make qomet-check   reproduce QOMET's two reference outputs"
@@ -78,6 +78,12 @@ scenarios: images
 # How many robots one host keeps in real time: scenario 5, scenario6-150, scenario6-200, one
 # after another (about 35 min); last line `scale: largest_realtime=N` (docs/performance.md).
 # The per-receiver medium: 100 robots' hellos and scenario 5's traffic in real time (docs/manet.md).
+# What a capture costs: scenario 5 in real time with ten robots captured on both taps
+# (last line `capture: robots=100 captured=10 overrun_pct=... capture_cpu_ms_per_step=...`).
+.PHONY: bench-capture
+bench-capture: images
+	$(PY) tests/bench/bench_capture.py
+
 .PHONY: bench-manet
 bench-manet: images
 	$(PY) tests/bench/bench_manet.py
