@@ -37,6 +37,7 @@ def test_a_run_captures_what_its_robots_sent_and_received(
     assert code == 0, summary["why"]
     capture = summary["capture"]
     assert capture["spaces"] == list(CAPTURED) and capture["taps"] == ["sent", "delivered"]
+    assert (folder / "capture.png").exists(), "the model against the packets, as a plot"
     path = folder / "capture.pcapng"
     packets = pcapng.read(path.read_bytes())
     assert len(packets) == capture["packets"] > 0

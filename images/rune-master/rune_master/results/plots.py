@@ -359,6 +359,41 @@ def flows(files: RunFiles, summary: dict, path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
+def capture_fidelity(summary: dict, path: Path) -> Path | None:
+    """The model against the packets, per captured pair that exchanged packets: the loss the
+    packets measured against the model's (its 99 % interval as a bar), and the median one-way
+    delay against the model's mean. None: nothing was captured."""
+    pairs = (summary.get("capture") or {}).get("pairs") or []
+    if not pairs:
+        return None
+    names = [f"{p['sender']}→{p['receiver']}" for p in pairs]
+    fig, axes = bar_figure(len(pairs), rows=2)
+    loss, delay = axes[:, 0]
+    x = np.arange(len(pairs))
+    model = [p.get("model") or {} for p in pairs]
+    lo = [m.get("loss_99", [np.nan, np.nan])[0] for m in model]
+    hi = [m.get("loss_99", [np.nan, np.nan])[1] for m in model]
+    loss.bar(x, np.array(hi) - np.array(lo), bottom=lo, width=0.6, color="0.85",
+             label="model: 99 % interval")
+    loss.plot(x, [m.get("loss", np.nan) for m in model], "_", ms=14, color="k", label="model")
+    loss.plot(x, [p["loss"] for p in pairs], "o", color="C3", label="packets")
+    loss.set_ylabel("loss")
+    loss.set_ylim(0, 1.05)
+    loss.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    delay.plot(x, [m.get("delay_ms") or np.nan for m in model], "_", ms=14, color="k",
+               label="model (mean)")
+    delay.plot(x, [(p.get("delay_ms") or {}).get("median", np.nan) for p in pairs], "o",
+               color="C0", label="packets (median)")
+    delay.set_ylabel("one-way delay (ms)")
+    delay.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    for ax in (loss, delay):
+        robot_ticks(ax, names)
+    loss.set_title(f"{summary['scenario']}: captured pairs, the packets against the model",
+                   fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def draw_all(files: RunFiles, summary: dict) -> list[Path]:
     out = files.folder
     paths = [trajectories(files, summary, out / "trajectories.png"),
@@ -371,4 +406,5 @@ def draw_all(files: RunFiles, summary: dict) -> list[Path]:
     faulty = (summary.get("faults") or {}).get("injected")
     more = progress(files, summary, out / "progress.png") if faulty else None
     watched = flows(files, summary, out / "flows.png")
-    return paths + [p for p in (link, more, watched) if p]
+    captured = capture_fidelity(summary, out / "capture.png")
+    return paths + [p for p in (link, more, watched, captured) if p]
