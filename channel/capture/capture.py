@@ -107,6 +107,7 @@ class Capture:
             for reader in self._readers:
                 if reader.spaces is None or space in reader.spaces:
                     self._offer(reader, block)
+        os.write(self._wake_w, b"x")  # a poll under way watches only what it was given
         return iface
 
     def stamp(self, step: int, t: float) -> None:
