@@ -37,7 +37,7 @@ class Interface:
     space: str
     kind: str
     link_type: int
-    tap: Tap
+    tap: Tap | None  # None: fed from another capture (feed)
     packets: int = 0
     bytes: int = 0
 
@@ -53,12 +53,13 @@ class Reader:
     spaces: frozenset[str] | None
     blocks: queue.Queue[bytes | None] = field(default_factory=lambda: queue.Queue(LIVE_BACKLOG))
     gone: bool = False  # fell behind by LIVE_BACKLOG blocks: let go
+    ended: bool = False  # the capture's end was taken
 
     def take(self) -> bytes | None:
         """Every block queued so far, joined (b"" when none); None once the capture ended,
         or once this reader was let go and has read what it had."""
         out = []
-        while True:
+        while not self.ended:
             try:
                 block = self.blocks.get_nowait()
             except queue.Empty:
@@ -66,21 +67,25 @@ class Reader:
                     return None
                 return b"".join(out)
             if block is None:
-                return b"".join(out) or None
-            out.append(block)
+                self.ended = True
+            else:
+                out.append(block)
+        return b"".join(out) or None
 
 
 class Capture:
     """Taps → one pcapng section at ``path`` (and to live readers), until :meth:`close`."""
 
-    def __init__(self, path: Path, snaplen: int, application: str = "rune-testbed") -> None:
+    def __init__(self, path: Path | None, snaplen: int,
+                 application: str = "rune-testbed") -> None:
         self.path, self.snaplen = path, snaplen
-        self._file: BinaryIO = path.open("wb")
+        # no file: only live readers (a swarm node's capture, which its agent forwards)
+        self._file: BinaryIO | None = path.open("wb") if path is not None else None
         self._header = pcapng.section_header(application)
-        self._file.write(self._header)
+        self._emit(self._header)
         self.interfaces: list[Interface] = []
         self._by_fd: dict[int, Interface] = {}
-        self._lock = threading.Lock()  # interfaces, readers and the file, against the thread
+        self._lock = threading.RLock()  # interfaces, readers and the file, against the thread
         self._readers: list[Reader] = []
         self._stamp = "step=-1 t=0.000"
         self._poll = select.poll()
@@ -92,18 +97,20 @@ class Capture:
         self._thread.start()
 
     # -- set-up, from the master ---------------------------------------------------------------
-    def add(self, space: str, kind: str, tap: Tap, link_type: int) -> Interface:
-        """A tap from now on; its interface block is written before any of its packets."""
+    def add(self, space: str, kind: str, tap: Tap | None, link_type: int) -> Interface:
+        """A tap from now on (None: its packets come through :meth:`feed`); its interface
+        block is written before any of its packets."""
         if kind not in KINDS:
             raise ValueError(f"capture tap kind {kind!r}: not one of {KINDS}")
         with self._lock:
             iface = Interface(len(self.interfaces), space, kind, link_type, tap)
             block = pcapng.interface(iface.name, link_type, self.snaplen,
                                      f"{space}: what it {kind_phrase(kind)}")
-            self._file.write(block)
+            self._emit(block)
             self.interfaces.append(iface)
-            self._by_fd[tap.fileno()] = iface
-            self._poll.register(tap.fileno(), select.POLLIN)
+            if tap is not None:
+                self._by_fd[tap.fileno()] = iface
+                self._poll.register(tap.fileno(), select.POLLIN)
             for reader in self._readers:
                 if reader.spaces is None or space in reader.spaces:
                     self._offer(reader, block)
@@ -149,32 +156,55 @@ class Capture:
                     _drain(self._wake_r)
                     continue
                 iface = self._by_fd.get(fd)
-                if iface is not None:
+                if iface is not None and iface.tap is not None:
                     self._write(iface, iface.tap.read())
             self.cpu_s = time.thread_time() - started
 
     def _write(self, iface: Interface, packets: list[tuple[int, bytes, int]]) -> None:
+        comment = self._stamp
+        self._put(iface, [(ts, data, length, comment) for ts, data, length in packets])
+
+    def _put(self, iface: Interface, packets: list[tuple[int, bytes, int, str]]) -> None:
+        """Packets of one interface into the file and to the live readers that want it."""
         if not packets:
             return
-        comment = self._stamp
-        blocks = [pcapng.packet(iface.number, ts, data, length, comment)
-                  for ts, data, length in packets]
         with self._lock:
-            self._file.write(b"".join(blocks))
+            self._emit(b"".join(pcapng.packet(iface.number, ts, data, length, comment)
+                                for ts, data, length, comment in packets))
             iface.packets += len(packets)
-            iface.bytes += sum(length for _, _, length in packets)
+            iface.bytes += sum(p[2] for p in packets)
             live = [r for r in self._readers if r.spaces is None or iface.space in r.spaces]
             for reader in live:
                 # a live reader's interface numbers are its own (subscribe)
                 number = self._number_for(reader, iface)
-                for (ts, data, length) in packets:
+                for ts, data, length, comment in packets:
                     self._offer(reader, pcapng.packet(number, ts, data, length, comment))
             self._readers = [r for r in self._readers if not r.gone]
+
+    def _emit(self, blob: bytes) -> None:
+        if self._file is not None:
+            self._file.write(blob)
 
     def _number_for(self, reader: Reader, iface: Interface) -> int:
         if reader.spaces is None:
             return iface.number
         return sum(1 for i in self.interfaces[: iface.number] if i.space in reader.spaces)
+
+    # -- packets taken elsewhere (a swarm node's capture) ---------------------------------------
+    def feed(self, packets: Iterable[pcapng.Packet]) -> None:
+        """Packets another capture took (their own stamps kept), each onto this section's
+        interface of the same name (made on first sight: ``<space>:<kind>``)."""
+        by_interface: dict[str, list[pcapng.Packet]] = {}
+        for p in packets:
+            by_interface.setdefault(p.interface, []).append(p)
+        for name, group in by_interface.items():
+            space, _, kind = name.rpartition(":")
+            with self._lock:
+                iface = next((i for i in self.interfaces if i.name == name), None)
+            if iface is None:
+                iface = self.add(space, kind, None, group[0].link_type)
+            self._put(iface, sorted(((p.timestamp_ns, p.data, p.original_length, p.comment)
+                                     for p in group), key=lambda p: p[0]))
 
     # -- the end -------------------------------------------------------------------------------
     def close(self) -> None:
@@ -182,32 +212,27 @@ class Capture:
         self._stop = True
         os.write(self._wake_w, b"x")
         self._thread.join(5)
+        for iface in self.interfaces:  # what is still queued in the sockets
+            if iface.tap is not None:
+                self._write(iface, iface.tap.read())
         with self._lock:
-            for iface in self.interfaces:  # what is still queued in the sockets
-                self._write_locked_tail(iface)
-            self._file.close()
+            if self._file is not None:
+                self._file.close()
             for reader in self._readers:
                 reader.blocks.put(None)
             self._readers = []
         for iface in self.interfaces:
-            iface.tap.close()
+            if iface.tap is not None:
+                iface.tap.close()
         os.close(self._wake_r)
         os.close(self._wake_w)
-
-    def _write_locked_tail(self, iface: Interface) -> None:
-        packets = iface.tap.read()
-        if packets:
-            self._file.write(b"".join(pcapng.packet(iface.number, ts, data, length, self._stamp)
-                                      for ts, data, length in packets))
-            iface.packets += len(packets)
-            iface.bytes += sum(length for _, _, length in packets)
 
     def stats(self) -> dict:
         return {"interfaces": {i.name: {"packets": i.packets, "bytes": i.bytes}
                                for i in self.interfaces},
                 "packets": sum(i.packets for i in self.interfaces),
                 "bytes": sum(i.bytes for i in self.interfaces),
-                "cpu_s": round(self.cpu_s, 3), "file": str(self.path)}
+                "cpu_s": round(self.cpu_s, 3), "file": str(self.path) if self.path else None}
 
 
 def kind_phrase(kind: str) -> str:

@@ -74,36 +74,55 @@ class Packet:
     data: bytes
     original_length: int
     comment: str
+    link_type: int = LINKTYPE_ETHERNET
+
+
+class StreamReader:
+    """Packets out of a pcapng stream fed in pieces (a node's live capture, a file being
+    written): blocks cut short wait for the rest; little-endian, ns or µs interfaces."""
+
+    def __init__(self) -> None:
+        self._rest = b""
+        self._names: list[str] = []
+        self._links: list[int] = []
+        self._resolution: list[int] = []
+
+    def feed(self, data: bytes) -> list[Packet]:
+        buffer = self._rest + data
+        out: list[Packet] = []
+        offset = 0
+        while offset + 12 <= len(buffer):
+            kind, length = struct.unpack_from("<II", buffer, offset)
+            if length < 12:
+                raise ValueError(f"pcapng: a block of {length} bytes at {offset}")
+            if offset + length > len(buffer):
+                break
+            body = buffer[offset + 8 : offset + length - 4]
+            if kind == _SHB:
+                self._names, self._links, self._resolution = [], [], []
+            elif kind == _IDB:
+                options = _options(body[8:])
+                self._names.append(options.get(_IF_NAME, b"").decode())
+                self._links.append(struct.unpack_from("<H", body)[0])
+                tsresol = options.get(_IF_TSRESOL, b"\x06")[0]
+                self._resolution.append(10 ** (9 - tsresol) if tsresol <= 9 else 1)
+            elif kind == _EPB:
+                iface, high, low, captured, original = struct.unpack_from("<IIIII", body)
+                packet_data = body[20 : 20 + captured]
+                options = _options(body[20 + captured + (-captured % 4):])
+                out.append(Packet(self._names[iface],
+                                  ((high << 32) | low) * self._resolution[iface], packet_data,
+                                  original, options.get(_OPT_COMMENT, b"").decode(),
+                                  self._links[iface]))
+            offset += length
+        self._rest = buffer[offset:]
+        return out
 
 
 def read(data: bytes) -> list[Packet]:
-    """Every packet of every section in ``data`` (pcapng as written here: little-endian,
-    ns or µs interfaces), with its interface's name; for the results' fidelity check."""
-    out: list[Packet] = []
-    names: list[str] = []
-    resolution: list[int] = []
-    offset = 0
-    while offset + 12 <= len(data):
-        kind, length = struct.unpack_from("<II", data, offset)
-        if length < 12 or offset + length > len(data):
-            break  # a block cut short: the capture was still being written
-        body = data[offset + 8 : offset + length - 4]
-        if kind == _SHB:
-            names, resolution = [], []
-        elif kind == _IDB:
-            options = _options(body[8:])
-            names.append(options.get(_IF_NAME, b"").decode())
-            tsresol = options.get(_IF_TSRESOL, b"\x06")[0]
-            resolution.append(10 ** (9 - tsresol) if tsresol <= 9 else 1)
-        elif kind == _EPB:
-            iface, high, low, captured, original = struct.unpack_from("<IIIII", body)
-            packet_data = body[20 : 20 + captured]
-            options = _options(body[20 + captured + (-captured % 4):])
-            out.append(Packet(names[iface], ((high << 32) | low) * resolution[iface],
-                              packet_data, original,
-                              options.get(_OPT_COMMENT, b"").decode()))
-        offset += length
-    return out
+    """Every whole packet of every section in ``data`` (a file still being written may end
+    in a cut block); for the results' fidelity check."""
+    return StreamReader().feed(data)
 
 
 def _options(raw: bytes) -> dict[int, bytes]:

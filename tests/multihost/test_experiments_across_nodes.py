@@ -5,7 +5,8 @@ each node's agent shapes and relays for the spaces on it. Checked, with real con
 packets and nodes:
 
 * scenario 3 with its spaces spread over every node (``any``): every robot arrives, nothing
-  collides; a node that lacks the robot image gets it from the master;
+  collides; a node that lacks the robot image gets it from the master; every robot captured,
+  each node's agent tapping its own, in one file whose taps hold what the robots counted;
 * what crosses the experiment network between robots on different nodes is their ΔQ (RTT, loss,
   rate, within the single-host shaper tests' tolerances), and a pair no CONDUIT joins passes
   nothing on either network;
@@ -47,6 +48,7 @@ from container_probes import (
 from measure import binomial_acceptance
 from rune_text import rune_definition
 
+from channel.capture import pcapng
 from channel.deltaq import DeltaQ
 from rune_master.control.api_models import ExperimentCreate
 from rune_master.control.inputs import InputFolders
@@ -143,13 +145,27 @@ def test_scenario3_across_three_nodes_every_robot_arrives(swarm, testbed, tmp_pa
     swarm["node3"].images.remove(f"robot:{image_tag}")  # node3 gets it from the master
     run = run_to_the_end(testbed, ExperimentCreate(
         scenario=str(folder / "scenario.yaml"), definition=str(folder / "experiment.rune"),
-        mode="fast"))
+        mode="fast", capture=["rb*"]))
     meta = json.loads((run.folder / "run.json").read_text())
     summary = json.loads((run.folder / "summary.json").read_text())
     assert meta["state"] == "stopped", meta["why"]
     assert set(meta["placement"]) == set(NAMES)  # spaces on every node
     assert all(meta["placement"][n] for n in NAMES)
     assert summary["arrived"] == robots and summary["collisions"] == 0, summary
+    # each node's agent captured its robots; the master merged them into one file, in which
+    # a pair on two nodes is matched tap to tap as on one host
+    capture = summary["capture"]
+    packets = pcapng.read((run.folder / "capture.pcapng").read_bytes())
+    assert len(packets) == capture["packets"] > 0
+    node_of = {space: node for node, spaces in meta["placement"].items() for space in spaces}
+    tapped = {p.interface.rpartition(":")[0] for p in packets}
+    assert len({node_of[r] for r in tapped}) >= 2, "robots of several nodes in one file"
+    across = [p for p in capture["pairs"] if node_of[p["sender"]] != node_of[p["receiver"]]]
+    assert across, "some pair across nodes exchanged packets"
+    for pair in capture["pairs"]:
+        app = pair["application"]
+        assert app["sent"] == app["robot_sent"], pair
+        assert app["delivered"] == app["robot_received"], pair
     sent = [e for e in run.log.events if e["event"] == "image_sent"]
     assert {(e["node"], e["image"]) for e in sent} == {("node3", f"robot:{image_tag}")}
     assert swarm["node3"].images.get(f"robot:{image_tag}")

@@ -75,3 +75,35 @@ def test_readers_get_their_own_robots_and_a_slow_one_is_let_go(tmp_path: Path,
     assert all(p.comment == "step=4 t=1.000" for p in packets + mine)
     on_disk = pcapng.read((tmp_path / "c.pcapng").read_bytes())
     assert len(on_disk) == 100, "the file has everything, whatever the readers did"
+
+
+def test_nodes_captures_merge_into_one_file_with_their_own_stamps(tmp_path: Path) -> None:
+    """A swarm's nodes each capture their robots with no file and forward the live blocks in
+    pieces of any size; the master's capture takes them in (StreamReader, feed), one file."""
+    master = Capture(tmp_path / "merged.pcapng", snaplen=128)
+    nodes = {}
+    for node, robot, step in (("n1", "rb01", 3), ("n2", "rb02", 7)):
+        cap = Capture(None, snaplen=128)
+        reader = cap.subscribe()
+        tap = SocketTap()
+        cap.add(robot, "delivered", tap, pcapng.LINKTYPE_ETHERNET)
+        cap.stamp(step, step * 0.25)
+        nodes[node] = (cap, reader, tap, pcapng.StreamReader())
+    for k in range(30):
+        for _, _, tap, _ in nodes.values():
+            tap.tx.send(bytes(14) + bytes([0x45]) + bytes(19) + bytes([k]))
+    for cap, reader, _, stream in nodes.values():
+        wait_until(lambda cap=cap: cap.interfaces[0].packets == 30)
+        cap.close()
+        blob = b""
+        while (more := reader.take()) is not None:
+            blob += more
+        for start in range(0, len(blob), 37):  # cut anywhere, as a connection may
+            master.feed(stream.feed(blob[start : start + 37]))
+    master.close()
+    merged = pcapng.read((tmp_path / "merged.pcapng").read_bytes())
+    assert {p.interface for p in merged} == {"rb01:delivered", "rb02:delivered"}
+    assert len(merged) == 60
+    assert {p.comment for p in merged if p.interface == "rb01:delivered"} == {"step=3 t=0.750"}
+    assert {p.comment for p in merged if p.interface == "rb02:delivered"} == {"step=7 t=1.750"}
+    assert all(p.link_type == pcapng.LINKTYPE_ETHERNET for p in merged)

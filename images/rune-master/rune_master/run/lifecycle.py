@@ -251,6 +251,7 @@ class ExperimentRun:
     async def _close_capture(self) -> None:
         capture, self.capture = self.capture, None
         if capture is not None:
+            await self.site.close_capture()  # a swarm's nodes send their last packets in
             addresses = {name: a.experiment_ip for name, a in self.directory.items()
                          if a.experiment_ip}
             stats = await asyncio.to_thread(capture.close, addresses)
@@ -329,6 +330,7 @@ class ExperimentRun:
             self.site.begin()
         if self.capture is not None:  # the packets from now on carry step k
             self.capture.step(k, step[0], step[2])
+            self.site.stamp(k, step[0])  # and those a swarm's nodes take
         self.view.observe(k, *step)
         world = step[1]
         if world is not None:

@@ -128,6 +128,15 @@ class Site(Protocol):
         """The stepping is over (before any space is stopped)."""
         ...
 
+    def stamp(self, step: int, t: float) -> None:
+        """Step ``step`` (emulated ``t``) is in force: captures taken elsewhere (a swarm's
+        nodes) stamp their packets with it; the plan's own capture is stamped by the run."""
+        ...
+
+    async def close_capture(self) -> None:
+        """Every packet captured elsewhere is in the plan's capture when this returns."""
+        ...
+
     async def close_shaping(self) -> list[Leftover]:
         """The shaper lets go of its side; what it made in the namespaces goes with them."""
         ...
@@ -165,3 +174,9 @@ class SiteBase:
     def plan(self) -> SitePlan:
         assert self._plan is not None, "bring_up first"
         return self._plan
+
+    def stamp(self, step: int, t: float) -> None:
+        """One engine: its taps are the plan's capture's own, which the run stamps."""
+
+    async def close_capture(self) -> None:
+        """One engine: nothing is captured elsewhere."""

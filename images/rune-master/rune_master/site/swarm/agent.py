@@ -38,6 +38,7 @@ import docker.errors
 from docker.models.containers import Container
 from websockets.asyncio.client import ClientConnection, connect
 
+from channel.capture.capture import Capture, Reader
 from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
 from rune_master.site.containers import DockerRuntime
@@ -50,10 +51,12 @@ from rune_master.step.barrier import Frame, Reply
 from rune_master.step.space_endpoint import SpaceEndpoint
 from rune_master.tokens import matches
 from runespace.protocol import Report, SpaceConfig, Stop, decode_to_space
+from runespace.scenario import Capture as CaptureSpec
 
 #: A space that has not arrived this long after the first of its node's spaces is left to
 #: the master's timeout: the others are sent on without it.
 PARTIAL_AFTER_S = 1.0
+CAPTURE_FORWARD_S = 0.05  # how often a node's captured packets go to the master, at most
 
 
 class RelayBarrier:
@@ -175,6 +178,10 @@ class Agent:
         self.server: asyncio.AbstractServer | None = None
         self._sends: set[asyncio.Task] = set()
         self._image: tuple[str, Path] | None = None  # (tag, file) of the image being received
+        # this node's share of the run's capture: its robots' taps, forwarded as they come
+        self.capture: Capture | None = None
+        self._capture_reader: Reader | None = None
+        self._forward: asyncio.Task | None = None
 
     def send(self, message: str | bytes) -> None:
         """Queue a message from a callback (the relay); order is kept by the connection."""
@@ -212,6 +219,9 @@ class Agent:
         elif kind == "prepare":
             t0 = time.perf_counter()
             backend = await asyncio.to_thread(self._prepare, header)
+            if self._capture_reader is not None:
+                self._forward = asyncio.get_running_loop().create_task(
+                    self._forward_capture(self._capture_reader))
             self.run.ready.set()
             await self.ws.send(wire.text("prepared", backend=backend,
                                          ms=round((time.perf_counter() - t0) * 1e3, 1)))
@@ -220,6 +230,12 @@ class Agent:
             changed = await asyncio.to_thread(self._shape, header, payload)
             await self.ws.send(wire.text("shaped", step=header["step"], changed=changed,
                                          ms=round((time.perf_counter() - t0) * 1e3, 3)))
+        elif kind == "stamp":
+            if self.capture is not None:
+                self.capture.stamp(header["step"], header["t"])
+        elif kind == "capture_close":
+            await self._close_capture()
+            await self.ws.send(wire.text("capture_closed"))
         elif kind == "release":
             assert self.run.barrier is not None
             self.run.barrier.release(header["spaces"], header["everyone"], header["special"])
@@ -239,6 +255,7 @@ class Agent:
             await self.ws.send(wire.text("logs_done"))
         elif kind == "close":
             # the run's end: the services and their containers go next, their namespaces too
+            await self._close_capture()
             problems = await asyncio.to_thread(self.work.close, True) if self.work else []
             self.work = None
             await self.ws.send(wire.text("closed", problems=problems))
@@ -312,9 +329,43 @@ class Agent:
         self.matrix = wire.NodeMatrix(tuple(header["robots"]))
         self.node_spaces = NodeSpaces(self.runtime, {s["name"]: s["container"] for s in spaces},
                                       [s["name"] for s in spaces if s["experiment_ip"]])
-        self.work.prepare([SpaceOnNode.from_wire(s, LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net"))
-                           for s in spaces])
+        on_node = [SpaceOnNode.from_wire(s, LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net"))
+                   for s in spaces]
+        self.work.prepare(on_node)
+        if header.get("capture"):
+            self._open_capture(header["capture"], on_node)
         return backend
+
+    def _open_capture(self, wanted: dict, spaces: list[SpaceOnNode]) -> None:
+        """The taps of this node's robots that the run captures; no file here: the blocks go
+        to the master as they come (``_forward_capture``)."""
+        spec = CaptureSpec(tuple(wanted["spaces"]), tuple(wanted["taps"]), wanted["snaplen"])
+        mine = [s for s in spaces if s.name in spec.spaces and s.experiment_ip]
+        if not mine or self.work is None:
+            return
+        self.capture = Capture(None, spec.snaplen)
+        self._capture_reader = self.capture.subscribe()  # before any tap: nothing is missed
+        self.work.open_taps(self.capture, spec, mine)
+
+    async def _forward_capture(self, reader: Reader) -> None:
+        """This node's live capture to the master, a batch every CAPTURE_FORWARD_S."""
+        while True:
+            blocks = reader.take()
+            if blocks is None:
+                return
+            if blocks:
+                await self.ws.send(wire.binary("captured", blocks))
+            else:
+                await asyncio.sleep(CAPTURE_FORWARD_S)
+
+    async def _close_capture(self) -> None:
+        """The taps closed and every packet they took sent on."""
+        capture, self.capture, self._capture_reader = self.capture, None, None
+        if capture is not None:
+            await asyncio.to_thread(capture.close)
+        forward, self._forward = self._forward, None
+        if forward is not None:
+            await forward  # it ends once the closed capture's reader is drained
 
     def _shape(self, header: dict, payload: bytes) -> int:
         assert self.work is not None and self.matrix is not None

@@ -32,6 +32,8 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
+from channel.capture import pcapng
+from channel.capture.capture import Capture
 from channel.deltaq import DeltaQMatrix
 from channel.shaper import ShaperError
 from channel.shaper.changes import LinkChanges
@@ -43,6 +45,7 @@ from rune_master.site.swarm.services import VXLAN_OVERHEAD, Swarm, Task, service
 from rune_master.step.barrier import Frame, StepBarrier
 from rune_master.tokens import bearer_token, matches
 from runespace.protocol import SpaceAddress, WorldReport
+from runespace.scenario import Capture as CaptureSpec
 
 if TYPE_CHECKING:
     from rune_master.site.resources import SpaceSpec
@@ -58,6 +61,7 @@ class AgentLink:
         self.hello = hello
         self.barrier: StepBarrier | None = None
         self.on_gone: Callable[[str, str], None] = lambda node, why: None
+        self.on_captured: Callable[[str, bytes], None] = lambda node, payload: None
         self._inbox: asyncio.Queue[tuple[dict, bytes]] = asyncio.Queue()
         self._frames: dict[str, Frame] = {}
         self._flush_due = False
@@ -108,6 +112,8 @@ class AgentLink:
                 elif header["type"] == "gone":
                     if self.barrier is not None:
                         self.barrier.disconnect(header["space"], header["why"])
+                elif header["type"] == "captured":
+                    self.on_captured(self.node, payload)
                 else:
                     self._inbox.put_nowait((header, payload))
         except Exception as e:
@@ -242,6 +248,8 @@ class Cluster:
         for node, k in self._number.items():
             self._node_of[[index[s] for s in placement.spaces_on(node) if s in index]] = k
         self._changes = LinkChanges()  # what every agent was last sent, over the links
+        self._capture: Capture | None = None  # where the nodes' captured packets go
+        self._capture_streams: dict[str, pcapng.StreamReader] = {}
         self._live: dict[str, list[str]] = {}  # the live robots each agent was last told of
         self._step = 0
         self._ending = False
@@ -317,9 +325,20 @@ class Cluster:
                                if len(spec.networks) > 1 else None))
         return directory
 
-    async def prepare(self, spaces: dict[str, dict], backend: str) -> str:
+    async def prepare(self, spaces: dict[str, dict], backend: str,
+                      capture: Capture | None = None,
+                      capture_spec: CaptureSpec | None = None) -> str:
         """Each node's spaces (``spaces``: the per-space part of ``prepare``): CONDUIT tables,
-        shaper; returns the backend the nodes chose (one name, or several joined by ``+``)."""
+        shaper, and the taps of the robots ``capture_spec`` names (their packets come back
+        into ``capture``); returns the backend the nodes chose (one name, or several joined by
+        ``+``)."""
+        wanted = None
+        if capture is not None and capture_spec is not None:
+            self._capture = capture
+            wanted = {"spaces": list(capture_spec.spaces), "taps": list(capture_spec.taps),
+                      "snaplen": capture_spec.snaplen}
+            for link in self.links.values():
+                link.on_captured = self._captured
         # The host's ARP table holds every pair of the run when the nodes share this host's
         # kernel (tests/multihost); on other machines each agent checks its own host's.
         with contextlib.suppress(OSError):
@@ -330,7 +349,8 @@ class Cluster:
                      "container": self.tasks[s].container_id}
                     for s in self.placement.spaces_on(node)]
             link.send(wire.text("prepare", spaces=mine, robots=list(self.robots),
-                                backend=backend, barrier_ip=self.nodes[node].addr))
+                                backend=backend, barrier_ip=self.nodes[node].addr,
+                                capture=wanted))
         # every node's answer before any failure is raised: an error left unread would be
         # taken later for the answer to another request
         replies = await asyncio.gather(*(link.expect("prepared", 600)
@@ -384,6 +404,39 @@ class Cluster:
             slowest = max(slowest, float(header["ms"]))
         self.apply_ms.append(slowest)
         return total
+
+    # -- the capture (docs/capture.md): each node's agent taps its robots --------------------
+    def _captured(self, node: str, payload: bytes) -> None:
+        """A piece of a node's live capture (its own pcapng stream) into the run's."""
+        if self._capture is None:
+            return
+        reader = self._capture_streams.setdefault(node, pcapng.StreamReader())
+        try:
+            self._capture.feed(reader.feed(payload))
+        except ValueError as e:  # a node's stream that is not pcapng: that node's, not the run
+            self.publish({"event": "error", "why": f"capture from node {node}: {e}"})
+
+    def stamp(self, step: int, t: float) -> None:
+        """The nodes' packets from now on carry step ``step``."""
+        if self._capture is None:
+            return
+        for node, link in self.links.items():
+            if node not in self.lost:
+                link.send(wire.text("stamp", step=step, t=t))
+
+    async def close_capture(self) -> None:
+        """Every node's taps closed and their last packets in the run's capture."""
+        if self._capture is None:
+            return
+        waiting = []
+        for node, link in self.links.items():
+            if node not in self.lost and not link.closed.is_set():
+                link.send(wire.text("capture_close"))
+                waiting.append(link)
+        for link in waiting:
+            with contextlib.suppress(ConnectionError, TimeoutError):  # a lost node's are lost
+                await link.expect("capture_closed", self.timeouts.swarm.agent_control_s)
+        self._capture = None
 
     async def control(self, op: str, space: str) -> None:
         """A fault on one space's container (kill, pause, unpause), by its node's agent."""

@@ -77,8 +77,17 @@ class SwarmSite(SiteBase):
                           "token": plan.tokens[space],
                           "config": plan.config(space, directory).model_dump(mode="json")}
                   for space in directory}
-        self.backend = await cluster.prepare(spaces, plan.shaper_backend)
+        self.backend = await cluster.prepare(spaces, plan.shaper_backend, plan.capture,
+                                             plan.capture_spec)
         return directory
+
+    def stamp(self, step: int, t: float) -> None:
+        if self.cluster is not None:
+            self.cluster.stamp(step, t)
+
+    async def close_capture(self) -> None:
+        if self.cluster is not None:
+            await self.cluster.close_capture()
 
     def started(self) -> set[str]:
         return set(self._made)
