@@ -5,6 +5,12 @@ A packet is the same on both taps when its IP packet is: the bytes from the IP h
 TTL and header checksum left out (a router's changes) and the transport's checksum too (on
 the sent tap it may still be the partial sum that checksum offload leaves), as far as both
 copies reach (the delivered tap's frame has its Ethernet header first).
+
+A datagram longer than the link's MTU leaves the sender whole (the sent tap is ahead of IP
+fragmentation) and arrives as fragments, each shaped, so each lost, on its own: it counts as
+delivered once every fragment arrived (its first one gives its key, with the length and
+fragment fields left out; its last one the time), and the model's loss for it is that of all
+its fragments getting through, 1 − (1 − p)^fragments.
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ def ip_key(ip: bytes) -> bytes:
     """What identifies one IP packet on both taps (module docstring)."""
     head = bytearray(ip[:KEY_BYTES])
     if head and head[0] >> 4 == 4 and len(head) >= 20:
+        head[2:4] = b"\0\0"  # total length: a fragment's is its own
+        head[6:8] = b"\0\0"  # flags and fragment offset
         head[8] = 0  # TTL
         head[10:12] = b"\0\0"  # header checksum
         protocol, start = head[9], (head[0] & 0x0F) * 4
@@ -79,6 +87,7 @@ class PairCount:
     delivered: int = 0
     delays_ms: list[float] = field(default_factory=list)
     sent_steps: list[int] = field(default_factory=list)
+    sent_fragments: list[int] = field(default_factory=list)  # per sent datagram with a step
     delivered_steps: list[int] = field(default_factory=list)
 
     @property
@@ -91,7 +100,8 @@ class PairCount:
         interval (a normal approximation of the binomial, for a summary to read)."""
         out: dict = {"sender": self.sender, "receiver": self.receiver, "sent": self.sent,
                      "delivered": self.delivered, "lost": self.lost,
-                     "loss": round(self.lost / self.sent, 4) if self.sent else None}
+                     "loss": round(self.lost / self.sent, 4) if self.sent else None,
+                     "fragmented": sum(1 for k in self.sent_fragments if k > 1)}
         if self.delays_ms:
             d = np.array(self.delays_ms)
             out["delay_ms"] = {"median": round(float(np.median(d)), 3),
@@ -99,7 +109,10 @@ class PairCount:
                                "p95": round(float(np.percentile(d, 95)), 3),
                                "mean": round(float(d.mean()), 3)}
         if model and self.sent:
-            losses = [model[s][0] for s in self.sent_steps if s in model]
+            # a datagram of k fragments gets through when all k do
+            losses = [1.0 - (1.0 - model[s][0]) ** k
+                      for s, k in zip(self.sent_steps, self.sent_fragments, strict=True)
+                      if s in model]
             delays = [model[s][1] for s in self.delivered_steps if s in model]
             if losses:
                 p = float(np.mean(losses))
@@ -133,32 +146,59 @@ def pair_counts(packets: Iterable[Packet], addresses: Mapping[str, str],
     one of ``broadcasts`` (the subnet's); delivered, when B's delivered tap has the same IP
     packet (module docstring). ``only``: the sent packets (their IP bytes) that count."""
     to_all = frozenset(broadcasts) | {"255.255.255.255"}
-    sent: dict[str, list[tuple[bytes, int, str | None, int | None]]] = {}
+    packets = list(packets)
+    fragment_bytes = _fragment_payload(packets)
+    sent: dict[str, list[list]] = {}  # [key, ns, destination, step, fragments]
+    sent_groups: dict[tuple, list] = {}  # (space, fragment id) → [its entry, fragments seen]
     delivered: dict[str, dict[bytes, tuple[int, int | None]]] = {}
+    pieces: dict[str, dict[tuple, _Datagram]] = {}
     for p in packets:
         space, _, kind = p.interface.rpartition(":")
         if kind == SENT:
             ip = p.data if p.data[:1] and p.data[0] >> 4 in (4, 6) else ip_of_frame(p.data)
-            if ip is not None and (only is None or only(ip)):
-                sent.setdefault(space, []).append((ip_key(ip), p.timestamp_ns,
-                                                   ip_destination(ip), step_of(p.comment)))
+            if ip is None:
+                continue
+            if _is_fragment(ip):  # fragmented before the tap (the medium's, on the bridge)
+                group = sent_groups.setdefault((space, _fragment_id(ip)), [None, 0])
+                group[1] += 1
+                if int.from_bytes(ip[6:8], "big") & 0x1FFF == 0 and (only is None or only(ip)):
+                    group[0] = [ip_key(ip), p.timestamp_ns, ip_destination(ip),
+                                step_of(p.comment), 1]
+                    sent.setdefault(space, []).append(group[0])
+            elif only is None or only(ip):  # whole: fragmented, if at all, after the tap
+                length = p.original_length if p.data is ip else p.original_length - ETHER_HEADER
+                sent.setdefault(space, []).append(
+                    [ip_key(ip), p.timestamp_ns, ip_destination(ip), step_of(p.comment),
+                     _fragments(length, ip, fragment_bytes)])
         elif kind == DELIVERED:
             ip = ip_of_frame(p.data)
-            if ip is not None:
-                delivered.setdefault(space, {}).setdefault(
-                    ip_key(ip), (p.timestamp_ns, step_of(p.comment)))
+            if ip is None:
+                continue
+            here = delivered.setdefault(space, {})
+            if not _is_fragment(ip):
+                here.setdefault(ip_key(ip), (p.timestamp_ns, step_of(p.comment)))
+                continue
+            whole = pieces.setdefault(space, {}).setdefault(_fragment_id(ip), _Datagram())
+            if whole.add(ip, p.original_length - ETHER_HEADER, p.timestamp_ns,
+                         step_of(p.comment)):
+                assert whole.key is not None
+                here.setdefault(whole.key, (whole.last_ns, whole.step))
+    for entry, seen_fragments in sent_groups.values():
+        if entry is not None:
+            entry[4] = seen_fragments
     wanted = pairs if pairs is not None else [(a, b) for a in sent for b in delivered if a != b]
     out: dict[tuple[str, str], PairCount] = {}
     for a, b in wanted:
         count = PairCount(a, b)
         target = addresses.get(b)
         seen = delivered.get(b, {})
-        for key, ts, dst, step in sent.get(a, []):
+        for key, ts, dst, step, fragments in sent.get(a, []):
             if dst != target and not _to_all(dst, to_all):
                 continue
             count.sent += 1
             if step is not None:
                 count.sent_steps.append(step)
+                count.sent_fragments.append(fragments)
             got = seen.get(key)
             if got is not None:
                 count.delivered += 1
@@ -171,3 +211,60 @@ def pair_counts(packets: Iterable[Packet], addresses: Mapping[str, str],
 
 def _to_all(dst: str | None, broadcasts: frozenset[str]) -> bool:
     return dst is not None and (dst in broadcasts or ipaddress.ip_address(dst).is_multicast)
+
+
+def _is_fragment(ip: bytes) -> bool:
+    """An IPv4 fragment: more fragments follow, or it is not the first."""
+    return ip[0] >> 4 == 4 and len(ip) >= 20 and int.from_bytes(ip[6:8], "big") & 0x3FFF != 0
+
+
+def _fragment_id(ip: bytes) -> tuple:
+    return (ip[12:16], ip[16:20], ip[4:6], ip[9])  # source, destination, identification, protocol
+
+
+@dataclass
+class _Datagram:
+    """The fragments of one IPv4 datagram seen on a delivered tap."""
+
+    key: bytes | None = None  # the first fragment's ip_key: the sent copy's
+    got: int = 0  # payload bytes of the fragments seen
+    total: int | None = None  # the whole payload's length, once the last fragment is seen
+    last_ns: int = 0
+    step: int | None = None
+    done: bool = False
+
+    def add(self, ip: bytes, length: int, ts: int, step: int | None) -> bool:
+        """One fragment (``length``: its IP packet's own); True when this one completes it."""
+        if self.done:
+            return False
+        header = (ip[0] & 0x0F) * 4
+        field = int.from_bytes(ip[6:8], "big")
+        offset, more = (field & 0x1FFF) * 8, bool(field & 0x2000)
+        self.got += length - header
+        if offset == 0:
+            self.key = ip_key(ip)
+        if not more:
+            self.total = offset + length - header
+        if ts >= self.last_ns:
+            self.last_ns, self.step = ts, step
+        self.done = self.key is not None and self.total is not None and self.got >= self.total
+        return self.done
+
+
+def _fragment_payload(packets: list[Packet]) -> int:
+    """The payload bytes of a full fragment on this network, from the first fragment seen
+    with more to follow (the MTU less the IP header, a multiple of 8); 1,480 (a 1,500-byte
+    MTU) when none was."""
+    for p in packets:
+        ip = ip_of_frame(p.data) if p.interface.endswith(f":{DELIVERED}") else None
+        if ip is not None and _is_fragment(ip) and int.from_bytes(ip[6:8], "big") & 0x2000:
+            return p.original_length - ETHER_HEADER - (ip[0] & 0x0F) * 4
+    return 1480
+
+
+def _fragments(length: int, ip: bytes, payload: int) -> int:
+    """How many IP packets a sent datagram of ``length`` bytes travels as."""
+    if not ip or ip[0] >> 4 != 4 or len(ip) < 20:
+        return 1
+    header = (ip[0] & 0x0F) * 4
+    return max(1, math.ceil((length - header) / payload)) if length > payload + header else 1
