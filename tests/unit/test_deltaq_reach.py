@@ -44,7 +44,22 @@ def trajectory(scenario, step_s: float):
         here &= np.linalg.norm(dst - pos, axis=1) > 1e-9
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+#: The full computation over all n² pairs at every step is most of this test's time: above
+#: this many robots a scenario's replay takes minutes (scenario7-500: 3.3 min), so it is slow.
+SLOW_ROBOTS = 300
+
+
+def _shipped_robots(name: str) -> int:
+    text = (SCENARIOS / name / "scenario.yaml").read_text()
+    for line in text.splitlines():
+        if line.strip().startswith("robots:") and line.split(":", 1)[1].strip().isdigit():
+            return int(line.split(":", 1)[1])
+    return 0
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.slow) if _shipped_robots(n) > SLOW_ROBOTS else n
+    for n in SHIPPED])
 def test_quantised_delta_q_in_reach_is_the_full_computations_at_every_step(name: str) -> None:
     exp = load_experiment(SCENARIOS / name / "scenario.yaml", SCENARIOS / name / "experiment.rune")
     scenario = exp.scenario
