@@ -132,6 +132,7 @@ class PacketTap:
 def sent_rule(ifname: str, snaplen: int) -> str:
     """The nft script of a sent tap: every packet out of ``ifname``, logged to the group."""
     return (f"table inet {NFT_TABLE} {{\n"
+            f'  comment "rune-capture"\n'
             f"  chain sent {{\n"
             f"    type filter hook output priority {NFT_PRIORITY}; policy accept;\n"
             f'    oifname "{ifname}" log group {NFLOG_GROUP} snaplen {snaplen} '

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import docker
 
+from channel.capture.taps import NFT_TABLE as CAPTURE_TABLE
 from channel.netns import LocalNetns, NetnsError
 from channel.shaper import medium, neighbours
 from channel.shaper.rules import NFT_TABLE as SHAPER_TABLE
@@ -35,7 +36,7 @@ from rune_master.site.conduits import NFT_TABLE as CONDUIT_TABLE
 from rune_master.site.labels import selector
 
 SCHEDULER_MODULE = "channel.shaper.scheduler"
-OUR_TABLES = (SHAPER_TABLE, CONDUIT_TABLE)
+OUR_TABLES = (SHAPER_TABLE, CONDUIT_TABLE, CAPTURE_TABLE)
 
 #: runs a command in the network namespace at a path (None: this process's), returns stdout
 RunIn = Callable[[str | None, Sequence[str]], str]
