@@ -34,11 +34,15 @@ def capture_summary(folder: Path, robots: dict[str, list[dict]]) -> dict | None:
     counts = pair_counts(packets, info["addresses"], pairs)
     application = pair_counts(packets, info["addresses"], pairs,
                               only=lambda ip: udp_destination_port(ip) == APPLICATION_PORT)
+    # the model per pair and step: a pair not linked at a step was cut there (loss 1)
+    cut = {k: (1.0, 0.0) for k in model["steps"]}
+    by_pair: dict[tuple[int, int], dict[int, tuple[float, float]]] = {}
+    for k, linked in zip(model["steps"], model["linked"], strict=True):
+        for i, j, loss, delay in linked:
+            by_pair.setdefault((i, j), dict(cut))[k] = (loss, delay)
     out_pairs = []
     for a, b in pairs:
-        i, j = spaces.index(a), spaces.index(b)
-        by_step = {k: (loss[i][j], delay[i][j]) for k, loss, delay
-                   in zip(model["steps"], model["loss"], model["delay_ms"], strict=True)}
+        by_step = by_pair.get((spaces.index(a), spaces.index(b)), cut)
         entry = counts[(a, b)].summary(by_step)
         if not entry["sent"]:
             continue

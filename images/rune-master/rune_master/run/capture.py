@@ -33,12 +33,11 @@ class RunCapture:
         self.sink = Capture(folder / CAPTURE_FILE, spec.snaplen)
         self._index: tuple[tuple[str, ...], np.ndarray] | None = None
         self._steps: list[int] = []
-        self._loss: list[list[list[float]]] = []
-        self._delay: list[list[list[float]]] = []
+        self._pairs: list[list[list]] = []  # per step: [i, j, loss, delay ms] of linked pairs
 
     def step(self, k: int, t: float, matrix: DeltaQMatrix | None) -> None:
         """Step ``k`` (emulated ``t``) is in force: the packets from now carry it, and the
-        model's ΔQ of every captured pair at it is kept (a cut pair: loss 1)."""
+        model's ΔQ of every linked captured pair at it is kept (the others are cut: loss 1)."""
         self.sink.stamp(k, t)
         if matrix is None:
             return
@@ -48,10 +47,13 @@ class RunCapture:
                                                    if s in position], dtype=np.int64))
         idx = self._index[1]
         block = np.ix_(idx, idx)
-        loss = np.where(matrix.linked[block], matrix.loss[block], 1.0)
+        # the linked pairs only (a cut pair's loss is 1): what is kept grows with the links
+        i, j = np.nonzero(matrix.linked[block])
         self._steps.append(k)
-        self._loss.append(np.round(loss, 6).tolist())
-        self._delay.append(np.round(matrix.delay_ms[block], 4).tolist())
+        self._pairs.append([[int(a), int(b), round(float(loss), 6), round(float(delay), 4)]
+                            for a, b, loss, delay in zip(i, j, matrix.loss[block][i, j],
+                                                         matrix.delay_ms[block][i, j],
+                                                         strict=True)])
 
     def close(self, addresses: Mapping[str, str]) -> dict:
         """The file closed (every tap too), ``capture.json`` written; returns its stats.
@@ -63,6 +65,7 @@ class RunCapture:
                 "snaplen": self.spec.snaplen,
                 "addresses": {s: addresses[s] for s in spaces if s in addresses},
                 "stats": {k: v for k, v in stats.items() if k != "file"},
-                "model": {"steps": self._steps, "loss": self._loss, "delay_ms": self._delay}}
+                # per step, each linked captured pair (indices into spaces) and its ΔQ
+                "model": {"steps": self._steps, "linked": self._pairs}}
         (self.folder / CAPTURE_INFO).write_text(json.dumps(info))
         return stats
