@@ -122,10 +122,14 @@ class Capture:
         self._stamp = f"step={step} t={t:.3f}"
 
     # -- live readers --------------------------------------------------------------------------
-    def subscribe(self, spaces: Iterable[str] | None = None) -> Reader:
+    def subscribe(self, spaces: Iterable[str] | None = None,
+                  backlog: int | None = None) -> Reader:
         """A live copy of the capture of ``spaces`` (all when None): its section header and
-        interface blocks first, then each packet as it is written; None ends it."""
-        reader = Reader(None if spaces is None else frozenset(spaces))
+        interface blocks first, then each packet as it is written; None ends it. A reader
+        ``backlog`` blocks behind (default ``LIVE_BACKLOG``) is let go; 0: never, for a reader
+        that must get everything, as a swarm node's forwarding to the master."""
+        reader = Reader(None if spaces is None else frozenset(spaces),
+                        queue.Queue(LIVE_BACKLOG if backlog is None else backlog))
         with self._lock:
             self._offer(reader, self._header)
             # the interfaces the reader sees are renumbered from 0, in the order it gets them

@@ -84,26 +84,26 @@ def test_nodes_captures_merge_into_one_file_with_their_own_stamps(tmp_path: Path
     nodes = {}
     for node, robot, step in (("n1", "rb01", 3), ("n2", "rb02", 7)):
         cap = Capture(None, snaplen=128)
-        reader = cap.subscribe()
+        reader = cap.subscribe(backlog=0)  # as a node's agent forwards: never let go
         tap = SocketTap()
         cap.add(robot, "delivered", tap, pcapng.LINKTYPE_ETHERNET)
         cap.stamp(step, step * 0.25)
         nodes[node] = (cap, reader, tap, pcapng.StreamReader())
-    for k in range(30):
+    for k in range(5000):  # more than a live reader's backlog: the forwarder keeps them all
         for _, _, tap, _ in nodes.values():
-            tap.tx.send(bytes(14) + bytes([0x45]) + bytes(19) + bytes([k]))
+            tap.tx.send(bytes(14) + bytes([0x45]) + bytes(19) + k.to_bytes(2, "big"))
     for cap, reader, _, stream in nodes.values():
-        wait_until(lambda cap=cap: cap.interfaces[0].packets == 30)
+        wait_until(lambda cap=cap: cap.interfaces[0].packets == 5000, 30)
         cap.close()
         blob = b""
         while (more := reader.take()) is not None:
             blob += more
-        for start in range(0, len(blob), 37):  # cut anywhere, as a connection may
-            master.feed(stream.feed(blob[start : start + 37]))
+        for start in range(0, len(blob), 4099):  # cut anywhere, as a connection may
+            master.feed(stream.feed(blob[start : start + 4099]))
     master.close()
     merged = pcapng.read((tmp_path / "merged.pcapng").read_bytes())
     assert {p.interface for p in merged} == {"rb01:delivered", "rb02:delivered"}
-    assert len(merged) == 60
+    assert len(merged) == 10000
     assert {p.comment for p in merged if p.interface == "rb01:delivered"} == {"step=3 t=0.750"}
     assert {p.comment for p in merged if p.interface == "rb02:delivered"} == {"step=7 t=1.750"}
     assert all(p.link_type == pcapng.LINKTYPE_ETHERNET for p in merged)

@@ -344,7 +344,8 @@ class Agent:
         if not mine or self.work is None:
             return
         self.capture = Capture(None, spec.snaplen)
-        self._capture_reader = self.capture.subscribe()  # before any tap: nothing is missed
+        # before any tap, and never let go: the master's file is this node's only copy
+        self._capture_reader = self.capture.subscribe(backlog=0)
         self.work.open_taps(self.capture, spec, mine)
 
     async def _forward_capture(self, reader: Reader) -> None:
