@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from channel.capture.capture import DELIVERED, SENT
-from channel.capture.pcapng import Packet
+from channel.capture.pcapng import LINKTYPE_RAW, Packet
 
 ETHER_HEADER = 14
 KEY_BYTES = 64  # IP header and the first bytes of its payload: enough to tell datagrams apart
@@ -155,7 +155,10 @@ def pair_counts(packets: Iterable[Packet], addresses: Mapping[str, str],
     for p in packets:
         space, _, kind = p.interface.rpartition(":")
         if kind == SENT:
-            ip = p.data if p.data[:1] and p.data[0] >> 4 in (4, 6) else ip_of_frame(p.data)
+            # by the interface's link type: a frame's first byte is a MAC's, which may look
+            # like an IP version nibble
+            raw = p.link_type == LINKTYPE_RAW
+            ip = p.data if raw else ip_of_frame(p.data)
             if ip is None:
                 continue
             if _is_fragment(ip):  # fragmented before the tap (the medium's, on the bridge)
@@ -166,7 +169,7 @@ def pair_counts(packets: Iterable[Packet], addresses: Mapping[str, str],
                                 step_of(p.comment), 1]
                     sent.setdefault(space, []).append(group[0])
             elif only is None or only(ip):  # whole: fragmented, if at all, after the tap
-                length = p.original_length if p.data is ip else p.original_length - ETHER_HEADER
+                length = p.original_length if raw else p.original_length - ETHER_HEADER
                 sent.setdefault(space, []).append(
                     [ip_key(ip), p.timestamp_ns, ip_destination(ip), step_of(p.comment),
                      _fragments(length, ip, fragment_bytes)])

@@ -76,6 +76,7 @@ def test_the_taps_hold_what_was_sent_and_received_and_measure_the_pair(
                           {o.name: o.ip for o in lab.nodes if o is not me})
         shaper.apply_matrix(step_matrix(lab))
         shaper.flush()
+        warm_up(lab)  # n0 has resolved n1 and the pair passes, before anything is counted
         capture = Capture(tmp_path / "capture.pcapng", snaplen=128)
         wanted = {"n0": (SENT,), "n1": (DELIVERED,), "n2": (SENT, DELIVERED)}
         for node in lab.nodes:
@@ -128,8 +129,28 @@ def test_the_taps_hold_what_was_sent_and_received_and_measure_the_pair(
     assert names.count("n0:sent") == COUNT and names.count("n1:delivered") == sink.packets
 
 
+def warm_up(lab: NetnsLab, timeout_s: float = 5.0) -> None:
+    """Datagrams n0 → n1 on another port until one arrives: ARP resolved, the pair open."""
+    rx = m.udp_socket(lab.nodes[1].netns_path, lab.nodes[1].ip, PORT + 2)
+    tx = m.udp_socket(lab.nodes[0].netns_path, lab.nodes[0].ip, PORT + 3)
+    rx.settimeout(0.1)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            tx.sendto(b"warm-up", (lab.nodes[1].ip, PORT + 2))
+            try:
+                rx.recv(64)
+                return
+            except TimeoutError:
+                assert time.monotonic() < deadline, \
+                    f"nothing from n0 reached n1 in {timeout_s:g} s (ARP or the pair's shaping)"
+    finally:
+        rx.close()
+        tx.close()
+
+
 def _udp_port(p: pcapng.Packet) -> int | None:
-    data = p.data if p.data[:1] and p.data[0] >> 4 == 4 else p.data[14:]
+    data = p.data if p.link_type == pcapng.LINKTYPE_RAW else p.data[14:]
     if len(data) < 24 or data[9] != socket.IPPROTO_UDP:
         return None
     return int.from_bytes(data[22:24], "big")
