@@ -20,6 +20,9 @@ what the host can fetch, and each is cached under a hash of its inputs:
                         the base is; only a build stage uses it
   c-robot:<version>     examples/c-robot/robot.c compiled static on rune-cbuild, alone in an
                         image FROM scratch
+  free-tools:<version>  Debian bookworm + examples/free-tools/packages.txt (iperf3, mosquitto,
+                        gpsd's client library, …) and its scripts: unmodified programs for
+                        free-running spaces
 
 The SDK (docs/sdk.md) is ``runespace`` as a wheel of its own, ``dist/rune_space-<version>-…whl``
 (``make sdk``, or ``images/build.py sdk``): the package folder as it is, with a pyproject made
@@ -60,8 +63,11 @@ IMAGES = {"robot": "images/robot", "mapmanager": "images/mapmanager",
 SOURCE_DIRS = ("channel", "images")
 #: Robot module images of examples/: "sdk", the SDK's wheel alone on the shared runtime
 #: (docs/sdk.md); "c", a static binary compiled in a stage on the images/cbuild Debian image.
+#: "debian": unmodified programs for free-running spaces, Debian's packages (the folder's
+#: packages.txt, made as the base is) and the folder's scripts.
 EXAMPLES = {"straight-robot": ("examples/straight-robot", "sdk"),
-            "c-robot": ("examples/c-robot", "c")}
+            "c-robot": ("examples/c-robot", "c"),
+            "free-tools": ("examples/free-tools", "debian")}
 CBUILD = "images/cbuild"
 #: The SDK: its distribution name, its package's folder, and the project dependencies (by name;
 #: their versions are the project's) that the package imports.
@@ -397,6 +403,9 @@ class Builder:
         folder = ROOT / where
         if kind == "sdk":
             args, made_of = {"RUNTIME_IMAGE": runtime}, sdk_key(self.version)
+        elif kind == "debian":
+            tools = self.debian("rune-tools", folder)
+            args, made_of = {"TOOLS_BASE": tools}, tools
         else:
             cbuild = self.debian("rune-cbuild", ROOT / CBUILD)
             args, made_of = {"BUILD_IMAGE": cbuild}, cbuild
@@ -409,7 +418,8 @@ class Builder:
             return
         self.build_context(folder, ref, inputs, "Dockerfile", args,
                            extra=self.sdk() if kind == "sdk" else None)
-        made = "from the SDK's wheel" if kind == "sdk" else "in C"
+        made = {"sdk": "from the SDK's wheel", "c": "in C",
+                "debian": "from Debian's packages"}[kind]
         log(f"{ref}: built ({made})")
 
 

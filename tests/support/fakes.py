@@ -23,7 +23,7 @@ from ipaddress import IPv4Network
 from channel.netns import NetnsError
 from channel.shaper.netlink import NLM_F_ACK, Request
 from rune_master.site.placement import Node
-from rune_master.site.resources import Leftover, Progress, Removed, SpaceSpec
+from rune_master.site.resources import ExitStatus, Leftover, Progress, Removed, SpaceSpec
 
 
 class FakeRtnl:
@@ -125,6 +125,8 @@ class FakeContainer:
     addresses: dict[str, str]  # network → IPv4
     netns: FakeNetns
     logs: bytes | None = None  # the tar the archive of /var/log/rune returns
+    output: bytes = b""  # the program's stdout and stderr, as the engine keeps them
+    exit: ExitStatus | None = None  # set when the program has ended (a test ends it)
 
 
 class FakeRuntime:
@@ -195,6 +197,21 @@ class FakeRuntime:
 
     def control(self, container: str, op: str) -> None:
         self._call(op, container)
+
+    def terminate(self, container: str) -> None:
+        self._call("terminate", container)
+        with self.lock:
+            c = self.containers.get(container)
+            if c is not None and c.exit is None:
+                c.exit = ExitStatus(143, "fake", False)  # SIGTERM's exit, as a shell reports it
+
+    def program_output(self, container: str) -> bytes | None:
+        c = self.containers.get(container)
+        return None if c is None else c.output
+
+    def exit_status(self, container: str) -> ExitStatus | None:
+        c = self.containers.get(container)
+        return None if c is None else c.exit
 
     def detach(self, container: str, network: str) -> None:
         self._call("detach", container)

@@ -57,9 +57,23 @@ def test_the_scaling_scenarios_keep_scenario_5s_density() -> None:
 BEYOND = {"manet-babel": (5, "per_receiver", "babel")}
 
 
+#: Free-running spaces' examples (docs/spaces.md): name → (robots, of them free-running).
+FREE = {"free-iperf3": (2, 2), "free-mqtt": (6, 4)}
+
+
 def test_every_scenario_directory_is_listed() -> None:
     shipped = {p.name for p in SCENARIOS.iterdir() if (p / "scenario.yaml").exists()}
-    assert shipped == set(EXPECTED) | set(BEYOND)
+    assert shipped == set(EXPECTED) | set(BEYOND) | set(FREE)
+
+
+@pytest.mark.parametrize("name", sorted(FREE))
+def test_the_free_running_examples_validate(name: str) -> None:
+    robots, free = FREE[name]
+    exp = _experiment(name)
+    assert len(exp.scenario.robots) == robots and len(exp.scenario.free_ids) == free
+    assert exp.scenario.mode == "realtime"  # a free-running space keeps real time
+    assert {s.name for s in exp.definition.free_running} == set(exp.scenario.free_ids)
+    assert all(s.image.startswith("free-tools") for s in exp.definition.free_running)
 
 
 @pytest.mark.parametrize("name", sorted(BEYOND))

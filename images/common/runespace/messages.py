@@ -59,6 +59,11 @@ from runespace.protocol import PROTOCOL_VERSION
 from runespace.shapes import polygon_problem
 
 MANAGEMENT_PORT = 7100  # TCP, Map Manager listens on its management address
+#: The Map Manager's position service for free-running spaces (docs/spaces.md), on its
+#: management address: JSON over HTTP (where a steered space also posts where to go), and
+#: gpsd's protocol with NMEA sentences on gpsd's own port.
+POSITION_PORT = 7180
+GPSD_PORT = 2947
 APPLICATION_PORT = 7200  # UDP, every robot listens on its experiment address
 FLOW_PORT = 7300  # UDP, a watched flow's probes (network.flows), on the experiment address
 HELLO_PORT = 7301  # UDP broadcast, the robots' hellos (network.hello_hz)

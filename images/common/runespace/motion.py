@@ -1,4 +1,5 @@
-"""Obstacles that move: a disc visiting waypoints at constant speed, looping or not.
+"""Obstacles that move: a disc visiting waypoints at constant speed, looping or not; and the
+trajectory through waypoints with speeds a free-running robot is given or steers itself along.
 
 Where a moving obstacle is at any instant is one idea, used by the Map Manager (the ground truth
 it senses and collides with) and by offline planning (the route every robot plans round).
@@ -7,6 +8,8 @@ it senses and collides with) and by offline planning (the route every robot plan
 from __future__ import annotations
 
 import itertools
+import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,6 +19,27 @@ from runespace.scenario import Obstacle
 Array = NDArray[np.float64]
 
 MAX_OBSTACLE_WAYPOINTS = 200
+
+
+def through_waypoints(start: tuple[float, float], points: Sequence[Sequence[float]],
+                      speed: float | None, t0: float = 0.0, start_s: float = 0.0,
+                      ) -> list[tuple[float, float, float]]:
+    """``[t, x, y]`` from ``start`` at ``t0``, setting off at ``t0 + start_s``, through
+    ``points`` (``[x, y]`` at ``speed``, or ``[x, y, speed]``); ValueError names a point
+    with no speed."""
+    out = [(t0, *start)]
+    t, here = t0 + start_s, start
+    if start_s > 0:
+        out.append((t, *start))
+    for i, p in enumerate(points):
+        v = p[2] if len(p) > 2 else speed
+        if v is None or not v > 0:
+            raise ValueError(f"waypoints[{i}] has no speed (give [x, y, speed], or speed)")
+        there = (float(p[0]), float(p[1]))
+        t += math.dist(here, there) / v
+        out.append((t, *there))
+        here = there
+    return out
 
 
 class ObstacleMotion:

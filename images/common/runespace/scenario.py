@@ -70,6 +70,32 @@ class Environment:
     interference: bool = True
 
 
+#: How a free-running space moves: along a trajectory the scenario fixes (its ``waypoints`` or
+#: a mobility trace), or as the program inside steers it over the Map Manager's endpoint.
+FIXED, STEERED = "fixed", "steered"
+
+
+@dataclass(frozen=True, slots=True)
+class FreeRunning:
+    """A robot whose space is an unmodified program that does not join the barrier
+    (module kind ``free``, docs/spaces.md#free-running-spaces): the Map Manager moves it along
+    ``trajectory`` (``[t, x, y]``, emulated seconds and metres, times not decreasing; with
+    ``steered`` only its first point, where it starts, until the program says otherwise),
+    never faster than the robot's ``max_velocity``. ``command`` replaces the image's own
+    command (None: the image's); ``environment`` is added to its environment."""
+
+    trajectory: tuple[tuple[float, float, float], ...]
+    steering: str = FIXED
+    command: tuple[str, ...] | None = None
+    environment: tuple[tuple[str, str], ...] = ()
+    #: the mobility the trajectory came from, for a person reading the resolved scenario
+    source: str = ""
+
+    @property
+    def steered(self) -> bool:
+        return self.steering == STEERED
+
+
 @dataclass(frozen=True, slots=True)
 class Robot:
     id: str
@@ -79,6 +105,8 @@ class Robot:
     destination: Point
     max_velocity: float
     where: Position | None = field(default=None, compare=False, repr=False)
+    #: None: a robot of the thesis, stepped in the barrier; else a free-running space
+    free: FreeRunning | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,6 +287,11 @@ class Scenario:
     def robot_ids(self) -> tuple[str, ...]:
         return tuple(r.id for r in self.robots)
 
+    @property
+    def free_ids(self) -> tuple[str, ...]:
+        """The free-running robots (their spaces keep no barrier)."""
+        return tuple(r.id for r in self.robots if r.free is not None)
+
     def robot(self, robot_id: str) -> Robot:
         """The robot called ``robot_id``; raises KeyError."""
         for r in self.robots:
@@ -287,7 +320,8 @@ class Scenario:
                 radio=Radio(**{f.name: radio[f.name] for f in dataclasses.fields(Radio)}),
                 interference=env["interference"]),
             robots=tuple(Robot(r["id"], r["priority"], r["radius"], _point(r["source"]),
-                               _point(r["destination"]), r["max_velocity"])
+                               _point(r["destination"]), r["max_velocity"],
+                               free=_free(r.get("free")))
                          for r in d["robots"]),
             obstacles=tuple(_obstacle(o) for o in d["obstacles"]),
             planner=Planner(**{f.name: d["planner"][f.name] for f in dataclasses.fields(Planner)}),
@@ -315,6 +349,16 @@ def _network(d: dict[str, Any] | None) -> Network:
     return Network(medium=d["medium"], forwarding=tuple(d["forwarding"]), routing=d["routing"],
                    flows=tuple(Flow(f["source"], f["destination"]) for f in d["flows"]),
                    hello_hz=float(d.get("hello_hz", 0.0)))
+
+
+def _free(d: dict[str, Any] | None) -> FreeRunning | None:
+    if d is None:
+        return None
+    return FreeRunning(
+        trajectory=tuple((float(t), float(x), float(y)) for t, x, y in d["trajectory"]),
+        steering=d["steering"],
+        command=None if d["command"] is None else tuple(d["command"]),
+        environment=tuple((str(k), str(v)) for k, v in d["environment"]), source=d["source"])
 
 
 def _point(xy: Any) -> Point:

@@ -25,6 +25,8 @@ woken robots hold the cores).
 
 from __future__ import annotations
 
+import datetime as dt
+import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -32,26 +34,37 @@ from collections.abc import Callable
 import numpy as np
 
 from mapmanager.management import ManagementServer
+from mapmanager.position import Fix, PositionService
 from mapmanager.world import Collision, Sighting, StoppedSighting, World
 from runespace.logs import JsonlLog
 from runespace.messages import HardwareFrame, MapManagerMessage, Settings, ShapeMessage, encode
+from runespace.motion import through_waypoints
 from runespace.protocol import Release, SpaceConfig, WorldReport
 from runespace.scenario import Scenario
 
 REPORT_TIMEOUT_S = 5.0
 
 
+#: A free-running robot's trajectory in a neighbour's detect_neighbourhood: its next waypoints
+#: (a trace may hold thousands; a message at most 1,000, a line at most 60,000 bytes).
+FREE_AHEAD_WAYPOINTS = 100
+
+
 def robot_settings(scenario: Scenario) -> dict[str, Settings]:
-    """Table 5.4 for every robot of the scenario."""
+    """Table 5.4 for every robot of the scenario that connects (not the free-running ones:
+    their programs speak no protocol)."""
     return {r.id: Settings(id=r.id, radius=r.radius, priority=r.priority, source=r.source,
                            destination=r.destination, max_velocity=r.max_velocity)
-            for r in scenario.robots}
+            for r in scenario.robots if r.free is None}
 
 
 class MapManagerSpace:
     def __init__(self, config: SpaceConfig, scenario: Scenario, server: ManagementServer,
-                 log: JsonlLog, clock: Callable[[], float] = time.perf_counter) -> None:
+                 log: JsonlLog, clock: Callable[[], float] = time.perf_counter,
+                 position: PositionService | None = None) -> None:
         self.world = World.from_scenario(scenario)
+        self.position = position  # the free-running spaces' (and anyone's) position service
+        self.steered = {r.id for r in scenario.robots if r.free is not None and r.free.steered}
         self.server = server
         self.log = log
         self.clock = clock
@@ -70,20 +83,21 @@ class MapManagerSpace:
         cpu0, c0 = time.thread_time(), self.clock()
         if release.out:
             self._stop_out(k, t, release.out)
+        steered = self._steer(k, t)
         messages = self._sense(k, t, release.connected)
         c1 = self.clock()
-        stopped = self.world.stopped
+        quiet = self.world.stopped | self.world.free  # no frame: out of the run, or no protocol
         frames = [(rid, encode(HardwareFrame.model_construct(
                       step=k, t=t, gps=(float(self.world.position[i, 0]),
                                         float(self.world.position[i, 1])),
                       messages=messages.get(i, []))))
-                  for i, rid in enumerate(self.world.ids) if not stopped[i]]
+                  for i, rid in enumerate(self.world.ids) if not quiet[i]]
         for rid, data in frames:  # encoded first: each send wakes a robot that takes a core
             self.server.send(rid, data)
         c2 = self.clock()
         reports, late = self.server.collect(k, REPORT_TIMEOUT_S)
         c3 = self.clock()
-        plans = {}
+        plans = steered
         for r in reports:
             if r.trajectory is not None:
                 i = self.world.index[r.id]
@@ -92,6 +106,7 @@ class MapManagerSpace:
                     plans[r.id] = plan
         collisions, arrivals = self.world.advance(t, t + release.step_s)
         self._news(k, t + release.step_s, collisions, arrivals)
+        self._publish(t + release.step_s)
         report = self.report(plans)
         c4 = self.clock()
         self.log.write("step", step=k, t=t, present=int(self.world.present.sum()),
@@ -101,6 +116,53 @@ class MapManagerSpace:
                            "cpu": _ms(time.thread_time() - cpu0)})
         self.log.flush()
         return report
+
+    def _steer(self, k: int, t: float) -> dict[str, list]:
+        """What the steered spaces posted since the last step, as their trajectories from
+        ``t`` (speeds capped at each one's maximum velocity); their new plans."""
+        if self.position is None:
+            return {}
+        w, plans = self.world, {}
+        for space, how in self.position.take_steering().items():
+            i = w.index[space]
+            if w.stopped[i]:
+                continue
+            here = (float(w.position[i, 0]), float(w.position[i, 1]))
+            vmax = float(w.vmax[i])
+            if how.velocity is not None:
+                vx, vy = how.velocity
+                speed = math.hypot(vx, vy)
+                if speed > vmax:
+                    vx, vy = vx * vmax / speed, vy * vmax / speed
+                h = self.horizon_s
+                way = [(t, *here)] if speed == 0 else \
+                    [(t, *here), (t + h, here[0] + vx * h, here[1] + vy * h)]
+            else:
+                speed_of = min(how.speed or vmax, vmax)
+                way = through_waypoints(here, [(p[0], p[1], min(p[2], vmax)) if len(p) > 2
+                                               else (p[0], p[1], speed_of) for p in how.waypoints],
+                                        None, t0=t)
+            w.set_trajectory(i, np.array(way, dtype=float))
+            plans[space] = w.trajectory(i)
+            self.log.write("steered", step=k, t=t, robot=space, position=list(here),
+                           velocity=None if how.velocity is None else list(how.velocity),
+                           waypoints=len(how.waypoints))
+        return plans
+
+    def _publish(self, t: float) -> None:
+        """Where every robot is at ``t``, for the position service."""
+        if self.position is None:
+            return
+        w, now = self.world, dt.datetime.now(dt.UTC)
+        if w.free.any():  # the free-running robots' ground truth, for the results
+            self.log.write("free_at", t=t, positions={
+                rid: [round(float(p[0]), 4), round(float(p[1]), 4)]
+                for rid, p, free in zip(w.ids, w.position, w.free, strict=True) if free})
+        self.position.publish({rid: Fix(rid, t, float(p[0]), float(p[1]), float(v[0]),
+                                        float(v[1]), now, bool(stopped))
+                               for rid, p, v, stopped, here in zip(
+                                   w.ids, w.position, w.velocity, w.stopped, w.present,
+                                   strict=True) if here})
 
     def _stop_out(self, k: int, t: float, out: list[str]) -> None:
         """Robots out of the run: stopped where they are, and not waited for any more."""
@@ -123,11 +185,16 @@ class MapManagerSpace:
         for r in w.sense_stopped(t):
             out[r.robot].append(self._stopped_message(r, t))
             self._log_stopped_sighting(k, t, r)
+        for r in w.sense_free(t):
+            out[r.robot].append(self._free_message(r, t))
+            self._log_stopped_sighting(k, t, r, "free_robot")
         appeared, gone = w.neighbourhood(connected)
         for a, b in appeared:
+            way = w.trajectory_ahead(b, t, FREE_AHEAD_WAYPOINTS) if w.free[b] else \
+                w.trajectory(b)
             out[a].append(_message(type="detect_neighbourhood", node="robot",
                                             id=w.ids[b], ip=self.ips.get(w.ids[b]),
-                                            trajectory=w.trajectory(b)))
+                                            trajectory=way))
             self._log_pair("detect_neighbourhood", k, t, a, b)
         for a, b in gone:
             out[a].append(_message(type="disappear_neighbourhood", node="robot",
@@ -173,11 +240,21 @@ class MapManagerSpace:
                        position=w.position[s.robot].tolist(), distance=round(s.distance, 4),
                        gap=round(s.gap, 4))
 
-    def _log_stopped_sighting(self, k: int, t: float, s: StoppedSighting) -> None:
+    def _free_message(self, s: StoppedSighting, t: float) -> MapManagerMessage:
+        """A free-running robot seen: a moving disc obstacle, along its trajectory ahead."""
+        w = self.world
+        here = [t, *(float(v) for v in w.position[s.stopped])]
+        return _message(type="detect_obstacle", node="obstacle", id=w.ids[s.stopped],
+                        radius=float(w.radius[s.stopped]), shape=None,
+                        trajectory=w.trajectory_ahead(s.stopped, t, FREE_AHEAD_WAYPOINTS)
+                        or [here])
+
+    def _log_stopped_sighting(self, k: int, t: float, s: StoppedSighting,
+                              kind: str = "stopped_robot") -> None:
         w = self.world
         self.log.write("detect_obstacle", step=k, t=t, robot=w.ids[s.robot],
                        obstacle=w.ids[s.stopped], position=w.position[s.robot].tolist(),
-                       distance=round(s.distance, 4), gap=round(s.gap, 4), stopped_robot=True)
+                       distance=round(s.distance, 4), gap=round(s.gap, 4), **{kind: True})
 
     def _log_pair(self, event: str, k: int, t: float, a: int, b: int) -> None:
         w = self.world

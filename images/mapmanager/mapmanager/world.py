@@ -201,11 +201,14 @@ class World:
     neighbour_timeout_steps: int = 1  # steps a pair is down before its neighbour disappears
     leave_on_arrival: bool = True
     exact_circles: bool = True  # discs by closed form (else through FCL as well)
+    #: (n,) free-running robots: moved along the trajectory they are given, never arriving
+    free: NDArray[np.bool_] | None = None
     arrived: NDArray[np.bool_] = field(init=False)
     stopped: NDArray[np.bool_] = field(init=False)  # (n,): out of the run, standing still
     velocity: Array = field(init=False)
     seen: NDArray[np.bool_] = field(init=False)  # (n, m): robot was told of obstacle
     seen_stopped: NDArray[np.bool_] = field(init=False)  # (n, n): a was told of stopped b
+    seen_free: NDArray[np.bool_] = field(init=False)  # (n, n): a has seen free-running b
     neighbours: NDArray[np.bool_] = field(init=False)  # (n, n): b is a's neighbour
     _down: NDArray[np.int64] = field(init=False)  # (n, n): steps a neighbour's link is down
     collisions: int = field(init=False, default=0)
@@ -219,9 +222,12 @@ class World:
         self.index = {r: i for i, r in enumerate(self.ids)}
         self.arrived = np.zeros(n, dtype=bool)
         self.stopped = np.zeros(n, dtype=bool)
+        self.free = np.zeros(n, dtype=bool) if self.free is None else np.asarray(self.free,
+                                                                              dtype=bool)
         self.velocity = np.zeros_like(self.position)
         self.seen = np.zeros((n, m), dtype=bool)
         self.seen_stopped = np.zeros((n, n), dtype=bool)
+        self.seen_free = np.zeros((n, n), dtype=bool)
         self.neighbours = np.zeros((n, n), dtype=bool)
         self._down = np.zeros((n, n), dtype=np.int64)
         self._traj = np.full((n, 4, 3), np.inf)
@@ -240,7 +246,17 @@ class World:
     @classmethod
     def from_scenario(cls, scenario: Scenario, *, exact_circles: bool = True) -> World:
         robots = scenario.robots
+        world = cls._of(scenario, exact_circles)
+        for i, r in enumerate(robots):  # a free-running robot's way is known from the start
+            if r.free is not None and len(r.free.trajectory) > 1:
+                world.set_trajectory(i, np.array(r.free.trajectory, dtype=float))
+        return world
+
+    @classmethod
+    def _of(cls, scenario: Scenario, exact_circles: bool) -> World:
+        robots = scenario.robots
         return cls(ids=[r.id for r in robots],
+                   free=np.array([r.free is not None for r in robots], dtype=bool),
                    position=np.array([r.source for r in robots], dtype=float).reshape(-1, 2),
                    destination=np.array([r.destination for r in robots],
                                         dtype=float).reshape(-1, 2),
@@ -271,6 +287,17 @@ class World:
     def trajectory(self, robot: int) -> list[list[float]] | None:
         c = int(self._count[robot])
         return self._traj[robot, :c].tolist() if c else None
+
+    def trajectory_ahead(self, robot: int, t: float, most: int) -> list[list[float]] | None:
+        """The robot's trajectory from ``t`` on, at most ``most`` waypoints (a free-running
+        robot's trace may hold thousands: what a message may carry is its next ones)."""
+        c = int(self._count[robot])
+        if not c:
+            return None
+        w = self._traj[robot, :c]
+        later = w[w[:, 0] > t][: most - 1]
+        here = [t, *self._target_of(robot, t).tolist()] if w[0, 0] <= t else w[0].tolist()
+        return [here, *later.tolist()] if w[0, 0] <= t else w[:most].tolist()
 
     def targets(self, t: float) -> Array:
         """Where each robot's trajectory puts it at ``t`` (held at the ends; none: where it is)."""
@@ -331,7 +358,8 @@ class World:
         new = np.where(moving[:, None], old + step * scale[:, None], old)
         self.velocity = (new - old) / dt if dt > 0 else np.zeros_like(old)
         pieces = self._robot_pieces(old, new, moving, cap, t_from, t_to)
-        now = moving & (np.linalg.norm(new - self.destination, axis=1) < ARRIVE_EPS_M)
+        now = moving & ~self.free & (np.linalg.norm(new - self.destination, axis=1)
+                                     < ARRIVE_EPS_M)
         if self.leave_on_arrival:
             for i in np.flatnonzero(now).tolist():
                 pieces[i] = self._until_arrival(pieces[i], self.destination[i])
@@ -426,6 +454,22 @@ class World:
         new = (gap <= self.visual_range) & ~self.seen_stopped[:, cols] & looking[:, None]
         rows, which = np.nonzero(new)
         self.seen_stopped[rows, cols[which]] = True
+        return [StoppedSighting(int(r), int(cols[c]), float(d[r, c]), float(gap[r, c]))
+                for r, c in zip(rows, which, strict=True)]
+
+    def sense_free(self, t: float) -> list[StoppedSighting]:
+        """Free-running robots that come into a stepped robot's visual range for the first
+        time at ``t``, once per (observer, free robot): its program speaks no protocol, so it
+        is seen, as a moving body, not heard (over a CONDUIT it is also a neighbour)."""
+        cols = np.flatnonzero(self.free & self.present & ~self.stopped)
+        if len(cols) == 0:
+            return []
+        looking = self.present & ~self.stopped & ~self.free
+        d = np.linalg.norm(self.position[:, None, :] - self.position[None, cols, :], axis=2)
+        gap = d - self.radius[None, cols]
+        new = (gap <= self.visual_range) & ~self.seen_free[:, cols] & looking[:, None]
+        rows, which = np.nonzero(new)
+        self.seen_free[rows, cols[which]] = True
         return [StoppedSighting(int(r), int(cols[c]), float(d[r, c]), float(gap[r, c]))
                 for r, c in zip(rows, which, strict=True)]
 

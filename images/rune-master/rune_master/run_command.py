@@ -131,9 +131,21 @@ def report(run: ExperimentRun) -> None:
             console.print(f"[red]arrivals and collisions unknown: the Map Manager's log is "
                           f"missing; {s['steps']} steps")
         else:
-            console.print(f"{s['arrived']}/{s['robot_count']} robots arrived, "
+            free = sum(bool(r.get("free")) for r in s["robots"])  # they have no goal
+            also = f" (and {free} free-running)" if free else ""
+            console.print(f"{s['arrived']}/{s['robot_count'] - free} robots arrived{also}, "
                           f"{s['collisions']} collisions, {s['steps']} steps, realtime factor "
                           f"{s['realtime_factor']}")
+        if exited := s.get("spaces_exited"):
+            console.print("[yellow]exited early: " + "; ".join(
+                f"{k} (status {v['exit_code']})" for k, v in exited.items()))
+        for space, v in ((s.get("programs") or {}).get("iperf3") or {}).items():
+            console.print(f"iperf3 server {space}: {v['seconds']} s reported, "
+                          f"{v['received_bytes'] / 1e6:.1f} MB received (iperf3.png)")
+        if mqtt := (s.get("programs") or {}).get("mqtt"):
+            console.print(f"MQTT to {mqtt['base']}: " + ", ".join(
+                f"{k} {v['delivered']}/{v['sent']}" for k, v in mqtt["publishers"].items())
+                + " delivered (mqtt.png)")
         if missing := s.get("logs_missing"):
             console.print(f"[red]no log of {len(missing)} spaces: "
                           + "; ".join(f"{k}: {v}" for k, v in list(missing.items())[:5]))

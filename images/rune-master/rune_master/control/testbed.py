@@ -38,7 +38,7 @@ from rune_master.definitions import (
     parse_definition,
     read_scenario,
 )
-from rune_master.definitions.experiment import combine
+from rune_master.definitions.experiment import combine, free_running_problems
 from rune_master.definitions.rune import select_spaces
 from rune_master.run.events import EventLog
 from rune_master.run.lifecycle import ExperimentRun, InvalidState
@@ -72,6 +72,8 @@ def read_experiment(body: ExperimentCreate, inputs: InputFolders = NO_INPUTS) ->
     scenario = dataclasses.replace(
         scenario, mode=body.mode or scenario.mode, planner=planner,
         seed=scenario.seed if body.seed is None else body.seed)
+    if problems := free_running_problems(scenario, experiment.definition):
+        raise DefinitionError(problems)
     unknown = sorted(set(body.profile) - set(experiment.definition.names))
     if unknown:
         raise DefinitionError.at(body.definition or "<definition_text>", 1, 1,

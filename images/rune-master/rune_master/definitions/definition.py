@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rune_master.definitions.errors import Position
+from rune_master.definitions.modules import ROBOT_KINDS
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,7 +138,17 @@ class ExperimentDefinition:
 
     @property
     def robots(self) -> tuple[Space, ...]:
-        return self.of_kind("robot")
+        """The robots of the scenario: stepped ones and free-running ones."""
+        return tuple(s for s in self.spaces if s.kind in ROBOT_KINDS)
+
+    @property
+    def free_running(self) -> tuple[Space, ...]:
+        return self.of_kind("free")
+
+    @property
+    def in_barrier(self) -> tuple[str, ...]:
+        """The spaces the step barrier waits for: all but the free-running ones."""
+        return tuple(s.name for s in self.spaces if s.kind != "free")
 
     @property
     def map_managers(self) -> tuple[Space, ...]:

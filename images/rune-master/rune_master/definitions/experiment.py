@@ -16,7 +16,7 @@ from pathlib import Path
 from rune_master.definitions.definition import ExperimentDefinition, Space
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.faults import Fault, contradictions, resolve_faults
-from rune_master.definitions.modules import ModuleRegistry
+from rune_master.definitions.modules import ROBOT_KINDS, ModuleRegistry
 from rune_master.definitions.rune import load_definition
 from rune_master.definitions.scenario import ScenarioFile, load_scenario_file
 from runespace.scenario import Robot, Scenario
@@ -102,12 +102,33 @@ def cross_check(scenario: Scenario, definition: ExperimentDefinition) -> list[Pr
         at = robot.where or Position(scenario.file, 1, 1)
         if space is None:
             problems.append(Problem(at, f"robot {robot.id!r} has no SPACE in {file}"))
-        elif space.kind != "robot":
+        elif space.kind not in ROBOT_KINDS:
             problems.append(Problem(space.where or top, f"space {robot.id!r} runs module "
                                     f"{space.module!r} (a {space.kind}), but {robot.id!r} is a "
                                     f"robot of {scenario.file}"))
+        elif (space.kind == "free") != (robot.free is not None):
+            problems.append(Problem(space.where or top, (
+                f"space {robot.id!r} runs module {space.module!r}, a free-running one, but "
+                f"{robot.id!r} of {scenario.file} has no free: (how it moves)")
+                if space.kind == "free" else (
+                f"robot {robot.id!r} of {scenario.file} is free-running (free:), but its "
+                f"space runs module {space.module!r}, a {space.kind}: register its image as "
+                "kind free (MODULE(pattern, free, image))")))
+    problems += free_running_problems(scenario, definition)
     for space in definition.robots:
         if space.name not in ids:
             problems.append(Problem(space.where or top, f"robot space {space.name!r} is not a "
                                                         f"robot of {scenario.file}"))
     return problems
+
+
+def free_running_problems(scenario: Scenario, definition: ExperimentDefinition) -> list[Problem]:
+    """A free-running space keeps its own (real) time: in fast mode, an error at its SPACE.
+    Checked again when a run's mode is set over the API or the command line."""
+    if scenario.mode == "realtime":
+        return []
+    top = Position(definition.file, 1, 1)
+    return [Problem(space.where or top, f"space {space.name!r} is free-running (module "
+                                        f"{space.module!r}): it keeps real time and no barrier, "
+                                        f"so the run must be realtime, not {scenario.mode}")
+            for space in definition.free_running]

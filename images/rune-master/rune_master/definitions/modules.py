@@ -4,7 +4,9 @@ In RUNE a SPACE names a shared object to load (``map_manager.so.1``, ``robot.so.
 space is a container, so the module name is looked up in a registry of glob patterns, each bound
 to an image and a *kind*. The kind tells the master how to treat the space: exactly one
 ``map_manager`` per experiment, one ``robot`` per robot of the scenario, and ``space`` for any
-other program that only takes part in the step barrier and the conduits.
+other program that only takes part in the step barrier and the conduits; ``free`` for a robot of
+the scenario whose program is an unmodified image that keeps no barrier (a free-running space:
+the scenario's ``free:`` says how it moves).
 
 The registry is an instance, not a module-level table: a test or a user builds
 their own from :func:`default_registry` and ``register()``s more patterns; a RUNE file can add its
@@ -21,7 +23,9 @@ from dataclasses import dataclass
 from fnmatch import fnmatchcase
 
 #: How the master treats a space whose module has this kind.
-KINDS: tuple[str, ...] = ("map_manager", "robot", "space")
+KINDS: tuple[str, ...] = ("map_manager", "robot", "space", "free")
+#: The kinds that are robots of the scenario: on the experiment network, shaped, in the world.
+ROBOT_KINDS: tuple[str, ...] = ("robot", "free")
 
 #: Image names (repository, without tag) that images/build.py produces for the two spaces.
 MAP_MANAGER_IMAGE = "mapmanager"

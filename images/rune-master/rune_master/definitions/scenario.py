@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ import yaml
 from pydantic import ValidationError
 
 from channel.presets import PRESETS as CHANNEL_PRESETS
-from rune_master.definitions import yaml_nodes
+from rune_master.definitions import mobility, yaml_nodes
 from rune_master.definitions.errors import DefinitionError, Position, Problem
 from rune_master.definitions.faults import FaultModel, Locate
 from rune_master.definitions.files import read_input
@@ -46,16 +47,20 @@ from rune_master.definitions.scenario_schema import (
     NetworkModel,
     ObstacleModel,
     PolygonObstacleModel,
+    RobotModel,
     ScenarioModel,
 )
 from runespace import shapes
 from runespace.scenario import (
     CAPTURE_TAPS,
+    FIXED,
+    STEERED,
     Box,
     Capture,
     Circle,
     Environment,
     Flow,
+    FreeRunning,
     Motion,
     Network,
     Obstacle,
@@ -203,11 +208,8 @@ def _obstacle(raw: ObstacleModel, at: Position) -> Obstacle:
 
 def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenario:
     defaults = model.robot_defaults
-    robots = tuple(
-        Robot(r.id, r.priority, r.radius or defaults.radius, r.source, r.destination,
-              r.max_velocity or defaults.max_velocity, where.at("robots", i, "id"))
-        for i, r in enumerate(model.robots)
-    )
+    listed, robot_problems = _robots(model, where)
+    robots = tuple(listed)
     obstacles = tuple(_obstacle(o, where.at("obstacles", i, "id"))
                       for i, o in enumerate(model.obstacles))
     if model.random is not None:
@@ -221,7 +223,8 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
         at = where.at("random")
         robots += tuple(dataclasses.replace(r, where=at) for r in more_robots)
         obstacles += tuple(dataclasses.replace(o, where=at) for o in more_obstacles)
-    problems = _cross_check(robots, obstacles, len(model.robots), len(model.obstacles), where)
+    problems = robot_problems + _cross_check(robots, obstacles, len(model.robots),
+                                             len(model.obstacles), where)
     network, network_problems = _network(model.network, model.mode, robots, where)
     problems += network_problems
     capture, capture_problems = _capture(model.capture, robots, where)
@@ -239,6 +242,79 @@ def _resolve(model: ScenarioModel, where: _Locator, default_name: str) -> Scenar
         seed=model.seed, description=model.description or "", network=network,
         capture=capture, file=where.file,
     )
+
+
+def _robots(model: ScenarioModel, where: _Locator) -> tuple[list[Robot], list[Problem]]:
+    """The listed robots; a free-running one's trajectory made from its mobility, its
+    priority above every other robot's when it gives none."""
+    defaults, robots, problems = model.robot_defaults, [], []
+    given = [r.priority for r in model.robots if r.priority is not None]
+    above = max(given, default=0)
+    for i, r in enumerate(model.robots):
+        at = where.at("robots", i, "id")
+        if r.free is None:
+            missing = [k for k in ("priority", "source", "destination") if getattr(r, k) is None]
+            for k in missing:  # as the schema says it of any other required field
+                problems.append(Problem(where.at("robots", i),
+                                        f"robots[{i}].{k}: Field required"))
+            if missing:
+                continue
+            robots.append(Robot(r.id, r.priority, r.radius or defaults.radius, r.source,
+                                r.destination, r.max_velocity or defaults.max_velocity, at))
+            continue
+        if r.priority is None:
+            above += 1
+        try:
+            free, vmax = _free(r, ("robots", i, "free"), where, defaults.max_velocity)
+        except DefinitionError as exc:
+            problems += exc.problems
+            continue
+        first, last = free.trajectory[0], free.trajectory[-1]
+        robots.append(Robot(r.id, above if r.priority is None else r.priority,
+                            r.radius or defaults.radius, (first[1], first[2]),
+                            r.destination or (last[1], last[2]), vmax, at, free))
+    return robots, problems
+
+
+def _free(r: RobotModel, loc: tuple[str | int, ...], where: _Locator, default_vmax: float,
+          ) -> tuple[FreeRunning, float]:
+    """A free-running robot's mobility resolved, and its maximum velocity (a fixed
+    trajectory's own top speed unless the robot says otherwise: it is followed as given)."""
+    f = r.free
+    assert f is not None
+    steering, source = FIXED, ""
+    if (f.steered or f.waypoints is not None) and r.source is None:
+        raise DefinitionError([where.problem(loc[:-1], "source is required: a steered "
+                                             "robot, or one on waypoints, starts there")])
+    if f.steered:
+        trajectory, steering, source = [(0.0, *r.source)], STEERED, "steered"
+    elif f.waypoints is not None:
+        try:
+            trajectory = mobility.through_waypoints(r.source, f.waypoints, f.speed,
+                                                    start_s=f.start_s)
+        except ValueError as exc:
+            raise DefinitionError([where.problem((*loc, "waypoints"), str(exc))]) from None
+        source = f"{len(f.waypoints)} waypoints"
+    else:
+        tr = f.trace
+        assert tr is not None
+        base = None if where.file.startswith("<") else os.path.dirname(where.file) or "."
+        try:
+            trajectory = mobility.read_trace(tr.file, tr.text, tr.format, tr.node, base)
+        except DefinitionError as exc:
+            # the trace's own FILE:LINE, and where the scenario names it
+            raise DefinitionError([*exc.problems, where.problem(
+                (*loc, "trace"), f"in the {tr.format} trace it names")]) from None
+        trajectory = mobility.shifted(trajectory, tr.offset)
+        source = f"{tr.format} trace {tr.file or '(inline)'} node {tr.node}"
+    top = mobility.top_speed(trajectory)
+    if not math.isfinite(top):
+        raise DefinitionError([where.problem((*loc,), "its trajectory jumps (two places at one "
+                                             "time): no speed can follow it")])
+    vmax = r.max_velocity or (default_vmax if steering == STEERED or top == 0 else top)
+    return FreeRunning(tuple(trajectory), steering,
+                       None if f.command is None else tuple(f.command),
+                       tuple(sorted(f.environment.items())), source), vmax
 
 
 def _network(model: NetworkModel, mode: str, robots: tuple[Robot, ...], where: _Locator,

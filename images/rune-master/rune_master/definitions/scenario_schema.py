@@ -106,13 +106,65 @@ class RobotDefaultsModel(_Section):
     max_velocity: Positive = 0.5
 
 
+class TraceModel(_Section):
+    """A mobility trace: a file beside the scenario file (or below its folder), or inline."""
+
+    format: Literal["ns2", "bonnmotion"] = Field(
+        description="ns2: setdest movement file; bonnmotion: .movements (t x y …, a line a "
+                    "node; .gz read too)")
+    file: str | None = Field(None, min_length=1, description="relative to the scenario file")
+    text: str | None = Field(None, description="the trace itself (over the API: no file)")
+    node: int = Field(0, ge=0, description="which node of the trace: $node_(i), or the line")
+    offset: Point = Field((0.0, 0.0), description="added to every position of the trace")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> TraceModel:
+        if (self.file is None) == (self.text is None):
+            raise ValueError("give the trace as file: or as text:, one of the two")
+        return self
+
+
+Waypoint = tuple[Finite, Finite] | tuple[Finite, Finite, Positive]
+
+
+class FreeModel(_Section):
+    """A free-running space (module kind ``free``): an unmodified program that keeps no
+    barrier. It moves along ``waypoints``, a ``trace``, or as the program steers it."""
+
+    waypoints: list[Waypoint] | None = Field(
+        None, min_length=1, description="[x, y] at speed, or [x, y, speed], from the first")
+    speed: Positive | None = Field(None, description="m/s to each [x, y] waypoint")
+    start_s: NonNegative = Field(0.0, description="when it sets off along its waypoints")
+    trace: TraceModel | None = None
+    steered: bool = Field(False, description="the program posts its velocity or waypoints "
+                                             "to the Map Manager (docs/spaces.md)")
+    command: list[str] | None = Field(None, min_length=1,
+                                      description="replaces the image's command")
+    environment: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], str] = \
+        Field(default_factory=dict, description="added to the container's environment")
+
+    @model_validator(mode="after")
+    def _one_mobility(self) -> FreeModel:
+        given = [k for k in ("waypoints", "trace") if getattr(self, k) is not None]
+        given += ["steered"] if self.steered else []
+        if len(given) != 1:
+            raise ValueError("a free-running robot moves one way: give waypoints, trace or "
+                             f"steered: true (got {', '.join(given) or 'none'})")
+        return self
+
+
 class RobotModel(_Section):
     id: Id
-    priority: int = Field(description="higher plans first; lower ones avoid it")
-    source: Point
-    destination: Point
+    priority: int | None = Field(None, description="higher plans first; lower ones avoid it "
+                                 "(a free-running robot's defaults to above every other)")
+    source: Point | None = Field(None, description="required, but for a free-running robot on "
+                                 "waypoints or a trace (it starts where they do)")
+    destination: Point | None = Field(None, description="required, but for a free-running "
+                                      "robot (it has none)")
     radius: Positive | None = None
-    max_velocity: Positive | None = None
+    max_velocity: Positive | None = Field(None, description="a free-running robot on waypoints "
+                                          "or a trace: their top speed by default")
+    free: FreeModel | None = None
 
 
 class MotionModel(_Section):

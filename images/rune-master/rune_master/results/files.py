@@ -124,8 +124,12 @@ def load_run(folder: Path) -> RunFiles:
     map_manager = _space_log(logs, mm)
     # what run.json says could not be collected, and any space whose log is not there
     missing = {str(k): str(v) for k, v in (run.get("logs_missing") or {}).items()}
+    free = {r["id"] for r in scenario.get("robots", []) if r.get("free")}
     for space, log in ((mm, map_manager), *robots.items()):
-        if not log:
+        if space in free:  # an unmodified program's log is its output (results.programs)
+            if not (logs / space).is_dir() or not any((logs / space).rglob("output.log")):
+                missing.setdefault(space, f"no output.log below {logs / space}")
+        elif not log:
             missing.setdefault(space, f"no {space}.jsonl below {logs / space}")
     return RunFiles(folder=folder, run=run, scenario=scenario, master=read_jsonl(master),
                     map_manager=map_manager, robots=robots, faults=faults,

@@ -359,6 +359,70 @@ def flows(files: RunFiles, summary: dict, path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
+def iperf3(summary: dict, path: Path) -> Path | None:
+    """An iperf3 server's seconds beside the model's (results.programs): the rate that
+    arrived and the rate the watched pair's ΔQ lets through (top), the datagrams lost and the
+    model's loss (bottom), over the test's wall time. None: no iperf3 server was modelled."""
+    servers = {s: v for s, v in ((summary.get("programs") or {}).get("iperf3") or {}).items()
+               if v["intervals"]}
+    if not servers:
+        return None
+    fig, (rate, loss) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for (space, v), colour in zip(servers.items(), _colours(len(servers)), strict=True):
+        ivs = v["intervals"]
+        t = np.array([iv["end"] - ivs[0]["start"] for iv in ivs])
+        rate.plot(t, [iv["rate_bps"] / 1e6 for iv in ivs], "o-", ms=3, color=colour,
+                  label=f"{space}: iperf3 received")
+        rate.plot(t, [iv["model_rate_bps"] / 1e6 for iv in ivs], "--", color="k",
+                  label="model: min(offered, bandwidth)·(1 − loss)")
+        rate.fill_between(t, [iv["model_rate_lo"] / 1e6 for iv in ivs],
+                          [iv["model_rate_hi"] / 1e6 for iv in ivs], color="k", alpha=0.12,
+                          lw=0, label="model, the second moved ±¼ s")
+        rate.plot(t, [iv["model_bandwidth_bps"] / 1e6 for iv in ivs], ":", color="grey",
+                  label="model: bandwidth")
+        lost = [iv["lost"] / iv["total"] if iv["total"] else np.nan for iv in ivs]
+        loss.plot(t, lost, "o", ms=3, color=colour, label=f"{space}: iperf3 lost/total")
+        loss.plot(t, [iv["model_loss"] for iv in ivs], "--", color="k", label="model: loss")
+        pair = " → ".join(v["pair"])
+    rate.set_ylabel("Mbit/s")
+    loss.set_ylabel("loss")
+    loss.set_ylim(-0.02, 1.05)
+    loss.set_xlabel("seconds into the test")
+    for ax in (rate, loss):
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    rate.set_title(f"{summary['scenario']}: iperf3 UDP over {pair} against its ΔQ", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def mqtt_delivery(summary: dict, path: Path) -> Path | None:
+    """The MQTT example's state messages delivered to the base, by the publisher's distance
+    from it when sent (results.programs). None: no MQTT base in the run."""
+    mqtt = (summary.get("programs") or {}).get("mqtt")
+    if not mqtt or not mqtt["publishers"]:
+        return None
+    fig, (share, count) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    pubs = mqtt["publishers"]
+    for (space, v), colour in zip(pubs.items(), _colours(len(pubs)), strict=True):
+        bins = v["by_distance"]
+        mid = [(b["from_m"] + b["to_m"]) / 2 for b in bins]
+        share.plot(mid, [b["delivered"] / b["sent"] for b in bins], "o-", ms=3, color=colour,
+                   label=f"{space}: {v['delivered']}/{v['sent']}")
+        count.bar(mid, [b["sent"] for b in bins], width=1.6, color=colour, alpha=0.35)
+    share.set_ylabel("delivered")
+    share.set_ylim(-0.02, 1.05)
+    count.set_ylabel("messages sent")
+    count.set_xlabel(f"distance from {mqtt['base']} when sent (m)")
+    for ax in (share, count):
+        ax.grid(True, lw=0.3)
+    share.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    share.set_title(f"{summary['scenario']}: MQTT state messages to {mqtt['base']} by distance",
+                    fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def capture_fidelity(summary: dict, path: Path) -> Path | None:
     """The model against the packets, per captured pair that exchanged packets: the loss the
     packets measured against the model's (its 99 % interval as a bar), and the median one-way
@@ -407,4 +471,5 @@ def draw_all(files: RunFiles, summary: dict) -> list[Path]:
     more = progress(files, summary, out / "progress.png") if faulty else None
     watched = flows(files, summary, out / "flows.png")
     captured = capture_fidelity(summary, out / "capture.png")
-    return paths + [p for p in (link, more, watched, captured) if p]
+    programs = [iperf3(summary, out / "iperf3.png"), mqtt_delivery(summary, out / "mqtt.png")]
+    return paths + [p for p in (link, more, watched, captured, *programs) if p]

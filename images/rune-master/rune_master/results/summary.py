@@ -33,6 +33,7 @@ import numpy as np
 
 from rune_master.results.capture import capture_summary
 from rune_master.results.files import FAULT_OUTCOMES, RunFiles
+from rune_master.results.programs import programs_summary
 from runespace.metrics import STATIONARY_EPS_M, path_length, turn_count, waiting_time
 from runespace.trajectory import Trajectory
 
@@ -410,8 +411,9 @@ def summarize(files: RunFiles) -> dict:
     collisions = [e for e in mm if e.get("event") == "collision"]
     robots = [robot_summary(r, files.robots.get(r["id"], []), arrivals.get(r["id"]))
               for r in scenario.get("robots", [])]
-    for r in robots:
+    for r, entry in zip(robots, scenario.get("robots", []), strict=True):
         r["log"] = r["id"] not in files.logs_missing  # False: its own measures are not known
+        r["free"] = bool(entry.get("free"))  # a free-running space: its program's own way
     # the Map Manager's log is where arrivals and collisions are: without it they are unknown,
     # not zero
     world_known = files.map_manager_name not in files.logs_missing
@@ -446,4 +448,8 @@ def summarize(files: RunFiles) -> dict:
         "detections": first_sightings(mm, "detect_obstacle", "obstacle"),
         "neighbour_detections": first_sightings(mm, "detect_neighbourhood", "neighbour"),
         "faults": fault_summary(files.faults, files.faults_unreadable, step_s),
+        # free-running spaces: which exited early (code, when), what their programs measured
+        "spaces_exited": dict(run.get("spaces_exited") or {}),
+        "programs": programs_summary(files.folder / "logs" / str(run.get("experiment", "")),
+                                     scenario, files.master, step_s),
     }

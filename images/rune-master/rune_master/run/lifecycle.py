@@ -72,7 +72,7 @@ class ExperimentRun:
         self.directory: dict[str, SpaceAddress] = {}
         self.ready = asyncio.Event()
         self.leftovers: list[Leftover] = []  # what teardown could not remove
-        self.barrier = StepBarrier(experiment.definition.names)
+        self.barrier = StepBarrier(experiment.definition.in_barrier)
         scenario = experiment.scenario
         self.robots = [s.name for s in experiment.definition.robots]
         conduits = {r: experiment.definition.peers(r) for r in self.robots}
@@ -95,6 +95,9 @@ class ExperimentRun:
         self.teardown_s: float | None = None
         self.results_error: str | None = None
         self.logs_missing: dict[str, str] = {}  # space → why its log could not be had
+        #: free-running spaces whose program exited during the run: its status, and when
+        self.free_exits: dict[str, dict[str, object]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.finish_errors: list[str] = []  # what went wrong while finishing (logs, teardown)
         self._memory: MemoryWatch | None = None
         self._stop_request: str | None = None  # a stop asked for during bring-up
@@ -171,9 +174,25 @@ class ExperimentRun:
             node_socket=s.node_socket, space_port=s.space_port, timeouts=s.timeouts,
             progress=self._progress, publish=self.log.publish, check_stop=self._check_stop,
             capture=self.capture.sink if self.capture is not None else None,
-            capture_spec=s.capture)
+            capture_spec=s.capture, free_exited=self._free_exited)
+
+    def _free_exited(self, space: str, code: int, at: str) -> None:
+        """A free-running space's program exited before the run's end (from the site's watch,
+        on its thread): recorded, and out of the run from the next step."""
+        why = f"its program exited with status {code}"
+        self.free_exits[space] = {"exit_code": code, "finished_at": at}
+        assert self._loop is not None
+        self._loop.call_soon_threadsafe(self._free_out, space, why, code)
+
+    def _free_out(self, space: str, why: str, code: int) -> None:
+        step = self.engine.status.step if self.engine is not None else -1
+        self.log.publish({"event": "space_exited", "space": space, "exit_code": code,
+                          "why": why, "step": step})
+        if self.engine is not None:
+            self.engine.free_exited(space, why)
 
     async def _bring_up(self, serve_spaces: ServeSpaces) -> None:
+        self._loop = asyncio.get_running_loop()  # the site's watch reports on its thread
         if self.settings.capture is not None and self.settings.capture.spaces:
             self.capture = RunCapture(self.settings.capture, self.settings.results_dir)
         self.directory = await self.site.bring_up(self.plan(serve_spaces))
@@ -188,7 +207,10 @@ class ExperimentRun:
             barrier_timeout_s=timeouts.barrier_s,
             first_barrier_timeout_s=timeouts.first_barrier(len(self.experiment.definition.spaces)),
             time_limit_s=self.experiment.scenario.time_limit_s, publish=self.log.publish,
-            stop_spaces_at_end=False, hook=self.faults, observe=self._observe)
+            stop_spaces_at_end=False, hook=self.faults, observe=self._observe,
+            free=[s.name for s in self.experiment.definition.free_running],
+            free_until_s={r.id: r.free.trajectory[-1][0] for r in self.experiment.scenario.robots
+                          if r.free is not None and not r.free.steered})
 
     def _phase(self) -> str:
         if self.engine is None:
@@ -321,7 +343,9 @@ class ExperimentRun:
     # -- helpers ----------------------------------------------------------------------------
     async def _shape_step(self, matrix: DeltaQMatrix) -> int:
         """One step's ΔQ into the site's shaper(s); robots that failed are detached first."""
-        return await self.site.shape(matrix, set(self.barrier.live))
+        running = {s.name for s in self.experiment.definition.free_running
+                   if s.name not in self.free_exits}  # in no barrier: live while they run
+        return await self.site.shape(matrix, set(self.barrier.live) | running)
 
     def _observe(self, k: int, *step: Any) -> None:
         """Every step, once recorded: the live view; at the release of barrier 0, the site
@@ -435,6 +459,8 @@ class ExperimentRun:
             meta["finish_errors"] = list(self.finish_errors)
         if self.logs_missing:
             meta["logs_missing"] = self.logs_missing
+        if self.free_exits:
+            meta["spaces_exited"] = dict(sorted(self.free_exits.items()))
         if self.barrier.failed:  # out of the run, and why (missed a barrier, another protocol)
             meta["spaces_failed"] = dict(self.barrier.failed)
         return meta

@@ -30,6 +30,7 @@ from rune_master.site.containers import Runtime
 from rune_master.site.node import SpaceOnNode
 from rune_master.site.resources import Leftover, Progress
 from rune_master.step.barrier import StepBarrier
+from runespace.messages import GPSD_PORT, POSITION_PORT
 from runespace.protocol import SpaceAddress, SpaceConfig
 from runespace.scenario import Capture as CaptureSpec
 
@@ -72,11 +73,17 @@ class SitePlan:
     #: where the captured robots' taps go, and which robots and taps (none: no capture)
     capture: Capture | None = None
     capture_spec: CaptureSpec | None = None
+    #: a free-running space's program exited during the run: (space, exit status, when, as
+    #: the engine says); called from the site's own thread
+    free_exited: Callable[[str, int, str], None] = _nothing
     robots: tuple[str, ...] = field(init=False)
+    free: tuple[str, ...] = field(init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "robots",
                            tuple(s.name for s in self.experiment.definition.robots))
+        object.__setattr__(self, "free",
+                           tuple(s.name for s in self.experiment.definition.free_running))
 
     def on_node(self, directory: Mapping[str, SpaceAddress], space: str,
                 netns: Netns | None) -> SpaceOnNode:
@@ -91,7 +98,14 @@ class SitePlan:
                               for p in self.experiment.definition.peers(space)),
             peers={p: ip for p in self.peers.get(space, ())
                    if p in robots and (ip := directory[p].experiment_ip)},
-            forwarding=space in self.experiment.scenario.network.forwarding)
+            forwarding=space in self.experiment.scenario.network.forwarding,
+            services=self._services(directory) if space in robots else ())
+
+    def _services(self, directory: Mapping[str, SpaceAddress]) -> tuple[tuple[str, int], ...]:
+        """The Map Manager's position endpoint and gpsd, which every robot may ask."""
+        mm = next((a for a in directory.values() if a.kind == "map_manager"), None)
+        return () if mm is None else ((mm.management_ip, POSITION_PORT),
+                                      (mm.management_ip, GPSD_PORT))
 
 
 class Site(Protocol):

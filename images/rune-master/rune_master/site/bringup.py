@@ -8,9 +8,12 @@ that describes the same containers, so a user can read and reuse what was starte
 
 from __future__ import annotations
 
+import dataclasses
+import socket
 import threading
+import time
 from collections import Counter
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from ipaddress import IPv4Network
@@ -19,6 +22,7 @@ from pathlib import Path
 import yaml
 
 from rune_master.definitions import Experiment
+from rune_master.definitions.modules import ROBOT_KINDS
 from rune_master.site import shared_runtime
 from rune_master.site.containers import Runtime
 from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels
@@ -32,6 +36,7 @@ from rune_master.site.resources import (
 )
 from rune_master.site.subnets import SubnetInUse, pick_subnets
 from runespace.logs import SPACE_LOG_DIR
+from runespace.messages import GPSD_PORT, POSITION_PORT
 from runespace.protocol import SpaceAddress
 from runespace.startup import PROFILE_ENV
 
@@ -77,20 +82,63 @@ def plan_spaces(exp: Experiment, experiment_id: str, tag: str, nets: Networks,
     network = exp.scenario.network
     for space in exp.definition.spaces:
         networks = [nets.management]
-        if space.kind == "robot":
+        if space.kind in ROBOT_KINDS:
             networks.append(nets.experiment)
         image = _image_of(space.image, tag)
-        env = {"RUNE_MASTER_URL": url_of(space.name), "RUNE_SPACE": space.name,
-               "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
+        command = None
+        if space.kind == "free":
+            # an unmodified program: no token, no barrier; where it is, from the Map Manager
+            # (free_environment, once the Map Manager has its address), and what the scenario adds
+            free = exp.scenario.robot(space.name).free
+            assert free is not None
+            env = {"RUNE_SPACE": space.name, "RUNE_EXPERIMENT": experiment_id,
+                   **dict(free.environment)}
+            command = free.command
+        else:
+            env = {"RUNE_MASTER_URL": url_of(space.name), "RUNE_SPACE": space.name,
+                   "RUNE_SPACE_TOKEN": tokens[space.name], "RUNE_EXPERIMENT": experiment_id}
         if space.name in profile:
             env[PROFILE_ENV] = "1"
         specs.append(SpaceSpec(experiment=experiment_id, space=space.name, kind=space.kind,
                                image=image, networks=networks, environment=env,
-                               limits=by_kind.get(space.kind, Limits()),
+                               command=command, limits=by_kind.get(space.kind, Limits()),
                                forwarding=space.name in network.forwarding,
-                               ipv6=space.kind == "robot" and network.per_receiver,
+                               ipv6=space.kind in ROBOT_KINDS and network.per_receiver,
                                runtime_id=runtime_ids.get(image, "")))
     return specs
+
+
+def free_environment(map_manager: SpaceAddress) -> dict[str, str]:
+    """What a free-running space is told of where it is (docs/spaces.md): the Map Manager's
+    position endpoint (JSON over HTTP; also where a steered space posts its velocity or
+    waypoints) and its gpsd (NMEA), both on the management network."""
+    ip = map_manager.management_ip
+    return {"RUNE_MAP_MANAGER_IP": ip,
+            "RUNE_POSITION_URL": f"http://{ip}:{POSITION_PORT}/v1/position",
+            "RUNE_GPSD": f"{ip}:{GPSD_PORT}"}
+
+
+#: How long bring-up waits for the Map Manager's position endpoints before it starts the
+#: free-running spaces (its process opens them first thing).
+POSITION_WAIT_S = 60.0
+
+
+def wait_listening(ip: str, ports: Sequence[int], timeout_s: float) -> None:
+    """Until each of ``ports`` at ``ip`` takes a TCP connection; RuntimeError after
+    ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    for port in ports:
+        while True:
+            try:
+                socket.create_connection((ip, port), timeout=1.0).close()
+                break
+            except OSError as exc:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(
+                        f"the Map Manager's position endpoint {ip}:{port} did not answer "
+                        f"within {timeout_s:g} s ({exc}): the free-running spaces were not "
+                        "started") from None
+                time.sleep(0.1)
 
 
 def _image_of(image: str, tag: str) -> str:
@@ -150,6 +198,9 @@ class BringUp:
     #: set once a space's start has failed (and no later space will begin): the moment the
     #: starts in flight are let finish, which a test can wait for
     start_failed: threading.Event = field(default_factory=threading.Event)
+    #: (address, ports, timeout_s): returns once each port takes a connection, else raises
+    wait_listening: Callable[[str, Sequence[int], float], None] = field(
+        default=lambda ip, ports, timeout_s: wait_listening(ip, ports, timeout_s))
 
     def networks(self, nets: Networks,
                  create: Callable[[str, str, str, IPv4Network], str] | None = None) -> None:
@@ -205,8 +256,20 @@ class BringUp:
                 directory[spec.space] = address
                 progress("containers", len(directory), len(specs))
 
+        # the free-running spaces last: what they are told (free_environment) holds the Map
+        # Manager's address, which only its start gives
+        stepped = [spec for spec in specs if spec.kind != "free"]
+        free = [spec for spec in specs if spec.kind == "free"]
         with ThreadPoolExecutor(max(1, concurrency), thread_name_prefix="bringup") as pool:
-            list(pool.map(start, specs))
+            list(pool.map(start, stepped))
+            manager = next((a for a in directory.values() if a.kind == "map_manager"), None)
+            if free and not errors and manager is not None:
+                # and once it answers there: a program may ask where it is as it starts
+                self.wait_listening(manager.management_ip, (POSITION_PORT, GPSD_PORT),
+                                    POSITION_WAIT_S)
+                told = free_environment(manager)
+                list(pool.map(start, [dataclasses.replace(
+                    spec, environment={**spec.environment, **told}) for spec in free]))
         if errors:
             raise errors[0]
         return {spec.space: directory[spec.space] for spec in specs}

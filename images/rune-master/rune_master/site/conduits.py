@@ -5,9 +5,11 @@ conduit's). The management network is unshaped, so each space's netns gets one n
 on egress, accepts: loopback; the experiment interface (the shaper's own table decides there);
 the barrier endpoint (the master, or on another host its node's agent); replies of connections
 the other side opened; and, on the management interface, the spaces a CONDUIT(this, other)
-names. Everything else is dropped, whatever interface it would leave by (an overlay network
-gives a container one more, towards its node). The table is written from outside the netns at
-bring-up (the space holds no capability); it goes when the container goes.
+names and, for a robot, the Map Manager's position endpoint and gpsd (where it is: a
+free-running space's only source of it). Everything else is dropped, whatever interface it
+would leave by (an overlay network gives a container one more, towards its node). The table is
+written from outside the netns at bring-up (the space holds no capability); it goes when the
+container goes.
 
 A forwarding robot (``network.forwarding``) holds ``CAP_NET_ADMIN`` in its namespace and could
 flush that table, so its CONDUITs are also kept where it cannot reach: a ``bridge`` table on
@@ -30,9 +32,13 @@ GUARD_PREFIX = "rune_guard_"
 
 
 def management_ruleset(space: str, ifname: str, master_ip: str, allowed: Iterable[str],
-                       experiment_ifname: str | None = None) -> str:
-    """``nft -f -`` input: egress only to the barrier endpoint and the conduit peers."""
+                       experiment_ifname: str | None = None,
+                       services: Iterable[tuple[str, int]] = ()) -> str:
+    """``nft -f -`` input: egress only to the barrier endpoint, the conduit peers and the
+    testbed's ``services`` (address, TCP port: the Map Manager's position endpoints)."""
     ips = sorted(set(allowed))
+    to_services = [f'    oifname "{ifname}" ip daddr {ip} tcp dport {port} accept'
+                   for ip, port in sorted(set(services))]
     tag = json.dumps(f"rune-conduits space={space}")
     elements = [f"    elements = {{ {', '.join(ips)} }}"] if ips else []
     experiment = [f'    oifname "{experiment_ifname}" accept'] if experiment_ifname else []
@@ -50,6 +56,7 @@ def management_ruleset(space: str, ifname: str, master_ip: str, allowed: Iterabl
         f"    ip daddr {master_ip} accept",
         "    ct state established,related accept",
         f'    oifname "{ifname}" ip daddr @conduit_peers accept',
+        *to_services,
         f"    drop comment {tag}",
         "  }",
         "}",

@@ -35,6 +35,7 @@ from rune_master.site import shared_runtime
 from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
 from rune_master.site.placement import Node
 from rune_master.site.resources import (
+    ExitStatus,
     Leftover,
     Progress,
     Removed,
@@ -84,6 +85,9 @@ class Runtime(Protocol):
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def control(self, container: str, op: str) -> None: ...
     def detach(self, container: str, network: str) -> None: ...
+    def terminate(self, container: str) -> None: ...
+    def program_output(self, container: str) -> bytes | None: ...
+    def exit_status(self, container: str) -> ExitStatus | None: ...
     def remove_stopped(self, container: str) -> None: ...
     def in_use(self) -> bool: ...
     def remove(self, experiment: str | None = None,
@@ -162,7 +166,9 @@ class DockerRuntime:
             self.runtimes.ensure(spec.image, spec.runtime_id)
         container: Container = self.client.containers.create(**space_create_options(spec))
         for net in spec.networks[1:]:
-            self.client.networks.get(net).connect(container)
+            # on the experiment network a robot answers to its space's name (the engine's DNS:
+            # a free-running program reaches its peers as ``iperf3 -c srv``)
+            self.client.networks.get(net).connect(container, aliases=[spec.space])
         container.start()
         return spec.container_name
 
@@ -190,6 +196,30 @@ class DockerRuntime:
         if op not in CONTROL_OPS:
             raise ValueError(f"unknown container operation {op!r}")
         getattr(self.client.containers.get(container), op)()
+
+    def terminate(self, container: str) -> None:
+        """SIGTERM to the container's program (a free-running space's stop: it keeps no
+        barrier to be told at); the stop's wait kills what ignores it."""
+        self.client.api.kill(container, signal="SIGTERM")
+
+    def program_output(self, container: str) -> bytes | None:
+        """What the container's program wrote to stdout and stderr, each line stamped by the
+        engine; None when the container is gone."""
+        try:
+            return self.client.api.logs(container, stdout=True, stderr=True, timestamps=True)
+        except docker.errors.NotFound:
+            return None
+
+    def exit_status(self, container: str) -> ExitStatus | None:
+        """How the container's program ended; None while it runs (or when it is gone)."""
+        try:
+            state = self.client.api.inspect_container(container)["State"]
+        except docker.errors.NotFound:
+            return None
+        if state.get("Running") or state.get("Status") in ("created", "restarting"):
+            return None
+        return ExitStatus(int(state.get("ExitCode", -1)), str(state.get("FinishedAt", "")),
+                          bool(state.get("OOMKilled")))
 
     def detach(self, container: str, network: str) -> None:
         """Take a running container off a network (its endpoint released now, not at its

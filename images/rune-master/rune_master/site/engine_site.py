@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from channel.deltaq import DeltaQMatrix
-from channel.shaper import Shaper, choose_backend, neighbours
+from channel.shaper import Shaper, ShaperError, choose_backend, neighbours
 from rune_master.site.base import SiteBase, SitePlan
 from rune_master.site.bringup import (
     BringUp,
@@ -27,7 +27,7 @@ from rune_master.site.bringup import (
 )
 from rune_master.site.containers import Runtime
 from rune_master.site.logcopy import LogCopy
-from rune_master.site.node import NodeSpaces, NodeWork
+from rune_master.site.node import FreeWatch, NodeSpaces, NodeWork
 from rune_master.site.resources import Leftover, container_name
 from rune_master.site.usage import SpacesUsage
 from runespace.protocol import SpaceAddress
@@ -45,6 +45,7 @@ class EngineSite(SiteBase):
         self._usage: SpacesUsage | None = None  # the spaces' cgroup counters
         self._log_copy: LogCopy | None = None  # the spaces' logs, copied as they stop
         self._server: Any = None  # the space endpoint's listening server
+        self._watch: FreeWatch | None = None  # the free-running spaces' exits, while stepping
 
     def _container(self, space: str) -> str:
         return container_name(self.plan.experiment_id, space)
@@ -73,16 +74,24 @@ class EngineSite(SiteBase):
     def _prepare(self, directory: dict[str, SpaceAddress], gateway: str) -> None:
         """CONDUIT rules in every space's namespace, then the shaper on every robot's."""
         plan = self.plan
+        everyone = directory
         self.backend = choose_backend(plan.shaper_backend)
         self._work = NodeWork(self.shaper_factory(self.backend), gateway)
-        netns = {s: self.runtime.netns(self._container(s)) for s in directory}
+        netns = {}
+        for s in directory:
+            try:
+                netns[s] = self.runtime.netns(self._container(s))
+            except RuntimeError:  # not running: a free-running program may already have
+                if s not in plan.free:  # exited, which the watch records at step 0
+                    raise
+        directory = {s: a for s, a in directory.items() if s in netns}
         self._usage = SpacesUsage({s: pid for s, ns in netns.items()
                                    if (pid := getattr(ns, "pid", None))})
-        self._work.prepare([plan.on_node(directory, s, netns[s]) for s in directory],
+        self._work.prepare([plan.on_node(everyone, s, netns[s]) for s in directory],
                            plan.progress)
         if plan.capture is not None and plan.capture_spec is not None:
             self._work.open_taps(plan.capture, plan.capture_spec,
-                                 [plan.on_node(directory, s, netns[s])
+                                 [plan.on_node(everyone, s, netns[s])
                                   for s in plan.capture_spec.spaces if s in directory],
                                  plan.progress)
 
@@ -96,6 +105,10 @@ class EngineSite(SiteBase):
 
     # -- stepping ----------------------------------------------------------------------------
     def begin(self) -> None:
+        if self.plan.free:
+            self._watch = FreeWatch(self.runtime, {s: self._container(s) for s in self.plan.free
+                                                   if s in self.started()},
+                                    self.plan.free_exited)
         if self._usage is not None:
             self._usage.start()
 
@@ -103,12 +116,28 @@ class EngineSite(SiteBase):
         if self._work is None:
             return 0
         # netlink sends block: kept off the loop that serves the barrier
-        return await asyncio.to_thread(self._work.shape, matrix, live)
+        return await asyncio.to_thread(self._shape, matrix, live)
+
+    def _shape(self, matrix: DeltaQMatrix, live: set[str]) -> int:
+        assert self._work is not None
+        watch = self._watch
+        if watch is not None:
+            live = live - watch.gone()
+        try:
+            return self._work.shape(matrix, live)
+        except ShaperError:
+            # a free-running space's program may have ended since the watch last looked (its
+            # namespace went with it): then it is out, and the step shaped without it
+            if watch is None or not watch.poll():
+                raise
+            return self._work.shape(matrix, live - watch.gone())
 
     async def control(self, op: str, space: str) -> None:
         await asyncio.to_thread(self.runtime.control, self._container(space), op)
 
     async def end(self, steps: int) -> None:
+        if self._watch is not None:
+            await asyncio.to_thread(self._watch.close)
         if self._usage is not None:
             await asyncio.to_thread(self._usage.stop, steps)
 
@@ -126,7 +155,7 @@ class EngineSite(SiteBase):
         started = self.started()
         names = [s for s in self.plan.experiment.definition.names if s in started]
         return NodeSpaces(self.runtime, {s: self._container(s) for s in names},
-                          self.plan.robots, self.plan.timeouts)
+                          self.plan.robots, self.plan.timeouts, free=self.plan.free)
 
     async def stop_spaces(self, why: str) -> None:
         if self._plan is None:

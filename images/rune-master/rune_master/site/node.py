@@ -15,6 +15,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import io
+import json
+import tarfile
+import threading
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,6 +31,7 @@ from channel.netns import LocalNetns, Netns, NetnsError, bridge_port
 from channel.shaper import Shaper, ShaperError
 from rune_master.defaults import TIMEOUTS, Timeouts
 from rune_master.site import conduits
+from rune_master.site.resources import ExitStatus
 from runespace.logs import SPACE_LOG_DIR
 from runespace.scenario import Capture as CaptureSpec
 
@@ -116,19 +121,25 @@ class SpaceOnNode:
     may_send_to: tuple[str, ...]  # management addresses of the spaces its CONDUITs name
     peers: Mapping[str, str] = field(default_factory=dict)  # robot peers → experiment address
     forwarding: bool = False  # holds CAP_NET_ADMIN: its CONDUITs are kept on the bridge too
+    #: (management address, TCP port) of the testbed's services it may always reach, CONDUIT
+    #: or none: a robot's, the Map Manager's position endpoint and gpsd (docs/spaces.md)
+    services: tuple[tuple[str, int], ...] = ()
 
     def wire(self) -> dict:
         """As the master tells a node's agent (its namespace is the agent's to find)."""
         return {"name": self.name, "management_ip": self.management_ip,
                 "experiment_ip": self.experiment_ip, "may_send_to": list(self.may_send_to),
-                "peers": dict(self.peers), "forwarding": self.forwarding}
+                "peers": dict(self.peers), "forwarding": self.forwarding,
+                "services": [list(x) for x in self.services]}
 
     @classmethod
     def from_wire(cls, data: Mapping, netns: Netns) -> SpaceOnNode:
         return cls(name=data["name"], netns=netns, management_ip=data["management_ip"],
                    experiment_ip=data["experiment_ip"],
                    may_send_to=tuple(data["may_send_to"]), peers=dict(data["peers"]),
-                   forwarding=bool(data.get("forwarding", False)))
+                   forwarding=bool(data.get("forwarding", False)),
+                   services=tuple((str(ip), int(port))
+                                  for ip, port in data.get("services", ())))
 
 
 class NodeWork:
@@ -154,7 +165,7 @@ class NodeWork:
             ifname = s.netns.interface_with(s.management_ip)
             exp_ifname = s.netns.interface_with(s.experiment_ip) if s.experiment_ip else None
             conduits.enforce(s.netns, conduits.management_ruleset(
-                s.name, ifname, self.barrier_ip, s.may_send_to, exp_ifname))
+                s.name, ifname, self.barrier_ip, s.may_send_to, exp_ifname, s.services))
             if s.forwarding:
                 self._guard(s, ifname)
             progress("conduits", i + 1, len(spaces))
@@ -184,7 +195,8 @@ class NodeWork:
             port = bridge_port(s.netns, ifname, self.host)
         except NetnsError as err:
             raise RuntimeError(f"{s.name}: conduit guard: {err}") from err
-        conduits.enforce(self.host, conduits.bridge_guard(s.name, port.name, s.may_send_to))
+        conduits.enforce(self.host, conduits.bridge_guard(
+            s.name, port.name, (*s.may_send_to, *(ip for ip, _ in s.services))))
         self.guards.append(port.name)
 
     def shape(self, matrix: DeltaQMatrix, live: set[str]) -> int:
@@ -221,17 +233,94 @@ class NodeEngine(Protocol):
     def wait_stopped(self, container: str, timeout_s: float) -> bool: ...
     def archive(self, container: str, path: str) -> bytes | None: ...
     def detach(self, container: str, network: str) -> None: ...
+    def terminate(self, container: str) -> None: ...
+    def program_output(self, container: str) -> bytes | None: ...
+    def exit_status(self, container: str) -> ExitStatus | None: ...
+
+
+#: A free-running space's log: its program's stdout and stderr as the engine kept them (it
+#: writes nothing to /var/log/rune), and how it ended.
+FREE_OUTPUT, FREE_EXIT = "output.log", "exit.json"
+
+
+def free_archive(output: bytes, status: ExitStatus | None) -> bytes:
+    """A tar of what a free-running space leaves, as a space's log folder would come."""
+    buf = io.BytesIO()
+    state = {"running": True} if status is None else status.as_json()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        for name, data in ((FREE_OUTPUT, output),
+                           (FREE_EXIT, (json.dumps(state) + "\n").encode())):
+            info = tarfile.TarInfo(f"rune/{name}")
+            info.size, info.mtime = len(data), int(time.time())
+            tar.addfile(info, io.BytesIO(data))
+    return buf.getvalue()
+
+
+class FreeWatch:
+    """The free-running spaces' programs while the run steps (no barrier would notice one
+    exit): each container looked at every :data:`FREE_WATCH_S`, and an exit reported once,
+    ``exited(space, status, finished_at)``, from the watch's own thread."""
+
+    def __init__(self, engine: NodeEngine, containers: Mapping[str, str],
+                 exited: Callable[[str, int, str], None], every_s: float | None = None) -> None:
+        self.engine = engine
+        self.containers = dict(containers)
+        self.exited = exited
+        self.every_s = FREE_WATCH_S if every_s is None else every_s
+        self.seen: dict[str, ExitStatus] = {}
+        self._lock = threading.Lock()  # the watch's thread and a step's shaping both poll
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="free-watch", daemon=True)
+        self._thread.start()
+
+    def poll(self) -> set[str]:
+        """Look at every container now: the spaces found exited this time (each reported)."""
+        found = set()
+        with self._lock:
+            for space, container in self.containers.items():
+                if space in self.seen:
+                    continue
+                with contextlib.suppress(Exception):  # the engine busy: next round
+                    status = self.engine.exit_status(container)
+                    if status is not None:
+                        self.seen[space] = status
+                        found.add(space)
+                        self.exited(space, status.code, status.finished_at)
+        return found
+
+    def gone(self) -> set[str]:
+        with self._lock:
+            return set(self.seen)
+
+    def _run(self) -> None:
+        while True:
+            self.poll()
+            if self._stop.wait(self.every_s):
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+#: How often the free-running spaces' containers are looked at (a run reacts to an exit at
+#: the step after the next look).
+FREE_WATCH_S = 1.0
 
 
 class NodeSpaces:
     """The spaces of one node, on its own engine: ``containers`` maps each space to its
-    container there; ``robots`` are those among them with an experiment interface."""
+    container there; ``robots`` are those among them with an experiment interface; ``free``
+    the free-running ones (no barrier: a SIGTERM tells them to stop, and their log is the
+    program's output)."""
 
     def __init__(self, engine: NodeEngine, containers: Mapping[str, str],
-                 robots: Collection[str], timeouts: Timeouts = TIMEOUTS) -> None:
+                 robots: Collection[str], timeouts: Timeouts = TIMEOUTS,
+                 free: Collection[str] = ()) -> None:
         self.engine = engine
         self.containers = dict(containers)
         self.robots = frozenset(robots)
+        self.free = frozenset(free)
         self.timeouts = timeouts
 
     def control(self, op: str, space: str) -> None:
@@ -247,8 +336,15 @@ class NodeSpaces:
         that network while the space before it exits."""
         detach = None if waiting is None or network is None else Detach(
             waiting, lambda space: self.engine.detach(self.containers[space], network))
+        def told(space: str) -> bool:
+            if space not in self.free:
+                return tell(space)
+            with contextlib.suppress(Exception):  # one that already exited is on its way
+                self.engine.terminate(self.containers[space])
+            return True
+
         await stop_one_at_a_time(
-            list(self.containers), self.robots, tell=tell,
+            list(self.containers), self.robots, tell=told,
             wait_stopped=lambda space, timeout_s: self.engine.wait_stopped(
                 self.containers[space], timeout_s),
             stopped=stopped, progress=progress, detach=detach,
@@ -256,4 +352,10 @@ class NodeSpaces:
 
     def archive(self, space: str) -> bytes | None:
         """A tar of the space's log folder, or None when its container is gone."""
-        return self.engine.archive(self.containers[space], SPACE_LOG_DIR)
+        container = self.containers[space]
+        if space in self.free:
+            output = self.engine.program_output(container)
+            if output is None:
+                return None
+            return free_archive(output, self.engine.exit_status(container))
+        return self.engine.archive(container, SPACE_LOG_DIR)

@@ -151,6 +151,19 @@ def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
+class ExitStatus:
+    """How a container's program ended: its status, and when (the engine's clock, RFC 3339)."""
+
+    code: int
+    finished_at: str
+    oom_killed: bool = False
+
+    def as_json(self) -> dict[str, object]:
+        return {"exit_code": self.code, "finished_at": self.finished_at,
+                "oom_killed": self.oom_killed}
+
+
+@dataclass(frozen=True)
 class Leftover:
     """A resource teardown could not remove, and whether the engine's own bug is the cause."""
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable, Collection, Sequence
+from collections.abc import Awaitable, Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -68,13 +68,22 @@ class StepEngine:
                  time_limit_s: float, publish: Publish,
                  watch: tuple[str, str] | None = None,
                  stop_spaces_at_end: bool = True, hook: StepHook | None = None,
-                 observe: Observe | None = None) -> None:
+                 observe: Observe | None = None, free: Collection[str] = (),
+                 free_until_s: Mapping[str, float] | None = None) -> None:
         self.barrier = barrier
         self.clock = clock
         self.deltaq = deltaq
         self.shape = shape
         self.map_manager = map_manager
         self.robots = tuple(robots)
+        #: the free-running robots among them: in no barrier, out of the run when their
+        #: program exits (:meth:`free_exited`), which is no reason for the run to end
+        self.free = frozenset(free)
+        self.stepped = tuple(r for r in self.robots if r not in self.free)
+        self.free_out: dict[str, str] = {}
+        #: when each free-running robot on a fixed trajectory reaches its end (emulated s): a
+        #: run whose stepped robots have all arrived goes on until the running ones have too
+        self.free_until_s = dict(free_until_s or {})
         self.timeout_s = barrier_timeout_s
         # barrier 0 waits for every space to initialise (config, sockets): give it longer
         self.first_timeout_s = max(first_barrier_timeout_s, barrier_timeout_s)
@@ -111,6 +120,12 @@ class StepEngine:
         self._running.set()
         self.barrier.interrupt()  # a gather waiting out a long timeout ends now
 
+    def free_exited(self, space: str, why: str) -> None:
+        """A free-running space's program exited: out of the run from the next step (its
+        radio off, its body where it stopped), as a failed robot is."""
+        if space in self.free:
+            self.free_out.setdefault(space, why)
+
     # -- the loop ---------------------------------------------------------------------------
     async def run(self) -> str:
         """Step until every robot arrived, the time limit, a stop request, or a lost world."""
@@ -141,7 +156,8 @@ class StepEngine:
             why = self._finished(k, world)
             if why:
                 return self._finish(why)
-            out = sorted(r for r in self.robots if r in self.barrier.failed)
+            out = sorted(r for r in self.robots
+                         if r in self.barrier.failed or r in self.free_out)
             changed, matrix = await self._shape(world, out)
             shaped_at = time.perf_counter()
             if not self._running.is_set():
@@ -168,9 +184,13 @@ class StepEngine:
         if self.map_manager in self.barrier.failed:
             self.status.failed = True
             return f"the Map Manager failed: {self.barrier.failed[self.map_manager]}"
-        live = [r for r in self.robots if r in self.barrier.live]
-        if world is not None and self.robots and set(live) <= set(world.arrived):
-            out = len(self.robots) - len(live)
+        # free-running robots never arrive: the stepped ones, or the time limit, end a run
+        live = [r for r in self.stepped if r in self.barrier.live]
+        moving = max((until for r, until in self.free_until_s.items()
+                      if r not in self.free_out), default=0.0)
+        if world is not None and self.stepped and set(live) <= set(world.arrived) \
+                and self.clock.emulated(k) >= moving:
+            out = len(self.stepped) - len(live)
             return "every robot arrived" if not out else \
                 f"every live robot arrived ({out} out of the run)"
         if self.clock.emulated(k) > self.time_limit_s:
