@@ -271,3 +271,90 @@ def runtime_netns(robot: str):
     i = int(robot[2:])
     return FakeNetns(f"/proc/fake/{robot}/ns/net",
                      {f"10.0.1.{i - 1}": "eth0", f"10.0.0.{i + 1}": "eth1"})
+
+
+FREE_SCENARIO = """\
+environment: {preset: indoor, sigma: 0.0}
+mode: realtime
+time_limit_s: 2.0
+robots:
+  - {id: rb01, priority: 1, source: [0, 0], destination: [30, 0]}
+  - {id: rb02, priority: 2, source: [0, 5], destination: [30, 5]}
+  - {id: rb03, source: [0, 10], free: {waypoints: [[0, 10]], speed: 1.0}}
+"""
+FREE_DEFINITION = """\
+BGNMODULELIST
+MODULE(tools.so.*, free, free-tools)
+ENDMODULELIST
+BGNSPACELIST
+SPACE(map_manager, local, map_manager.so.1)
+SPACE(rb[01-02], local, robot.so.1)
+SPACE(rb03, local, tools.so.1)
+ENDSPACELIST
+BGNCONDUITLIST
+CONDUIT(*, *)
+ENDCONDUITLIST
+"""
+
+
+class ProgramExitsAt(RecordingShaper):
+    """At step ``at`` the free-running rb03's program has just exited: its namespace is gone
+    (the shaper fails on it) before the watch has looked."""
+
+    def __init__(self, runtime: FakeRuntime, at: int) -> None:
+        super().__init__()
+        self.runtime, self.at, self.calls, self.detached = runtime, at, 0, []
+
+    def apply_matrix(self, matrix) -> int:
+        self.calls += 1
+        if self.calls == self.at:
+            from rune_master.site.resources import ExitStatus
+
+            self.runtime.containers["rune-e1-rb03"].exit = ExitStatus(3, "now")
+        if "rb03" in self.layouts and self.calls >= self.at:
+            raise ShaperError("node rb03 (eth1 in /proc/fake/rb03/ns/net): No such device")
+        return super().apply_matrix(matrix)
+
+    def detach(self, node_id: str) -> None:
+        self.detached.append(node_id)
+        super().detach(node_id)
+
+
+def test_a_free_running_program_that_exits_is_out_of_the_run_and_the_run_goes_on(
+        tmp_path, monkeypatch):
+    from rune_master.site import bringup
+
+    monkeypatch.setattr(bringup, "wait_listening", lambda ip, ports, timeout_s: None)
+    runtime = FakeRuntime()
+    shaper = ProgramExitsAt(runtime, at=3)
+    experiment = read_experiment(ExperimentCreate(scenario_text=FREE_SCENARIO,
+                                                  definition_text=FREE_DEFINITION))
+    settings = RunSettings(image_tag="t", mode="realtime", results_dir=tmp_path / "results",
+                           compose_dir=tmp_path / "compose", write_summary=False,
+                           timeouts=Timeouts(barrier_s=2.0, first_barrier_s=2.0,
+                                             first_barrier_per_space_s=0.0))
+    run = ExperimentRun("e1", experiment, EngineSite(runtime, lambda name: shaper), settings)
+    assert run.experiment.definition.in_barrier == ("map_manager", "rb01", "rb02")
+
+    async def go() -> list[int]:
+        started = asyncio.create_task(run.start(Endpoint().serve))
+        await until_ready_or_over(run, started)
+        spaces = [asyncio.create_task(space(run.barrier, n, n == "map_manager"))
+                  for n in run.experiment.definition.in_barrier]  # rb03 keeps no barrier
+        await started
+        return [await s for s in spaces]
+
+    steps = asyncio.run(go())
+    assert run.state == "stopped" and "time limit" in run.why, run.why
+    assert min(steps) >= 8  # the run went on to its end
+    assert shaper.detached[0] == "rb03"  # out of the shaping from the step it was found
+    free = runtime.removed["rune-e1-rb03"].spec
+    assert "RUNE_SPACE_TOKEN" not in free.environment and "RUNE_MASTER_URL" not in free.environment
+    assert free.environment["RUNE_GPSD"].endswith(":2947")
+    events = [json.loads(x) for x in (run.logs_path / "master.jsonl").read_text().splitlines()]
+    (exited,) = [e for e in events if e["event"] == "space_exited"]
+    assert exited["space"] == "rb03" and exited["exit_code"] == 3
+    meta = json.loads((run.folder / "run.json").read_text())
+    assert meta["spaces_exited"]["rb03"]["exit_code"] == 3
+    (status,) = (run.logs_path / "rb03").rglob("exit.json")  # its log: the program's own
+    assert json.loads(status.read_text())["exit_code"] == 3

@@ -234,6 +234,22 @@ def test_world_caps_a_free_robot_at_its_max_velocity(tmp_path) -> None:
     assert np.linalg.norm(w.position[i] - before) == pytest.approx(0.5 * 2.0, rel=1e-6)
 
 
+def test_a_free_robot_is_seen_as_a_moving_body_once() -> None:
+    """A thesis robot sees a free-running one in its visual range (it cannot hear it: the
+    program speaks no protocol), once, as an obstacle with where it goes."""
+    s = parse_scenario("environment: {preset: indoor}\nsensors: {visual_range: 8.0}\nrobots:\n"
+                       "  - {id: rb01, priority: 1, source: [0, 0], destination: [0, 20]}\n"
+                       "  - {id: cart, source: [6, 0], free: {waypoints: [[16, 0]], speed: 1}}\n"
+                       "  - {id: far, source: [40, 0], free: {waypoints: [[40, 0]], speed: 1}}\n",
+                       "<s>")
+    w = World.from_scenario(s)
+    seen = w.sense_free(0.0)
+    assert [(w.ids[x.robot], w.ids[x.stopped]) for x in seen] == [("rb01", "cart")]
+    assert w.sense_free(0.0) == []  # once per pair
+    ahead = w.trajectory_ahead(w.index["cart"], 0.0, 5)
+    assert ahead[0] == [0.0, 6.0, 0.0] and ahead[-1] == [10.0, 16.0, 0.0]
+
+
 def test_geo_and_nmea_round_trip() -> None:
     fix = Fix("f", 3.0, 120.5, -43.25, 1.0, 0.0,
               dt.datetime(2026, 12, 24, 10, 11, 12, 340000, tzinfo=dt.UTC))
@@ -312,3 +328,28 @@ def test_position_service_refuses_who_is_no_space() -> None:
         assert err.value.code == 403
     finally:
         service.close()
+
+
+def test_free_running_spaces_across_a_swarm_are_refused_before_anything_starts(tmp_path) -> None:
+    from fakes import FakeRuntime
+
+    from rune_master.control.api_models import ExperimentCreate
+    from rune_master.control.inputs import InputRefused
+    from rune_master.control.testbed import Testbed
+    from rune_master.site.placement import Node
+
+    class TwoNodes(FakeRuntime):
+        def nodes(self):
+            return [Node("n1", "10.0.0.1"), Node("n2", "10.0.0.2")], "n1", True
+
+    runtime = TwoNodes()
+    scenario = ("environment: {preset: indoor}\nmode: realtime\nrobots:\n"
+                "  - {id: rb01, priority: 5, source: [-15, -15], destination: [15, -15]}\n"
+                f"  - {{id: walker, free: {{trace: {{text: {json.dumps(NS2)}, format: ns2}}}}}}\n")
+    definition = DEFINITION.replace("SPACE(walker, local, tools.so.1)",
+                                    "SPACE(walker, n2, tools.so.1)")
+    with pytest.raises(InputRefused, match="free-running spaces run on one engine") as err:
+        Testbed(runtime, "t", tmp_path).create(ExperimentCreate(
+            scenario_text=scenario, definition_text=definition))
+    assert "<definition_text>:7:" in str(err.value)  # the walker's SPACE
+    assert runtime.calls == []

@@ -221,25 +221,32 @@ class PositionService:
             return self._generation, self._fixes.get(space)
 
 
-class _HttpServer(ThreadingHTTPServer):
+class _Bounded:
+    """A threading server that serves at most the service's ``MAX_CONNECTIONS`` at once (one
+    more is closed at once: a program cannot hold the Map Manager's threads)."""
+
     daemon_threads = True
     allow_reuse_address = True
 
     def __init__(self, address: tuple[str, int], handler: type, service: PositionService):
         self.service = service
-        super().__init__(address, handler)
+        super().__init__(address, handler)  # type: ignore[call-arg]
 
     def process_request(self, request: Any, client_address: Any) -> None:
         if not self.service._slots.acquire(blocking=False):  # full: this one waits for none
-            self.shutdown_request(request)
+            self.shutdown_request(request)  # type: ignore[attr-defined]
             return
-        super().process_request(request, client_address)
+        super().process_request(request, client_address)  # type: ignore[misc]
 
     def process_request_thread(self, request: Any, client_address: Any) -> None:
         try:
-            super().process_request_thread(request, client_address)
+            super().process_request_thread(request, client_address)  # type: ignore[misc]
         finally:
             self.service._slots.release()
+
+
+class _HttpServer(_Bounded, ThreadingHTTPServer):
+    pass
 
 
 class _HttpHandler(BaseHTTPRequestHandler):
@@ -340,25 +347,8 @@ def _steering(path: str, body: Any) -> Steering:
     return Steering(waypoints=tuple(out), speed=speed)
 
 
-class _GpsdServer(ThreadingTCPServer):
-    daemon_threads = True
-    allow_reuse_address = True
-
-    def __init__(self, address: tuple[str, int], handler: type, service: PositionService):
-        self.service = service
-        super().__init__(address, handler)
-
-    def process_request(self, request: Any, client_address: Any) -> None:
-        if not self.service._slots.acquire(blocking=False):
-            self.shutdown_request(request)
-            return
-        super().process_request(request, client_address)
-
-    def process_request_thread(self, request: Any, client_address: Any) -> None:
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            self.service._slots.release()
+class _GpsdServer(_Bounded, ThreadingTCPServer):
+    pass
 
 
 VERSION = {"class": "VERSION", "release": "3.22", "rev": "rune", "proto_major": 3,

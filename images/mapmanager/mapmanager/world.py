@@ -445,31 +445,28 @@ class World:
     def sense_stopped(self, t: float) -> list[StoppedSighting]:
         """Stopped robots that come into another robot's visual range for the first time at
         ``t``: seen as a static disc, once per (observer, stopped robot)."""
-        cols = np.flatnonzero(self.stopped & self.present)
-        if len(cols) == 0:
-            return []
-        looking = self.present & ~self.stopped
-        d = np.linalg.norm(self.position[:, None, :] - self.position[None, cols, :], axis=2)
-        gap = d - self.radius[None, cols]
-        new = (gap <= self.visual_range) & ~self.seen_stopped[:, cols] & looking[:, None]
-        rows, which = np.nonzero(new)
-        self.seen_stopped[rows, cols[which]] = True
-        return [StoppedSighting(int(r), int(cols[c]), float(d[r, c]), float(gap[r, c]))
-                for r, c in zip(rows, which, strict=True)]
+        return self._first_sightings(self.stopped & self.present, self.present & ~self.stopped,
+                                     self.seen_stopped)
 
     def sense_free(self, t: float) -> list[StoppedSighting]:
         """Free-running robots that come into a stepped robot's visual range for the first
         time at ``t``, once per (observer, free robot): its program speaks no protocol, so it
         is seen, as a moving body, not heard (over a CONDUIT it is also a neighbour)."""
-        cols = np.flatnonzero(self.free & self.present & ~self.stopped)
+        return self._first_sightings(self.free & self.present & ~self.stopped,
+                                     self.present & ~self.stopped & ~self.free, self.seen_free)
+
+    def _first_sightings(self, seen_ones: NDArray[np.bool_], looking: NDArray[np.bool_],
+                         told: NDArray[np.bool_]) -> list[StoppedSighting]:
+        """Robots of ``seen_ones`` within a ``looking`` robot's visual range (to their edge)
+        that it has not been ``told`` of (n × n, updated)."""
+        cols = np.flatnonzero(seen_ones)
         if len(cols) == 0:
             return []
-        looking = self.present & ~self.stopped & ~self.free
         d = np.linalg.norm(self.position[:, None, :] - self.position[None, cols, :], axis=2)
         gap = d - self.radius[None, cols]
-        new = (gap <= self.visual_range) & ~self.seen_free[:, cols] & looking[:, None]
+        new = (gap <= self.visual_range) & ~told[:, cols] & looking[:, None]
         rows, which = np.nonzero(new)
-        self.seen_free[rows, cols[which]] = True
+        told[rows, cols[which]] = True
         return [StoppedSighting(int(r), int(cols[c]), float(d[r, c]), float(gap[r, c]))
                 for r, c in zip(rows, which, strict=True)]
 

@@ -138,6 +138,13 @@ class Testbed:
         if shaper == MEDIUM and placement is not None and placement.spans_nodes:
             raise InputRefused("shaper", "the per-receiver medium runs on one engine for now; "
                                          "this definition places spaces on other nodes")
+        if experiment.definition.free_running and placement is not None \
+                and placement.spans_nodes:
+            first = experiment.definition.free_running[0]
+            raise InputRefused("definition", f"{first.where or first.name}: free-running "
+                               "spaces run on one engine for now (the Map Manager's position "
+                               "endpoints and the exit watch are the local engine's); this "
+                               "definition places spaces on other nodes")
         capture = experiment.scenario.capture
         if body.capture is not None:  # --capture: these robots, both taps
             robots = [r.name for r in experiment.definition.robots]
