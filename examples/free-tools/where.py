@@ -28,7 +28,8 @@ def over_http() -> None:
 
 threading.Thread(target=over_http, daemon=True).start()
 host, port = os.environ["RUNE_GPSD"].rsplit(":", 1)
-session = gps.gps(host=host, port=int(port), mode=gps.WATCH_ENABLE | gps.WATCH_JSON | gps.WATCH_NMEA)
+session = gps.gps(host=host, port=int(port),
+                  mode=gps.WATCH_ENABLE | gps.WATCH_JSON | gps.WATCH_NMEA)
 while session.read() == 0:
     line = session.response.strip()
     if line.startswith("$"):
