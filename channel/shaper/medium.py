@@ -30,7 +30,8 @@ The kernel state, all in the bridge's namespace (the host's, for one engine):
 
 ARP is not IP, so br_netfilter does not queue it: it passes between connected pairs, cut
 pairs drop it, and it gets no loss or delay. Everything carries the comment ``rune-medium``;
-``rune down`` removes a medium's tables whose bridge has gone (``medium_tables``).
+``rune down`` removes a medium's tables, and its exception to the engine's isolation
+(``isolation_exception``), whose bridge has gone (``medium_tables``).
 """
 
 from __future__ import annotations
@@ -72,6 +73,20 @@ BRIDGE_PRIORITY = -200
 QUEUE_PRIORITY = -150
 BRIDGE_SYSCTLS = ("bridge-nf-call-iptables", "bridge-nf-call-ip6tables")
 HTB_MAJOR = 0x10000
+#: The engine's chain that its FORWARD runs before its own network isolation (Docker's).
+DOCKER_USER = "DOCKER-USER"
+
+
+def isolation_exception(bridge: str) -> list[str]:
+    """The iptables rule (after ``-I/-C/-D DOCKER-USER``) that accepts the bridge's own frames.
+
+    br_netfilter hands every bridged IPv4 frame to iptables' FORWARD too, and Docker's isolation
+    of an internal network drops what is addressed outside its subnet: limited broadcast
+    (255.255.255.255) and every IPv4 multicast group (DDS discovery's 239.255.0.1, mDNS's
+    224.0.0.251) would never cross the medium. By then the medium's own tables have decided who
+    hears what; this lets the engine's chain agree."""
+    return ["-i", bridge, "-o", bridge, "-m", "comment", "--comment",
+            f"{COMMENT} bridge={bridge}", "-j", "ACCEPT"]
 
 
 def table_name(bridge: str) -> str:
@@ -228,6 +243,7 @@ class MediumShaper:
             raise ShaperError(f"bridge {bridge} (ifindex {bridge_index}): no queue number left")
         self._bridge_sysctls(bridge)
         self._radio_like(bridge)
+        self._engine_isolation(bridge, add=True)
         self._nft(bridge_ruleset(bridge), f"create the medium's tables on {bridge}")
         self.bridge, self._bridge_index = bridge, bridge_index
         try:
@@ -247,6 +263,21 @@ class MediumShaper:
                             "mcast_snooping", "0"], None, True)
         except NetnsError as err:
             raise ShaperError(f"medium on {bridge}: multicast snooping off: {err}") from err
+
+    def _engine_isolation(self, bridge: str, add: bool) -> None:
+        """The engine's isolation excepted for the bridge's own frames (``isolation_exception``),
+        or the exception taken away; nothing where the engine has no such chain."""
+        iptables = ["iptables", "-w", "5"]
+        if self._host.run([*iptables, "-S", DOCKER_USER], None, False).returncode != 0:
+            return
+        rule = isolation_exception(bridge)
+        there = self._host.run([*iptables, "-C", DOCKER_USER, *rule], None, False).returncode == 0
+        if there == add:
+            return
+        try:
+            self._host.run([*iptables, "-I" if add else "-D", DOCKER_USER, *rule], None, True)
+        except NetnsError as err:
+            raise ShaperError(f"medium on {bridge}: the engine's isolation: {err}") from err
 
     def _bridge_sysctls(self, bridge: str) -> None:
         """Bridged IP frames through the inet hooks (br_netfilter); the engine sets them so."""
@@ -493,6 +524,10 @@ class MediumShaper:
                 self._host.run(["nft", "-f", "-"], delete_ruleset(self.bridge), True)
             except NetnsError as err:
                 errors.append(str(err))
+            try:
+                self._engine_isolation(self.bridge, add=False)
+            except ShaperError as err:
+                errors.append(str(err))
             self.bridge = None
         if self._scheduler is not None:
             self._scheduler.close()
@@ -539,4 +574,26 @@ def remove_orphan_tables(netns: Netns, every: bool = False) -> list[str]:
                 pass
         netns.run(["nft", "delete", "table", family, name], None, False)
         removed.append(f"{family} {name}")
+    removed += remove_orphan_exceptions(netns, every)
+    return removed
+
+
+def remove_orphan_exceptions(netns: Netns, every: bool = False) -> list[str]:
+    """Delete the medium's ``isolation_exception`` rules whose bridge has gone (``every``:
+    all); what was removed."""
+    iptables = ["iptables", "-w", "5"]
+    listed = netns.run([*iptables, "-S", DOCKER_USER], None, False)
+    removed = []
+    for line in listed.stdout.splitlines() if listed.returncode == 0 else []:
+        if f'"{COMMENT} bridge=' not in line:
+            continue
+        bridge = line.partition(f"{COMMENT} bridge=")[2].partition('"')[0]
+        if not every:
+            try:
+                netns.ifindex(bridge)
+                continue
+            except NetnsError:
+                pass
+        netns.run([*iptables, "-D", DOCKER_USER, *isolation_exception(bridge)], None, False)
+        removed.append(f"iptables {DOCKER_USER} {bridge}")
     return removed

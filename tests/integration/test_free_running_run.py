@@ -9,7 +9,8 @@ robots, real containers and the real shaper, in real time.
 * ``scenarios/free-iperf3``: iperf3 between two free-running spaces moving apart; each second's
   rate and loss follow the pair's ΔQ within the shaper tests' tolerances;
 * ``scenarios/free-mqtt``: robots publish state to a base over MQTT; delivered near, lost far,
-  delivered again on the way back; the thesis' robots in the same run arrive, no collision.
+  delivered again on the way back; the thesis' robots in the same run arrive, no collision;
+* ``scenarios/free-ros2``: the same over ROS 2 (rclpy, Fast DDS) on the per-receiver medium.
 """
 
 from __future__ import annotations
@@ -217,19 +218,15 @@ def test_iperf3_between_free_running_spaces_follows_the_pairs_delta_q(
     assert sum(s["model_rate_hi"] < 50e3 for s in seconds) >= 5
 
 
-def test_mqtt_state_reaches_the_base_by_distance_in_a_mixed_experiment(
-        repo_root, tmp_path, monkeypatch, docker_client, robot_image, free_tools,
-        root_user) -> None:
-    code, out = _run(repo_root / "scenarios" / "free-mqtt", tmp_path, monkeypatch, repo_root)
-    summary = json.loads((out / "summary.json").read_text())
-    assert code == 0, summary["why"]
-    assert (out / "mqtt.png").exists()
-    thesis = [r for r in summary["robots"] if not r["free"]]
-    assert [r["id"] for r in thesis] == ["rb01", "rb02"] and all(r["arrived"] for r in thesis)
-    assert summary["collisions"] == 0
-    mqtt = summary["programs"]["mqtt"]
-    assert mqtt["base"] == "base" and sorted(mqtt["publishers"]) == ["pub1", "pub2", "pub3"]
-    for space, v in mqtt["publishers"].items():
+def _delivered_near_lost_far_and_again_on_the_way_back(out: Path, publishers: list[str],
+                                                       turned_s: float) -> None:
+    """The state examples' one shape of result: near the base every message arrives, past the
+    range none, and on the way back they arrive again (a TCP client reconnected, or DDS
+    rediscovered its peer)."""
+    sent = json.loads((out / "summary.json").read_text())["programs"]["delivery"]
+    assert sent["base"] == "base" and sorted(sent["publishers"]) == publishers
+    assert (out / "delivery.png").exists()
+    for space, v in sent["publishers"].items():
         bins = v["by_distance"]
         near = [b for b in bins if b["to_m"] <= 10]
         far = [b for b in bins if b["from_m"] >= 24]
@@ -239,15 +236,44 @@ def test_mqtt_state_reaches_the_base_by_distance_in_a_mixed_experiment(
               f"{got_near}/{sent_near}, beyond 24 m {got_far}/{sent_far}")
         assert sent_near >= 10 and got_near >= 0.9 * sent_near
         assert sent_far >= 5 and got_far <= 0.1 * sent_far
-    # delivered again on the way back: the client reconnected once its robot was in range
-    lines = _output(out, "base")
     last = {}
-    for line in lines:
+    for line in _output(out, "base"):
         topic, _, payload = line.partition(" ")
         if topic.startswith("robots/"):
             last[topic] = json.loads(payload)
-    turned_s = 3.0 + 27.0 / 0.8  # each is 30 m out, where it turns back
-    for space in ("pub1", "pub2", "pub3"):
+    for space in publishers:
         back = last[f"robots/{space}"]
         assert back["t"] > turned_s + 10 and math.hypot(back["x"], back["y"]) < 18, \
             f"{space}: nothing delivered on the way back ({back})"
+
+
+def test_mqtt_state_reaches_the_base_by_distance_in_a_mixed_experiment(
+        repo_root, tmp_path, monkeypatch, docker_client, robot_image, free_tools,
+        root_user) -> None:
+    code, out = _run(repo_root / "scenarios" / "free-mqtt", tmp_path, monkeypatch, repo_root)
+    summary = json.loads((out / "summary.json").read_text())
+    assert code == 0, summary["why"]
+    thesis = [r for r in summary["robots"] if not r["free"]]
+    assert [r["id"] for r in thesis] == ["rb01", "rb02"] and all(r["arrived"] for r in thesis)
+    assert summary["collisions"] == 0
+    _delivered_near_lost_far_and_again_on_the_way_back(
+        out, ["pub1", "pub2", "pub3"], turned_s=3.0 + 27.0 / 0.8)  # 30 m out, then back
+
+
+def test_ros2_nodes_find_each_other_over_the_medium_and_deliver_by_distance(
+        repo_root, tmp_path, monkeypatch, docker_client, robot_image, image_tag,
+        root_user) -> None:
+    """rclpy on Fast DDS, ROS 2's wheels from the package index (examples/ros2): discovery is
+    multicast, which the per-receiver medium carries to each receiver with its pair's ΔQ."""
+    import docker.errors
+
+    try:
+        docker_client.images.get(f"ros2-tools:{image_tag}")
+    except docker.errors.ImageNotFound:
+        pytest.fail(f"image ros2-tools:{image_tag} is missing: run `make images`")
+    code, out = _run(repo_root / "scenarios" / "free-ros2", tmp_path, monkeypatch, repo_root)
+    summary = json.loads((out / "summary.json").read_text())
+    assert code == 0, summary["why"]
+    assert json.loads((out / "run.json").read_text())["shaper_backend"] == "medium"
+    _delivered_near_lost_far_and_again_on_the_way_back(
+        out, ["ros1", "ros2"], turned_s=8.0 + 25.0 / 0.8)  # 28 m out, then back

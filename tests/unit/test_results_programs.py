@@ -12,8 +12,8 @@ from rune_master.results.programs import (
     ALIGNMENT_S,
     expected_intervals,
     iperf3_intervals,
-    mqtt_delivery,
     program_output,
+    state_delivery,
 )
 
 SERVER = """\
@@ -81,9 +81,9 @@ def test_mqtt_messages_are_delivered_by_seq_and_placed_by_distance(tmp_path) -> 
         f"2026-12-24T10:00:{i:02d}.500000000Z robots/pub1 "
         f"{json.dumps({'seq': i, 't': float(i), 'x': 3.0 * i, 'y': 0.0})}\n"
         for i in (1, 2, 3, 7)) + "2026-12-24T10:00:20.0Z robots/pub1 not json\n")
-    got = mqtt_delivery({"pub1": pub, "base": base}, (0.0, 0.0))
+    got = state_delivery({"pub1": pub, "base": base}, (0.0, 0.0))
     assert list(got) == ["pub1"]
     assert [m["delivered"] for m in got["pub1"]] == [True, True, True, False, False, False,
                                                      True, False]
     assert got["pub1"][3]["distance_m"] == pytest.approx(12.0)
-    assert mqtt_delivery({"pub1": pub}, (0.0, 0.0)) == {}  # no subscriber's lines: no base
+    assert state_delivery({"pub1": pub}, (0.0, 0.0)) == {}  # no subscriber's lines: no base

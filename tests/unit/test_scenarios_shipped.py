@@ -58,7 +58,7 @@ BEYOND = {"manet-babel": (5, "per_receiver", "babel")}
 
 
 #: Free-running spaces' examples (docs/spaces.md): name → (robots, of them free-running).
-FREE = {"free-iperf3": (2, 2), "free-mqtt": (6, 4)}
+FREE = {"free-iperf3": (2, 2), "free-mqtt": (6, 4), "free-ros2": (3, 3)}
 
 
 def test_every_scenario_directory_is_listed() -> None:
@@ -73,7 +73,8 @@ def test_the_free_running_examples_validate(name: str) -> None:
     assert len(exp.scenario.robots) == robots and len(exp.scenario.free_ids) == free
     assert exp.scenario.mode == "realtime"  # a free-running space keeps real time
     assert {s.name for s in exp.definition.free_running} == set(exp.scenario.free_ids)
-    assert all(s.image.startswith("free-tools") for s in exp.definition.free_running)
+    assert all(s.image.split(":")[0] in ("free-tools", "ros2-tools")
+               for s in exp.definition.free_running)
 
 
 @pytest.mark.parametrize("name", sorted(BEYOND))

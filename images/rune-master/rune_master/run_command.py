@@ -142,10 +142,10 @@ def report(run: ExperimentRun) -> None:
         for space, v in ((s.get("programs") or {}).get("iperf3") or {}).items():
             console.print(f"iperf3 server {space}: {v['seconds']} s reported, "
                           f"{v['received_bytes'] / 1e6:.1f} MB received (iperf3.png)")
-        if mqtt := (s.get("programs") or {}).get("mqtt"):
-            console.print(f"MQTT to {mqtt['base']}: " + ", ".join(
-                f"{k} {v['delivered']}/{v['sent']}" for k, v in mqtt["publishers"].items())
-                + " delivered (mqtt.png)")
+        if sent := (s.get("programs") or {}).get("delivery"):
+            console.print(f"state to {sent['base']}: " + ", ".join(
+                f"{k} {v['delivered']}/{v['sent']}" for k, v in sent["publishers"].items())
+                + " delivered (delivery.png)")
         if missing := s.get("logs_missing"):
             console.print(f"[red]no log of {len(missing)} spaces: "
                           + "; ".join(f"{k}: {v}" for k, v in list(missing.items())[:5]))

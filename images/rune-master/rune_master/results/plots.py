@@ -396,10 +396,10 @@ def iperf3(summary: dict, path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
-def mqtt_delivery(summary: dict, path: Path) -> Path | None:
+def state_delivery(summary: dict, path: Path) -> Path | None:
     """The MQTT example's state messages delivered to the base, by the publisher's distance
     from it when sent (results.programs). None: no MQTT base in the run."""
-    mqtt = (summary.get("programs") or {}).get("mqtt")
+    mqtt = (summary.get("programs") or {}).get("delivery")
     if not mqtt or not mqtt["publishers"]:
         return None
     fig, (share, count) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
@@ -417,7 +417,7 @@ def mqtt_delivery(summary: dict, path: Path) -> Path | None:
     for ax in (share, count):
         ax.grid(True, lw=0.3)
     share.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    share.set_title(f"{summary['scenario']}: MQTT state messages to {mqtt['base']} by distance",
+    share.set_title(f"{summary['scenario']}: state messages to {mqtt['base']} by distance",
                     fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
@@ -471,5 +471,5 @@ def draw_all(files: RunFiles, summary: dict) -> list[Path]:
     more = progress(files, summary, out / "progress.png") if faulty else None
     watched = flows(files, summary, out / "flows.png")
     captured = capture_fidelity(summary, out / "capture.png")
-    programs = [iperf3(summary, out / "iperf3.png"), mqtt_delivery(summary, out / "mqtt.png")]
+    programs = [iperf3(summary, out / "iperf3.png"), state_delivery(summary, out / "delivery.png")]
     return paths + [p for p in (link, more, watched, captured, *programs) if p]

@@ -9,8 +9,9 @@ runs):
   was offered) and the server's (what arrived, and how many datagrams were lost). Against the
   watched pair's ΔQ (the master's step events, ``link``), step by step in wall time: a second
   should carry ``min(offered, bandwidth) · (1 − loss)``.
-* the MQTT example (``scenarios/free-mqtt``): each publisher's ``sent <seq> <t> <x> <y>``
-  lines, and the base's subscriber's ``robots/<id> {"seq": …}`` lines; a message is delivered
+* the state examples (``scenarios/free-mqtt`` over MQTT, ``scenarios/free-ros2`` over ROS 2):
+  each publisher's ``sent <seq> <t> <x> <y>`` lines, and the base's subscriber's
+  ``robots/<id> {"seq": …}`` lines; a message is delivered
   when its sequence number arrived, and the distance is the publisher's from the base when it
   was sent (the Map Manager's ground truth, ``free_at``).
 """
@@ -186,7 +187,7 @@ def _received(lines: list[tuple[float, str]]) -> dict[str, set[int]]:
     return out
 
 
-def mqtt_delivery(outputs: dict[str, list[tuple[float, str]]], base: tuple[float, float]
+def state_delivery(outputs: dict[str, list[tuple[float, str]]], base: tuple[float, float]
                   ) -> dict[str, list[dict]]:
     """Per publisher, every message it sent: its distance from the base then, and whether
     the base's subscriber got it; ``{}`` when no output holds a subscriber's lines."""
@@ -219,7 +220,8 @@ def delivery_by_distance(messages: list[dict], bin_m: float = 2.0) -> list[dict]
 
 def programs_summary(logs: Path, scenario: dict, master: list[dict], step_s: float) -> dict:
     """What the free-running spaces' programs measured: ``iperf3`` (per server: its seconds
-    beside the model's) and ``mqtt`` (per publisher: messages by distance from the base)."""
+    beside the model's) and ``delivery`` (per publisher of state to a base: messages by distance
+    from it)."""
     free = [r for r in scenario.get("robots", []) if r.get("free")]
     outputs = {r["id"]: program_output(logs, r["id"]) for r in free}
     out: dict = {}
@@ -241,9 +243,9 @@ def programs_summary(logs: Path, scenario: dict, master: list[dict], step_s: flo
     bases = [r for r in free if any(t.startswith("robots/") for _, t in outputs[r["id"]])]
     if bases:
         base = bases[0]
-        mqtt = mqtt_delivery(outputs, tuple(base["source"]))
-        out["mqtt"] = {"base": base["id"], "publishers": {
+        sent = state_delivery(outputs, tuple(base["source"]))
+        out["delivery"] = {"base": base["id"], "publishers": {
             space: {"sent": len(ms), "delivered": sum(m["delivered"] for m in ms),
                     "by_distance": delivery_by_distance(ms)}
-            for space, ms in mqtt.items()}}
+            for space, ms in sent.items()}}
     return out

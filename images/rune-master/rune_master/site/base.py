@@ -94,8 +94,10 @@ class SitePlan:
         return SpaceOnNode(
             name=space, netns=netns,  # type: ignore[arg-type]  # None: its agent finds it
             management_ip=address.management_ip, experiment_ip=address.experiment_ip,
-            may_send_to=tuple(directory[p].management_ip
-                              for p in self.experiment.definition.peers(space)),
+            # a free-running program talks over the experiment network only (shaped): on the
+            # management network it reaches the Map Manager's position endpoints, nothing else
+            may_send_to=() if space in self.free else tuple(
+                directory[p].management_ip for p in self.experiment.definition.peers(space)),
             peers={p: ip for p in self.peers.get(space, ())
                    if p in robots and (ip := directory[p].experiment_ip)},
             forwarding=space in self.experiment.scenario.network.forwarding,

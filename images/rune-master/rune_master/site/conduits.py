@@ -5,7 +5,8 @@ conduit's). The management network is unshaped, so each space's netns gets one n
 on egress, accepts: loopback; the experiment interface (the shaper's own table decides there);
 the barrier endpoint (the master, or on another host its node's agent); replies of connections
 the other side opened; and, on the management interface, the spaces a CONDUIT(this, other)
-names and, for a robot, the Map Manager's position endpoint and gpsd (where it is: a
+names (none for a free-running space: its programs' traffic goes over the experiment network,
+shaped) and, for a robot, the Map Manager's position endpoint and gpsd (where it is: a
 free-running space's only source of it). Everything else is dropped, whatever interface it
 would leave by (an overlay network gives a container one more, towards its node). The table is
 written from outside the netns at bring-up (the space holds no capability); it goes when the

@@ -88,7 +88,7 @@ class EngineSite(SiteBase):
         self._usage = SpacesUsage({s: pid for s, ns in netns.items()
                                    if (pid := getattr(ns, "pid", None))})
         self._work.prepare([plan.on_node(everyone, s, netns[s]) for s in directory],
-                           plan.progress)
+                           plan.progress, gone=self._exited)
         if plan.capture is not None and plan.capture_spec is not None:
             self._work.open_taps(plan.capture, plan.capture_spec,
                                  [plan.on_node(everyone, s, netns[s])
@@ -102,6 +102,12 @@ class EngineSite(SiteBase):
 
     def started(self) -> set[str]:
         return set(self._bringup.spaces_made) if self._bringup is not None else set()
+
+    def _exited(self, space: str) -> bool:
+        """A free-running space whose program has already ended (the watch reports it once
+        the run steps)."""
+        return space in self.plan.free and \
+            self.runtime.exit_status(self._container(space)) is not None
 
     # -- stepping ----------------------------------------------------------------------------
     def begin(self) -> None:

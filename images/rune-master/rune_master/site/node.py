@@ -159,22 +159,36 @@ class NodeWork:
         return self._host
 
     def prepare(self, spaces: Sequence[SpaceOnNode],
-                progress: Progress = lambda what, done, total: None) -> None:
-        """Every space's CONDUIT table, then the shaper on every robot's experiment interface."""
+                progress: Progress = lambda what, done, total: None,
+                gone: Callable[[str], bool] = lambda space: False) -> None:
+        """Every space's CONDUIT table, then the shaper on every robot's experiment interface.
+        A space whose preparing fails because it is ``gone`` (a free-running program that has
+        already exited: its namespace with it) is passed over; any other failure is raised."""
+        left = []
         for i, s in enumerate(spaces):
-            ifname = s.netns.interface_with(s.management_ip)
-            exp_ifname = s.netns.interface_with(s.experiment_ip) if s.experiment_ip else None
-            conduits.enforce(s.netns, conduits.management_ruleset(
-                s.name, ifname, self.barrier_ip, s.may_send_to, exp_ifname, s.services))
-            if s.forwarding:
-                self._guard(s, ifname)
+            try:
+                ifname = s.netns.interface_with(s.management_ip)
+                exp_ifname = s.netns.interface_with(s.experiment_ip) if s.experiment_ip \
+                    else None
+                conduits.enforce(s.netns, conduits.management_ruleset(
+                    s.name, ifname, self.barrier_ip, s.may_send_to, exp_ifname, s.services))
+                if s.forwarding:
+                    self._guard(s, ifname)
+                left.append(s)
+            except (NetnsError, RuntimeError, OSError):
+                if not gone(s.name):
+                    raise
             progress("conduits", i + 1, len(spaces))
-        robots = [s for s in spaces if s.experiment_ip]
+        robots = [s for s in left if s.experiment_ip]
         for i, s in enumerate(robots):
             assert s.experiment_ip is not None
-            self.shaper.attach(s.name, s.netns, s.netns.interface_with(s.experiment_ip),
-                               s.peers)
-            self.attached.add(s.name)
+            try:
+                self.shaper.attach(s.name, s.netns, s.netns.interface_with(s.experiment_ip),
+                                   s.peers)
+                self.attached.add(s.name)
+            except (ShaperError, NetnsError, OSError):
+                if not gone(s.name):
+                    raise
             progress("shaper", i + 1, len(robots))
 
     def open_taps(self, capture: Capture, spec: CaptureSpec, robots: Sequence[SpaceOnNode],
