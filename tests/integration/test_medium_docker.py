@@ -155,3 +155,90 @@ def test_a_forwarding_robots_conduits_hold_on_the_bridge(lab) -> None:
     print(f"\nafter the flush, echoes from: {reached}")
     assert reached == {"station": 20, "other": 0}
     assert echoed(router, other.ip) == 20  # the guard was what held it: gone with the run
+
+
+#: Counts the datagrams to port 9100 for ``seconds`` (a multicast group joined when given)
+#: and writes the count to /tmp/heard.
+HEAR = ("import socket, struct, sys, time\n"
+        "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+        "s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)\n"
+        "s.bind(('', 9100))\n"
+        "if sys.argv[1] != '-':\n"
+        "    s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,\n"
+        "                 struct.pack('4s4s', socket.inet_aton(sys.argv[1]),\n"
+        "                             socket.inet_aton('0.0.0.0')))\n"
+        "s.settimeout(0.2)\nend, n = time.monotonic() + float(sys.argv[2]), 0\n"
+        "while time.monotonic() < end:\n"
+        "    try:\n        s.recv(64); n += 1\n    except OSError:\n        pass\n"
+        "open('/tmp/heard', 'w').write(str(n))\n")
+SAY = ("import socket, sys, time\n"
+       "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+       "s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)\n"
+       "s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)\n"
+       "for i in range(int(sys.argv[2])):\n"
+       "    s.sendto(b'hello', (sys.argv[1], 9100)); time.sleep(0.003)\n")
+
+
+@pytest.mark.parametrize(("dst", "group"), [("239.7.7.7", "239.7.7.7"),
+                                            ("255.255.255.255", "-")])
+def test_ipv4_multicast_and_limited_broadcast_cross_a_docker_network_per_receiver(
+        lab, dst: str, group: str) -> None:
+    """On a real (internal) Docker network: Docker's isolation drops a bridged frame addressed
+    outside the subnet, unless the medium excepts its bridge (``isolation_exception``); then
+    each receiver hears a multicast or limited broadcast with its own pair's loss."""
+    boxes, _ = lab
+    medium = MediumShaper()
+    names = ("station", "router", "other")
+    sent = 600
+    try:
+        for name in names:
+            medium.attach(name, boxes[name].netns, "eth0", {})
+        loss = np.array([[1.0, 0.3, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        medium.apply_matrix(DeltaQMatrix(names, loss, np.full((3, 3), 2.0), np.zeros((3, 3)),
+                                         np.full((3, 3), 20e6), np.ones((3, 3), dtype=bool)))
+        medium.flush()
+        for name in ("router", "other"):
+            boxes[name].container.exec_run([PYTHON, "-c", HEAR, group, "6"], detach=True)
+        time.sleep(1.0)
+        said = boxes["station"].container.exec_run([PYTHON, "-c", SAY, dst, str(sent)])
+        assert said.exit_code == 0, said.output
+        time.sleep(6.0)
+        heard = {name: int(boxes[name].container.exec_run(["cat", "/tmp/heard"]).output)
+                 for name in ("router", "other")}
+    finally:
+        medium.close()
+    lo, hi = binomial_acceptance(sent, 0.7)
+    print(f"\n{dst}: router heard {heard['router']}/{sent} (loss 0.3: {lo}..{hi}), other "
+          f"{heard['other']}/{sent} (loss 0)")
+    assert lo <= heard["router"] <= hi
+    assert heard["other"] >= sent - 2  # loss 0: all of them (a frame or two at the start)
+
+
+def test_the_isolation_exception_goes_with_the_medium_and_rune_down_takes_an_orphan(lab):
+    from channel.shaper.medium import (
+        DOCKER_USER,
+        isolation_exception,
+        remove_orphan_exceptions,
+        remove_orphan_tables,
+    )
+
+    boxes, _ = lab
+    host = LocalNetns.own()
+
+    def there(bridge: str) -> bool:
+        return host.run(["iptables", "-w", "5", "-C", DOCKER_USER,
+                         *isolation_exception(bridge)], None, False).returncode == 0
+
+    medium = MediumShaper()
+    medium.attach("station", boxes["station"].netns, "eth0", {})
+    bridge = medium.bridge
+    assert bridge and there(bridge)
+    assert remove_orphan_exceptions(host) == []  # its bridge is there: a run's, kept
+    medium.close()
+    assert not there(bridge)
+    crashed = MediumShaper()  # a master that crashed: its rule stays until rune down
+    crashed.attach("station", boxes["station"].netns, "eth0", {})
+    crashed.scheduler.close()
+    assert there(bridge)
+    assert f"iptables {DOCKER_USER} {bridge}" in remove_orphan_tables(host, every=True)
+    assert not there(bridge)
