@@ -27,21 +27,32 @@ SHIPPED = sorted(p.name for p in SCENARIOS.iterdir() if (p / "scenario.yaml").ex
 
 def trajectory(scenario, step_s: float):
     """Positions and velocities per step: straight at the destination at full speed; a robot
-    that has arrived is gone from the report (it left the field)."""
+    that has arrived is gone from the report (it left the field). A free-running robot goes
+    along its own trajectory (``free.trajectory``), there until its end."""
     ids = list(scenario.robot_ids)
     pos = np.array([r.source for r in scenario.robots], dtype=float)
     dst = np.array([r.destination for r in scenario.robots], dtype=float)
     speed = np.array([r.max_velocity for r in scenario.robots], dtype=float)[:, None]
+    free = {i: np.array(r.free.trajectory) for i, r in enumerate(scenario.robots) if r.free}
     here = np.ones(len(ids), dtype=bool)
-    while here.any():
+    here[list(free)] = False  # the free ones are not waited for: their trajectories end
+    t, until = 0.0, max((w[-1, 0] for w in free.values()), default=0.0)
+    while here.any() or t <= until:
         to_go = dst - pos
         dist = np.linalg.norm(to_go, axis=1, keepdims=True)
         vel = np.where(dist > 0, to_go / np.maximum(dist, 1e-12) * speed, 0.0)
-        yield ({r: tuple(p) for r, p, h in zip(ids, pos.tolist(), here, strict=True) if h},
-               {r: tuple(v) for r, v, h in zip(ids, vel.tolist(), here, strict=True) if h})
+        shown = here.copy()
+        for i, w in free.items():
+            pos[i] = [np.interp(t, w[:, 0], w[:, 1]), np.interp(t, w[:, 0], w[:, 2])]
+            vel[i] = (np.array([np.interp(t + step_s, w[:, 0], w[:, 1]),
+                                np.interp(t + step_s, w[:, 0], w[:, 2])]) - pos[i]) / step_s
+            shown[i] = True
+        yield ({r: tuple(p) for r, p, h in zip(ids, pos.tolist(), shown, strict=True) if h},
+               {r: tuple(v) for r, v, h in zip(ids, vel.tolist(), shown, strict=True) if h})
         step = np.minimum(speed * step_s, dist)
         pos += np.where(dist > 0, to_go / np.maximum(dist, 1e-12), 0.0) * step
         here &= np.linalg.norm(dst - pos, axis=1) > 1e-9
+        t += step_s
 
 
 #: The full computation over all n² pairs at every step is most of this test's time: above
