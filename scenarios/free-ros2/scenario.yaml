@@ -14,7 +14,7 @@ robot_defaults:
   radius: 0.5
   max_velocity: 1.0
 step_ms: 250
-time_limit_s: 80
+time_limit_s: 55
 mode: realtime          # free-running spaces keep real time
 network:
   medium: per_receiver  # multicast (DDS discovery) per receiver and per hop
@@ -24,9 +24,9 @@ robots:
     free: {waypoints: [[0.0, 0.0]], speed: 0.1, command: [ros_state.py, base]}
   - id: ros1
     source: [3.0, 0.0]
-    free: {waypoints: [[28.0, 0.0], [3.0, 0.0]], speed: 0.8, start_s: 8.0,
+    free: {waypoints: [[28.0, 0.0], [3.0, 0.0]], speed: 1.2, start_s: 8.0,
            command: [ros_state.py, robot]}
   - id: ros2
     source: [0.0, 3.0]
-    free: {waypoints: [[0.0, 28.0], [0.0, 3.0]], speed: 0.8, start_s: 8.0,
+    free: {waypoints: [[0.0, 28.0], [0.0, 3.0]], speed: 1.2, start_s: 8.0,
            command: [ros_state.py, robot]}

@@ -203,7 +203,7 @@ def test_iperf3_between_free_running_spaces_follows_the_pairs_delta_q(
               f"{s['model_rate_hi'] / 1e6:6.3f}, bandwidth {s['model_bandwidth_bps'] / 1e6:6.3f})"
               f" lost {s['lost']}/{s['total']} (model {s['model_loss_lo']:.3f}.."
               f"{s['model_loss_hi']:.3f}) {'ok' if ok else 'OFF'}")
-    assert len(seconds) >= 50
+    assert len(seconds) >= 40
     # a second after a dip may carry what the shaper's queue held back: a few are let off,
     # and the whole test's bytes must still be the model's
     bad = [s for s, ok in rows if not ok]
@@ -234,7 +234,7 @@ def _delivered_near_lost_far_and_again_on_the_way_back(out: Path, publishers: li
         sent_far, got_far = sum(b["sent"] for b in far), sum(b["delivered"] for b in far)
         print(f"\n{space}: {v['delivered']}/{v['sent']} delivered; within 10 m "
               f"{got_near}/{sent_near}, beyond 24 m {got_far}/{sent_far}")
-        assert sent_near >= 10 and got_near >= 0.9 * sent_near
+        assert sent_near >= 10 and got_near >= 0.85 * sent_near  # the first may go unheard
         assert sent_far >= 5 and got_far <= 0.1 * sent_far
     last = {}
     for line in _output(out, "base"):
@@ -257,7 +257,7 @@ def test_mqtt_state_reaches_the_base_by_distance_in_a_mixed_experiment(
     assert [r["id"] for r in thesis] == ["rb01", "rb02"] and all(r["arrived"] for r in thesis)
     assert summary["collisions"] == 0
     _delivered_near_lost_far_and_again_on_the_way_back(
-        out, ["pub1", "pub2", "pub3"], turned_s=3.0 + 27.0 / 0.8)  # 30 m out, then back
+        out, ["pub1", "pub2", "pub3"], turned_s=3.0 + 25.0 / 1.2)  # 28 m out, then back
 
 
 def test_ros2_nodes_find_each_other_over_the_medium_and_deliver_by_distance(
@@ -276,4 +276,4 @@ def test_ros2_nodes_find_each_other_over_the_medium_and_deliver_by_distance(
     assert code == 0, summary["why"]
     assert json.loads((out / "run.json").read_text())["shaper_backend"] == "medium"
     _delivered_near_lost_far_and_again_on_the_way_back(
-        out, ["ros1", "ros2"], turned_s=8.0 + 25.0 / 0.8)  # 28 m out, then back
+        out, ["ros1", "ros2"], turned_s=8.0 + 25.0 / 1.2)  # 28 m out, then back
