@@ -1,7 +1,7 @@
 """What the unmodified programs of free-running spaces printed, read against the model.
 
 A free-running space's log is its program's output, ``<space>/output.log`` (each line stamped
-by the engine, ``2026-12-24T10:00:00.123456789Z text``), and ``exit.json``. Two programs the
+by the engine, ``2026-12-24T10:00:00.123456789Z text``), and ``exit.json``. Two kinds of program the
 shipped examples run are read here, by what their output looks like (no space says what it
 runs):
 
