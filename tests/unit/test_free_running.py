@@ -19,6 +19,7 @@ import pytest
 from mapmanager.position import (
     Fix,
     PositionService,
+    WorldFixes,
     from_geo,
     nmea_sentences,
     parse_nmea_position,
@@ -248,6 +249,16 @@ def test_a_free_robot_is_seen_as_a_moving_body_once() -> None:
     assert w.sense_free(0.0) == []  # once per pair
     ahead = w.trajectory_ahead(w.index["cart"], 0.0, 5)
     assert ahead[0] == [0.0, 6.0, 0.0] and ahead[-1] == [10.0, 16.0, 0.0]
+
+
+def test_world_fixes_are_the_step_s_copy_made_on_demand() -> None:
+    wall = dt.datetime(2026, 12, 24, tzinfo=dt.UTC)
+    pos, vel = np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([[0.5, 0.0], [0.0, 0.0]])
+    fixes = WorldFixes(["a", "b"], 7.5, pos, vel, np.array([False, True]),
+                       np.array([True, False]), wall)
+    pos[0] = 99.0  # the world moves on: the step's fixes stay as they were
+    assert dict(fixes) == {"a": Fix("a", 7.5, 1.0, 2.0, 0.5, 0.0, wall, False)}
+    assert fixes.get("b") is None and fixes.get("nobody") is None  # absent, unknown
 
 
 def test_geo_and_nmea_round_trip() -> None:

@@ -29,10 +29,13 @@ import datetime as dt
 import json
 import math
 import threading
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from socketserver import StreamRequestHandler, ThreadingTCPServer
 from typing import Any
+
+import numpy as np
 
 #: The origin of the field on the Earth: latitude, longitude (degrees).
 GEO_ORIGIN = (36.4440, 136.5930)
@@ -79,6 +82,29 @@ class Fix:
                 "vy": self.vy, "speed": math.hypot(self.vx, self.vy),
                 "heading_deg": heading(self.vx, self.vy), "lat": lat, "lon": lon,
                 "time": self.wall.isoformat().replace("+00:00", "Z"), "out": self.out}
+
+
+class WorldFixes(Mapping[str, Fix]):
+    """Every present robot's fix after a step, made only when one is asked for: the step
+    copies the world's arrays once, not a Fix per robot (hundreds, each step, mostly unread)."""
+
+    def __init__(self, ids: list[str], t: float, position: np.ndarray, velocity: np.ndarray,
+                 stopped: np.ndarray, present: np.ndarray, wall: dt.datetime) -> None:
+        self._index = {rid: i for i, rid in enumerate(ids) if present[i]}
+        self._t, self._wall = t, wall
+        self._position, self._velocity = position.copy(), velocity.copy()
+        self._stopped = stopped.copy()
+
+    def __getitem__(self, space: str) -> Fix:
+        i = self._index[space]
+        (x, y), (vx, vy) = self._position[i].tolist(), self._velocity[i].tolist()
+        return Fix(space, self._t, x, y, vx, vy, self._wall, bool(self._stopped[i]))
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._index)
+
+    def __len__(self) -> int:
+        return len(self._index)
 
 
 def heading(vx: float, vy: float) -> float:
@@ -159,7 +185,7 @@ class PositionService:
         if addresses is not None:
             self.configure(addresses, steered)
         self._lock = threading.Condition()
-        self._fixes: dict[str, Fix] = {}
+        self._fixes: Mapping[str, Fix] = {}
         self._steering: dict[str, Steering] = {}
         self._generation = 0
         self._closed = False
@@ -173,7 +199,7 @@ class PositionService:
             t.start()
 
     # -- the step's side --------------------------------------------------------------------
-    def publish(self, fixes: dict[str, Fix]) -> None:
+    def publish(self, fixes: Mapping[str, Fix]) -> None:
         """The world after a step: every watcher gets it."""
         with self._lock:
             self._fixes = fixes

@@ -34,7 +34,7 @@ from collections.abc import Callable
 import numpy as np
 
 from mapmanager.management import ManagementServer
-from mapmanager.position import Fix, PositionService
+from mapmanager.position import PositionService, WorldFixes
 from mapmanager.world import Collision, Sighting, StoppedSighting, World
 from runespace.logs import JsonlLog
 from runespace.messages import HardwareFrame, MapManagerMessage, Settings, ShapeMessage, encode
@@ -153,16 +153,13 @@ class MapManagerSpace:
         """Where every robot is at ``t``, for the position service."""
         if self.position is None:
             return
-        w, now = self.world, dt.datetime.now(dt.UTC)
+        w = self.world
         if w.free.any():  # the free-running robots' ground truth, for the results
             self.log.write("free_at", t=t, positions={
-                rid: [round(float(p[0]), 4), round(float(p[1]), 4)]
-                for rid, p, free in zip(w.ids, w.position, w.free, strict=True) if free})
-        self.position.publish({rid: Fix(rid, t, float(p[0]), float(p[1]), float(v[0]),
-                                        float(v[1]), now, bool(stopped))
-                               for rid, p, v, stopped, here in zip(
-                                   w.ids, w.position, w.velocity, w.stopped, w.present,
-                                   strict=True) if here})
+                w.ids[i]: [round(float(w.position[i, 0]), 4), round(float(w.position[i, 1]), 4)]
+                for i in np.flatnonzero(w.free)})
+        self.position.publish(WorldFixes(w.ids, t, w.position, w.velocity, w.stopped,
+                                         w.present, dt.datetime.now(dt.UTC)))
 
     def _stop_out(self, k: int, t: float, out: list[str]) -> None:
         """Robots out of the run: stopped where they are, and not waited for any more."""
