@@ -191,11 +191,34 @@ class MediumShaper:
             self._neighbours.ensure(n * (n - 1))
         except (OSError, ValueError) as err:
             raise ShaperError(f"node {node_id}: {err}") from err
-        port_link = self._port_of(node_id, netns, ifname)
+        self._attach_link(node_id, self._port_of(node_id, netns, ifname))
+
+    def attach_port(self, node_id: str, name: str) -> None:
+        """Put a port that is already on the bridge on the medium as robot ``node_id``, every
+        pair cut: a stand-in for a robot on another node (``span.py``)."""
+        if node_id in self._by_id:
+            raise ShaperError(f"node {node_id} is already attached")
+        try:
+            link = self.rtnl.link(self._host.ifindex(name))
+        except (OSError, NetnsError) as err:
+            raise ShaperError(f"node {node_id}: port {name}: {err}") from err
+        if self.bridge is None or link.master != self._bridge_index:
+            raise ShaperError(f"node {node_id}: {name} is not on the medium's bridge")
+        self._attach_link(node_id, link)
+
+    def seal(self, ports: list[str]) -> None:
+        """Nothing that comes in from ``ports`` (on the bridge, but no robot's) is forwarded:
+        the engine's own tunnel, where the medium spans nodes by its own (``span.py``). Nothing
+        goes to them either: no pair of theirs is ever live."""
+        table = table_name(self._bridge)
+        self._nft("".join(f'insert rule bridge {table} forward iifname "{p}" drop\n'
+                          for p in ports), f"medium on {self.bridge}: seal {', '.join(ports)}")
+
+    def _attach_link(self, node_id: str, port_link: Link) -> None:
         if self.bridge is None:
             self._open(node_id, port_link.master)
         elif self._bridge_index != port_link.master:
-            raise ShaperError(f"node {node_id}: {ifname} is not on bridge {self.bridge}")
+            raise ShaperError(f"node {node_id}: {port_link.name} is not on bridge {self.bridge}")
         port = Port(node_id, port_link.name, port_link.ifindex, len(self.ports))
         self._add_port(port)
         self._by_id[node_id] = len(self.ports)
@@ -284,10 +307,11 @@ class MediumShaper:
         with entered_netns(self._host.path):
             for name in BRIDGE_SYSCTLS:
                 path = f"/proc/sys/net/bridge/{name}"
-                try:
-                    with open(path, "r+") as f:
-                        if f.read().strip() != "1":
-                            f.seek(0)
+                try:  # written only when it must be: an agent's /proc/sys is read-only
+                    with open(path) as f:
+                        on = f.read().strip() == "1"
+                    if not on:
+                        with open(path, "w") as f:
                             f.write("1\n")
                 except OSError as err:
                     raise ShaperError(f"medium on {bridge}: {path}: {err.strerror} "

@@ -70,7 +70,10 @@ _NLA = struct.Struct("=HH")
 _IFINFOMSG = struct.Struct("=BxHiII")
 AF_BRIDGE = 7
 NLA_F_NESTED = 0x8000
-IFLA_IFNAME, IFLA_LINK, IFLA_MASTER, IFLA_PROTINFO = 3, 5, 10, 12
+IFLA_ADDRESS, IFLA_IFNAME, IFLA_LINK, IFLA_MASTER, IFLA_PROTINFO = 1, 3, 5, 10, 12
+IFLA_LINK_NETNSID = 37
+RTM_NEWNSID, RTM_GETNSID = 88, 90
+NETNSA_NSID, NETNSA_FD = 1, 3
 IFLA_BRPORT_UNICAST_FLOOD = 9
 _RATESPEC = struct.Struct("=BBHhHI")
 _HTB_GLOB = struct.Struct("=IIIII")
@@ -117,12 +120,15 @@ def bridge_port_flood(ifindex: int, flood: bool) -> bytes:
 @dataclass(frozen=True)
 class Link:
     """What ``RtnlSocket.link`` reads of one interface: its name, the ifindex of its other end
-    (a veth's peer, in the peer's namespace; 0 if none) and of its bridge (0 if none)."""
+    (a veth's peer, in the peer's namespace; 0 if none) and of its bridge (0 if none); its
+    MAC, and the id this namespace gives the peer's (-1: the peer is here, or none)."""
 
     ifindex: int
     name: str
     peer: int
     master: int
+    address: str = ""
+    peer_netnsid: int = -1
 
 
 def _ratespec(rate_bytes: int) -> bytes:
@@ -337,6 +343,23 @@ class RtnlSocket:
                 if reply.seq == self._seq and reply.kind == RTM_NEWLINK:
                     return _parse_link(ifindex, reply.message[32:])
 
+    def nsid_of(self, netns_fd: int) -> int:
+        """The id this socket's namespace gives the namespace open at ``netns_fd``
+        (RTM_GETNSID); -1 if it gives none (it knows of no link into it)."""
+        self._seq += 1
+        body = struct.pack("=Bxxx", socket.AF_UNSPEC) + nla(NETNSA_FD, struct.pack("=I",
+                                                                                  netns_fd))
+        self._sock.sendall(_NLMSGHDR.pack(_NLMSGHDR.size + len(body), RTM_GETNSID,
+                                          NLM_F_REQUEST, self._seq, 0) + body)
+        while True:
+            for reply in replies(self._sock.recv(1 << 16)):
+                if reply.seq == self._seq and reply.kind == NLMSG_ERROR:
+                    raise reply.error(f"get the id of namespace fd {netns_fd}")
+                if reply.seq == self._seq and reply.kind == RTM_NEWNSID:
+                    attrs = _attributes(reply.message[_NLMSGHDR.size + 4:])
+                    return struct.unpack("=i", attrs[NETNSA_NSID][:4])[0] \
+                        if NETNSA_NSID in attrs else -1
+
     def send_batch(self, payload: bytes) -> None:
         """Send a prebuilt batch (numbered by the caller, no ACKs asked) in one ``sendmsg``.
 
@@ -397,7 +420,8 @@ class RtnlSocket:
             raise failure
 
 
-def _parse_link(ifindex: int, attrs: bytes) -> Link:
+def _attributes(attrs: bytes) -> dict[int, bytes]:
+    """A message's top-level attributes by type (the last of each)."""
     found: dict[int, bytes] = {}
     offset = 0
     while offset + _NLA.size <= len(attrs):
@@ -406,9 +430,17 @@ def _parse_link(ifindex: int, attrs: bytes) -> Link:
             break
         found[kind & ~NLA_F_NESTED] = attrs[offset + _NLA.size : offset + length]
         offset += (length + 3) & ~3
+    return found
+
+
+def _parse_link(ifindex: int, attrs: bytes) -> Link:
+    found = _attributes(attrs)
     u32 = lambda kind: struct.unpack("=I", found[kind][:4])[0] if kind in found else 0  # noqa: E731
     name = found.get(IFLA_IFNAME, b"").split(b"\0", 1)[0].decode()
-    return Link(ifindex, name, u32(IFLA_LINK), u32(IFLA_MASTER))
+    address = ":".join(f"{b:02x}" for b in found.get(IFLA_ADDRESS, b""))
+    netnsid = struct.unpack("=i", found[IFLA_LINK_NETNSID][:4])[0] \
+        if IFLA_LINK_NETNSID in found else -1
+    return Link(ifindex, name, u32(IFLA_LINK), u32(IFLA_MASTER), address, netnsid)
 
 
 def _new_socket() -> socket.socket:

@@ -21,6 +21,7 @@ packets and nodes:
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import os
 import signal
@@ -56,6 +57,7 @@ from rune_master.control.testbed import Testbed
 from rune_master.definitions import DefinitionError, FaultModel
 from rune_master.site.containers import DockerRuntime
 from rune_master.site.labels import selector
+from rune_master.site.subnets import BLOCK_PREFIX
 from runespace.logs import read_jsonl
 
 pytestmark = [pytest.mark.docker, pytest.mark.root, pytest.mark.slow, pytest.mark.multihost]
@@ -371,6 +373,134 @@ def test_rune_down_after_a_killed_master_leaves_nothing_on_any_node(swarm, tmp_p
                           timeout=300)
     assert down.returncode == 0, down.stdout + down.stderr
     assert "swarm services" in down.stdout
+    assert nothing_labelled(swarm) == []
+
+
+MEDIUM_ACROSS = """
+name: medium-across
+environment: {preset: indoor}
+mode: realtime
+time_limit_s: 600
+network: {medium: per_receiver}
+robots:  # side by side, far from their goals; rb05 out of everyone's range (indoor: ~18 m)
+  - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [0.0, 280.0]}
+  - {id: rb02, priority: 2, source: [4.0, 0.0], destination: [4.0, 280.0]}
+  - {id: rb03, priority: 3, source: [8.0, 0.0], destination: [8.0, 280.0]}
+  - {id: rb04, priority: 4, source: [12.0, 0.0], destination: [12.0, 280.0]}
+  - {id: rb05, priority: 5, source: [300.0, 0.0], destination: [300.0, 280.0]}
+  - {id: rb06, priority: 6, source: [-4.0, 0.0], destination: [-4.0, 280.0]}
+"""
+#: rb01 broadcasts from node1; its receivers: rb02 on node1, rb03 and rb05 on node2, rb04 and
+#: rb06 on node3; no CONDUIT joins rb01 and rb06
+MEDIUM_SPREAD = rune_definition(
+    {"rb01": "node1", "rb02": "node1", "rb03": "node2", "rb05": "node2", "rb04": "node3",
+     "rb06": "node3"},
+    [(a, b) for a in ("rb01", "rb02", "rb03", "rb04", "rb05")
+     for b in ("rb01", "rb02", "rb03", "rb04", "rb05") if a != b]
+    + [(a, b) for a in ("rb02", "rb03", "rb04", "rb05") for b in ("rb06",)]
+    + [("rb06", b) for b in ("rb02", "rb03", "rb04", "rb05")],
+    map_manager="node1")
+#: Counts the datagrams to port 9100 (a group joined on the interface of ``argv[3]``) for
+#: ``argv[2]`` s; each carries its send time: one-way delays (one kernel, one clock).
+HEAR_STAMPED = """
+import json, socket, statistics, struct, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind(("", 9100))
+if sys.argv[1] != "-":
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                 socket.inet_aton(sys.argv[1]) + socket.inet_aton(sys.argv[3]))
+s.settimeout(0.2)
+end, delays = time.monotonic() + float(sys.argv[2]), []
+while time.monotonic() < end:
+    try:
+        data = s.recv(64)
+    except OSError:
+        continue
+    delays.append((time.time() - float(data)) * 1e3)
+p50 = statistics.median(delays) if delays else None
+open("/tmp/heard", "w").write(json.dumps({"n": len(delays), "p50_ms": p50}))
+"""
+SAY_STAMPED = """
+import socket, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(sys.argv[3]))
+for i in range(int(sys.argv[2])):
+    s.sendto(repr(time.time()).encode(), (sys.argv[1], 9100))
+    time.sleep(0.003)
+"""
+
+
+def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, testbed):
+    """The per-receiver medium across three nodes (``channel.shaper.span``): a subnet
+    broadcast and an IPv4 multicast from node1 reach receivers on node1, node2 and node3, each
+    with its own pair's loss (binomial, 99 % over the three) and delay; one out of range and
+    one no CONDUIT joins hear nothing; unicast crosses nodes with the pair's ΔQ both ways."""
+    sent = 600
+    pairs = {"rb02": (0.1, 5.0), "rb03": (0.3, 15.0), "rb04": (0.5, 30.0)}
+    node_of = {"rb01": "node1", "rb02": "node1", "rb03": "node2", "rb05": "node2",
+               "rb04": "node3", "rb06": "node3"}
+
+    async def measure(run) -> None:
+        while run.engine is None or run.engine.status.step < 4:
+            assert not run.over, run.why
+            await asyncio.sleep(0.2)
+        for receiver, (loss, delay_ms) in pairs.items():
+            run.deltaq.set_override("rb01", receiver, DeltaQ(loss, delay_ms, 0.0, 20e6))
+        run.deltaq.set_override("rb03", "rb01", DeltaQ(0.0, 15.0, 0.0, 20e6))
+        step = run.engine.status.step
+        while run.engine.status.step < step + 3:
+            await asyncio.sleep(0.1)
+        results.update(await asyncio.to_thread(probe, run))
+        run.stop("measured")
+
+    def probe(run) -> dict:
+        c = {s: t.container_id for s, t in run.site.cluster.tasks.items()}
+        ip = {s: a.experiment_ip for s, a in run.directory.items()}
+        subnet_broadcast = str(ipaddress.ip_interface(f"{ip['rb01']}/{BLOCK_PREFIX}")
+                               .network.broadcast_address)
+        out: dict = {}
+        for dst, group in ((subnet_broadcast, "-"), ("239.7.7.7", "239.7.7.7")):
+            for r in ("rb02", "rb03", "rb04", "rb05", "rb06"):
+                _exec(swarm[node_of[r]], c[r], HEAR_STAMPED, group, "6", ip[r], detach=True)
+            time.sleep(1.0)
+            _exec(swarm["node1"], c["rb01"], SAY_STAMPED, dst, str(sent), ip["rb01"],
+                  parse=False)
+            time.sleep(6.0)
+            out[dst] = {}
+            for r in ("rb02", "rb03", "rb04", "rb05", "rb06"):
+                got = swarm[node_of[r]].containers.get(c[r]).exec_run(["cat", "/tmp/heard"])
+                out[dst][r] = json.loads(got.output)
+        _exec(swarm["node2"], c["rb03"], ECHO, detach=True)
+        time.sleep(0.5)
+        out["rtt"] = _exec(swarm["node1"], c["rb01"], PROBE, ip["rb03"], "400", "0.004")
+        return out
+
+    results: dict = {}
+    body = ExperimentCreate(scenario_text=MEDIUM_ACROSS, definition_text=MEDIUM_SPREAD)
+    run = run_to_the_end(testbed, body, measure)
+    assert run.state == "stopped", run.why
+    level = 1 - 0.01 / len(pairs)
+    for dst in [k for k in results if k != "rtt"]:
+        heard = results[dst]
+        print(f"\n{dst} from rb01 on node1, {sent} sent: " + ", ".join(
+            f"{r} ({node_of[r]}) {h['n']}" + (f", p50 {h['p50_ms']:.2f} ms" if h["n"] else "")
+            for r, h in heard.items()))
+        for r, (loss, delay_ms) in pairs.items():
+            lo, hi = binomial_acceptance(sent, 1 - loss, level)
+            assert lo <= heard[r]["n"] <= hi, (dst, r, heard[r], (lo, hi))
+            assert abs(heard[r]["p50_ms"] - delay_ms) <= 2.0, (dst, r, heard[r])
+        assert heard["rb05"]["n"] == 0, "out of range: nothing"
+        assert heard["rb06"]["n"] == 0, "no CONDUIT: nothing"
+    rtt = results["rtt"]
+    lost = rtt["sent"] - rtt["received"]
+    lo, hi = binomial_acceptance(rtt["sent"], 0.3)
+    print(f"rb01 (node1) ⇄ rb03 (node2) unicast: RTT p50 {rtt['p50']:.2f} ms (want 30), "
+          f"lost {lost}/{rtt['sent']} (99 % interval {lo}..{hi})")
+    assert abs(rtt["p50"] - 30.0) <= 3.0
+    assert lo <= lost <= hi
     assert nothing_labelled(swarm) == []
 
 

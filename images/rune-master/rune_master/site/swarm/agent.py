@@ -41,6 +41,8 @@ from websockets.asyncio.client import ClientConnection, connect
 from channel.capture.capture import Capture, Reader
 from channel.netns import LocalNetns, interface_ipv4
 from channel.shaper import BACKENDS, choose_backend, probe_backend
+from channel.shaper.medium import MediumShaper
+from channel.shaper.span import RemoteRobot, Span, interface_mac, overlay_netns
 from rune_master.site.containers import DockerRuntime
 from rune_master.site.labels import selector
 from rune_master.site.node import NodeSpaces, NodeWork, SpaceOnNode
@@ -173,6 +175,7 @@ class Agent:
         self.runtime = DockerRuntime(engine)  # the one engine's own calls, on this node's
         self.run = NodeRun()
         self.work: NodeWork | None = None
+        self.span: Span | None = None  # the medium's tunnels to and from the other nodes
         self.node_spaces: NodeSpaces | None = None
         self.matrix: wire.NodeMatrix | None = None
         self.server: asyncio.AbstractServer | None = None
@@ -218,12 +221,17 @@ class Agent:
             await self.ws.send(await asyncio.to_thread(self._receive_image, header, payload))
         elif kind == "prepare":
             t0 = time.perf_counter()
-            backend = await asyncio.to_thread(self._prepare, header)
+            backend, macs = await asyncio.to_thread(self._prepare, header)
             if self._capture_reader is not None:
                 self._forward = asyncio.get_running_loop().create_task(
                     self._forward_capture(self._capture_reader))
             self.run.ready.set()
-            await self.ws.send(wire.text("prepared", backend=backend,
+            await self.ws.send(wire.text("prepared", backend=backend, macs=macs,
+                                         ms=round((time.perf_counter() - t0) * 1e3, 1)))
+        elif kind == "span":
+            t0 = time.perf_counter()
+            stand_ins = await asyncio.to_thread(self._span, header)
+            await self.ws.send(wire.text("spanned", stand_ins=stand_ins,
                                          ms=round((time.perf_counter() - t0) * 1e3, 1)))
         elif kind == "shape":
             t0 = time.perf_counter()
@@ -256,8 +264,7 @@ class Agent:
         elif kind == "close":
             # the run's end: the services and their containers go next, their namespaces too
             await self._close_capture()
-            problems = await asyncio.to_thread(self.work.close, True) if self.work else []
-            self.work = None
+            problems = await asyncio.to_thread(self.close_work, True)
             await self.ws.send(wire.text("closed", problems=problems))
         elif kind == "leave":
             # the last word: the node's engine removes the run's containers on this node, this
@@ -317,7 +324,8 @@ class Agent:
             self._image = None
         return wire.text("image_loaded", tag=tag)
 
-    def _prepare(self, header: dict) -> str:
+    def _prepare(self, header: dict) -> tuple[str, dict[str, str]]:
+        """This node's spaces prepared; the backend, and (with ``span``) each robot's MAC."""
         spaces = header["spaces"]
         self._check_engine(spaces)
         self.run.spaces = {s["name"]: LocalSpace(s["name"], s["container"], s["token"],
@@ -325,16 +333,64 @@ class Agent:
                            for s in spaces}
         self.run.barrier = RelayBarrier(set(self.run.spaces), self.send)
         backend = choose_backend(header["backend"])
-        self.work = NodeWork(BACKENDS.create(backend), header["barrier_ip"])
+        on_node = [SpaceOnNode.from_wire(s, LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net",
+                                                       pid=s["pid"]))
+                   for s in spaces]
+        robots = [s for s in on_node if s.experiment_ip]
+        span = header.get("span")
+        shaper = self._overlay_medium(span, robots) if span else BACKENDS.create(backend)
+        self.work = NodeWork(shaper, header["barrier_ip"])
         self.matrix = wire.NodeMatrix(tuple(header["robots"]))
         self.node_spaces = NodeSpaces(self.runtime, {s["name"]: s["container"] for s in spaces},
-                                      [s["name"] for s in spaces if s["experiment_ip"]])
-        on_node = [SpaceOnNode.from_wire(s, LocalNetns(f"{HOST_PROC}/{s['pid']}/ns/net"))
-                   for s in spaces]
+                                      [s.name for s in robots])
         self.work.prepare(on_node)
         if header.get("capture"):
             self._open_capture(header["capture"], on_node)
-        return backend
+        macs = {s.name: interface_mac(s.netns, s.netns.interface_with(s.experiment_ip))
+                for s in robots if s.name in self.work.attached} if span else {}
+        return backend, macs
+
+    def _overlay_medium(self, network: str, robots: list[SpaceOnNode]) -> MediumShaper:
+        """The medium on this node's bridge of the experiment overlay ``network`` (in the
+        engine's namespace of it, found from the first robot's interface)."""
+        if not robots:  # no robot here, no bridge of it either: nothing to shape on this node
+            return MediumShaper()
+        first = robots[0]
+        assert first.experiment_ip is not None
+        network_id = self.engine.networks.get(network).id
+        # the engine's mount table, as the robot's shim (its parent, in the engine's mount
+        # namespace) sees it: the agent's own container has none of its bind mounts
+        status = Path(f"{HOST_PROC}/{first.netns.pid}/status").read_text()
+        shim = next(line.split()[1] for line in status.splitlines()
+                    if line.startswith("PPid:"))
+        return MediumShaper(bridge_netns=overlay_netns(
+            network_id, first.netns, first.netns.interface_with(first.experiment_ip),
+            proc=HOST_PROC, pid=int(shim)))
+
+    def _span(self, header: dict) -> int:
+        """The receivers of this node's robots and the stand-ins of the others'
+        (``channel.shaper.span``); how many stand-ins."""
+        assert self.work is not None
+        here = self.work.attached
+        local = {name: vni for name, vni, _, _ in header["robots"] if name in here}
+        remote = [RemoteRobot(name, vni, address, mac)
+                  for name, vni, address, mac in header["robots"] if name not in self.run.spaces]
+        if not local:  # no robot of ours sends or receives on the medium
+            return 0
+        assert isinstance(self.work.shaper, MediumShaper)
+        self.span = Span(self.work.shaper, LocalNetns.own(), header["address"], header["mtu"])
+        self.span.open(local, remote)
+        return len(remote)
+
+    def close_work(self, namespaces_going: bool = False) -> list[str]:
+        """The shaper's state undone, then the medium's tunnels; what could not be, a line
+        each."""
+        problems = self.work.close(namespaces_going) if self.work is not None else []
+        self.work = None
+        if self.span is not None:
+            problems += self.span.close()
+            self.span = None
+        return problems
 
     def _open_capture(self, wanted: dict, spaces: list[SpaceOnNode]) -> None:
         """The taps of this node's robots that the run captures; no file here: the blocks go
@@ -435,8 +491,8 @@ async def run_agent(url: str, token: str, node: str, engine: docker.DockerClient
         try:
             await agent.serve()
         finally:
-            if agent.work is not None:  # the master is gone: leave the namespaces as found
-                await asyncio.to_thread(agent.work.close)
+            # the master is gone: leave the namespaces as found
+            await asyncio.to_thread(agent.close_work)
             if agent.server is not None:
                 agent.server.close()
     return 0

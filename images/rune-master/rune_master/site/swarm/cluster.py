@@ -38,6 +38,7 @@ from channel.deltaq import DeltaQMatrix
 from channel.shaper import ShaperError
 from channel.shaper.changes import LinkChanges
 from channel.shaper.neighbours import NeighbourTable
+from channel.shaper.span import span_vni
 from rune_master.defaults import AGENT_PORT, SPACE_PORT, TIMEOUTS, Timeouts
 from rune_master.site.placement import Node, Placement
 from rune_master.site.swarm import wire
@@ -327,11 +328,13 @@ class Cluster:
 
     async def prepare(self, spaces: dict[str, dict], backend: str,
                       capture: Capture | None = None,
-                      capture_spec: CaptureSpec | None = None) -> str:
+                      capture_spec: CaptureSpec | None = None,
+                      span_network: str | None = None) -> str:
         """Each node's spaces (``spaces``: the per-space part of ``prepare``): CONDUIT tables,
         shaper, and the taps of the robots ``capture_spec`` names (their packets come back
         into ``capture``); returns the backend the nodes chose (one name, or several joined by
-        ``+``)."""
+        ``+``). With ``span_network`` (the experiment overlay's name) the shaper is the medium
+        on each node's bridge of it, joined across the nodes (``span``)."""
         wanted = None
         if capture is not None and capture_spec is not None:
             self._capture = capture
@@ -350,7 +353,7 @@ class Cluster:
                     for s in self.placement.spaces_on(node)]
             link.send(wire.text("prepare", spaces=mine, robots=list(self.robots),
                                 backend=backend, barrier_ip=self.nodes[node].addr,
-                                capture=wanted))
+                                capture=wanted, span=span_network))
         # every node's answer before any failure is raised: an error left unread would be
         # taken later for the answer to another request
         replies = await asyncio.gather(*(link.expect("prepared", 600)
@@ -360,11 +363,35 @@ class Cluster:
         if failed:
             raise type(failed[0])("; ".join(str(e) for e in failed))
         backends = set()
+        macs: dict[str, str] = {}
         for link, (header, _) in zip(self.links.values(), replies, strict=True):
             backends.add(header["backend"])
+            macs.update(header.get("macs", {}))
             self.publish({"event": "node_prepared", "node": link.node, "ms": header["ms"],
                           "backend": header["backend"]})
+        if span_network is not None:
+            await self.span(macs)
         return "+".join(sorted(backends))
+
+    async def span(self, macs: dict[str, str]) -> None:
+        """The medium joined across the nodes (``channel.shaper.span``): every agent is told
+        every robot on the medium, its VNI, its node's address and its MAC; each makes the
+        receivers of its own robots and the stand-ins of the others'."""
+        node_of = {s: node for node in self.nodes for s in self.placement.spaces_on(node)}
+        robots = [(r, span_vni(self.id, i), self.nodes[node_of[r]].addr, macs[r])
+                  for i, r in enumerate(self.robots) if r in macs]
+        for node, link in self.links.items():
+            link.send(wire.text("span", robots=robots, address=self.nodes[node].addr,
+                                mtu=self.mtu))
+        replies = await asyncio.gather(*(link.expect("spanned", 600)
+                                         for link in self.links.values()),
+                                       return_exceptions=True)
+        failed = [r for r in replies if isinstance(r, BaseException)]
+        if failed:
+            raise type(failed[0])("; ".join(str(e) for e in failed))
+        for link, (header, _) in zip(self.links.values(), replies, strict=True):
+            self.publish({"event": "node_spanned", "node": link.node, "ms": header["ms"],
+                          "stand_ins": header["stand_ins"]})
 
     # -- every step --------------------------------------------------------------------------
     async def shape(self, matrix: DeltaQMatrix, live: set[str]) -> int:

@@ -15,6 +15,7 @@ import asyncio
 from typing import Any
 
 from channel.deltaq import DeltaQMatrix
+from channel.shaper import MEDIUM
 from rune_master.site.base import SiteBase, SitePlan
 from rune_master.site.bringup import BringUp, network_names, plan_spaces, write_compose
 from rune_master.site.containers import Runtime
@@ -77,8 +78,10 @@ class SwarmSite(SiteBase):
                           "token": plan.tokens[space],
                           "config": plan.config(space, directory).model_dump(mode="json")}
                   for space in directory}
+        # the medium: on each node's bridge of the experiment overlay, joined across the nodes
+        span = nets.experiment if plan.shaper_backend == MEDIUM else None
         self.backend = await cluster.prepare(spaces, plan.shaper_backend, plan.capture,
-                                             plan.capture_spec)
+                                             plan.capture_spec, span_network=span)
         return directory
 
     def stamp(self, step: int, t: float) -> None:
