@@ -117,3 +117,39 @@ def test_a_large_set_update_is_split_into_messages_the_kernel_can_take() -> None
     assert len(keys[0]) == 32  # ifname . ifname: two IFNAMSIZ fields
     with pytest.raises(ValueError):
         nfnetlink.ifname_key("a-name-far-too-long")
+
+
+def test_a_link_reply_gives_its_mac_and_the_id_of_its_peers_namespace() -> None:
+    """RTM_NEWLINK's attributes, packed as the kernel sends them (pyroute2's encoder)."""
+    from pyroute2.netlink.rtnl.ifinfmsg import ifinfmsg
+
+    from channel.shaper.netlink import _parse_link
+
+    msg = ifinfmsg()
+    msg["index"] = 19
+    msg["attrs"] = [("IFLA_IFNAME", "eth0"), ("IFLA_ADDRESS", "02:42:0a:58:00:0a"),
+                    ("IFLA_LINK", 20), ("IFLA_LINK_NETNSID", 3)]
+    msg.encode()
+    link = _parse_link(19, bytes(msg.data[32:msg["header"]["length"]]))
+    assert (link.name, link.address, link.peer, link.peer_netnsid, link.master) == \
+        ("eth0", "02:42:0a:58:00:0a", 20, 3, 0)
+    msg["attrs"] = [("IFLA_IFNAME", "lo")]
+    msg.encode()
+    assert _parse_link(1, bytes(msg.data[32:msg["header"]["length"]])).peer_netnsid == -1
+
+
+def test_each_robot_of_a_run_has_its_own_vni_and_runs_differ() -> None:
+    import pytest
+
+    from channel.shaper.base import ShaperError
+    from channel.shaper.span import MAX_ROBOTS, VNI_FIRST, span_vni
+
+    vnis = [span_vni("e1a2b3c4", i) for i in range(MAX_ROBOTS)]
+    assert len(set(vnis)) == MAX_ROBOTS
+    assert all(VNI_FIRST <= v < 1 << 24 for v in vnis)
+    assert vnis[1] - vnis[0] == 1  # a base plus the robot's place
+    assert span_vni("e1a2b3c4", 0) == vnis[0]  # the same run, the same VNIs
+    others = {span_vni(f"e{k:08x}", 0) for k in range(50)}
+    assert len(others) == 50  # each run its own block
+    with pytest.raises(ShaperError, match="at most 1024 robots"):
+        span_vni("e1a2b3c4", MAX_ROBOTS)
