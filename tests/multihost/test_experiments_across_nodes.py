@@ -381,7 +381,7 @@ name: medium-across
 environment: {preset: indoor}
 mode: realtime
 time_limit_s: 600
-network: {medium: per_receiver}
+network: {medium: per_receiver, forwarding: [rb01, rb03, rb04]}
 robots:  # side by side, far from their goals; rb05 out of everyone's range (indoor: ~18 m)
   - {id: rb01, priority: 1, source: [0.0, 0.0], destination: [0.0, 280.0]}
   - {id: rb02, priority: 2, source: [4.0, 0.0], destination: [4.0, 280.0]}
@@ -437,7 +437,9 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
     """The per-receiver medium across three nodes (``channel.shaper.span``): a subnet
     broadcast and an IPv4 multicast from node1 reach receivers on node1, node2 and node3, each
     with its own pair's loss (binomial, 99 % over the three) and delay; one out of range and
-    one no CONDUIT joins hear nothing; unicast crosses nodes with the pair's ΔQ both ways."""
+    one no CONDUIT joins hear nothing; unicast crosses nodes with the pair's ΔQ both ways; and
+    forwarding robots on three nodes relay rb01 → rb03 → rb04, each hop with its own ΔQ; and a
+    forwarding robot that flushes its own CONDUIT table still reaches no space it has none to."""
     sent = 600
     pairs = {"rb02": (0.1, 5.0), "rb03": (0.3, 15.0), "rb04": (0.5, 30.0)}
     node_of = {"rb01": "node1", "rb02": "node1", "rb03": "node2", "rb05": "node2",
@@ -450,6 +452,8 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
         for receiver, (loss, delay_ms) in pairs.items():
             run.deltaq.set_override("rb01", receiver, DeltaQ(loss, delay_ms, 0.0, 20e6))
         run.deltaq.set_override("rb03", "rb01", DeltaQ(0.0, 15.0, 0.0, 20e6))
+        for a, b in (("rb03", "rb04"), ("rb04", "rb03")):
+            run.deltaq.set_override(a, b, DeltaQ(0.0, 10.0, 0.0, 20e6))
         step = run.engine.status.step
         while run.engine.status.step < step + 3:
             await asyncio.sleep(0.1)
@@ -461,7 +465,7 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
         ip = {s: a.experiment_ip for s, a in run.directory.items()}
         subnet_broadcast = str(ipaddress.ip_interface(f"{ip['rb01']}/{BLOCK_PREFIX}")
                                .network.broadcast_address)
-        out: dict = {}
+        out: dict = {"heard": {}}
         for dst, group in ((subnet_broadcast, "-"), ("239.7.7.7", "239.7.7.7")):
             for r in ("rb02", "rb03", "rb04", "rb05", "rb06"):
                 _exec(swarm[node_of[r]], c[r], HEAR_STAMPED, group, "6", ip[r], detach=True)
@@ -469,13 +473,40 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
             _exec(swarm["node1"], c["rb01"], SAY_STAMPED, dst, str(sent), ip["rb01"],
                   parse=False)
             time.sleep(6.0)
-            out[dst] = {}
+            out["heard"][dst] = {}
             for r in ("rb02", "rb03", "rb04", "rb05", "rb06"):
                 got = swarm[node_of[r]].containers.get(c[r]).exec_run(["cat", "/tmp/heard"])
-                out[dst][r] = json.loads(got.output)
+                out["heard"][dst][r] = json.loads(got.output)
         _exec(swarm["node2"], c["rb03"], ECHO, detach=True)
         time.sleep(0.5)
         out["rtt"] = _exec(swarm["node1"], c["rb01"], PROBE, ip["rb03"], "400", "0.004")
+        # a relay across the nodes: rb01 (node1) → rb04 (node3) through rb03 (node2), their
+        # own pair cut; static routes, as a routing daemon would install them
+        for a, b in (("rb01", "rb04"), ("rb04", "rb01")):
+            run.deltaq.set_override(a, b, DeltaQ(1.0, 0.0, 0.0, 20e6))
+        for robot, far in (("rb01", "rb04"), ("rb04", "rb01")):
+            routed = swarm[node_of[robot]].containers.get(c[robot]).exec_run(
+                ["ip", "route", "add", f"{ip[far]}/32", "via", ip["rb03"]])
+            assert routed.exit_code == 0, routed.output
+        step = run.engine.status.step
+        while run.engine.status.step < step + 2:
+            time.sleep(0.1)
+        _exec(swarm["node3"], c["rb04"], ECHO, detach=True)
+        time.sleep(0.5)
+        out["relay"] = _exec(swarm["node1"], c["rb01"], PROBE, ip["rb04"], "400", "0.004")
+        # the forwarding rb01 flushes its own CONDUIT table: the guard on node1's bridge of the
+        # management overlay still keeps it from rb06 (no CONDUIT) on node3, and the medium
+        # keeps it from rb06 on the experiment network
+        mgmt = {s: a.management_ip for s, a in run.directory.items()}
+        _exec(swarm["node3"], c["rb06"], RECEIVE_LABELLED, detach=True)
+        flushed = swarm["node1"].containers.get(c["rb01"]).exec_run(["nft", "flush", "ruleset"])
+        assert flushed.exit_code == 0, flushed.output
+        time.sleep(0.5)
+        _exec(swarm["node1"], c["rb01"], SEND_LABELLED, "experiment", ip["rb06"], "management",
+              mgmt["rb06"], parse=False)
+        time.sleep(1)
+        got = swarm["node3"].containers.get(c["rb06"]).exec_run(["cat", "/tmp/received"])
+        out["stranger"] = got.output.decode().split() if got.exit_code == 0 else []
         return out
 
     results: dict = {}
@@ -483,8 +514,7 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
     run = run_to_the_end(testbed, body, measure)
     assert run.state == "stopped", run.why
     level = 1 - 0.01 / len(pairs)
-    for dst in [k for k in results if k != "rtt"]:
-        heard = results[dst]
+    for dst, heard in results["heard"].items():
         print(f"\n{dst} from rb01 on node1, {sent} sent: " + ", ".join(
             f"{r} ({node_of[r]}) {h['n']}" + (f", p50 {h['p50_ms']:.2f} ms" if h["n"] else "")
             for r, h in heard.items()))
@@ -501,6 +531,14 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
           f"lost {lost}/{rtt['sent']} (99 % interval {lo}..{hi})")
     assert abs(rtt["p50"] - 30.0) <= 3.0
     assert lo <= lost <= hi
+    relay = results["relay"]
+    lost = relay["sent"] - relay["received"]
+    print(f"rb01 (node1) → rb03 (node2) → rb04 (node3) relayed: RTT p50 {relay['p50']:.2f} ms "
+          f"(want 15 + 10 + 10 + 15 = 50), lost {lost}/{relay['sent']} (99 % interval "
+          f"{lo}..{hi}: delivery 0.7 · 1 · 1 · 1)")
+    assert abs(relay["p50"] - 50.0) <= 4.0
+    assert lo <= lost <= hi
+    assert results["stranger"] == [], "no CONDUIT, no traffic, on either network, flushed or not"
     assert nothing_labelled(swarm) == []
 
 

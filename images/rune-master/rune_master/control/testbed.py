@@ -135,13 +135,6 @@ class Testbed:
                                              f"(network.medium: per_receiver); the sender-side "
                                              f"backend {shaper!r} cannot give it")
             shaper = MEDIUM
-        network = experiment.scenario.network
-        if network.forwarding and placement is not None and placement.spans_nodes:
-            # a forwarding robot's CONDUITs are kept on the management bridge, which is the
-            # local engine's; across nodes it is an overlay of each node's (docs/manet.md)
-            raise InputRefused("network", "forwarding robots (network.forwarding) run on one "
-                                          "engine for now; this definition places spaces on "
-                                          "other nodes")
         if experiment.definition.free_running and placement is not None \
                 and placement.spans_nodes:
             first = experiment.definition.free_running[0]

@@ -117,15 +117,21 @@ def space_capabilities(spec: SpaceSpec) -> list[str]:
     return ["NET_ADMIN"] if spec.forwarding else []
 
 
-def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
-    """Keyword arguments for ``containers.create``: the security envelope of every space."""
+def network_role_options(spec: SpaceSpec) -> dict[str, Any]:
+    """What a space's network role adds to its envelope (``cap_add``, ``sysctls``): the same
+    keys for a container, a swarm service and a stack file."""
     extra: dict[str, Any] = {}
     if caps := space_capabilities(spec):
         extra["cap_add"] = caps
     if sysctls := network_sysctls(spec):
         extra["sysctls"] = sysctls
+    return extra
+
+
+def space_create_options(spec: SpaceSpec) -> dict[str, Any]:
+    """Keyword arguments for ``containers.create``: the security envelope of every space."""
     return {
-        **extra,
+        **network_role_options(spec),
         "image": spec.image,
         "name": spec.container_name,
         "hostname": spec.space,

@@ -338,8 +338,16 @@ class Agent:
                    for s in spaces]
         robots = [s for s in on_node if s.experiment_ip]
         span = header.get("span")
-        shaper = self._overlay_medium(span, robots) if span else BACKENDS.create(backend)
-        self.work = NodeWork(shaper, header["barrier_ip"])
+        shaper, bridges = BACKENDS.create(backend), None
+        if span:  # the medium on this node's overlay bridges (docs/manet.md)
+            shaper = MediumShaper(bridge_netns=self._overlay(span["experiment"], robots[0],
+                                                             robots[0].experiment_ip)) \
+                if robots else MediumShaper()  # no robot here: nothing to shape on this node
+            routers = [s for s in on_node if s.forwarding]
+            if routers:  # where their CONDUIT guards go
+                bridges = self._overlay(span["management"], routers[0],
+                                        routers[0].management_ip)
+        self.work = NodeWork(shaper, header["barrier_ip"], host=bridges)
         self.matrix = wire.NodeMatrix(tuple(header["robots"]))
         self.node_spaces = NodeSpaces(self.runtime, {s["name"]: s["container"] for s in spaces},
                                       [s.name for s in robots])
@@ -350,22 +358,18 @@ class Agent:
                 for s in robots if s.name in self.work.attached} if span else {}
         return backend, macs
 
-    def _overlay_medium(self, network: str, robots: list[SpaceOnNode]) -> MediumShaper:
-        """The medium on this node's bridge of the experiment overlay ``network`` (in the
-        engine's namespace of it, found from the first robot's interface)."""
-        if not robots:  # no robot here, no bridge of it either: nothing to shape on this node
-            return MediumShaper()
-        first = robots[0]
-        assert first.experiment_ip is not None
+    def _overlay(self, network: str, space: SpaceOnNode, ip: str | None) -> LocalNetns:
+        """The engine's namespace of this node's bridge of overlay ``network``: the one the
+        interface of ``space`` with address ``ip`` leads to (``channel.shaper.span``)."""
+        assert ip is not None
         network_id = self.engine.networks.get(network).id
-        # the engine's mount table, as the robot's shim (its parent, in the engine's mount
-        # namespace) sees it: the agent's own container has none of its bind mounts
-        status = Path(f"{HOST_PROC}/{first.netns.pid}/status").read_text()
+        # the engine's mount table, as the space's shim (its parent, in the engine's mount
+        # namespace) sees it: the agent's own container has none of the engine's bind mounts
+        status = Path(f"{HOST_PROC}/{space.netns.pid}/status").read_text()
         shim = next(line.split()[1] for line in status.splitlines()
                     if line.startswith("PPid:"))
-        return MediumShaper(bridge_netns=overlay_netns(
-            network_id, first.netns, first.netns.interface_with(first.experiment_ip),
-            proc=HOST_PROC, pid=int(shim)))
+        return overlay_netns(network_id, space.netns, space.netns.interface_with(ip),
+                             proc=HOST_PROC, pid=int(shim))
 
     def _span(self, header: dict) -> int:
         """The receivers of this node's robots and the stand-ins of the others'

@@ -40,6 +40,7 @@ from channel.shaper.changes import LinkChanges
 from channel.shaper.neighbours import NeighbourTable
 from channel.shaper.span import span_vni
 from rune_master.defaults import AGENT_PORT, SPACE_PORT, TIMEOUTS, Timeouts
+from rune_master.site.bringup import Networks
 from rune_master.site.placement import Node, Placement
 from rune_master.site.swarm import wire
 from rune_master.site.swarm.services import VXLAN_OVERHEAD, Swarm, Task, service_name
@@ -329,12 +330,13 @@ class Cluster:
     async def prepare(self, spaces: dict[str, dict], backend: str,
                       capture: Capture | None = None,
                       capture_spec: CaptureSpec | None = None,
-                      span_network: str | None = None) -> str:
+                      span: Networks | None = None) -> str:
         """Each node's spaces (``spaces``: the per-space part of ``prepare``): CONDUIT tables,
         shaper, and the taps of the robots ``capture_spec`` names (their packets come back
         into ``capture``); returns the backend the nodes chose (one name, or several joined by
-        ``+``). With ``span_network`` (the experiment overlay's name) the shaper is the medium
-        on each node's bridge of it, joined across the nodes (``span``)."""
+        ``+``). With ``span`` (the run's overlays) the shaper is the medium on each node's
+        bridge of the experiment overlay, joined across the nodes (:meth:`span_medium`); a
+        forwarding robot's guard is on its node's bridge of the management one."""
         wanted = None
         if capture is not None and capture_spec is not None:
             self._capture = capture
@@ -353,7 +355,10 @@ class Cluster:
                     for s in self.placement.spaces_on(node)]
             link.send(wire.text("prepare", spaces=mine, robots=list(self.robots),
                                 backend=backend, barrier_ip=self.nodes[node].addr,
-                                capture=wanted, span=span_network))
+                                capture=wanted,
+                                span=None if span is None else {
+                                    "experiment": span.experiment,
+                                    "management": span.management}))
         # every node's answer before any failure is raised: an error left unread would be
         # taken later for the answer to another request
         replies = await asyncio.gather(*(link.expect("prepared", 600)
@@ -369,11 +374,11 @@ class Cluster:
             macs.update(header.get("macs", {}))
             self.publish({"event": "node_prepared", "node": link.node, "ms": header["ms"],
                           "backend": header["backend"]})
-        if span_network is not None:
-            await self.span(macs)
+        if span is not None:
+            await self.span_medium(macs)
         return "+".join(sorted(backends))
 
-    async def span(self, macs: dict[str, str]) -> None:
+    async def span_medium(self, macs: dict[str, str]) -> None:
         """The medium joined across the nodes (``channel.shaper.span``): every agent is told
         every robot on the medium, its VNI, its node's address and its MAC; each makes the
         receivers of its own robots and the stand-ins of the others'."""

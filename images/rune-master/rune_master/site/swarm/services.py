@@ -36,7 +36,14 @@ import docker.types
 
 from rune_master.defaults import TIMEOUTS, Timeouts
 from rune_master.site.labels import ROLE_KEY, SPACE_KEY, experiment_labels, selector
-from rune_master.site.resources import Leftover, Progress, Removed, SpaceSpec, ignore_gone
+from rune_master.site.resources import (
+    Leftover,
+    Progress,
+    Removed,
+    SpaceSpec,
+    ignore_gone,
+    network_role_options,
+)
 from rune_master.site.subnets import SubnetInUse, gateway_of
 
 #: VXLAN's header, taken from the underlay's MTU for an overlay's.
@@ -68,8 +75,10 @@ def service_name(experiment: str, space: str) -> str:
 
 
 def space_service_options(spec: SpaceSpec, node: str) -> dict[str, Any]:
-    """Keyword arguments for ``services.create``: a space container's envelope, as a service."""
+    """Keyword arguments for ``services.create``: a space container's envelope, as a service
+    (a forwarding robot's NET_ADMIN and router sysctls, IPv6 on the medium, as on one host)."""
     return {
+        **network_role_options(spec),
         "image": spec.image,
         "name": service_name(spec.experiment, spec.space),
         "hostname": spec.space,
@@ -272,6 +281,7 @@ def stack_document(specs: Sequence[SpaceSpec], placement: Mapping[str, str],
     for spec in specs:
         labels = experiment_labels(experiment, **{SPACE_KEY: spec.space, ROLE_KEY: spec.kind})
         services[spec.space] = {
+            **network_role_options(spec),
             "image": spec.image, "hostname": spec.space, "init": True, "cap_drop": ["ALL"],
             "environment": {k: v for k, v in spec.environment.items()
                             if k != "RUNE_SPACE_TOKEN"},

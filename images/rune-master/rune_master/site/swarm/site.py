@@ -79,9 +79,9 @@ class SwarmSite(SiteBase):
                           "config": plan.config(space, directory).model_dump(mode="json")}
                   for space in directory}
         # the medium: on each node's bridge of the experiment overlay, joined across the nodes
-        span = nets.experiment if plan.shaper_backend == MEDIUM else None
-        self.backend = await cluster.prepare(spaces, plan.shaper_backend, plan.capture,
-                                             plan.capture_spec, span_network=span)
+        self.backend = await cluster.prepare(
+            spaces, plan.shaper_backend, plan.capture, plan.capture_spec,
+            span=nets if plan.shaper_backend == MEDIUM else None)
         return directory
 
     def stamp(self, step: int, t: float) -> None:
