@@ -359,14 +359,7 @@ class Cluster:
                                 span=None if span is None else {
                                     "experiment": span.experiment,
                                     "management": span.management}))
-        # every node's answer before any failure is raised: an error left unread would be
-        # taken later for the answer to another request
-        replies = await asyncio.gather(*(link.expect("prepared", 600)
-                                         for link in self.links.values()),
-                                       return_exceptions=True)
-        failed = [r for r in replies if isinstance(r, BaseException)]
-        if failed:
-            raise type(failed[0])("; ".join(str(e) for e in failed))
+        replies = await self._answers("prepared", 600)
         backends = set()
         macs: dict[str, str] = {}
         for link, (header, _) in zip(self.links.values(), replies, strict=True):
@@ -388,15 +381,22 @@ class Cluster:
         for node, link in self.links.items():
             link.send(wire.text("span", robots=robots, address=self.nodes[node].addr,
                                 mtu=self.mtu))
-        replies = await asyncio.gather(*(link.expect("spanned", 600)
+        for link, (header, _) in zip(self.links.values(), await self._answers("spanned", 600),
+                                     strict=True):
+            self.publish({"event": "node_spanned", "node": link.node, "ms": header["ms"],
+                          "stand_ins": header["stand_ins"]})
+
+    async def _answers(self, kind: str, timeout_s: float) -> list[tuple[dict, bytes]]:
+        """Every agent's reply of ``kind``, in the links' order. Every node's answer is read
+        before any failure is raised: an error left unread would be taken later for the
+        answer to another request."""
+        replies = await asyncio.gather(*(link.expect(kind, timeout_s)
                                          for link in self.links.values()),
                                        return_exceptions=True)
         failed = [r for r in replies if isinstance(r, BaseException)]
         if failed:
             raise type(failed[0])("; ".join(str(e) for e in failed))
-        for link, (header, _) in zip(self.links.values(), replies, strict=True):
-            self.publish({"event": "node_spanned", "node": link.node, "ms": header["ms"],
-                          "stand_ins": header["stand_ins"]})
+        return replies  # type: ignore[return-value]
 
     # -- every step --------------------------------------------------------------------------
     async def shape(self, matrix: DeltaQMatrix, live: set[str]) -> int:
