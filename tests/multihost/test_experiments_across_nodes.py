@@ -10,6 +10,10 @@ packets and nodes:
 * what crosses the experiment network between robots on different nodes is their ΔQ (RTT, loss,
   rate, within the single-host shaper tests' tolerances), and a pair no CONDUIT joins passes
   nothing on either network;
+* on the per-receiver medium, a broadcast and multicasts (IPv4, IPv6 link-local) from one node
+  reach robots on all three, each with its own pair's loss and delay; unicast, and relays
+  through forwarding robots on three nodes, cross hop by hop; a forwarding robot's flushed
+  CONDUIT table changes nothing of what it reaches;
 * a SPACE placed on a node that is not there is an error naming its position and the nodes, and
   nothing is started anywhere;
 * a master killed with SIGKILL is cleaned up by ``rune down`` on every node;
@@ -400,14 +404,17 @@ MEDIUM_SPREAD = rune_definition(
     + [(a, b) for a in ("rb02", "rb03", "rb04", "rb05") for b in ("rb06",)]
     + [("rb06", b) for b in ("rb02", "rb03", "rb04", "rb05")],
     map_manager="node1")
-#: Counts the datagrams to port 9100 (a group joined on the interface of ``argv[3]``) for
-#: ``argv[2]`` s; each carries its send time: one-way delays (one kernel, one clock).
+#: Counts the datagrams to port 9100 for ``argv[2]`` s: to the IPv4 group ``argv[1]`` (joined on
+#: the interface of ``argv[3]``; ``-``: none, a broadcast) or to IPv6's all-nodes ``ff02::1``
+#: (every interface is in it). Each carries its send time: one-way delays (one kernel, one
+#: clock).
 HEAR_STAMPED = """
-import json, socket, statistics, struct, sys, time
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+import json, socket, statistics, sys, time
+v6 = sys.argv[1] == "ff02::1"
+s = socket.socket(socket.AF_INET6 if v6 else socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-s.bind(("", 9100))
-if sys.argv[1] != "-":
+s.bind(("::" if v6 else "", 9100))
+if not v6 and sys.argv[1] != "-":
     s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
                  socket.inet_aton(sys.argv[1]) + socket.inet_aton(sys.argv[3]))
 s.settimeout(0.2)
@@ -421,25 +428,39 @@ while time.monotonic() < end:
 p50 = statistics.median(delays) if delays else None
 open("/tmp/heard", "w").write(json.dumps({"n": len(delays), "p50_ms": p50}))
 """
+#: ``argv[2]`` datagrams to ``argv[1]`` (IPv4 broadcast or group, or IPv6 link-local
+#: multicast), out of the interface of ``argv[3]`` (IPv4) named ``argv[4]``.
 SAY_STAMPED = """
 import socket, sys, time
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
-s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(sys.argv[3]))
+if ":" in sys.argv[1]:
+    s = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    index = socket.if_nametoindex(sys.argv[4])
+    s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_IF, index)
+    s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 1)
+    to = (sys.argv[1], 9100, 0, index)
+else:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(sys.argv[3]))
+    to = (sys.argv[1], 9100)
 for i in range(int(sys.argv[2])):
-    s.sendto(repr(time.time()).encode(), (sys.argv[1], 9100))
+    s.sendto(repr(time.time()).encode(), to)
     time.sleep(0.003)
 """
 
 
 def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, testbed):
-    """The per-receiver medium across three nodes (``channel.shaper.span``): a subnet
-    broadcast and an IPv4 multicast from node1 reach receivers on node1, node2 and node3, each
-    with its own pair's loss (binomial, 99 % over the three) and delay; one out of range and
-    one no CONDUIT joins hear nothing; unicast crosses nodes with the pair's ΔQ both ways; and
-    forwarding robots on three nodes relay rb01 → rb03 → rb04, each hop with its own ΔQ; and a
-    forwarding robot that flushes its own CONDUIT table still reaches no space it has none to."""
+    """The per-receiver medium across three nodes (``channel.shaper.span``):
+
+    * a subnet broadcast, an IPv4 multicast and an IPv6 link-local multicast (``ff02::1``)
+      from node1 reach receivers on node1, node2 and node3, each with its own pair's loss
+      (binomial, 99 % over all nine counts) and delay; one out of range and one no CONDUIT
+      joins hear nothing;
+    * unicast crosses nodes with the pair's ΔQ both ways;
+    * forwarding robots on three nodes relay rb01 → rb03 → rb04, each hop with its own ΔQ;
+    * a forwarding robot that flushes its own CONDUIT table still reaches no space it has
+      none to."""
     sent = 600
     pairs = {"rb02": (0.1, 5.0), "rb03": (0.3, 15.0), "rb04": (0.5, 30.0)}
     node_of = {"rb01": "node1", "rb02": "node1", "rb03": "node2", "rb05": "node2",
@@ -465,12 +486,17 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
         ip = {s: a.experiment_ip for s, a in run.directory.items()}
         subnet_broadcast = str(ipaddress.ip_interface(f"{ip['rb01']}/{BLOCK_PREFIX}")
                                .network.broadcast_address)
+        shown = swarm["node1"].containers.get(c["rb01"]).exec_run(
+            ["ip", "-o", "-4", "addr", "show"]).output.decode()
+        ifname = next(line.split()[1] for line in shown.splitlines()
+                      if f" {ip['rb01']}/" in line)
         out: dict = {"heard": {}}
-        for dst, group in ((subnet_broadcast, "-"), ("239.7.7.7", "239.7.7.7")):
+        for dst, group in ((subnet_broadcast, "-"), ("239.7.7.7", "239.7.7.7"),
+                           ("ff02::1", "ff02::1")):
             for r in ("rb02", "rb03", "rb04", "rb05", "rb06"):
                 _exec(swarm[node_of[r]], c[r], HEAR_STAMPED, group, "6", ip[r], detach=True)
             time.sleep(1.0)
-            _exec(swarm["node1"], c["rb01"], SAY_STAMPED, dst, str(sent), ip["rb01"],
+            _exec(swarm["node1"], c["rb01"], SAY_STAMPED, dst, str(sent), ip["rb01"], ifname,
                   parse=False)
             time.sleep(6.0)
             out["heard"][dst] = {}
@@ -513,7 +539,7 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
     body = ExperimentCreate(scenario_text=MEDIUM_ACROSS, definition_text=MEDIUM_SPREAD)
     run = run_to_the_end(testbed, body, measure)
     assert run.state == "stopped", run.why
-    level = 1 - 0.01 / len(pairs)
+    level = 1 - 0.01 / (len(pairs) * len(results["heard"]))  # 99 % over every count
     for dst, heard in results["heard"].items():
         print(f"\n{dst} from rb01 on node1, {sent} sent: " + ", ".join(
             f"{r} ({node_of[r]}) {h['n']}" + (f", p50 {h['p50_ms']:.2f} ms" if h["n"] else "")

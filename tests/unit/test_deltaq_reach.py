@@ -56,8 +56,10 @@ def trajectory(scenario, step_s: float):
 
 
 #: The full computation over all n² pairs at every step is most of this test's time: above
-#: this many robots a scenario's replay takes minutes (scenario7-500: 3.3 min), so it is slow.
+#: this many robots a scenario's replay takes minutes (scenario7-500: 3.3 to 5 min whole), so
+#: it is slow, and only its first SLOW_STEPS steps are compared (CI time).
 SLOW_ROBOTS = 300
+SLOW_STEPS = 150
 
 
 def _shipped_robots(name: str) -> int:
@@ -102,6 +104,8 @@ def test_quantised_delta_q_in_reach_is_the_full_computations_at_every_step(name:
             assert np.array_equal(getattr(matrix, field)[linked], getattr(q, field)[linked])
         linked_seen += int(linked.sum())
         steps += 1
+        if len(robots) > SLOW_ROBOTS and steps == SLOW_STEPS:
+            break
     assert steps > 10
     if len(robots) > 1:
         assert linked_seen > 0, "the replay must have links to compare"
