@@ -21,6 +21,7 @@ from rune_master.definitions.scenario import parse_scenario
 from rune_master.results.summary import flow_series, flow_summary, hello_summary
 from rune_master.site.bringup import network_names, plan_spaces
 from rune_master.site.resources import space_create_options
+from rune_master.site.swarm.services import space_service_options, stack_document
 from runespace.scenario import Flow, Scenario
 
 BASE = """\
@@ -98,6 +99,17 @@ def test_a_forwarding_robot_gets_net_admin_and_forwarding_and_nothing_more() -> 
     assert "cap_add" not in station and "net.ipv4.ip_forward" not in station["sysctls"]
     assert station["sysctls"]["net.ipv6.conf.all.disable_ipv6"] == "0"  # link-local IPv6
     assert "cap_add" not in mm and "sysctls" not in mm
+    # on a swarm the same envelope: each space's service, and the stack file that shows it
+    services = {n: space_service_options(specs[n], "node2") for n in ("rb01", "gs", "map_manager")}
+    for name, container in (("rb01", router), ("gs", station), ("map_manager", mm)):
+        assert services[name].get("cap_add") == container.get("cap_add")
+        assert services[name].get("sysctls") == container.get("sysctls")
+        assert services[name]["cap_drop"] == ["ALL"]
+    stack = stack_document(list(specs.values()), {n: "node2" for n in specs}, {}, 1450,
+                           "rune-master:t", "/var/run/docker.sock", "e1")["services"]
+    assert stack["rb01"]["cap_add"] == ["NET_ADMIN"] and stack["rb01"]["sysctls"] == \
+        router["sysctls"]
+    assert "cap_add" not in stack["map_manager"]
 
 
 def test_the_per_receiver_medium_picks_its_shaper_and_refuses_a_sender_side_one(tmp_path) -> None:
