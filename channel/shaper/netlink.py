@@ -332,33 +332,31 @@ class RtnlSocket:
 
     def link(self, ifindex: int) -> Link:
         """One interface of this socket's namespace (RTM_GETLINK)."""
-        self._seq += 1
         body = _IFINFOMSG.pack(socket.AF_UNSPEC, 0, ifindex, 0, 0)
-        self._sock.sendall(_NLMSGHDR.pack(_NLMSGHDR.size + len(body), RTM_GETLINK,
-                                          NLM_F_REQUEST, self._seq, 0) + body)
-        while True:
-            for reply in replies(self._sock.recv(1 << 16)):
-                if reply.seq == self._seq and reply.kind == NLMSG_ERROR:
-                    raise reply.error(f"get link {ifindex}")
-                if reply.seq == self._seq and reply.kind == RTM_NEWLINK:
-                    return _parse_link(ifindex, reply.message[32:])
+        reply = self._ask(RTM_GETLINK, body, RTM_NEWLINK, f"get link {ifindex}")
+        return _parse_link(ifindex, reply[32:])
 
     def nsid_of(self, netns_fd: int) -> int:
         """The id this socket's namespace gives the namespace open at ``netns_fd``
         (RTM_GETNSID); -1 if it gives none (it knows of no link into it)."""
-        self._seq += 1
         body = struct.pack("=Bxxx", socket.AF_UNSPEC) + nla(NETNSA_FD, struct.pack("=I",
                                                                                   netns_fd))
-        self._sock.sendall(_NLMSGHDR.pack(_NLMSGHDR.size + len(body), RTM_GETNSID,
-                                          NLM_F_REQUEST, self._seq, 0) + body)
+        reply = self._ask(RTM_GETNSID, body, RTM_NEWNSID,
+                          f"get the id of namespace fd {netns_fd}")
+        attrs = _attributes(reply[_NLMSGHDR.size + 4:])
+        return struct.unpack("=i", attrs[NETNSA_NSID][:4])[0] if NETNSA_NSID in attrs else -1
+
+    def _ask(self, kind: int, body: bytes, answer: int, what: What) -> bytes:
+        """One request and its one reply of type ``answer`` (the whole message)."""
+        self._seq += 1
+        self._sock.sendall(_NLMSGHDR.pack(_NLMSGHDR.size + len(body), kind, NLM_F_REQUEST,
+                                          self._seq, 0) + body)
         while True:
             for reply in replies(self._sock.recv(1 << 16)):
                 if reply.seq == self._seq and reply.kind == NLMSG_ERROR:
-                    raise reply.error(f"get the id of namespace fd {netns_fd}")
-                if reply.seq == self._seq and reply.kind == RTM_NEWNSID:
-                    attrs = _attributes(reply.message[_NLMSGHDR.size + 4:])
-                    return struct.unpack("=i", attrs[NETNSA_NSID][:4])[0] \
-                        if NETNSA_NSID in attrs else -1
+                    raise reply.error(what)
+                if reply.seq == self._seq and reply.kind == answer:
+                    return reply.message
 
     def send_batch(self, payload: bytes) -> None:
         """Send a prebuilt batch (numbered by the caller, no ACKs asked) in one ``sendmsg``.

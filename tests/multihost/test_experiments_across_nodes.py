@@ -195,6 +195,35 @@ PAIR_AND_STRANGER = rune_definition({"rb01": "node2", "rb[02-03]": "node3"},
                                     [("rb01", "rb02"), ("rb02", "rb01")], map_manager="node1")
 
 
+async def probed_with(run, overrides: dict[tuple[str, str], DeltaQ], probe) -> dict:
+    """Once the run steps: the pairs' ΔQ set as a user would (PUT /links), three steps to take
+    hold, then ``probe(run)`` on a thread; the run stopped after; what the probe found."""
+    while run.engine is None or run.engine.status.step < 4:
+        assert not run.over, run.why
+        await asyncio.sleep(0.2)
+    for (src, dst), dq in overrides.items():
+        run.deltaq.set_override(src, dst, dq)
+    step = run.engine.status.step
+    while run.engine.status.step < step + 3:
+        await asyncio.sleep(0.1)
+    try:
+        return await asyncio.to_thread(probe, run)
+    finally:
+        run.stop("measured")
+
+
+def stranger_heard(sender: tuple[docker.DockerClient, str],
+                   receiver: tuple[docker.DockerClient, str], experiment_ip: str,
+                   management_ip: str) -> list[str]:
+    """The labels of what ``receiver`` (node, container; RECEIVE_LABELLED running in it) got of
+    the datagrams ``sender`` sent to its addresses on both networks."""
+    _exec(*sender, SEND_LABELLED, "experiment", experiment_ip, "management", management_ip,
+          parse=False)
+    time.sleep(1)
+    got = receiver[0].containers.get(receiver[1]).exec_run(["cat", "/tmp/received"])
+    return got.output.decode().split() if got.exit_code == 0 else []
+
+
 def _exec(node: docker.DockerClient, container: str, source: str, *args: str,
           detach: bool = False, parse: bool = True):
     """Run a probe in a space's container on its node; its JSON line, when it prints one."""
@@ -207,18 +236,10 @@ def _exec(node: docker.DockerClient, container: str, source: str, *args: str,
 
 
 def test_what_crosses_between_nodes_is_the_pairs_delta_q(swarm, testbed):
-    async def measure(run) -> None:
-        while run.engine is None or run.engine.status.step < 4:
-            assert not run.over, run.why
-            await asyncio.sleep(0.2)
-        # the pair's ΔQ, set as a user would (PUT /links); rb01 → rb02 lossy, back clean
-        run.deltaq.set_override("rb01", "rb02", DeltaQ(0.10, 20.0, 0.0, 2e6))
-        run.deltaq.set_override("rb02", "rb01", DeltaQ(0.0, 20.0, 0.0, 2e6))
-        step = run.engine.status.step
-        while run.engine.status.step < step + 3:
-            await asyncio.sleep(0.1)
-        results.update(await asyncio.to_thread(probe, run))
-        run.stop("measured")
+    async def measure(run) -> None:  # rb01 → rb02 lossy, back clean
+        results.update(await probed_with(run, {
+            ("rb01", "rb02"): DeltaQ(0.10, 20.0, 0.0, 2e6),
+            ("rb02", "rb01"): DeltaQ(0.0, 20.0, 0.0, 2e6)}, probe))
 
     def probe(run) -> dict:
         c = {s: t.container_id for s, t in run.site.cluster.tasks.items()}
@@ -235,11 +256,8 @@ def test_what_crosses_between_nodes_is_the_pairs_delta_q(swarm, testbed):
             time.sleep(0.5)
             _exec(n3, c["rb02"], BLAST, ip["rb01"], str(PORT + 1), "4e6", "3.5", "1200")
             out["rate"] = sink.result(30)
-        _exec(n3, c["rb03"], SEND_LABELLED, "experiment", ip["rb01"], "management",
-              mgmt["rb01"], parse=False)
-        time.sleep(1)
-        got = n2.containers.get(c["rb01"]).exec_run(["cat", "/tmp/received"])
-        out["stranger"] = got.output.decode().split() if got.exit_code == 0 else []
+        out["stranger"] = stranger_heard((n3, c["rb03"]), (n2, c["rb01"]), ip["rb01"],
+                                         mgmt["rb01"])
         return out
 
     results: dict = {}
@@ -467,19 +485,12 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
                "rb04": "node3", "rb06": "node3"}
 
     async def measure(run) -> None:
-        while run.engine is None or run.engine.status.step < 4:
-            assert not run.over, run.why
-            await asyncio.sleep(0.2)
-        for receiver, (loss, delay_ms) in pairs.items():
-            run.deltaq.set_override("rb01", receiver, DeltaQ(loss, delay_ms, 0.0, 20e6))
-        run.deltaq.set_override("rb03", "rb01", DeltaQ(0.0, 15.0, 0.0, 20e6))
-        for a, b in (("rb03", "rb04"), ("rb04", "rb03")):
-            run.deltaq.set_override(a, b, DeltaQ(0.0, 10.0, 0.0, 20e6))
-        step = run.engine.status.step
-        while run.engine.status.step < step + 3:
-            await asyncio.sleep(0.1)
-        results.update(await asyncio.to_thread(probe, run))
-        run.stop("measured")
+        overrides = {("rb01", r): DeltaQ(loss, delay_ms, 0.0, 20e6)
+                     for r, (loss, delay_ms) in pairs.items()}
+        overrides[("rb03", "rb01")] = DeltaQ(0.0, 15.0, 0.0, 20e6)
+        overrides |= {(a, b): DeltaQ(0.0, 10.0, 0.0, 20e6)
+                      for a, b in (("rb03", "rb04"), ("rb04", "rb03"))}
+        results.update(await probed_with(run, overrides, probe))
 
     def probe(run) -> dict:
         c = {s: t.container_id for s, t in run.site.cluster.tasks.items()}
@@ -528,11 +539,8 @@ def test_the_medium_spans_nodes_each_receiver_with_its_own_pairs_delta_q(swarm, 
         flushed = swarm["node1"].containers.get(c["rb01"]).exec_run(["nft", "flush", "ruleset"])
         assert flushed.exit_code == 0, flushed.output
         time.sleep(0.5)
-        _exec(swarm["node1"], c["rb01"], SEND_LABELLED, "experiment", ip["rb06"], "management",
-              mgmt["rb06"], parse=False)
-        time.sleep(1)
-        got = swarm["node3"].containers.get(c["rb06"]).exec_run(["cat", "/tmp/received"])
-        out["stranger"] = got.output.decode().split() if got.exit_code == 0 else []
+        out["stranger"] = stranger_heard((swarm["node1"], c["rb01"]),
+                                         (swarm["node3"], c["rb06"]), ip["rb06"], mgmt["rb06"])
         return out
 
     results: dict = {}
