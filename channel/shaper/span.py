@@ -69,8 +69,8 @@ def overlay_netns(network_id: str, robot: Netns, ifname: str, proc: str = "/proc
     mountinfo, root = f"{proc}/{pid}/mountinfo", f"{proc}/{pid}/root"
     try:
         with open(mountinfo) as f:
-            candidates = [root + line.split()[4] for line in f
-                          if line.split()[4].endswith(suffix)]
+            mountpoints = [line.split()[4] for line in f]
+        candidates = [root + m for m in mountpoints if m.endswith(suffix)]
     except OSError as err:
         raise NetnsError(f"overlay {network_id[:12]}: {mountinfo}: {err.strerror}") from err
     try:
